@@ -1,0 +1,1 @@
+"""Peer (non-spnets-gym) fluid solvers used as timing baselines in benchmarks."""

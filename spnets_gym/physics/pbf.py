@@ -1,0 +1,467 @@
+"""SPNet: one Position Based Fluids timestep as a differentiable network (paper Fig. 1, §4, App. A–B).
+
+The step, for particle positions ``P`` and velocities ``V`` of shape ``(B, N, D)``::
+
+    V' = V + Δt·g                                   (external forces; optional speed cap)
+    P' = P + Δt·V'                                  (prediction — the paper prints V'/Δt, a typo)
+    pairs = neighbours(P', h)                       (once per step; reused by every iteration)
+    repeat `iterations` times:
+        ΔP = ΔP_pressure + ΔP_cohesion + ΔP_surface  (relaxed by the neighbour count)
+        P' = SOLVEOBJECTCOLLISIONS(P' + ΔP)          (ConvSDF, §4.2)
+    V' = (P' − P)/Δt
+    V' = V' + APPLYVISCOSITY(P', V')
+
+Terms (units: positions in metres; "density" is the kernel-weighted particle number ``Σ_j W_ρ``):
+
+* pressure  ``δp_i = Σ_j n_ji (ω_i + ω_j) W_ω(d_ij)``, ``ω = λ_ω κ⁻¹ max(ρ − ρ₀, 0)``, where
+  ``κ = Σ_j W_ω(|x_j|)²`` over the rest lattice. ``λ_ω`` is therefore dimensionless: ``λ_ω = 1`` is the
+  Macklin–Müller Newton step of a fully surrounded particle (the paper's λ_ω equals ``λ_ω / κ``).
+* cohesion  ``δp_i = λ_c h Σ_j n_ij W_c(d_ij)`` (``n_ij`` points from i to j; ×h makes λ_c dimensionless).
+* surface tension ``δp_i = λ_s h Σ_j (n_j − n_i) I(d_ij < h)`` with *outward* normals
+  ``n_k = Σ_j n_jk W_c(d_kj)``. The appendix's normal ``Σ_j n_kj W_c`` points inward, which makes the
+  term pull surface layers apart (it diverges in a settling block); with outward normals it contracts
+  the surface. The appendix's ``λ_s/ρ₀`` is replaced by ``λ_s h`` so that λ_s is dimensionless like λ_c.
+* relaxation: the summed correction of particle i is divided by ``max(n_i / (1 + r), 1)``, with ``n_i``
+  its neighbour count, as in the original SPNets implementation (``relaxation = r``; ``None`` = off).
+* viscosity ``δv_i = Δt λ_v/ρ₀ Σ_j (v_j − v_i) W_ρ(d_ij)``. Explicit, it overshoots once the blend
+  factor ``α_i = Δt λ_v Σ_j W_ρ(d_ij) / ρ₀`` exceeds 1 (the paper's λ_v = 120 at Δt = 1/60 gives α ≈ 1.4);
+  with ``viscosity_limit = a`` the factor is clamped to ``min(α_i, a)`` per particle, which keeps the
+  update a convex blend of a particle's and its neighbours' velocities (stable for ``a ≤ 1``). ``None``
+  gives the paper's explicit update unchanged.
+
+Solid boundaries (``boundary_density``, on by default; not in the paper): a particle at distance ``s``
+from the nearest object surface lacks the neighbours the solid displaces, so without help PBF packs the
+liquid next to walls until the kernel density reaches ρ₀ (a resting 1k-particle block loses ~40 % of
+its volume). The solid is treated as a half-space of rest liquid: ``ρ_i += ρ₀ f(s/h)`` with the closed
+form ``f(σ) = (1 − 30 G(σ))/2``, ``G(σ) = σ/12 − σ³/6 + σ⁴/6 − σ⁵/20`` (the share of ``∫W_ρ`` beyond a
+plane at distance σh), and the wall pushes back with the mirrored pressure
+``δp_i = 2 ω_i (−∂ρ_wall/∂s) ∇s``. Exact for planar walls thicker than h; an approximation near thin
+walls and corners.
+
+A term that is switched off in :class:`PhysicsTerms`, or whose λ is 0 when the network is built, is not
+computed at all (:attr:`SPNet.active_terms`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint as torch_checkpoint
+
+from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
+from spnets_gym.physics.kernels import cohesion as cohesion_kernel
+from spnets_gym.physics.kernels import dspiky, spiky
+from spnets_gym.physics.neighbors import NeighborList, find_neighbors
+from spnets_gym.physics.pair_ops import pair_difference, pair_scatter, pair_sum
+
+__all__ = [
+    "PhysicsTerms",
+    "SPNetConfig",
+    "FluidConfig",
+    "FluidParams",
+    "SPNet",
+    "RestLattice",
+    "rest_lattice_constants",
+    "water_particle_mass",
+]
+
+WATER_DENSITY = 1000.0  # [kg/m³]
+
+
+def water_particle_mass(spacing: float) -> float:
+    """Mass [kg] of one particle of water at rest ``spacing`` [m] (``1000 kg/m³ × spacing³``)."""
+    return WATER_DENSITY * spacing**3
+
+
+@dataclass(frozen=True)
+class PhysicsTerms:
+    """Which terms of the step are computed at all."""
+
+    pressure: bool = True
+    cohesion: bool = True
+    surface_tension: bool = True
+    viscosity: bool = True
+    collisions: bool = True
+
+
+@dataclass(frozen=True)
+class SPNetConfig:
+    """Static configuration of an :class:`SPNet` (SI units).
+
+    Attributes:
+        smoothing_radius: kernel cutoff ``h`` [m].
+        particle_spacing: rest spacing of the fluid lattice [m]; sets the rest density ``ρ₀``.
+        timestep: ``Δt`` [s].
+        iterations: constraint-solver passes per step.
+        gravity: acceleration [m/s²]; its length sets the dimension D (2 or 3). y is up.
+        terms: which physics terms are computed.
+        rest_fraction: cohesion rest distance ``d₀`` as a fraction of ``h``.
+        relaxation: neighbour-count relaxation ``r`` (see module docs); ``None`` disables it.
+        viscosity_limit: per-particle cap of the viscosity blend factor; ``None`` = explicit update.
+        max_speed: cap on the speed after external forces [m/s]; ``None`` = no cap.
+        correction_limit: cap on one solver pass's correction of a particle, as a fraction of ``h``
+            (the direction is kept). Impacts otherwise fling single particles at tens of m/s, since
+            a velocity is the correction divided by Δt; ``None`` = no cap.
+        collision_margin: particles are kept this far outside objects [m].
+        collision_normal_step: finite-difference step of the SDF normal kernels [m].
+        boundary_density: solid objects contribute the density of the liquid they displace, and push
+            back with the mirrored pressure (see module docs); needs pressure and collisions.
+    """
+
+    smoothing_radius: float = 0.1
+    particle_spacing: float = 0.05
+    timestep: float = 1.0 / 60.0
+    iterations: int = 3
+    gravity: tuple[float, ...] = (0.0, -9.8, 0.0)
+    terms: PhysicsTerms = field(default_factory=PhysicsTerms)
+    rest_fraction: float = 0.5
+    relaxation: float | None = 1.0
+    viscosity_limit: float | None = 0.5
+    max_speed: float | None = None
+    correction_limit: float | None = 0.1
+    collision_margin: float = 1e-3
+    collision_normal_step: float = 1e-3
+    boundary_density: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
+        positive = {
+            "smoothing_radius": self.smoothing_radius,
+            "particle_spacing": self.particle_spacing,
+            "timestep": self.timestep,
+            "collision_normal_step": self.collision_normal_step,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"SPNetConfig.{name} must be a finite number > 0, got {value}")
+        if not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ValueError(f"SPNetConfig.iterations must be an integer >= 0, got {self.iterations!r}")
+        if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
+            raise ValueError(f"SPNetConfig.gravity must be 2 or 3 finite numbers, got {self.gravity}")
+        if not 0.0 < self.rest_fraction < 1.0:
+            raise ValueError(f"SPNetConfig.rest_fraction must lie in (0, 1), got {self.rest_fraction}")
+        for name in ("relaxation", "viscosity_limit", "max_speed", "correction_limit"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"SPNetConfig.{name} must be None or a finite number >= 0, got {value}")
+        if not (math.isfinite(self.collision_margin) and self.collision_margin >= 0):
+            raise ValueError(f"SPNetConfig.collision_margin must be finite and >= 0, got {self.collision_margin}")
+        if self.particle_spacing >= self.smoothing_radius:
+            raise ValueError(
+                f"SPNetConfig.particle_spacing ({self.particle_spacing}) must be smaller than "
+                f"smoothing_radius ({self.smoothing_radius}), or particles have no neighbours at rest"
+            )
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension D."""
+        return len(self.gravity)
+
+
+@dataclass(frozen=True)
+class RestLattice:
+    """Constants of the rest lattice: density ``ρ₀`` (self included) and stiffness denominator ``κ``."""
+
+    rest_density: float
+    stiffness: float
+    neighbor_count: int
+
+
+def rest_lattice_constants(smoothing_radius: float, spacing: float, dim: int = 3) -> RestLattice:
+    """``ρ₀ = Σ_j W_ρ(|x_j|)`` (j = 0 included) and ``κ = Σ_{j≠0} W_ω(|x_j|)²`` over a cubic lattice.
+
+    Args:
+        smoothing_radius: ``h`` [m].
+        spacing: lattice spacing [m].
+        dim: 2 or 3.
+    """
+    reach = int(math.ceil(smoothing_radius / spacing))
+    steps = torch.arange(-reach, reach + 1, dtype=torch.float64) * spacing
+    grid = torch.stack(torch.meshgrid(*([steps] * dim), indexing="ij"), dim=-1).reshape(-1, dim)
+    distance = grid.norm(dim=-1)
+    inside = distance < smoothing_radius
+    others = inside & (distance > 0)
+    rest_density = float(spiky(distance[inside], smoothing_radius).sum())
+    stiffness = float((dspiky(distance[others], smoothing_radius) ** 2).sum())
+    return RestLattice(rest_density, stiffness, int(others.sum()))
+
+
+@dataclass(frozen=True)
+class FluidConfig:
+    """Initial values of the fluid parameters (plain data, e.g. from YAML); see :class:`FluidParams`."""
+
+    pressure: float = 4.0
+    cohesion: float = 0.1
+    surface_tension: float = 0.0
+    viscosity: float = 60.0
+
+    def __post_init__(self) -> None:
+        for name in FluidParams.names:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"FluidParams.{name} must be a finite number >= 0, got {value}")
+
+
+class FluidParams(nn.Module):
+    """The fluid parameters λ as learnable 0-d tensors (``nn.Parameter``).
+
+    Args:
+        pressure: λ_ω, dimensionless (1 = Newton step on the rest lattice; see :mod:`.pbf`). The
+            default 4 sits well inside the stable range (the settling block diverges above ~6).
+        cohesion: λ_c, dimensionless (the paper uses 0.01–0.2).
+        surface_tension: λ_s, dimensionless. Off by default, as in the original SPNets code: the
+            appendix's normal-smoothing term is stiff (a resting block jitters above ~0.005).
+        viscosity: λ_v [1/s] (the paper uses 0.001–120).
+    """
+
+    names = ("pressure", "cohesion", "surface_tension", "viscosity")
+
+    def __init__(self, pressure: float = FluidConfig.pressure, cohesion: float = FluidConfig.cohesion,
+                 surface_tension: float = FluidConfig.surface_tension, viscosity: float = FluidConfig.viscosity,
+                 *, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> None:
+        super().__init__()
+        values = FluidConfig(float(pressure), float(cohesion), float(surface_tension), float(viscosity))
+        for name in self.names:
+            self.register_parameter(name, nn.Parameter(torch.tensor(getattr(values, name), dtype=dtype, device=device)))
+
+    @classmethod
+    def from_config(cls, config: FluidConfig, *, dtype: torch.dtype | None = None,
+                    device: torch.device | str | None = None) -> "FluidParams":
+        """Learnable parameters initialised from a :class:`FluidConfig`."""
+        return cls(**{name: getattr(config, name) for name in cls.names}, dtype=dtype, device=device)
+
+    def as_dict(self) -> dict[str, float]:
+        """Current values as Python floats."""
+        return {name: float(getattr(self, name).detach()) for name in self.names}
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v:.4g}" for k, v in self.as_dict().items())
+
+
+def _boundary_moment(sigma: Tensor) -> Tensor:
+    """``G(σ) = σ/12 − σ³/6 + σ⁴/6 − σ⁵/20``: ``f(σ) = (1 − 30 G(σ))/2`` is the share of ``∫W_ρ`` beyond σh."""
+    s2 = sigma * sigma
+    return sigma * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + sigma * (1.0 / 6.0 - sigma / 20.0)))
+
+
+def _boundary_moment_slope(sigma: Tensor) -> Tensor:
+    """``G'(σ) = 1/12 − σ²/2 + 2σ³/3 − σ⁴/4`` (≥ 0 on [0, 1], zero at σ = 1)."""
+    s2 = sigma * sigma
+    return 1.0 / 12.0 + s2 * (-0.5 + sigma * (2.0 / 3.0 - sigma / 4.0))
+
+
+class SPNet(nn.Module):
+    """One differentiable PBF timestep; see the module docstring for the equations.
+
+    Args:
+        config: static configuration.
+        params: fluid parameters (learnable); defaults to :class:`FluidParams` ``()``.
+        sdfs: rigid objects as SDFs (object frame) for :class:`~spnets_gym.physics.convsdf.SDFCollision`.
+            Their poses are passed to :meth:`forward` every step.
+
+    ``forward(positions (B, N, D) [m], velocities (B, N, D) [m/s], translation (B, M, D) [m] | None,
+    rotation (B, M, 4) quaternion | (B, M, 1) angle | None) -> (positions', velocities')``.
+    """
+
+    def __init__(self, config: SPNetConfig | None = None, params: FluidParams | None = None,
+                 sdfs: Sequence[nn.Module] = ()) -> None:
+        super().__init__()
+        self.config = config = config or SPNetConfig()
+        self.params = params if params is not None else FluidParams()
+        lattice = rest_lattice_constants(config.smoothing_radius, config.particle_spacing, config.dim)
+        self.rest_density = lattice.rest_density
+        self.stiffness = 1.0 / lattice.stiffness
+        self.register_buffer("gravity", torch.tensor(config.gravity), persistent=False)
+        self.collision: nn.Module | None = None
+        if config.terms.collisions and len(sdfs) > 0:
+            from spnets_gym.physics.convsdf import SDFCollision
+
+            self.collision = SDFCollision(list(sdfs), dim=config.dim, normal_step=config.collision_normal_step,
+                                          margin=config.collision_margin)
+        values = self.params.as_dict()
+        terms = config.terms
+        active = {name for name in FluidParams.names if getattr(terms, name) and values[name] != 0.0}
+        if self.collision is not None:
+            active.add("collisions")
+            if config.boundary_density and "pressure" in active:
+                active.add("boundary_density")
+        self.active_terms: frozenset[str] = frozenset(active)
+
+    # ------------------------------------------------------------------ public API
+    def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
+                rotation: Tensor | None = None, *, checkpoint: bool = False) -> tuple[Tensor, Tensor]:
+        """Advance the fluid by one timestep. With ``checkpoint`` the step's graph is recomputed in backward."""
+        self._check_state(positions, velocities, translation, rotation)
+        if checkpoint and torch.is_grad_enabled():
+            return torch_checkpoint(self._step, positions, velocities, translation, rotation, use_reentrant=False)
+        return self._step(positions, velocities, translation, rotation)
+
+    def rollout(self, positions: Tensor, velocities: Tensor, steps: int, *,
+                poses: Callable[[int], tuple[Tensor | None, Tensor | None]] | None = None,
+                checkpoint: bool = False) -> tuple[Tensor, Tensor]:
+        """Run ``steps`` steps; returns trajectories ``(steps + 1, B, N, D)`` of positions and velocities.
+
+        ``poses(t)`` gives the object ``(translation, rotation)`` at the end of step ``t`` (0-based).
+        """
+        trajectory_p, trajectory_v = [positions], [velocities]
+        for t in range(steps):
+            translation, rotation = poses(t) if poses is not None else (None, None)
+            positions, velocities = self(positions, velocities, translation, rotation, checkpoint=checkpoint)
+            trajectory_p.append(positions)
+            trajectory_v.append(velocities)
+        return torch.stack(trajectory_p), torch.stack(trajectory_v)
+
+    def density(self, positions: Tensor, translation: Tensor | None = None, rotation: Tensor | None = None, *,
+                neighbors: NeighborList | None = None) -> Tensor:
+        """Kernel density ``ρ_i = Σ_j W_ρ(d_ij)`` (self included) of ``(B, N, D)`` positions; returns ``(B, N)``.
+
+        With object poses (and ``boundary_density`` active) the solids' share is included: this is the
+        density the pressure solver sees.
+        """
+        batch_size, count, dim = positions.shape
+        if neighbors is None:
+            neighbors = find_neighbors(positions, self.config.smoothing_radius)
+        flat = positions.reshape(batch_size * count, dim)
+        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * self.config.smoothing_radius)
+        rho = self._density(distance, neighbors, flat)
+        if translation is not None and rotation is not None:
+            wall = self._wall(flat, batch_size, translation, rotation)
+            if wall is not None:
+                rho = rho + self._boundary_density(wall[0])
+        return rho.reshape(batch_size, count)
+
+    def position_correction(self, positions: Tensor, neighbors: NeighborList | None = None) -> Tensor:
+        """One solver pass's summed, relaxed correction ``ΔP`` ``(B, N, D)`` [m] at ``positions`` (no collisions)."""
+        batch_size, count, dim = positions.shape
+        if neighbors is None:
+            neighbors = find_neighbors(positions, self.config.smoothing_radius)
+        flat = positions.reshape(batch_size * count, dim)
+        return self._position_correction(flat, neighbors).reshape(batch_size, count, dim)
+
+    # ------------------------------------------------------------------ internals
+    def _check_state(self, positions: Tensor, velocities: Tensor, translation: Tensor | None,
+                     rotation: Tensor | None) -> None:
+        dim = self.config.dim
+        if positions.dim() != 3 or positions.shape[-1] != dim:
+            raise ValueError(f"positions must have shape (B, N, {dim}); got {tuple(positions.shape)}")
+        if velocities.shape != positions.shape:
+            raise ValueError(f"velocities must have the shape of positions {tuple(positions.shape)}; "
+                             f"got {tuple(velocities.shape)}")
+        if self.collision is not None and (translation is None or rotation is None):
+            raise ValueError("this SPNet has objects: pass their translation (B, M, D) and rotation every step")
+
+    def _boundary_density(self, wall_distance: Tensor) -> Tensor:
+        """Density ``ρ₀ f(s/h)`` that solids at distance ``s`` [m] contribute (see module docs)."""
+        sigma = (wall_distance / self.config.smoothing_radius).clamp(0.0, 1.0)
+        return self.rest_density * 0.5 * (1.0 - 30.0 * _boundary_moment(sigma))
+
+    def _density(self, distance: Tensor, neighbors: NeighborList, flat: Tensor) -> Tensor:
+        return self._density_and_count(distance, neighbors, with_count=False)[0]
+
+    def _density_and_count(self, distance: Tensor, neighbors: NeighborList,
+                           with_count: bool) -> tuple[Tensor, Tensor | None]:
+        """Density ``(B·N,)`` (self included) and, optionally, the neighbour count, from one pair scatter."""
+        h = self.config.smoothing_radius
+        columns = [spiky(distance, h)]
+        if with_count:
+            columns.append((distance < h).to(distance.dtype))
+        sums = pair_scatter(torch.stack(columns, dim=-1), neighbors, 1.0)
+        rho = sums[:, 0] + 15.0 / (math.pi * h**3)
+        return rho, (sums[:, 1] if with_count else None)
+
+    def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None,
+              rotation: Tensor | None) -> tuple[Tensor, Tensor]:
+        cfg = self.config
+        batch_size, count, dim = positions.shape
+        dt = cfg.timestep
+        gravity = self.gravity.to(dtype=velocities.dtype, device=velocities.device)
+        velocities = velocities + dt * gravity
+        if cfg.max_speed is not None:
+            speed = velocities.norm(dim=-1, keepdim=True)
+            velocities = velocities * (cfg.max_speed / speed.clamp_min(cfg.max_speed))
+        predicted = positions + dt * velocities
+        if count == 0:
+            return predicted, velocities
+        neighbors = find_neighbors(predicted, cfg.smoothing_radius)
+        flat = predicted.reshape(batch_size * count, dim)
+        for _ in range(cfg.iterations):
+            wall = self._wall(flat, batch_size, translation, rotation)
+            flat = flat + self._position_correction(flat, neighbors, wall)
+            if self.collision is not None:
+                flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation)
+                flat = flat.reshape(batch_size * count, dim)
+        new_positions = flat.reshape(batch_size, count, dim)
+        new_velocities = (new_positions - positions) / dt
+        if "viscosity" in self.active_terms:
+            new_velocities = self._viscosity(flat, new_velocities.reshape(-1, dim), neighbors)
+            new_velocities = new_velocities.reshape(batch_size, count, dim)
+        return new_positions, new_velocities
+
+    def _wall(self, flat: Tensor, batch_size: int, translation: Tensor | None,
+              rotation: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """Distance to the nearest object ``(B·N,)`` [m] and its outward normal ``(B·N, D)``, when needed."""
+        if "boundary_density" not in self.active_terms:
+            return None
+        dim = flat.shape[-1]
+        distance, normal = self.collision.distance_and_normal(flat.reshape(batch_size, -1, dim), translation, rotation)
+        return distance.reshape(-1), normal.reshape(-1, dim)
+
+    def _position_correction(self, flat: Tensor, neighbors: NeighborList,
+                             wall: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """Summed, relaxed pressure + cohesion + surface-tension correction ``(B·N, D)`` [m]."""
+        cfg = self.config
+        h = cfg.smoothing_radius
+        active = self.active_terms
+        delta, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
+        direction = delta / distance.unsqueeze(-1)  # unit vector from `second` to `first`
+        pair_force = torch.zeros_like(delta)  # correction of `first`; `second` gets its negative
+        relax = cfg.relaxation is not None
+        neighbor_count = None
+        if "pressure" in active:
+            rho, neighbor_count = self._density_and_count(distance, neighbors, with_count=relax)
+            if wall is not None:
+                rho = rho + self._boundary_density(wall[0])
+            omega = (self.params.pressure * self.stiffness) * torch.relu(rho - self.rest_density)
+            magnitude = pair_sum(omega, neighbors) * dspiky(distance, h)
+            pair_force = pair_force + direction * magnitude.unsqueeze(-1)
+        if "cohesion" in active or "surface_tension" in active:
+            w_c = cohesion_kernel(distance, h, cfg.rest_fraction).unsqueeze(-1)
+            if "cohesion" in active:
+                pair_force = pair_force - (self.params.cohesion * h) * direction * w_c
+            if "surface_tension" in active:
+                # Outward normals n_k = Σ_j n_jk W_c(d_kj): n_first += contribution, n_second -= contribution.
+                normals = pair_scatter(direction * w_c, neighbors, -1.0)
+                inside = (distance < h).to(flat.dtype).unsqueeze(-1)
+                pair_force = pair_force - (self.params.surface_tension * h) * pair_difference(normals, neighbors) * inside
+        correction = pair_scatter(pair_force, neighbors, -1.0)
+        if wall is not None and "pressure" in active:
+            sigma = (wall[0] / h).clamp(0.0, 1.0)
+            push = 2.0 * omega * (15.0 * self.rest_density / h) * _boundary_moment_slope(sigma)
+            correction = correction + push.unsqueeze(-1) * wall[1]
+        if relax:
+            if neighbor_count is None:
+                neighbor_count = pair_scatter((distance < h).to(flat.dtype), neighbors, 1.0)
+            correction = correction / (neighbor_count / (1.0 + cfg.relaxation)).clamp_min(1.0).unsqueeze(-1)
+        if cfg.correction_limit is not None:
+            limit = cfg.correction_limit * h
+            length = (correction * correction).sum(dim=-1, keepdim=True).clamp_min(limit * limit).sqrt()
+            correction = correction * (limit / length)
+        return correction
+
+    def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
+        cfg = self.config
+        h = cfg.smoothing_radius
+        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
+        weight = spiky(distance, h)
+        pair_dv = pair_difference(velocities, neighbors) * weight.unsqueeze(-1)  # v_first − v_second
+        dv = -pair_scatter(pair_dv, neighbors, -1.0)  # Σ_j (v_j − v_i) W_ij
+        scale = cfg.timestep * self.params.viscosity / self.rest_density
+        if cfg.viscosity_limit is not None:
+            weight_sum = pair_scatter(weight, neighbors, 1.0)
+            scale = torch.minimum(scale.expand_as(weight_sum), cfg.viscosity_limit / weight_sum.clamp_min(1e-30))
+            scale = scale.unsqueeze(-1)
+        return velocities + scale * dv

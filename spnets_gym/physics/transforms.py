@@ -1,0 +1,126 @@
+"""Rigid-body poses: quaternions, rotation matrices and point transforms.
+
+Conventions (used everywhere in spnets-gym):
+
+* 3-D rotations are unit quaternions ``(w, x, y, z)`` with shape ``(..., 4)``; they are
+  normalised inside every function, so an unnormalised quaternion is accepted and the
+  gradient flows through the normalisation.
+* 2-D rotations are angles in radians with shape ``(..., 1)`` (counter-clockwise).
+* A pose maps object-frame points to world-frame points: ``x_world = R @ x_obj + t``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "normalize_quaternion",
+    "quaternion_to_matrix",
+    "quaternion_multiply",
+    "axis_angle_to_quaternion",
+    "angle_to_matrix",
+    "rotation_matrix",
+    "world_to_local",
+    "local_to_world",
+    "identity_rotation",
+]
+
+
+def normalize_quaternion(q: Tensor, eps: float = 1e-12) -> Tensor:
+    """Return ``q / |q|``; ``q`` has shape ``(..., 4)``."""
+    return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+
+def quaternion_to_matrix(q: Tensor) -> Tensor:
+    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
+    w, x, y, z = normalize_quaternion(q).unbind(-1)
+    two = 2.0
+    row0 = torch.stack([1 - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)], -1)
+    row1 = torch.stack([two * (x * y + w * z), 1 - two * (x * x + z * z), two * (y * z - w * x)], -1)
+    row2 = torch.stack([two * (x * z - w * y), two * (y * z + w * x), 1 - two * (x * x + y * y)], -1)
+    return torch.stack([row0, row1, row2], -2)
+
+
+def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a * b`` of quaternions ``(..., 4)``; rotating by the result = ``b`` then ``a``."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
+
+
+def axis_angle_to_quaternion(axis_angle: Tensor) -> Tensor:
+    """Quaternions ``(..., 4)`` from rotation vectors ``(..., 3)`` [rad] (axis × angle).
+
+    Smooth at zero: uses ``sin(θ/2)/θ`` written through ``sinc`` so the gradient at the
+    identity is finite.
+    """
+    angle = axis_angle.norm(dim=-1, keepdim=True)
+    half = 0.5 * angle
+    # torch.sinc(x) = sin(pi x)/(pi x); sin(half)/angle = 0.5 * sinc(half/pi).
+    scale = 0.5 * torch.sinc(half / torch.pi)
+    return torch.cat([torch.cos(half), axis_angle * scale], dim=-1)
+
+
+def angle_to_matrix(angle: Tensor) -> Tensor:
+    """2-D rotation matrices ``(..., 2, 2)`` from angles ``(..., 1)`` [rad]."""
+    c, s = torch.cos(angle[..., 0]), torch.sin(angle[..., 0])
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def rotation_matrix(rotation: Tensor, dim: int) -> Tensor:
+    """Rotation matrices ``(..., dim, dim)`` from quaternions (``dim == 3``) or angles (``dim == 2``)."""
+    if dim == 3:
+        if rotation.shape[-1] != 4:
+            raise ValueError(f"3-D rotations are quaternions (..., 4); got shape {tuple(rotation.shape)}")
+        return quaternion_to_matrix(rotation)
+    if dim == 2:
+        if rotation.shape[-1] != 1:
+            raise ValueError(f"2-D rotations are angles (..., 1); got shape {tuple(rotation.shape)}")
+        return angle_to_matrix(rotation)
+    raise ValueError(f"dimension must be 2 or 3, got {dim}")
+
+
+def identity_rotation(*shape: int, dim: int = 3, dtype: torch.dtype | None = None,
+                      device: torch.device | str | None = None) -> Tensor:
+    """Identity rotations of shape ``(*shape, 4)`` (3-D) or ``(*shape, 1)`` (2-D)."""
+    if dim == 3:
+        q = torch.zeros(*shape, 4, dtype=dtype, device=device)
+        q[..., 0] = 1.0
+        return q
+    if dim == 2:
+        return torch.zeros(*shape, 1, dtype=dtype, device=device)
+    raise ValueError(f"dimension must be 2 or 3, got {dim}")
+
+
+def world_to_local(points: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
+    """Express world points in each object's frame.
+
+    Args:
+        points: ``(B, N, D)`` [m] world positions.
+        translation: ``(B, M, D)`` [m] object origins in the world.
+        rotation: ``(B, M, 4)`` quaternions (D = 3) or ``(B, M, 1)`` angles [rad] (D = 2).
+
+    Returns:
+        ``(B, M, N, D)`` [m]: ``R_mᵀ (x_n − t_m)`` for every object m and point n.
+    """
+    dim = points.shape[-1]
+    rot = rotation_matrix(rotation, dim)  # (B, M, D, D)
+    rel = points[:, None, :, :] - translation[:, :, None, :]  # (B, M, N, D)
+    # (R^T rel) per point == rel @ R
+    return rel @ rot
+
+
+def local_to_world(points: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
+    """Inverse of :func:`world_to_local` for ``(B, M, N, D)`` object-frame points; returns ``(B, M, N, D)``."""
+    dim = points.shape[-1]
+    rot = rotation_matrix(rotation, dim)
+    return points @ rot.transpose(-1, -2) + translation[:, :, None, :]

@@ -1,0 +1,162 @@
+"""The quick-start job: a block of liquid falls into a box; writes a picture, a video and metrics.
+
+``python train.py simulate --config configs/simulate/falling_block.yaml --out runs/falling_block``
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from tqdm.auto import tqdm
+
+from spnets_gym.config import to_dict
+from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
+from spnets_gym.physics.sdf import BoxSDF
+from spnets_gym.render import View, render_frame, write_video
+
+__all__ = ["FallingBlockConfig", "block_positions", "run_falling_block"]
+
+
+@dataclass(frozen=True)
+class FallingBlockConfig:
+    """A block of liquid released above the floor of a closed box (SI units).
+
+    Attributes:
+        block_particles: particles along x, y, z (spaced ``physics.particle_spacing``).
+        block_origin: lower corner of the block [m] (the box's lower corner is the origin).
+        box_size: inner size of the box [m].
+        steps: timesteps to simulate.
+        frame_every: write a video frame every this many steps.
+        fps: video frame rate [1/s].
+        image_width / image_height: picture size [px].
+        video_format: ``"mp4"`` or ``"gif"``.
+        dtype: ``"float32"`` or ``"float64"``.
+        physics / fluid: the SPNet configuration and the fluid parameters.
+    """
+
+    block_particles: tuple[int, int, int] = (14, 14, 14)
+    block_origin: tuple[float, float, float] = (0.05, 0.45, 0.05)
+    box_size: tuple[float, float, float] = (1.5, 1.5, 0.8)
+    steps: int = 240
+    frame_every: int = 2
+    fps: float = 30.0
+    image_width: int = 640
+    image_height: int = 480
+    video_format: str = "mp4"
+    dtype: str = "float32"
+    physics: SPNetConfig = field(default_factory=SPNetConfig)
+    fluid: FluidConfig = field(default_factory=FluidConfig)
+
+    def __post_init__(self) -> None:
+        if min(self.block_particles) < 1:
+            raise ValueError(f"block_particles must be >= 1 along every axis, got {self.block_particles}")
+        if min(self.box_size) <= 0:
+            raise ValueError(f"box_size must be > 0, got {self.box_size}")
+        spacing = self.physics.particle_spacing
+        for axis in range(3):
+            top = self.block_origin[axis] + self.block_particles[axis] * spacing
+            if self.block_origin[axis] < 0 or top > self.box_size[axis]:
+                raise ValueError(f"the block does not fit in the box along axis {'xyz'[axis]}: "
+                                 f"[{self.block_origin[axis]}, {top}] vs [0, {self.box_size[axis]}]")
+        if self.steps < 1 or self.frame_every < 1:
+            raise ValueError("steps and frame_every must be >= 1")
+        if self.video_format not in ("mp4", "gif"):
+            raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.physics.dim != 3:
+            raise ValueError("the falling-block job is 3-D: physics.gravity needs three components")
+
+
+def block_positions(counts: tuple[int, ...], spacing: float, origin: tuple[float, ...], *,
+                    dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> torch.Tensor:
+    """Particle centres of a lattice block, ``(1, prod(counts), D)`` [m]; cells of edge ``spacing`` from ``origin``."""
+    axes = [torch.arange(n, dtype=dtype, device=device) * spacing + (o + spacing / 2) for n, o in zip(counts, origin)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(1, -1, len(counts))
+
+
+def run_falling_block(config: FallingBlockConfig, out_dir: str | Path, *, device: str = "cpu",
+                      progress: bool = True) -> dict:
+    """Simulate, then write ``final.png``, ``first.png``, the video, ``metrics.csv``, ``summary.json``.
+
+    Returns:
+        The summary (also written as JSON): particle count, grams, wall time, density statistics.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    dtype = getattr(torch, config.dtype)
+    size = torch.tensor(config.box_size, dtype=dtype, device=device)
+    net = SPNet(config.physics, FluidParams.from_config(config.fluid, dtype=dtype, device=device),
+                sdfs=[BoxSDF((size / 2).tolist(), inside_out=True).to(device=device, dtype=dtype)])
+    translation = (size / 2).reshape(1, 1, 3)
+    rotation = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype, device=device).reshape(1, 1, 4)
+    positions = block_positions(config.block_particles, config.physics.particle_spacing, config.block_origin,
+                                dtype=dtype, device=device)
+    velocities = torch.zeros_like(positions)
+    view = View(eye=(0.75 + 1.4, 1.25, 0.375 + 3.2), target=(0.75, 0.45, 0.375),
+                width=config.image_width, height=config.image_height)
+    box = [((0.0, 0.0, 0.0), tuple(config.box_size))]
+    spacing = config.physics.particle_spacing
+    dt = config.physics.timestep
+
+    def frame(step: int) -> np.ndarray:
+        p = positions[0].detach().cpu().numpy()
+        s = velocities[0].norm(dim=-1).detach().cpu().numpy()
+        return render_frame(p, view, particle_radius=spacing / 2, boxes=box, speeds=s, text=f"t = {step * dt:4.2f} s")
+
+    frames = [frame(0)]
+    rows = []
+    started = time.perf_counter()
+    with torch.no_grad():
+        for step in tqdm(range(1, config.steps + 1), desc="simulating", disable=not progress, unit="step"):
+            positions, velocities = net(positions, velocities, translation, rotation)
+            if step % config.frame_every == 0 or step == config.steps:
+                rho = net.density(positions, translation, rotation) / net.rest_density
+                speed = velocities.norm(dim=-1)
+                rows.append({
+                    "step": step, "time_s": step * dt,
+                    "mean_density_ratio": float(rho.mean()), "max_density_ratio": float(rho.max()),
+                    "mean_speed_m_s": float(speed.mean()), "max_speed_m_s": float(speed.max()),
+                    "top_m": float(positions[..., 1].max()),
+                })
+                frames.append(frame(step))
+    wall = time.perf_counter() - started
+    finite = bool(torch.isfinite(positions).all())
+    inside = bool(((positions >= 0) & (positions <= size)).all())
+
+    video = write_video(frames, out / f"falling_block.{config.video_format}", fps=config.fps)
+    import cv2
+
+    cv2.imwrite(str(out / "first.png"), cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out / "final.png"), cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
+    with (out / "metrics.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    count = positions.shape[1]
+    summary = {
+        "particles": count,
+        "liquid_grams": 1000.0 * count * water_particle_mass(spacing),
+        "steps": config.steps,
+        "simulated_seconds": config.steps * dt,
+        "wall_seconds": wall,
+        "ms_per_step": 1000.0 * wall / config.steps,
+        "finite": finite,
+        "inside_box": inside,
+        "final": rows[-1],
+        "active_terms": sorted(net.active_terms),
+        "files": {"video": video.name, "picture": "final.png", "metrics": "metrics.csv"},
+    }
+    if not math.isfinite(summary["ms_per_step"]):  # pragma: no cover - defensive
+        summary["ms_per_step"] = None
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

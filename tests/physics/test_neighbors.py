@@ -1,0 +1,72 @@
+"""Neighbour search: compiled and PyTorch paths against an O(N²) brute-force reference."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from spnets_gym.physics.neighbors import brute_force_pairs, find_neighbors
+
+H = 0.1
+BACKENDS = ["torch", "numba"]
+
+
+def as_pairs(neighbors) -> list[tuple[int, int]]:
+    return [(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_matches_brute_force_random(backend: str, dim: int) -> None:
+    """Random batched particles: exactly the brute-force pair set, each pair once."""
+    gen = torch.Generator().manual_seed(dim)
+    positions = torch.rand(3, 250, dim, generator=gen, dtype=torch.float64) * 0.6 - 0.2
+    pairs = as_pairs(find_neighbors(positions, H, backend=backend))
+    assert len(pairs) == len(set(pairs))
+    assert set(pairs) == brute_force_pairs(positions, H)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_particles_exactly_on_cell_boundaries(backend: str, dim: int) -> None:
+    """A lattice with spacing h/2 puts particles on cell faces; pairs at exactly d = h are excluded."""
+    axis = torch.arange(6, dtype=torch.float64) * (H / 2) - H
+    grid = torch.stack(torch.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(1, -1, dim)
+    pairs = set(as_pairs(find_neighbors(grid, H, backend=backend)))
+    assert pairs == brute_force_pairs(grid, H)
+    assert len(pairs) > 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_batches_do_not_interact(backend: str) -> None:
+    """Identical particles in two batch elements never pair across the batch."""
+    positions = torch.zeros(2, 3, 3, dtype=torch.float64)
+    positions[:, 1, 0] = 0.05
+    positions[:, 2, 0] = 0.5
+    pairs = as_pairs(find_neighbors(positions, H, backend=backend))
+    assert sorted(pairs) == [(0, 1), (3, 4)]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_coincident_and_far_apart(backend: str) -> None:
+    """Coincident particles are neighbours; a runaway particle 1 km away neither breaks nor joins the search."""
+    positions = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [1000.0, -5e3, 2.0]]])
+    pairs = set(as_pairs(find_neighbors(positions, H, backend=backend)))
+    assert pairs == {(0, 1), (0, 2), (1, 2)}
+
+
+def test_empty_and_single_particle() -> None:
+    """0 and 1 particles give an empty pair list."""
+    for count in (0, 1):
+        neighbors = find_neighbors(torch.zeros(1, count, 3), H)
+        assert neighbors.pair_count == 0
+
+
+def test_rejects_bad_input() -> None:
+    """NaN positions, wrong shapes and bad radii raise ValueError naming the problem."""
+    with pytest.raises(ValueError, match="NaN"):
+        find_neighbors(torch.tensor([[[0.0, float("nan"), 0.0], [0.0, 0.0, 0.0]]]), H)
+    with pytest.raises(ValueError, match="shape"):
+        find_neighbors(torch.zeros(4, 3), H)
+    with pytest.raises(ValueError, match="radius"):
+        find_neighbors(torch.zeros(1, 4, 3), 0.0)

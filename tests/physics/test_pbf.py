@@ -1,0 +1,216 @@
+"""SPNet: gradients of a full step, a settling block, stiff and degenerate inputs, term selection."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.func import functional_call
+
+from spnets_gym.physics import pbf
+from spnets_gym.physics.pbf import FluidParams, PhysicsTerms, SPNet, SPNetConfig, rest_lattice_constants
+from spnets_gym.physics.sdf import BoxSDF
+
+DTYPE = torch.float64
+H = 0.1
+IDENTITY = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=DTYPE)
+
+
+def lattice(shape: tuple[int, ...], spacing: float = 0.05, origin=None, dtype=DTYPE) -> torch.Tensor:
+    """Particles on a cubic lattice, ``(1, prod(shape), D)``."""
+    axes = [torch.arange(n, dtype=dtype) * spacing for n in shape]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(1, -1, len(shape))
+    return grid + (torch.tensor(origin, dtype=dtype) if origin is not None else 0.0)
+
+
+def container(size: tuple[float, ...], dtype=DTYPE):
+    """An inside-out box with its lower corner at the origin: (sdf, translation (1,1,D), rotation)."""
+    half = [s / 2 for s in size]
+    translation = torch.tensor(half, dtype=dtype).reshape(1, 1, -1)
+    rotation = (IDENTITY.to(dtype) if len(size) == 3 else torch.zeros(1, dtype=dtype)).reshape(1, 1, -1)
+    return BoxSDF(half, inside_out=True), translation, rotation
+
+
+def small_scene(seed: int = 0):
+    """27 jittered particles falling onto the floor of a 0.4 m box (collisions active in the first step)."""
+    gen = torch.Generator().manual_seed(seed)
+    positions = lattice((3, 3, 3), origin=(0.12, 0.004, 0.13)) + 0.004 * torch.rand(1, 27, 3, generator=gen, dtype=DTYPE)
+    velocities = 0.3 * torch.randn(1, 27, 3, generator=gen, dtype=DTYPE)
+    velocities[..., 1] -= 0.6
+    return positions, velocities
+
+
+def test_rest_lattice_interior_particle_has_rest_density() -> None:
+    """An interior particle of a large resting lattice has exactly ρ₀ and no pressure correction."""
+    net = SPNet(SPNetConfig(terms=PhysicsTerms(cohesion=False, surface_tension=False)), FluidParams(dtype=DTYPE))
+    block = lattice((9, 9, 9))
+    centre = 4 * 81 + 4 * 9 + 4
+    rho = net.density(block)
+    assert float(rho[0, centre]) == pytest.approx(net.rest_density, rel=1e-12)
+    assert float(net.position_correction(block)[0, centre].detach().abs().max()) < 1e-12
+    assert rest_lattice_constants(H, 0.05).neighbor_count == 26
+
+
+def test_gradcheck_full_step() -> None:
+    """A 3-iteration step with all terms: gradients w.r.t. positions, λ_c, λ_v and the container pose."""
+    sdf, translation, rotation = container((0.4, 0.6, 0.4))
+    net = SPNet(SPNetConfig(iterations=3), FluidParams(pressure=4.0, cohesion=0.1, surface_tension=0.002,
+                                                       viscosity=60.0, dtype=DTYPE), sdfs=[sdf])
+    positions, velocities = small_scene()
+    with torch.no_grad():  # the floor really pushes particles in this step
+        assert float(net.collision.penetration(positions + velocities / 60, translation, rotation).max()) > 0
+
+    def step(p, lam_c, lam_v, t, q):
+        params = {"params.cohesion": lam_c, "params.viscosity": lam_v}
+        return functional_call(net, params, (p, velocities, t, q))
+
+    inputs = (
+        positions.clone().requires_grad_(True),
+        torch.tensor(0.1, dtype=DTYPE, requires_grad=True),
+        torch.tensor(60.0, dtype=DTYPE, requires_grad=True),
+        translation.clone().requires_grad_(True),
+        (IDENTITY + torch.tensor([0.0, 0.01, 0.02, -0.01], dtype=DTYPE)).reshape(1, 1, 4).requires_grad_(True),
+    )
+    assert torch.autograd.gradcheck(step, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_settling_block_stays_in_box_near_rest_density() -> None:
+    """1,000 particles dropped into a box settle for 300 steps: finite, inside, ρ near ρ₀, volume kept."""
+    size = (0.5, 1.0, 0.5)
+    sdf, translation, rotation = container(size, dtype=torch.float32)
+    net = SPNet(SPNetConfig(), FluidParams(), sdfs=[sdf])
+    positions = lattice((10, 10, 10), origin=(0.025, 0.1, 0.025), dtype=torch.float32)
+    velocities = torch.zeros_like(positions)
+    with torch.no_grad():
+        for _ in range(300):
+            positions, velocities = net(positions, velocities, translation, rotation)
+    assert torch.isfinite(positions).all() and torch.isfinite(velocities).all()
+    upper = torch.tensor(size)
+    assert bool((positions >= 0).all()) and bool((positions <= upper).all())
+    # Mean density as the solver sees it (the walls' share included). The residual compression of
+    # 3 relaxed Jacobi iterations carrying ten layers is ~8 % (measured 7.6 %); 10 % is the bar.
+    rho = net.density(positions, translation, rotation) / net.rest_density
+    assert float(rho.mean()) == pytest.approx(1.0, abs=0.10)
+    assert float(rho.max()) < 1.25
+    # Volume: ten 5 cm layers of an incompressible liquid would stand 0.475 m high (top particle centre).
+    assert float(positions[..., 1].max()) > 0.40
+    assert float(velocities.norm(dim=-1).mean()) < 0.15  # settled up to solver jitter
+
+
+def test_coincident_particles_step_is_finite_with_finite_gradients() -> None:
+    """Several particles at one point: the step and its gradients stay finite."""
+    sdf, translation, rotation = container((0.4, 0.4, 0.4))
+    net = SPNet(SPNetConfig(), FluidParams(surface_tension=0.002, dtype=DTYPE), sdfs=[sdf])
+    positions = torch.full((1, 6, 3), 0.2, dtype=DTYPE)
+    positions[0, 4:] += 0.02
+    positions.requires_grad_(True)
+    new_p, new_v = net(positions, torch.zeros_like(positions), translation, rotation)
+    (grad,) = torch.autograd.grad(new_p.square().sum() + new_v.square().sum(), positions)
+    assert torch.isfinite(new_p).all() and torch.isfinite(new_v).all() and torch.isfinite(grad).all()
+
+
+def test_checkpointed_gradients_equal_plain() -> None:
+    """Per-step checkpointing reproduces the plain gradient to 1e-12 over a 4-step rollout."""
+    sdf, translation, rotation = container((0.4, 0.6, 0.4))
+    net = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE), sdfs=[sdf])
+    positions, velocities = small_scene(seed=3)
+
+    def loss(checkpoint: bool) -> torch.Tensor:
+        p0 = positions.clone().requires_grad_(True)
+        traj_p, traj_v = net.rollout(p0, velocities, 4, poses=lambda t: (translation, rotation), checkpoint=checkpoint)
+        value = traj_p[-1].square().sum() + traj_v[-1].square().sum()
+        grads = torch.autograd.grad(value, [p0, net.params.viscosity])
+        return torch.cat([g.reshape(-1) for g in grads])
+
+    plain, checkpointed = loss(False), loss(True)
+    assert torch.allclose(plain, checkpointed, rtol=1e-12, atol=1e-12)
+
+
+def test_disabled_terms_are_not_computed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A term off by configuration or with λ = 0 never calls its kernel, and equals the full model with λ = 0."""
+    calls = {"cohesion": 0, "dspiky": 0}
+
+    def counting(name, fn):
+        def wrapped(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+        return wrapped
+
+    monkeypatch.setattr(pbf, "cohesion_kernel", counting("cohesion", pbf.cohesion_kernel))
+    monkeypatch.setattr(pbf, "dspiky", counting("dspiky", pbf.dspiky))
+    positions, velocities = small_scene()
+    lean = SPNet(SPNetConfig(), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
+    off = SPNet(SPNetConfig(terms=PhysicsTerms(pressure=False, cohesion=False, surface_tension=False)),
+                FluidParams(dtype=DTYPE))
+    full = SPNet(SPNetConfig(), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
+    full.active_terms = frozenset({"pressure", "cohesion", "surface_tension", "viscosity"})  # force the λ = 0 path
+    calls.update(cohesion=0, dspiky=0)  # building the nets evaluates kernels on the rest lattice
+    assert lean.active_terms == {"pressure", "viscosity"}
+    lean_out = lean(positions, velocities)
+    assert calls == {"cohesion": 0, "dspiky": 3}
+    off(positions, velocities)
+    assert calls == {"cohesion": 0, "dspiky": 3}
+    full_out = full(positions, velocities)
+    assert calls["cohesion"] == 3
+    for a, b in zip(lean_out, full_out):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
+
+
+def test_stiff_viscosity_is_bounded_by_default() -> None:
+    """λ_v = 400 at Δt = 1/60 (blend factor ≈ 5): the default limit never raises the top speed; explicit blows up."""
+    gen = torch.Generator().manual_seed(0)
+    positions = lattice((8, 8, 8)) + 0.002 * torch.rand(1, 512, 3, generator=gen, dtype=DTYPE)
+    velocities = 0.5 * torch.randn(1, 512, 3, generator=gen, dtype=DTYPE)
+    terms = PhysicsTerms(pressure=False, cohesion=False, surface_tension=False)
+    speeds = {}
+    for limit in (0.5, None):
+        net = SPNet(SPNetConfig(gravity=(0, 0, 0), terms=terms, viscosity_limit=limit, iterations=0),
+                    FluidParams(viscosity=400.0, dtype=DTYPE))
+        p, v = positions, velocities
+        with torch.no_grad():
+            for _ in range(5):
+                p, v = p, net(p, v)[1]  # velocity smoothing only: freeze positions to isolate the viscosity map
+        speeds[limit] = float(v.norm(dim=-1).max())
+    assert speeds[0.5] <= float(velocities.norm(dim=-1).max())
+    assert speeds[None] > 5 * speeds[0.5]
+
+
+def test_two_dimensional_block() -> None:
+    """D = 2: a block falls into a 2-D box and stays finite and inside."""
+    sdf, translation, rotation = container((0.6, 0.8))
+    net = SPNet(SPNetConfig(gravity=(0.0, -9.8)), FluidParams(), sdfs=[sdf])
+    positions = lattice((8, 8), origin=(0.1, 0.2), dtype=torch.float32)
+    velocities = torch.zeros_like(positions)
+    with torch.no_grad():
+        for _ in range(60):
+            positions, velocities = net(positions, velocities, translation.float(), rotation.float())
+    assert torch.isfinite(positions).all()
+    assert bool((positions >= 0).all()) and bool((positions[..., 0] <= 0.6).all())
+
+
+def test_empty_and_single_particle() -> None:
+    """0 and 1 particles step without error; a lone particle falls freely."""
+    net = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE))
+    for count in (0, 1):
+        p = torch.zeros(1, count, 3, dtype=DTYPE)
+        new_p, new_v = net(p, torch.zeros_like(p))
+        assert new_p.shape == p.shape
+    assert float(new_v[0, 0, 1]) == pytest.approx(-9.8 / 60, rel=1e-6)
+
+
+def test_bad_inputs_are_rejected() -> None:
+    """Wrong shapes, missing poses and bad configuration raise ValueError naming the problem."""
+    sdf, translation, rotation = container((0.4, 0.4, 0.4))
+    net = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE), sdfs=[sdf])
+    p = torch.zeros(1, 4, 3, dtype=DTYPE)
+    with pytest.raises(ValueError, match="velocities"):
+        net(p, torch.zeros(1, 5, 3, dtype=DTYPE), translation, rotation)
+    with pytest.raises(ValueError, match="translation"):
+        net(p, p)
+    with pytest.raises(ValueError, match="positions"):
+        net(torch.zeros(4, 3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="timestep"):
+        SPNetConfig(timestep=0.0)
+    with pytest.raises(ValueError, match="iterations"):
+        SPNetConfig(iterations=-1)
+    with pytest.raises(ValueError, match="viscosity"):
+        FluidParams(viscosity=float("nan"))

@@ -1,0 +1,32 @@
+"""Package layout: the core imports no RL libraries, and envs/policies live inside spnets_gym."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+
+def test_physics_imports_neither_gymnasium_nor_sb3() -> None:
+    """Importing spnets_gym.physics (and using it) loads neither gymnasium nor stable_baselines3."""
+    code = (
+        "import sys, torch, spnets_gym.physics as p\n"
+        "net = p.SPNet()\n"
+        "net(torch.zeros(1, 8, 3), torch.zeros(1, 8, 3))\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('gymnasium', 'gym', 'stable_baselines3')]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_envs_and_policies_are_subpackages() -> None:
+    """envs/ and policies/ install as spnets_gym.envs / spnets_gym.policies, with no top-level twins."""
+    import importlib.util
+
+    import spnets_gym.envs
+    import spnets_gym.policies
+
+    assert spnets_gym.envs.__name__ == "spnets_gym.envs"
+    assert spnets_gym.policies.__name__ == "spnets_gym.policies"
+    for name in ("envs", "policies"):
+        spec = importlib.util.find_spec(name)
+        assert spec is None or "site-packages" not in str(spec.origin), spec

@@ -1,0 +1,9 @@
+#!/usr/bin/env python
+"""spnets-gym command line: ``python train.py --help``."""
+
+import sys
+
+from spnets_gym.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())
