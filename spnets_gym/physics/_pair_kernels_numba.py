@@ -31,3 +31,60 @@ def gather(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: floa
         b = second[p]
         for c in range(columns):
             out[p, c] = values[a, c] + sign * values[b, c]
+
+
+@numba.njit(cache=True, parallel=True)
+def geometry(points: np.ndarray, first: np.ndarray, second: np.ndarray, floor2: float,
+             delta: np.ndarray, distance: np.ndarray) -> None:
+    """``delta[p] = x[first] − x[second]``, ``distance[p] = sqrt(max(|delta|², floor²))``."""
+    dim = points.shape[1]
+    for p in numba.prange(first.shape[0]):
+        a = first[p]
+        b = second[p]
+        total = 0.0
+        for c in range(dim):
+            d = points[a, c] - points[b, c]
+            delta[p, c] = d
+            total += d * d
+        distance[p] = np.sqrt(total if total > floor2 else floor2)
+
+
+@numba.njit(cache=True)
+def scatter_scaled(vectors: np.ndarray, scale: np.ndarray, first: np.ndarray, second: np.ndarray,
+                   out: np.ndarray) -> None:
+    """``out[first] += s·v``, ``out[second] −= s·v`` (antisymmetric; serial: writes collide)."""
+    dim = vectors.shape[1]
+    for p in range(vectors.shape[0]):
+        a = first[p]
+        b = second[p]
+        s = scale[p]
+        for c in range(dim):
+            v = s * vectors[p, c]
+            out[a, c] += v
+            out[b, c] -= v
+
+
+@numba.njit(cache=True)
+def convolve(values: np.ndarray, weight: np.ndarray, first: np.ndarray, second: np.ndarray, out: np.ndarray) -> None:
+    """``out[first] += w·x[second]``, ``out[second] += w·x[first]`` (symmetric weights; serial)."""
+    columns = values.shape[1]
+    for p in range(first.shape[0]):
+        a = first[p]
+        b = second[p]
+        w = weight[p]
+        for c in range(columns):
+            out[a, c] += w * values[b, c]
+            out[b, c] += w * values[a, c]
+
+
+@numba.njit(cache=True, parallel=True)
+def cross_dot(grad: np.ndarray, values: np.ndarray, first: np.ndarray, second: np.ndarray, out: np.ndarray) -> None:
+    """``out[p] = g[first]·x[second] + g[second]·x[first]`` (the weight gradient of :func:`convolve`)."""
+    columns = values.shape[1]
+    for p in numba.prange(first.shape[0]):
+        a = first[p]
+        b = second[p]
+        total = 0.0
+        for c in range(columns):
+            total += grad[a, c] * values[b, c] + grad[b, c] * values[a, c]
+        out[p] = total

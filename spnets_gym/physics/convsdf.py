@@ -232,10 +232,36 @@ class SDFCollision(torch.nn.Module):
         """Unit outward SDF normals ``(B, N, D)`` (zero where the difference vanishes)."""
         return normalize_guarded(self._gradient_from(self._samples(locs, translation, rotation)))
 
-    def distance_and_normal(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> tuple[Tensor, Tensor]:
-        """Scene SDF ``(B, N, 1)`` [m] and unit outward normals ``(B, N, D)`` from one batched evaluation."""
-        samples = self._samples(locs, translation, rotation)
-        return samples[..., :1], normalize_guarded(self._gradient_from(samples))
+    def distance_and_normal(self, locs: Tensor, translation: Tensor, rotation: Tensor, *,
+                            within: float | None = None) -> tuple[Tensor, Tensor]:
+        """Scene SDF ``(B, N, 1)`` [m] and unit outward normals ``(B, N, D)``.
+
+        With ``within`` the normal's ``2D`` extra samples are taken only for particles whose SDF is
+        below ``within`` [m]; the others get a zero normal. Callers that use the normal only near
+        surfaces (collisions, boundary density) get identical values and gradients at a fraction of
+        the cost.
+        """
+        _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+        if within is None:
+            samples = self._samples(locs, translation, rotation)
+            return samples[..., :1], normalize_guarded(self._gradient_from(samples))
+        batch, count, dim = locs.shape
+        distance = scene_sdf(locs, translation, rotation, self.sdfs)  # (B, N)
+        near = torch.nonzero((distance < within).reshape(-1)).squeeze(-1)
+        normal = torch.zeros(batch * count, dim, dtype=locs.dtype, device=locs.device)
+        if near.numel():
+            batch_of = near // count
+            points = locs.reshape(-1, dim).index_select(0, near)  # (K, D)
+            steps = self.sample_offsets[1:].to(dtype=locs.dtype, device=locs.device) * self.normal_step
+            probes = (points[:, None, :] + steps).reshape(-1, dim)  # (K·2D, D)
+            probe_batch = batch_of.repeat_interleave(2 * dim)
+            # Evaluate each probe against its own batch element's poses: one "batch" of K·2D points.
+            local_t = translation.index_select(0, probe_batch)  # (K·2D, M, D)
+            local_r = rotation.index_select(0, probe_batch)
+            values = scene_sdf(probes[:, None, :], local_t, local_r, self.sdfs).reshape(-1, 2 * dim)
+            gradient = (values[:, 1::2] - values[:, 0::2]) / (2.0 * self.normal_step)
+            normal = normal.index_copy(0, near, normalize_guarded(gradient))
+        return distance.unsqueeze(-1), normal.reshape(batch, count, dim)
 
     def _gradient_from(self, samples: Tensor) -> Tensor:
         """Central-difference SDF gradient ``(B, N, D)`` from :meth:`_samples` output."""
@@ -252,10 +278,8 @@ class SDFCollision(torch.nn.Module):
         Returns:
             ``(B, N, D)`` [m] corrected positions ``P + R·n``.
         """
-        samples = self._samples(locs, translation, rotation)
-        penetration = self._penetration_from(samples[..., :1])
-        normal = normalize_guarded(self._gradient_from(samples))
-        return locs + penetration * normal
+        distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
+        return locs + self._penetration_from(distance) * normal
 
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, objects={len(self.sdfs)}, normal_step={self.normal_step}, "

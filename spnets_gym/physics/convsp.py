@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from spnets_gym.physics.kernels import get_kernel
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
-from spnets_gym.physics.pair_ops import pair_difference
+from spnets_gym.physics import pair_ops
 
 __all__ = ["ConvSP", "pair_geometry", "safe_distance"]
 
@@ -26,8 +26,7 @@ def safe_distance(sq_distance: Tensor, floor: float) -> Tensor:
 
 def pair_geometry(flat_positions: Tensor, neighbors: NeighborList, floor: float) -> tuple[Tensor, Tensor]:
     """Offsets ``p_first − p_second`` ``(P, D)`` [m] and safe distances ``(P,)`` [m] of every pair."""
-    delta = pair_difference(flat_positions, neighbors)
-    return delta, safe_distance((delta * delta).sum(dim=-1), floor)
+    return pair_ops.pair_geometry(flat_positions, neighbors, floor)
 
 
 class ConvSP(nn.Module):

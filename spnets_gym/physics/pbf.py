@@ -56,7 +56,7 @@ from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
-from spnets_gym.physics.pair_ops import pair_difference, pair_scatter, pair_sum
+from spnets_gym.physics.pair_ops import pair_convolve, pair_scatter, pair_scatter_scaled, pair_sum
 
 __all__ = [
     "PhysicsTerms",
@@ -407,7 +407,8 @@ class SPNet(nn.Module):
         if "boundary_density" not in self.active_terms:
             return None
         dim = flat.shape[-1]
-        distance, normal = self.collision.distance_and_normal(flat.reshape(batch_size, -1, dim), translation, rotation)
+        distance, normal = self.collision.distance_and_normal(flat.reshape(batch_size, -1, dim), translation,
+                                                              rotation, within=self.config.smoothing_radius)
         return distance.reshape(-1), normal.reshape(-1, dim)
 
     def _position_correction(self, flat: Tensor, neighbors: NeighborList,
@@ -417,8 +418,10 @@ class SPNet(nn.Module):
         h = cfg.smoothing_radius
         active = self.active_terms
         delta, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
-        direction = delta / distance.unsqueeze(-1)  # unit vector from `second` to `first`
-        pair_force = torch.zeros_like(delta)  # correction of `first`; `second` gets its negative
+        inverse_distance = 1.0 / distance
+        # Every pair term is a scalar times the offset p_first − p_second: accumulate the scalar, then one
+        # fused antisymmetric scatter (first gets +s·Δ, second gets −s·Δ).
+        scale = torch.zeros_like(distance)
         relax = cfg.relaxation is not None
         neighbor_count = None
         if "pressure" in active:
@@ -426,18 +429,20 @@ class SPNet(nn.Module):
             if wall is not None:
                 rho = rho + self._boundary_density(wall[0])
             omega = (self.params.pressure * self.stiffness) * torch.relu(rho - self.rest_density)
-            magnitude = pair_sum(omega, neighbors) * dspiky(distance, h)
-            pair_force = pair_force + direction * magnitude.unsqueeze(-1)
+            scale = scale + pair_sum(omega, neighbors) * dspiky(distance, h) * inverse_distance
         if "cohesion" in active or "surface_tension" in active:
-            w_c = cohesion_kernel(distance, h, cfg.rest_fraction).unsqueeze(-1)
+            w_c = cohesion_kernel(distance, h, cfg.rest_fraction) * inverse_distance
             if "cohesion" in active:
-                pair_force = pair_force - (self.params.cohesion * h) * direction * w_c
-            if "surface_tension" in active:
-                # Outward normals n_k = Σ_j n_jk W_c(d_kj): n_first += contribution, n_second -= contribution.
-                normals = pair_scatter(direction * w_c, neighbors, -1.0)
-                inside = (distance < h).to(flat.dtype).unsqueeze(-1)
-                pair_force = pair_force - (self.params.surface_tension * h) * pair_difference(normals, neighbors) * inside
-        correction = pair_scatter(pair_force, neighbors, -1.0)
+                scale = scale - (self.params.cohesion * h) * w_c  # n_ij = −Δ/d points from i to j
+        correction = pair_scatter_scaled(delta, scale, neighbors)
+        if "surface_tension" in active:
+            # Outward normals n_k = Σ_j n_jk W_c(d_kj) = Σ_j W_c (p_k − p_j)/d, then
+            # Σ_j (n_j − n_i) I(d_ij < h) = Σ_j I_ij n_j − (Σ_j I_ij) n_i: one convolution.
+            normals = pair_scatter_scaled(delta, w_c, neighbors)
+            inside = (distance < h).to(flat.dtype)
+            count = neighbor_count if neighbor_count is not None else pair_scatter(inside, neighbors, 1.0)
+            smoothing = pair_convolve(normals, inside, neighbors) - count.unsqueeze(-1) * normals
+            correction = correction + (self.params.surface_tension * h) * smoothing
         if wall is not None and "pressure" in active:
             sigma = (wall[0] / h).clamp(0.0, 1.0)
             push = 2.0 * omega * (15.0 * self.rest_density / h) * _boundary_moment_slope(sigma)
@@ -457,11 +462,11 @@ class SPNet(nn.Module):
         h = cfg.smoothing_radius
         _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
         weight = spiky(distance, h)
-        pair_dv = pair_difference(velocities, neighbors) * weight.unsqueeze(-1)  # v_first − v_second
-        dv = -pair_scatter(pair_dv, neighbors, -1.0)  # Σ_j (v_j − v_i) W_ij
+        # Σ_j (v_j − v_i) W_ij = Σ_j W_ij v_j − (Σ_j W_ij) v_i.
+        weight_sum = pair_scatter(weight, neighbors, 1.0)
+        dv = pair_convolve(velocities, weight, neighbors) - weight_sum.unsqueeze(-1) * velocities
         scale = cfg.timestep * self.params.viscosity / self.rest_density
         if cfg.viscosity_limit is not None:
-            weight_sum = pair_scatter(weight, neighbors, 1.0)
             scale = torch.minimum(scale.expand_as(weight_sum), cfg.viscosity_limit / weight_sum.clamp_min(1e-30))
             scale = scale.unsqueeze(-1)
         return velocities + scale * dv

@@ -334,13 +334,17 @@ def test_collision_equals_four_convsdf_layers(dim):
                                rtol=REL_TOL, atol=1e-14)
 
 
-def test_collision_one_batched_evaluation_per_object():
-    """SDFCollision evaluates each object once per call, on all 1 + 2D samples per particle."""
+def test_collision_evaluates_normals_only_near_surfaces():
+    """SDFCollision evaluates each object once on all particles, then the 2D normal probes only near surfaces."""
     counter = CountingSDF(BoxSDF(CONTAINER_HALF, inside_out=True))
-    collision = SDFCollision([counter])
+    collision = SDFCollision([counter], margin=MARGIN)
     translation, rotation = container_pose(3)
-    collision(random_locs(1, 6, 3, seed=2), translation, rotation)
-    assert counter.calls == [(1, 6 * 7, 3)]
+    locs = random_locs(1, 6, 3, seed=2, scale=0.4)
+    near = int((collision.penetration(locs, translation, rotation) > 0).sum())
+    counter.calls.clear()
+    collision(locs, translation, rotation)
+    assert 0 < near < 6
+    assert counter.calls == [(1, 6, 3), (near * 6, 1, 3)]
 
 
 @pytest.mark.parametrize("sdf", [BoxSDF((0.1, 0.2, 0.3)), GridSDF(torch.full((3, 3, 3), -0.1), (-0.1,) * 3, 0.1)],

@@ -1,0 +1,180 @@
+#!/usr/bin/env python
+"""SPNet step time against particle count, with a non-differentiable peer measured in the same run.
+
+Scene (shared with the peer, ``benchmarks/peers/taichi_pbf.make_block_scene``): a cube-ish block on a
+lattice of spacing h/2 (h = 0.1 m) resting on the floor of a box twice its size, which collapses
+outwards; Δt = 1/60 s, 3 solver iterations, all four terms on (λ_ω = 4, λ_c = 0.1, λ_s = 0.002,
+λ_v = 60) plus the box collisions. After ``--warmup`` steps, ``--steps`` consecutive steps are timed:
+
+* ``forward_ms``  — one step under ``torch.no_grad``;
+* ``backward_ms`` — one backward of a scalar loss on the step's output (positions and velocities);
+* ``neighbor_ms`` — the neighbour search alone, at the predicted positions;
+* ``peak_mem_mb`` — peak resident memory growth of the worker process (CPU) or peak CUDA allocation;
+* ``max_density_ratio`` — max ρ/ρ₀ of the timed state (walls' share included), so a time is never
+  reported for an exploded state.
+
+Each size runs in a fresh worker process (clean memory peaks). Prints a table and writes JSON.
+
+    python benchmarks/step_time.py --sizes 1000 9000 30000 100000 --json results/step_time.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as handle:
+        for line in handle:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")  # pragma: no cover
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str) -> dict:
+    """Time one size in this process; returns the JSON record."""
+    import torch
+
+    from benchmarks.peers.taichi_pbf import make_block_scene
+    from spnets_gym.physics import BoxSDF, FluidParams, SPNet, SPNetConfig, find_neighbors
+
+    torch_dtype = getattr(torch, dtype)
+    baseline = _rss_mb()
+    h = 0.1
+    x0, box = make_block_scene(particles, h)
+    size = torch.tensor(box, dtype=torch_dtype, device=device)
+    net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations),
+                FluidParams(pressure=4.0, cohesion=0.1, surface_tension=0.002, viscosity=60.0,
+                            dtype=torch_dtype, device=device),
+                sdfs=[BoxSDF((size / 2).tolist(), inside_out=True).to(device=device, dtype=torch_dtype)])
+    translation = (size / 2).reshape(1, 1, 3)
+    rotation = torch.tensor([1.0, 0, 0, 0], dtype=torch_dtype, device=device).reshape(1, 1, 4)
+    positions = torch.as_tensor(x0, dtype=torch_dtype, device=device).unsqueeze(0)
+    velocities = torch.zeros_like(positions)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+
+    with torch.no_grad():
+        for _ in range(warmup):
+            positions, velocities = net(positions, velocities, translation, rotation)
+    forward, backward, neighbor = [], [], []
+    for _ in range(steps):
+        with torch.no_grad():
+            predicted = positions + net.config.timestep * (velocities + net.config.timestep * net.gravity)
+            sync()
+            t0 = time.perf_counter()
+            find_neighbors(predicted, h)
+            sync()
+            neighbor.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            next_p, next_v = net(positions, velocities, translation, rotation)
+            sync()
+            forward.append(time.perf_counter() - t0)
+        p = positions.clone().requires_grad_(True)
+        out_p, out_v = net(p, velocities, translation, rotation)
+        loss = out_p.square().sum() + out_v.square().sum()
+        sync()
+        t0 = time.perf_counter()
+        loss.backward()
+        sync()
+        backward.append(time.perf_counter() - t0)
+        positions, velocities = next_p, next_v
+    with torch.no_grad():
+        rho = net.density(positions, translation, rotation) / net.rest_density
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda")
+            else _peak_rss_mb() - baseline)
+    ms = lambda values: 1000.0 * statistics.median(values)  # noqa: E731
+    return {
+        "particles": int(positions.shape[1]),
+        "iterations": iterations,
+        "forward_ms": ms(forward),
+        "backward_ms": ms(backward),
+        "neighbor_ms": ms(neighbor),
+        "peak_mem_mb": peak,
+        "max_density_ratio": float(rho.max()),
+        "finite": bool(torch.isfinite(positions).all()),
+        "device": device,
+        "dtype": dtype,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _worker(args: argparse.Namespace) -> None:
+    record = measure(args.worker, iterations=args.iterations, steps=args.steps, warmup=args.warmup,
+                     device=args.device, dtype=args.dtype)
+    if args.peer == "taichi":
+        from benchmarks.peers.taichi_pbf import time_taichi_pbf
+
+        peer = time_taichi_pbf(args.worker, iterations=args.iterations, steps=args.steps, warmup=args.warmup,
+                               threads=int(os.environ.get("SPNETS_BENCH_THREADS", "2")))
+        record["peer"] = {"name": "taichi", "forward_ms": peer["forward_ms"],
+                          "max_density_ratio": peer["max_density_ratio"]}
+    print("RECORD " + json.dumps(record), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 9000, 30000, 100000])
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=10, help="timed steps per size (median reported)")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    parser.add_argument("--peer", default="auto", choices=["auto", "taichi", "none"],
+                        help="peer timed in the same worker (auto: taichi when installed)")
+    parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_time.json")
+    parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.peer == "auto":
+        import importlib.util
+
+        args.peer = "taichi" if importlib.util.find_spec("taichi") is not None else "none"
+    if args.worker is not None:
+        _worker(args)
+        return
+
+    records = []
+    header = (f"{'particles':>9} {'fwd ms':>8} {'bwd ms':>8} {'f+b/f':>6} {'nbr ms':>7} {'µs/ptcl':>8} "
+              f"{'mem MB':>7} {'ρmax':>5} {'peer ms':>8} {'peer/ours':>9}")
+    print(header)
+    for particles in args.sizes:
+        command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
+                   "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,
+                   "--dtype", args.dtype, "--peer", args.peer]
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+        lines = [line for line in result.stdout.splitlines() if line.startswith("RECORD ")]
+        if result.returncode != 0 or not lines:
+            print(f"{particles:>9} failed:\n{result.stderr[-2000:]}", file=sys.stderr)
+            continue
+        record = json.loads(lines[-1][len("RECORD "):])
+        records.append(record)
+        peer = record.get("peer")
+        peer_ms = f"{peer['forward_ms']:8.2f}" if peer else f"{'-':>8}"
+        ratio = f"{peer['forward_ms'] / record['forward_ms']:9.2f}" if peer else f"{'-':>9}"
+        total = (record["forward_ms"] + record["backward_ms"]) / record["forward_ms"]
+        print(f"{record['particles']:>9} {record['forward_ms']:8.2f} {record['backward_ms']:8.2f} {total:6.2f} "
+              f"{record['neighbor_ms']:7.2f} {1000 * record['forward_ms'] / record['particles']:8.3f} "
+              f"{record['peak_mem_mb']:7.0f} {record['max_density_ratio']:5.2f} {peer_ms} {ratio}", flush=True)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=2))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
