@@ -247,21 +247,22 @@ class SDFCollision(torch.nn.Module):
             return samples[..., :1], normalize_guarded(self._gradient_from(samples))
         batch, count, dim = locs.shape
         distance = scene_sdf(locs, translation, rotation, self.sdfs)  # (B, N)
-        near = torch.nonzero((distance < within).reshape(-1)).squeeze(-1)
-        normal = torch.zeros(batch * count, dim, dtype=locs.dtype, device=locs.device)
-        if near.numel():
-            batch_of = near // count
-            points = locs.reshape(-1, dim).index_select(0, near)  # (K, D)
+        near = distance < within
+        slots = int(near.sum(dim=1).max()) if count else 0
+        normal = torch.zeros_like(locs)
+        if slots:
+            # The first `slots` particles of each batch element in near-first order: every near particle
+            # plus (in batch elements with fewer) some far ones, whose normals are masked to zero.
+            index = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :slots]  # (B, K)
+            valid = torch.gather(near, 1, index).unsqueeze(-1)
+            index3 = index.unsqueeze(-1).expand(-1, -1, dim)
+            points = torch.gather(locs, 1, index3)  # (B, K, D)
             steps = self.sample_offsets[1:].to(dtype=locs.dtype, device=locs.device) * self.normal_step
-            probes = (points[:, None, :] + steps).reshape(-1, dim)  # (K·2D, D)
-            probe_batch = batch_of.repeat_interleave(2 * dim)
-            # Evaluate each probe against its own batch element's poses: one "batch" of K·2D points.
-            local_t = translation.index_select(0, probe_batch)  # (K·2D, M, D)
-            local_r = rotation.index_select(0, probe_batch)
-            values = scene_sdf(probes[:, None, :], local_t, local_r, self.sdfs).reshape(-1, 2 * dim)
-            gradient = (values[:, 1::2] - values[:, 0::2]) / (2.0 * self.normal_step)
-            normal = normal.index_copy(0, near, normalize_guarded(gradient))
-        return distance.unsqueeze(-1), normal.reshape(batch, count, dim)
+            probes = (points[:, :, None, :] + steps).reshape(batch, -1, dim)  # (B, K·2D, D)
+            values = scene_sdf(probes, translation, rotation, self.sdfs).reshape(batch, slots, 2 * dim)
+            gradient = (values[..., 1::2] - values[..., 0::2]) / (2.0 * self.normal_step)
+            normal = normal.scatter(1, index3, normalize_guarded(gradient) * valid)
+        return distance.unsqueeze(-1), normal
 
     def _gradient_from(self, samples: Tensor) -> Tensor:
         """Central-difference SDF gradient ``(B, N, D)`` from :meth:`_samples` output."""

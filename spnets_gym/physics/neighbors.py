@@ -18,6 +18,7 @@ import itertools
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -85,13 +86,19 @@ def _cell_keys(points: Tensor, batch_size: int, radius: float) -> tuple[Tensor, 
     return keys, stride
 
 
-def _numba_enumerator():
-    """The compiled pair enumeration, or ``None`` when Numba is unavailable."""
+def _numba_module():
+    """The compiled cell-list module, or ``None`` when Numba is unavailable."""
     try:
-        from spnets_gym.physics._cell_list_numba import enumerate_pairs
+        from spnets_gym.physics import _cell_list_numba
     except ImportError:  # pragma: no cover - exercised only without numba
         return None
-    return enumerate_pairs
+    return _cell_list_numba
+
+
+# A dense cell grid is used while it has at most this many cells per particle (or 2**20 in all);
+# beyond that (particles spread far apart) the sorted sparse grid is used.
+_DENSE_CELLS_PER_PARTICLE = 8
+_DENSE_CELLS_MIN = 1 << 20
 
 
 def _enumerate_pairs_torch(sorted_points: Tensor, cell_keys: Tensor, cell_starts: Tensor, cell_sizes: Tensor,
@@ -148,6 +155,17 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     points = positions.detach()
     if not bool(torch.isfinite(points).all()):
         raise ValueError("positions contain NaN or inf; cannot build a neighbour list")
+    compiled = _numba_module() if backend != "torch" and device.type == "cpu" else None
+    if backend == "numba" and compiled is None:
+        raise RuntimeError("backend='numba' needs Numba and CPU tensors")
+    if compiled is not None:
+        max_cells = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_PARTICLE * batch_size * count)
+        half_shell = np.asarray(_half_shell_offsets(dim), dtype=np.int64)
+        flat = points.reshape(-1, dim).contiguous().numpy()
+        pairs = compiled.dense_pairs(flat, batch_size, float(radius), half_shell, max_cells)
+        if pairs is not None:
+            return NeighborList(torch.from_numpy(pairs[0]), torch.from_numpy(pairs[1]), batch_size, count,
+                                float(radius))
 
     keys, stride = _cell_keys(points, batch_size, radius)
     keys_sorted, order = torch.sort(keys)
@@ -158,11 +176,8 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     shell_deltas = (offsets * stride).sum(dim=1)
     sorted_points = points.reshape(-1, dim)[order]
 
-    enumerate_numba = _numba_enumerator() if backend != "torch" and device.type == "cpu" else None
-    if backend == "numba" and enumerate_numba is None:
-        raise RuntimeError("backend='numba' needs Numba and CPU tensors")
-    if enumerate_numba is not None:
-        first_np, second_np = enumerate_numba(
+    if compiled is not None:
+        first_np, second_np = compiled.enumerate_pairs(
             sorted_points.contiguous().numpy(), cell_keys.numpy(), cell_starts.numpy(), cell_sizes.numpy(),
             shell_deltas.numpy(), radius,
         )

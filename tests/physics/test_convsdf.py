@@ -344,7 +344,7 @@ def test_collision_evaluates_normals_only_near_surfaces():
     counter.calls.clear()
     collision(locs, translation, rotation)
     assert 0 < near < 6
-    assert counter.calls == [(1, 6, 3), (near * 6, 1, 3)]
+    assert counter.calls == [(1, 6, 3), (1, near * 6, 3)]
 
 
 @pytest.mark.parametrize("sdf", [BoxSDF((0.1, 0.2, 0.3)), GridSDF(torch.full((3, 3, 3), -0.1), (-0.1,) * 3, 0.1)],

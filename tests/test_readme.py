@@ -1,0 +1,20 @@
+"""The README's Python example runs as written."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import torch
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_example_runs_and_backpropagates() -> None:
+    """Execute the first ```python block of README.md; it must produce finite gradients."""
+    block = re.search(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert block is not None
+    namespace: dict = {}
+    exec(compile(block.group(1), str(README), "exec"), namespace)
+    assert torch.isfinite(namespace["start"].grad).all()
+    assert namespace["net"].params.viscosity.grad is not None
