@@ -194,7 +194,7 @@ def test_empty_and_single_particle() -> None:
         p = torch.zeros(1, count, 3, dtype=DTYPE)
         new_p, new_v = net(p, torch.zeros_like(p))
         assert new_p.shape == p.shape
-    assert float(new_v[0, 0, 1]) == pytest.approx(-9.8 / 60, rel=1e-6)
+    assert float(new_v[0, 0, 1].detach()) == pytest.approx(-9.8 / 60, rel=1e-6)
 
 
 def test_bad_inputs_are_rejected() -> None:

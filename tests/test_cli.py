@@ -1,0 +1,44 @@
+"""The command line, run as a subprocess with a tiny budget."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_simulate_writes_picture_video_and_metrics(tmp_path) -> None:
+    """`train.py simulate` with a small block writes a readable PNG, MP4, CSV and summary."""
+    config = tmp_path / "tiny.yaml"
+    config.write_text("block_particles: [4, 4, 4]\nblock_origin: [0.1, 0.3, 0.1]\nbox_size: [0.5, 0.6, 0.4]\n"
+                      "steps: 6\nframe_every: 2\nimage_width: 160\nimage_height: 120\n")
+    out = tmp_path / "run"
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "simulate", "--config", str(config),
+                             "--out", str(out), "--no-progress"], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["particles"] == 64 and summary["finite"] and summary["inside_box"]
+    image = cv2.imread(str(out / "final.png"))
+    assert image.shape == (120, 160, 3)
+    video = cv2.VideoCapture(str(out / "falling_block.mp4"))
+    frames = 0
+    while video.read()[0]:
+        frames += 1
+    assert frames == 4  # the initial frame + steps 2, 4, 6
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("step,") and len(rows) == 4
+
+
+def test_bad_config_key_is_a_clear_error(tmp_path) -> None:
+    """An unknown key exits with status 2 and names the key on stderr."""
+    config = tmp_path / "bad.yaml"
+    config.write_text("stepss: 3\n")
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "simulate", "--config", str(config),
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2
+    assert "stepss" in result.stderr
