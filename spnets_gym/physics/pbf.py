@@ -19,8 +19,8 @@ Terms (units: positions in metres; "density" is the kernel-weighted particle num
 * cohesion  ``δp_i = λ_c h Σ_j n_ij W_c(d_ij)`` (``n_ij`` points from i to j; ×h makes λ_c dimensionless).
 * surface tension ``δp_i = λ_s h Σ_j (n_j − n_i) I(d_ij < h)`` with *outward* normals
   ``n_k = Σ_j n_jk W_c(d_kj)``. The appendix's normal ``Σ_j n_kj W_c`` points inward, which makes the
-  term pull surface layers apart (it diverges in a settling block); with outward normals it contracts
-  the surface. The appendix's ``λ_s/ρ₀`` is replaced by ``λ_s h`` so that λ_s is dimensionless like λ_c.
+  term push surface particles outward; with outward normals it contracts the surface. The appendix's ``λ_s/ρ₀`` is replaced by ``λ_s h`` so that λ_s is dimensionless like λ_c.
+* correction limit: one pass moves a particle at most ``correction_limit · h`` (direction kept).
 * relaxation: the summed correction of particle i is divided by ``max(n_i / (1 + r), 1)``, with ``n_i``
   its neighbour count, as in the original SPNets implementation (``relaxation = r``; ``None`` = off).
 * viscosity ``δv_i = Δt λ_v/ρ₀ Σ_j (v_j − v_i) W_ρ(d_ij)``. Explicit, it overshoots once the blend
@@ -52,11 +52,13 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
+from spnets_gym.physics.convsdf import SDFCollision
 from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
 from spnets_gym.physics.pair_ops import pair_convolve, pair_scatter, pair_scatter_scaled, pair_sum
+from spnets_gym.physics.sdf import SDF
 
 __all__ = [
     "PhysicsTerms",
@@ -164,10 +166,10 @@ class SPNetConfig:
 
 @dataclass(frozen=True)
 class RestLattice:
-    """Constants of the rest lattice: density ``ρ₀`` (self included) and stiffness denominator ``κ``."""
+    """Constants of the rest lattice: density ``ρ₀`` (self included) and pressure denominator ``κ``."""
 
     rest_density: float
-    stiffness: float
+    kappa: float
     neighbor_count: int
 
 
@@ -186,8 +188,8 @@ def rest_lattice_constants(smoothing_radius: float, spacing: float, dim: int = 3
     inside = distance < smoothing_radius
     others = inside & (distance > 0)
     rest_density = float(spiky(distance[inside], smoothing_radius).sum())
-    stiffness = float((dspiky(distance[others], smoothing_radius) ** 2).sum())
-    return RestLattice(rest_density, stiffness, int(others.sum()))
+    kappa = float((dspiky(distance[others], smoothing_radius) ** 2).sum())
+    return RestLattice(rest_density, kappa, int(others.sum()))
 
 
 @dataclass(frozen=True)
@@ -268,18 +270,16 @@ class SPNet(nn.Module):
     """
 
     def __init__(self, config: SPNetConfig | None = None, params: FluidParams | None = None,
-                 sdfs: Sequence[nn.Module] = ()) -> None:
+                 sdfs: Sequence[SDF] = ()) -> None:
         super().__init__()
         self.config = config = config or SPNetConfig()
         self.params = params if params is not None else FluidParams()
         lattice = rest_lattice_constants(config.smoothing_radius, config.particle_spacing, config.dim)
         self.rest_density = lattice.rest_density
-        self.stiffness = 1.0 / lattice.stiffness
+        self.stiffness = 1.0 / lattice.kappa  # the paper's λ_ω is params.pressure × stiffness
         self.register_buffer("gravity", torch.tensor(config.gravity), persistent=False)
-        self.collision: nn.Module | None = None
+        self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:
-            from spnets_gym.physics.convsdf import SDFCollision
-
             self.collision = SDFCollision(list(sdfs), dim=config.dim, normal_step=config.collision_normal_step,
                                           margin=config.collision_margin)
         values = self.params.as_dict()
@@ -327,7 +327,7 @@ class SPNet(nn.Module):
             neighbors = find_neighbors(positions, self.config.smoothing_radius)
         flat = positions.reshape(batch_size * count, dim)
         _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * self.config.smoothing_radius)
-        rho = self._density(distance, neighbors, flat)
+        rho, _ = self._density_and_count(distance, neighbors, with_count=False)
         if translation is not None and rotation is not None:
             wall = self._wall(flat, batch_size, translation, rotation)
             if wall is not None:
@@ -358,9 +358,6 @@ class SPNet(nn.Module):
         """Density ``ρ₀ f(s/h)`` that solids at distance ``s`` [m] contribute (see module docs)."""
         sigma = (wall_distance / self.config.smoothing_radius).clamp(0.0, 1.0)
         return self.rest_density * 0.5 * (1.0 - 30.0 * _boundary_moment(sigma))
-
-    def _density(self, distance: Tensor, neighbors: NeighborList, flat: Tensor) -> Tensor:
-        return self._density_and_count(distance, neighbors, with_count=False)[0]
 
     def _density_and_count(self, distance: Tensor, neighbors: NeighborList,
                            with_count: bool) -> tuple[Tensor, Tensor | None]:
