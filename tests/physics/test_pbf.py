@@ -214,3 +214,27 @@ def test_bad_inputs_are_rejected() -> None:
         SPNetConfig(iterations=-1)
     with pytest.raises(ValueError, match="viscosity"):
         FluidParams(viscosity=float("nan"))
+
+
+def test_compiled_and_pytorch_paths_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The Numba CPU path and the pure-PyTorch path (used on GPUs) give the same step and gradients."""
+    from spnets_gym.physics import neighbors, pair_ops
+
+    sdf, translation, rotation = container((0.4, 0.6, 0.4))
+    net = SPNet(SPNetConfig(), FluidParams(surface_tension=0.002, dtype=DTYPE), sdfs=[sdf])
+    positions, velocities = small_scene(seed=5)
+
+    def run():
+        p0 = positions.clone().requires_grad_(True)
+        p, v = net(p0, velocities, translation, rotation)
+        p, v = net(p, v, translation, rotation)
+        grads = torch.autograd.grad(p.square().sum() + v.square().sum(), [p0, net.params.cohesion])
+        return p.detach(), v.detach(), grads
+
+    compiled = run()
+    original = neighbors.find_neighbors
+    monkeypatch.setattr(pair_ops, "_compiled", lambda tensor: False)
+    monkeypatch.setattr(pbf, "find_neighbors", lambda *a, **k: original(*a, **k, backend="torch"))
+    fallback = run()
+    for a, b in zip(compiled[:2] + tuple(compiled[2]), fallback[:2] + tuple(fallback[2])):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-12)
