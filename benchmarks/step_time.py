@@ -4,10 +4,11 @@
 Scene (shared with the peer, ``benchmarks/peers/taichi_pbf.make_block_scene``): a cube-ish block on a
 lattice of spacing h/2 (h = 0.1 m) resting on the floor of a box twice its size, which collapses
 outwards; Δt = 1/60 s, 3 solver iterations, all four terms on (λ_ω = 4, λ_c = 0.1, λ_s = 0.002,
-λ_v = 60) plus the box collisions. After ``--warmup`` steps, ``--steps`` consecutive steps are timed:
+λ_v = 60) plus the box collisions. After ``--warmup`` steps:
 
-* ``forward_ms``  — one step under ``torch.no_grad``;
-* ``backward_ms`` — one backward of a scalar loss on the step's output (positions and velocities);
+* ``forward_ms``  — one step under ``torch.no_grad``, over ``--steps`` consecutive steps;
+* ``backward_ms`` — one backward of a scalar loss on one step's output (positions and velocities),
+  repeated ``--steps`` times at the final state;
 * ``neighbor_ms`` — the neighbour search alone, at the predicted positions;
 * ``peak_mem_mb`` — peak resident memory growth of the worker process (CPU) or peak CUDA allocation;
 * ``max_density_ratio`` — max ρ/ρ₀ of the timed state (walls' share included), so a time is never
@@ -74,8 +75,8 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
         for _ in range(warmup):
             positions, velocities = net(positions, velocities, translation, rotation)
     forward, backward, neighbor = [], [], []
-    for _ in range(steps):
-        with torch.no_grad():
+    with torch.no_grad():  # the simulation loop: consecutive forward steps
+        for _ in range(steps):
             predicted = positions + net.config.timestep * (velocities + net.config.timestep * net.gravity)
             sync()
             t0 = time.perf_counter()
@@ -83,9 +84,10 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
             sync()
             neighbor.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            next_p, next_v = net(positions, velocities, translation, rotation)
+            positions, velocities = net(positions, velocities, translation, rotation)
             sync()
             forward.append(time.perf_counter() - t0)
+    for _ in range(steps):  # one backward of a scalar loss through one step, at the final state
         p = positions.clone().requires_grad_(True)
         out_p, out_v = net(p, velocities, translation, rotation)
         loss = out_p.square().sum() + out_v.square().sum()
@@ -94,7 +96,6 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
         loss.backward()
         sync()
         backward.append(time.perf_counter() - t0)
-        positions, velocities = next_p, next_v
     with torch.no_grad():
         rho = net.density(positions, translation, rotation) / net.rest_density
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda")
