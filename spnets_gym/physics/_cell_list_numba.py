@@ -1,9 +1,11 @@
 """Compiled (Numba) pair enumeration for :mod:`spnets_gym.physics.neighbors`.
 
-Integer work only: it lists candidate pairs and filters them by distance, so no gradient passes through
-it. Work is split per occupied cell (threads over cells), which keeps the particles of a cell and of
-its half shell hot in cache. Imported lazily; when Numba is missing (or for non-CPU tensors) the
-pure-PyTorch path is used.
+Integer work only: it lists pairs and filters them by distance, so no gradient passes through it.
+Particles are binned into a dense cell grid (counting sort, batch index in the key), then every
+particle scans its own cell and the half shell of neighbour cells in parallel, writing its
+neighbours into its own row of a fixed-width table, which is compacted into flat pair arrays.
+:func:`dense_pairs` returns ``None`` when the grid would be too large (particles spread far apart)
+or a row overflows (extreme compression); the caller then uses the PyTorch path. Imported lazily.
 """
 
 from __future__ import annotations
@@ -19,98 +21,6 @@ def _close(points: np.ndarray, a: int, b: int, radius2: float) -> bool:
         diff = points[a, axis] - points[b, axis]
         total += diff * diff
     return total < radius2
-
-
-@numba.njit(cache=True, parallel=True)
-def _shell_table(cell_keys: np.ndarray, shell_deltas: np.ndarray) -> np.ndarray:
-    """``table[c, s]`` = index of the cell at shell offset ``s`` of cell ``c``, or -1 when empty."""
-    cells = cell_keys.shape[0]
-    table = np.full((cells, shell_deltas.shape[0]), -1, dtype=np.int64)
-    for c in numba.prange(cells):
-        for s in range(shell_deltas.shape[0]):
-            key = cell_keys[c] + shell_deltas[s]
-            index = np.searchsorted(cell_keys, key)
-            if index < cells and cell_keys[index] == key:
-                table[c, s] = index
-    return table
-
-
-@numba.njit(cache=True, parallel=True)
-def _count_pairs(points, cell_starts, cell_sizes, table, radius2):
-    cells = cell_starts.shape[0]
-    counts = np.zeros(cells, dtype=np.int64)
-    for c in numba.prange(cells):
-        begin, end = cell_starts[c], cell_starts[c] + cell_sizes[c]
-        found = 0
-        for a in range(begin, end):
-            for b in range(a + 1, end):
-                if _close(points, a, b, radius2):
-                    found += 1
-        for s in range(table.shape[1]):
-            other = table[c, s]
-            if other >= 0:
-                other_begin, other_end = cell_starts[other], cell_starts[other] + cell_sizes[other]
-                for a in range(begin, end):
-                    for b in range(other_begin, other_end):
-                        if _close(points, a, b, radius2):
-                            found += 1
-        counts[c] = found
-    return counts
-
-
-@numba.njit(cache=True, parallel=True)
-def _fill_pairs(points, cell_starts, cell_sizes, table, radius2, offsets, first, second):
-    cells = cell_starts.shape[0]
-    for c in numba.prange(cells):
-        begin, end = cell_starts[c], cell_starts[c] + cell_sizes[c]
-        out = offsets[c]
-        for a in range(begin, end):
-            for b in range(a + 1, end):
-                if _close(points, a, b, radius2):
-                    first[out] = a
-                    second[out] = b
-                    out += 1
-        for s in range(table.shape[1]):
-            other = table[c, s]
-            if other >= 0:
-                other_begin, other_end = cell_starts[other], cell_starts[other] + cell_sizes[other]
-                for a in range(begin, end):
-                    for b in range(other_begin, other_end):
-                        if _close(points, a, b, radius2):
-                            first[out] = a
-                            second[out] = b
-                            out += 1
-
-
-def enumerate_pairs(
-    points: np.ndarray,
-    cell_keys: np.ndarray,
-    cell_starts: np.ndarray,
-    cell_sizes: np.ndarray,
-    shell_deltas: np.ndarray,
-    radius: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs ``(a, b)`` of sorted slots closer than ``radius``: within a cell (``b > a``) and across the half shell.
-
-    Args:
-        points: ``(S, D)`` particle positions sorted by cell key.
-        cell_keys: ``(C,)`` sorted keys of the occupied cells.
-        cell_starts: ``(C,)`` first sorted slot of each cell.
-        cell_sizes: ``(C,)`` particles per cell.
-        shell_deltas: ``(K,)`` key differences of the half-shell neighbour cells.
-        radius: cutoff [m].
-    """
-    radius2 = float(radius) * float(radius)
-    table = _shell_table(cell_keys, shell_deltas)
-    counts = _count_pairs(points, cell_starts, cell_sizes, table, radius2)
-    offsets = np.zeros(counts.shape[0], dtype=np.int64)
-    if counts.shape[0] > 1:
-        offsets[1:] = np.cumsum(counts[:-1])
-    total = int(counts.sum())
-    first = np.empty(total, dtype=np.int64)
-    second = np.empty(total, dtype=np.int64)
-    _fill_pairs(points, cell_starts, cell_sizes, table, radius2, offsets, first, second)
-    return first, second
 
 
 @numba.njit(cache=True)
@@ -157,50 +67,11 @@ def _dense_cells(points, batch_size, radius, max_cells):
 
 
 @numba.njit(cache=True, parallel=True)
-def _dense_count(sorted_points, sorted_keys, starts, deltas, radius2):
-    total = sorted_points.shape[0]
-    counts = np.zeros(total, dtype=np.int64)
-    for a in numba.prange(total):
-        key = sorted_keys[a]
-        found = 0
-        for b in range(a + 1, starts[key + 1]):
-            if _close(sorted_points, a, b, radius2):
-                found += 1
-        for s in range(deltas.shape[0]):
-            other = key + deltas[s]
-            for b in range(starts[other], starts[other + 1]):
-                if _close(sorted_points, a, b, radius2):
-                    found += 1
-        counts[a] = found
-    return counts
-
-
-@numba.njit(cache=True, parallel=True)
-def _dense_fill(sorted_points, sorted_keys, starts, deltas, radius2, offsets, order, first, second):
-    total = sorted_points.shape[0]
-    for a in numba.prange(total):
-        key = sorted_keys[a]
-        out = offsets[a]
-        for b in range(a + 1, starts[key + 1]):
-            if _close(sorted_points, a, b, radius2):
-                first[out] = order[a]
-                second[out] = order[b]
-                out += 1
-        for s in range(deltas.shape[0]):
-            other = key + deltas[s]
-            for b in range(starts[other], starts[other + 1]):
-                if _close(sorted_points, a, b, radius2):
-                    first[out] = order[a]
-                    second[out] = order[b]
-                    out += 1
-
-
-@numba.njit(cache=True, parallel=True)
 def _dense_table(sorted_points, sorted_keys, starts, deltas, radius2, table):
     """One pass: the half-shell neighbours of each sorted particle into its row of ``table``.
 
     Returns the per-particle counts; a count above the table width marks an overflow (rows then
-    hold only the first ``width`` neighbours and the caller falls back to count-then-fill).
+    hold only the first ``width`` neighbours).
     """
     total = sorted_points.shape[0]
     width = table.shape[1]
@@ -264,11 +135,10 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     offsets = np.zeros(counts.shape[0], dtype=np.int64)
     if counts.shape[0] > 1:
         offsets[1:] = np.cumsum(counts[:-1])
+    if counts.max(initial=0) > _TABLE_WIDTH:
+        return None
     total = int(counts.sum())
     first = np.empty(total, dtype=np.int64)
     second = np.empty(total, dtype=np.int64)
-    if counts.max(initial=0) <= _TABLE_WIDTH:
-        _compact_table(table, counts, offsets, order, first, second)
-    else:  # a very crowded particle: enumerate again straight into the flat arrays
-        _dense_fill(sorted_points, sorted_keys, starts, deltas, radius2, offsets, order, first, second)
+    _compact_table(table, counts, offsets, order, first, second)
     return first, second

@@ -230,7 +230,7 @@ class SDFCollision(torch.nn.Module):
 
     def normals(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
         """Unit outward SDF normals ``(B, N, D)`` (zero where the difference vanishes)."""
-        return normalize_guarded(self._gradient_from(self._samples(locs, translation, rotation)))
+        return self.distance_and_normal(locs, translation, rotation)[1]
 
     def distance_and_normal(self, locs: Tensor, translation: Tensor, rotation: Tensor, *,
                             within: float | None = None) -> tuple[Tensor, Tensor]:
@@ -244,7 +244,7 @@ class SDFCollision(torch.nn.Module):
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
         if within is None:
             samples = self._samples(locs, translation, rotation)
-            return samples[..., :1], normalize_guarded(self._gradient_from(samples))
+            return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
         batch, count, dim = locs.shape
         distance = scene_sdf(locs, translation, rotation, self.sdfs)  # (B, N)
         near = distance < within
@@ -260,13 +260,13 @@ class SDFCollision(torch.nn.Module):
             steps = self.sample_offsets[1:].to(dtype=locs.dtype, device=locs.device) * self.normal_step
             probes = (points[:, :, None, :] + steps).reshape(batch, -1, dim)  # (B, K·2D, D)
             values = scene_sdf(probes, translation, rotation, self.sdfs).reshape(batch, slots, 2 * dim)
-            gradient = (values[..., 1::2] - values[..., 0::2]) / (2.0 * self.normal_step)
+            gradient = self._gradient_from(values)
             normal = normal.scatter(1, index3, normalize_guarded(gradient) * valid)
         return distance.unsqueeze(-1), normal
 
-    def _gradient_from(self, samples: Tensor) -> Tensor:
-        """Central-difference SDF gradient ``(B, N, D)`` from :meth:`_samples` output."""
-        return (samples[..., 2::2] - samples[..., 1::2]) / (2.0 * self.normal_step)
+    def _gradient_from(self, probes: Tensor) -> Tensor:
+        """Central-difference SDF gradient ``(..., D)`` from the ``(..., 2D)`` probe values (−/+ per axis)."""
+        return (probes[..., 1::2] - probes[..., 0::2]) / (2.0 * self.normal_step)
 
     def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
         """Resolve particle-object penetrations.

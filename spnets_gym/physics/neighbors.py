@@ -135,8 +135,10 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     Args:
         positions: ``(B, N, D)`` [m], D = 2 or 3. Must be finite.
         radius: cutoff [m], > 0.
-        backend: ``"auto"`` (compiled Numba enumeration for CPU tensors when Numba is installed, else
-            PyTorch), ``"numba"`` or ``"torch"``. Both give the same pairs.
+        backend: ``"auto"`` (compiled Numba dense-grid search for CPU tensors when Numba is installed,
+            else PyTorch), ``"numba"`` (the same, but an error without Numba) or ``"torch"``. All give
+            the same pairs; the compiled search hands over to PyTorch when the particles are spread too
+            far apart for a dense grid or a particle has more than 48 half-shell neighbours.
 
     Returns:
         A :class:`NeighborList` (pairs with ``|p_i − p_j| < radius``; coincident particles included).
@@ -158,7 +160,7 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     compiled = _numba_module() if backend != "torch" and device.type == "cpu" else None
     if backend == "numba" and compiled is None:
         raise RuntimeError("backend='numba' needs Numba and CPU tensors")
-    if compiled is not None:
+    if compiled is not None:  # dense grid; None when too sparse or too crowded -> PyTorch path below
         max_cells = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_PARTICLE * batch_size * count)
         half_shell = np.asarray(_half_shell_offsets(dim), dtype=np.int64)
         flat = points.reshape(-1, dim).contiguous().numpy()
@@ -175,17 +177,9 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     offsets = torch.tensor(_half_shell_offsets(dim), dtype=torch.long, device=device)
     shell_deltas = (offsets * stride).sum(dim=1)
     sorted_points = points.reshape(-1, dim)[order]
-
-    if compiled is not None:
-        first_np, second_np = compiled.enumerate_pairs(
-            sorted_points.contiguous().numpy(), cell_keys.numpy(), cell_starts.numpy(), cell_sizes.numpy(),
-            shell_deltas.numpy(), radius,
-        )
-        first_sorted, second_sorted = torch.from_numpy(first_np), torch.from_numpy(second_np)
-    else:
-        first_sorted, second_sorted = _enumerate_pairs_torch(
-            sorted_points, cell_keys, cell_starts, cell_sizes, cell_of, shell_deltas, radius
-        )
+    first_sorted, second_sorted = _enumerate_pairs_torch(
+        sorted_points, cell_keys, cell_starts, cell_sizes, cell_of, shell_deltas, radius
+    )
     return NeighborList(order[first_sorted], order[second_sorted], batch_size, count, float(radius))
 
 

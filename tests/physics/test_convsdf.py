@@ -378,3 +378,15 @@ def test_collision_rejects_bad_arguments():
         SDFCollision([BoxSDF((0.1, 0.1, 0.1))], normal_step=0.0)
     with pytest.raises(ValueError, match="at least one"):
         SDFCollision([])
+
+
+def test_normals_point_out_of_the_walls():
+    """SDFCollision.normals is the unit outward normal: +y on a container's floor, −x at its +x wall."""
+    collision = SDFCollision([BoxSDF(CONTAINER_HALF, inside_out=True)])
+    translation, rotation = torch.zeros(1, 1, 3, dtype=DTYPE), torch.tensor([[[1.0, 0, 0, 0]]], dtype=DTYPE)
+    floor = -CONTAINER_HALF[1] + 0.01
+    wall = CONTAINER_HALF[0] - 0.01
+    locs = torch.tensor([[[0.0, floor, 0.0], [wall, 0.0, 0.0]]], dtype=DTYPE)
+    normals = collision.normals(locs, translation, rotation)
+    expected = torch.tensor([[[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]], dtype=DTYPE)
+    torch.testing.assert_close(normals, expected, atol=1e-9, rtol=0)
