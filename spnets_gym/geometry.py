@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
-__all__ = ["cup", "bowl", "plate", "open_box", "ladle"]
+__all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "open_box_sdf"]
 
 #: Fewest sections around the axis a solid of revolution may have.
 _MIN_SEGMENTS = 8
@@ -186,17 +186,26 @@ def cup(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
         ValueError: a size is not finite and > 0, ``wall >= inner_radius``,
             ``bottom >= height`` or ``segments`` is too small.
     """
+    segments = _segment_count(segments)
+    return _mesh(*_revolve(cup_profile(inner_radius=inner_radius, height=height, wall=wall, bottom=bottom),
+                           _uniform_angles(segments)))
+
+
+def cup_profile(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
+                bottom: float = 0.008) -> np.ndarray:
+    """The cup's wall cross-section ``(K, 2)`` in ``(r, y)`` [m]: revolve it for :func:`cup`'s solid.
+
+    Feed it to :class:`spnets_gym.physics.sdf.RevolvedSDF` for the exact signed distance.
+    """
     inner_radius = _positive("inner_radius", inner_radius)
     height = _positive("height", height)
     wall = _positive("wall", wall)
     bottom = _positive("bottom", bottom)
-    segments = _segment_count(segments)
     _less_than("wall", wall, "inner_radius", inner_radius)
     _less_than("bottom", bottom, "height", height)
     outer = inner_radius + wall
-    profile = [(0.0, 0.0), (outer, 0.0), (outer, height), (inner_radius, height),
-               (inner_radius, bottom), (0.0, bottom)]
-    return _mesh(*_revolve(profile, _uniform_angles(segments)))
+    return np.array([(0.0, 0.0), (outer, 0.0), (outer, height), (inner_radius, height),
+                     (inner_radius, bottom), (0.0, bottom)])
 
 
 def bowl(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008,
@@ -228,6 +237,14 @@ def bowl(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008
         ValueError: a size is not finite and > 0, ``wall >= inner_radius`` or ``segments``
             is too small.
     """
+    segments = _segment_count(segments)
+    profile = bowl_profile(inner_radius=inner_radius, depth=depth, wall=wall, segments=segments)
+    return _mesh(*_revolve(profile, _uniform_angles(segments)))
+
+
+def bowl_profile(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008,
+                 segments: int = 48) -> np.ndarray:
+    """The bowl's shell cross-section ``(K, 2)`` in ``(r, y)`` [m] (see :func:`bowl`); arcs as polylines."""
     inner_radius = _positive("inner_radius", inner_radius)
     depth = _positive("depth", depth)
     wall = _positive("wall", wall)
@@ -248,7 +265,7 @@ def bowl(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008
     profile.append((inner_radius, top))  # inner rim edge
     profile += [(rho * math.sin(p), centre - rho * math.cos(p)) for p in inner_phi[1:]]
     profile.append((0.0, wall))
-    return _mesh(*_revolve(profile, _uniform_angles(segments)))
+    return np.array(profile)
 
 
 def plate(*, radius: float = 0.12, thickness: float = 0.01, rim_height: float = 0.0,
@@ -278,14 +295,21 @@ def plate(*, radius: float = 0.12, thickness: float = 0.01, rim_height: float = 
     thickness = _positive("thickness", thickness)
     rim_height = _non_negative("rim_height", rim_height)
     segments = _segment_count(segments)
+    return _mesh(*_revolve(plate_profile(radius=radius, thickness=thickness, rim_height=rim_height),
+                           _uniform_angles(segments)))
+
+
+def plate_profile(*, radius: float = 0.12, thickness: float = 0.01, rim_height: float = 0.0) -> np.ndarray:
+    """The plate's cross-section ``(K, 2)`` in ``(r, y)`` [m] (see :func:`plate`)."""
+    radius = _positive("radius", radius)
+    thickness = _positive("thickness", thickness)
+    rim_height = _non_negative("rim_height", rim_height)
     _less_than("thickness", thickness, "radius", radius)
     if rim_height > 0.0:
         top = thickness + rim_height
-        profile = [(0.0, 0.0), (radius, 0.0), (radius, top), (radius - thickness, top),
-                   (radius - thickness, thickness), (0.0, thickness)]
-    else:
-        profile = [(0.0, 0.0), (radius, 0.0), (radius, thickness), (0.0, thickness)]
-    return _mesh(*_revolve(profile, _uniform_angles(segments)))
+        return np.array([(0.0, 0.0), (radius, 0.0), (radius, top), (radius - thickness, top),
+                         (radius - thickness, thickness), (0.0, thickness)])
+    return np.array([(0.0, 0.0), (radius, 0.0), (radius, thickness), (0.0, thickness)])
 
 
 def open_box(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> trimesh.Trimesh:
@@ -456,3 +480,22 @@ def _handle_sections(start: np.ndarray, half_side: float, angle: float, length: 
         side = np.array([0.0, 0.0, half_side])
         sections.append(np.stack([centre - up - side, centre + up - side, centre + up + side, centre - up + side]))
     return sections
+
+
+def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> "UnionSDF":
+    """Exact-outside SDF of :func:`open_box` (same frame): the union of its floor and four walls."""
+    from spnets_gym.physics.sdf import BoxSDF, UnionSDF
+
+    wall = _positive("wall", wall)
+    if len(inner_size) != 3:
+        raise ValueError(f"inner_size must have 3 entries (x, y, z), got {len(inner_size)}")
+    sx, sy, sz = (_positive(f"inner_size[{i}]", v) for i, v in enumerate(inner_size))
+    half_x, half_z, top = sx / 2 + wall, sz / 2 + wall, sy + wall
+    slabs = [  # (half extents, centre)
+        ((half_x, wall / 2, half_z), (0.0, wall / 2, 0.0)),  # floor
+        ((wall / 2, top / 2, half_z), (-(sx / 2 + wall / 2), top / 2, 0.0)),
+        ((wall / 2, top / 2, half_z), (sx / 2 + wall / 2, top / 2, 0.0)),
+        ((half_x, top / 2, wall / 2), (0.0, top / 2, -(sz / 2 + wall / 2))),
+        ((half_x, top / 2, wall / 2), (0.0, top / 2, sz / 2 + wall / 2)),
+    ]
+    return UnionSDF([BoxSDF(half) for half, _ in slabs], translations=[centre for _, centre in slabs])

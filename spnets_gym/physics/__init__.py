@@ -6,7 +6,8 @@ pair scatter/gather primitives); knows nothing of Gymnasium or Stable-Baselines3
 * :class:`ConvSP` — particle–particle smoothing layer, ``(B, N, D) × (B, N, C) → (B, N, C)``.
 * :class:`ConvSDF` — particle–object layer over signed distance fields with poses.
 * :class:`SPNet` — one Position Based Fluids step; :class:`FluidParams` holds the learnable λ's.
-* SDFs: :class:`BoxSDF` (analytic), :class:`GridSDF` (sampled, from trimesh meshes, cached on disk).
+* SDFs: :class:`BoxSDF` and :class:`RevolvedSDF` (exact), :class:`UnionSDF` (placed parts),
+  :class:`GridSDF` (sampled, from trimesh meshes, cached on disk).
 """
 
 from spnets_gym.physics.convsdf import ConvSDF, SDFCollision
@@ -23,7 +24,7 @@ from spnets_gym.physics.pbf import (
     rest_lattice_constants,
     water_particle_mass,
 )
-from spnets_gym.physics.sdf import SDF, BoxSDF, GridSDF
+from spnets_gym.physics.sdf import SDF, BoxSDF, GridSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import (
     axis_angle_to_quaternion,
     identity_rotation,
@@ -46,6 +47,8 @@ __all__ = [
     "SDF",
     "BoxSDF",
     "GridSDF",
+    "RevolvedSDF",
+    "UnionSDF",
     "NeighborList",
     "find_neighbors",
     "KERNELS",

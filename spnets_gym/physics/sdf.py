@@ -27,6 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from spnets_gym.physics.transforms import world_to_local
+
 if TYPE_CHECKING:
     import trimesh
 
@@ -34,6 +36,8 @@ __all__ = [
     "SDF",
     "BoxSDF",
     "GridSDF",
+    "RevolvedSDF",
+    "UnionSDF",
     "safe_norm",
     "default_cache_dir",
     "CACHE_ENV_VAR",
@@ -127,7 +131,7 @@ class BoxSDF(SDF):
     """
 
     def __init__(self, half_extents: Sequence[float], *, inside_out: bool = False) -> None:
-        half = torch.as_tensor(half_extents, dtype=torch.get_default_dtype())
+        half = torch.as_tensor(half_extents, dtype=torch.float64)  # exact until use
         if half.dim() != 1:
             raise ValueError(f"half_extents must be a flat sequence of 2 or 3 floats; got shape {tuple(half.shape)}")
         super().__init__(half.numel())
@@ -374,3 +378,106 @@ def _save_grid(path: Path, values: np.ndarray, origin: np.ndarray) -> None:
         Path(tmp_name).unlink(missing_ok=True)
         raise
 
+
+class RevolvedSDF(SDF):
+    """Exact SDF of a solid of revolution about the object's y axis.
+
+    The solid is a closed profile polygon in the meridian half-plane ``(r, y)``, ``r >= 0``, revolved
+    about the y axis (the profiles of :mod:`spnets_gym.geometry`). The nearest surface point of such
+    a solid lies in the meridian plane through the query point, so its SDF is the 2-D signed distance
+    of ``(sqrt(x² + z²), y)`` to the polygon, with edges lying on the axis left out of the distance
+    (they are not surfaces) but kept for the inside test. Exact up to floating point — no grid, no
+    sampling error, however thin the walls — and differentiable w.r.t. the points.
+
+    Args:
+        profile: ``(K, 2)`` [m] polygon vertices ``(r, y)`` in order (either winding), ``r >= 0``.
+    """
+
+    def __init__(self, profile: Sequence[Sequence[float]] | np.ndarray | Tensor) -> None:
+        super().__init__(3)
+        vertices = torch.as_tensor(np.asarray(profile, dtype=np.float64))  # float64: exact until use
+        if vertices.dim() != 2 or vertices.shape[1] != 2 or vertices.shape[0] < 3:
+            raise ValueError(f"profile must be a (K >= 3, 2) array of (r, y) vertices; got {tuple(vertices.shape)}")
+        if not bool(torch.isfinite(vertices).all()) or bool((vertices[:, 0] < 0).any()):
+            raise ValueError("profile vertices must be finite with r >= 0")
+        following = torch.roll(vertices, -1, dims=0)
+        on_axis = (vertices[:, 0] == 0) & (following[:, 0] == 0)
+        if bool(on_axis.all()):
+            raise ValueError("profile has no edge off the axis")
+        self.register_buffer("starts", vertices)
+        self.register_buffer("edges", following - vertices)
+        self.register_buffer("surface", ~on_axis)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Signed distance ``(...)`` [m] of object-frame points ``(..., 3)``."""
+        self._check_points(points)
+        starts = self.starts.to(dtype=points.dtype, device=points.device)
+        edges = self.edges.to(dtype=points.dtype, device=points.device)
+        radial = safe_norm(points[..., 0::2])
+        q = torch.stack([radial, points[..., 1]], dim=-1).unsqueeze(-2)  # (..., 1, 2)
+        offset = q - starts  # (..., K, 2)
+        along = ((offset * edges).sum(-1) / (edges * edges).sum(-1)).clamp(0.0, 1.0)
+        gap = offset - along.unsqueeze(-1) * edges
+        squared = (gap * gap).sum(-1)
+        squared = torch.where(self.surface, squared, torch.full_like(squared, float("inf")))
+        distance = safe_norm(gap.gather(-2, squared.argmin(-1, keepdim=True)[..., None].expand(
+            *gap.shape[:-2], 1, 2)).squeeze(-2))
+        # Even-odd crossing test of a ray along +r (edges on the axis included).
+        qy = q[..., 1]
+        y0 = starts[:, 1]
+        y1 = y0 + edges[:, 1]
+        straddles = (qy >= y0) != (qy >= y1)
+        t = (qy - y0) / torch.where(edges[:, 1] == 0, torch.ones_like(edges[:, 1]), edges[:, 1])
+        crossing_r = starts[:, 0] + t * edges[:, 0]
+        crossings = (straddles & (crossing_r > q[..., 0])).sum(-1)
+        inside = crossings % 2 == 1
+        return torch.where(inside, -distance, distance)
+
+    def extra_repr(self) -> str:
+        return f"vertices={self.starts.shape[0]}"
+
+
+class UnionSDF(SDF):
+    """Union of SDF parts placed in a common object frame: ``min_k SDF_k(R_kᵀ (p − t_k))``.
+
+    Exact outside the union; inside, where parts overlap, it is the depth into the nearest part
+    (a lower bound on the true depth), which is what collision resolution needs.
+
+    Args:
+        parts: the part SDFs (same dimension).
+        translations: ``(K, D)`` [m] part origins in the object frame (default: all zero).
+        rotations: ``(K, 4)`` quaternions (3-D) or ``(K, 1)`` angles (2-D) of the parts (default: identity).
+    """
+
+    def __init__(self, parts: Sequence[SDF], translations: Sequence[Sequence[float]] | None = None,
+                 rotations: Sequence[Sequence[float]] | None = None) -> None:
+        if len(parts) == 0:
+            raise ValueError("UnionSDF needs at least one part")
+        dim = parts[0].dim
+        if any(part.dim != dim for part in parts):
+            raise ValueError("all parts of a UnionSDF must have the same dimension")
+        super().__init__(dim)
+        self.parts = torch.nn.ModuleList(parts)
+        count = len(parts)
+        dtype = torch.float64  # exact until use; cast to the points' dtype in forward
+        t = torch.zeros(count, dim, dtype=dtype) if translations is None else torch.as_tensor(translations, dtype=dtype)
+        if rotations is None:
+            r = torch.zeros(count, 4 if dim == 3 else 1, dtype=dtype)
+            if dim == 3:
+                r[:, 0] = 1.0
+        else:
+            r = torch.as_tensor(rotations, dtype=dtype)
+        if t.shape != (count, dim) or r.shape != (count, 4 if dim == 3 else 1):
+            raise ValueError(f"translations must be ({count}, {dim}) and rotations ({count}, {4 if dim == 3 else 1})")
+        self.register_buffer("translations", t)
+        self.register_buffer("rotations", r)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Signed distance ``(...)`` [m] of object-frame points ``(..., D)``."""
+        self._check_points(points)
+        flat = points.reshape(1, -1, self.dim)
+        t = self.translations.to(dtype=points.dtype, device=points.device)[None]
+        r = self.rotations.to(dtype=points.dtype, device=points.device)[None]
+        local = world_to_local(flat, t, r)[0]  # (K, P, D)
+        values = torch.stack([part(local[k]) for k, part in enumerate(self.parts)])
+        return values.amin(dim=0).reshape(points.shape[:-1])

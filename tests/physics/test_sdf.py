@@ -302,3 +302,56 @@ def test_from_mesh_rejects_open_mesh_and_bad_cell(tmp_path: Path):
     with pytest.raises(ValueError, match="cell_size"):
         GridSDF.from_mesh(box, 0.0, cache_dir=tmp_path)
     assert not list(tmp_path.glob("*.npz"))
+
+
+# ---------------------------------------------------------------------------------------
+# Solids of revolution and unions (exact SDFs for thin-walled containers)
+# ---------------------------------------------------------------------------------------
+
+def test_revolved_cup_matches_closed_form_and_trimesh():
+    """RevolvedSDF of the cup profile: closed-form values, and trimesh's distance to a fine mesh."""
+    import trimesh
+
+    from spnets_gym import geometry
+    from spnets_gym.physics.sdf import RevolvedSDF
+
+    sdf = RevolvedSDF(geometry.cup_profile(inner_radius=0.04, height=0.1, wall=0.008, bottom=0.008))
+    points = torch.tensor([[0.0, 0.05, 0.0], [0.044, 0.05, 0.0], [0.0, 0.05, 0.1], [0.0, 0.004, 0.0],
+                           [0.0, -0.01, 0.0]], dtype=DTYPE)
+    expected = torch.tensor([0.04, -0.004, 0.052, -0.004, 0.01], dtype=DTYPE)
+    torch.testing.assert_close(sdf(points), expected, atol=1e-12, rtol=0)
+    mesh = geometry.cup(segments=256)
+    rng = np.random.default_rng(0)
+    samples = rng.uniform([-0.07, -0.02, -0.07], [0.07, 0.13, 0.07], size=(400, 3))
+    reference = -trimesh.proximity.signed_distance(mesh, samples)  # trimesh: positive inside
+    got = sdf(torch.from_numpy(samples)).numpy()
+    assert np.abs(got - reference).max() < 5e-5  # the 256-gon's deviation from the circle
+
+
+def test_revolved_sdf_gradcheck_and_axis():
+    """Gradients w.r.t. points are exact, and finite on the axis of revolution."""
+    from spnets_gym import geometry
+    from spnets_gym.physics.sdf import RevolvedSDF
+
+    sdf = RevolvedSDF(geometry.bowl_profile())
+    gen = torch.Generator().manual_seed(0)
+    points = (torch.rand(12, 3, generator=gen, dtype=DTYPE) * torch.tensor([0.1, 0.08, 0.1], dtype=DTYPE)
+              + torch.tensor([0.0, -0.01, 0.0], dtype=DTYPE)).requires_grad_(True)
+    assert torch.autograd.gradcheck(sdf, (points,), eps=1e-7, atol=1e-6)
+    axis = torch.tensor([[0.0, 0.03, 0.0]], dtype=DTYPE, requires_grad=True)
+    sdf(axis).sum().backward()
+    assert torch.isfinite(axis.grad).all()
+
+
+def test_union_open_box_signs_and_exterior_distance():
+    """The tank as a union of five slabs: negative in the walls, positive in the cavity, exact outside."""
+    from spnets_gym import geometry
+
+    sdf = geometry.open_box_sdf(inner_size=(0.3, 0.15, 0.2), wall=0.01)
+    points = torch.tensor([[0.0, 0.005, 0.0], [0.155, 0.08, 0.0], [0.0, 0.08, 0.0], [0.0, -0.05, 0.0],
+                           [0.3, 0.08, 0.0]], dtype=DTYPE)
+    values = sdf(points)
+    assert values[0] < 0 and values[1] < 0 and values[2] > 0
+    torch.testing.assert_close(values[3:], torch.tensor([0.05, 0.14], dtype=DTYPE), atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="wall"):
+        geometry.open_box_sdf(wall=0.0)
