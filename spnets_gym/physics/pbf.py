@@ -4,6 +4,7 @@ The step, for particle positions ``P`` and velocities ``V`` of shape ``(B, N, D)
 
     V' = V + Δt·g                                   (external forces; optional speed cap)
     P' = P + Δt·V'                                  (prediction — the paper prints V'/Δt, a typo)
+    P' = SWEEP(P → P', object poses)                (optional collision sub-steps against tunnelling)
     pairs = neighbours(P', h)                       (once per step; reused by every iteration)
     repeat `iterations` times:
         ΔP = ΔP_pressure + ΔP_cohesion + ΔP_surface  (relaxed by the neighbour count)
@@ -59,6 +60,7 @@ from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
 from spnets_gym.physics.pair_ops import pair_convolve, pair_scatter, pair_scatter_scaled, pair_sum
 from spnets_gym.physics.sdf import SDF
+from spnets_gym.physics.transforms import interpolate_rotation
 
 __all__ = [
     "PhysicsTerms",
@@ -110,6 +112,11 @@ class SPNetConfig:
             a velocity is the correction divided by Δt; ``None`` = no cap.
         collision_margin: particles are kept this far outside objects [m].
         collision_normal_step: finite-difference step of the SDF normal kernels [m].
+        collision_substeps: before the solver, the move from ``P`` to the prediction (and the
+            objects' move from their previous to their current pose, when given) is swept in this
+            many sub-steps, resolving collisions after each, so that nothing tunnels through a wall
+            thinner than one step's travel. Pick it so that a sub-step moves less than half the
+            thinnest wall; 1 = the paper's single resolution per solver pass.
         boundary_density: solid objects contribute the density of the liquid they displace, and push
             back with the mirrored pressure (see module docs); needs pressure and collisions.
     """
@@ -127,6 +134,7 @@ class SPNetConfig:
     correction_limit: float | None = 0.1
     collision_margin: float = 1e-3
     collision_normal_step: float = 1e-3
+    collision_substeps: int = 1
     boundary_density: bool = True
 
     def __post_init__(self) -> None:
@@ -142,6 +150,8 @@ class SPNetConfig:
                 raise ValueError(f"SPNetConfig.{name} must be a finite number > 0, got {value}")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ValueError(f"SPNetConfig.iterations must be an integer >= 0, got {self.iterations!r}")
+        if not isinstance(self.collision_substeps, int) or self.collision_substeps < 1:
+            raise ValueError(f"SPNetConfig.collision_substeps must be an integer >= 1, got {self.collision_substeps!r}")
         if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
             raise ValueError(f"SPNetConfig.gravity must be 2 or 3 finite numbers, got {self.gravity}")
         if not 0.0 < self.rest_fraction < 1.0:
@@ -293,24 +303,35 @@ class SPNet(nn.Module):
 
     # ------------------------------------------------------------------ public API
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
-                rotation: Tensor | None = None, *, checkpoint: bool = False) -> tuple[Tensor, Tensor]:
-        """Advance the fluid by one timestep. With ``checkpoint`` the step's graph is recomputed in backward."""
-        self._check_state(positions, velocities, translation, rotation)
+                rotation: Tensor | None = None, *, previous_translation: Tensor | None = None,
+                previous_rotation: Tensor | None = None, checkpoint: bool = False) -> tuple[Tensor, Tensor]:
+        """Advance the fluid by one timestep.
+
+        ``translation``/``rotation`` are the objects' poses at the end of the step; the optional
+        ``previous_*`` poses (at its start) let the collision sweep follow moving objects. With
+        ``checkpoint`` the step's graph is recomputed in the backward pass.
+        """
+        self._check_state(positions, velocities, translation, rotation, previous_translation, previous_rotation)
+        args = (positions, velocities, translation, rotation, previous_translation, previous_rotation)
         if checkpoint and torch.is_grad_enabled():
-            return torch_checkpoint(self._step, positions, velocities, translation, rotation, use_reentrant=False)
-        return self._step(positions, velocities, translation, rotation)
+            return torch_checkpoint(self._step, *args, use_reentrant=False)
+        return self._step(*args)
 
     def rollout(self, positions: Tensor, velocities: Tensor, steps: int, *,
                 poses: Callable[[int], tuple[Tensor | None, Tensor | None]] | None = None,
                 checkpoint: bool = False) -> tuple[Tensor, Tensor]:
         """Run ``steps`` steps; returns trajectories ``(steps + 1, B, N, D)`` of positions and velocities.
 
-        ``poses(t)`` gives the object ``(translation, rotation)`` at the end of step ``t`` (0-based).
+        ``poses(t)`` gives the object ``(translation, rotation)`` at the end of step ``t`` (0-based);
+        ``poses(t − 1)`` is passed as the previous pose of step ``t > 0``.
         """
         trajectory_p, trajectory_v = [positions], [velocities]
+        previous: tuple[Tensor | None, Tensor | None] = (None, None)
         for t in range(steps):
             translation, rotation = poses(t) if poses is not None else (None, None)
-            positions, velocities = self(positions, velocities, translation, rotation, checkpoint=checkpoint)
+            positions, velocities = self(positions, velocities, translation, rotation, previous_translation=previous[0],
+                                         previous_rotation=previous[1], checkpoint=checkpoint)
+            previous = (translation, rotation)
             trajectory_p.append(positions)
             trajectory_v.append(velocities)
         return torch.stack(trajectory_p), torch.stack(trajectory_v)
@@ -344,7 +365,8 @@ class SPNet(nn.Module):
 
     # ------------------------------------------------------------------ internals
     def _check_state(self, positions: Tensor, velocities: Tensor, translation: Tensor | None,
-                     rotation: Tensor | None) -> None:
+                     rotation: Tensor | None, previous_translation: Tensor | None = None,
+                     previous_rotation: Tensor | None = None) -> None:
         dim = self.config.dim
         if positions.dim() != 3 or positions.shape[-1] != dim:
             raise ValueError(f"positions must have shape (B, N, {dim}); got {tuple(positions.shape)}")
@@ -353,6 +375,27 @@ class SPNet(nn.Module):
                              f"got {tuple(velocities.shape)}")
         if self.collision is not None and (translation is None or rotation is None):
             raise ValueError("this SPNet has objects: pass their translation (B, M, D) and rotation every step")
+        if (previous_translation is None) != (previous_rotation is None):
+            raise ValueError("pass both previous_translation and previous_rotation, or neither")
+        if previous_translation is not None and (previous_translation.shape != translation.shape
+                                                 or previous_rotation.shape != rotation.shape):
+            raise ValueError("previous poses must have the shapes of the current ones: "
+                             f"{tuple(translation.shape)}, {tuple(rotation.shape)}")
+
+    def _sweep(self, positions: Tensor, predicted: Tensor, translation: Tensor, rotation: Tensor,
+               previous_translation: Tensor | None, previous_rotation: Tensor | None) -> Tensor:
+        """Move from ``positions`` to ``predicted`` in sub-steps, resolving collisions after each."""
+        substeps = self.config.collision_substeps
+        if previous_translation is None:
+            previous_translation, previous_rotation = translation, rotation
+        step = (predicted - positions) / substeps
+        current = positions
+        for k in range(1, substeps + 1):
+            fraction = k / substeps
+            t = previous_translation + fraction * (translation - previous_translation)
+            r = interpolate_rotation(previous_rotation, rotation, fraction)
+            current = self.collision(current + step, t, r)
+        return current
 
     def _boundary_density(self, wall_distance: Tensor) -> Tensor:
         """Density ``ρ₀ f(s/h)`` that solids at distance ``s`` [m] contribute (see module docs)."""
@@ -370,8 +413,8 @@ class SPNet(nn.Module):
         rho = sums[:, 0] + 15.0 / (math.pi * h**3)
         return rho, (sums[:, 1] if with_count else None)
 
-    def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None,
-              rotation: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None, rotation: Tensor | None,
+              previous_translation: Tensor | None, previous_rotation: Tensor | None) -> tuple[Tensor, Tensor]:
         cfg = self.config
         batch_size, count, dim = positions.shape
         dt = cfg.timestep
@@ -383,6 +426,9 @@ class SPNet(nn.Module):
         predicted = positions + dt * velocities
         if count == 0:
             return predicted, velocities
+        if self.collision is not None and (cfg.collision_substeps > 1 or previous_translation is not None):
+            predicted = self._sweep(positions, predicted, translation, rotation, previous_translation,
+                                    previous_rotation)
         neighbors = find_neighbors(predicted, cfg.smoothing_radius)
         flat = predicted.reshape(batch_size * count, dim)
         for _ in range(cfg.iterations):

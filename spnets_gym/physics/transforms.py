@@ -24,6 +24,7 @@ __all__ = [
     "world_to_local",
     "local_to_world",
     "identity_rotation",
+    "interpolate_rotation",
 ]
 
 
@@ -124,3 +125,15 @@ def local_to_world(points: Tensor, translation: Tensor, rotation: Tensor) -> Ten
     dim = points.shape[-1]
     rot = rotation_matrix(rotation, dim)
     return points @ rot.transpose(-1, -2) + translation[:, :, None, :]
+
+
+def interpolate_rotation(start: Tensor, end: Tensor, fraction: float) -> Tensor:
+    """Rotation a ``fraction`` ∈ [0, 1] of the way from ``start`` to ``end`` (same shapes).
+
+    Quaternions ``(..., 4)``: normalised linear interpolation along the shorter arc (the sign of
+    ``end`` is flipped where ``start · end < 0``). Angles ``(..., 1)``: linear interpolation.
+    """
+    if start.shape[-1] == 4:
+        aligned = torch.where((start * end).sum(-1, keepdim=True) < 0, -end, end)
+        return normalize_quaternion(start + fraction * (aligned - start))
+    return start + fraction * (end - start)

@@ -50,18 +50,25 @@ def test_rest_lattice_interior_particle_has_rest_density() -> None:
     assert rest_lattice_constants(H, 0.05).neighbor_count == 26
 
 
-def test_gradcheck_full_step() -> None:
-    """A 3-iteration step with all terms: gradients w.r.t. positions, λ_c, λ_v and the container pose."""
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_gradcheck_full_step(substeps: int) -> None:
+    """A 3-iteration step with all terms: gradients w.r.t. positions, λ_c, λ_v and the container pose.
+
+    With sub-steps the container also moves during the step (previous pose given), so the sweep is checked too.
+    """
     sdf, translation, rotation = container((0.4, 0.6, 0.4))
-    net = SPNet(SPNetConfig(iterations=3), FluidParams(pressure=4.0, cohesion=0.1, surface_tension=0.002,
-                                                       viscosity=60.0, dtype=DTYPE), sdfs=[sdf])
+    net = SPNet(SPNetConfig(iterations=3, collision_substeps=substeps),
+                FluidParams(pressure=4.0, cohesion=0.1, surface_tension=0.002, viscosity=60.0, dtype=DTYPE),
+                sdfs=[sdf])
     positions, velocities = small_scene()
     with torch.no_grad():  # the floor really pushes particles in this step
         assert float(net.collision.penetration(positions + velocities / 60, translation, rotation).max()) > 0
+    previous = {} if substeps == 1 else {"previous_translation": translation + 0.003,
+                                         "previous_rotation": rotation.clone()}
 
     def step(p, lam_c, lam_v, t, q):
         params = {"params.cohesion": lam_c, "params.viscosity": lam_v}
-        return functional_call(net, params, (p, velocities, t, q))
+        return functional_call(net, params, (p, velocities, t, q), previous)
 
     inputs = (
         positions.clone().requires_grad_(True),
@@ -238,3 +245,45 @@ def test_compiled_and_pytorch_paths_agree(monkeypatch: pytest.MonkeyPatch) -> No
     fallback = run()
     for a, b in zip(compiled[:2] + tuple(compiled[2]), fallback[:2] + tuple(fallback[2])):
         torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-12)
+
+
+def _slab_scene(substeps: int):
+    """A 1 cm thick solid slab at x = 0.30 m inside a box; one particle flying at it at 6 m/s (10 cm per step)."""
+    from spnets_gym.physics.sdf import UnionSDF
+
+    box, box_t, box_r = container((0.6, 0.4, 0.4))
+    slab = UnionSDF([BoxSDF([0.005, 0.2, 0.2])])
+    translation = torch.cat([box_t, torch.tensor([[[0.30, 0.2, 0.2]]], dtype=DTYPE)], dim=1)
+    rotation = torch.cat([box_r, IDENTITY.reshape(1, 1, 4)], dim=1)
+    net = SPNet(SPNetConfig(gravity=(0.0, 0.0, 0.0), collision_substeps=substeps), FluidParams(dtype=DTYPE),
+                sdfs=[box, slab])
+    return net, translation, rotation
+
+
+@pytest.mark.parametrize("substeps", [1, 32])
+def test_collision_sweep_prevents_tunnelling(substeps: int) -> None:
+    """Without sub-steps a 10 cm/step particle jumps a 1 cm wall; with 32 sub-steps it stays on its side."""
+    net, translation, rotation = _slab_scene(substeps)
+    positions = torch.tensor([[[0.24, 0.2, 0.2]]], dtype=DTYPE)
+    velocities = torch.tensor([[[6.0, 0.0, 0.0]]], dtype=DTYPE)
+    with torch.no_grad():
+        for _ in range(3):
+            positions, velocities = net(positions, velocities, translation, rotation)
+    crossed = float(positions[0, 0, 0]) > 0.30
+    assert crossed == (substeps == 1)
+
+
+def test_moving_wall_sweeps_particles_along() -> None:
+    """A slab moving 8 cm in one step (previous pose given) pushes resting particles ahead instead of passing them."""
+    net, translation, rotation = _slab_scene(substeps=32)
+    start = translation.clone()
+    start[0, 1, 0] = 0.20  # slab from x = 0.20 ...
+    end = translation.clone()
+    end[0, 1, 0] = 0.28  # ... to 0.28 m within the step
+    positions = torch.tensor([[[0.23, 0.2, 0.2], [0.25, 0.1, 0.15]]], dtype=DTYPE)
+    velocities = torch.zeros_like(positions)
+    with torch.no_grad():
+        new_p, _ = net(positions, velocities, end, rotation, previous_translation=start, previous_rotation=rotation)
+    assert bool((new_p[0, :, 0] >= 0.28 + 0.005 - 1e-6).all())  # ahead of the slab's front face
+    with pytest.raises(ValueError, match="previous"):
+        net(positions, velocities, end, rotation, previous_translation=start)
