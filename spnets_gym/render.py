@@ -13,7 +13,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["View", "project", "render_frame", "write_video"]
+__all__ = ["View", "Mesh", "project", "render_frame", "write_video"]
 
 _BACKGROUND = (245, 242, 236)  # BGR
 _BOX_COLOUR = (90, 90, 90)
@@ -64,10 +64,27 @@ def _box_edges(lower: Sequence[float], upper: Sequence[float]) -> list[tuple[np.
     return edges
 
 
+Mesh = tuple[np.ndarray, np.ndarray, tuple[int, int, int]]  # world vertices (V, 3), faces (F, 3), RGB
+
+
+def _shade(rgb: Sequence[int], normal: np.ndarray, view: View) -> tuple[int, int, int]:
+    """Flat Lambert shading (light from over the camera's shoulder), returned as BGR."""
+    right, up, forward = view.basis()
+    light = -forward + 0.6 * up + 0.3 * right
+    light /= np.linalg.norm(light)
+    intensity = 0.35 + 0.65 * abs(float(normal @ light))
+    return tuple(int(min(255, c * intensity)) for c in reversed(rgb))
+
+
 def render_frame(positions: np.ndarray, view: View, *, particle_radius: float = 0.025,
                  boxes: Iterable[tuple[Sequence[float], Sequence[float]]] = (),
-                 speeds: np.ndarray | None = None, text: str | None = None) -> np.ndarray:
-    """An RGB frame ``(H, W, 3)`` uint8 of particles ``(N, 3)`` [m] (coloured by speed) and box outlines."""
+                 meshes: Iterable[Mesh] = (), speeds: np.ndarray | None = None,
+                 text: str | None = None) -> np.ndarray:
+    """An RGB frame ``(H, W, 3)`` uint8: particles ``(N, 3)`` [m] (coloured by speed), box outlines and meshes.
+
+    Triangles and particles are drawn together far to near (painter's algorithm), so liquid inside
+    a container is hidden by the wall in front of it.
+    """
     image = np.empty((view.height, view.width, 3), dtype=np.uint8)
     image[:] = _BACKGROUND
     focal = 0.5 * view.height / np.tan(np.radians(view.fov_deg) / 2)
@@ -76,19 +93,32 @@ def render_frame(positions: np.ndarray, view: View, *, particle_radius: float = 
             (pa, pb), _ = project(np.stack([a, b]), view)
             cv2.line(image, tuple(int(round(c)) for c in pa), tuple(int(round(c)) for c in pb), _BOX_COLOUR, 1,
                      cv2.LINE_AA)
+    items: list[tuple[float, int, object]] = []  # (depth, kind, payload): kind 0 = triangle, 1 = particle
+    for vertices, faces, rgb in meshes:
+        uv, depth = project(vertices, view)
+        corners = vertices[faces]
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        face_depth = depth[faces].mean(axis=1)
+        for f in np.nonzero((depth[faces] > 0).all(axis=1))[0]:
+            items.append((float(face_depth[f]), 0, (np.round(uv[faces[f]]).astype(np.int32), _shade(rgb, normals[f], view))))
     if len(positions):
         uv, depth = project(positions, view)
-        order = np.argsort(-depth)  # far to near
         shade = np.zeros(len(positions)) if speeds is None else np.clip(np.asarray(speeds) / 2.0, 0.0, 1.0)
         colours = (1 - shade)[:, None] * _DEEP + shade[:, None] * _FAST
         radius_px = np.maximum(1, np.round(focal * particle_radius / np.maximum(depth, 1e-6))).astype(int)
-        for i in order:
-            if depth[i] <= 0:
-                continue
+        for i in np.nonzero(depth > 0)[0]:
             centre = (int(round(uv[i, 0])), int(round(uv[i, 1])))
-            colour = tuple(int(c) for c in colours[i])
-            cv2.circle(image, centre, int(radius_px[i]), colour, -1, cv2.LINE_AA)
-            cv2.circle(image, centre, int(radius_px[i]), (60, 40, 20), 1, cv2.LINE_AA)
+            items.append((float(depth[i]), 1, (centre, int(radius_px[i]), tuple(int(c) for c in colours[i]))))
+    items.sort(key=lambda item: -item[0])
+    for _, kind, payload in items:
+        if kind == 0:
+            polygon, colour = payload
+            cv2.fillConvexPoly(image, polygon, colour, cv2.LINE_AA)
+        else:
+            centre, radius, colour = payload
+            cv2.circle(image, centre, radius, colour, -1, cv2.LINE_AA)
+            cv2.circle(image, centre, radius, (60, 40, 20), 1, cv2.LINE_AA)
     if text:
         cv2.putText(image, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (30, 30, 30), 1, cv2.LINE_AA)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -1,0 +1,292 @@
+"""Scenes: rigid objects, liquid, camera and task around one differentiable SPNet (no Gymnasium here).
+
+A :class:`Scene` is a pure, batched, differentiable world. Its state is a :class:`SceneState`
+(``B`` copies in one SPNet call); :meth:`Scene.step` maps ``(state, control)`` to the next state and is
+differentiable w.r.t. the control, the fluid parameters and the state. Controls are **velocities**
+that are integrated into the scene's controlled coordinates (plate tilt angles, cup angle, cup x, as
+in the paper); :meth:`Scene.object_poses` maps those coordinates and the time (for scripted objects)
+to the poses of every object. Each scene declares the physics terms it needs in its config and the
+objects it has, and nothing else is computed.
+
+The same state, step and :meth:`Scene.loss` serve the Gymnasium environments (under ``no_grad``)
+and the gradient trainers (with autograd). Subclasses implement :meth:`build_objects`,
+:meth:`initial_state`, :meth:`object_poses`, :meth:`loss` and :meth:`metrics`.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import trimesh
+from torch import Tensor, nn
+
+from spnets_gym.camera import CameraConfig, PinholeCamera
+from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
+from spnets_gym.physics.sdf import SDF
+from spnets_gym.physics.transforms import quaternion_to_matrix
+
+__all__ = ["SceneConfig", "SceneObject", "SceneState", "Scene"]
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Settings every scene shares (SI units). Scene configs subclass this and add their own fields.
+
+    Attributes:
+        spacing: rest spacing of the liquid particles at ``resolution = 1`` [m]; the kernel radius
+            is twice the spacing.
+        resolution: particle resolution multiplier (2 = half the spacing, 8× the particles).
+        episode_steps: steps in one episode (the env's time limit).
+        physics: SPNet settings; ``smoothing_radius`` and ``particle_spacing`` are overridden from
+            ``spacing`` and ``resolution``.
+        fluid: fluid parameters.
+        camera: the observation camera.
+    """
+
+    spacing: float = 0.01
+    resolution: float = 1.0
+    episode_steps: int = 300
+    physics: SPNetConfig = field(default_factory=SPNetConfig)
+    fluid: FluidConfig = field(default_factory=FluidConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.spacing) and self.spacing > 0):
+            raise ValueError(f"spacing must be a finite number > 0, got {self.spacing}")
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"resolution must be a finite number > 0, got {self.resolution}")
+        if not isinstance(self.episode_steps, int) or self.episode_steps < 1:
+            raise ValueError(f"episode_steps must be an integer >= 1, got {self.episode_steps!r}")
+        if self.physics.dim != 3:
+            raise ValueError("scenes are 3-D: physics.gravity needs three components")
+
+    @property
+    def particle_spacing(self) -> float:
+        """Actual rest spacing [m] after the resolution multiplier."""
+        return self.spacing / self.resolution
+
+    def spnet_config(self) -> SPNetConfig:
+        """The physics configuration with the scene's spacing and kernel radius filled in."""
+        spacing = self.particle_spacing
+        return replace(self.physics, particle_spacing=spacing, smoothing_radius=2.0 * spacing)
+
+
+@dataclass
+class SceneObject:
+    """A rigid object: its SDF (physics), its mesh (pictures), a name and a colour (RGB 0–255)."""
+
+    name: str
+    sdf: SDF
+    mesh: trimesh.Trimesh
+    color: tuple[int, int, int] = (170, 170, 170)
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """A batch of B scene states (tensors; ``time`` is shared by the batch).
+
+    Attributes:
+        positions: ``(B, N, 3)`` [m] particle positions.
+        velocities: ``(B, N, 3)`` [m/s] particle velocities.
+        controlled: ``(B, C)`` the controlled coordinates (integrated controls; units per scene).
+        translation: ``(B, M, 3)`` [m] object positions at this time.
+        rotation: ``(B, M, 4)`` object orientations (quaternions w, x, y, z).
+        step: steps taken since the initial state.
+        variation: per-batch task variation, e.g. ``{"target_bowl": (B,) long}``.
+    """
+
+    positions: Tensor
+    velocities: Tensor
+    controlled: Tensor
+    translation: Tensor
+    rotation: Tensor
+    step: int = 0
+    variation: Mapping[str, Tensor] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return self.positions.shape[0]
+
+    def detach(self) -> "SceneState":
+        """The same state with every tensor cut from the autograd graph."""
+        return replace(self, positions=self.positions.detach(), velocities=self.velocities.detach(),
+                       controlled=self.controlled.detach(), translation=self.translation.detach(),
+                       rotation=self.rotation.detach(),
+                       variation={k: v.detach() for k, v in self.variation.items()})
+
+    def index(self, items: Tensor | slice | Sequence[int]) -> "SceneState":
+        """The batch elements ``items`` as a new state."""
+        return replace(self, positions=self.positions[items], velocities=self.velocities[items],
+                       controlled=self.controlled[items], translation=self.translation[items],
+                       rotation=self.rotation[items], variation={k: v[items] for k, v in self.variation.items()})
+
+    @staticmethod
+    def concatenate(states: Sequence["SceneState"]) -> "SceneState":
+        """Stack single states (same step and variation keys) into one batch."""
+        first = states[0]
+        cat = lambda name: torch.cat([getattr(s, name) for s in states])  # noqa: E731
+        return replace(first, positions=cat("positions"), velocities=cat("velocities"), controlled=cat("controlled"),
+                       translation=cat("translation"), rotation=cat("rotation"),
+                       variation={k: torch.cat([s.variation[k] for s in states]) for k in first.variation})
+
+
+class Scene(nn.Module, abc.ABC):
+    """Base class of the differentiable scenes.
+
+    Class attributes a subclass sets:
+        name: the scene's name (``"pouring"``...).
+        config_class: its :class:`SceneConfig` subclass (the YAML schema).
+        control_names: names of the controlled coordinates, ``C = len(control_names)``.
+        control_limits: largest |control| per coordinate, in its units per second (the env's
+            ``Box(-1, 1)`` maps onto ``[-limit, limit]``).
+
+    Args:
+        config: the scene's configuration.
+        device: torch device of every tensor the scene makes.
+        dtype: floating dtype (float32 default; float64 for gradient checks).
+    """
+
+    name: str = "scene"
+    config_class: type[SceneConfig] = SceneConfig
+    control_names: tuple[str, ...] = ()
+    control_limits: tuple[float, ...] = ()
+
+    def __init__(self, config: SceneConfig, *, device: torch.device | str | None = None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        super().__init__()
+        self.config = config
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.objects: list[SceneObject] = self.build_objects()
+        self.spnet = SPNet(config.spnet_config(), FluidParams.from_config(config.fluid, dtype=dtype, device=self.device),
+                           sdfs=[obj.sdf for obj in self.objects]).to(device=self.device, dtype=dtype)
+        self.camera = PinholeCamera(config.camera)
+
+    # ---------------------------------------------------------------- scene-specific
+    @abc.abstractmethod
+    def build_objects(self) -> list[SceneObject]:
+        """The rigid objects, in the order of the poses of :meth:`object_poses`."""
+
+    @abc.abstractmethod
+    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
+                      generator: torch.Generator | None = None) -> SceneState:
+        """The initial state of ``batch_size`` copies; ``variation`` fixes the task (else sampled)."""
+
+    @abc.abstractmethod
+    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
+        """Poses ``(B, M, 3)``, ``(B, M, 4)`` of every object for controlled coordinates ``(B, C)`` at ``time`` [s]."""
+
+    @abc.abstractmethod
+    def loss(self, state: SceneState, control: Tensor) -> Tensor:
+        """The paper's per-step task loss ``(B,)`` (differentiable; the env's reward is its negative)."""
+
+    @abc.abstractmethod
+    def metrics(self, state: SceneState) -> dict[str, Tensor]:
+        """Task metrics ``{name: (B,)}`` (grams, fractions), computed without gradients."""
+
+    def scripted_control(self, state: SceneState) -> Tensor:
+        """A hand-written control ``(B, C)`` for previews and tests (a pour, a tilt, a catch). Default: zero."""
+        return torch.zeros(state.batch_size, self.control_dim, dtype=self.dtype, device=self.device)
+
+    def terminated(self, state: SceneState) -> Tensor:
+        """``(B,)`` bool: the task is decided. Default: never (the time limit ends episodes)."""
+        return torch.zeros(state.batch_size, dtype=torch.bool, device=self.device)
+
+    def camera_offset(self, state: SceneState) -> Tensor | None:
+        """Per-batch camera translation ``(B, 3)`` [m] (e.g. following an object), or ``None``."""
+        return None
+
+    # ---------------------------------------------------------------- shared machinery
+    @property
+    def control_dim(self) -> int:
+        return len(self.control_names)
+
+    @property
+    def timestep(self) -> float:
+        return self.spnet.config.timestep
+
+    @property
+    def particle_mass(self) -> float:
+        """Mass of one particle [kg] (water at the rest spacing)."""
+        return water_particle_mass(self.config.particle_spacing)
+
+    def check_control(self, control: Tensor, batch_size: int) -> None:
+        """Raise ``ValueError`` unless ``control`` is a finite ``(B, C)`` tensor."""
+        expected = (batch_size, self.control_dim)
+        if not isinstance(control, Tensor) or tuple(control.shape) != expected:
+            shape = tuple(control.shape) if isinstance(control, Tensor) else type(control).__name__
+            raise ValueError(f"{self.name}: control must have shape {expected}, got {shape}")
+        if not bool(torch.isfinite(control).all()):
+            raise ValueError(f"{self.name}: control contains NaN or inf: {control.detach().cpu().tolist()}")
+
+    def make_state(self, positions: Tensor, controlled: Tensor, *, variation: Mapping[str, Tensor] | None = None,
+                   velocities: Tensor | None = None, step: int = 0) -> SceneState:
+        """A state with object poses filled in from ``controlled`` at the step's time."""
+        translation, rotation = self.object_poses(controlled, step * self.timestep)
+        return SceneState(positions=positions, velocities=torch.zeros_like(positions) if velocities is None else velocities,
+                          controlled=controlled, translation=translation, rotation=rotation, step=step,
+                          variation=dict(variation or {}))
+
+    def step(self, state: SceneState, control: Tensor, *, checkpoint: bool = False) -> SceneState:
+        """Advance by one timestep under velocity controls ``(B, C)`` (units per second); differentiable."""
+        self.check_control(control, state.batch_size)
+        controlled = state.controlled + self.timestep * control
+        translation, rotation = self.object_poses(controlled, (state.step + 1) * self.timestep)
+        positions, velocities = self.spnet(state.positions, state.velocities, translation, rotation,
+                                           previous_translation=state.translation, previous_rotation=state.rotation,
+                                           checkpoint=checkpoint)
+        return SceneState(positions=positions, velocities=velocities, controlled=controlled, translation=translation,
+                          rotation=rotation, step=state.step + 1, variation=state.variation)
+
+    def rollout(self, state: SceneState, controls: Tensor, *, checkpoint: bool = False) -> list[SceneState]:
+        """States after each of the controls ``(T, B, C)`` (``T`` states, the initial one excluded)."""
+        if controls.dim() != 3:
+            raise ValueError(f"{self.name}: controls must have shape (T, B, C), got {tuple(controls.shape)}")
+        states = []
+        for control in controls:
+            state = self.step(state, control, checkpoint=checkpoint)
+            states.append(state)
+        return states
+
+    def observe(self, state: SceneState, *, radius_px: float = 1.0) -> Tensor:
+        """Binary liquid labels ``(B, H, W)`` bool through the scene camera."""
+        return self.camera.label_image(state.positions, radius_px=radius_px, eye_offset=self.camera_offset(state))
+
+    def soft_observe(self, state: SceneState, *, sigma_px: float = 1.0) -> Tensor:
+        """The differentiable projection ``(B, H, W)`` (paper D.1) through the scene camera."""
+        return self.camera.soft_image(state.positions, sigma_px=sigma_px, eye_offset=self.camera_offset(state))
+
+    def object_meshes(self, state: SceneState, index: int = 0) -> list[tuple[np.ndarray, np.ndarray, tuple[int, int, int]]]:
+        """World-frame ``(vertices, faces, colour)`` of every object of batch element ``index`` (for pictures)."""
+        meshes = []
+        rotation = quaternion_to_matrix(state.rotation[index].detach().double()).cpu().numpy()
+        translation = state.translation[index].detach().double().cpu().numpy()
+        for m, obj in enumerate(self.objects):
+            vertices = np.asarray(obj.mesh.vertices) @ rotation[m].T + translation[m]
+            meshes.append((vertices, np.asarray(obj.mesh.faces), obj.color))
+        return meshes
+
+    def render(self, state: SceneState, index: int = 0, *, width: int = 480, height: int = 360,
+               text: str | None = None) -> np.ndarray:
+        """An RGB picture ``(height, width, 3)`` uint8 of batch element ``index``: liquid and objects.
+
+        Seen from the observation camera's pose (following it when the scene's camera follows).
+        """
+        from spnets_gym.render import View, render_frame
+
+        camera = self.config.camera
+        shift = np.zeros(3)
+        offset = self.camera_offset(state)
+        if offset is not None:
+            shift = offset[index].detach().double().cpu().numpy()
+        view = View(eye=tuple(np.add(camera.eye, shift)), target=tuple(np.add(camera.target, shift)), up=camera.up,
+                    fov_deg=camera.fov_deg, width=width, height=height)
+        positions = state.positions[index].detach().double().cpu().numpy()
+        speeds = state.velocities[index].detach().norm(dim=-1).double().cpu().numpy()
+        return render_frame(positions, view, particle_radius=0.5 * self.config.particle_spacing,
+                            meshes=self.object_meshes(state, index), speeds=speeds, text=text)

@@ -1,0 +1,122 @@
+"""The Scene base class, on a minimal scene: a box that slides in x with liquid in it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from spnets_gym import geometry
+from spnets_gym.physics.pbf import SPNetConfig
+from spnets_gym.physics.sdf import BoxSDF
+from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.simulate import block_positions
+
+DTYPE = torch.float64
+
+
+@dataclass(frozen=True)
+class SlidingBoxConfig(SceneConfig):
+    spacing: float = 0.02
+    episode_steps: int = 20
+    physics: SPNetConfig = SPNetConfig(collision_substeps=2)
+
+
+class SlidingBox(Scene):
+    """A closed 0.2 m box whose x velocity is the control; liquid inside."""
+
+    name = "sliding_box"
+    config_class = SlidingBoxConfig
+    control_names = ("box_velocity_x",)
+    control_limits = (0.5,)
+
+    def build_objects(self):
+        mesh = geometry.open_box(inner_size=(0.2, 0.2, 0.2), wall=0.01)
+        return [SceneObject("box", BoxSDF([0.1, 0.1, 0.1], inside_out=True), mesh)]
+
+    def initial_state(self, batch_size=1, *, variation=None, generator=None):
+        positions = block_positions((4, 4, 4), self.config.particle_spacing, (-0.04, 0.02, -0.04),
+                                    dtype=self.dtype).expand(batch_size, -1, -1).clone()
+        controlled = torch.zeros(batch_size, 1, dtype=self.dtype)
+        return self.make_state(positions, controlled)
+
+    def object_poses(self, controlled, time):
+        batch = controlled.shape[0]
+        translation = torch.zeros(batch, 1, 3, dtype=self.dtype)
+        translation[:, 0, 0] = controlled[:, 0]
+        translation = translation + torch.tensor([0.0, 0.1, 0.0], dtype=self.dtype)
+        rotation = torch.zeros(batch, 1, 4, dtype=self.dtype)
+        rotation[..., 0] = 1.0
+        return translation, rotation
+
+    def loss(self, state, control):
+        return (state.positions[..., 0] - 0.05).square().mean(dim=1)
+
+    def metrics(self, state):
+        return {"mean_height": state.positions[..., 1].mean(dim=1).detach()}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return SlidingBox(SlidingBoxConfig(), dtype=DTYPE)
+
+
+def test_controls_are_integrated_into_poses_and_carry_the_liquid(scene) -> None:
+    """Velocity controls move the box; the liquid moves with it and stays inside."""
+    state = scene.initial_state(2)
+    control = torch.tensor([[0.3], [-0.3]], dtype=DTYPE)
+    with torch.no_grad():
+        for _ in range(20):
+            state = scene.step(state, control)
+    assert state.step == 20
+    torch.testing.assert_close(state.controlled[:, 0], torch.tensor([0.1, -0.1], dtype=DTYPE))
+    torch.testing.assert_close(state.translation[:, 0, 0], torch.tensor([0.1, -0.1], dtype=DTYPE))
+    mean_x = state.positions[..., 0].mean(dim=1)
+    assert float(mean_x[0]) > 0.03 and float(mean_x[1]) < -0.03
+    inside = (state.positions[..., 0] - state.translation[:, :, 0]).abs() <= 0.1
+    assert bool(inside.all())
+
+
+def test_bad_controls_are_rejected(scene) -> None:
+    """Wrong shapes and non-finite controls raise ValueError naming the problem."""
+    state = scene.initial_state(1)
+    with pytest.raises(ValueError, match=r"shape \(1, 1\)"):
+        scene.step(state, torch.zeros(1, 2, dtype=DTYPE))
+    with pytest.raises(ValueError, match="NaN"):
+        scene.step(state, torch.tensor([[float("nan")]], dtype=DTYPE))
+    with pytest.raises(ValueError, match=r"\(T, B, C\)"):
+        scene.rollout(state, torch.zeros(3, 1, dtype=DTYPE))
+
+
+def test_rollout_gradient_reaches_the_controls(scene) -> None:
+    """The summed loss of a rollout has a finite, non-zero gradient w.r.t. the control sequence."""
+    from dataclasses import replace
+
+    state = scene.initial_state(1)
+    state = replace(state, positions=state.positions + torch.tensor([0.05, 0.0, 0.0], dtype=DTYPE))  # at the +x wall
+    controls = torch.full((4, 1, 1), -0.3, dtype=DTYPE, requires_grad=True)  # the wall moves into the liquid
+    states = scene.rollout(state, controls)
+    total = sum(scene.loss(s, c).sum() for s, c in zip(states, controls))
+    (grad,) = torch.autograd.grad(total, controls)
+    assert torch.isfinite(grad).all() and float(grad.abs().sum()) > 0
+
+
+def test_state_index_and_concatenate_round_trip(scene) -> None:
+    """Splitting a batch and concatenating it back gives the same state."""
+    state = scene.initial_state(3)
+    parts = [state.index(slice(k, k + 1)) for k in range(3)]
+    joined = SceneState.concatenate(parts)
+    for name in ("positions", "velocities", "controlled", "translation", "rotation"):
+        assert torch.equal(getattr(joined, name), getattr(state, name))
+
+
+def test_observation_and_picture(scene) -> None:
+    """observe gives (B, H, W) bool labels; render gives an RGB picture with the liquid drawn."""
+    state = scene.initial_state(2)
+    labels = scene.observe(state)
+    assert labels.shape == (2, scene.camera.height, scene.camera.width) and labels.dtype == torch.bool
+    picture = scene.render(state, width=160, height=120)
+    assert picture.shape == (120, 160, 3) and picture.dtype == np.uint8
+    assert len(np.unique(picture.reshape(-1, 3), axis=0)) > 10
