@@ -104,6 +104,11 @@ def _compact_table(table, counts, offsets, order, first, second):
             second[out + k] = order[table[a, k]]
 
 
+# Serial twins for small systems (a parallel region costs more than the work there).
+_dense_table_serial = numba.njit(cache=True)(_dense_table.py_func)
+_compact_table_serial = numba.njit(cache=True)(_compact_table.py_func)
+_PARALLEL_MIN_PARTICLES = 2048
+
 #: Row width of the one-pass neighbour table (half-shell neighbours per particle: ~13 at rest).
 _TABLE_WIDTH = 48
 
@@ -131,7 +136,9 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     sorted_keys = keys[order]
     radius2 = float(radius) * float(radius)
     table = np.empty((sorted_points.shape[0], _TABLE_WIDTH), dtype=np.int64)
-    counts = _dense_table(sorted_points, sorted_keys, starts, deltas, radius2, table)
+    parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
+    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, starts, deltas, radius2,
+                                                                 table)
     offsets = np.zeros(counts.shape[0], dtype=np.int64)
     if counts.shape[0] > 1:
         offsets[1:] = np.cumsum(counts[:-1])
@@ -140,5 +147,5 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     total = int(counts.sum())
     first = np.empty(total, dtype=np.int64)
     second = np.empty(total, dtype=np.int64)
-    _compact_table(table, counts, offsets, order, first, second)
+    (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second)
     return first, second

@@ -88,3 +88,13 @@ def cross_dot(grad: np.ndarray, values: np.ndarray, first: np.ndarray, second: n
         for c in range(columns):
             total += grad[a, c] * values[b, c] + grad[b, c] * values[a, c]
         out[p] = total
+
+
+# Serial twins of the parallel kernels: below a few thousand pairs a parallel region costs more
+# than the work (and under CPU contention a thread wake-up can cost milliseconds).
+geometry_serial = numba.njit(cache=True)(geometry.py_func)
+gather_serial = numba.njit(cache=True)(gather.py_func)
+cross_dot_serial = numba.njit(cache=True)(cross_dot.py_func)
+
+#: Pair count from which the parallel kernels are used.
+PARALLEL_MIN_PAIRS = 16384

@@ -45,6 +45,12 @@ def _kernels():
     return _KERNELS
 
 
+def _parallel(name: str, pairs: int):
+    """The parallel kernel ``name`` for large pair lists, its serial twin for small ones."""
+    kernels = _kernels()
+    return getattr(kernels, name if pairs >= kernels.PARALLEL_MIN_PAIRS else f"{name}_serial")
+
+
 def _compiled(tensor: Tensor) -> bool:
     return tensor.device.type == "cpu" and tensor.dtype in (torch.float32, torch.float64) and bool(_kernels())
 
@@ -60,7 +66,8 @@ def _scatter_impl(values: Tensor, first: Tensor, second: Tensor, sign: float, si
 def _gather_impl(values: Tensor, first: Tensor, second: Tensor, sign: float) -> Tensor:
     if _compiled(values):
         out = torch.empty(first.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
-        _kernels().gather(values.detach().contiguous().numpy(), first.numpy(), second.numpy(), sign, out.numpy())
+        _parallel("gather", first.shape[0])(values.detach().contiguous().numpy(), first.numpy(), second.numpy(),
+                                            sign, out.numpy())
         return out
     return values.index_select(0, first) + sign * values.index_select(0, second)
 
@@ -130,8 +137,8 @@ class _PairGeometry(torch.autograd.Function):
     def forward(ctx, points: Tensor, first: Tensor, second: Tensor, floor: float):
         delta = torch.empty(first.shape[0], points.shape[1], dtype=points.dtype)
         distance = torch.empty(first.shape[0], dtype=points.dtype)
-        _kernels().geometry(points.detach().contiguous().numpy(), first.numpy(), second.numpy(), floor * floor,
-                            delta.numpy(), distance.numpy())
+        _parallel("geometry", first.shape[0])(points.detach().contiguous().numpy(), first.numpy(), second.numpy(),
+                                              floor * floor, delta.numpy(), distance.numpy())
         ctx.save_for_backward(first, second, delta, distance)
         ctx.floor = floor
         ctx.size = points.shape[0]
@@ -203,8 +210,8 @@ class _PairConvolve(torch.autograd.Function):
         grad_weight = None
         if ctx.needs_input_grad[1]:
             grad_weight = torch.empty_like(weight)
-            _kernels().cross_dot(grad_out.detach().numpy(), values.detach().contiguous().numpy(), first.numpy(),
-                                 second.numpy(), grad_weight.numpy())
+            _parallel("cross_dot", first.shape[0])(grad_out.detach().numpy(), values.detach().contiguous().numpy(),
+                                                   first.numpy(), second.numpy(), grad_weight.numpy())
         return grad_values, grad_weight, None, None
 
 

@@ -88,3 +88,20 @@ def test_coincident_pair_is_finite() -> None:
     (grad,) = torch.autograd.grad(distance.sum(), flat)
     assert float(distance.detach()) == pytest.approx(1e-8)
     assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_parallel_and_serial_kernels_agree() -> None:
+    """Above the size thresholds the parallel Numba kernels run; they equal the serial twins and PyTorch."""
+    from spnets_gym.physics import _pair_kernels_numba as kernels
+
+    gen = torch.Generator().manual_seed(4)
+    points = torch.rand(1, 4000, 3, generator=gen, dtype=DTYPE) * 0.45
+    nl = find_neighbors(points, 0.1)
+    assert nl.pair_count >= kernels.PARALLEL_MIN_PAIRS
+    reference = find_neighbors(points, 0.1, backend="torch")
+    as_set = lambda n: set(zip(torch.minimum(n.first, n.second).tolist(), torch.maximum(n.first, n.second).tolist()))  # noqa: E731
+    assert as_set(nl) == as_set(reference)
+    flat = points.reshape(-1, 3)
+    delta, distance = pair_ops.pair_geometry(flat, nl, 1e-9)
+    torch.testing.assert_close(distance, (flat[nl.first] - flat[nl.second]).norm(dim=-1))
+    torch.testing.assert_close(pair_ops.pair_gather(flat, nl, 1.0), flat[nl.first] + flat[nl.second])
