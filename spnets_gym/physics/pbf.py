@@ -129,7 +129,7 @@ class SPNetConfig:
     terms: PhysicsTerms = field(default_factory=PhysicsTerms)
     rest_fraction: float = 0.5
     relaxation: float | None = 1.0
-    viscosity_limit: float | None = 0.5
+    viscosity_limit: float | None = 1.0
     max_speed: float | None = None
     correction_limit: float | None = 0.1
     collision_margin: float = 1e-3

@@ -169,7 +169,8 @@ def test_stiff_viscosity_is_bounded_by_default() -> None:
     velocities = 0.5 * torch.randn(1, 512, 3, generator=gen, dtype=DTYPE)
     terms = PhysicsTerms(pressure=False, cohesion=False, surface_tension=False)
     speeds = {}
-    for limit in (0.5, None):
+    default = SPNetConfig().viscosity_limit
+    for limit in (default, None):
         net = SPNet(SPNetConfig(gravity=(0, 0, 0), terms=terms, viscosity_limit=limit, iterations=0),
                     FluidParams(viscosity=400.0, dtype=DTYPE))
         p, v = positions, velocities
@@ -177,8 +178,8 @@ def test_stiff_viscosity_is_bounded_by_default() -> None:
             for _ in range(5):
                 p, v = p, net(p, v)[1]  # velocity smoothing only: freeze positions to isolate the viscosity map
         speeds[limit] = float(v.norm(dim=-1).max())
-    assert speeds[0.5] <= float(velocities.norm(dim=-1).max())
-    assert speeds[None] > 5 * speeds[0.5]
+    assert speeds[default] <= float(velocities.norm(dim=-1).max())
+    assert speeds[None] > 5 * speeds[default]
 
 
 def test_two_dimensional_block() -> None:
