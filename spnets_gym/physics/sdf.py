@@ -471,13 +471,23 @@ class UnionSDF(SDF):
             raise ValueError(f"translations must be ({count}, {dim}) and rotations ({count}, {4 if dim == 3 else 1})")
         self.register_buffer("translations", t)
         self.register_buffer("rotations", r)
+        identity = torch.zeros_like(r)
+        if dim == 3:
+            identity[:, 0] = 1.0
+        # Parts that are only translated skip the rotation (most containers are axis-aligned slabs).
+        self.unrotated = [bool(torch.equal(r[k], identity[k])) for k in range(count)]
 
     def forward(self, points: Tensor) -> Tensor:
         """Signed distance ``(...)`` [m] of object-frame points ``(..., D)``."""
         self._check_points(points)
-        flat = points.reshape(1, -1, self.dim)
-        t = self.translations.to(dtype=points.dtype, device=points.device)[None]
-        r = self.rotations.to(dtype=points.dtype, device=points.device)[None]
-        local = world_to_local(flat, t, r)[0]  # (K, P, D)
-        values = torch.stack([part(local[k]) for k, part in enumerate(self.parts)])
-        return values.amin(dim=0).reshape(points.shape[:-1])
+        flat = points.reshape(-1, self.dim)
+        t = self.translations.to(dtype=points.dtype, device=points.device)
+        r = self.rotations.to(dtype=points.dtype, device=points.device)
+        values = []
+        for k, part in enumerate(self.parts):
+            if self.unrotated[k]:
+                local = flat - t[k]
+            else:
+                local = world_to_local(flat[None], t[None, k:k + 1], r[None, k:k + 1])[0, 0]
+            values.append(part(local))
+        return torch.stack(values).amin(dim=0).reshape(points.shape[:-1])

@@ -1,0 +1,361 @@
+"""The *pouring* scene (paper §5.2, appendix D.2): tilt a cup of liquid about z to pour a target mass into a bowl."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import torch
+import trimesh
+from torch import Tensor
+
+from spnets_gym import geometry
+from spnets_gym.camera import CameraConfig
+from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
+from spnets_gym.physics.sdf import BoxSDF, RevolvedSDF
+from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, quaternion_to_matrix, world_to_local
+from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+
+__all__ = ["PouringConfig", "PouringScene"]
+
+
+def _default_physics() -> SPNetConfig:
+    # Cohesion and surface tension are off (the task needs a stream, not droplets holding together).
+    # A falling stream reaches ~2.4 m/s (0.3 m drop); capped at 2.5 m/s, one step moves ≤ 4.2 cm, so
+    # 6 collision sub-steps move ≤ 7 mm < half the 1.5 cm walls (no tunnelling through the bowl).
+    return SPNetConfig(terms=PhysicsTerms(cohesion=False, surface_tension=False), max_speed=2.5,
+                       collision_substeps=6)
+
+
+def _default_camera() -> CameraConfig:
+    return CameraConfig(eye=(-0.02, 0.22, 0.75), target=(-0.02, 0.15, 0.0))
+
+
+@dataclass(frozen=True)
+class PouringConfig(SceneConfig):
+    """Settings of :class:`PouringScene` (SI units; angles in radians; masses in grams).
+
+    Attributes:
+        cup_inner_radius: [m] radius of the cup's cavity.
+        cup_height: [m] outer height of the cup (floor included).
+        cup_wall: [m] side-wall thickness of the cup.
+        cup_floor: [m] floor thickness of the cup.
+        cup_elevation: [m] height of the upright cup's outer bottom above the ground.
+        bowl_inner_radius: [m] radius of the bowl's opening.
+        bowl_depth: [m] inner depth of the bowl.
+        bowl_wall: [m] shell thickness of the bowl.
+        bowl_x: [m] x of the bowl's axis; the pivot (the cup's outer lip on the bowl side) is at x = 0.
+        fill_height: [m] height of the liquid column in the upright cup (lattice layers below it).
+        jitter: initial jitter of the particles as a fraction of the particle spacing.
+        target_grams_min: [g] smallest target mass (sampling range and validation).
+        target_grams_max: [g] largest target mass.
+        switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
+        settle_speed: [m/s] liquid outside the cup counts as settled below this speed.
+        upright_angle: [rad] the cup counts as upright when its tilt is below this.
+        scripted_rate: [rad/s] tilt rate of the scripted controller (≤ the 1.5 rad/s limit).
+        scripted_lead_grams: [g] the scripted controller starts turning back this much before the target.
+    """
+
+    episode_steps: int = 360
+    physics: SPNetConfig = field(default_factory=_default_physics)
+    fluid: FluidConfig = field(default_factory=lambda: FluidConfig(cohesion=0.0))
+    camera: CameraConfig = field(default_factory=_default_camera)
+    cup_inner_radius: float = 0.045
+    cup_height: float = 0.11
+    cup_wall: float = 0.015
+    cup_floor: float = 0.01
+    cup_elevation: float = 0.18
+    bowl_inner_radius: float = 0.09
+    bowl_depth: float = 0.06
+    bowl_wall: float = 0.015
+    bowl_x: float = -0.06
+    fill_height: float = 0.07
+    jitter: float = 0.02
+    target_grams_min: float = 75.0
+    target_grams_max: float = 275.0
+    switch_grams: float = 5.0
+    settle_speed: float = 0.15
+    upright_angle: float = 0.1
+    scripted_rate: float = 0.6
+    scripted_lead_grams: float = 30.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        positive = ("cup_inner_radius", "cup_height", "cup_wall", "cup_floor", "cup_elevation", "bowl_inner_radius",
+                    "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "settle_speed", "upright_angle",
+                    "scripted_rate")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"PouringConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("bowl_x", "jitter", "target_grams_min", "target_grams_max", "scripted_lead_grams"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"PouringConfig.{name} must be a finite number, got {value!r}")
+        if not 0 <= self.jitter < 0.5:
+            raise ValueError(f"PouringConfig.jitter must lie in [0, 0.5), got {self.jitter}")
+        if self.cup_wall >= self.cup_inner_radius:
+            raise ValueError("PouringConfig.cup_wall must be smaller than cup_inner_radius")
+        if self.bowl_wall >= self.bowl_inner_radius:
+            raise ValueError("PouringConfig.bowl_wall must be smaller than bowl_inner_radius")
+        if self.cup_floor + self.fill_height >= self.cup_height:
+            raise ValueError("PouringConfig.fill_height must leave room below the rim: cup_floor + fill_height "
+                             f"< cup_height, got {self.cup_floor} + {self.fill_height} >= {self.cup_height}")
+        if self.fill_height < self.particle_spacing:
+            raise ValueError(f"PouringConfig.fill_height must hold at least one layer ({self.particle_spacing} m)")
+        if self.cup_inner_radius < self.particle_spacing:
+            raise ValueError("PouringConfig.cup_inner_radius must be at least one particle spacing")
+        if not 0 <= self.target_grams_min <= self.target_grams_max:
+            raise ValueError("PouringConfig.target_grams_min must satisfy 0 <= target_grams_min <= target_grams_max, "
+                             f"got {self.target_grams_min}, {self.target_grams_max}")
+        reach = math.hypot(self.cup_height, 2 * (self.cup_inner_radius + self.cup_wall))
+        if self.cup_elevation + self.cup_height - reach <= self.bowl_wall + self.bowl_depth:
+            raise ValueError("PouringConfig.cup_elevation is too low: the swinging cup would hit the bowl")
+
+
+class PouringScene(Scene):
+    """Pour a target mass of liquid from a cup into a bowl by turning the cup about z (paper D.2).
+
+    **Geometry** (y up, ground ``y = 0``; defaults): a cup (:func:`~spnets_gym.geometry.cup`, exact
+    :class:`RevolvedSDF` of its profile; cavity radius 4.5 cm, outer height 11 cm, 1.5 cm wall, 1 cm floor)
+    held in the air, its outer bottom 18 cm above the ground when upright. It turns about a pivot at
+    its **outer lip on the −x side** (world ``(0, 0.29, 0)``), so a positive angle (counter-clockwise
+    seen from +z) tips it toward the bowl. A bowl (:func:`~spnets_gym.geometry.bowl`, opening radius
+    9 cm, depth 6 cm, 1.5 cm shell, ~0.88 l; physics profile with 24 arc segments per turn) stands on
+    the ground with its axis at ``x = −0.06``, under
+    the pour. The ground is a solid box below ``y = 0`` (half extents (2, 0.5, 2)). Objects, in pose
+    order: ``cup``, ``bowl``, ``ground``.
+
+    **Liquid**: 343 particles (7 lattice layers of 49 at the 1 cm rest spacing, clipped to the cavity
+    half a spacing from the walls, jittered by 2 % of the spacing) = 343 g at 1 g per particle. Pressure
+    (with solid boundary density) and viscosity are on; cohesion and surface tension are off (not
+    needed for a pour). ``max_speed = 2.5 m/s`` (a 0.3 m fall reaches ~2.4 m/s) and
+    ``collision_substeps = 6`` keep a sub-step's travel (≤ 7 mm) under half the thinnest (1.5 cm) wall,
+    so nothing tunnels into or through the bowl (checked in the tests: every particle stays outside
+    every solid during a scripted pour).
+
+    **Control**: ``cup_angular_velocity`` [rad/s] about world z, limit 1.5 rad/s; the controlled
+    coordinate is the cup angle θ [rad] (0 = upright, unbounded, positive toward the bowl).
+
+    **Variation**: ``target_grams`` (B,) ∈ [75, 275] g, uniform when sampled.
+
+    **Loss** (paper D.2, per step): with ``m_out`` the grams outside the cup's cavity and ``m*`` the target,
+    ``w = sigmoid((m_out − m*) / switch_grams)`` computed from the *hard* particle count and **detached**
+    (a piecewise-constant function of the controls, so gradients stay finite and exact), and
+
+        ``l = (1 − w) · mean_i |p_i − p_lip| + w · θ²``
+
+    where ``p_lip`` is the point of the cup's inner rim nearest the bowl (world frame, follows the cup).
+    Before the target has left the cup the loss pulls the liquid toward the lip (tilting the cup);
+    after, it is the rotation regulariser that turns the cup upright.
+
+    **Metrics** [g]: ``grams_poured`` (in the bowl's cavity, up to one spacing above the rim plane),
+    ``grams_in_cup`` (in the cup's cavity), ``grams_spilled`` (everything else: on the ground, on the
+    objects' outsides — and, until it lands, liquid in flight), ``target_grams``, and
+    ``pour_error_grams = |grams_poured − target_grams|``.
+
+    **Termination**: some liquid has left the cup, every particle outside the cup is slower than
+    ``settle_speed`` (0.15 m/s), and the cup is upright (``cos θ > cos(upright_angle)``) or empty.
+
+    **Scripted control**: tilt toward the bowl at ``scripted_rate`` (0.6 rad/s) until
+    ``target − scripted_lead_grams`` have left the cup, then turn back (``−2θ`` rad/s, clipped to the limit).
+
+    With a 40 g lead it poured 64 g for a 75 g target and 277 g for 275 g, nothing spilled (one run
+    each, float32); the default lead was then lowered to 30 g (not re-measured).
+
+    **Speed**: 370–410 ms per step (B = 1, 343 particles, float32, 1 torch thread, upright cup, after
+    warm-up, ``time.perf_counter``) — measured on the 2-core development machine at a load average of ~8
+    (four jobs sharing it), so this is an upper bound, not a quiet-machine figure. The profile puts most
+    of the time in the core's pair kernels and the SDF evaluations of the boundary-density term (three
+    objects, every solver pass) and of the 6 collision sub-steps.
+    """
+
+    name = "pouring"
+    config_class = PouringConfig
+    control_names = ("cup_angular_velocity",)
+    control_limits = (1.5,)
+
+    config: PouringConfig
+
+    def __init__(self, config: PouringConfig | None = None, *, device: torch.device | str | None = None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        super().__init__(config if config is not None else PouringConfig(), device=device, dtype=dtype)
+        cfg = self.config
+        outer = cfg.cup_inner_radius + cfg.cup_wall
+        #: Pivot (world) and the cup-frame point that sits on it: the outer lip on the −x (bowl) side.
+        self.pivot = (0.0, cfg.cup_elevation + cfg.cup_height, 0.0)
+        self.pivot_local = (-outer, cfg.cup_height, 0.0)
+        #: Cup-frame lip point of the loss: the inner rim edge nearest the bowl.
+        self.lip_local = (-cfg.cup_inner_radius, cfg.cup_height, 0.0)
+        rho = (cfg.bowl_inner_radius**2 + cfg.bowl_depth**2) / (2.0 * cfg.bowl_depth)
+        self._bowl_sphere = (rho, cfg.bowl_wall + rho)  # inner radius, centre height (bowl frame)
+        self._bowl_top = cfg.bowl_wall + cfg.bowl_depth
+
+    # ---------------------------------------------------------------- objects and poses
+    def build_objects(self) -> list[SceneObject]:
+        cfg = self.config
+        cup_args = dict(inner_radius=cfg.cup_inner_radius, height=cfg.cup_height, wall=cfg.cup_wall,
+                        bottom=cfg.cup_floor)
+        bowl_args = dict(inner_radius=cfg.bowl_inner_radius, depth=cfg.bowl_depth, wall=cfg.bowl_wall)
+        ground_mesh = trimesh.creation.box(extents=(4.0, 1.0, 4.0))
+        ground_mesh.apply_translation((0.0, -0.5, 0.0))
+        return [
+            SceneObject("cup", RevolvedSDF(geometry.cup_profile(**cup_args)), geometry.cup(**cup_args), (200, 200, 210)),
+            SceneObject("bowl", RevolvedSDF(geometry.bowl_profile(**bowl_args, segments=24)),
+                        geometry.bowl(**bowl_args), (190, 150, 110)),
+            SceneObject("ground", BoxSDF((2.0, 0.5, 2.0)), ground_mesh, (120, 120, 120)),
+        ]
+
+    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
+        """Cup turned by θ = ``controlled[:, 0]`` about the pivot; bowl and ground fixed."""
+        angle = controlled[:, 0]
+        batch = angle.shape[0]
+        zeros = torch.zeros_like(angle)
+        cup_rotation = axis_angle_to_quaternion(torch.stack([zeros, zeros, angle], dim=-1))
+        cos, sin = torch.cos(angle), torch.sin(angle)
+        a, b, _ = self.pivot_local
+        px, py, _ = self.pivot
+        cup_translation = torch.stack([px - (a * cos - b * sin), py - (a * sin + b * cos), zeros], dim=-1)
+        fixed = torch.tensor([[self.config.bowl_x, 0.0, 0.0], [0.0, -0.5, 0.0]], dtype=self.dtype, device=self.device)
+        translation = torch.cat([cup_translation[:, None], fixed.expand(batch, 2, 3)], dim=1)
+        rotation = torch.cat([cup_rotation[:, None],
+                              identity_rotation(batch, 2, dtype=self.dtype, device=self.device)], dim=1)
+        return translation, rotation
+
+    # ---------------------------------------------------------------- initial state
+    def liquid_block(self, batch_size: int = 1, *, generator: torch.Generator | None = None) -> Tensor:
+        """Initial liquid ``(B, N, 3)`` [m]: the rest lattice in the upright cup's cavity, jittered.
+
+        Lattice points (spacing ``s``, one on the axis) with radius ≤ ``cup_inner_radius − s/2`` and
+        heights ``cup_floor + s/2 + k·s < cup_floor + fill_height`` (cup frame), moved to the world.
+        The jitter (``jitter · s``, uniform per axis) is drawn per batch element from ``generator``;
+        without one, a fixed pattern (seed 0) is shared by the batch, so batch elements are identical.
+        """
+        cfg = self.config
+        s = cfg.particle_spacing
+        reach = int(math.floor(cfg.cup_inner_radius / s))
+        steps = torch.arange(-reach, reach + 1, dtype=torch.float64) * s
+        layers = int(math.ceil(cfg.fill_height / s - 0.5 - 1e-9))
+        heights = cfg.cup_floor + s * (0.5 + torch.arange(max(layers, 1), dtype=torch.float64))
+        gx, gy, gz = torch.meshgrid(steps, heights, steps, indexing="ij")
+        points = torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
+        radius = (points[:, 0] ** 2 + points[:, 2] ** 2).sqrt()
+        points = points[radius <= cfg.cup_inner_radius - 0.5 * s + 1e-9]
+        # Upright cup: its frame is the world translated so that the pivot sits on the lip corner.
+        offset = torch.tensor([p - q for p, q in zip(self.pivot, self.pivot_local)], dtype=torch.float64)
+        points = points + offset
+        count = points.shape[0]
+        if generator is None:
+            noise = torch.rand(1, count, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+            noise = noise.expand(batch_size, count, 3)
+        else:
+            noise = torch.rand(batch_size, count, 3, generator=generator, dtype=torch.float64, device=generator.device)
+            noise = noise.cpu()
+        block = points[None] + (2.0 * noise - 1.0) * (cfg.jitter * s)
+        return block.to(dtype=self.dtype, device=self.device).contiguous()
+
+    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
+                      generator: torch.Generator | None = None) -> SceneState:
+        """Upright cup (θ = 0) full of resting liquid; ``variation = {"target_grams": float | (B,)}`` or sampled."""
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"pouring: batch_size must be an integer >= 1, got {batch_size!r}")
+        target = self._variation(batch_size, variation, generator)
+        positions = self.liquid_block(batch_size, generator=generator)
+        controlled = torch.zeros(batch_size, 1, dtype=self.dtype, device=self.device)
+        return self.make_state(positions, controlled, variation={"target_grams": target})
+
+    def _variation(self, batch_size: int, variation: Mapping[str, Any] | None,
+                   generator: torch.Generator | None) -> Tensor:
+        cfg = self.config
+        low, high = cfg.target_grams_min, cfg.target_grams_max
+        if variation is None:
+            u = torch.rand(batch_size, generator=generator, dtype=torch.float64,
+                           device=generator.device if generator is not None else "cpu").cpu()
+            return (low + (high - low) * u).to(dtype=self.dtype, device=self.device)
+        if not isinstance(variation, Mapping):
+            raise ValueError(f"pouring: variation must be a mapping, got {type(variation).__name__}")
+        unknown = sorted(set(variation) - {"target_grams"})
+        if unknown or "target_grams" not in variation:
+            raise ValueError(f"pouring: variation needs exactly the key 'target_grams', got {sorted(variation)}")
+        value = variation["target_grams"]
+        try:
+            target = torch.as_tensor(value.detach().cpu() if isinstance(value, Tensor) else value, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as error:
+            raise ValueError(f"pouring: variation target_grams must be numbers, got {value!r}") from error
+        if target.dim() == 0:
+            target = target.expand(batch_size)
+        if tuple(target.shape) != (batch_size,):
+            raise ValueError(f"pouring: variation target_grams must be a number or have shape ({batch_size},), "
+                             f"got {tuple(target.shape)}")
+        if not bool(torch.isfinite(target).all()) or bool(((target < low) | (target > high)).any()):
+            raise ValueError(f"pouring: variation target_grams must lie in [{low}, {high}] g, got {target.tolist()}")
+        return target.to(dtype=self.dtype, device=self.device).clone()
+
+    # ---------------------------------------------------------------- task
+    def _grams(self, mask: Tensor) -> Tensor:
+        """Grams ``(B,)`` of the particles selected by the ``(B, N)`` mask."""
+        return mask.sum(dim=1).to(self.dtype) * (self.particle_mass * 1000.0)
+
+    def _regions(self, state: SceneState) -> tuple[Tensor, Tensor]:
+        """``(B, N)`` bool masks: particles in the cup's cavity, and in the bowl's cavity."""
+        cfg = self.config
+        local = world_to_local(state.positions, state.translation[:, :2], state.rotation[:, :2])  # (B, 2, N, 3)
+        cup, bowl = local[:, 0], local[:, 1]
+        cup_r2 = cup[..., 0] ** 2 + cup[..., 2] ** 2
+        in_cup = (cup_r2 < cfg.cup_inner_radius**2) & (cup[..., 1] > cfg.cup_floor - 1e-6) & (cup[..., 1] < cfg.cup_height)
+        rho, centre = self._bowl_sphere
+        bowl_d2 = bowl[..., 0] ** 2 + (bowl[..., 1] - centre) ** 2 + bowl[..., 2] ** 2
+        in_bowl = (bowl_d2 < rho**2) & (bowl[..., 1] < self._bowl_top + cfg.particle_spacing)
+        return in_cup, in_bowl & ~in_cup
+
+    def lip_point(self, state: SceneState) -> Tensor:
+        """World position ``(B, 3)`` [m] of the cup's inner rim point nearest the bowl (differentiable)."""
+        lip = torch.tensor(self.lip_local, dtype=self.dtype, device=self.device)
+        rotation = quaternion_to_matrix(state.rotation[:, 0])  # (B, 3, 3)
+        return state.translation[:, 0] + rotation @ lip
+
+    def loss(self, state: SceneState, control: Tensor) -> Tensor:
+        """``(1 − w)·mean_i |p_i − p_lip| + w·θ²`` with the detached switch ``w`` (see the class docs); ``(B,)``."""
+        with torch.no_grad():
+            in_cup, _ = self._regions(state)
+            left = self._grams(~in_cup)
+            weight = torch.sigmoid((left - state.variation["target_grams"]) / self.config.switch_grams)
+        offset = state.positions - self.lip_point(state)[:, None]
+        distance = (offset * offset).sum(-1).clamp_min(1e-18).sqrt().mean(dim=1)
+        angle = state.controlled[:, 0]
+        return (1.0 - weight) * distance + weight * angle * angle
+
+    @torch.no_grad()
+    def metrics(self, state: SceneState) -> dict[str, Tensor]:
+        in_cup, in_bowl = self._regions(state)
+        poured = self._grams(in_bowl)
+        in_cup_grams = self._grams(in_cup)
+        spilled = self._grams(~(in_cup | in_bowl))
+        target = state.variation["target_grams"].to(self.dtype)
+        return {"grams_poured": poured, "grams_spilled": spilled, "grams_in_cup": in_cup_grams,
+                "target_grams": target, "pour_error_grams": (poured - target).abs()}
+
+    @torch.no_grad()
+    def scripted_control(self, state: SceneState) -> Tensor:
+        cfg = self.config
+        in_cup, _ = self._regions(state)
+        left = self._grams(~in_cup)
+        angle = state.controlled[:, 0]
+        limit = self.control_limits[0]
+        tilt = torch.full_like(angle, min(cfg.scripted_rate, limit))
+        back = (-2.0 * angle).clamp(-limit, limit)
+        pouring = left < state.variation["target_grams"] - cfg.scripted_lead_grams
+        return torch.where(pouring, tilt, back)[:, None]
+
+    @torch.no_grad()
+    def terminated(self, state: SceneState) -> Tensor:
+        cfg = self.config
+        in_cup, _ = self._regions(state)
+        outside = ~in_cup
+        speed = state.velocities.norm(dim=-1)
+        settled = torch.where(outside, speed, torch.zeros_like(speed)).amax(dim=1) < cfg.settle_speed
+        upright = torch.cos(state.controlled[:, 0]) > math.cos(cfg.upright_angle)
+        empty = ~in_cup.any(dim=1)
+        return outside.any(dim=1) & settled & (upright | empty)
+
