@@ -178,8 +178,11 @@ class Scene(nn.Module, abc.ABC):
         """The initial state of ``batch_size`` copies; ``variation`` fixes the task (else sampled)."""
 
     @abc.abstractmethod
-    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
-        """Poses ``(B, M, 3)``, ``(B, M, 4)`` of every object for controlled coordinates ``(B, C)`` at ``time`` [s]."""
+    def object_poses(self, controlled: Tensor, time: float, variation: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Poses ``(B, M, 3)``, ``(B, M, 4)`` of every object for controlled coordinates ``(B, C)`` at ``time`` [s].
+
+        ``variation`` is the state's per-batch task variation (scripted objects may depend on it).
+        """
 
     @abc.abstractmethod
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
@@ -227,16 +230,17 @@ class Scene(nn.Module, abc.ABC):
     def make_state(self, positions: Tensor, controlled: Tensor, *, variation: Mapping[str, Tensor] | None = None,
                    velocities: Tensor | None = None, step: int = 0) -> SceneState:
         """A state with object poses filled in from ``controlled`` at the step's time."""
-        translation, rotation = self.object_poses(controlled, step * self.timestep)
+        variation = dict(variation or {})
+        translation, rotation = self.object_poses(controlled, step * self.timestep, variation)
         return SceneState(positions=positions, velocities=torch.zeros_like(positions) if velocities is None else velocities,
                           controlled=controlled, translation=translation, rotation=rotation, step=step,
-                          variation=dict(variation or {}))
+                          variation=variation)
 
     def step(self, state: SceneState, control: Tensor, *, checkpoint: bool = False) -> SceneState:
         """Advance by one timestep under velocity controls ``(B, C)`` (units per second); differentiable."""
         self.check_control(control, state.batch_size)
         controlled = state.controlled + self.timestep * control
-        translation, rotation = self.object_poses(controlled, (state.step + 1) * self.timestep)
+        translation, rotation = self.object_poses(controlled, (state.step + 1) * self.timestep, state.variation)
         positions, velocities = self.spnet(state.positions, state.velocities, translation, rotation,
                                            previous_translation=state.translation, previous_rotation=state.rotation,
                                            checkpoint=checkpoint)

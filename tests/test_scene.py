@@ -42,7 +42,7 @@ class SlidingBox(Scene):
         controlled = torch.zeros(batch_size, 1, dtype=self.dtype)
         return self.make_state(positions, controlled)
 
-    def object_poses(self, controlled, time):
+    def object_poses(self, controlled, time, variation):
         batch = controlled.shape[0]
         translation = torch.zeros(batch, 1, 3, dtype=self.dtype)
         translation[:, 0, 0] = controlled[:, 0]

@@ -349,7 +349,8 @@ class LadleScene(Scene):
                 return x, y, math.radians(tilt)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
+    def object_poses(self, controlled: Tensor, time: float,
+                     variation: Mapping[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         """Tank at the origin; ladle from the script, tilted about z through its bowl's centre."""
         batch = controlled.shape[0]
         x, bottom, tilt = self.ladle_keyframe(time)

@@ -278,7 +278,8 @@ class PlateScene(Scene):
         axis_angle = torch.stack([controlled[:, 0], torch.zeros_like(controlled[:, 0]), controlled[:, 1]], dim=-1)
         return axis_angle_to_quaternion(axis_angle)
 
-    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
+    def object_poses(self, controlled: Tensor, time: float,
+                     variation: Mapping[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         batch = controlled.shape[0]
         cfg = self.config
         q_plate = self.plate_rotation(controlled)  # (B, 4)

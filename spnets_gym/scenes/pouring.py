@@ -207,7 +207,8 @@ class PouringScene(Scene):
             SceneObject("ground", BoxSDF((2.0, 0.5, 2.0)), ground_mesh, (120, 120, 120)),
         ]
 
-    def object_poses(self, controlled: Tensor, time: float) -> tuple[Tensor, Tensor]:
+    def object_poses(self, controlled: Tensor, time: float,
+                     variation: Mapping[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         """Cup turned by θ = ``controlled[:, 0]`` about the pivot; bowl and ground fixed."""
         angle = controlled[:, 0]
         batch = angle.shape[0]

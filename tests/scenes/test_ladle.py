@@ -120,7 +120,7 @@ def test_metrics_on_hand_placed_particles() -> None:
     c = scene.config.bowl_radius + scene.config.ladle_wall
     for step in (360, 500):  # ladle lifted upright; ladle tilted 115°
         controlled = torch.zeros(1, 0, dtype=torch.float64)
-        translation, rotation = scene.object_poses(controlled, step * scene.timestep)
+        translation, rotation = scene.object_poses(controlled, step * scene.timestep, {})
         bowl_local = torch.tensor([[[[0.0, 0.015, 0.0], [0.01, c, 0.01], [0.0, c + 0.008, 0.02]]]],
                                   dtype=torch.float64)
         in_bowl = local_to_world(bowl_local, translation[:, 1:], rotation[:, 1:])[:, 0]  # (1, 3, 3)

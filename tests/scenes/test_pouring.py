@@ -74,7 +74,7 @@ def test_metrics_count_hand_placed_particles() -> None:
     scene = make_scene("pouring", dtype=torch.float64)
     cfg = scene.config
     angle = torch.tensor([[0.0], [math.pi / 2]], dtype=scene.dtype)
-    translation, rotation = scene.object_poses(angle, 0.0)
+    translation, rotation = scene.object_poses(angle, 0.0, {})
     cup_local = torch.tensor([[0.0, 0.03, 0.0], [0.02, 0.05, 0.01], [-0.03, 0.09, 0.0]], dtype=scene.dtype)
     cup_world = local_to_world(cup_local.expand(2, 1, 3, 3), translation[:, :1], rotation[:, :1])[:, 0]
     bowl = torch.tensor([[cfg.bowl_x, cfg.bowl_wall + 0.01, 0.0], [cfg.bowl_x + 0.03, cfg.bowl_wall + 0.02, 0.0]],
