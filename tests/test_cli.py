@@ -42,3 +42,17 @@ def test_bad_config_key_is_a_clear_error(tmp_path) -> None:
                              "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2
     assert "stepss" in result.stderr
+
+
+def test_scene_preview_writes_video_and_metrics(tmp_path) -> None:
+    """`python -m spnets_gym.preview pouring` writes a readable video and prints the scene's metrics."""
+    out = tmp_path / "pouring.gif"
+    result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out), "--steps", "6",
+                             "--every", "3", "--no-progress"], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["steps"] == 6 and summary["metrics"]["grams_in_cup"] > 0
+    assert out.stat().st_size > 0 and out.with_suffix(".json").exists()
+    bad = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out),
+                          "--config", str(tmp_path / "missing.yaml")], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "not found" in bad.stderr

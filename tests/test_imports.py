@@ -7,11 +7,14 @@ import sys
 
 
 def test_physics_imports_neither_gymnasium_nor_sb3() -> None:
-    """Importing spnets_gym.physics (and using it) loads neither gymnasium nor stable_baselines3."""
+    """The physics core and the scenes (imported and used) load neither gymnasium nor stable_baselines3."""
     code = (
         "import sys, torch, spnets_gym.physics as p\n"
+        "import spnets_gym.scene, spnets_gym.camera, spnets_gym.geometry\n"
+        "from spnets_gym.scenes import make_scene\n"
         "net = p.SPNet()\n"
         "net(torch.zeros(1, 8, 3), torch.zeros(1, 8, 3))\n"
+        "make_scene('pouring')\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('gymnasium', 'gym', 'stable_baselines3')]\n"
         "assert not bad, bad\n"
     )

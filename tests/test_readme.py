@@ -18,3 +18,12 @@ def test_readme_example_runs_and_backpropagates() -> None:
     exec(compile(block.group(1), str(README), "exec"), namespace)
     assert torch.isfinite(namespace["start"].grad).all()
     assert namespace["net"].params.viscosity.grad is not None
+
+
+def test_readme_scene_example_runs() -> None:
+    """The README's scene example (second ```python block) runs and backpropagates to the controls."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 2
+    namespace: dict = {}
+    exec(compile(blocks[1], str(README), "exec"), namespace)
+    assert torch.isfinite(namespace["controls"].grad).all()
