@@ -24,6 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
+from spnets_gym.physics.sdf import BoxSDF, UnionSDF
+
 __all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "open_box_sdf"]
 
 #: Fewest sections around the axis a solid of revolution may have.
@@ -482,9 +484,8 @@ def _handle_sections(start: np.ndarray, half_side: float, angle: float, length: 
     return sections
 
 
-def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> "UnionSDF":
+def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> UnionSDF:
     """Exact-outside SDF of :func:`open_box` (same frame): the union of its floor and four walls."""
-    from spnets_gym.physics.sdf import BoxSDF, UnionSDF
 
     wall = _positive("wall", wall)
     if len(inner_size) != 3:

@@ -28,21 +28,6 @@ def tiny_config(**overrides) -> CatchingConfig:
     return CatchingConfig(**values)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These scenes are tiny: one thread avoids thread start-up and contention costs (restored afterwards)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        import numba
-        numba_threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-    except Exception:  # numba missing or not configurable
-        numba = None
-    yield
-    torch.set_num_threads(threads)
-    if numba is not None:
-        numba.set_num_threads(numba_threads)
 
 
 def scene_distance(scene: CatchingScene, state) -> torch.Tensor:

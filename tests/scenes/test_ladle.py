@@ -23,13 +23,6 @@ SHORT_SCRIPT = ((0.0, -0.05, 0.14, 0.0), (35.0, -0.05, 0.013, 0.0), (60.0, 0.0, 
                 (90.0, 0.0, 0.14, 0.0), (120.0, -0.02, 0.14, 115.0), (150.0, -0.05, 0.14, 0.0))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: these small tensors run faster without threading (and other jobs share the CPUs)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def small_config(**overrides) -> LadleConfig:

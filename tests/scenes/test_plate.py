@@ -16,13 +16,6 @@ from spnets_gym.scenes.plate import NUM_BOWLS, PlateConfig, PlateScene
 YAML = Path(__file__).resolve().parents[2] / "configs" / "scenes" / "plate.yaml"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Tiny tensors: on a shared 2-core machine torch's second thread only adds contention.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _scene(dtype=torch.float64, **overrides) -> PlateScene:
