@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
-    except ConfigError as error:
+    except (ConfigError, ValueError, RuntimeError) as error:  # bad config, --steps, --device ...
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 2  # pragma: no cover - argparse enforces a command

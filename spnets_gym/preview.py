@@ -25,6 +25,12 @@ def run_preview(name: str, out: str | Path, *, steps: int | None = None, config:
                 frame_every: int = 2, fps: float = 30.0, seed: int = 0, progress: bool = True,
                 width: int = 480, height: int = 360) -> dict:
     """Run scene ``name`` under its scripted controller; write the video to ``out`` and return the metrics."""
+    if Path(out).suffix not in (".mp4", ".gif"):
+        raise ValueError(f"video path must end in .mp4 or .gif, got {Path(out).name!r}")
+    if frame_every < 1:
+        raise ValueError(f"frame_every must be >= 1, got {frame_every}")
+    if steps is not None and steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
     scene = make_scene(name, config)
     generator = torch.Generator().manual_seed(seed)
     state = scene.initial_state(1, generator=generator)
@@ -62,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = run_preview(args.scene, args.out, steps=args.steps, config=args.config, frame_every=args.every,
                               seed=args.seed, progress=not args.no_progress)
-    except (ConfigError, ValueError) as error:
+    except (ConfigError, ValueError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))

@@ -8,8 +8,8 @@ in the paper); :meth:`Scene.object_poses` maps those coordinates and the time (f
 to the poses of every object. Each scene declares the physics terms it needs in its config and the
 objects it has, and nothing else is computed.
 
-The same state, step and :meth:`Scene.loss` serve the Gymnasium environments (under ``no_grad``)
-and the gradient trainers (with autograd). Subclasses implement :meth:`build_objects`,
+The same state, step and :meth:`Scene.loss` are meant to serve Gymnasium environments (under
+``no_grad``) and gradient trainers (with autograd) alike. Subclasses implement :meth:`build_objects`,
 :meth:`initial_state`, :meth:`object_poses`, :meth:`loss` and :meth:`metrics`.
 """
 

@@ -56,3 +56,13 @@ def test_scene_preview_writes_video_and_metrics(tmp_path) -> None:
     bad = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out),
                           "--config", str(tmp_path / "missing.yaml")], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "not found" in bad.stderr
+
+
+def test_bad_arguments_exit_with_status_2(tmp_path) -> None:
+    """--steps 0 and a video path with an unknown suffix are clear errors (status 2), not tracebacks."""
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "simulate", "--steps", "0",
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "steps" in result.stderr and "Traceback" not in result.stderr
+    result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "plate", "--out", str(tmp_path / "x.avi")],
+                            capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and ".mp4 or .gif" in result.stderr

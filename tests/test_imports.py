@@ -33,3 +33,14 @@ def test_envs_and_policies_are_subpackages() -> None:
     for name in ("envs", "policies"):
         spec = importlib.util.find_spec(name)
         assert spec is None or "site-packages" not in str(spec.origin), spec
+
+
+def test_every_subpackage_is_packaged() -> None:
+    """pyproject.toml lists every package under spnets_gym/ (a missing one breaks non-editable installs)."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(init.parent.relative_to(root).parts) for init in (root / "spnets_gym").rglob("__init__.py")}
+    assert found <= listed, f"not in pyproject.toml packages: {sorted(found - listed)}"

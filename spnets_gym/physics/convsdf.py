@@ -248,7 +248,7 @@ class SDFCollision(torch.nn.Module):
         batch, count, dim = locs.shape
         distance = scene_sdf(locs, translation, rotation, self.sdfs)  # (B, N)
         near = distance < within
-        slots = int(near.sum(dim=1).max()) if count else 0
+        slots = int(near.sum(dim=1).max()) if count and batch else 0
         normal = torch.zeros_like(locs)
         if slots:
             # The first `slots` particles of each batch element in near-first order: every near particle

@@ -9,7 +9,9 @@ and :func:`pair_scatter_scaled` (``Σ_j s_ij (p_i − p_j)``, the shape of every
 and the ConvSP sum itself, :func:`pair_convolve` (``Σ_j w_ij x_j`` for symmetric weights).
 
 They are adjoint to each other, so each one's backward is the other — gradients are exact and
-twice differentiable. On CPU both run as compiled Numba loops (PyTorch's generic ``index_add`` is
+twice differentiable (so are the fused geometry and scaled scatter). The compiled
+:func:`pair_convolve` is differentiable once (a second derivative raises; its PyTorch path is not
+limited). On CPU both run as compiled Numba loops (PyTorch's generic ``index_add`` is
 several times slower); elsewhere, or without Numba, plain PyTorch ops are used.
 """
 

@@ -36,8 +36,8 @@ liquid next to walls until the kernel density reaches ρ₀ (a resting 1k-partic
 its volume). The solid is treated as a half-space of rest liquid: ``ρ_i += ρ₀ f(s/h)`` with the closed
 form ``f(σ) = (1 − 30 G(σ))/2``, ``G(σ) = σ/12 − σ³/6 + σ⁴/6 − σ⁵/20`` (the share of ``∫W_ρ`` beyond a
 plane at distance σh), and the wall pushes back with the mirrored pressure
-``δp_i = 2 ω_i (−∂ρ_wall/∂s) ∇s``. Exact for planar walls thicker than h; an approximation near thin
-walls and corners.
+``δp_i = 2 ω_i (−∂ρ_wall/∂s) ∇s``. Exact for planar walls thicker than h in 3-D; an approximation near
+thin walls and corners; not applied in 2-D (the share there is another function).
 
 A term that is switched off in :class:`PhysicsTerms`, or whose λ is 0 when the network is built, is not
 computed at all (:attr:`SPNet.active_terms`).
@@ -118,7 +118,7 @@ class SPNetConfig:
             thinner than one step's travel. Pick it so that a sub-step moves less than half the
             thinnest wall; 1 = the paper's single resolution per solver pass.
         boundary_density: solid objects contribute the density of the liquid they displace, and push
-            back with the mirrored pressure (see module docs); needs pressure and collisions.
+            back with the mirrored pressure (see module docs); needs pressure, collisions and D = 3.
     """
 
     smoothing_radius: float = 0.1
@@ -156,10 +156,14 @@ class SPNetConfig:
             raise ValueError(f"SPNetConfig.gravity must be 2 or 3 finite numbers, got {self.gravity}")
         if not 0.0 < self.rest_fraction < 1.0:
             raise ValueError(f"SPNetConfig.rest_fraction must lie in (0, 1), got {self.rest_fraction}")
-        for name in ("relaxation", "viscosity_limit", "max_speed", "correction_limit"):
+        for name in ("relaxation", "viscosity_limit"):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"SPNetConfig.{name} must be None or a finite number >= 0, got {value}")
+        for name in ("max_speed", "correction_limit"):  # 0 would divide 0 by 0; None switches them off
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"SPNetConfig.{name} must be None or a finite number > 0, got {value}")
         if not (math.isfinite(self.collision_margin) and self.collision_margin >= 0):
             raise ValueError(f"SPNetConfig.collision_margin must be finite and >= 0, got {self.collision_margin}")
         if self.particle_spacing >= self.smoothing_radius:
@@ -297,8 +301,8 @@ class SPNet(nn.Module):
         active = {name for name in FluidParams.names if getattr(terms, name) and values[name] != 0.0}
         if self.collision is not None:
             active.add("collisions")
-            if config.boundary_density and "pressure" in active:
-                active.add("boundary_density")
+            if config.boundary_density and "pressure" in active and config.dim == 3:
+                active.add("boundary_density")  # the closed-form half-space share is the 3-D one
         self.active_terms: frozenset[str] = frozenset(active)
 
     # ------------------------------------------------------------------ public API
@@ -370,6 +374,11 @@ class SPNet(nn.Module):
         dim = self.config.dim
         if positions.dim() != 3 or positions.shape[-1] != dim:
             raise ValueError(f"positions must have shape (B, N, {dim}); got {tuple(positions.shape)}")
+        if positions.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"positions must be float32 or float64, got {positions.dtype}")
+        for name, tensor in (("velocities", velocities), ("translation", translation), ("rotation", rotation)):
+            if tensor is not None and tensor.dtype != positions.dtype:
+                raise ValueError(f"{name} must have the dtype of positions ({positions.dtype}), got {tensor.dtype}")
         if velocities.shape != positions.shape:
             raise ValueError(f"velocities must have the shape of positions {tuple(positions.shape)}; "
                              f"got {tuple(velocities.shape)}")
@@ -377,6 +386,8 @@ class SPNet(nn.Module):
             raise ValueError("this SPNet has objects: pass their translation (B, M, D) and rotation every step")
         if (previous_translation is None) != (previous_rotation is None):
             raise ValueError("pass both previous_translation and previous_rotation, or neither")
+        if previous_translation is not None and (translation is None or rotation is None):
+            raise ValueError("previous poses need the current translation and rotation too")
         if previous_translation is not None and (previous_translation.shape != translation.shape
                                                  or previous_rotation.shape != rotation.shape):
             raise ValueError("previous poses must have the shapes of the current ones: "
@@ -424,7 +435,7 @@ class SPNet(nn.Module):
             speed = velocities.norm(dim=-1, keepdim=True)
             velocities = velocities * (cfg.max_speed / speed.clamp_min(cfg.max_speed))
         predicted = positions + dt * velocities
-        if count == 0:
+        if count == 0 or batch_size == 0:
             return predicted, velocities
         if self.collision is not None and (cfg.collision_substeps > 1 or previous_translation is not None):
             predicted = self._sweep(positions, predicted, translation, rotation, previous_translation,

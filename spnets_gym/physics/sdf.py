@@ -396,8 +396,13 @@ class RevolvedSDF(SDF):
     def __init__(self, profile: Sequence[Sequence[float]] | np.ndarray | Tensor) -> None:
         super().__init__(3)
         vertices = torch.as_tensor(np.asarray(profile, dtype=np.float64))  # float64: exact until use
-        if vertices.dim() != 2 or vertices.shape[1] != 2 or vertices.shape[0] < 3:
+        if vertices.dim() != 2 or vertices.shape[1] != 2:
             raise ValueError(f"profile must be a (K >= 3, 2) array of (r, y) vertices; got {tuple(vertices.shape)}")
+        # Repeated consecutive vertices (e.g. a closing copy of the first) would give zero-length edges.
+        keep = (vertices - torch.roll(vertices, 1, dims=0)).abs().amax(dim=1) > 0
+        vertices = vertices[keep]
+        if vertices.shape[0] < 3:
+            raise ValueError(f"profile needs at least 3 distinct vertices; got {int(keep.sum())}")
         if not bool(torch.isfinite(vertices).all()) or bool((vertices[:, 0] < 0).any()):
             raise ValueError("profile vertices must be finite with r >= 0")
         following = torch.roll(vertices, -1, dims=0)

@@ -288,3 +288,24 @@ def test_moving_wall_sweeps_particles_along() -> None:
     assert bool((new_p[0, :, 0] >= 0.28 + 0.005 - 1e-6).all())  # ahead of the slab's front face
     with pytest.raises(ValueError, match="previous"):
         net(positions, velocities, end, rotation, previous_translation=start)
+
+
+def test_degenerate_settings_and_batches() -> None:
+    """Zero caps are rejected; an empty batch with objects steps; half precision and mixed dtypes are rejected."""
+    with pytest.raises(ValueError, match="correction_limit"):
+        SPNetConfig(correction_limit=0.0)
+    with pytest.raises(ValueError, match="max_speed"):
+        SPNetConfig(max_speed=0.0)
+    sdf, translation, rotation = container((0.4, 0.4, 0.4))
+    net = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE), sdfs=[sdf])
+    empty = torch.zeros(0, 5, 3, dtype=DTYPE)
+    new_p, _ = net(empty, empty, translation[:0], rotation[:0])
+    assert new_p.shape == (0, 5, 3)
+    p = torch.full((1, 4, 3), 0.2, dtype=DTYPE)
+    with pytest.raises(ValueError, match="float32 or float64"):
+        net(p.half(), p.half(), translation.half(), rotation.half())
+    with pytest.raises(ValueError, match="translation must have the dtype"):
+        net(p, p, translation.float(), rotation)
+    plain = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE))
+    with pytest.raises(ValueError, match="current translation"):
+        plain(p, p, previous_translation=translation, previous_rotation=rotation)

@@ -355,3 +355,16 @@ def test_union_open_box_signs_and_exterior_distance():
     torch.testing.assert_close(values[3:], torch.tensor([0.05, 0.14], dtype=DTYPE), atol=1e-12, rtol=0)
     with pytest.raises(ValueError, match="wall"):
         geometry.open_box_sdf(wall=0.0)
+
+
+def test_revolved_sdf_ignores_repeated_vertices():
+    """A closing copy of the first vertex (a zero-length edge) changes nothing; too few vertices raise."""
+    from spnets_gym import geometry
+    from spnets_gym.physics.sdf import RevolvedSDF
+
+    profile = geometry.cup_profile()
+    closed = np.concatenate([profile, profile[:1]])
+    points = torch.tensor([[0.0, 0.05, 0.0], [0.044, 0.05, 0.0]], dtype=DTYPE)
+    torch.testing.assert_close(RevolvedSDF(closed)(points), RevolvedSDF(profile)(points))
+    with pytest.raises(ValueError, match="distinct"):
+        RevolvedSDF([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0]])
