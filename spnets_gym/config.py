@@ -13,11 +13,11 @@ import math
 import types
 import typing
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "from_dict", "load_yaml", "to_dict"]
+__all__ = ["ConfigError", "from_dict", "load_yaml", "to_dict", "require_numbers"]
 
 T = TypeVar("T")
 
@@ -129,3 +129,19 @@ def to_dict(config: Any) -> dict[str, Any]:
             return {k: plain(v) for k, v in value.items()}
         return value
     return plain(dataclasses.asdict(config))
+
+
+def require_numbers(config: Any, names: Sequence[str], *, minimum: float | None = None, strict: bool = False) -> None:
+    """Check that each field ``names`` of ``config`` is a finite number (``> minimum`` if ``strict``, else ``>=``).
+
+    For ``__post_init__`` range checks; raises ``ValueError("<Class>.<field> must be ...")``.
+    """
+    owner = type(config).__name__
+    for name in names:
+        value = getattr(config, name)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if ok and minimum is not None:
+            ok = value > minimum if strict else value >= minimum
+        if not ok:
+            bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum:g}"
+            raise ValueError(f"{owner}.{name} must be a finite number{bound}, got {value!r}")

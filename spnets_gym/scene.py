@@ -16,7 +16,6 @@ The same state, step and :meth:`Scene.loss` are meant to serve Gymnasium environ
 from __future__ import annotations
 
 import abc
-import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
@@ -26,6 +25,7 @@ import trimesh
 from torch import Tensor, nn
 
 from spnets_gym.camera import CameraConfig, PinholeCamera
+from spnets_gym.config import require_numbers
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import quaternion_to_matrix
@@ -56,10 +56,7 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.spacing) and self.spacing > 0):
-            raise ValueError(f"spacing must be a finite number > 0, got {self.spacing}")
-        if not (math.isfinite(self.resolution) and self.resolution > 0):
-            raise ValueError(f"resolution must be a finite number > 0, got {self.resolution}")
+        require_numbers(self, ("spacing", "resolution"), minimum=0.0, strict=True)
         if not isinstance(self.episode_steps, int) or self.episode_steps < 1:
             raise ValueError(f"episode_steps must be an integer >= 1, got {self.episode_steps!r}")
         if self.physics.dim != 3:

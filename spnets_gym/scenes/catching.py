@@ -16,6 +16,7 @@ from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import BoxSDF, RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, world_to_local
+from spnets_gym.config import require_numbers
 from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
 
 __all__ = ["CatchingConfig", "CatchingScene"]
@@ -100,17 +101,9 @@ class CatchingConfig(SceneConfig):
         positive = ("source_inner_radius", "source_height", "source_wall", "target_inner_radius", "target_height",
                     "target_wall", "fill_height", "source_center_height", "max_velocity", "loss_height_scale",
                     "settle_speed", "ground_layer", "tilt_time")
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"CatchingConfig.{name} must be a finite number > 0, got {value}")
-        for name in ("source_speed", "tilt_angle", "rotation_rate", "max_rotation", "jitter"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"CatchingConfig.{name} must be a finite number >= 0, got {value}")
-        for name in ("source_start_x", "target_start_x"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"CatchingConfig.{name} must be finite, got {getattr(self, name)}")
+        require_numbers(self, positive, minimum=0.0, strict=True)
+        require_numbers(self, ("source_speed", "tilt_angle", "rotation_rate", "max_rotation", "jitter"), minimum=0.0)
+        require_numbers(self, ("source_start_x", "target_start_x"))
         for prefix in ("source", "target"):
             radius, wall = getattr(self, f"{prefix}_inner_radius"), getattr(self, f"{prefix}_wall")
             if wall >= radius or wall >= getattr(self, f"{prefix}_height"):

@@ -14,6 +14,7 @@ from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import SDF, BoxSDF, RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, quaternion_to_matrix
+from spnets_gym.config import require_numbers
 from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
 
 __all__ = ["PlateConfig", "PlateScene", "NUM_BOWLS"]
@@ -129,14 +130,8 @@ class PlateConfig(SceneConfig):
         super().__post_init__()
         positive = ("plate_radius", "plate_thickness", "plate_height", "bowl_ring_radius", "bowl_inner_radius",
                     "bowl_depth", "bowl_wall", "settle_speed", "script_hold_time", "script_gain", "script_rest_time")
-        for name in positive:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"PlateConfig.{name} must be a finite number > 0, got {value!r}")
-        for name in ("plate_rim_height", "jitter", "script_dip_angle"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"PlateConfig.{name} must be a finite number >= 0, got {value!r}")
+        require_numbers(self, positive, minimum=0.0, strict=True)
+        require_numbers(self, ("plate_rim_height", "jitter", "script_dip_angle"), minimum=0.0)
         if self.jitter >= 0.5:
             raise ValueError(f"PlateConfig.jitter must be < 0.5 (a fraction of the spacing), got {self.jitter}")
         if self.plate_thickness >= self.plate_radius:

@@ -15,6 +15,7 @@ from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import BoxSDF, RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, quaternion_to_matrix, world_to_local
+from spnets_gym.config import require_numbers
 from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
 
 __all__ = ["PouringConfig", "PouringScene"]
@@ -85,14 +86,8 @@ class PouringConfig(SceneConfig):
         positive = ("cup_inner_radius", "cup_height", "cup_wall", "cup_floor", "cup_elevation", "bowl_inner_radius",
                     "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "settle_speed", "upright_angle",
                     "scripted_rate")
-        for name in positive:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"PouringConfig.{name} must be a finite number > 0, got {value!r}")
-        for name in ("bowl_x", "jitter", "target_grams_min", "target_grams_max", "scripted_lead_grams"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise ValueError(f"PouringConfig.{name} must be a finite number, got {value!r}")
+        require_numbers(self, positive, minimum=0.0, strict=True)
+        require_numbers(self, ("bowl_x", "jitter", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
         if not 0 <= self.jitter < 0.5:
             raise ValueError(f"PouringConfig.jitter must lie in [0, 0.5), got {self.jitter}")
         if self.cup_wall >= self.cup_inner_radius:
