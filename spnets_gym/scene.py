@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from spnets_gym.camera import CameraConfig, PinholeCamera
 from spnets_gym.config import require_numbers
+from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import quaternion_to_matrix
@@ -253,6 +254,10 @@ class Scene(nn.Module, abc.ABC):
             state = self.step(state, control, checkpoint=checkpoint)
             states.append(state)
         return states
+
+    def object_distance(self, state: SceneState) -> Tensor:
+        """Signed distance ``(B, N)`` [m] of every particle to the nearest object (negative: inside a wall)."""
+        return scene_sdf(state.positions, state.translation, state.rotation, [obj.sdf for obj in self.objects])
 
     def observe(self, state: SceneState, *, radius_px: float = 1.0) -> Tensor:
         """Binary liquid labels ``(B, H, W)`` bool through the scene camera."""

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from spnets_gym.config import ConfigError
-from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.scenes import load_scene_config, make_scene
 from spnets_gym.scenes.catching import CatchingConfig, CatchingScene
 
@@ -30,11 +29,6 @@ def tiny_config(**overrides) -> CatchingConfig:
 
 
 
-def scene_distance(scene: CatchingScene, state) -> torch.Tensor:
-    """Signed distance ``(B, N)`` of every particle to the nearest object (negative = inside a wall)."""
-    return scene_sdf(state.positions, state.translation, state.rotation, [o.sdf for o in scene.objects])
-
-
 def test_scripted_run_conserves_particles_and_never_enters_walls():
     """A scripted 100-step pour stays finite, keeps every particle, never puts one inside a wall, and catches."""
     scene = CatchingScene(tiny_config())
@@ -47,7 +41,7 @@ def test_scripted_run_conserves_particles_and_never_enters_walls():
             state = scene.step(state, scene.scripted_control(state))
             assert torch.isfinite(state.positions).all() and torch.isfinite(state.velocities).all()
             assert state.positions.shape == (1, count, 3)
-            worst = min(worst, float(scene_distance(scene, state).min()))
+            worst = min(worst, float(scene.object_distance(state).min()))
     assert worst > -1e-4, f"a particle is {-worst:.2e} m inside a wall"
     metrics = scene.metrics(state)
     assert float(metrics["fraction_in_source"][0]) == 0.0

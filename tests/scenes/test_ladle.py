@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from spnets_gym.config import ConfigError
-from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import local_to_world
 from spnets_gym.scenes import load_scene_config, make_scene
@@ -32,12 +31,6 @@ def small_config(**overrides) -> LadleConfig:
     return LadleConfig(**values)
 
 
-def min_wall_distance(scene: LadleScene, state) -> float:
-    """Smallest SDF over all objects and particles [m] (negative = inside a wall)."""
-    return float(scene_sdf(state.positions, state.translation, state.rotation,
-                           [obj.sdf for obj in scene.objects]).min())
-
-
 def test_scripted_run_keeps_particles_out_of_walls() -> None:
     """The compressed script (150 steps, 180 particles): no NaN, count kept, no particle inside the tank or ladle."""
     torch.manual_seed(0)
@@ -53,7 +46,7 @@ def test_scripted_run_keeps_particles_out_of_walls() -> None:
             if step % 3 == 0:
                 assert bool(torch.isfinite(state.positions).all())
                 assert state.positions.shape[1] == count
-                assert min_wall_distance(scene, state) > -2e-3, f"particle inside a wall at step {step + 1}"
+                assert float(scene.object_distance(state).min()) > -2e-3, f"particle inside a wall at step {step + 1}"
     assert bool(scene.terminated(state).all())
     metrics = scene.metrics(state)
     grams = count * scene.particle_mass * 1000.0

@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from spnets_gym.config import ConfigError
-from spnets_gym.physics.transforms import world_to_local
 from spnets_gym.scene import SceneState
 from spnets_gym.scenes import load_scene_config, make_scene
 from spnets_gym.scenes.plate import NUM_BOWLS, PlateConfig, PlateScene
@@ -20,11 +19,6 @@ YAML = Path(__file__).resolve().parents[2] / "configs" / "scenes" / "plate.yaml"
 
 def _scene(dtype=torch.float64, **overrides) -> PlateScene:
     return PlateScene(PlateConfig(**overrides), dtype=dtype)
-
-
-def _min_object_sdf(scene: PlateScene, state: SceneState) -> float:
-    local = world_to_local(state.positions, state.translation, state.rotation)
-    return min(float(obj.sdf(local[:, m]).min()) for m, obj in enumerate(scene.objects))
 
 
 def test_scripted_run_conserves_particles_and_never_enters_a_wall():
@@ -40,7 +34,7 @@ def test_scripted_run_conserves_particles_and_never_enters_a_wall():
             state = scene.step(state, scene.scripted_control(state))
             assert state.positions.shape == (2, count, 3)
             assert bool(torch.isfinite(state.positions).all()) and bool(torch.isfinite(state.velocities).all())
-            worst = min(worst, _min_object_sdf(scene, state))
+            worst = min(worst, float(scene.object_distance(state).min()))
     assert worst > -2e-3, f"a particle is {-worst:.4f} m inside a wall"
     metrics = scene.metrics(state)
     assert float(metrics["fraction_on_plate"].max()) < 0.5  # the tilt moved most liquid off the plate
