@@ -86,7 +86,7 @@ class SceneObject:
 
 @dataclass(frozen=True)
 class SceneState:
-    """A batch of B scene states (tensors; ``time`` is shared by the batch).
+    """A batch of B scene states.
 
     Attributes:
         positions: ``(B, N, 3)`` [m] particle positions.
@@ -94,7 +94,9 @@ class SceneState:
         controlled: ``(B, C)`` the controlled coordinates (integrated controls; units per scene).
         translation: ``(B, M, 3)`` [m] object positions at this time.
         rotation: ``(B, M, 4)`` object orientations (quaternions w, x, y, z).
-        step: steps taken since the initial state.
+        step: steps taken since the initial state: an ``int`` shared by the batch, or a ``(B,)`` long
+            tensor when the elements are at different times (a vector env after an autoreset, frames
+            sampled from a sequence). The time is ``step × timestep``.
         variation: per-batch task variation, e.g. ``{"target_bowl": (B,) long}``.
     """
 
@@ -103,7 +105,7 @@ class SceneState:
     controlled: Tensor
     translation: Tensor
     rotation: Tensor
-    step: int = 0
+    step: int | Tensor = 0
     variation: Mapping[str, Tensor] = field(default_factory=dict)
 
     @property
@@ -119,17 +121,27 @@ class SceneState:
 
     def index(self, items: Tensor | slice | Sequence[int]) -> "SceneState":
         """The batch elements ``items`` as a new state."""
+        step = self.step[items] if isinstance(self.step, Tensor) else self.step
         return replace(self, positions=self.positions[items], velocities=self.velocities[items],
                        controlled=self.controlled[items], translation=self.translation[items],
-                       rotation=self.rotation[items], variation={k: v[items] for k, v in self.variation.items()})
+                       rotation=self.rotation[items], step=step,
+                       variation={k: v[items] for k, v in self.variation.items()})
+
+    def steps(self) -> Tensor:
+        """The step of every element, ``(B,)`` long (whether ``step`` is shared or per element)."""
+        if isinstance(self.step, Tensor):
+            return self.step
+        return torch.full((self.batch_size,), self.step, dtype=torch.long, device=self.positions.device)
 
     @staticmethod
     def concatenate(states: Sequence["SceneState"]) -> "SceneState":
-        """Stack single states (same step and variation keys) into one batch."""
+        """Stack states (same variation keys) into one batch; different steps give a per-element ``step``."""
         first = states[0]
         cat = lambda name: torch.cat([getattr(s, name) for s in states])  # noqa: E731
+        shared = all(not isinstance(s.step, Tensor) and s.step == first.step for s in states)
+        step = first.step if shared else torch.cat([s.steps() for s in states])
         return replace(first, positions=cat("positions"), velocities=cat("velocities"), controlled=cat("controlled"),
-                       translation=cat("translation"), rotation=cat("rotation"),
+                       translation=cat("translation"), rotation=cat("rotation"), step=step,
                        variation={k: torch.cat([s.variation[k] for s in states]) for k in first.variation})
 
 
@@ -176,10 +188,12 @@ class Scene(nn.Module, abc.ABC):
         """The initial state of ``batch_size`` copies; ``variation`` fixes the task (else sampled)."""
 
     @abc.abstractmethod
-    def object_poses(self, controlled: Tensor, time: float, variation: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def object_poses(self, controlled: Tensor, time: float | Tensor,
+                     variation: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Poses ``(B, M, 3)``, ``(B, M, 4)`` of every object for controlled coordinates ``(B, C)`` at ``time`` [s].
 
-        ``variation`` is the state's per-batch task variation (scripted objects may depend on it).
+        ``time`` is a float shared by the batch or a ``(B,)`` tensor (see :attr:`SceneState.step`);
+        ``variation`` is the state's per-batch task variation (scripted objects may depend on both).
         """
 
     @abc.abstractmethod
@@ -225,11 +239,20 @@ class Scene(nn.Module, abc.ABC):
         if not bool(torch.isfinite(control).all()):
             raise ValueError(f"{self.name}: control contains NaN or inf: {control.detach().cpu().tolist()}")
 
+    def time(self, state: SceneState) -> float | Tensor:
+        """The state's time [s]: a float, or ``(B,)`` float64 when the elements' steps differ."""
+        return self._step_time(state.step)
+
+    def _step_time(self, step: int | Tensor) -> float | Tensor:
+        if isinstance(step, Tensor):
+            return step.to(torch.float64) * self.timestep
+        return step * self.timestep
+
     def make_state(self, positions: Tensor, controlled: Tensor, *, variation: Mapping[str, Tensor] | None = None,
-                   velocities: Tensor | None = None, step: int = 0) -> SceneState:
+                   velocities: Tensor | None = None, step: int | Tensor = 0) -> SceneState:
         """A state with object poses filled in from ``controlled`` at the step's time."""
         variation = dict(variation or {})
-        translation, rotation = self.object_poses(controlled, step * self.timestep, variation)
+        translation, rotation = self.object_poses(controlled, self._step_time(step), variation)
         return SceneState(positions=positions, velocities=torch.zeros_like(positions) if velocities is None else velocities,
                           controlled=controlled, translation=translation, rotation=rotation, step=step,
                           variation=variation)
@@ -238,7 +261,7 @@ class Scene(nn.Module, abc.ABC):
         """Advance by one timestep under velocity controls ``(B, C)`` (units per second); differentiable."""
         self.check_control(control, state.batch_size)
         controlled = state.controlled + self.timestep * control
-        translation, rotation = self.object_poses(controlled, (state.step + 1) * self.timestep, state.variation)
+        translation, rotation = self.object_poses(controlled, self._step_time(state.step + 1), state.variation)
         positions, velocities = self.spnet(state.positions, state.velocities, translation, rotation,
                                            previous_translation=state.translation, previous_rotation=state.rotation,
                                            checkpoint=checkpoint)

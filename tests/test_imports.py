@@ -6,17 +6,44 @@ import subprocess
 import sys
 
 
-def test_physics_imports_neither_gymnasium_nor_sb3() -> None:
-    """The physics core and the scenes (imported and used) load neither gymnasium nor stable_baselines3."""
+CORE_MODULES = ("physics", "scenes", "scene.py", "camera.py", "geometry.py", "config.py", "render.py", "simulate.py")
+RL_LIBRARIES = ("gymnasium", "gym", "stable_baselines3")
+
+
+def _imported_roots(path) -> set[str]:
+    import ast
+
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            roots.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            roots.add(node.module.split(".")[0])
+    return roots
+
+
+def test_core_modules_import_no_rl_library() -> None:
+    """The physics core, the scenes and their helpers never import gymnasium or stable_baselines3."""
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "spnets_gym"
+    files = [f for name in CORE_MODULES for f in ((package / name).rglob("*.py") if (package / name).is_dir()
+                                                   else [package / name])]
+    assert len(files) > 10
+    offenders = {str(f.relative_to(package)): sorted(_imported_roots(f) & set(RL_LIBRARIES)) for f in files}
+    assert not {k: v for k, v in offenders.items() if v}
+
+
+def test_core_runs_without_rl_libraries() -> None:
+    """With gymnasium and SB3 unimportable, the core and the scenes still import and run (registration is skipped)."""
     code = (
-        "import sys, torch, spnets_gym.physics as p\n"
-        "import spnets_gym.scene, spnets_gym.camera, spnets_gym.geometry\n"
+        "import sys\n"
+        "for name in ('gymnasium', 'stable_baselines3'): sys.modules[name] = None\n"
+        "import torch, spnets_gym.physics as p\n"
         "from spnets_gym.scenes import make_scene\n"
         "net = p.SPNet()\n"
         "net(torch.zeros(1, 8, 3), torch.zeros(1, 8, 3))\n"
         "make_scene('pouring')\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('gymnasium', 'gym', 'stable_baselines3')]\n"
-        "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -222,25 +222,25 @@ class CatchingScene(Scene):
         ]
 
     # ------------------------------------------------------------------ script
-    def source_angle(self, time: float, rotation_sense: Tensor) -> Tensor:
-        """The source cup's tilt about z ``(B,)`` [rad] at ``time`` (positive = CCW)."""
+    def source_angle(self, time: float | Tensor, rotation_sense: Tensor) -> Tensor:
+        """The source cup's tilt about z ``(B,)`` [rad] at ``time`` [s] (a float or ``(B,)``; positive = CCW)."""
         c = self.config
-        if time <= c.tilt_time:
-            angle = c.tilt_angle * max(time, 0.0) / c.tilt_time
-        else:
-            angle = min(c.tilt_angle + c.rotation_rate * (time - c.tilt_time), c.max_rotation)
-        return rotation_sense.to(self.dtype) * angle
+        t = torch.as_tensor(time, dtype=torch.float64).to(rotation_sense.device)
+        ramp = c.tilt_angle * t.clamp_min(0.0) / c.tilt_time
+        turning = (c.tilt_angle + c.rotation_rate * (t - c.tilt_time)).clamp_max(c.max_rotation)
+        angle = torch.where(t <= c.tilt_time, ramp, turning)
+        return rotation_sense.to(self.dtype) * angle.to(self.dtype)
 
-    def source_x(self, time: float, initial_direction: Tensor, switch_time: Tensor) -> Tensor:
-        """The source cup's x ``(B,)`` [m] at ``time``: out at ``source_speed``, back after ``switch_time``."""
+    def source_x(self, time: float | Tensor, initial_direction: Tensor, switch_time: Tensor) -> Tensor:
+        """The source cup's x ``(B,)`` [m] at ``time`` [s]: out at ``source_speed``, back after ``switch_time``."""
         c = self.config
-        t = torch.full_like(switch_time, float(time))
+        t = torch.as_tensor(time, dtype=switch_time.dtype).to(switch_time.device).expand_as(switch_time)
         travelled = torch.minimum(t, switch_time) - torch.clamp(t - switch_time, min=0.0)
         return c.source_start_x + c.source_speed * initial_direction.to(self.dtype) * travelled
 
-    def object_poses(self, controlled: Tensor, time: float,
+    def object_poses(self, controlled: Tensor, time: float | Tensor,
                      variation: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Poses ``(B, 3, 3)``, ``(B, 3, 4)`` of source cup, target cup and ground at ``time`` [s]."""
+        """Poses ``(B, 3, 3)``, ``(B, 3, 4)`` of source cup, target cup and ground at ``time`` [s] (float or ``(B,)``)."""
         c = self.config
         batch = controlled.shape[0]
         dtype, device = controlled.dtype, controlled.device
@@ -426,8 +426,7 @@ class CatchingScene(Scene):
             total = weight.sum(-1)
             aim_fall = (weight * landing).sum(-1) / total.clamp_min(1e-30)
             # Nothing in the air: aim under the source cup's pouring lip (the rim point lowest in y).
-            time = state.step * self.timestep
-            angle = self.source_angle(time, state.variation["rotation_sense"])
+            angle = self.source_angle(self.time(state), state.variation["rotation_sense"])
             source_x = state.translation[:, 0, 0] - 0.5 * c.source_height * torch.sin(angle)
             lip_x = source_x - torch.sign(angle) * c.source_inner_radius * torch.cos(angle) \
                 - c.source_height * 0.5 * torch.sin(angle)

@@ -349,19 +349,27 @@ class LadleScene(Scene):
                 return x, y, math.radians(tilt)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def object_poses(self, controlled: Tensor, time: float,
+    def object_poses(self, controlled: Tensor, time: float | Tensor,
                      variation: Mapping[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
-        """Tank at the origin; ladle from the script, tilted about z through its bowl's centre."""
+        """Tank at the origin; ladle from the script, tilted about z through its bowl's centre.
+
+        ``time`` [s] is a float or a ``(B,)`` tensor (one keyframe lookup per element: B is small).
+        """
         batch = controlled.shape[0]
-        x, bottom, tilt = self.ladle_keyframe(time)
+        if isinstance(time, Tensor):
+            keys = torch.tensor([self.ladle_keyframe(t) for t in time.expand(batch).tolist()], dtype=torch.float64)
+        else:
+            keys = torch.tensor([self.ladle_keyframe(time)], dtype=torch.float64).expand(batch, 3)
+        x, bottom, tilt = keys.unbind(-1)
         c = self._bowl_centre
+        zeros = torch.zeros_like(x)
         # Pivot P = (x, bottom + c, 0) stays fixed under the tilt: t = P − R(tilt)·(0, c, 0).
-        translation = torch.tensor([[0.0, 0.0, 0.0],
-                                    [x + c * math.sin(tilt), bottom + c - c * math.cos(tilt), 0.0]],
-                                   dtype=self.dtype, device=self.device)
-        axis_angle = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, tilt]], dtype=self.dtype, device=self.device)
+        ladle_t = torch.stack([x + c * torch.sin(tilt), bottom + c - c * torch.cos(tilt), zeros], dim=-1)
+        translation = torch.stack([torch.zeros_like(ladle_t), ladle_t], dim=1)
+        axis_angle = torch.stack([torch.zeros_like(ladle_t), torch.stack([zeros, zeros, tilt], dim=-1)], dim=1)
         rotation = axis_angle_to_quaternion(axis_angle)
-        return translation.expand(batch, 2, 3), rotation.expand(batch, 2, 4)
+        return (translation.to(dtype=self.dtype, device=self.device),
+                rotation.to(dtype=self.dtype, device=self.device))
 
     # ---------------------------------------------------------------- state
     def _check_variation(self, variation: Mapping[str, Any] | None) -> None:
@@ -435,5 +443,4 @@ class LadleScene(Scene):
 
     def terminated(self, state: SceneState) -> Tensor:
         """True once the script has run out (``step >= episode_steps``)."""
-        done = state.step >= self.config.episode_steps
-        return torch.full((state.batch_size,), done, dtype=torch.bool, device=self.device)
+        return state.steps().to(self.device) >= self.config.episode_steps

@@ -409,19 +409,18 @@ class PlateScene(Scene):
     def scripted_control(self, state: SceneState) -> Tensor:
         """Dip towards the target bowl, hold ``script_hold_time``, return upright (P-tracking, clipped)."""
         cfg = self.config
-        time = state.step * self.timestep
+        time = torch.as_tensor(self.time(state), dtype=torch.float64).expand(state.batch_size)
         limit = self.control_limits[0]
         ramp = cfg.script_dip_angle / limit  # time to reach the dip at full rate
         # One cycle: dip (ramp), hold, return upright (ramp), rest; repeated until the plate is empty.
         period = 2.0 * ramp + cfg.script_hold_time + cfg.script_rest_time
-        phase = math.fmod(time + 1e-9, period)
-        if phase < ramp:
-            angle = min(limit * (phase + self.timestep), cfg.script_dip_angle)
-        elif phase < ramp + cfg.script_hold_time:
-            angle = cfg.script_dip_angle
-        else:
-            angle = 0.0
+        phase = torch.fmod(time + 1e-9, period)
+        dipping = (limit * (phase + self.timestep)).clamp_max(cfg.script_dip_angle)
+        holding = torch.full_like(phase, cfg.script_dip_angle)
+        angle = torch.where(phase < ramp, dipping, torch.where(phase < ramp + cfg.script_hold_time, holding,
+                                                                torch.zeros_like(phase)))
+        angle = angle.to(device=self.device, dtype=self.dtype)
         phi = 2.0 * math.pi * state.variation["target_bowl"].to(self.dtype) / NUM_BOWLS
-        desired = angle * torch.stack([torch.sin(phi), -torch.cos(phi)], dim=-1)  # (B, 2) = (θx, θz)
+        desired = angle[:, None] * torch.stack([torch.sin(phi), -torch.cos(phi)], dim=-1)  # (B, 2) = (θx, θz)
         control = cfg.script_gain * (desired - state.controlled.detach())
         return control.clamp(-limit, limit)

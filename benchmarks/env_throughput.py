@@ -1,0 +1,95 @@
+#!/usr/bin/env python
+"""Env steps per second of every registered id: the single env and the batched vector env (B = 1, 4, 16).
+
+    python benchmarks/env_throughput.py [--ids SPNets/Plate-v0 ...] [--batches 1 4 16] [--steps 20]
+                                        [--obs-mode pixels] [--threads 2] [--json PATH]
+
+"env steps/s" counts every copy: a vector step with B copies is B env steps. Random actions, the
+default configs, float32, no gradients, after ``--warmup`` steps; ``time.perf_counter`` around
+``step`` only (observations, rewards and infos included). Episodes that end are reset (not timed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _time_single(env_id: str, obs_mode: str, steps: int, warmup: int) -> float:
+    import gymnasium as gym
+
+    env = gym.make(env_id, obs_mode=obs_mode)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    elapsed = 0.0
+    for k in range(warmup + steps):
+        action = env.action_space.sample()
+        started = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        if k >= warmup:
+            elapsed += time.perf_counter() - started
+        if terminated or truncated:
+            env.reset()
+    return steps / elapsed
+
+
+def _time_vector(env_id: str, obs_mode: str, batch: int, steps: int, warmup: int) -> float:
+    import gymnasium as gym
+
+    venv = gym.make_vec(env_id, num_envs=batch, vectorization_mode="vector_entry_point", obs_mode=obs_mode)
+    venv.reset(seed=0)
+    venv.action_space.seed(0)
+    elapsed = 0.0
+    for k in range(warmup + steps):
+        actions = venv.action_space.sample()
+        started = time.perf_counter()
+        venv.step(actions)
+        if k >= warmup:
+            elapsed += time.perf_counter() - started
+    return batch * steps / elapsed
+
+
+def main() -> None:
+    import torch
+    from tqdm import tqdm
+
+    import spnets_gym  # noqa: F401  (registers the ids)
+    from spnets_gym.registration import ENV_SPECS
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ids", nargs="+", default=sorted(ENV_SPECS), choices=sorted(ENV_SPECS))
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 4, 16])
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--obs-mode", default="pixels", choices=["pixels", "state", "dict"])
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--json", type=Path, default=ROOT / "results" / "env_throughput.json")
+    args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    jobs = [(env_id, None) for env_id in args.ids] + [(env_id, b) for env_id in args.ids for b in args.batches]
+    records = []
+    for env_id, batch in tqdm(jobs, desc="env throughput", unit="run"):
+        if batch is None:
+            rate = _time_single(env_id, args.obs_mode, args.steps, args.warmup)
+        else:
+            rate = _time_vector(env_id, args.obs_mode, batch, args.steps, args.warmup)
+        records.append({"id": env_id, "kind": "single" if batch is None else "vector", "batch": batch or 1,
+                        "obs_mode": args.obs_mode, "env_steps_per_s": rate, "threads": torch.get_num_threads()})
+    print(f"\n{'id':>20} {'kind':>7} {'B':>3} {'env steps/s':>12} {'ms per vector step':>19}")
+    for r in records:
+        print(f"{r['id']:>20} {r['kind']:>7} {r['batch']:>3} {r['env_steps_per_s']:12.1f} "
+              f"{1000 * r['batch'] / r['env_steps_per_s']:19.1f}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=2))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

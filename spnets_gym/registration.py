@@ -1,0 +1,27 @@
+"""Registration of the Gymnasium environments (run on ``import spnets_gym``).
+
+String entry points keep the import light: torch and the scenes load when an env is made. Gymnasium
+1.x reads no plugin entry point, so ``gym.make("spnets_gym:SPNets/Catching-v0")`` (which imports
+``spnets_gym`` first) or ``import spnets_gym`` before ``gym.make("SPNets/Catching-v0")`` is needed.
+"""
+
+from __future__ import annotations
+
+__all__ = ["ENV_SPECS", "register_envs"]
+
+#: id -> (module:Class, vector module:Class, max_episode_steps = the default config's episode_steps).
+ENV_SPECS: dict[str, tuple[str, str, int]] = {
+    "SPNets/Plate-v0": ("spnets_gym.envs.plate:PlateEnv", "spnets_gym.envs.plate:PlateVectorEnv", 150),
+    "SPNets/Pouring-v0": ("spnets_gym.envs.pouring:PouringEnv", "spnets_gym.envs.pouring:PouringVectorEnv", 360),
+    "SPNets/Catching-v0": ("spnets_gym.envs.catching:CatchingEnv", "spnets_gym.envs.catching:CatchingVectorEnv", 480),
+}
+
+
+def register_envs() -> None:
+    """Register every id of :data:`ENV_SPECS` with Gymnasium (idempotent)."""
+    from gymnasium.envs.registration import register, registry
+
+    for env_id, (entry_point, vector_entry_point, max_episode_steps) in ENV_SPECS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point,
+                     max_episode_steps=max_episode_steps)

@@ -1,0 +1,15 @@
+"""Shared fixtures of the env tests."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Env tests use tiny systems: one torch thread avoids thread start-up costs (restored afterwards)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
