@@ -9,7 +9,6 @@ reward under ``no_grad``.
 from __future__ import annotations
 
 import copy
-import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -18,27 +17,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.envs.task import SceneTask, build_scene
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsEnv"]
-
-
-def _infos(task: SceneTask, state: SceneState, metrics: Mapping[str, Tensor], unstable: Tensor) -> list[dict[str, Any]]:
-    """One info dictionary per batch element: metrics (floats), variation, time, ``sim_unstable``."""
-    values = {name: value.detach().cpu().double().numpy() for name, value in metrics.items()}
-    variation = task.variation_info(state)
-    steps = state.steps().cpu().numpy()
-    flags = unstable.cpu().numpy()
-    infos = []
-    for i in range(state.batch_size):
-        info: dict[str, Any] = {name: float(value[i]) for name, value in values.items()}
-        for key, value in variation.items():
-            info[key] = value[i].item()
-        info["time"] = float(steps[i]) * task.scene.timestep
-        info["sim_unstable"] = bool(flags[i])
-        infos.append(info)
-    return infos
 
 
 class SPNetsEnv(gym.Env):
@@ -66,10 +48,7 @@ class SPNetsEnv(gym.Env):
                  fluid: Mapping[str, float] | None = None, camera_size: tuple[int, int] | None = None,
                  render_size: tuple[int, int] = (480, 360), unstable_penalty: float = 10.0,
                  device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if not math.isfinite(unstable_penalty):
-            raise ValueError(f"unstable_penalty must be finite, got {unstable_penalty!r}")
+        check_env_arguments(render_mode, self.metadata["render_modes"], unstable_penalty)
         scene = build_scene(self.task_class.scene_name, config=config, resolution=resolution, fluid=fluid,
                             camera_size=camera_size, device=device, dtype=dtype)
         self.task = self.task_class(scene, obs_mode=obs_mode)
@@ -102,9 +81,7 @@ class SPNetsEnv(gym.Env):
         the actions, the state and the fluid parameters (``env.unwrapped.scene.spnet.params``). It does
         not touch the env's own state.
         """
-        control = self.action_to_control(action)
-        next_state = self.scene.step(state, control, checkpoint=checkpoint)
-        return next_state, self.task.rewards(next_state, control)
+        return self.task.differentiable_step(state, action, checkpoint=checkpoint)
 
     def set_state(self, state: SceneState) -> None:
         """Continue the episode from ``state`` (``B = 1``), e.g. after planning on a copy."""
@@ -134,7 +111,7 @@ class SPNetsEnv(gym.Env):
         clipped = self.task.check_actions(action, 1, single=True)
         actions = torch.as_tensor(clipped, dtype=self.scene.dtype, device=self.scene.device)
         with torch.no_grad():
-            next_state, reward = self.differentiable_step(self.state, actions)
+            next_state, reward = self.task.differentiable_step(self.state, actions)
         if not bool(self.task.finite(next_state).all()):
             # Keep the last finite state so that the observation stays inside the space.
             self._unstable = True
@@ -165,5 +142,5 @@ class SPNetsEnv(gym.Env):
                     self._last_observation = {key: value[0] for key, value in batched.items()}
                 else:
                     self._last_observation = batched[0]
-            info = _infos(self.task, state, metrics, unstable)[0]
+            info = self.task.infos(state, metrics, unstable.numpy())[0]
         return self._last_observation, info

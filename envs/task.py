@@ -27,7 +27,7 @@ from spnets_gym.physics.transforms import normalize_quaternion
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 from spnets_gym.scenes import load_scene_config, scene_class
 
-__all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene"]
+__all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene", "check_env_arguments", "rows_of"]
 
 #: Observation modes: the paper's camera labels, a state vector, or both in a ``Dict``.
 OBS_MODES = ("pixels", "state", "dict")
@@ -99,6 +99,14 @@ def build_scene(scene: str, *, config: str | Path | Mapping[str, Any] | SceneCon
     if overrides:
         base = from_dict(type(base), _merge(to_dict(base), overrides))
     return scene_class(scene)(base, device=device, dtype=dtype)
+
+
+def check_env_arguments(render_mode: str | None, render_modes: Sequence[str], unstable_penalty: float) -> None:
+    """Raise ``ValueError`` for an unsupported render mode or a non-finite penalty (shared by the envs)."""
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"render_mode must be None or one of {list(render_modes)}, got {render_mode!r}")
+    if not isinstance(unstable_penalty, (int, float)) or not math.isfinite(unstable_penalty):
+        raise ValueError(f"unstable_penalty must be a finite number, got {unstable_penalty!r}")
 
 
 class SceneTask:
@@ -232,10 +240,21 @@ class SceneTask:
             result["state"] = np.clip(vector, space.low, space.high)
         return result if self.obs_mode == "dict" else result[self.obs_mode]
 
-    # ---------------------------------------------------------------- rewards, infos, termination
+    # ---------------------------------------------------------------- dynamics, rewards, infos
     def rewards(self, state: SceneState, control: Tensor) -> Tensor:
         """``(B,)`` rewards: minus the scene's per-step loss (differentiable)."""
         return -self.scene.loss(state, control)
+
+    def differentiable_step(self, state: SceneState, actions: Tensor, *,
+                            checkpoint: bool = False) -> tuple[SceneState, Tensor]:
+        """``(next_state, rewards (B,))`` from a state and actions ``(B, C)`` in ``[-1, 1]``, with autograd.
+
+        What every env's ``step`` computes (under ``no_grad``); gradients flow to the actions, the state
+        and the fluid parameters (``scene.spnet.params``).
+        """
+        control = self.action_to_control(actions)
+        next_state = self.scene.step(state, control, checkpoint=checkpoint)
+        return next_state, self.rewards(next_state, control)
 
     def metrics(self, state: SceneState) -> dict[str, Tensor]:
         """The scene's task metrics ``{name: (B,)}``."""
@@ -247,9 +266,19 @@ class SceneTask:
         return (torch.isfinite(state.positions).flatten(1).all(1) & torch.isfinite(state.velocities).flatten(1).all(1)
                 & torch.isfinite(state.controlled).all(1))
 
-    def variation_info(self, state: SceneState) -> dict[str, np.ndarray]:
-        """The task variation per element as NumPy arrays ``{key: (B,)}``."""
-        return {key: value.detach().cpu().numpy() for key, value in state.variation.items()}
+    def infos(self, state: SceneState, metrics: Mapping[str, Tensor], unstable: np.ndarray) -> list[dict[str, Any]]:
+        """One info dict per element: the metrics (floats), the variation, ``time`` [s] and ``sim_unstable``."""
+        values = {name: value.detach().cpu().double().numpy() for name, value in metrics.items()}
+        variation = {key: value.detach().cpu().numpy() for key, value in state.variation.items()}
+        steps = state.steps().cpu().numpy()
+        infos = []
+        for i in range(state.batch_size):
+            info: dict[str, Any] = {name: float(value[i]) for name, value in values.items()}
+            info.update({key: value[i].item() for key, value in variation.items()})
+            info["time"] = float(steps[i]) * self.scene.timestep
+            info["sim_unstable"] = bool(unstable[i])
+            infos.append(info)
+        return infos
 
     # ---------------------------------------------------------------- resets
     def variation_from_options(self, options: Mapping[str, Any] | None) -> dict[str, Any] | None:

@@ -8,7 +8,6 @@ all copies runs in one call. Copies are independent: copy ``i`` equals a single 
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -20,8 +19,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from spnets_gym.envs.base import _infos
-from spnets_gym.envs.task import SceneTask, build_scene, rows_of
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, rows_of
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsVectorEnv"]
@@ -72,10 +70,7 @@ class SPNetsVectorEnv(VectorEnv):
         mode = AutoresetMode(autoreset_mode)
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED):
             raise ValueError(f"autoreset_mode must be NEXT_STEP or DISABLED, got {mode}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if not math.isfinite(unstable_penalty):
-            raise ValueError(f"unstable_penalty must be finite, got {unstable_penalty!r}")
+        check_env_arguments(render_mode, self.metadata["render_modes"], unstable_penalty)
         scene = build_scene(self.task_class.scene_name, config=config, resolution=resolution, fluid=fluid,
                             camera_size=camera_size, device=device, dtype=dtype)
         self.task = self.task_class(scene, obs_mode=obs_mode)
@@ -110,9 +105,7 @@ class SPNetsVectorEnv(VectorEnv):
     def differentiable_step(self, state: SceneState, action: torch.Tensor, *,
                             checkpoint: bool = False) -> tuple[SceneState, torch.Tensor]:
         """``(next_state, reward (B,))`` with autograd, as :meth:`SPNetsEnv.differentiable_step`."""
-        control = self.task.action_to_control(action)
-        next_state = self.scene.step(state, control, checkpoint=checkpoint)
-        return next_state, self.task.rewards(next_state, control)
+        return self.task.differentiable_step(state, action, checkpoint=checkpoint)
 
     # ---------------------------------------------------------------- Gymnasium API
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
@@ -153,7 +146,7 @@ class SPNetsVectorEnv(VectorEnv):
         clipped = self.task.check_actions(actions, self.num_envs, single=False)
         actions_t = torch.as_tensor(clipped, dtype=self.scene.dtype, device=self.scene.device)
         with torch.no_grad():
-            next_state, rewards_t = self.differentiable_step(self.state, actions_t)
+            next_state, rewards_t = self.task.differentiable_step(self.state, actions_t)
             finite = self.task.finite(next_state).cpu().numpy()
             terminated = self.scene.terminated(next_state).cpu().numpy()
         rewards = rewards_t.detach().cpu().double().numpy()
@@ -204,7 +197,7 @@ class SPNetsVectorEnv(VectorEnv):
         with torch.no_grad():
             metrics = self.task.metrics(state)
             observations = self.task.observations(state, metrics, self._actions)
-            infos = _infos(self.task, state, metrics, torch.as_tensor(self._unstable))
+            infos = self.task.infos(state, metrics, self._unstable)
         return observations, _stack_infos(infos)
 
 

@@ -27,3 +27,13 @@ def test_readme_scene_example_runs() -> None:
     namespace: dict = {}
     exec(compile(blocks[1], str(README), "exec"), namespace)
     assert torch.isfinite(namespace["controls"].grad).all()
+
+
+def test_readme_env_example_runs() -> None:
+    """The README's environment example (third ```python block) runs and backpropagates to the action."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 3
+    namespace: dict = {}
+    exec(compile(blocks[2], str(README), "exec"), namespace)
+    assert torch.isfinite(namespace["action"].grad).all()
+    assert namespace["frames"].shape == (8, 120, 160, 1)
