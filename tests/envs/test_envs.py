@@ -226,7 +226,7 @@ def test_keyword_knobs_reach_the_scene() -> None:
     scene = env.unwrapped.scene
     assert obs.shape == (48, 64, 1) and env.observation_space.shape == (48, 64, 1)
     assert scene.config.resolution == 0.5 and scene.dtype == torch.float64
-    assert float(scene.spnet.params.viscosity) == 30.0
+    assert float(scene.spnet.params.viscosity.detach()) == 30.0
     assert env.unwrapped.state.positions.shape[1] < 100
 
 
