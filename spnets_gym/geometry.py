@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
-from spnets_gym.physics.sdf import BoxSDF, UnionSDF
+from spnets_gym.physics.sdf import BoxSDF, BoxShellSDF
 
 __all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "open_box_sdf"]
 
@@ -484,19 +484,16 @@ def _handle_sections(start: np.ndarray, half_side: float, angle: float, length: 
     return sections
 
 
-def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> UnionSDF:
-    """Exact-outside SDF of :func:`open_box` (same frame): the union of its floor and four walls."""
+def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> BoxShellSDF:
+    """Exact SDF of :func:`open_box` (same frame: outer bottom at y = 0, centred in x and z).
+
+    A :class:`~spnets_gym.physics.sdf.BoxShellSDF` (open at +y): exact outside, and inside the walls
+    the depth to the nearest face, so particles pushed into a corner go back into the cavity (a union
+    of wall slabs would push them out through the corner).
+    """
 
     wall = _positive("wall", wall)
     if len(inner_size) != 3:
         raise ValueError(f"inner_size must have 3 entries (x, y, z), got {len(inner_size)}")
     sx, sy, sz = (_positive(f"inner_size[{i}]", v) for i, v in enumerate(inner_size))
-    half_x, half_z, top = sx / 2 + wall, sz / 2 + wall, sy + wall
-    slabs = [  # (half extents, centre)
-        ((half_x, wall / 2, half_z), (0.0, wall / 2, 0.0)),  # floor
-        ((wall / 2, top / 2, half_z), (-(sx / 2 + wall / 2), top / 2, 0.0)),
-        ((wall / 2, top / 2, half_z), (sx / 2 + wall / 2, top / 2, 0.0)),
-        ((half_x, top / 2, wall / 2), (0.0, top / 2, -(sz / 2 + wall / 2))),
-        ((half_x, top / 2, wall / 2), (0.0, top / 2, sz / 2 + wall / 2)),
-    ]
-    return UnionSDF([BoxSDF(half) for half, _ in slabs], translations=[centre for _, centre in slabs])
+    return BoxShellSDF((sx / 2, sy / 2, sz / 2), wall, open_top=True, center=(0.0, wall + sy / 2, 0.0))

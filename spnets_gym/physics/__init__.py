@@ -24,7 +24,7 @@ from spnets_gym.physics.pbf import (
     rest_lattice_constants,
     water_particle_mass,
 )
-from spnets_gym.physics.sdf import SDF, BoxSDF, GridSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.sdf import SDF, BoxSDF, BoxShellSDF, GridSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import (
     axis_angle_to_quaternion,
     identity_rotation,
@@ -46,6 +46,7 @@ __all__ = [
     "water_particle_mass",
     "SDF",
     "BoxSDF",
+    "BoxShellSDF",
     "GridSDF",
     "RevolvedSDF",
     "UnionSDF",

@@ -21,6 +21,12 @@ Terms (units: positions in metres; "density" is the kernel-weighted particle num
 * surface tension ``δp_i = λ_s h Σ_j (n_j − n_i) I(d_ij < h)`` with *outward* normals
   ``n_k = Σ_j n_jk W_c(d_kj)``. The appendix's normal ``Σ_j n_kj W_c`` points inward, which makes the
   term push surface particles outward; with outward normals it contracts the surface. The appendix's ``λ_s/ρ₀`` is replaced by ``λ_s h`` so that λ_s is dimensionless like λ_c.
+* timestep scaling of cohesion and surface tension (``tension_timestep = Δt₀``, default 1/60 s; not in
+  the paper): both are position corrections with no rest state of their own, so in the paper's form
+  their per-pass displacement is independent of Δt and acts like an acceleration ∝ 1/Δt². At Δt = 1/240
+  a resting box of liquid then boils (mean speed ~1 m/s, volume +60 %) instead of converging. Their
+  per-pass corrections are multiplied by ``(Δt/Δt₀)²``, which leaves the model unchanged at Δt = Δt₀ and
+  makes it converge as Δt → 0; ``None`` gives the paper's form.
 * correction limit: one pass moves a particle at most ``correction_limit · h`` (direction kept).
 * relaxation: the summed correction of particle i is divided by ``max(n_i / (1 + r), 1)``, with ``n_i``
   its neighbour count, as in the original SPNets implementation (``relaxation = r``; ``None`` = off).
@@ -46,8 +52,8 @@ computed at all (:attr:`SPNet.active_terms`).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -58,17 +64,22 @@ from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
-from spnets_gym.physics.pair_ops import pair_convolve, pair_scatter, pair_scatter_scaled, pair_sum
+from spnets_gym.physics.pair_ops import (
+    pair_convolve,
+    pair_scatter,
+    pair_scatter_scaled,
+    pair_sum,
+)
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import interpolate_rotation
 
 __all__ = [
-    "PhysicsTerms",
-    "SPNetConfig",
     "FluidConfig",
     "FluidParams",
-    "SPNet",
+    "PhysicsTerms",
     "RestLattice",
+    "SPNet",
+    "SPNetConfig",
     "rest_lattice_constants",
     "water_particle_mass",
 ]
@@ -119,6 +130,9 @@ class SPNetConfig:
             thinnest wall; 1 = the paper's single resolution per solver pass.
         boundary_density: solid objects contribute the density of the liquid they displace, and push
             back with the mirrored pressure (see module docs); needs pressure, collisions and D = 3.
+        tension_timestep: ``Δt₀`` [s] at which λ_c and λ_s keep the paper's per-pass meaning; their
+            corrections scale with ``(Δt/Δt₀)²`` so that they act as accelerations (see module docs).
+            ``None`` = the paper's form, independent of Δt.
     """
 
     smoothing_radius: float = 0.1
@@ -136,6 +150,7 @@ class SPNetConfig:
     collision_normal_step: float = 1e-3
     collision_substeps: int = 1
     boundary_density: bool = True
+    tension_timestep: float | None = 1.0 / 60.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -160,7 +175,7 @@ class SPNetConfig:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"SPNetConfig.{name} must be None or a finite number >= 0, got {value}")
-        for name in ("max_speed", "correction_limit"):  # 0 would divide 0 by 0; None switches them off
+        for name in ("max_speed", "correction_limit", "tension_timestep"):  # 0 would divide by 0; None = off
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"SPNetConfig.{name} must be None or a finite number > 0, got {value}")
@@ -246,7 +261,7 @@ class FluidParams(nn.Module):
 
     @classmethod
     def from_config(cls, config: FluidConfig, *, dtype: torch.dtype | None = None,
-                    device: torch.device | str | None = None) -> "FluidParams":
+                    device: torch.device | str | None = None) -> FluidParams:
         """Learnable parameters initialised from a :class:`FluidConfig`."""
         return cls(**{name: getattr(config, name) for name in cls.names}, dtype=dtype, device=device)
 
@@ -291,6 +306,8 @@ class SPNet(nn.Module):
         lattice = rest_lattice_constants(config.smoothing_radius, config.particle_spacing, config.dim)
         self.rest_density = lattice.rest_density
         self.stiffness = 1.0 / lattice.kappa  # the paper's λ_ω is params.pressure × stiffness
+        reference = config.tension_timestep
+        self.tension_scale = 1.0 if reference is None else (config.timestep / reference) ** 2
         self.register_buffer("gravity", torch.tensor(config.gravity), persistent=False)
         self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:
@@ -471,8 +488,12 @@ class SPNet(nn.Module):
         cfg = self.config
         h = cfg.smoothing_radius
         active = self.active_terms
-        delta, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
-        inverse_distance = 1.0 / distance
+        floor = DISTANCE_FLOOR * h
+        delta, distance = pair_geometry(flat, neighbors, floor)
+        # Pairs closer than the floor have no direction: their n_ij is 0 with a zero gradient. (With
+        # Δ/floor instead, every step multiplies the gradient through coincident particles, which stay
+        # coincident, by ~1/floor: 1e180 after 10 steps in float64, inf in float32.)
+        inverse_distance = torch.where(distance > floor, 1.0 / distance, torch.zeros_like(distance))
         # Every pair term is a scalar times the offset p_first − p_second: accumulate the scalar, then one
         # fused antisymmetric scatter (first gets +s·Δ, second gets −s·Δ).
         scale = torch.zeros_like(distance)
@@ -487,7 +508,7 @@ class SPNet(nn.Module):
         if "cohesion" in active or "surface_tension" in active:
             w_c = cohesion_kernel(distance, h, cfg.rest_fraction) * inverse_distance
             if "cohesion" in active:
-                scale = scale - (self.params.cohesion * h) * w_c  # n_ij = −Δ/d points from i to j
+                scale = scale - (self.params.cohesion * (h * self.tension_scale)) * w_c  # n_ij = −Δ/d: i to j
         correction = pair_scatter_scaled(delta, scale, neighbors)
         if "surface_tension" in active:
             # Outward normals n_k = Σ_j n_jk W_c(d_kj) = Σ_j W_c (p_k − p_j)/d, then
@@ -496,7 +517,7 @@ class SPNet(nn.Module):
             inside = (distance < h).to(flat.dtype)
             count = neighbor_count if neighbor_count is not None else pair_scatter(inside, neighbors, 1.0)
             smoothing = pair_convolve(normals, inside, neighbors) - count.unsqueeze(-1) * normals
-            correction = correction + (self.params.surface_tension * h) * smoothing
+            correction = correction + (self.params.surface_tension * (h * self.tension_scale)) * smoothing
         if wall is not None and "pressure" in active:
             sigma = (wall[0] / h).clamp(0.0, 1.0)
             push = 2.0 * omega * (15.0 * self.rest_density / h) * _boundary_moment_slope(sigma)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import abc
 import hashlib
+import math
 import os
 import tempfile
 import zipfile
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
 __all__ = [
     "SDF",
     "BoxSDF",
+    "BoxShellSDF",
     "GridSDF",
     "RevolvedSDF",
     "UnionSDF",
@@ -152,6 +154,84 @@ class BoxSDF(SDF):
 
     def extra_repr(self) -> str:
         return f"half_extents={self.half_extents.tolist()}, inside_out={self.inside_out}"
+
+
+def _box_distance(points: Tensor, half: Tensor) -> Tensor:
+    """Exact SDF ``(...)`` of origin-centred boxes: ``points (..., D)``, ``half`` broadcastable to it."""
+    q = points.abs() - half
+    return safe_norm(q.clamp_min(0.0)) + q.amax(dim=-1).clamp_max(0.0)
+
+
+class BoxShellSDF(SDF):
+    """Exact SDF of a box-shaped container with walls of thickness ``wall`` (closed, or open at +y), 3-D.
+
+    The solid is the outer box ``inner + wall`` minus the cavity. Inside the material the field is
+    ``max(sdf_outer, −sdf_cavity)`` — the depth to the *nearest* face, inner or outer, so a particle
+    pushed into a wall (or a corner) is always projected back out on the side it came from. A union of
+    overlapping wall slabs (:class:`UnionSDF`) gets this wrong where slabs overlap: there it returns
+    the depth into one slab, whose nearest face can be the outer end face, and pushes particles out of
+    the container through its corners. Outside, the field is exact too: the outer box's SDF for a closed
+    shell; the union of the floor and the four walls for an open one (for points above the opening the
+    nearest point is on the rim).
+
+    Args:
+        inner_half_extents: ``(3,)`` [m] half sizes of the cavity, all > 0.
+        wall: wall thickness [m], > 0.
+        open_top: no wall on the +y side (a tank, an open box).
+        center: ``(3,)`` [m] the cavity's centre in the object frame.
+    """
+
+    def __init__(self, inner_half_extents: Sequence[float], wall: float, *, open_top: bool = False,
+                 center: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        super().__init__(3)
+        inner = torch.as_tensor(inner_half_extents, dtype=torch.float64)
+        if inner.shape != (3,) or not bool((inner > 0).all()) or not bool(torch.isfinite(inner).all()):
+            raise ValueError(f"inner_half_extents must be 3 finite numbers > 0, got {inner_half_extents!r}")
+        if not (isinstance(wall, (int, float)) and math.isfinite(wall) and wall > 0):
+            raise ValueError(f"wall must be a finite number > 0, got {wall!r}")
+        centre = torch.as_tensor(center, dtype=torch.float64)
+        if centre.shape != (3,) or not bool(torch.isfinite(centre).all()):
+            raise ValueError(f"center must be 3 finite numbers, got {center!r}")
+        self.open_top = bool(open_top)
+        self.wall = float(wall)
+        self.inner_half_extents = tuple(inner.tolist())
+        outer_half, outer_centre = inner + wall, centre.clone()
+        cavity_half, cavity_centre = inner.clone(), centre.clone()
+        if self.open_top:  # no top wall: the walls end at the cavity's top; the cavity continues above it
+            outer_half[1] = inner[1] + wall / 2
+            outer_centre[1] = centre[1] - wall / 2
+            cavity_half[1] = inner[1] + wall
+            cavity_centre[1] = centre[1] + wall
+        self.register_buffer("outer_center", outer_centre)
+        self.register_buffer("outer_half", outer_half)
+        self.register_buffer("cavity_half", cavity_half)
+        self.register_buffer("cavity_center", cavity_centre)
+        # Open shells: floor and four walls as slabs (half extents, centres) for the exact exterior.
+        ix, iy, iz = inner.tolist()
+        top_half = (2.0 * iy + wall) / 2.0  # walls span from the outer bottom to the rim
+        top_centre = -iy - wall + top_half
+        slabs = [((ix + wall, wall / 2, iz + wall), (0.0, -iy - wall / 2, 0.0)),
+                 ((wall / 2, top_half, iz + wall), (-ix - wall / 2, top_centre, 0.0)),
+                 ((wall / 2, top_half, iz + wall), (ix + wall / 2, top_centre, 0.0)),
+                 ((ix + wall, top_half, wall / 2), (0.0, top_centre, -iz - wall / 2)),
+                 ((ix + wall, top_half, wall / 2), (0.0, top_centre, iz + wall / 2))]
+        self.register_buffer("slab_half", torch.tensor([h for h, _ in slabs], dtype=torch.float64))
+        self.register_buffer("slab_center", torch.tensor([c for _, c in slabs], dtype=torch.float64) + centre)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Signed distance ``(...)`` [m] of object-frame points ``(..., 3)``."""
+        self._check_points(points)
+        cast = lambda t: t.to(dtype=points.dtype, device=points.device)  # noqa: E731
+        outer = _box_distance(points - cast(self.outer_center), cast(self.outer_half))
+        cavity = _box_distance(points - cast(self.cavity_center), cast(self.cavity_half))
+        material = torch.maximum(outer, -cavity)
+        if not self.open_top:
+            return material  # exact everywhere (outside the shell, −cavity < 0 < outer)
+        slabs = _box_distance(points[..., None, :] - cast(self.slab_center), cast(self.slab_half)).amin(dim=-1)
+        return torch.where(slabs > 0, slabs, material)
+
+    def extra_repr(self) -> str:
+        return f"inner_half_extents={list(self.inner_half_extents)}, wall={self.wall}, open_top={self.open_top}"
 
 
 class GridSDF(SDF):

@@ -246,7 +246,7 @@ class LadleScene(Scene):
     falls away, counted as spilled):
 
     * tank (object 0, static at the origin): :func:`geometry.open_box` mesh, physics
-      :func:`geometry.open_box_sdf` (an exact union of five 1 cm slabs); cavity 0.20 × 0.10 × 0.12 m
+      :func:`geometry.open_box_sdf` (an exact :class:`BoxShellSDF` with 1 cm walls, open at the top); cavity 0.20 × 0.10 × 0.12 m
       (x, y, z), inner floor at y = 0.01, rim at y = 0.11.
     * ladle (object 1, scripted): :func:`geometry.ladle` mesh (bowl inner radius 3 cm, 1 cm wall, rim
       5 cm above the bowl's bottom, 1 cm square handle of 25 cm at 75°); physics :func:`ladle_sdf`: a

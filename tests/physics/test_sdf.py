@@ -343,8 +343,8 @@ def test_revolved_sdf_gradcheck_and_axis():
     assert torch.isfinite(axis.grad).all()
 
 
-def test_union_open_box_signs_and_exterior_distance():
-    """The tank as a union of five slabs: negative in the walls, positive in the cavity, exact outside."""
+def test_open_box_signs_and_exterior_distance():
+    """The tank: negative in the walls, positive in the cavity, exact outside."""
     from spnets_gym import geometry
 
     sdf = geometry.open_box_sdf(inner_size=(0.3, 0.15, 0.2), wall=0.01)
@@ -368,3 +368,46 @@ def test_revolved_sdf_ignores_repeated_vertices():
     torch.testing.assert_close(RevolvedSDF(closed)(points), RevolvedSDF(profile)(points))
     with pytest.raises(ValueError, match="distinct"):
         RevolvedSDF([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0]])
+
+
+def test_open_box_shell_equals_the_mesh_distance():
+    """The open BoxShellSDF equals trimesh's exact signed distance to the open_box mesh (inside and out)."""
+    import trimesh
+
+    from spnets_gym import geometry
+
+    inner, wall = (0.2, 0.1, 0.12), 0.01
+    sdf = geometry.open_box_sdf(inner_size=inner, wall=wall)
+    mesh = geometry.open_box(inner_size=inner, wall=wall)
+    rng = np.random.default_rng(0)
+    points = rng.uniform([-0.13, -0.03, -0.09], [0.13, 0.15, 0.09], size=(3000, 3))
+    # Concentrate half of them in and near the walls and corners, where unions of slabs go wrong.
+    near = rng.uniform(-0.012, 0.012, size=(1500, 3)) + rng.choice([-1, 1], size=(1500, 3)) * np.array(
+        [inner[0] / 2 + wall / 2, 0.0, inner[2] / 2 + wall / 2])
+    near[:, 1] = rng.uniform(-0.005, 0.125, size=1500)
+    points = np.concatenate([points, near])
+    reference = -trimesh.proximity.signed_distance(mesh, points)  # trimesh: positive inside
+    values = sdf(torch.tensor(points, dtype=DTYPE)).numpy()
+    # trimesh's closest-point query is approximate at a few points (up to 1.6e-5 m here); a union of wall slabs
+    # is off by up to the wall thickness in the corners.
+    np.testing.assert_allclose(values, reference, atol=3e-5, rtol=0)
+
+
+def test_closed_box_shell_pushes_corner_particles_back_inside():
+    """Closed BoxShellSDF: exact outside, and in a corner's material the gradient points to the nearer (inner) face."""
+    from spnets_gym.physics.sdf import BoxShellSDF
+
+    shell = BoxShellSDF((0.2, 0.2, 0.2), 0.02, center=(0.1, 0.2, 0.3))
+    outside = torch.tensor([[0.6, 0.2, 0.3], [0.1, 0.2, 0.3 - 0.5]], dtype=DTYPE)
+    torch.testing.assert_close(shell(outside), torch.tensor([0.28, 0.28], dtype=DTYPE), atol=1e-12, rtol=0)
+    corner = torch.tensor([[0.1 + 0.204, 0.2 - 0.203, 0.3]], dtype=DTYPE, requires_grad=True)
+    value = shell(corner)
+    # 4 mm into the +x wall and 3 mm into the floor: the nearest surface is the cavity's edge, 5 mm away.
+    torch.testing.assert_close(value, torch.tensor([-0.005], dtype=DTYPE), atol=1e-12, rtol=0)
+    (grad,) = torch.autograd.grad(value.sum(), corner)
+    # The gradient points out of the material towards the cavity (a slab union points out of the box).
+    torch.testing.assert_close(grad, torch.tensor([[-0.8, 0.6, 0.0]], dtype=DTYPE))
+    assert shell(torch.tensor([[0.1, 0.2, 0.3]], dtype=DTYPE)) == pytest.approx(0.2)
+    for bad in (dict(inner_half_extents=(0.1, 0.1), wall=0.01), dict(inner_half_extents=(0.1, 0.1, 0.1), wall=0.0)):
+        with pytest.raises(ValueError):
+            BoxShellSDF(**bad)

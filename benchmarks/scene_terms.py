@@ -1,0 +1,165 @@
+#!/usr/bin/env python
+"""What each scene computes, and the speed-up of leaving out what it does not need.
+
+Per scene (default config, B = 1, scripted controls): the active terms, the objects, the collision
+projections per step (sweep sub-steps + one per solver pass), the calls per step of the ConvSP pair
+primitives (``pair_scatter``, ``pair_scatter_scaled``, ``pair_convolve``, ``pair_sum``) and of the ConvSDF
+scene-SDF evaluation, and the ms per step of the lean step against *everything on* (every term and the
+walls' density computed, with λ = 0 for the terms the scene leaves out, so both give the same state —
+checked in float64, ``max |Δp|``).
+
+Writes ``results/scene_terms.json`` and ``results/scene_terms.md``.
+
+    python benchmarks/scene_terms.py [--steps 20] [--warmup 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+ALL_TERMS = frozenset({"pressure", "cohesion", "surface_tension", "viscosity", "collisions", "boundary_density"})
+PAIR_OPS = ("pair_scatter", "pair_scatter_scaled", "pair_convolve", "pair_sum")
+
+
+@contextlib.contextmanager
+def counting():
+    """Count calls of the pair primitives (as SPNet calls them) and of the scene SDF."""
+    from spnets_gym.physics import convsdf, pbf
+
+    calls = dict.fromkeys(PAIR_OPS + ("scene_sdf",), 0)
+    saved = []
+
+    def wrap(module, name):
+        original = getattr(module, name)
+
+        def counted(*args, **kwargs):
+            calls[name] += 1
+            return original(*args, **kwargs)
+        saved.append((module, name, original))
+        setattr(module, name, counted)
+
+    for name in PAIR_OPS:
+        wrap(pbf, name)
+    wrap(convsdf, "scene_sdf")
+    try:
+        yield calls
+    finally:
+        for module, name, original in saved:
+            setattr(module, name, original)
+
+
+@contextlib.contextmanager
+def everything_on(spnet):
+    """Force every term on; the λ of each term the scene leaves out is set to 0 (same result)."""
+    import torch
+
+    lean = spnet.active_terms
+    saved = {name: getattr(spnet.params, name).detach().clone() for name in ("cohesion", "surface_tension",
+                                                                           "viscosity", "pressure")}
+    with torch.no_grad():
+        for name in saved:
+            if name not in lean:
+                getattr(spnet.params, name).zero_()
+    spnet.active_terms = ALL_TERMS
+    try:
+        yield
+    finally:
+        spnet.active_terms = lean
+        with torch.no_grad():
+            for name, value in saved.items():
+                getattr(spnet.params, name).copy_(value)
+
+
+def time_steps(scene, state, steps, warmup):
+    import torch
+
+    times = []
+    with torch.no_grad():
+        for k in range(warmup + steps):
+            control = scene.scripted_control(state)
+            started = time.perf_counter()
+            state = scene.step(state, control)
+            if k >= warmup:
+                times.append(time.perf_counter() - started)
+    return 1000 * statistics.median(times), state
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching", "ladle"])
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--check-steps", type=int, default=5, help="float64 steps of the equality check")
+    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    args = parser.parse_args()
+
+    import torch
+
+    from spnets_gym.scenes import make_scene
+
+    torch.set_num_threads(1)
+    records = []
+    for name in args.scenes:
+        scene = make_scene(name, ROOT / "configs" / "scenes" / f"{name}.yaml")
+        cfg = scene.spnet.config
+        state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
+        lean_ms, _ = time_steps(scene, state, args.steps, args.warmup)
+        with everything_on(scene.spnet):
+            full_ms, _ = time_steps(scene, state, args.steps, args.warmup)
+        with counting() as lean_calls, torch.no_grad():
+            scene.step(state, scene.scripted_control(state))
+        lean_calls = dict(lean_calls)
+        with everything_on(scene.spnet), counting() as full_calls, torch.no_grad():
+            scene.step(state, scene.scripted_control(state))
+        full_calls = dict(full_calls)
+        # Equality in float64 over a few steps.
+        scene64 = make_scene(name, ROOT / "configs" / "scenes" / f"{name}.yaml", dtype=torch.float64)
+        s_lean = s_full = scene64.initial_state(1, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            for _ in range(args.check_steps):
+                s_lean = scene64.step(s_lean, scene64.scripted_control(s_lean))
+            with everything_on(scene64.spnet):
+                for _ in range(args.check_steps):
+                    s_full = scene64.step(s_full, scene64.scripted_control(s_full))
+        diff = float((s_lean.positions - s_full.positions).abs().max())
+        records.append({
+            "scene": name, "particles": state.positions.shape[1], "objects": [o.name for o in scene.objects],
+            "active_terms": sorted(scene.spnet.active_terms), "iterations": cfg.iterations,
+            "collision_substeps": cfg.collision_substeps,
+            "projections_per_step": (cfg.collision_substeps + cfg.iterations) if scene.spnet.collision else 0,
+            "lean_calls": lean_calls, "full_calls": full_calls, "lean_ms": lean_ms, "full_ms": full_ms,
+            "speedup": full_ms / lean_ms, "max_position_difference_m": diff})
+        print(f"{name}: lean {lean_ms:.1f} ms, everything on {full_ms:.1f} ms, x{full_ms / lean_ms:.2f}, "
+              f"max |Δp| {diff:.1e}", flush=True)
+
+    def calls(c):
+        return f"{sum(c[k] for k in PAIR_OPS)} / {c['scene_sdf']}"
+
+    lines = [("| scene | N | objects | active terms | off | projections/step | ConvSP / ConvSDF calls per step "
+              "(lean → all on) | ms/step lean | ms/step all on | speed-up | max Δp all-on vs lean (float64) [m] |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        off = sorted(ALL_TERMS - set(r["active_terms"]))
+        lines.append(f"| {r['scene']} | {r['particles']} | {', '.join(r['objects'])} | {', '.join(r['active_terms'])} | "
+                     f"{', '.join(off) or '–'} | {r['projections_per_step']} ({r['collision_substeps']} sweep + "
+                     f"{r['iterations']} passes) | {calls(r['lean_calls'])} → {calls(r['full_calls'])} | "
+                     f"{r['lean_ms']:.1f} | {r['full_ms']:.1f} | ×{r['speedup']:.2f} | {r['max_position_difference_m']:.1e} |")
+    table = "\n".join(lines)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "scene_terms.json").write_text(json.dumps(records, indent=1))
+    (args.out / "scene_terms.md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {args.out / 'scene_terms.json'}, scene_terms.md")
+
+
+if __name__ == "__main__":
+    main()
