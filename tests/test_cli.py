@@ -66,3 +66,39 @@ def test_bad_arguments_exit_with_status_2(tmp_path) -> None:
     result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "plate", "--out", str(tmp_path / "x.avi")],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and ".mp4 or .gif" in result.stderr
+
+
+def test_identify_writes_plot_table_and_metrics(tmp_path) -> None:
+    """`train.py identify` on the tiny config writes the error plot, the final-error table, history CSV and JSON."""
+    import yaml
+
+    config = yaml.safe_load((ROOT / "configs/identify/tiny.yaml").read_text())
+    config["cache_dir"] = str(tmp_path / "cache")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(config))
+    out = tmp_path / "run"
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "identify", "--config", str(path), "--out", str(out),
+                             "--iterations", "3", "--no-progress"], check=False, capture_output=True, text=True,
+                            cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert [run["loss"] for run in summary["runs"]] == ["l1", "projection"]
+    assert all(run["iterations"] == 3 and run["truth"] == {"viscosity": 60.0} for run in summary["runs"])
+    assert cv2.imread(str(out / "errors.png")) is not None
+    assert (out / "final_errors.md").read_text().startswith("| seq | loss |")
+    rows = (out / "history.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("sequence,loss,iteration") and len(rows) == 1 + 2 * 4
+    assert list((tmp_path / "cache").glob("ladle-*.npz"))
+
+
+def test_identify_bad_arguments_exit_with_status_2(tmp_path) -> None:
+    """A negative --iterations or an unknown config key is a clear error (status 2), not a traceback."""
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "identify", "--config",
+                             str(ROOT / "configs/identify/tiny.yaml"), "--iterations", "-1",
+                             "--out", str(tmp_path / "run")], check=False, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "iterations" in result.stderr and "Traceback" not in result.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("learning_rat: 0.1\n")
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "identify", "--config", str(bad),
+                             "--out", str(tmp_path / "run")], check=False, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "learning_rat" in result.stderr

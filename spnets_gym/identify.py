@@ -1,0 +1,587 @@
+"""Identify fluid parameters from observed sequences by gradient descent (paper §5.1, appendix D.1).
+
+Each iteration samples ``B`` frames of a recorded sequence, rolls the model (the scene's SPNet) ``T``
+steps forward from each, compares the predicted with the recorded state ``T`` frames later and takes an
+Adam step on the logarithms of the chosen parameters (a positive parameterisation: Adam's step of
+``lr = 1e-2`` is then a ~1 % relative change whatever the parameter's scale). Two losses:
+
+* ``"l1"``: mean |P̃ − P| + w_v · mean |Ṽ − V| with known particle correspondence (:func:`l1_state_loss`);
+* ``"projection"``: both states projected through the scene camera into soft images (a Gaussian per
+  particle, then a sigmoid, :meth:`PinholeCamera.soft_image`), mean |I(P̃) − I(P)| over the pixels
+  (:func:`projection_loss`); needs no correspondence and allows different particle counts.
+
+``python train.py identify --config configs/identify/ladle.yaml --out runs/identify`` runs
+:func:`run_identify`; ``docs/identify.md`` reports what it measured.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import yaml
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from spnets_gym.camera import SOFT_IMAGE_BIAS
+from spnets_gym.config import to_dict
+from spnets_gym.datasets import (
+    DEFAULT_CACHE_DIR,
+    FluidSequence,
+    TruthConfig,
+    load_or_generate,
+)
+from spnets_gym.physics.kernels import spiky
+from spnets_gym.physics.pbf import FluidParams
+from spnets_gym.scene import Scene
+from spnets_gym.scenes.ladle import LadleConfig, LadleScene
+
+__all__ = [
+    "PAPER_TRUTHS",
+    "IdentifyConfig",
+    "IdentifyHistory",
+    "LossName",
+    "ObservationNoise",
+    "batch_loss",
+    "identify",
+    "identify_sequence",
+    "image_l1",
+    "l1_state_loss",
+    "project",
+    "projection_loss",
+    "rollout_frames",
+    "run_identify",
+    "viscosity_cap_fraction",
+]
+
+LossName = Literal["l1", "projection"]
+
+#: The paper's 9 sequences: (λ_c, λ_v) ∈ {0.05, 0.1, 0.15} × {30, 60, 90}.
+PAPER_TRUTHS: tuple[tuple[float, float], ...] = tuple((c, v) for c in (0.05, 0.1, 0.15) for v in (30.0, 60.0, 90.0))
+
+
+@dataclass(frozen=True)
+class ObservationNoise:
+    """Corruption of the *observed* (true) states, drawn afresh every iteration (robustness studies).
+
+    Attributes:
+        position_noise: [m] std of Gaussian noise on the observed positions (both losses).
+        velocity_noise: [m/s] std of Gaussian noise on the observed velocities (L1 loss).
+        drop_fraction: fraction of the observed particles dropped per frame (L1: left out of the mean;
+            projection: not drawn into the true image).
+        pixel_noise: std of Gaussian noise added to the true soft image (projection loss), then clipped to [0, 1].
+    """
+
+    position_noise: float = 0.0
+    velocity_noise: float = 0.0
+    drop_fraction: float = 0.0
+    pixel_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("position_noise", "velocity_noise", "pixel_noise"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"ObservationNoise.{name} must be a finite number >= 0, got {value}")
+        if not (math.isfinite(self.drop_fraction) and 0.0 <= self.drop_fraction < 1.0):
+            raise ValueError(f"ObservationNoise.drop_fraction must lie in [0, 1), got {self.drop_fraction}")
+
+    @property
+    def active(self) -> bool:
+        return any(getattr(self, name) > 0 for name in ("position_noise", "velocity_noise", "drop_fraction",
+                                                          "pixel_noise"))
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """One identification study: a model scene, ground-truth sequences, and the optimiser.
+
+    Attributes:
+        scene: the model's ladle scene (its physics is the model's fidelity; its fluid fixes the
+            parameters that are not identified).
+        truth: fidelity and storage of the ground truth (higher than the model's; see :class:`TruthConfig`).
+        parameters: names of the identified :class:`FluidParams` (``cohesion``, ``viscosity``,
+            ``surface_tension``, ``pressure``).
+        truths: one row of true values (in the order of ``parameters``) per sequence.
+        sequences: indices into ``truths`` to run (empty: all).
+        initial_factor: the initial guess of each parameter is its true value times this factor.
+        losses: which losses to run, each on every sequence.
+        iterations: Adam steps per run.
+        batch_size: frames ``B`` sampled per iteration.
+        horizon: model steps ``T`` rolled out from each sampled frame.
+        learning_rate: Adam learning rate on ``log λ``.
+        velocity_weight: [s] weight of the velocity term of the L1 loss.
+        sigma_px: [px] Gaussian std of the soft images.
+        noise: corruption of the observations.
+        seed: seed of the frame sampling and the noise.
+        dtype: the model's floating dtype.
+        cache_dir: folder of the cached ground-truth sequences.
+    """
+
+    scene: LadleConfig = field(default_factory=LadleConfig)
+    truth: TruthConfig = field(default_factory=TruthConfig)
+    parameters: tuple[str, ...] = ("cohesion", "viscosity")
+    truths: tuple[tuple[float, ...], ...] = PAPER_TRUTHS
+    sequences: tuple[int, ...] = ()
+    initial_factor: tuple[float, ...] = (1.5, 0.6)
+    losses: tuple[LossName, ...] = ("l1", "projection")
+    iterations: int = 200
+    batch_size: int = 8
+    horizon: int = 2
+    learning_rate: float = 1e-2
+    velocity_weight: float = 1.0
+    sigma_px: float = 1.0
+    noise: ObservationNoise = field(default_factory=ObservationNoise)
+    seed: int = 0
+    dtype: Literal["float32", "float64"] = "float32"
+    cache_dir: str = str(DEFAULT_CACHE_DIR)
+
+    def __post_init__(self) -> None:
+        known = FluidParams.names
+        if not self.parameters or len(set(self.parameters)) != len(self.parameters) or \
+                any(p not in known for p in self.parameters):
+            raise ValueError(f"parameters must be distinct names from {list(known)}, got {list(self.parameters)}")
+        width = len(self.parameters)
+        if not self.truths or any(len(row) != width for row in self.truths):
+            raise ValueError(f"truths must be a non-empty list of rows of {width} values ({list(self.parameters)})")
+        if any(not (math.isfinite(v) and v > 0) for row in self.truths for v in row):
+            raise ValueError(f"true values must be finite and > 0 (log parameterisation), got {self.truths}")
+        if len(self.initial_factor) != width or any(not (math.isfinite(f) and f > 0) for f in self.initial_factor):
+            raise ValueError(f"initial_factor must be {width} finite numbers > 0, got {self.initial_factor}")
+        if any(not 0 <= i < len(self.truths) for i in self.sequences):
+            raise ValueError(f"sequences must index truths (0..{len(self.truths) - 1}), got {self.sequences}")
+        if not self.losses or any(loss not in ("l1", "projection") for loss in self.losses):
+            raise ValueError(f"losses must be a non-empty list of 'l1' / 'projection', got {self.losses}")
+        for name, low in (("iterations", 0), ("batch_size", 1), ("horizon", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if self.horizon >= self.truth.frames:
+            raise ValueError(f"horizon ({self.horizon}) must be smaller than truth.frames ({self.truth.frames})")
+        for name in ("learning_rate", "sigma_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if not (math.isfinite(self.velocity_weight) and self.velocity_weight >= 0):
+            raise ValueError(f"velocity_weight must be a finite number >= 0, got {self.velocity_weight}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.scene.episode_steps < 1:  # pragma: no cover - LadleConfig checks it
+            raise ValueError("scene.episode_steps must be >= 1")
+
+    @property
+    def run_sequences(self) -> tuple[int, ...]:
+        """The sequence indices that are run."""
+        return self.sequences or tuple(range(len(self.truths)))
+
+
+# ----------------------------------------------------------------------------------------------- losses
+def _check_states(name: str, positions: Tensor, velocities: Tensor | None = None) -> None:
+    if not isinstance(positions, Tensor) or positions.dim() != 3 or positions.shape[-1] != 3:
+        shape = tuple(positions.shape) if isinstance(positions, Tensor) else type(positions).__name__
+        raise ValueError(f"{name}: positions must have shape (B, N, 3), got {shape}")
+    if velocities is not None and tuple(velocities.shape) != tuple(positions.shape):
+        raise ValueError(f"{name}: velocities must have the positions' shape {tuple(positions.shape)}, "
+                         f"got {tuple(velocities.shape)}")
+
+
+def l1_state_loss(pred_positions: Tensor, pred_velocities: Tensor, true_positions: Tensor, true_velocities: Tensor,
+                  *, velocity_weight: float = 1.0, observed: Tensor | None = None) -> Tensor:
+    """``mean |P̃ − P| + w_v · mean |Ṽ − V|`` over the observed particles (paper D.1's L1 loss).
+
+    Particle ``i`` of the prediction corresponds to particle ``i`` of the truth.
+
+    Args:
+        pred_positions, pred_velocities: predicted ``(B, N, 3)`` [m], [m/s].
+        true_positions, true_velocities: observed ``(B, N, 3)`` [m], [m/s]; the same ``B`` and ``N``.
+        velocity_weight: ``w_v`` [s].
+        observed: optional ``(B, N)`` bool: particles that enter the mean (e.g. not dropped).
+
+    Returns:
+        The scalar loss [m] (a mean over batch, particles and coordinates).
+
+    Raises:
+        ValueError: mismatched shapes or particle counts, no particles, or no observed particle.
+    """
+    _check_states("l1_state_loss (prediction)", pred_positions, pred_velocities)
+    _check_states("l1_state_loss (truth)", true_positions, true_velocities)
+    if pred_positions.shape[1] != true_positions.shape[1]:
+        raise ValueError(f"l1_state_loss: the prediction has {pred_positions.shape[1]} particles and the truth "
+                         f"{true_positions.shape[1]}; the L1 loss needs the same particles in the same order "
+                         "(use the projection loss without correspondence)")
+    if pred_positions.shape[0] != true_positions.shape[0]:
+        raise ValueError(f"l1_state_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
+    if pred_positions.shape[1] == 0:
+        raise ValueError("l1_state_loss: no particles (N = 0)")
+    error = (pred_positions - true_positions).abs() + velocity_weight * (pred_velocities - true_velocities).abs()
+    if observed is None:
+        return error.mean()
+    if tuple(observed.shape) != tuple(true_positions.shape[:2]):
+        raise ValueError(f"l1_state_loss: observed must have shape {tuple(true_positions.shape[:2])}, "
+                         f"got {tuple(observed.shape)}")
+    weight = observed.to(error.dtype).unsqueeze(-1)
+    total = weight.sum() * 3
+    if float(total) == 0:
+        raise ValueError("l1_state_loss: no observed particle (observed is all False)")
+    return (error * weight).sum() / total
+
+
+def project(scene: Scene, positions: Tensor, *, sigma_px: float = 1.0, visible: Tensor | None = None) -> Tensor:
+    """Soft images ``(B, H, W)`` of particle positions ``(B, N, 3)`` [m] through the scene camera (paper D.1).
+
+    Raises:
+        ValueError: positions not ``(B, N, 3)``, or no particle at all (``N = 0``).
+    """
+    _check_states("project", positions)
+    if positions.shape[1] == 0:
+        raise ValueError("project: no particles to project (N = 0)")
+    return scene.camera.soft_image(positions, visible=visible, sigma_px=sigma_px)
+
+
+def _empty_level() -> float:
+    return 1.0 / (1.0 + math.exp(-SOFT_IMAGE_BIAS))
+
+
+def image_l1(pred_images: Tensor, true_images: Tensor, *, check_empty: bool = True) -> Tensor:
+    """Mean |I_pred − I_true| over batch and pixels of two ``(B, H, W)`` soft images (values in [0, 1]).
+
+    Raises:
+        ValueError: shapes differ, the images have no pixel, or (``check_empty``) a true image shows no
+            particle at all (every pixel at the empty level ``sigmoid(bias)``): nothing to fit.
+    """
+    if pred_images.dim() != 3 or tuple(pred_images.shape) != tuple(true_images.shape):
+        raise ValueError(f"image_l1: images must both be (B, H, W) of one shape, got {tuple(pred_images.shape)} "
+                         f"and {tuple(true_images.shape)}")
+    if pred_images.numel() == 0:
+        raise ValueError(f"image_l1: empty images (shape {tuple(pred_images.shape)})")
+    if check_empty:
+        blank = true_images.detach().flatten(1).amax(dim=1) <= _empty_level() + 1e-3
+        if bool(blank.any()):
+            raise ValueError(f"image_l1: true image(s) {torch.nonzero(blank).flatten().tolist()} are empty: no "
+                             "particle projects into the camera's view, so there is nothing to fit")
+    return (pred_images - true_images).abs().mean()
+
+
+def projection_loss(scene: Scene, pred_positions: Tensor, true_positions: Tensor, *, sigma_px: float = 1.0,
+                    true_visible: Tensor | None = None) -> Tensor:
+    """The paper's projection loss: L1 between the soft images of predicted and true positions.
+
+    No correspondence is needed: ``pred_positions`` ``(B, N, 3)`` and ``true_positions`` ``(B, M, 3)`` [m]
+    may hold different particle counts (``true_visible`` ``(B, M)`` bool hides observed particles).
+
+    Raises:
+        ValueError: bad shapes, different batch sizes, no particles, or an empty true image.
+    """
+    _check_states("projection_loss (prediction)", pred_positions)
+    _check_states("projection_loss (truth)", true_positions)
+    if pred_positions.shape[0] != true_positions.shape[0]:
+        raise ValueError(f"projection_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
+    true_images = project(scene, true_positions, sigma_px=sigma_px, visible=true_visible)
+    return image_l1(project(scene, pred_positions, sigma_px=sigma_px), true_images)
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray | Sequence[int],
+                   horizon: int) -> tuple[Tensor, Tensor]:
+    """Roll the scene's SPNet ``horizon`` steps from the recorded frames ``index`` ``(B,)`` (differentiable).
+
+    Every batch element starts at its own frame; the object poses of each step are the recorded ones.
+
+    Returns:
+        Predicted positions ``(B, N, 3)`` [m] and velocities ``(B, N, 3)`` [m/s] ``horizon`` frames later.
+    """
+    index = np.asarray(index, dtype=np.int64)
+    if index.size and index.max() + horizon >= sequence.frame_count:
+        raise ValueError(f"rollout_frames: frame {int(index.max())} + horizon {horizon} is past the sequence's "
+                         f"{sequence.frame_count} frames")
+    kwargs = {"dtype": scene.dtype, "device": scene.device}
+    positions, velocities, translation, rotation = sequence.frames(index, **kwargs)
+    if positions.shape[1] == 0:
+        raise ValueError("rollout_frames: the sequence has no particles")
+    for step in range(1, horizon + 1):
+        _, _, next_translation, next_rotation = sequence.frames(index + step, **kwargs)
+        positions, velocities = scene.spnet(positions, velocities, next_translation, next_rotation,
+                                            previous_translation=translation, previous_rotation=rotation)
+        translation, rotation = next_translation, next_rotation
+    return positions, velocities
+
+
+def batch_loss(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray | Sequence[int], *,
+               loss: LossName, horizon: int = 2, velocity_weight: float = 1.0, sigma_px: float = 1.0,
+               noise: ObservationNoise = ObservationNoise(), generator: np.random.Generator | None = None) -> Tensor:
+    """The identification loss of one batch of frames ``index`` ``(B,)``, at the scene's current parameters."""
+    index = np.asarray(index, dtype=np.int64)
+    pred_p, pred_v = rollout_frames(scene, sequence, index, horizon)
+    true_p, true_v, _, _ = sequence.frames(index + horizon, dtype=scene.dtype, device=scene.device)
+    observed = None
+    if noise.active:
+        rng = generator if generator is not None else np.random.default_rng()
+
+        def gaussian(shape: tuple[int, ...], std: float) -> Tensor:
+            return torch.as_tensor(rng.normal(0.0, std, size=shape), dtype=scene.dtype, device=scene.device)
+
+        if noise.position_noise > 0:
+            true_p = true_p + gaussian(tuple(true_p.shape), noise.position_noise)
+        if noise.velocity_noise > 0:
+            true_v = true_v + gaussian(tuple(true_v.shape), noise.velocity_noise)
+        if noise.drop_fraction > 0:
+            observed = torch.as_tensor(rng.random(tuple(true_p.shape[:2])) >= noise.drop_fraction, device=scene.device)
+    if loss == "l1":
+        return l1_state_loss(pred_p, pred_v, true_p, true_v, velocity_weight=velocity_weight, observed=observed)
+    if loss == "projection":
+        true_images = project(scene, true_p, sigma_px=sigma_px, visible=observed)
+        if noise.pixel_noise > 0:
+            image_l1(true_images, true_images)  # the empty-image check, before noise hides it
+            true_images = (true_images + gaussian(tuple(true_images.shape), noise.pixel_noise)).clamp(0.0, 1.0)
+            return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
+        return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images)
+    raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
+
+
+# ------------------------------------------------------------------------------------------ the optimiser
+@dataclass
+class IdentifyHistory:
+    """One identification run: parameter values per iteration (entry 0 = the initial guess).
+
+    Attributes:
+        parameters: names of the identified parameters.
+        truth: their true values.
+        loss_name: ``"l1"`` or ``"projection"``.
+        values: ``(iterations + 1, P)`` parameter values.
+        losses: ``(iterations,)`` the sampled batch's loss at each iteration (before its step).
+        seconds: wall time of the run [s].
+        sequence: index of the sequence in the study's ``truths``.
+    """
+
+    parameters: tuple[str, ...]
+    truth: tuple[float, ...]
+    loss_name: str
+    values: np.ndarray
+    losses: np.ndarray
+    seconds: float
+    sequence: int = 0
+
+    @property
+    def abs_error(self) -> np.ndarray:
+        """``(iterations + 1, P)`` |estimate − truth|."""
+        return np.abs(self.values - np.asarray(self.truth))
+
+    @property
+    def rel_error(self) -> np.ndarray:
+        """``(iterations + 1, P)`` |estimate − truth| / truth."""
+        return self.abs_error / np.asarray(self.truth)
+
+    @property
+    def final(self) -> dict[str, float]:
+        return {name: float(v) for name, v in zip(self.parameters, self.values[-1])}
+
+    def summary(self) -> dict:
+        return {"sequence": self.sequence, "loss": self.loss_name, "truth": dict(zip(self.parameters, self.truth)),
+                "initial": {n: float(v) for n, v in zip(self.parameters, self.values[0])}, "final": self.final,
+                "abs_error": {n: float(v) for n, v in zip(self.parameters, self.abs_error[-1])},
+                "rel_error": {n: float(v) for n, v in zip(self.parameters, self.rel_error[-1])},
+                "iterations": len(self.losses), "seconds": self.seconds}
+
+
+def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequence[str], initial: Sequence[float], *,
+                      truth: Sequence[float] | None = None, loss: LossName = "l1", iterations: int = 200,
+                      batch_size: int = 8, horizon: int = 2, learning_rate: float = 1e-2,
+                      velocity_weight: float = 1.0, sigma_px: float = 1.0, noise: ObservationNoise = ObservationNoise(),
+                      seed: int = 0, progress: bool = False, sequence_index: int = 0) -> IdentifyHistory:
+    """Fit ``parameters`` of ``scene.spnet.params`` to ``sequence`` with Adam on ``log λ`` (paper D.1).
+
+    Each iteration draws ``batch_size`` frames uniformly from those with ``horizon`` frames after them,
+    evaluates :func:`batch_loss`, and steps. The gradient of ``log λ`` is ``λ · ∂L/∂λ`` (chain rule), so
+    the physics core keeps its plain ``nn.Parameter``\\ s. The scene's parameters are left at the final
+    estimate.
+
+    Args:
+        scene: the model; its identified parameters must be non-zero when it was built (a zero λ switches
+            its term off for good, see :attr:`SPNet.active_terms`).
+        sequence: the observed frames (same particle count as the scene for the L1 loss).
+        parameters: names of :class:`FluidParams` to identify.
+        initial: their initial guesses (> 0).
+        truth: their true values, for the history's errors (default: read from ``sequence.fluid``).
+        loss: ``"l1"`` or ``"projection"``.
+        seed: seeds the frame sampling and the observation noise.
+
+    Raises:
+        ValueError: unknown parameter, non-positive guess, a parameter whose term is off, or bad inputs.
+    """
+    params = scene.spnet.params
+    names = tuple(parameters)
+    for name in names:
+        if name not in FluidParams.names:
+            raise ValueError(f"unknown parameter {name!r}; expected one of {list(FluidParams.names)}")
+        if name not in scene.spnet.active_terms:
+            raise ValueError(f"parameter {name!r} is not active in the scene's SPNet (its term is switched off or it "
+                             "was 0 when the scene was built); build the scene with a non-zero initial value")
+    if len(initial) != len(names) or any(not (math.isfinite(v) and v > 0) for v in initial):
+        raise ValueError(f"initial must be {len(names)} finite values > 0, got {list(initial)}")
+    if loss not in ("l1", "projection"):
+        raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
+    if sequence.frame_count <= horizon:
+        raise ValueError(f"the sequence has {sequence.frame_count} frames, too few for horizon {horizon}")
+    truth = tuple(float(getattr(sequence.fluid, n)) for n in names) if truth is None else tuple(map(float, truth))
+    log_values = nn.Parameter(torch.log(torch.tensor([float(v) for v in initial], dtype=torch.float64)))
+    optimizer = torch.optim.Adam([log_values], lr=learning_rate)
+    rng = np.random.default_rng(seed)
+    values, losses = [log_values.detach().exp().numpy().copy()], []
+    started = time.perf_counter()
+    bar = tqdm(range(iterations), desc=f"identify seq {sequence_index} {loss}", disable=not progress, unit="it",
+               leave=False)
+    for _ in bar:
+        with torch.no_grad():
+            for name, value in zip(names, log_values.exp()):
+                getattr(params, name).copy_(value)
+        params.zero_grad(set_to_none=True)
+        index = rng.integers(0, sequence.frame_count - horizon, size=batch_size)
+        value = batch_loss(scene, sequence, index, loss=loss, horizon=horizon, velocity_weight=velocity_weight,
+                           sigma_px=sigma_px, noise=noise, generator=rng)
+        value.backward()
+        grads = [getattr(params, n).grad for n in names]
+        grad = torch.stack([g.detach().double() if g is not None else torch.zeros((), dtype=torch.float64)
+                            for g in grads])
+        if not bool(torch.isfinite(grad).all()):
+            raise ValueError(f"non-finite gradient {grad.tolist()} at {dict(zip(names, values[-1].tolist()))}")
+        optimizer.zero_grad(set_to_none=True)
+        log_values.grad = grad * log_values.detach().exp()
+        optimizer.step()
+        losses.append(float(value.detach()))
+        values.append(log_values.detach().exp().numpy().copy())
+        bar.set_postfix({n: f"{v:.4g}" for n, v in zip(names, values[-1])})
+    with torch.no_grad():
+        for name, value in zip(names, log_values.exp()):
+            getattr(params, name).copy_(value)
+    params.zero_grad(set_to_none=True)
+    return IdentifyHistory(names, truth, loss, np.stack(values), np.asarray(losses), time.perf_counter() - started,
+                           sequence_index)
+
+
+def _truth_fluid(config: IdentifyConfig, row: Sequence[float]):
+    return replace(config.scene.fluid, **dict(zip(config.parameters, map(float, row))))
+
+
+def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = False) -> list[IdentifyHistory]:
+    """Run ``config``: every selected sequence (generated and cached on demand) × every loss.
+
+    The model scene is built once per sequence with the identified parameters at their initial guesses
+    (so that their terms are active) and the others from ``config.scene.fluid``.
+    """
+    dtype = getattr(torch, config.dtype)
+    truth_scene = LadleScene(config.scene, dtype=dtype, device=device)
+    histories = []
+    for seq in config.run_sequences:
+        row = config.truths[seq]
+        sequence = load_or_generate(truth_scene, _truth_fluid(config, row), config.truth, cache_dir=config.cache_dir,
+                                    progress=progress)
+        initial = [v * f for v, f in zip(row, config.initial_factor)]
+        for loss in config.losses:
+            model_config = replace(config.scene, fluid=_truth_fluid(config, initial))
+            scene = LadleScene(model_config, dtype=dtype, device=device)
+            histories.append(identify_sequence(
+                scene, sequence, config.parameters, initial, truth=row, loss=loss, iterations=config.iterations,
+                batch_size=config.batch_size, horizon=config.horizon, learning_rate=config.learning_rate,
+                velocity_weight=config.velocity_weight, sigma_px=config.sigma_px, noise=config.noise,
+                seed=config.seed + 1000 * seq, progress=progress, sequence_index=seq))
+    return histories
+
+
+def viscosity_cap_fraction(scene: Scene, positions: Tensor, viscosity: float) -> float:
+    """Fraction of particles ``(B, N, 3)`` [m] whose viscosity blend factor ``Δt λ_v Σ_{j≠i} W_ρ / ρ₀`` exceeds
+    the scene's ``viscosity_limit`` (there ``∂/∂λ_v`` is zero: the cap, not λ_v, sets the blend)."""
+    limit = scene.spnet.config.viscosity_limit
+    if limit is None:
+        return 0.0
+    h = scene.spnet.config.smoothing_radius
+    with torch.no_grad():
+        rho = scene.spnet.density(positions)  # self included, walls excluded: the viscosity's weight sum + W(0)
+        others = rho - spiky(torch.zeros((), dtype=rho.dtype), h)
+        alpha = scene.timestep * viscosity * others / scene.spnet.rest_density
+        return float((alpha > limit).to(torch.float64).mean())
+
+
+# ---------------------------------------------------------------------------------------------- reporting
+def final_error_table(histories: Sequence[IdentifyHistory]) -> str:
+    """A markdown table of the final estimates and errors, one row per run."""
+    names = histories[0].parameters
+    head = ["seq", "loss", *[f"true {n}" for n in names], *[f"est. {n}" for n in names],
+            *[f"rel. err {n}" for n in names], "iters", "s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for h in histories:
+        cells = [str(h.sequence), h.loss_name, *[f"{v:.4g}" for v in h.truth], *[f"{v:.4g}" for v in h.values[-1]],
+                 *[f"{100 * e:.1f} %" for e in h.rel_error[-1]], str(len(h.losses)), f"{h.seconds:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_errors(histories: Sequence[IdentifyHistory], path: str | Path, *, title: str = "") -> None:
+    """|estimate − truth| per iteration: one panel per (loss, parameter), one line per sequence (paper Fig. 2b/c)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = histories[0].parameters
+    losses = sorted({h.loss_name for h in histories}, key=["l1", "projection"].index)
+    fig, axes = plt.subplots(len(losses), len(names), figsize=(4.5 * len(names), 3.2 * len(losses)), squeeze=False)
+    for r, loss in enumerate(losses):
+        for c, name in enumerate(names):
+            ax = axes[r][c]
+            for h in (h for h in histories if h.loss_name == loss):
+                label = ", ".join(f"{n}={v:g}" for n, v in zip(names, h.truth))
+                ax.plot(h.abs_error[:, c], lw=1.2, label=label)
+            ax.set_title(f"{loss} loss: |{name} − truth|", fontsize=10)
+            ax.set_xlabel("iteration")
+            ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=6, loc="upper right")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_identify(config: IdentifyConfig, out_dir: str | Path, *, device: str = "cpu", progress: bool = True) -> dict:
+    """Run ``config`` and write ``config.yaml``, ``log.txt``, ``history.csv``, ``summary.json``,
+    ``final_errors.md`` and ``errors.png`` (|estimate − truth| per iteration) into ``out_dir``.
+
+    Returns:
+        The summary (also in ``summary.json``): one entry per run, plus totals.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    started = time.perf_counter()
+    histories = identify(config, device=device, progress=progress)
+    wall = time.perf_counter() - started
+    names = config.parameters
+    with (out / "history.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["sequence", "loss", "iteration", "batch_loss", *names, *[f"abs_error_{n}" for n in names]])
+        for h in histories:
+            for it in range(len(h.values)):
+                batch = h.losses[it] if it < len(h.losses) else float("nan")
+                writer.writerow([h.sequence, h.loss_name, it, f"{batch:.6g}", *[f"{v:.6g}" for v in h.values[it]],
+                                 *[f"{v:.6g}" for v in h.abs_error[it]]])
+    table = final_error_table(histories)
+    (out / "final_errors.md").write_text(table)
+    plot_errors(histories, out / "errors.png", title=f"{config.iterations} iterations, B={config.batch_size}, "
+                                                      f"T={config.horizon}, lr={config.learning_rate}")
+    summary = {"runs": [h.summary() for h in histories], "wall_seconds": wall,
+               "max_rel_error": {loss: {n: max(h.summary()["rel_error"][n] for h in histories if h.loss_name == loss)
+                                        for n in names} for loss in config.losses},
+               "files": {"history": "history.csv", "table": "final_errors.md", "plot": "errors.png"}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines = [f"{h.loss_name} seq {h.sequence}: " + ", ".join(
+        f"{n} {v0:.4g} -> {v1:.4g} (truth {t:.4g})" for n, v0, v1, t in zip(names, h.values[0], h.values[-1], h.truth))
+        + f" [{h.seconds:.1f} s]" for h in histories]
+    (out / "log.txt").write_text("\n".join(lines) + f"\ntotal {wall:.1f} s\n")
+    return summary

@@ -1,0 +1,193 @@
+"""Fluid-parameter identification (paper §5.1, appendix D.1) on a tiny ladle scene (64 particles, 40 frames)."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from spnets_gym.config import ConfigError, from_dict, load_yaml
+from spnets_gym.datasets import (
+    FluidSequence,
+    TruthConfig,
+    generate_sequence,
+    load_or_generate,
+)
+from spnets_gym.identify import (
+    IdentifyConfig,
+    ObservationNoise,
+    batch_loss,
+    identify,
+    identify_sequence,
+    image_l1,
+    l1_state_loss,
+    project,
+    projection_loss,
+)
+from spnets_gym.scenes.ladle import LadleScene
+
+ROOT = Path(__file__).resolve().parents[1]
+TRUE_VISCOSITY = 60.0
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> IdentifyConfig:
+    config = load_yaml(IdentifyConfig, ROOT / "configs/identify/tiny.yaml")
+    return replace(config, cache_dir=str(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture(scope="module")
+def scene(tiny) -> LadleScene:
+    torch.set_num_threads(1)
+    fluid = replace(tiny.scene.fluid, viscosity=0.7 * TRUE_VISCOSITY)
+    return LadleScene(replace(tiny.scene, fluid=fluid))
+
+
+@pytest.fixture(scope="module")
+def sequence(tiny, scene) -> FluidSequence:
+    return load_or_generate(scene, replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY), tiny.truth,
+                            cache_dir=tiny.cache_dir)
+
+
+@pytest.fixture(scope="module")
+def histories(tiny) -> dict:
+    return {h.loss_name: h for h in identify(tiny)}
+
+
+@pytest.mark.parametrize("loss", ["l1", "projection"])
+def test_recovers_viscosity_within_5_percent(histories, loss) -> None:
+    """From 30 % below the truth, 30 Adam iterations of either loss land within 5 % of the true λ_v."""
+    history = histories[loss]
+    assert history.values.shape == (31, 1)
+    assert history.rel_error[0, 0] == pytest.approx(0.3)
+    assert history.rel_error[-1, 0] < 0.05, history.values[:, 0]
+
+
+@pytest.mark.parametrize("loss", ["l1", "projection"])
+def test_sampled_loss_goes_down(histories, loss) -> None:
+    """The sampled batch loss of the last iterations is well below that of the first ones."""
+    losses = histories[loss].losses
+    assert losses[-8:].mean() < 0.5 * losses[:8].mean()
+
+
+@pytest.mark.parametrize("loss", ["l1", "projection"])
+def test_expected_loss_decreases_monotonically_towards_truth(scene, sequence, loss) -> None:
+    """Over all frames, the loss falls strictly as λ_v moves from the initial guess to the truth, and rises past it."""
+    frames = np.arange(sequence.frame_count - 2)
+    values = []
+    with torch.no_grad():
+        for viscosity in (0.7 * TRUE_VISCOSITY, 0.8 * TRUE_VISCOSITY, 0.9 * TRUE_VISCOSITY, TRUE_VISCOSITY,
+                          1.2 * TRUE_VISCOSITY):
+            scene.spnet.params.viscosity.fill_(viscosity)
+            values.append(float(batch_loss(scene, sequence, frames, loss=loss)))
+    assert all(a > b for a, b in itertools.pairwise(values[:4])), values
+    assert values[4] > values[3], values
+
+
+def test_gradient_matches_finite_difference(scene, sequence) -> None:
+    """∂L/∂λ_v through a T = 2 rollout agrees with a central finite difference (float32, few frames)."""
+    frames = np.array([15, 25])
+    viscosity = 0.8 * TRUE_VISCOSITY
+    params = scene.spnet.params
+    with torch.no_grad():
+        params.viscosity.fill_(viscosity)
+    params.zero_grad(set_to_none=True)
+    batch_loss(scene, sequence, frames, loss="l1").backward()
+    grad = float(params.viscosity.grad)
+    step = 2.0
+    with torch.no_grad():
+        params.viscosity.fill_(viscosity + step)
+        up = float(batch_loss(scene, sequence, frames, loss="l1"))
+        params.viscosity.fill_(viscosity - step)
+        down = float(batch_loss(scene, sequence, frames, loss="l1"))
+    params.zero_grad(set_to_none=True)
+    assert grad < 0
+    assert grad == pytest.approx((up - down) / (2 * step), rel=0.1)
+
+
+def test_noisy_observations_still_run(scene, sequence) -> None:
+    """Pixel noise and dropped particles give a finite loss; position noise raises the L1 loss at the truth."""
+    frames = np.arange(0, 30, 3)
+    rng = np.random.default_rng(0)
+    with torch.no_grad():
+        scene.spnet.params.viscosity.fill_(TRUE_VISCOSITY)
+        clean = float(batch_loss(scene, sequence, frames, loss="l1"))
+        noisy = float(batch_loss(scene, sequence, frames, loss="l1", generator=rng,
+                                 noise=ObservationNoise(position_noise=1e-3, drop_fraction=0.3)))
+        image = float(batch_loss(scene, sequence, frames, loss="projection", generator=rng,
+                                 noise=ObservationNoise(pixel_noise=0.1, drop_fraction=0.3)))
+    assert noisy > clean + 4e-4 and np.isfinite(image) and image > 0
+
+
+def test_l1_rejects_mismatched_particle_counts() -> None:
+    """The L1 loss needs corresponding particles: different counts, shapes or an all-dropped mask are clear errors."""
+    a, b = torch.zeros(2, 10, 3), torch.zeros(2, 9, 3)
+    with pytest.raises(ValueError, match="10 particles and the truth 9"):
+        l1_state_loss(a, a, b, b)
+    with pytest.raises(ValueError, match="velocities must have the positions' shape"):
+        l1_state_loss(a, a[:, :5], a, a)
+    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
+        l1_state_loss(a[..., :2], a[..., :2], a[..., :2], a[..., :2])
+    with pytest.raises(ValueError, match="no observed particle"):
+        l1_state_loss(a, a, a, a, observed=torch.zeros(2, 10, dtype=torch.bool))
+
+
+def test_projection_rejects_empty_images(scene) -> None:
+    """Particles outside the camera's view (an empty true image), zero particles and zero-size images are errors."""
+    inside = torch.tensor([[[0.0, 0.05, 0.0]]]).repeat(2, 5, 1)
+    behind = torch.tensor([[[0.0, 0.05, 2.0]]]).repeat(2, 5, 1)  # behind the camera at z = 0.75
+    assert float(projection_loss(scene, inside, inside)) == 0.0
+    with pytest.raises(ValueError, match="empty"):
+        projection_loss(scene, inside, behind)
+    with pytest.raises(ValueError, match="no particles"):
+        project(scene, torch.zeros(2, 0, 3))
+    with pytest.raises(ValueError, match="empty images"):
+        image_l1(torch.zeros(2, 0, 4), torch.zeros(2, 0, 4))
+    with pytest.raises(ValueError, match="one shape"):
+        image_l1(torch.zeros(2, 3, 4), torch.zeros(2, 4, 3))
+    # No correspondence is needed: different particle counts are fine.
+    assert float(projection_loss(scene, inside, inside[:, :3])) >= 0.0
+
+
+def test_inactive_or_bad_parameters_are_errors(tiny, sequence) -> None:
+    """Identifying a term that is off (λ_s = 0 when built), or a non-positive guess, fails with a clear message."""
+    scene = LadleScene(tiny.scene)  # surface tension 0: not computed
+    with pytest.raises(ValueError, match="not active"):
+        identify_sequence(scene, sequence, ["surface_tension"], [0.001], iterations=1)
+    with pytest.raises(ValueError, match="finite values > 0"):
+        identify_sequence(scene, sequence, ["viscosity"], [-1.0], iterations=1)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        identify_sequence(scene, sequence, ["stickiness"], [1.0], iterations=1)
+
+
+def test_config_validation() -> None:
+    """Unknown keys, NaN and inconsistent rows are rejected when the config is loaded."""
+    with pytest.raises(ConfigError, match="iteratons"):
+        from_dict(IdentifyConfig, {"iteratons": 3})
+    with pytest.raises(ConfigError, match="learning_rate"):
+        from_dict(IdentifyConfig, {"learning_rate": float("nan")})
+    with pytest.raises(ConfigError, match="rows of 2 values"):
+        from_dict(IdentifyConfig, {"truths": [[0.1]]})
+    with pytest.raises(ConfigError, match="> 0"):
+        from_dict(IdentifyConfig, {"truths": [[0.0, 60.0]]})
+    default = load_yaml(IdentifyConfig, ROOT / "configs/identify/ladle.yaml")
+    assert len(default.run_sequences) == 9 and default.truth.iterations > default.scene.physics.iterations
+
+
+def test_sequences_are_cached_by_config(tiny, scene, sequence, tmp_path) -> None:
+    """The cache returns the stored frames for the same config and a new key for another fidelity; float16 storage
+    round-trips within its precision."""
+    fluid = replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY)
+    again = load_or_generate(scene, fluid, tiny.truth, cache_dir=tiny.cache_dir)
+    assert again.key == sequence.key and np.array_equal(again.positions, sequence.positions)
+    assert len(list(Path(tiny.cache_dir).glob("ladle-*.npz"))) == 1
+    short = TruthConfig(frames=4, iterations=4, storage_dtype="float16")
+    half = load_or_generate(scene, fluid, short, cache_dir=tmp_path)
+    assert half.key != sequence.key and half.positions.dtype == np.float16 and half.frame_count == 4
+    full = generate_sequence(scene, fluid, replace(short, storage_dtype="float32"))
+    assert np.abs(half.positions.astype(np.float64) - full.positions).max() < 2e-4
+    assert sequence.frames([0, 1])[0].shape == (2, sequence.particle_count, 3)
