@@ -262,7 +262,7 @@ class SceneTask:
 
     @staticmethod
     def finite(state: SceneState) -> Tensor:
-        """``(B,)`` bool: positions, velocities and object poses are all finite."""
+        """``(B,)`` bool: positions, velocities and controlled coordinates are all finite."""
         return (torch.isfinite(state.positions).flatten(1).all(1) & torch.isfinite(state.velocities).flatten(1).all(1)
                 & torch.isfinite(state.controlled).all(1))
 

@@ -25,6 +25,8 @@ physics:
   collision_normal_step: 0.001  # [m] SDF normal finite-difference step
   collision_substeps: 12     # [-] a falling particle (~3 m/s) moves ~4 mm per sub-step < half the 1 cm walls
   boundary_density: true     # solids contribute the density of the liquid they displace
+  tension_timestep: 0.016666666666666666  # [s] cohesion/surface tension scale as (dt/this)^2 (null = per pass, the paper's form)
+  tension_iterations: 3  # [-] ... and as (this/iterations) (null = the paper's form)
 fluid:
   pressure: 4.0              # [-] λ_ω
   cohesion: 0.0              # [-] λ_c (off)

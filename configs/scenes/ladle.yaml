@@ -38,6 +38,8 @@ physics:
   collision_normal_step: 0.001     # [m] SDF normal finite-difference step
   collision_substeps: 6            # [-] sweep sub-steps: 2.5 cm / 6 = 4.2 mm < half the thinnest wall (1 cm)
   boundary_density: true           # walls contribute the density of the liquid they displace
+  tension_timestep: 0.016666666666666666  # [s] cohesion/surface tension scale as (dt/this)^2 (null = per pass, the paper's form)
+  tension_iterations: 3  # [-] ... and as (this/iterations) (null = the paper's form)
   terms:                           # which physics terms are computed (surface tension is off via fluid.surface_tension = 0)
     pressure: true
     cohesion: true

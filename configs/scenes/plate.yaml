@@ -40,6 +40,8 @@ physics:
   collision_normal_step: 0.001  # [m] finite-difference step of the SDF normals
   collision_substeps: 8   # [-] collision sweep sub-steps: < 5 mm (half the 1 cm walls) per sub-step at 2.5 m/s
   boundary_density: true  # solids contribute the density of the liquid they displace
+  tension_timestep: 0.016666666666666666  # [s] cohesion/surface tension scale as (dt/this)^2 (null = per pass, the paper's form)
+  tension_iterations: 3  # [-] ... and as (this/iterations) (null = the paper's form)
 fluid:
   pressure: 4.0           # [-] lambda_omega (1 = Newton step on the rest lattice)
   cohesion: 0.2           # [-] lambda_c (cohesive: keeps the small puddle together)

@@ -27,6 +27,12 @@ Terms (units: positions in metres; "density" is the kernel-weighted particle num
   a resting box of liquid then boils (mean speed ~1 m/s, volume +60 %) instead of converging. Their
   per-pass corrections are multiplied by ``(Δt/Δt₀)²``, which leaves the model unchanged at Δt = Δt₀ and
   makes it converge as Δt → 0; ``None`` gives the paper's form.
+* iteration scaling of cohesion and surface tension (``tension_iterations = K₀``, default 3; not in the
+  paper): for the same reason their displacement per *step* grows with the number of solver passes K
+  (each pass adds its own), so a λ_c fitted at 3 passes is a different liquid at 6 (identification against
+  a 6-pass truth found λ_c ≈ 1.7× the truth). Their per-pass corrections are multiplied by ``K₀/K``,
+  which leaves the model unchanged at K = K₀ and makes λ_c and λ_s mean the same at every K; ``None``
+  gives the paper's form.
 * correction limit: one pass moves a particle at most ``correction_limit · h`` (direction kept).
 * relaxation: the summed correction of particle i is divided by ``max(n_i / (1 + r), 1)``, with ``n_i``
   its neighbour count, as in the original SPNets implementation (``relaxation = r``; ``None`` = off).
@@ -133,6 +139,9 @@ class SPNetConfig:
         tension_timestep: ``Δt₀`` [s] at which λ_c and λ_s keep the paper's per-pass meaning; their
             corrections scale with ``(Δt/Δt₀)²`` so that they act as accelerations (see module docs).
             ``None`` = the paper's form, independent of Δt.
+        tension_iterations: ``K₀`` passes at which λ_c and λ_s keep the paper's per-pass meaning; their
+            corrections scale with ``K₀ / iterations`` so that a step's total does not grow with the
+            number of passes (see module docs). ``None`` = the paper's form, per pass.
     """
 
     smoothing_radius: float = 0.1
@@ -151,6 +160,7 @@ class SPNetConfig:
     collision_substeps: int = 1
     boundary_density: bool = True
     tension_timestep: float | None = 1.0 / 60.0
+    tension_iterations: int | None = 3
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -179,6 +189,11 @@ class SPNetConfig:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"SPNetConfig.{name} must be None or a finite number > 0, got {value}")
+        if self.tension_iterations is not None and (not isinstance(self.tension_iterations, int)
+                                                    or isinstance(self.tension_iterations, bool)
+                                                    or self.tension_iterations < 1):
+            raise ValueError(f"SPNetConfig.tension_iterations must be None or an integer >= 1, "
+                             f"got {self.tension_iterations!r}")
         if not (math.isfinite(self.collision_margin) and self.collision_margin >= 0):
             raise ValueError(f"SPNetConfig.collision_margin must be finite and >= 0, got {self.collision_margin}")
         if self.particle_spacing >= self.smoothing_radius:
@@ -308,6 +323,8 @@ class SPNet(nn.Module):
         self.stiffness = 1.0 / lattice.kappa  # the paper's λ_ω is params.pressure × stiffness
         reference = config.tension_timestep
         self.tension_scale = 1.0 if reference is None else (config.timestep / reference) ** 2
+        if config.tension_iterations is not None and config.iterations > 0:
+            self.tension_scale *= config.tension_iterations / config.iterations
         self.register_buffer("gravity", torch.tensor(config.gravity), persistent=False)
         self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:

@@ -119,3 +119,26 @@ def test_shaken_thin_walled_container_holds_its_liquid_with_a_sized_sweep(subste
     p = lattice((8, 4, 8), 0.05, (0.4, 0.0, 0.0))
     report = stability_check(net, p, torch.zeros_like(p), steps=24, poses=poses, inside=inside, gradient_steps=0)
     assert report.finite and report.contained is passes, report
+
+
+def test_cohesion_per_step_does_not_grow_with_solver_passes() -> None:
+    """With tension_iterations, one step's cohesion displacement is (to first order) the same at 3 and 6 passes;
+    in the paper's per-pass form it doubles."""
+    gen = torch.Generator().manual_seed(0)
+    p = lattice((4, 4, 4), 0.05, (0.0, 0.0, 0.0)) + 0.004 * torch.rand(1, 64, 3, generator=gen, dtype=DTYPE)
+    terms = dict(pressure=False, viscosity=False, surface_tension=False, collisions=False)
+    from spnets_gym.physics.pbf import PhysicsTerms
+
+    def displacement(iterations: int, reference: int | None) -> torch.Tensor:
+        config = SPNetConfig(iterations=iterations, gravity=(0.0, 0.0, 0.0), terms=PhysicsTerms(**terms),
+                             tension_iterations=reference, correction_limit=None)
+        net = SPNet(config, FluidParams(cohesion=0.05, dtype=DTYPE))
+        with torch.no_grad():
+            q, _ = net(p, torch.zeros_like(p))
+        return q - p
+
+    three, six = displacement(3, 3), displacement(6, 3)
+    paper_three, paper_six = displacement(3, None), displacement(6, None)
+    torch.testing.assert_close(three, paper_three)  # unchanged at K = K₀
+    assert float((six - three).norm() / three.norm()) < 0.05
+    assert float(paper_six.norm() / paper_three.norm()) > 1.8
