@@ -54,6 +54,8 @@ class TruthConfig:
         frames: recorded frames ``F`` (frame 0 is the initial state; ``F − 1`` model steps follow).
         iterations: solver passes per step of the truth simulator (the model uses the scene's value).
         substeps: the truth advances ``substeps`` steps of ``Δt / substeps`` per recorded frame.
+            The default truth (3 passes at Δt/2) is finer than the model (3 passes at Δt); see
+            ``docs/identify.md`` for what either kind of higher fidelity does to the fitted λ.
         dtype: floating dtype of the truth simulation.
         storage_dtype: dtype of the stored positions and velocities. ``float16`` halves the file but
             rounds coordinates of 0.125–0.5 m by up to 0.06–0.12 mm and speeds of 1–2 m/s by up to
@@ -62,8 +64,8 @@ class TruthConfig:
     """
 
     frames: int = 620
-    iterations: int = 6
-    substeps: int = 1
+    iterations: int = 3
+    substeps: int = 2
     dtype: Literal["float32", "float64"] = "float64"
     storage_dtype: Literal["float16", "float32"] = "float32"
     seed: int = 0

@@ -175,7 +175,9 @@ def test_config_validation() -> None:
     with pytest.raises(ConfigError, match="> 0"):
         from_dict(IdentifyConfig, {"truths": [[0.0, 60.0]]})
     default = load_yaml(IdentifyConfig, ROOT / "configs/identify/ladle.yaml")
-    assert len(default.run_sequences) == 9 and default.truth.iterations > default.scene.physics.iterations
+    assert len(default.run_sequences) == 9 and default == IdentifyConfig()  # the YAML is the code defaults
+    finer = default.truth.iterations > default.scene.physics.iterations or default.truth.substeps > 1
+    assert finer  # a higher-fidelity truth than the model: not an inverse crime
 
 
 def test_sequences_are_cached_by_config(tiny, scene, sequence, tmp_path) -> None:

@@ -5,8 +5,8 @@ scene:                  # the model: LadleConfig (configs/scenes/ladle.yaml); 1,
   resolution: 1.0
 truth:                  # the ground truth, simulated at a higher fidelity than the model and cached
   frames: 620           # the paper's sequence length
-  iterations: 6         # model: 3 (see docs/identify.md: this changes what λ_c and λ_v mean)
-  substeps: 1           # Δt / substeps per recorded frame
+  iterations: 3         # solver passes (the model's 3); 6 is the other higher-fidelity choice (docs/identify.md)
+  substeps: 2           # half the model's Δt: 2 sub-steps per recorded frame
   dtype: float64
   storage_dtype: float32
   seed: 0
