@@ -181,7 +181,8 @@ def build_cases(args) -> list[tuple[str, dict, callable]]:
                 cases.append(("viscosity_cohesion", {"variant": variant, "lambda_v": lv, "lambda_c": lc},
                               lambda lv=lv, lc=lc, physics=physics: block_case(
                                   d, fluid={"viscosity": lv, "cohesion": lc}, physics=physics)))
-    paper = {"viscosity_limit": None, "correction_limit": None, "tension_timestep": None}
+    paper = {"viscosity_limit": None, "correction_limit": None, "tension_timestep": None,
+             "tension_iterations": None}
     for variant, physics in (("default", {}), ("paper form", paper)):
         for rate in RATES:
             for it in ITERATIONS:
