@@ -79,18 +79,34 @@ def everything_on(spnet):
                 getattr(spnet.params, name).copy_(value)
 
 
-def time_steps(scene, state, steps, warmup):
+def time_interleaved(scene, state, steps, warmup):
+    """Median ms per step, lean and everything on, timed alternately from the same states.
+
+    Interleaving (and alternating which goes first) makes both medians see the same machine load; timed
+    one after the other on a shared machine, the two differed by up to ±30 % from load alone.
+    """
     import torch
 
-    times = []
+    lean, full = [], []
     with torch.no_grad():
         for k in range(warmup + steps):
             control = scene.scripted_control(state)
-            started = time.perf_counter()
-            state = scene.step(state, control)
+            pair = []
+            for mode in (("lean", "full") if k % 2 == 0 else ("full", "lean")):
+                if mode == "full":
+                    with everything_on(scene.spnet):
+                        started = time.perf_counter()
+                        scene.step(state, control)
+                        pair.append((mode, time.perf_counter() - started))
+                else:
+                    started = time.perf_counter()
+                    following = scene.step(state, control)
+                    pair.append((mode, time.perf_counter() - started))
             if k >= warmup:
-                times.append(time.perf_counter() - started)
-    return 1000 * statistics.median(times), state
+                for mode, seconds in pair:
+                    (lean if mode == "lean" else full).append(seconds)
+            state = following
+    return 1000 * statistics.median(lean), 1000 * statistics.median(full)
 
 
 def main() -> None:
@@ -112,9 +128,7 @@ def main() -> None:
         scene = make_scene(name, ROOT / "configs" / "scenes" / f"{name}.yaml")
         cfg = scene.spnet.config
         state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
-        lean_ms, _ = time_steps(scene, state, args.steps, args.warmup)
-        with everything_on(scene.spnet):
-            full_ms, _ = time_steps(scene, state, args.steps, args.warmup)
+        lean_ms, full_ms = time_interleaved(scene, state, args.steps, args.warmup)
         with counting() as lean_calls, torch.no_grad():
             scene.step(state, scene.scripted_control(state))
         lean_calls = dict(lean_calls)
