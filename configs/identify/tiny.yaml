@@ -12,6 +12,7 @@ scene:
 truth:
   frames: 40
   iterations: 3          # model fidelity in float64 (the model runs float32): only rounding differs
+  substeps: 1
   dtype: float64
 parameters: [viscosity]
 truths: [[60.0]]

@@ -132,20 +132,25 @@ def test_ppo_cnn_policy_runs(env_id: str, tmp_path) -> None:
     """PPO("CnnPolicy", env).learn(64) runs on the pixel observations (small rollout buffer)."""
     from stable_baselines3 import PPO
 
+    from stable_baselines3.common.logger import configure
+
     env = gym.make(env_id)
     model = PPO("CnnPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.set_logger(configure(str(tmp_path / "log"), []))  # no SB3-<date> folders in the system temp dir
     model.learn(64)
     assert model.num_timesteps >= 64
     model.save(tmp_path / "ppo")
 
 
-def test_ppo_on_the_sb3_vec_env() -> None:
+def test_ppo_on_the_sb3_vec_env(tmp_path) -> None:
     """PPO's MlpPolicy trains on the batched adapter with state observations."""
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
 
     from spnets_gym.envs.sb3 import make_sb3_vec_env
 
     venv = make_sb3_vec_env("SPNets/Pouring-v0", num_envs=4, obs_mode="state")
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    model.set_logger(configure(str(tmp_path / "log"), []))
     model.learn(64)
     assert model.num_timesteps >= 64
