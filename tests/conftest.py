@@ -1,4 +1,4 @@
-"""Shared fixtures of the scene tests."""
+"""Shared fixtures of the test suite."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    """Scene tests use tiny systems: one torch thread avoids thread start-up costs (restored afterwards)."""
+    """Tests use tiny systems: one torch thread avoids thread start-up costs (restored afterwards)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
