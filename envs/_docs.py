@@ -55,9 +55,9 @@ COMMON_SECTIONS = """
     - ``camera_size``: ``(width, height)`` of the observation [px]; ``render_size``: of ``render()``;
     - ``device``, ``dtype``: of the simulation.
 
-    Unknown keys and out-of-range values raise ``ConfigError`` naming them. The time limit is the
-    registered ``max_episode_steps`` (the default config's ``episode_steps``); pass
-    ``max_episode_steps=`` to ``gym.make`` when a config changes ``episode_steps``. Rendering:
+    Unknown keys and out-of-range values raise ``ConfigError`` naming them. Episodes are truncated
+    after the config's ``episode_steps`` (the registered ``max_episode_steps`` is the default config's
+    value, so the ``TimeLimit`` wrapper agrees; a smaller ``max_episode_steps=`` ends them earlier). Rendering:
     ``render_mode="rgb_array"`` gives ``(360, 480, 3)`` uint8 frames of the liquid (coloured by
     speed) and the objects, seen from the observation camera; it works with ``RecordVideo``.
     ``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`` runs ``B`` copies in one

@@ -15,9 +15,10 @@ from typing import Any, Mapping
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.utils import seeding
 from torch import Tensor
 
-from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsEnv"]
@@ -56,7 +57,7 @@ class SPNetsEnv(gym.Env):
         self.action_space = self.task.action_space
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / scene.timestep)}
         self.render_mode = render_mode
-        self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.render_size = check_render_size(render_size)
         self.unstable_penalty = float(unstable_penalty)
         self.state: SceneState | None = None
         self._action = torch.zeros(1, scene.control_dim, dtype=scene.dtype, device=scene.device)
@@ -95,8 +96,12 @@ class SPNetsEnv(gym.Env):
 
     # ---------------------------------------------------------------- Gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        # Draw from a candidate RNG and commit it only once the options are accepted: a reset that raises
+        # changes nothing, not even the random stream of later episodes.
+        rng = seeding.np_random(seed)[0] if seed is not None else copy.deepcopy(self.np_random)
+        state = self.task.initial_state(rng, options)
         super().reset(seed=seed)
-        state = self.task.initial_state(self.np_random, options)
+        self._np_random = rng
         self.state = state
         self._unstable = False
         self._action = torch.zeros_like(self._action)
@@ -121,7 +126,10 @@ class SPNetsEnv(gym.Env):
         self._action = actions
         observation, info = self._observe(next_state, torch.zeros(1, dtype=torch.bool))
         terminated = bool(self.scene.terminated(next_state)[0])
-        return observation, float(reward[0]), terminated, False, info
+        # The config's episode_steps ends episodes; the registered TimeLimit (the default config's value)
+        # agrees with it, and a shorter max_episode_steps passed to gym.make ends them earlier.
+        truncated = int(next_state.steps()[0]) >= self.scene.config.episode_steps
+        return observation, float(reward[0]), terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:

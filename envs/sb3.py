@@ -28,9 +28,10 @@ __all__ = ["SB3VecEnv", "make_sb3_vec_env"]
 
 
 def _row(observations: Any, index: int) -> Any:
+    """A copy of row ``index`` (a view would be overwritten by the reset rows written in place next)."""
     if isinstance(observations, dict):
-        return {key: value[index] for key, value in observations.items()}
-    return observations[index]
+        return {key: value[index].copy() for key, value in observations.items()}
+    return observations[index].copy()
 
 
 def _set_rows(observations: Any, fresh: Any, mask: np.ndarray) -> Any:
@@ -44,6 +45,9 @@ def _set_rows(observations: Any, fresh: Any, mask: np.ndarray) -> Any:
 
 class SB3VecEnv(VecEnv):
     """An SB3 ``VecEnv`` over one :class:`SPNetsVectorEnv` (created with ``autoreset_mode=DISABLED``).
+
+    ``get_attr``, ``set_attr`` and ``env_method`` act on the one batched env (once per requested index),
+    not on separate sub-envs: the copies share one simulation.
 
     Args:
         venv: the batched env; its autoreset mode must be ``DISABLED``.

@@ -27,7 +27,8 @@ from spnets_gym.physics.transforms import normalize_quaternion
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 from spnets_gym.scenes import load_scene_config, scene_class
 
-__all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene", "check_env_arguments", "rows_of"]
+__all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene", "check_env_arguments", "check_render_size",
+           "rows_of"]
 
 #: Observation modes: the paper's camera labels, a state vector, or both in a ``Dict``.
 OBS_MODES = ("pixels", "state", "dict")
@@ -66,7 +67,7 @@ def _merge(base: dict[str, Any], overrides: Mapping[str, Any], path: str = "") -
 def build_scene(scene: str, *, config: str | Path | Mapping[str, Any] | SceneConfig | None = None,
                 resolution: float | None = None, fluid: Mapping[str, float] | None = None,
                 camera_size: tuple[int, int] | None = None, episode_steps: int | None = None,
-                device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> Scene:
+                device: torch.device | str | None = None, dtype: torch.dtype | str = torch.float32) -> Scene:
     """Build scene ``scene`` from a config (defaults, YAML path, mapping or object) and keyword overrides.
 
     Args:
@@ -77,11 +78,17 @@ def build_scene(scene: str, *, config: str | Path | Mapping[str, Any] | SceneCon
         camera_size: observation image ``(width, height)`` [px].
         episode_steps: steps in one episode (the envs' time limit).
         device: torch device of the simulation.
-        dtype: floating dtype of the simulation (float32, or float64 for gradient checks).
+        dtype: floating dtype of the simulation (float32, or float64 for gradient checks); a torch dtype or
+            its name.
 
     Raises:
         ConfigError: an unknown key, wrong type or out-of-range value (the message names it).
+        ValueError: a dtype other than float32 / float64.
     """
+    if isinstance(dtype, str):
+        dtype = getattr(torch, dtype, None) if dtype in ("float32", "float64") else None
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be torch.float32 or torch.float64 (or their names), got {dtype!r}")
     base = load_scene_config(scene, config)
     overrides: dict[str, Any] = {}
     if resolution is not None:
@@ -105,8 +112,17 @@ def check_env_arguments(render_mode: str | None, render_modes: Sequence[str], un
     """Raise ``ValueError`` for an unsupported render mode or a non-finite penalty (shared by the envs)."""
     if render_mode is not None and render_mode not in render_modes:
         raise ValueError(f"render_mode must be None or one of {list(render_modes)}, got {render_mode!r}")
-    if not isinstance(unstable_penalty, (int, float)) or not math.isfinite(unstable_penalty):
+    if (isinstance(unstable_penalty, bool) or not isinstance(unstable_penalty, (int, float))
+            or not math.isfinite(unstable_penalty)):
         raise ValueError(f"unstable_penalty must be a finite number, got {unstable_penalty!r}")
+
+
+def check_render_size(render_size: Any) -> tuple[int, int]:
+    """``render_size`` as ``(width, height)`` ints ≥ 1, or ``ValueError``."""
+    if (not isinstance(render_size, (tuple, list)) or len(render_size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1 for v in render_size)):
+        raise ValueError(f"render_size must be (width, height) with integers >= 1, got {render_size!r}")
+    return int(render_size[0]), int(render_size[1])
 
 
 class SceneTask:

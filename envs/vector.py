@@ -8,6 +8,7 @@ all copies runs in one call. Copies are independent: copy ``i`` equals a single 
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -19,7 +20,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, rows_of
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, rows_of
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsVectorEnv"]
@@ -48,7 +49,8 @@ class SPNetsVectorEnv(VectorEnv):
 
     Args:
         num_envs: number of copies ``B``.
-        max_episode_steps: time limit per copy (truncation); ``None`` = the config's ``episode_steps``.
+        max_episode_steps: time limit per copy (truncation): the config's ``episode_steps``, or this if smaller
+            (``gym.make_vec`` passes the registered value, the default config's ``episode_steps``).
         autoreset_mode: :class:`gymnasium.vector.AutoresetMode` ``NEXT_STEP`` or ``DISABLED`` (or their values).
         obs_mode, render_mode, config, resolution, fluid, camera_size, render_size, unstable_penalty,
         device, dtype: as for the single env.
@@ -81,11 +83,13 @@ class SPNetsVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / scene.timestep), "autoreset_mode": mode}
         self.render_mode = render_mode
-        self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.render_size = check_render_size(render_size)
         self.unstable_penalty = float(unstable_penalty)
         if max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
             raise ValueError(f"max_episode_steps must be None or an integer >= 1, got {max_episode_steps!r}")
-        self.max_episode_steps = max_episode_steps if max_episode_steps is not None else scene.config.episode_steps
+        # The config's episode_steps ends episodes, as in the single env; a smaller max_episode_steps earlier.
+        steps = scene.config.episode_steps
+        self.max_episode_steps = steps if max_episode_steps is None else min(max_episode_steps, steps)
         self._rngs = [seeding.np_random()[0] for _ in range(num_envs)]
         self.state: SceneState | None = None
         self._actions = torch.zeros(num_envs, scene.control_dim, dtype=scene.dtype, device=scene.device)
@@ -129,11 +133,11 @@ class SPNetsVectorEnv(VectorEnv):
                 raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
         self.task.variation_from_options(options)  # rejects unknown keys before anything changes
         rows = rows_of(options or None, self.num_envs, self.task.variation_keys)
-        fresh = {}
-        for i in np.flatnonzero(mask):
-            if seeds[i] is not None:
-                self._rngs[i] = seeding.np_random(seeds[i])[0]
-            fresh[int(i)] = self.task.initial_state(self._rngs[i], rows[i])
+        fresh, rngs = {}, list(self._rngs)
+        for i in np.flatnonzero(mask):  # candidate RNGs, committed only when every copy's variation is accepted
+            rngs[i] = seeding.np_random(seeds[i])[0] if seeds[i] is not None else copy.deepcopy(rngs[i])
+            fresh[int(i)] = self.task.initial_state(rngs[i], rows[i])
+        self._rngs = rngs
         self.state = self._replace_rows(self.state, fresh)
         self._actions[torch.as_tensor(mask)] = 0.0
         self._ended[mask] = False
@@ -157,7 +161,8 @@ class SPNetsVectorEnv(VectorEnv):
             for i in np.flatnonzero(resetting):
                 keep[int(i)] = self.task.initial_state(self._rngs[i], None)
         self.state = self._replace_rows(next_state, keep)
-        self._actions = torch.where(torch.as_tensor(unstable)[:, None], self._actions, actions_t)
+        self._actions = torch.where(torch.as_tensor(unstable, device=actions_t.device)[:, None], self._actions,
+                                    actions_t)
         steps = self.state.steps().cpu().numpy()
         truncated = steps >= self.max_episode_steps
         terminated = terminated | unstable

@@ -16,6 +16,7 @@ import copy
 import hashlib
 import json
 import math
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -43,7 +44,7 @@ __all__ = [
 DEFAULT_CACHE_DIR = Path(".cache/spnets_gym/sequences")
 
 #: Bump when the generator changes in a way that changes its output (invalidates the cache).
-_GENERATOR_VERSION = 1
+_GENERATOR_VERSION = 2  # 2: the truth's initial state and poses are computed in the truth's dtype
 
 
 @dataclass(frozen=True)
@@ -169,17 +170,20 @@ def generate_sequence(scene: Scene, fluid: FluidConfig | Mapping[str, float], tr
     dtype = getattr(torch, truth.dtype)
     dt = scene.timestep
     physics = replace(scene.spnet.config, iterations=truth.iterations, timestep=dt / truth.substeps)
+    # The initial state, the poses and the SDFs come from a scene in the truth's dtype, so that the truth
+    # does not depend on the dtype of the model that asks for it (the cache key does not hold it).
+    source = scene if scene.dtype == dtype else type(scene)(scene.config, device=scene.device, dtype=dtype)
     # Copies: moving the SDFs to the truth's dtype must not change the scene's own.
-    sdfs = copy.deepcopy([obj.sdf for obj in scene.objects])
+    sdfs = copy.deepcopy([obj.sdf for obj in source.objects])
     net = SPNet(physics, FluidParams.from_config(fluid, dtype=dtype, device=scene.device), sdfs=sdfs)
     net = net.to(device=scene.device, dtype=dtype)
-    state = scene.initial_state(1, generator=torch.Generator().manual_seed(truth.seed))
+    state = source.initial_state(1, generator=torch.Generator().manual_seed(truth.seed))
     controlled = state.controlled.to(dtype)
     positions = state.positions.to(dtype)
     velocities = state.velocities.to(dtype)
 
     def poses(time: float) -> tuple[Tensor, Tensor]:
-        translation, rotation = scene.object_poses(controlled, time, state.variation)
+        translation, rotation = source.object_poses(controlled, time, state.variation)
         return translation.to(dtype), rotation.to(dtype)
 
     store = np.dtype(truth.storage_dtype)
@@ -227,7 +231,7 @@ def load_or_generate(scene: Scene, fluid: FluidConfig | Mapping[str, float], tru
     if path.is_file():
         try:
             return FluidSequence.load(path)
-        except (OSError, ValueError, KeyError):  # a truncated or foreign file: regenerate it
+        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile):  # truncated or foreign: regenerate
             path.unlink(missing_ok=True)
     sequence = generate_sequence(scene, fluid, truth, progress=progress)
     sequence.save(path)

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
-from spnets_gym.physics.sdf import BoxSDF, BoxShellSDF
+from spnets_gym.physics.sdf import BoxShellSDF
 
 __all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "open_box_sdf"]
 

@@ -447,7 +447,7 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                            sigma_px=sigma_px, noise=noise, generator=rng)
         value.backward()
         grads = [getattr(params, n).grad for n in names]
-        grad = torch.stack([g.detach().double() if g is not None else torch.zeros((), dtype=torch.float64)
+        grad = torch.stack([g.detach().double().cpu() if g is not None else torch.zeros((), dtype=torch.float64)
                             for g in grads])
         if not bool(torch.isfinite(grad).all()):
             raise ValueError(f"non-finite gradient {grad.tolist()} at {dict(zip(names, values[-1].tolist()))}")

@@ -240,12 +240,12 @@ class Scene(nn.Module, abc.ABC):
             raise ValueError(f"{self.name}: control contains NaN or inf: {control.detach().cpu().tolist()}")
 
     def time(self, state: SceneState) -> float | Tensor:
-        """The state's time [s]: a float, or ``(B,)`` float64 when the elements' steps differ."""
+        """The state's time [s]: a float, or ``(B,)`` in the scene's dtype when the elements' steps differ."""
         return self._step_time(state.step)
 
     def _step_time(self, step: int | Tensor) -> float | Tensor:
-        if isinstance(step, Tensor):
-            return step.to(torch.float64) * self.timestep
+        if isinstance(step, Tensor):  # the scene's dtype, not float64: some devices (MPS) have no float64
+            return step.to(self.dtype) * self.timestep
         return step * self.timestep
 
     def make_state(self, positions: Tensor, controlled: Tensor, *, variation: Mapping[str, Tensor] | None = None,

@@ -193,3 +193,32 @@ def test_sequences_are_cached_by_config(tiny, scene, sequence, tmp_path) -> None
     full = generate_sequence(scene, fluid, replace(short, storage_dtype="float32"))
     assert np.abs(half.positions.astype(np.float64) - full.positions).max() < 2e-4
     assert sequence.frames([0, 1])[0].shape == (2, sequence.particle_count, 3)
+
+
+def test_truth_does_not_depend_on_the_model_dtype(tiny) -> None:
+    """Scenes in float32 and float64 share a cache key, so they must generate the same ground truth."""
+    fluid = replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY)
+    truth = replace(tiny.truth, frames=12)
+    single, double = (LadleScene(tiny.scene, dtype=d) for d in (torch.float32, torch.float64))
+    a, b = generate_sequence(single, fluid, truth), generate_sequence(double, fluid, truth)
+    assert a.key == b.key
+    np.testing.assert_array_equal(a.positions, b.positions)
+
+
+def test_truncated_cache_file_is_regenerated(tiny, scene, tmp_path) -> None:
+    """A truncated cache file is replaced by a fresh generation instead of raising."""
+    fluid = replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY)
+    truth = replace(tiny.truth, frames=6)
+    first = load_or_generate(scene, fluid, truth, cache_dir=tmp_path)
+    (path,) = tmp_path.glob("*.npz")
+    path.write_bytes(path.read_bytes()[:200])
+    again = load_or_generate(scene, fluid, truth, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again.positions, first.positions)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_identify_runs_on_cuda(tiny) -> None:
+    """identify takes Adam steps with the scene on cuda."""
+    histories = identify(replace(tiny, iterations=2, losses=("l1",)), device="cuda")
+    assert np.isfinite(histories[0].values).all()

@@ -225,16 +225,16 @@ class CatchingScene(Scene):
     def source_angle(self, time: float | Tensor, rotation_sense: Tensor) -> Tensor:
         """The source cup's tilt about z ``(B,)`` [rad] at ``time`` [s] (a float or ``(B,)``; positive = CCW)."""
         c = self.config
-        t = torch.as_tensor(time, dtype=torch.float64).to(rotation_sense.device)
+        t = torch.as_tensor(time, dtype=self.dtype, device=rotation_sense.device)
         ramp = c.tilt_angle * t.clamp_min(0.0) / c.tilt_time
         turning = (c.tilt_angle + c.rotation_rate * (t - c.tilt_time)).clamp_max(c.max_rotation)
         angle = torch.where(t <= c.tilt_time, ramp, turning)
-        return rotation_sense.to(self.dtype) * angle.to(self.dtype)
+        return rotation_sense.to(self.dtype) * angle
 
     def source_x(self, time: float | Tensor, initial_direction: Tensor, switch_time: Tensor) -> Tensor:
         """The source cup's x ``(B,)`` [m] at ``time`` [s]: out at ``source_speed``, back after ``switch_time``."""
         c = self.config
-        t = torch.as_tensor(time, dtype=switch_time.dtype).to(switch_time.device).expand_as(switch_time)
+        t = torch.as_tensor(time, dtype=switch_time.dtype, device=switch_time.device).expand_as(switch_time)
         travelled = torch.minimum(t, switch_time) - torch.clamp(t - switch_time, min=0.0)
         return c.source_start_x + c.source_speed * initial_direction.to(self.dtype) * travelled
 

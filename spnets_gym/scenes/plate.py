@@ -409,7 +409,8 @@ class PlateScene(Scene):
     def scripted_control(self, state: SceneState) -> Tensor:
         """Dip towards the target bowl, hold ``script_hold_time``, return upright (P-tracking, clipped)."""
         cfg = self.config
-        time = torch.as_tensor(self.time(state), dtype=torch.float64).expand(state.batch_size)
+        # The schedule is evaluated on the host in float64 (B numbers; exact phase boundaries), then moved.
+        time = torch.as_tensor(self.time(state)).detach().to("cpu", torch.float64).expand(state.batch_size)
         limit = self.control_limits[0]
         ramp = cfg.script_dip_angle / limit  # time to reach the dip at full rate
         # One cycle: dip (ramp), hold, return upright (ramp), rest; repeated until the plate is empty.

@@ -282,3 +282,39 @@ def test_differentiable_step_gives_gradients_matching_finite_differences() -> No
     assert torch.isfinite(grad).all() and analytic.abs() > 0
     assert float(analytic) == pytest.approx(float(fd), rel=1e-3, abs=1e-9)
     assert inner.state is not state  # the env's own state is untouched by planning
+
+
+def test_failed_reset_leaves_the_rng_alone() -> None:
+    """A reset that raises (a bad option) does not change the random stream of later episodes."""
+    env = gym.make("SPNets/Plate-v0", obs_mode="state")
+    env.reset(seed=0)
+    expected, _ = env.reset()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="target_bowl"):
+        env.reset(options={"target_bowl": 99})
+    got, _ = env.reset()
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_config_episode_steps_is_the_time_limit() -> None:
+    """A config's episode_steps truncates gym.make and gym.make_vec episodes alike (not the registered 150)."""
+    env = gym.make("SPNets/Plate-v0", obs_mode="state", config={"episode_steps": 3})
+    env.reset(seed=0)
+    assert [env.step(np.zeros(2, np.float32))[3] for _ in range(3)] == [False, False, True]
+    venv = gym.make_vec("SPNets/Plate-v0", num_envs=2, vectorization_mode="vector_entry_point", obs_mode="state",
+                        config={"episode_steps": 3})
+    venv.reset(seed=0)
+    assert [bool(venv.step(np.zeros((2, 2), np.float32))[3].all()) for _ in range(3)] == [False, False, True]
+
+
+def test_bad_dtype_and_render_size_raise() -> None:
+    """Only float32/float64 (or their names) are accepted; render sizes must be positive integers."""
+    assert gym.make("SPNets/Plate-v0", dtype="float64").unwrapped.scene.dtype == torch.float64
+    for dtype in (torch.int64, "double", torch.float16):
+        with pytest.raises(ValueError, match="dtype"):
+            PlateEnv(dtype=dtype)
+    for size in ((0, 10), (64,), (64.0, 48)):
+        with pytest.raises(ValueError, match="render_size"):
+            PlateEnv(render_size=size)
+    with pytest.raises(ValueError, match="unstable_penalty"):
+        PlateEnv(unstable_penalty=True)

@@ -154,3 +154,42 @@ def test_ppo_on_the_sb3_vec_env(tmp_path) -> None:
     model.set_logger(configure(str(tmp_path / "log"), []))
     model.learn(64)
     assert model.num_timesteps >= 64
+
+
+def test_sb3_terminal_observation_is_the_final_observation() -> None:
+    """info["terminal_observation"] holds the finished episode's last observation, not the reset one."""
+    from spnets_gym.envs.sb3 import make_sb3_vec_env
+
+    venv = make_sb3_vec_env("SPNets/Plate-v0", num_envs=2, obs_mode="state", max_episode_steps=2)
+    venv.seed(5)
+    venv.reset()
+    venv.step(np.zeros((2, 2), np.float32))
+    obs, _, dones, infos = venv.step(np.full((2, 2), 0.5, np.float32))
+    assert dones.all()
+    for info in infos:
+        terminal = info["terminal_observation"]
+        assert terminal[0] == pytest.approx(2 / 150, rel=1e-5)  # the time block: 2 steps into the episode
+        np.testing.assert_allclose(terminal[3:5], 0.5)  # the control block: the last action
+    assert np.allclose(obs[:, 0], 0.0)  # the returned observations are the reset ones
+
+
+def test_vector_failed_reset_leaves_the_rngs_alone() -> None:
+    """A vector reset that raises for copy 1 reseeds no copy: the next episodes are unchanged."""
+    venv = _vector("SPNets/Pouring-v0", 2, obs_mode="state")
+    venv.reset(seed=0)
+    expected, _ = venv.reset()
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="target_grams"):
+        venv.reset(seed=123, options={"target_grams": [100.0, 1000.0]})
+    got, _ = venv.reset()
+    np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_vector_env_steps_on_cuda() -> None:
+    """The vector env and its observations work with the simulation on cuda."""
+    venv = _vector("SPNets/Plate-v0", 2, obs_mode="dict", device="cuda")
+    venv.reset(seed=0)
+    obs, rewards, *_ = venv.step(np.zeros((2, 2), np.float32))
+    assert venv.observation_space.contains(obs) and np.isfinite(rewards).all()
