@@ -171,6 +171,9 @@ def _scene_mapping(name: str, resolution: float, physics: dict[str, Any]) -> dic
     # The episode is counted in steps: keep its length in seconds (scripted switch times must fit).
     if "episode_steps" in mapping:
         mapping["episode_steps"] = math.ceil(mapping["episode_steps"] * BASE_TIMESTEP / timestep - 1e-9)
+    # The ladle's keyframes are in steps too: rescale them so the ladle moves the same in seconds.
+    if "script" in mapping:
+        mapping["script"] = [[row[0] * BASE_TIMESTEP / timestep, *row[1:]] for row in mapping["script"]]
     for key, value in physics.items():
         if key == "terms":
             block.setdefault("terms", {}).update(value)
