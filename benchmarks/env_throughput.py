@@ -21,10 +21,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _time_single(env_id: str, obs_mode: str, steps: int, warmup: int) -> float:
+def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: int, warmup: int) -> float:
+    """Env steps per second of the single env (``batch=None``) or of the vector env with ``batch`` copies."""
     import gymnasium as gym
 
-    env = gym.make(env_id, obs_mode=obs_mode)
+    if batch is None:
+        env, copies = gym.make(env_id, obs_mode=obs_mode), 1
+    else:
+        env, copies = gym.make_vec(env_id, num_envs=batch, vectorization_mode="vector_entry_point",
+                                   obs_mode=obs_mode), batch
     env.reset(seed=0)
     env.action_space.seed(0)
     elapsed = 0.0
@@ -34,25 +39,9 @@ def _time_single(env_id: str, obs_mode: str, steps: int, warmup: int) -> float:
         _, _, terminated, truncated, _ = env.step(action)
         if k >= warmup:
             elapsed += time.perf_counter() - started
-        if terminated or truncated:
+        if batch is None and (terminated or truncated):  # the vector env resets its copies itself
             env.reset()
-    return steps / elapsed
-
-
-def _time_vector(env_id: str, obs_mode: str, batch: int, steps: int, warmup: int) -> float:
-    import gymnasium as gym
-
-    venv = gym.make_vec(env_id, num_envs=batch, vectorization_mode="vector_entry_point", obs_mode=obs_mode)
-    venv.reset(seed=0)
-    venv.action_space.seed(0)
-    elapsed = 0.0
-    for k in range(warmup + steps):
-        actions = venv.action_space.sample()
-        started = time.perf_counter()
-        venv.step(actions)
-        if k >= warmup:
-            elapsed += time.perf_counter() - started
-    return batch * steps / elapsed
+    return copies * steps / elapsed
 
 
 def main() -> None:
@@ -76,10 +65,7 @@ def main() -> None:
     jobs = [(env_id, None) for env_id in args.ids] + [(env_id, b) for env_id in args.ids for b in args.batches]
     records = []
     for env_id, batch in tqdm(jobs, desc="env throughput", unit="run"):
-        if batch is None:
-            rate = _time_single(env_id, args.obs_mode, args.steps, args.warmup)
-        else:
-            rate = _time_vector(env_id, args.obs_mode, batch, args.steps, args.warmup)
+        rate = _env_steps_per_second(env_id, args.obs_mode, batch, args.steps, args.warmup)
         records.append({"id": env_id, "kind": "single" if batch is None else "vector", "batch": batch or 1,
                         "obs_mode": args.obs_mode, "env_steps_per_s": rate, "threads": torch.get_num_threads()})
     print(f"\n{'id':>20} {'kind':>7} {'B':>3} {'env steps/s':>12} {'ms per vector step':>19}")
