@@ -263,6 +263,12 @@ def plot(records: list[dict], path: Path) -> None:
     def cell(r):  # 2 = pass and settled, 1 = pass unsettled, 0 = fail
         return 0 if not r["passed"] else (2 if r["settled"] else 1)
 
+    def table(rows, row_key, row_values, column_key, column_values):
+        """The pass/fail cells and the max speeds of a two-parameter sweep, rows × columns."""
+        found = [[next(r for r in rows if r[row_key] == a and r[column_key] == b) for b in column_values]
+                 for a in row_values]
+        return [[cell(r) for r in line] for line in found], [[r["max_speed"] for r in line] for line in found]
+
     panels = []
     for variant in ("default", "paper: correction_limit=None"):
         rows = [r for r in records if r["sweep"] == "pressure" and r["variant"] == variant]
@@ -272,19 +278,13 @@ def plot(records: list[dict], path: Path) -> None:
     for variant in ("default", "paper: viscosity_limit=None"):
         rows = [r for r in records if r["sweep"] == "viscosity_cohesion" and r["variant"] == variant]
         if rows:
-            grid = [[cell(next(r for r in rows if r["lambda_v"] == lv and r["lambda_c"] == lc)) for lc in COHESION]
-                    for lv in VISCOSITY]
-            speed = [[next(r for r in rows if r["lambda_v"] == lv and r["lambda_c"] == lc)["max_speed"]
-                      for lc in COHESION] for lv in VISCOSITY]
+            grid, speed = table(rows, "lambda_v", VISCOSITY, "lambda_c", COHESION)
             panels.append((f"λ_v × λ_c ({variant})", grid, [str(c) for c in COHESION], [str(v) for v in VISCOSITY],
                            speed))
     for variant in ("default", "paper form"):
         rows = [r for r in records if r["sweep"] == "timestep_iterations" and r["variant"] == variant]
         if rows:
-            grid = [[cell(next(r for r in rows if r["steps_per_s"] == k and r["iterations"] == i)) for i in ITERATIONS]
-                    for k in RATES]
-            speed = [[next(r for r in rows if r["steps_per_s"] == k and r["iterations"] == i)["max_speed"]
-                      for i in ITERATIONS] for k in RATES]
+            grid, speed = table(rows, "steps_per_s", RATES, "iterations", ITERATIONS)
             panels.append((f"Δt × iterations ({variant})", grid, [str(i) for i in ITERATIONS],
                            [f"1/{k}" for k in RATES], speed))
     rows = [r for r in records if r["sweep"] == "moving_container"]
