@@ -22,7 +22,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from spnets_gym.config import ConfigError, from_dict, to_dict
+from spnets_gym.config import ConfigError, merge
 from spnets_gym.physics.transforms import normalize_quaternion
 from spnets_gym.scene import Scene, SceneConfig, SceneState
 from spnets_gym.scenes import load_scene_config, scene_class
@@ -51,17 +51,6 @@ class StateFeature:
     low: float
     high: float
     description: str
-
-
-def _merge(base: dict[str, Any], overrides: Mapping[str, Any], path: str = "") -> dict[str, Any]:
-    """``base`` with ``overrides`` merged in recursively (nested mappings merge, other values replace)."""
-    merged = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value, f"{path}{key}.")
-        else:
-            merged[key] = value
-    return merged
 
 
 def build_scene(scene: str, *, config: str | Path | Mapping[str, Any] | SceneConfig | None = None,
@@ -104,7 +93,7 @@ def build_scene(scene: str, *, config: str | Path | Mapping[str, Any] | SceneCon
             raise ConfigError(f"camera_size: expected (width, height), got {camera_size!r}")
         overrides["camera"] = {"width": camera_size[0], "height": camera_size[1]}
     if overrides:
-        base = from_dict(type(base), _merge(to_dict(base), overrides))
+        base = merge(base, overrides)
     return scene_class(scene)(base, device=device, dtype=dtype)
 
 

@@ -4,6 +4,13 @@
 names the offending key path, anything a typo or a bad edit would silently change: unknown keys,
 wrong types, NaN/inf numbers. Range checks live in each dataclass's ``__post_init__`` and are
 re-raised with the key path. Defaults live in code, so an installed wheel works without ``configs/``.
+
+**The merge rule** (one rule, wherever a config enters: code, YAML, a mapping, ``gym.make(config=...)``,
+trainer configs): a mapping is merged key by key over a *base* config. Keys it does not name keep the
+base's value, and a nested section (a dataclass-valued field) given as a mapping is merged the same way
+over the base's section — the section of *this* config class (e.g. ``PouringConfig().physics``, with its
+six collision sub-steps), never the section class's own defaults. Lists and scalars replace whole.
+Without an explicit base the base is the class's defaults.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "from_dict", "load_yaml", "to_dict", "require_numbers"]
+__all__ = ["ConfigError", "from_dict", "merge", "read_yaml", "load_yaml", "to_dict", "require_numbers", "field_default"]
 
 T = TypeVar("T")
 
@@ -34,7 +41,17 @@ def _check_number(value: Any, path: str) -> float:
     return value
 
 
-def _convert(value: Any, annotation: Any, path: str) -> Any:
+def field_default(cls: type, name: str) -> Any:
+    """The default value of dataclass field ``name`` of ``cls`` (its factory called), or ``MISSING``."""
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            if f.default_factory is not dataclasses.MISSING:
+                return f.default_factory()
+            return f.default
+    raise KeyError(name)
+
+
+def _convert(value: Any, annotation: Any, path: str, base: Any = dataclasses.MISSING) -> Any:
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if annotation is Any:
@@ -45,12 +62,15 @@ def _convert(value: Any, annotation: Any, path: str) -> Any:
         errors = []
         for option in (a for a in args if a is not type(None)):
             try:
-                return _convert(value, option, path)
+                option_base = base if dataclasses.is_dataclass(option) and isinstance(base, option) else dataclasses.MISSING
+                return _convert(value, option, path, option_base)
             except ConfigError as error:
                 errors.append(str(error))
         raise ConfigError(errors[0] if len(errors) == 1 else f"{path}: {value!r} matches none of {args}")
     if dataclasses.is_dataclass(annotation):
-        return from_dict(annotation, value, path=path)
+        if isinstance(value, annotation):
+            return value
+        return from_dict(annotation, value, path=path, base=None if base is dataclasses.MISSING else base)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
@@ -80,8 +100,11 @@ def _convert(value: Any, annotation: Any, path: str) -> Any:
     raise ConfigError(f"{path}: unsupported field type {annotation!r}")  # pragma: no cover - a code bug
 
 
-def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -> T:
-    """Build dataclass ``cls`` from ``data``; missing keys keep their defaults.
+def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "", base: T | None = None) -> T:
+    """Build dataclass ``cls`` from ``data`` merged over ``base`` (default: ``cls``'s defaults).
+
+    Keys ``data`` does not name keep the base's values; a nested section given as a mapping merges key by
+    key over the base's section (see the module docs: one merge rule everywhere).
 
     Raises:
         ConfigError: unknown key, wrong type, non-finite number or a range error from ``__post_init__``.
@@ -89,14 +112,24 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path or cls.__name__}: expected a mapping, got {data!r}")
+    if base is not None and not isinstance(base, cls):
+        raise ConfigError(f"{path or cls.__name__}: the base must be a {cls.__name__}, got {type(base).__name__}")
     hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - known)
+    fields = [f for f in dataclasses.fields(cls) if f.init]
+    known = {f.name for f in fields}
+    unknown = sorted(str(k) for k in set(data) - known)
     if unknown:
         where = f"{path}." if path else ""
         raise ConfigError(f"unknown key(s) {', '.join(where + k for k in unknown)} for {cls.__name__}; "
                           f"known keys: {', '.join(sorted(known))}")
-    kwargs = {key: _convert(value, hints[key], f"{path}.{key}" if path else key) for key, value in data.items()}
+    kwargs: dict[str, Any] = {}
+    if base is not None:
+        kwargs = {f.name: getattr(base, f.name) for f in fields}
+    for key, value in data.items():
+        section = getattr(base, key) if base is not None else dataclasses.MISSING
+        if section is dataclasses.MISSING and isinstance(value, Mapping):
+            section = field_default(cls, key)  # the nested section of *this* class, e.g. PouringConfig().physics
+        kwargs[key] = _convert(value, hints[key], f"{path}.{key}" if path else key, section)
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as error:
@@ -105,17 +138,35 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -
         raise ConfigError(f"{path or cls.__name__}: {error}") from error
 
 
-def load_yaml(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
-    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it)."""
+def merge(config: T, overrides: Mapping[str, Any] | None, *, path: str = "") -> T:
+    """``config`` with ``overrides`` merged in by the module's merge rule (a new, validated object)."""
+    return from_dict(type(config), overrides, path=path, base=config)
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML file (empty for an empty file); ``ConfigError`` otherwise."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     with path.open() as handle:
-        data = yaml.safe_load(handle) or {}
+        try:
+            data = yaml.safe_load(handle)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"{path}: not valid YAML: {error}") from error
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a mapping of config keys at the top level, got {type(data).__name__}")
+    return dict(data)
+
+
+def load_yaml(cls: type[T], path: str | Path, *, section: str | None = None, base: T | None = None) -> T:
+    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it), merged over ``base``."""
+    data = read_yaml(path)
     if section is not None:
         data = data.get(section, {})
     try:
-        return from_dict(cls, data)
+        return from_dict(cls, data, base=base)
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from error
 

@@ -1,5 +1,5 @@
 # A tiny identification study for tests and smoke runs (64 particles, 40 frames, ~5 s per run).
-# Schema: spnets_gym.identify.IdentifyConfig; unknown keys are rejected.
+# Schema: spnets_gym.identify.IdentifyConfig; only values that differ from the code; unknown keys are rejected.
 scene:
   resolution: 0.5                     # 2 cm spacing
   tank_inner_size: [0.16, 0.06, 0.08] # [m]
@@ -11,13 +11,10 @@ scene:
   episode_steps: 40
 truth:
   frames: 40
-  iterations: 3          # model fidelity in float64 (the model runs float32): only rounding differs
-  substeps: 1
-  dtype: float64
+  substeps: 1            # the model's Δt and passes in float64 (the model runs float32): only rounding differs
 parameters: [viscosity]
 truths: [[60.0]]
 initial_factor: [0.7]
 iterations: 30
 batch_size: 4
 learning_rate: 0.03
-cache_dir: .cache/spnets_gym/sequences

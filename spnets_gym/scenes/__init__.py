@@ -10,7 +10,7 @@ import importlib
 from pathlib import Path
 from typing import Any, Mapping
 
-from spnets_gym.config import from_dict, load_yaml
+from spnets_gym.config import ConfigError, from_dict, load_yaml
 from spnets_gym.scene import Scene, SceneConfig
 
 __all__ = ["SCENES", "scene_class", "make_scene", "load_scene_config"]
@@ -34,17 +34,28 @@ def scene_class(name: str) -> type[Scene]:
 
 
 def load_scene_config(name: str, config: str | Path | Mapping[str, Any] | SceneConfig | None = None) -> SceneConfig:
-    """The scene's config from defaults (``None``), a YAML path, a mapping or a ready config object."""
+    """The scene's config from defaults (``None``), a YAML path, a mapping or a ready config object.
+
+    A mapping or a YAML file is merged key by key over the scene's own defaults, nested sections
+    included (:mod:`spnets_gym.config`'s merge rule).
+
+    Raises:
+        ConfigError: an unknown key, a wrong type or range, another scene's config object, or a ``config``
+            that is none of the accepted kinds.
+    """
     cls = scene_class(name).config_class
     if config is None:
         return cls()
     if isinstance(config, SceneConfig):
         if not isinstance(config, cls):
-            raise ValueError(f"scene {name!r} needs a {cls.__name__}, got {type(config).__name__}")
+            raise ConfigError(f"scene {name!r} needs a {cls.__name__}, got {type(config).__name__}")
         return config
     if isinstance(config, Mapping):
         return from_dict(cls, config)
-    return load_yaml(cls, config)
+    if isinstance(config, (str, Path)):
+        return load_yaml(cls, config)
+    raise ConfigError(f"scene {name!r}: config must be None, a YAML path, a mapping or a {cls.__name__}, "
+                      f"got {type(config).__name__} {config!r}")
 
 
 def make_scene(name: str, config: str | Path | Mapping[str, Any] | SceneConfig | None = None, **kwargs: Any) -> Scene:
