@@ -56,8 +56,9 @@ COMMON_SECTIONS = """
     - ``device``, ``dtype``: of the simulation.
 
     Unknown keys and out-of-range values raise ``ConfigError`` naming them. Episodes are truncated
-    after the config's ``episode_steps`` (the registered ``max_episode_steps`` is the default config's
-    value, so the ``TimeLimit`` wrapper agrees; a smaller ``max_episode_steps=`` ends them earlier). Rendering:
+    by the env after the config's ``episode_steps`` (``config={"episode_steps": 200}`` gives 200 steps; no
+    ``TimeLimit`` is registered, and ``gym.make(id, max_episode_steps=n)`` adds one that can only end
+    episodes earlier). Rendering:
     ``render_mode="rgb_array"`` gives ``(360, 480, 3)`` uint8 frames of the liquid (coloured by
     speed) and the objects, seen from the observation camera; it works with ``RecordVideo``.
     ``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`` runs ``B`` copies in one

@@ -19,7 +19,7 @@ from gymnasium.utils import seeding
 from torch import Tensor
 
 from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size
-from spnets_gym.scene import Scene, SceneConfig, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsEnv"]
 
@@ -126,8 +126,8 @@ class SPNetsEnv(gym.Env):
         self._action = actions
         observation, info = self._observe(next_state, torch.zeros(1, dtype=torch.bool))
         terminated = bool(self.scene.terminated(next_state)[0])
-        # The config's episode_steps ends episodes; the registered TimeLimit (the default config's value)
-        # agrees with it, and a shorter max_episode_steps passed to gym.make ends them earlier.
+        # The config's episode_steps ends episodes (no TimeLimit is registered; a max_episode_steps passed
+        # to gym.make adds one, which can only end them earlier).
         truncated = int(next_state.steps()[0]) >= self.scene.config.episode_steps
         return observation, float(reward[0]), terminated, truncated, info
 

@@ -11,7 +11,7 @@ from spnets_gym.envs._docs import COMMON_SECTIONS
 from spnets_gym.envs.base import SPNetsEnv
 from spnets_gym.envs.task import SceneTask, StateFeature
 from spnets_gym.envs.vector import SPNetsVectorEnv
-from spnets_gym.scene import SceneState
+from spnets_gym.scenes.base import SceneState
 
 __all__ = ["PouringTask", "PouringEnv", "PouringVectorEnv"]
 

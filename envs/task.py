@@ -24,7 +24,7 @@ from torch import Tensor
 
 from spnets_gym.config import ConfigError, merge
 from spnets_gym.physics.transforms import normalize_quaternion
-from spnets_gym.scene import Scene, SceneConfig, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 from spnets_gym.scenes import load_scene_config, scene_class
 
 __all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene", "check_env_arguments", "check_render_size",

@@ -21,7 +21,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, rows_of
-from spnets_gym.scene import Scene, SceneConfig, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsVectorEnv"]
 
@@ -50,7 +50,7 @@ class SPNetsVectorEnv(VectorEnv):
     Args:
         num_envs: number of copies ``B``.
         max_episode_steps: time limit per copy (truncation): the config's ``episode_steps``, or this if smaller
-            (``gym.make_vec`` passes the registered value, the default config's ``episode_steps``).
+            (as a ``TimeLimit`` on the single env: it can only end episodes earlier).
         autoreset_mode: :class:`gymnasium.vector.AutoresetMode` ``NEXT_STEP`` or ``DISABLED`` (or their values).
         obs_mode, render_mode, config, resolution, fluid, camera_size, render_size, unstable_penalty,
         device, dtype: as for the single env.

@@ -9,11 +9,16 @@ from __future__ import annotations
 
 __all__ = ["ENV_SPECS", "register_envs"]
 
-#: id -> (module:Class, vector module:Class, max_episode_steps = the default config's episode_steps).
-ENV_SPECS: dict[str, tuple[str, str, int]] = {
-    "SPNets/Plate-v0": ("spnets_gym.envs.plate:PlateEnv", "spnets_gym.envs.plate:PlateVectorEnv", 150),
-    "SPNets/Pouring-v0": ("spnets_gym.envs.pouring:PouringEnv", "spnets_gym.envs.pouring:PouringVectorEnv", 360),
-    "SPNets/Catching-v0": ("spnets_gym.envs.catching:CatchingEnv", "spnets_gym.envs.catching:CatchingVectorEnv", 480),
+#: id -> (module:Class, vector module:Class).
+#:
+#: No ``max_episode_steps`` is registered: the envs truncate episodes themselves after their config's
+#: ``episode_steps`` (150, 360 and 480 by default), so ``config={"episode_steps": 200}`` gives 200-step
+#: episodes. A registered ``TimeLimit`` would silently cut a longer config at the default's value.
+#: ``gym.make(id, max_episode_steps=n)`` still adds a ``TimeLimit`` that can only end episodes earlier.
+ENV_SPECS: dict[str, tuple[str, str]] = {
+    "SPNets/Plate-v0": ("spnets_gym.envs.plate:PlateEnv", "spnets_gym.envs.plate:PlateVectorEnv"),
+    "SPNets/Pouring-v0": ("spnets_gym.envs.pouring:PouringEnv", "spnets_gym.envs.pouring:PouringVectorEnv"),
+    "SPNets/Catching-v0": ("spnets_gym.envs.catching:CatchingEnv", "spnets_gym.envs.catching:CatchingVectorEnv"),
 }
 
 
@@ -21,7 +26,6 @@ def register_envs() -> None:
     """Register every id of :data:`ENV_SPECS` with Gymnasium (idempotent)."""
     from gymnasium.envs.registration import register, registry
 
-    for env_id, (entry_point, vector_entry_point, max_episode_steps) in ENV_SPECS.items():
+    for env_id, (entry_point, vector_entry_point) in ENV_SPECS.items():
         if env_id not in registry:
-            register(id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point,
-                     max_episode_steps=max_episode_steps)
+            register(id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point)

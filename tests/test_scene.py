@@ -11,7 +11,7 @@ import torch
 from spnets_gym import geometry
 from spnets_gym.physics.pbf import SPNetConfig
 from spnets_gym.physics.sdf import BoxSDF
-from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState
 from spnets_gym.simulate import block_positions
 
 DTYPE = torch.float64
@@ -21,6 +21,7 @@ DTYPE = torch.float64
 class SlidingBoxConfig(SceneConfig):
     spacing: float = 0.02
     episode_steps: int = 20
+    jitter: float = 0.0
     physics: SPNetConfig = SPNetConfig(collision_substeps=2)
 
 
@@ -36,11 +37,8 @@ class SlidingBox(Scene):
         mesh = geometry.open_box(inner_size=(0.2, 0.2, 0.2), wall=0.01)
         return [SceneObject("box", BoxSDF([0.1, 0.1, 0.1], inside_out=True), mesh)]
 
-    def initial_state(self, batch_size=1, *, variation=None, generator=None):
-        positions = block_positions((4, 4, 4), self.config.particle_spacing, (-0.04, 0.02, -0.04),
-                                    dtype=self.dtype).expand(batch_size, -1, -1).clone()
-        controlled = torch.zeros(batch_size, 1, dtype=self.dtype)
-        return self.make_state(positions, controlled)
+    def liquid_points(self):
+        return block_positions((4, 4, 4), self.config.particle_spacing, (-0.04, 0.02, -0.04), dtype=torch.float64)[0]
 
     def object_poses(self, controlled, time, variation):
         batch = controlled.shape[0]

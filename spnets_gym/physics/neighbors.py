@@ -53,6 +53,11 @@ class NeighborList:
         """Number of unordered pairs P."""
         return int(self.first.numel())
 
+    def among(self, members: Tensor) -> "NeighborList":
+        """The pairs whose two particles are both ``members`` (``(B·N,)`` bool, flat like the indices)."""
+        keep = members[self.first] & members[self.second]
+        return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius)
+
     def directed(self) -> tuple[Tensor, Tensor]:
         """Both directions of every pair: ``(rows, cols)`` each of shape ``(2P,)``."""
         return torch.cat([self.first, self.second]), torch.cat([self.second, self.first])

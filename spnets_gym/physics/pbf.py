@@ -342,15 +342,21 @@ class SPNet(nn.Module):
     # ------------------------------------------------------------------ public API
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
                 rotation: Tensor | None = None, *, previous_translation: Tensor | None = None,
-                previous_rotation: Tensor | None = None, checkpoint: bool = False) -> tuple[Tensor, Tensor]:
+                previous_rotation: Tensor | None = None, active: Tensor | None = None,
+                checkpoint: bool = False) -> tuple[Tensor, Tensor]:
         """Advance the fluid by one timestep.
 
         ``translation``/``rotation`` are the objects' poses at the end of the step; the optional
-        ``previous_*`` poses (at its start) let the collision sweep follow moving objects. With
-        ``checkpoint`` the step's graph is recomputed in the backward pass.
+        ``previous_*`` poses (at its start) let the collision sweep follow moving objects. ``active``
+        (``(B, N)`` bool, optional) marks the particles that are simulated: the others keep their position,
+        get zero velocity and take part in no pair (a scene's lost liquid). With ``checkpoint`` the step's
+        graph is recomputed in the backward pass.
         """
         self._check_state(positions, velocities, translation, rotation, previous_translation, previous_rotation)
-        args = (positions, velocities, translation, rotation, previous_translation, previous_rotation)
+        if active is not None and (active.dtype != torch.bool or tuple(active.shape) != tuple(positions.shape[:2])):
+            raise ValueError(f"active must be a {tuple(positions.shape[:2])} bool tensor, got "
+                             f"{active.dtype} {tuple(active.shape)}")
+        args = (positions, velocities, translation, rotation, previous_translation, previous_rotation, active)
         if checkpoint and torch.is_grad_enabled():
             return torch_checkpoint(self._step, *args, use_reentrant=False)
         return self._step(*args)
@@ -459,7 +465,8 @@ class SPNet(nn.Module):
         return rho, (sums[:, 1] if with_count else None)
 
     def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None, rotation: Tensor | None,
-              previous_translation: Tensor | None, previous_rotation: Tensor | None) -> tuple[Tensor, Tensor]:
+              previous_translation: Tensor | None, previous_rotation: Tensor | None,
+              active: Tensor | None = None) -> tuple[Tensor, Tensor]:
         cfg = self.config
         batch_size, count, dim = positions.shape
         dt = cfg.timestep
@@ -471,10 +478,14 @@ class SPNet(nn.Module):
         predicted = positions + dt * velocities
         if count == 0 or batch_size == 0:
             return predicted, velocities
+        if active is not None:
+            predicted = torch.where(active.unsqueeze(-1), predicted, positions)
         if self.collision is not None and (cfg.collision_substeps > 1 or previous_translation is not None):
             predicted = self._sweep(positions, predicted, translation, rotation, previous_translation,
                                     previous_rotation)
         neighbors = find_neighbors(predicted, cfg.smoothing_radius)
+        if active is not None:
+            neighbors = neighbors.among(active.reshape(-1))
         flat = predicted.reshape(batch_size * count, dim)
         for _ in range(cfg.iterations):
             wall = self._wall(flat, batch_size, translation, rotation)
@@ -487,6 +498,10 @@ class SPNet(nn.Module):
         if "viscosity" in self.active_terms:
             new_velocities = self._viscosity(flat, new_velocities.reshape(-1, dim), neighbors)
             new_velocities = new_velocities.reshape(batch_size, count, dim)
+        if active is not None:
+            keep = active.unsqueeze(-1)
+            new_positions = torch.where(keep, new_positions, positions)
+            new_velocities = torch.where(keep, new_velocities, torch.zeros_like(new_velocities))
         return new_positions, new_velocities
 
     def _wall(self, flat: Tensor, batch_size: int, translation: Tensor | None,

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from spnets_gym.config import ConfigError, from_dict, load_yaml
-from spnets_gym.scene import Scene, SceneConfig
+from spnets_gym.scenes.base import Scene, SceneConfig
 
 __all__ = ["SCENES", "scene_class", "make_scene", "load_scene_config"]
 

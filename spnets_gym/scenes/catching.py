@@ -8,16 +8,17 @@ from typing import Any, Mapping
 
 import numpy as np
 import torch
-import trimesh
 from torch import Tensor
 
 from spnets_gym import geometry
 from spnets_gym.camera import CameraConfig
-from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
-from spnets_gym.physics.sdf import BoxSDF, RevolvedSDF
-from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, world_to_local
 from spnets_gym.config import require_numbers
-from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
+from spnets_gym.physics.sdf import RevolvedSDF
+from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, world_to_local
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, lattice_count, liquid_lattice
+from spnets_gym.scenes.variation import VariationSpec
 
 __all__ = ["CatchingConfig", "CatchingScene"]
 
@@ -35,6 +36,11 @@ def _physics() -> SPNetConfig:
 
 def _fluid() -> FluidConfig:
     return FluidConfig(cohesion=0.0, surface_tension=0.0)
+
+
+def _bounds() -> WorldBounds:
+    # The source cup travels up to 0.67 m and the target cup follows it: 1.2 m leaves room for both.
+    return WorldBounds(lower=(-1.2, -0.1, -0.5), upper=(1.2, 1.0, 0.5))
 
 
 def _camera() -> CameraConfig:
@@ -66,13 +72,13 @@ class CatchingConfig(SceneConfig):
         loss_height_scale: height scale of the loss weight ``1/(1 + max(y − rim, 0)/scale)`` [m].
         settle_speed: speed below which a particle counts as settled (termination) [m/s].
         ground_layer: particles below this height outside both cups are "on the ground" [m].
-        jitter: initial lattice jitter as a fraction of the spacing.
     """
 
     episode_steps: int = 480
     physics: SPNetConfig = field(default_factory=_physics)
     fluid: FluidConfig = field(default_factory=_fluid)
     camera: CameraConfig = field(default_factory=_camera)
+    bounds: WorldBounds | None = field(default_factory=_bounds)
     source_inner_radius: float = 0.04
     source_height: float = 0.1
     source_wall: float = 0.01
@@ -94,7 +100,6 @@ class CatchingConfig(SceneConfig):
     loss_height_scale: float = 0.1
     settle_speed: float = 0.3
     ground_layer: float = 0.03
-    jitter: float = 0.05
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -102,7 +107,7 @@ class CatchingConfig(SceneConfig):
                     "target_wall", "fill_height", "source_center_height", "max_velocity", "loss_height_scale",
                     "settle_speed", "ground_layer", "tilt_time")
         require_numbers(self, positive, minimum=0.0, strict=True)
-        require_numbers(self, ("source_speed", "tilt_angle", "rotation_rate", "max_rotation", "jitter"), minimum=0.0)
+        require_numbers(self, ("source_speed", "tilt_angle", "rotation_rate", "max_rotation"), minimum=0.0)
         require_numbers(self, ("source_start_x", "target_start_x"))
         for prefix in ("source", "target"):
             radius, wall = getattr(self, f"{prefix}_inner_radius"), getattr(self, f"{prefix}_wall")
@@ -116,8 +121,6 @@ class CatchingConfig(SceneConfig):
             raise ValueError("CatchingConfig.source_center_height: the source cup must hang above the target cup")
         if self.tilt_angle > self.max_rotation:
             raise ValueError(f"CatchingConfig.tilt_angle must not exceed max_rotation, got {self.tilt_angle}")
-        if self.jitter >= 0.5:
-            raise ValueError(f"CatchingConfig.jitter must be < 0.5, got {self.jitter}")
         duration = self.episode_steps * self.physics.timestep
         if not self.switch_times or not all(0.0 < t < duration for t in self.switch_times):
             raise ValueError(f"CatchingConfig.switch_times must be non-empty and within (0, {duration:g}) s, "
@@ -151,7 +154,8 @@ class CatchingScene(Scene):
     ``switch_time`` [s] (float; sampled from ``config.switch_times`` = the paper's 3.3 / 4.4 / 5.6 /
     6.7 s, any value in (0, episode length) accepted when given), ``rotation_sense`` ∈ {+1 (CCW),
     −1 (CW)} (long; sampled from ``config.rotation_senses`` = (+1,) as in the paper's training).
-    Missing keys of a given variation are sampled; unknown keys and bad values raise ``ValueError``.
+    Missing keys of a given variation are sampled; unknown keys and bad values raise ``ValueError``
+    (:mod:`spnets_gym.scenes.variation`).
 
     **Loss** (paper D.2), per step: over the particles that have left the source cup,
     ``l = Σ_i a_i w_i d_i / max(Σ_i a_i, 1)`` with ``d_i = sqrt((x_i − x_cup)² + δ²) − δ``
@@ -163,11 +167,12 @@ class CatchingScene(Scene):
     **Metrics** (``(B,)``): ``fraction_caught`` (inside the target cavity: r < inner radius and
     floor ≤ y ≤ rim, in the cup's frame), ``fraction_in_source`` (inside the source cavity),
     ``fraction_on_ground`` (in neither and below ``ground_layer`` = 3 cm), ``fraction_in_air``
-    (the rest), and ``caught_grams``, ``on_ground_grams``.
+    (the rest), ``fraction_lost`` (beyond the world bounds; also counted on the ground or in the air), and
+    ``caught_grams``, ``on_ground_grams``.
 
-    **Termination**: the source cup holds no particle and every particle is either on the ground
-    (lost; it may keep sliding on the frictionless ground) or caught and slower than ``settle_speed``
-    (0.3 m/s).
+    **Termination**: the source cup holds no particle and every particle is either on the ground, lost
+    (beyond the world bounds ``|x| ≤ 1.2 m``, ``|z| ≤ 0.5 m``, ``−0.1 ≤ y ≤ 1 m``, where it stops being
+    simulated), or caught and slower than ``settle_speed`` (0.3 m/s).
 
     **Camera**: eye (0, 0.3, 1.3) m looking at (0, 0.25, 0) m, 60°, 160 × 120, following the target
     cup's x (:meth:`camera_offset`).
@@ -175,10 +180,6 @@ class CatchingScene(Scene):
     **Scripted control**: a proportional controller (gain 6 /s, clipped to the limit) moving the cup
     under the predicted landing point (ballistic, at rim height) of the falling particles, weighted
     towards those landing soonest; with nothing in the air it aims under the source cup's pouring lip.
-
-    **Speed** (259 particles, B = 1, float32, mid-pour, ``time.perf_counter`` after 150 warm-up steps,
-    2-core machine at load ≈ 1): 42 ms per step on one torch thread, 116 ms on two (thread overhead
-    dominates at this size). About half of a step is the 12 collision sub-steps (three SDFs each).
     """
 
     name = "catching"
@@ -192,7 +193,7 @@ class CatchingScene(Scene):
         config = config if config is not None else CatchingConfig()
         if not isinstance(config, CatchingConfig):
             raise ValueError(f"catching needs a CatchingConfig, got {type(config).__name__}")
-        self.control_limits = (config.max_velocity,)
+        self.control_limits = (float(config.max_velocity),)
         super().__init__(config, **kwargs)
 
     # ------------------------------------------------------------------ geometry
@@ -202,8 +203,6 @@ class CatchingScene(Scene):
                       bottom=c.source_wall)
         target = dict(inner_radius=c.target_inner_radius, height=c.target_height, wall=c.target_wall,
                       bottom=c.target_wall)
-        ground_mesh = trimesh.creation.box(extents=(4.0, 1.0, 4.0))  # the BoxSDF's solid, for pictures
-        ground_mesh.apply_translation((0.0, -0.5, 0.0))
         # The target cup's outer foot is chamfered (45°, one wall thickness): a square foot standing on the
         # ground makes a 90° concave corner where the min-SDF collision normal is ill-defined, and liquid
         # sliding along the ground got wedged 1 mm into the cup's base; the 135° corner of the chamfer does not.
@@ -218,7 +217,7 @@ class CatchingScene(Scene):
         return [
             SceneObject("source_cup", RevolvedSDF(geometry.cup_profile(**source)), geometry.cup(**source), (200, 120, 60)),
             SceneObject("target_cup", RevolvedSDF(target_profile), target_mesh, (60, 120, 200)),
-            SceneObject("ground", BoxSDF((2.0, 0.5, 2.0)), ground_mesh, (120, 120, 120)),
+            ground_object(),
         ]
 
     # ------------------------------------------------------------------ script
@@ -253,94 +252,45 @@ class CatchingScene(Scene):
         source_q = axis_angle_to_quaternion(torch.stack([zeros, zeros, angle], dim=-1))
         target_t = torch.stack([controlled[:, 0], torch.zeros_like(controlled[:, 0]),
                                 torch.zeros_like(controlled[:, 0])], dim=-1)
-        ground_t = torch.tensor([0.0, -0.5, 0.0], dtype=dtype, device=device).expand(batch, 3)
+        ground_t = torch.tensor(GROUND_TRANSLATION, dtype=dtype, device=device).expand(batch, 3)
         translation = torch.stack([source_t, target_t, ground_t], dim=1)
         identity = identity_rotation(batch, dtype=dtype, device=device)
         rotation = torch.stack([source_q, identity, identity], dim=1)
         return translation, rotation
 
     # ------------------------------------------------------------------ variation and initial state
-    def check_variation(self, variation: Mapping[str, Any] | None, batch_size: int,
-                        generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """Validate ``variation`` (scalars or length-B sequences per key) and sample the missing keys."""
+    def variation_specs(self) -> tuple[VariationSpec, ...]:
         c = self.config
-        variation = dict(variation or {})
-        unknown = sorted(set(variation) - set(VARIATION_KEYS))
-        if unknown:
-            raise ValueError(f"catching: unknown variation key(s) {unknown}; expected {list(VARIATION_KEYS)}")
-        out: dict[str, Tensor] = {}
         duration = c.episode_steps * self.timestep
-        for key in VARIATION_KEYS:
-            if key in variation:
-                raw = variation[key]
-                value = (raw.detach() if isinstance(raw, Tensor)
-                         else torch.as_tensor(raw, dtype=torch.float64 if key == "switch_time" else None))
-                value = value.to(device=self.device)
-                if value.dim() == 0:
-                    value = value.expand(batch_size)
-                if value.dim() != 1 or value.shape[0] != batch_size:
-                    raise ValueError(f"catching: variation[{key!r}] must be a scalar or have shape ({batch_size},), "
-                                     f"got {tuple(value.shape)}")
-                if key == "switch_time":
-                    value = value.to(self.dtype)
-                    if not bool(torch.isfinite(value).all()) or not bool(((value > 0) & (value < duration)).all()):
-                        raise ValueError(f"catching: variation['switch_time'] must lie in (0, {duration:g}) s, "
-                                         f"got {value.tolist()}")
-                else:
-                    if value.is_floating_point() and not bool((value == value.round()).all()):
-                        raise ValueError(f"catching: variation[{key!r}] must be -1 or +1, got {value.tolist()}")
-                    if value.dtype == torch.bool or not bool(((value == 1) | (value == -1)).all()):
-                        raise ValueError(f"catching: variation[{key!r}] must be -1 or +1, got {value.tolist()}")
-                    value = value.to(torch.long)
-            else:
-                if key == "initial_direction":
-                    choices = torch.tensor([-1, 1])
-                elif key == "switch_time":
-                    choices = torch.tensor(c.switch_times, dtype=torch.float64)
-                else:
-                    choices = torch.tensor(c.rotation_senses)
-                index = torch.randint(len(choices), (batch_size,), generator=generator)
-                value = choices[index].to(device=self.device)
-                value = value.to(self.dtype) if key == "switch_time" else value.to(torch.long)
-            out[key] = value.clone()
-        return out
+        return (VariationSpec("initial_direction", "int", choices=(-1, 1)),
+                VariationSpec("switch_time", "float", low=0.0, high=duration, exclusive=True,
+                              sample_from=c.switch_times, unit="s"),
+                VariationSpec("rotation_sense", "int", choices=(-1, 1), sample_from=c.rotation_senses))
 
-    def liquid_block(self, batch_size: int, *, generator: torch.Generator | None = None) -> Tensor:
-        """The initial liquid ``(B, N, 3)`` [m]: a lattice at the rest spacing filling the source cavity.
+    def liquid_points(self) -> Tensor:
+        """The initial liquid ``(N, 3)`` float64 [m]: a lattice at the rest spacing filling the source cavity.
 
         Lattice points with ``r ≤ inner_radius − spacing/2`` and ``wall + spacing/2 ≤ y ≤ wall +
-        fill_height − spacing/2`` (source-cup frame, upright at t = 0), jittered by ``jitter × spacing``
-        (uniform, from ``generator``) for symmetry breaking, then placed at the cup's initial pose.
+        fill_height − spacing/2`` (source-cup frame, upright at t = 0), placed at the cup's initial pose
+        (its x at t = 0 is ``source_start_x`` whatever the variation).
         """
         c = self.config
         s = c.particle_spacing
-        reach = int(math.floor((c.source_inner_radius - 0.5 * s) / s + 1e-9))
-        axis = torch.arange(-reach, reach + 1, dtype=torch.float64) * s
-        layers = int(math.floor(c.fill_height / s + 1e-9))
-        ys = c.source_wall + (torch.arange(layers, dtype=torch.float64) + 0.5) * s
-        gx, gy, gz = torch.meshgrid(axis, ys, axis, indexing="ij")
-        points = torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
-        keep = points[:, 0] ** 2 + points[:, 2] ** 2 <= (c.source_inner_radius - 0.5 * s) ** 2 + 1e-12
-        points = points[keep]
-        points = points.unsqueeze(0).expand(batch_size, -1, -1).clone()
-        if c.jitter > 0:
-            noise = torch.rand(points.shape, generator=generator, dtype=torch.float64) * 2.0 - 1.0
-            points = points + c.jitter * s * noise
-        # Upright at t = 0 (the rotation starts later): translate by the cup's initial origin.
-        points[..., 1] += c.source_center_height - 0.5 * c.source_height
-        return points.to(device=self.device, dtype=self.dtype)
+        radius = c.source_inner_radius - 0.5 * s
+        reach = lattice_count(radius, s)
+        base = c.source_center_height - 0.5 * c.source_height
 
-    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
-                      generator: torch.Generator | None = None) -> SceneState:
-        """``batch_size`` copies at rest, source cup upright at its start, target cup at ``target_start_x``."""
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"catching: batch_size must be an integer >= 1, got {batch_size!r}")
-        checked = self.check_variation(variation, batch_size, generator)
-        positions = self.liquid_block(batch_size, generator=generator)
-        positions[..., 0] = positions[..., 0] + self.source_x(0.0, checked["initial_direction"],
-                                                              checked["switch_time"]).unsqueeze(-1)
-        controlled = torch.full((batch_size, 1), self.config.target_start_x, dtype=self.dtype, device=self.device)
-        return self.make_state(positions, controlled, variation=checked)
+        def in_cavity(points: Tensor) -> Tensor:
+            return (points[:, 0] - c.source_start_x) ** 2 + points[:, 2] ** 2 <= radius**2 + 1e-12
+
+        return liquid_lattice((c.source_start_x - reach * s, base + c.source_wall + 0.5 * s, -reach * s),
+                              (2 * reach + 1, lattice_count(c.fill_height, s), 2 * reach + 1), s, keep=in_cavity,
+                              min_particles=c.min_particles, max_particles=c.max_particles,
+                              what="catching: the source cup's liquid")
+
+    def initial_controlled(self, batch_size: int, variation: Mapping[str, Tensor]) -> Tensor:
+        """The target cup starts at ``target_start_x``."""
+        return torch.full((batch_size, 1), self.config.target_start_x, dtype=self.dtype, device=self.device)
 
     # ------------------------------------------------------------------ task
     def _local(self, positions: Tensor, state: SceneState, index: int) -> Tensor:
@@ -393,6 +343,7 @@ class CatchingScene(Scene):
                 "fraction_in_air": f(in_air),
                 "caught_grams": caught.to(self.dtype).sum(-1) * grams,
                 "on_ground_grams": on_ground.to(self.dtype).sum(-1) * grams,
+                "fraction_lost": self.fraction_lost(state),
             }
 
     def terminated(self, state: SceneState) -> Tensor:
@@ -400,7 +351,7 @@ class CatchingScene(Scene):
         with torch.no_grad():
             caught, in_source, on_ground = self._classify(state)
             slow = state.velocities.detach().norm(dim=-1) < self.config.settle_speed
-            return ~in_source.any(-1) & ((caught & slow) | on_ground).all(-1)
+            return ~in_source.any(-1) & ((caught & slow) | on_ground | self.lost(state)).all(-1)
 
     def camera_offset(self, state: SceneState) -> Tensor:
         """The camera follows the target cup's x: ``(B, 3)`` [m]."""

@@ -18,9 +18,10 @@ from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, SPNetConfig
 from spnets_gym.physics.sdf import SDF, BoxSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, world_to_local
-from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.parts import lattice_count, liquid_lattice
 
-__all__ = ["LadleConfig", "LadleScene", "ladle_profile", "ladle_sdf", "liquid_block", "DEFAULT_SCRIPT"]
+__all__ = ["LadleConfig", "LadleScene", "ladle_profile", "ladle_sdf", "DEFAULT_SCRIPT"]
 
 #: Default ladle script: keyframes ``(step, x [m], bottom_y [m], tilt [deg])``. ``x`` and ``bottom_y`` place
 #: the lowest point of the upright bowl (the ladle frame's origin); the tilt turns the ladle about the
@@ -47,6 +48,11 @@ def _default_physics() -> SPNetConfig:
                        collision_substeps=6)
 
 
+def _default_bounds() -> WorldBounds:
+    # The ground is not modelled: liquid that leaves the tank falls away and is lost 5 cm below its floor.
+    return WorldBounds(lower=(-0.5, -0.05, -0.5), upper=(0.5, 0.6, 0.5))
+
+
 def _default_camera() -> CameraConfig:
     # The paper's identification camera: horizontal, from the side (+z), at the ladle's working height.
     return CameraConfig(width=160, height=120, fov_deg=40.0, eye=(0.0, 0.14, 0.75), target=(0.0, 0.14, 0.0))
@@ -67,13 +73,14 @@ class LadleConfig(SceneConfig):
         handle_angle_deg: [deg] tilt of the handle above the horizontal.
         script: ladle keyframes ``(step, x [m], bottom_y [m], tilt [deg])``, steps strictly increasing from
             0; poses are cosine-eased between keyframes and held after the last.
-        jitter: [fraction of the spacing] uniform jitter of the initial lattice (symmetry breaking).
     """
 
     episode_steps: int = 620
     physics: SPNetConfig = field(default_factory=_default_physics)
     fluid: FluidConfig = field(default_factory=FluidConfig)
     camera: CameraConfig = field(default_factory=_default_camera)
+    bounds: WorldBounds | None = field(default_factory=_default_bounds)
+    jitter: float = 0.01
     tank_inner_size: tuple[float, float, float] = (0.20, 0.10, 0.12)
     tank_wall: float = 0.01
     fill_depth: float = 0.08
@@ -83,7 +90,6 @@ class LadleConfig(SceneConfig):
     handle_length: float = 0.25
     handle_angle_deg: float = 75.0
     script: tuple[tuple[float, float, float, float], ...] = DEFAULT_SCRIPT
-    jitter: float = 0.01
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -103,8 +109,6 @@ class LadleConfig(SceneConfig):
             raise ValueError("handle_radius must be smaller than (bowl_radius + ladle_wall) / 2")
         if not 0.0 <= self.handle_angle_deg < 80.0:
             raise ValueError(f"handle_angle_deg must lie in [0, 80), got {self.handle_angle_deg}")
-        if not (math.isfinite(self.jitter) and 0.0 <= self.jitter < 0.5):
-            raise ValueError(f"jitter must lie in [0, 0.5), got {self.jitter}")
         script = tuple(tuple(float(v) for v in key) for key in self.script)
         object.__setattr__(self, "script", script)
         if len(script) < 1 or any(len(key) != 4 for key in script):
@@ -200,33 +204,6 @@ class CulledSDF(SDF):
         return bound.masked_scatter(near, self.inner(points[near]))
 
 
-def liquid_block(lower: tuple[float, float, float], upper: tuple[float, float, float], spacing: float, *,
-                 batch_size: int = 1, jitter: float = 0.0, generator: torch.Generator | None = None,
-                 keep: Any = None, dtype: torch.dtype = torch.float32,
-                 device: torch.device | str | None = None) -> Tensor:
-    """Lattice of particles ``(B, N, 3)`` [m] filling the box ``lower``–``upper`` at ``spacing``.
-
-    Particle centres sit half a spacing inside the box faces. ``keep`` (optional) maps ``(N, 3)`` float64
-    points to a bool mask of the ones to keep (e.g. outside an object). Each batch element gets its own
-    uniform jitter of ``± jitter · spacing`` per coordinate from ``generator`` (none where ``jitter = 0``).
-    """
-    axes = []
-    for lo, hi in zip(lower, upper):
-        count = int(math.floor((hi - lo) / spacing + 1e-9))
-        if count < 1:
-            raise ValueError(f"the box {lower}–{upper} is thinner than one spacing ({spacing})")
-        start = 0.5 * (lo + hi) - 0.5 * (count - 1) * spacing  # centred in the box
-        axes.append(start + spacing * torch.arange(count, dtype=torch.float64))
-    points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
-    if keep is not None:
-        points = points[keep(points)]
-    points = points.to(dtype=dtype, device=device).unsqueeze(0).repeat(batch_size, 1, 1)
-    if jitter > 0:
-        noise = torch.rand(points.shape, generator=generator, dtype=torch.float64)
-        points = points + ((2.0 * noise - 1.0) * jitter * spacing).to(dtype=dtype, device=device)
-    return points
-
-
 def _ease(u: float) -> float:
     """Cosine easing of ``u ∈ [0, 1]``: zero slope at both ends (smooth starts and stops)."""
     return 0.5 - 0.5 * math.cos(math.pi * min(max(u, 0.0), 1.0))
@@ -243,7 +220,7 @@ class LadleScene(Scene):
     top of the scene; :meth:`loss` is only a simple differentiable scalar of the state.
 
     Geometry (metres, y up; the ground is not modelled: the tank is closed below and liquid that leaves it
-    falls away, counted as spilled):
+    falls away, counted as spilled, until the world bounds stop it):
 
     * tank (object 0, static at the origin): :func:`geometry.open_box` mesh, physics
       :func:`geometry.open_box_sdf` (an exact :class:`BoxShellSDF` with 1 cm walls, open at the top); cavity 0.20 × 0.10 × 0.12 m
@@ -273,6 +250,9 @@ class LadleScene(Scene):
     Variation: none. ``variation`` must be ``None`` or ``{}``; any key raises ``ValueError``. Batch elements
     differ only in the initial jitter drawn from ``generator``.
 
+    World bounds: ``|x|, |z| ≤ 0.5 m``, ``−0.05 ≤ y ≤ 0.6 m``; liquid that falls out of the tank is lost
+    5 cm below its floor (it stops being simulated and counts as spilled).
+
     Loss: ``L = mean_i (y_i − y_floor)²`` [m²] per batch element, the mean squared height of the particles
     above the tank's inner floor (differentiable w.r.t. the state and the fluid parameters).
 
@@ -285,13 +265,6 @@ class LadleScene(Scene):
 
     Camera: the identification camera of the paper — horizontal, from the side (eye (0, 0.14, 0.75) m,
     looking along −z), 160 × 120 px, 40° vertical field of view.
-
-    Speed (B = 1, float32, after warm-up, ``time.perf_counter``, 2 shared CPU cores): ≈ 50 ms per step with
-    the ladle out of the liquid, ≈ 90 ms per step with it submerged (1 or 2 torch threads alike).
-
-    Measured with the default script (seed 0): 138 g in the bowl at the end of the sweep, 132 g lifted
-    out (≈ 20 g more cling to the outside of the ladle and drip back), all of it poured back: at the end
-    1,920 g are in the tank, 0 g spilled; the deepest particle is 0.2 mm inside a wall.
     """
 
     name = "ladle"
@@ -372,36 +345,26 @@ class LadleScene(Scene):
                 rotation.to(dtype=self.dtype, device=self.device))
 
     # ---------------------------------------------------------------- state
-    def _check_variation(self, variation: Mapping[str, Any] | None) -> None:
-        if variation is None:
-            return
-        if not isinstance(variation, Mapping):
-            raise ValueError(f"ladle: variation must be None or an empty mapping, got {type(variation).__name__}")
-        if len(variation) > 0:
-            raise ValueError(f"ladle: the scene has no variation; unknown key(s) {sorted(map(str, variation))} "
-                             "(variation must be None or {})")
-
-    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
-                      generator: torch.Generator | None = None) -> SceneState:
-        """The tank filled ``fill_depth`` deep (lattice clipped outside the ladle), at rest; no variation."""
-        self._check_variation(variation)
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"ladle: batch_size must be an integer >= 1, got {batch_size!r}")
+    def liquid_points(self) -> Tensor:
+        """The tank filled ``fill_depth`` deep, ``(N, 3)`` float64 [m]: a lattice centred in the box
+        (centres half a spacing or more inside its faces), clipped half a spacing outside the ladle at t = 0."""
         cfg = self.config
         sx, _, sz = cfg.tank_inner_size
         spacing = cfg.particle_spacing
-        controlled = torch.zeros(batch_size, 0, dtype=self.dtype, device=self.device)
-        translation, rotation = self.object_poses(controlled[:1].double(), 0.0)
+        lower = (-sx / 2, self.floor_y, -sz / 2)
+        upper = (sx / 2, self.floor_y + cfg.fill_depth, sz / 2)
+        counts = [lattice_count(hi - lo, spacing) for lo, hi in zip(lower, upper)]
+        starts = [0.5 * (lo + hi) - 0.5 * (n - 1) * spacing for lo, hi, n in zip(lower, upper, counts)]
+        controlled = torch.zeros(1, 0, dtype=torch.float64)
+        translation, rotation = self.object_poses(controlled, 0.0)
         ladle_sdf_ = self.objects[1].sdf
 
         def outside_ladle(points: Tensor) -> Tensor:
-            local = world_to_local(points[None].double(), translation[:, 1:].double(), rotation[:, 1:].double())
+            local = world_to_local(points[None], translation[:, 1:].double(), rotation[:, 1:].double())
             return ladle_sdf_(local[0, 0]) > 0.5 * spacing
 
-        positions = liquid_block((-sx / 2, self.floor_y, -sz / 2), (sx / 2, self.floor_y + cfg.fill_depth, sz / 2),
-                                 spacing, batch_size=batch_size, jitter=cfg.jitter, generator=generator,
-                                 keep=outside_ladle, dtype=self.dtype, device=self.device)
-        return self.make_state(positions, controlled, variation={})
+        return liquid_lattice(starts, counts, spacing, keep=outside_ladle, min_particles=cfg.min_particles,
+                              max_particles=cfg.max_particles, what="ladle: the tank's liquid")
 
     # ---------------------------------------------------------------- task
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
@@ -439,7 +402,7 @@ class LadleScene(Scene):
             spilled = ~(ladle | tank)
             as_grams = lambda mask: mask.to(self.dtype).sum(dim=-1) * grams  # noqa: E731
             return {"grams_in_ladle": as_grams(ladle), "grams_in_tank": as_grams(tank),
-                    "grams_spilled": as_grams(spilled)}
+                    "grams_spilled": as_grams(spilled), "fraction_lost": self.fraction_lost(state)}
 
     def terminated(self, state: SceneState) -> Tensor:
         """True once the script has run out (``step >= episode_steps``)."""

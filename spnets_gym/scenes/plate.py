@@ -11,55 +11,18 @@ from torch import Tensor
 
 from spnets_gym import geometry
 from spnets_gym.camera import CameraConfig
-from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
-from spnets_gym.physics.sdf import SDF, BoxSDF, RevolvedSDF
-from spnets_gym.physics.transforms import axis_angle_to_quaternion, quaternion_to_matrix
 from spnets_gym.config import require_numbers
-from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
+from spnets_gym.physics.sdf import BowlRingSDF, RevolvedSDF
+from spnets_gym.physics.transforms import axis_angle_to_quaternion, quaternion_to_matrix
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, liquid_lattice
+from spnets_gym.scenes.variation import VariationSpec
 
 __all__ = ["PlateConfig", "PlateScene", "NUM_BOWLS"]
 
 #: Bowls around the plate (bowl k sits at angle 2πk/8 from +x towards +z).
 NUM_BOWLS = 8
-
-_GROUND_HALF_EXTENTS = (2.0, 0.5, 2.0)
-
-
-class BowlRingSDF(SDF):
-    """Union of identical upright bowls evenly spaced on a horizontal circle, in one call.
-
-    Bowl ``k`` has its origin at ``R (cos φ_k, 0, sin φ_k)``, ``φ_k = 2πk/K``. The bowls are disjoint
-    solids of revolution (outer radius < ``R sin(π/K)``), so the nearest bowl to a point is one of the two
-    whose angles bracket its azimuth: ``sdf(p)`` is the min over those two of the profile's exact
-    :class:`RevolvedSDF` (no rotation, no per-bowl module call). It agrees with the ``UnionSDF`` of all
-    ``K`` bowls to round-off (checked on 200k random points of the scene: max difference 4e-9 m). The
-    choice of the two bowls is not differentiated (it is piecewise constant).
-
-    Args:
-        profile: ``(V, 2)`` [m] the bowl's ``(r, y)`` profile.
-        ring_radius: ``R`` [m].
-        count: ``K`` bowls.
-    """
-
-    def __init__(self, profile, ring_radius: float, count: int) -> None:
-        super().__init__(3)
-        self.bowl = RevolvedSDF(profile)
-        self.count = int(count)
-        angles = 2.0 * math.pi * torch.arange(self.count, dtype=torch.float64) / self.count
-        centres = torch.stack([ring_radius * torch.cos(angles), torch.zeros_like(angles),
-                               ring_radius * torch.sin(angles)], dim=-1)
-        self.register_buffer("centres", centres)
-
-    def forward(self, points: Tensor) -> Tensor:
-        self._check_points(points)
-        centres = self.centres.to(dtype=points.dtype, device=points.device)
-        with torch.no_grad():
-            azimuth = torch.atan2(points[..., 2], points[..., 0]) % (2.0 * math.pi)
-            first = torch.floor(azimuth * (self.count / (2.0 * math.pi))).long() % self.count
-            index = torch.stack([first, (first + 1) % self.count], dim=-1)  # (..., 2)
-        local = points[..., None, :] - centres[index]  # (..., 2, 3)
-        return self.bowl(local).amin(dim=-1)
-
 
 def _plate_physics() -> SPNetConfig:
     # A falling particle reaches ~2.3 m/s (≈ 4 cm per step); 8 sub-steps keep each sub-step below
@@ -78,6 +41,11 @@ def _plate_camera() -> CameraConfig:
     return CameraConfig(width=160, height=120, fov_deg=60.0, eye=(0.0, 0.75, 0.75), target=(0.0, 0.05, 0.0))
 
 
+def _plate_bounds() -> WorldBounds:
+    # The bowls reach 0.31 m from the axis; liquid beyond 0.5 m has missed them all.
+    return WorldBounds(lower=(-0.5, -0.1, -0.5), upper=(0.5, 0.8, 0.5))
+
+
 @dataclass(frozen=True)
 class PlateConfig(SceneConfig):
     """Settings of the plate scene (SI units: metres, seconds, radians).
@@ -93,8 +61,8 @@ class PlateConfig(SceneConfig):
         bowl_depth: inner depth of a bowl (rim plane to inner bottom) [m].
         bowl_wall: bowl shell thickness [m].
         bowl_segments: polyline resolution of the bowl profile's arcs (sections per full turn).
-        block: liquid lattice ``(nx, ny, nz)`` particles (x, up, z) at the rest spacing, centred on the plate.
-        jitter: uniform jitter of the initial particles, as a fraction of the spacing (symmetry breaking).
+        block: liquid lattice ``(nx, ny, nz)`` particles (x, up, z) at the rest spacing, centred on the plate
+            (times ``resolution`` per axis).
         loss_height: height [m] of the loss's target point above the target bowl's centre; ``None`` = the
             bowls' rim plane (``bowl_wall + bowl_depth``), i.e. the centre of the target bowl's opening.
         settle_speed: a particle is "slow" below this speed [m/s] (termination).
@@ -115,7 +83,6 @@ class PlateConfig(SceneConfig):
     bowl_wall: float = 0.01
     bowl_segments: int = 24
     block: tuple[int, int, int] = (5, 4, 5)
-    jitter: float = 0.05
     loss_height: float | None = None
     settle_speed: float = 0.05
     script_dip_angle: float = 0.6
@@ -125,15 +92,14 @@ class PlateConfig(SceneConfig):
     physics: SPNetConfig = field(default_factory=_plate_physics)
     fluid: FluidConfig = field(default_factory=_plate_fluid)
     camera: CameraConfig = field(default_factory=_plate_camera)
+    bounds: WorldBounds | None = field(default_factory=_plate_bounds)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         positive = ("plate_radius", "plate_thickness", "plate_height", "bowl_ring_radius", "bowl_inner_radius",
                     "bowl_depth", "bowl_wall", "settle_speed", "script_hold_time", "script_gain", "script_rest_time")
         require_numbers(self, positive, minimum=0.0, strict=True)
-        require_numbers(self, ("plate_rim_height", "jitter", "script_dip_angle"), minimum=0.0)
-        if self.jitter >= 0.5:
-            raise ValueError(f"PlateConfig.jitter must be < 0.5 (a fraction of the spacing), got {self.jitter}")
+        require_numbers(self, ("plate_rim_height", "script_dip_angle"), minimum=0.0)
         if self.plate_thickness >= self.plate_radius:
             raise ValueError("PlateConfig.plate_thickness must be smaller than plate_radius")
         if self.bowl_wall >= self.bowl_inner_radius:
@@ -176,16 +142,15 @@ class PlateScene(Scene):
     1. ``bowls``: 8 hemispherical bowls (opening radius 7 cm, depth 7 cm, 1 cm wall;
        :func:`~spnets_gym.geometry.bowl_profile`) standing on the ground with their axes at
        ``0.22 (cos φ_k, 0, sin φ_k)``, ``φ_k = 2πk/8`` (bowl 0 at +x, 2 at +z, 4 at −x, 6 at −z), as one
-       :class:`BowlRingSDF` (the exact revolved SDF of the two bowls bracketing a point's azimuth). That is
-       ≈ 2.3× faster per step than 8 separate ``RevolvedSDF`` objects (M = 10) or one ``UnionSDF`` of them
-       (measured 99–117 vs 219–278 ms/step on the loaded 2-core machine, load average ≈ 10).
-    2. ``ground``: a solid box below y = 0 (:class:`BoxSDF`, half extents (2, 0.5, 2)).
+       :class:`~spnets_gym.physics.sdf.BowlRingSDF` (the exact revolved SDF of the two bowls bracketing a
+       point's azimuth: one evaluation instead of eight objects).
+    2. ``ground``: a solid box below y = 0 (:func:`~spnets_gym.scenes.parts.ground_object`).
 
     The bowls are deep (hemispheres) because collisions are frictionless: liquid that lands on the
     slope of a shallow bowl keeps its speed along the surface and runs up and out the far side.
 
     **Liquid**: a 5 × 4 × 5 lattice at 1 cm spacing = 100 particles = 100 g of water (1 g each), resting
-    on the plate's centre (:meth:`liquid_block`). Physics: pressure, cohesion, viscosity (a cohesive,
+    on the plate's centre (:meth:`liquid_points`). Physics: pressure, cohesion, viscosity (a cohesive,
     viscous liquid, λ_c = 0.2, λ_v = 120, keeps the small puddle together as one blob), collisions with
     boundary density; surface tension is off (not needed). ``collision_substeps = 8``: a free-falling
     particle (≤ 2.5 m/s, 4 cm per step) and the plate rim (≤ 0.26 m/s at 2 rad/s) move less than 5 mm
@@ -207,10 +172,13 @@ class PlateScene(Scene):
     horizontally within its opening radius of its axis and below its rim plane), ``fraction_in_target``
     (the target bowl's), ``fraction_on_plate`` (within the plate's radius and at most the rim height
     plus 2 spacings above its top face, in the plate's frame), ``fraction_on_ground`` (in no bowl and
-    below 2.5 spacings), and ``grams_in_target`` (grams).
+    below 2.5 spacings), ``fraction_lost`` (beyond the world bounds) and ``grams_in_target`` (grams).
 
-    **Termination**: every particle is in a bowl or on the ground, or every particle is slower than
+    **Termination**: every particle is in a bowl, on the ground or lost, or every particle is slower than
     ``settle_speed`` (0.05 m/s) and below the lowest point the plate can reach (``c_y − plate_radius``).
+
+    **World bounds**: ``|x|, |z| ≤ 0.5 m``, ``−0.1 ≤ y ≤ 0.8 m`` (the bowls reach 0.31 m from the axis);
+    liquid beyond is lost (``fraction_lost``).
 
     **Scripted control** (:meth:`scripted_control`): proportional tracking (gain 20/s, clipped to the
     limits) of a repeating tilt schedule: dip towards the target bowl to 0.6 rad at full rate, hold 0.3 s
@@ -218,10 +186,6 @@ class PlateScene(Scene):
     paper's MPC behaviour), stay level 0.3 s, repeat. After 160 steps (2.7 s, seed 0) the fraction in the
     target bowl is 0.84, 0.80, 0.77, 0.79, 0.82, 0.87, 0.81, 0.79 for bowls 0–7 (on the ground
     0.04–0.10, left on the plate behind the rim 0.08–0.12).
-
-    **Speed**: 90–117 ms per step at the default size (B = 1, 100 particles, float32,
-    ``torch.set_num_threads(1)``, ``time.perf_counter`` after warm-up) on a 2-core machine shared with
-    three other simulations (load average ≈ 10); expect several times less on a quiet machine.
     """
 
     name = "plate"
@@ -256,9 +220,7 @@ class PlateScene(Scene):
         bowls_sdf = BowlRingSDF(profile, cfg.bowl_ring_radius, NUM_BOWLS)
         objects.append(SceneObject("bowls", bowls_sdf, bowls_mesh, (150, 110, 80)))
 
-        ground = trimesh.creation.box(extents=[2 * e for e in _GROUND_HALF_EXTENTS])
-        ground.apply_translation([0.0, -_GROUND_HALF_EXTENTS[1], 0.0])
-        objects.append(SceneObject("ground", BoxSDF(_GROUND_HALF_EXTENTS), ground, (90, 120, 90)))
+        objects.append(ground_object((90, 120, 90)))
         return objects
 
     def _bowl_centres_numpy(self):
@@ -281,7 +243,7 @@ class PlateScene(Scene):
         # The plate frame's origin is the bottom-face centre; the pivot is half a thickness above it.
         offset = torch.tensor([0.0, 0.5 * cfg.plate_thickness, 0.0], dtype=controlled.dtype, device=controlled.device)
         t_plate = self.pivot.to(controlled.dtype) - quaternion_to_matrix(q_plate) @ offset  # (B, 3)
-        fixed_t = torch.tensor([[0.0, 0.0, 0.0], [0.0, -_GROUND_HALF_EXTENTS[1], 0.0]], dtype=controlled.dtype,
+        fixed_t = torch.tensor([[0.0, 0.0, 0.0], GROUND_TRANSLATION], dtype=controlled.dtype,
                                device=controlled.device)  # bowls (frame = world), ground
         translation = torch.cat([t_plate[:, None, :], fixed_t.expand(batch, -1, -1)], dim=1)
         identity = torch.zeros(batch, 2, 4, dtype=controlled.dtype, device=controlled.device)
@@ -290,57 +252,24 @@ class PlateScene(Scene):
         return translation, rotation
 
     # ---------------------------------------------------------------- initial state
-    def liquid_block(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
-        """Initial liquid ``(B, N, 3)`` [m]: the ``block`` lattice at the rest spacing on the level plate's centre.
+    def liquid_points(self) -> Tensor:
+        """The ``block`` lattice ``(N, 3)`` float64 [m] at the rest spacing on the level plate's centre.
 
-        The lattice rests on the top face (lowest layer half a spacing above it), is clipped to the
-        region inside the rim, and is jittered by ``jitter × spacing`` (uniform, from ``generator``).
+        ``block × resolution`` points per axis (at least one), resting on the top face (lowest layer half a
+        spacing above it) and clipped to the region inside the rim.
         """
         cfg = self.config
         s = cfg.particle_spacing
         nx, ny, nz = (max(1, round(n * cfg.resolution)) for n in cfg.block)
-        axes = [(torch.arange(n, dtype=torch.float64) - 0.5 * (n - 1)) * s for n in (nx, nz)]
-        ys = cfg.plate_height + cfg.physics.collision_margin + (torch.arange(ny, dtype=torch.float64) + 0.5) * s
-        gx, gy, gz = torch.meshgrid(axes[0], ys, axes[1], indexing="ij")
-        points = torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
         inner = cfg.plate_radius - cfg.plate_thickness - 0.5 * s
-        points = points[points[:, 0::2].norm(dim=-1) < inner]
-        points = points.to(dtype=self.dtype, device=self.device).expand(batch_size, -1, -1).clone()
-        if cfg.jitter > 0:
-            noise = torch.rand(points.shape, generator=generator, dtype=torch.float64)
-            points = points + ((noise - 0.5) * (2.0 * cfg.jitter * s)).to(dtype=self.dtype, device=self.device)
-        return points
+        return liquid_lattice((-0.5 * (nx - 1) * s, cfg.plate_height + cfg.physics.collision_margin + 0.5 * s,
+                               -0.5 * (nz - 1) * s), (nx, ny, nz), s,
+                              keep=lambda points: points[:, 0::2].norm(dim=-1) < inner,
+                              min_particles=cfg.min_particles, max_particles=cfg.max_particles,
+                              what="plate: the liquid on the plate")
 
-    def _check_variation(self, variation: Mapping[str, Any], batch_size: int) -> dict[str, Tensor]:
-        unknown = set(variation) - {"target_bowl"}
-        if unknown or "target_bowl" not in variation:
-            raise ValueError(f"plate: variation must be {{'target_bowl': ...}}, got keys {sorted(variation)}")
-        value = variation["target_bowl"]
-        target = torch.as_tensor(value, device=self.device)
-        if target.is_floating_point() or target.is_complex() or target.dtype == torch.bool:
-            if not (target.is_floating_point() and bool((target == target.round()).all())):
-                raise ValueError(f"plate: target_bowl must be integers in 0..{NUM_BOWLS - 1}, got {value!r}")
-        target = target.to(torch.long).reshape(-1)
-        if target.numel() == 1:
-            target = target.expand(batch_size).clone()
-        if target.numel() != batch_size:
-            raise ValueError(f"plate: target_bowl needs 1 or {batch_size} values, got {target.numel()}")
-        if bool(((target < 0) | (target >= NUM_BOWLS)).any()):
-            raise ValueError(f"plate: target_bowl must lie in 0..{NUM_BOWLS - 1}, got {target.tolist()}")
-        return {"target_bowl": target}
-
-    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
-                      generator: torch.Generator | None = None) -> SceneState:
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"plate: batch_size must be an integer >= 1, got {batch_size!r}")
-        if variation is None:
-            target = torch.randint(0, NUM_BOWLS, (batch_size,), generator=generator).to(self.device)
-            variation = {"target_bowl": target}
-        else:
-            variation = self._check_variation(variation, batch_size)
-        positions = self.liquid_block(batch_size, generator)
-        controlled = torch.zeros(batch_size, self.control_dim, dtype=self.dtype, device=self.device)
-        return self.make_state(positions, controlled, variation=variation)
+    def variation_specs(self) -> tuple[VariationSpec, ...]:
+        return (VariationSpec("target_bowl", "int", low=0, high=NUM_BOWLS - 1),)
 
     # ---------------------------------------------------------------- task
     def target_point(self, state: SceneState) -> Tensor:
@@ -395,13 +324,14 @@ class PlateScene(Scene):
         }
         for k in range(NUM_BOWLS):
             result[f"fraction_in_bowl_{k}"] = per_bowl[:, k]
+        result["fraction_lost"] = self.fraction_lost(state)
         return result
 
     def terminated(self, state: SceneState) -> Tensor:
         with torch.no_grad():
             positions = state.positions
             in_bowl = self.bowl_membership(positions)
-            landed = (in_bowl.any(-1) | self.on_ground(positions, in_bowl)).all(-1)
+            landed = (in_bowl.any(-1) | self.on_ground(positions, in_bowl) | self.lost(state)).all(-1)
             slow = state.velocities.norm(dim=-1) < self.config.settle_speed
             below = positions[..., 1] < float(self.pivot[1]) - self.config.plate_radius
             return landed | (slow & below).all(-1)

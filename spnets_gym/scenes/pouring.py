@@ -7,16 +7,17 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import torch
-import trimesh
 from torch import Tensor
 
 from spnets_gym import geometry
 from spnets_gym.camera import CameraConfig
+from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
-from spnets_gym.physics.sdf import BoxSDF, RevolvedSDF
+from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, quaternion_to_matrix, world_to_local
-from spnets_gym.config import require_numbers
-from spnets_gym.scene import Scene, SceneConfig, SceneObject, SceneState
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, lattice_count, liquid_lattice
+from spnets_gym.scenes.variation import VariationSpec
 
 __all__ = ["PouringConfig", "PouringScene"]
 
@@ -31,6 +32,11 @@ def _default_physics() -> SPNetConfig:
 
 def _default_camera() -> CameraConfig:
     return CameraConfig(eye=(-0.02, 0.22, 0.75), target=(-0.02, 0.15, 0.0))
+
+
+def _default_bounds() -> WorldBounds:
+    # Liquid beyond 0.4 m of the pivot has missed the 9 cm bowl for good.
+    return WorldBounds(lower=(-0.4, -0.1, -0.4), upper=(0.4, 0.8, 0.4))
 
 
 @dataclass(frozen=True)
@@ -48,7 +54,6 @@ class PouringConfig(SceneConfig):
         bowl_wall: [m] shell thickness of the bowl.
         bowl_x: [m] x of the bowl's axis; the pivot (the cup's outer lip on the bowl side) is at x = 0.
         fill_height: [m] height of the liquid column in the upright cup (lattice layers below it).
-        jitter: initial jitter of the particles as a fraction of the particle spacing.
         target_grams_min: [g] smallest target mass (sampling range and validation).
         target_grams_max: [g] largest target mass.
         switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
@@ -62,6 +67,8 @@ class PouringConfig(SceneConfig):
     physics: SPNetConfig = field(default_factory=_default_physics)
     fluid: FluidConfig = field(default_factory=lambda: FluidConfig(cohesion=0.0))
     camera: CameraConfig = field(default_factory=_default_camera)
+    bounds: WorldBounds | None = field(default_factory=_default_bounds)
+    jitter: float = 0.02
     cup_inner_radius: float = 0.045
     cup_height: float = 0.11
     cup_wall: float = 0.015
@@ -72,7 +79,6 @@ class PouringConfig(SceneConfig):
     bowl_wall: float = 0.015
     bowl_x: float = -0.06
     fill_height: float = 0.07
-    jitter: float = 0.02
     target_grams_min: float = 75.0
     target_grams_max: float = 275.0
     switch_grams: float = 5.0
@@ -87,9 +93,7 @@ class PouringConfig(SceneConfig):
                     "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "settle_speed", "upright_angle",
                     "scripted_rate")
         require_numbers(self, positive, minimum=0.0, strict=True)
-        require_numbers(self, ("bowl_x", "jitter", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
-        if not 0 <= self.jitter < 0.5:
-            raise ValueError(f"PouringConfig.jitter must lie in [0, 0.5), got {self.jitter}")
+        require_numbers(self, ("bowl_x", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
         if self.cup_wall >= self.cup_inner_radius:
             raise ValueError("PouringConfig.cup_wall must be smaller than cup_inner_radius")
         if self.bowl_wall >= self.bowl_inner_radius:
@@ -119,8 +123,8 @@ class PouringScene(Scene):
     seen from +z) tips it toward the bowl. A bowl (:func:`~spnets_gym.geometry.bowl`, opening radius
     9 cm, depth 6 cm, 1.5 cm shell, ~0.88 l; physics profile with 24 arc segments per turn) stands on
     the ground with its axis at ``x = −0.06``, under
-    the pour. The ground is a solid box below ``y = 0`` (half extents (2, 0.5, 2)). Objects, in pose
-    order: ``cup``, ``bowl``, ``ground``.
+    the pour. The ground is a solid box below ``y = 0`` (:func:`~spnets_gym.scenes.parts.ground_object`).
+    Objects, in pose order: ``cup``, ``bowl``, ``ground``.
 
     **Liquid**: 343 particles (7 lattice layers of 49 at the 1 cm rest spacing, clipped to the cavity
     half a spacing from the walls, jittered by 2 % of the spacing) = 343 g at 1 g per particle. Pressure
@@ -133,7 +137,8 @@ class PouringScene(Scene):
     **Control**: ``cup_angular_velocity`` [rad/s] about world z, limit 1.5 rad/s; the controlled
     coordinate is the cup angle θ [rad] (0 = upright, unbounded, positive toward the bowl).
 
-    **Variation**: ``target_grams`` (B,) ∈ [75, 275] g, uniform when sampled.
+    **Variation**: ``target_grams`` (B,) ∈ [75, 275] g, uniform when sampled. ``target_grams_max`` must not
+    exceed what the cup holds (343 g at the default resolution): a config that asks for more is an error.
 
     **Loss** (paper D.2, per step): with ``m_out`` the grams outside the cup's cavity and ``m*`` the target,
     ``w = sigmoid((m_out − m*) / switch_grams)`` computed from the *hard* particle count and **detached**
@@ -147,8 +152,8 @@ class PouringScene(Scene):
 
     **Metrics** [g]: ``grams_poured`` (in the bowl's cavity, up to one spacing above the rim plane),
     ``grams_in_cup`` (in the cup's cavity), ``grams_spilled`` (everything else: on the ground, on the
-    objects' outsides — and, until it lands, liquid in flight), ``target_grams``, and
-    ``pour_error_grams = |grams_poured − target_grams|``.
+    objects' outsides, lost beyond the world bounds — and, until it lands, liquid in flight),
+    ``target_grams``, ``pour_error_grams = |grams_poured − target_grams|``, and ``fraction_lost``.
 
     **Termination**: some liquid has left the cup, every particle outside the cup is slower than
     ``settle_speed`` (0.15 m/s), and the cup is upright (``cos θ > cos(upright_angle)``) or empty.
@@ -156,14 +161,8 @@ class PouringScene(Scene):
     **Scripted control**: tilt toward the bowl at ``scripted_rate`` (0.6 rad/s) until
     ``target − scripted_lead_grams`` have left the cup, then turn back (``−2θ`` rad/s, clipped to the limit).
 
-    With a 40 g lead it poured 64 g for a 75 g target and 277 g for 275 g, nothing spilled (one run
-    each, float32); the default lead was then lowered to 30 g (not re-measured).
-
-    **Speed**: 370–410 ms per step (B = 1, 343 particles, float32, 1 torch thread, upright cup, after
-    warm-up, ``time.perf_counter``) — measured on the 2-core development machine at a load average of ~8
-    (four jobs sharing it), so this is an upper bound, not a quiet-machine figure. The profile puts most
-    of the time in the core's pair kernels and the SDF evaluations of the boundary-density term (three
-    objects, every solver pass) and of the 6 collision sub-steps.
+    **World bounds**: ``|x|, |z| ≤ 0.4 m``, ``−0.1 ≤ y ≤ 0.8 m``: liquid that runs off that far has missed
+    the bowl and is lost (it counts as spilled and settled).
     """
 
     name = "pouring"
@@ -175,8 +174,7 @@ class PouringScene(Scene):
 
     def __init__(self, config: PouringConfig | None = None, *, device: torch.device | str | None = None,
                  dtype: torch.dtype = torch.float32) -> None:
-        super().__init__(config if config is not None else PouringConfig(), device=device, dtype=dtype)
-        cfg = self.config
+        cfg = config if config is not None else PouringConfig()
         outer = cfg.cup_inner_radius + cfg.cup_wall
         #: Pivot (world) and the cup-frame point that sits on it: the outer lip on the −x (bowl) side.
         self.pivot = (0.0, cfg.cup_elevation + cfg.cup_height, 0.0)
@@ -186,6 +184,11 @@ class PouringScene(Scene):
         rho = (cfg.bowl_inner_radius**2 + cfg.bowl_depth**2) / (2.0 * cfg.bowl_depth)
         self._bowl_sphere = (rho, cfg.bowl_wall + rho)  # inner radius, centre height (bowl frame)
         self._bowl_top = cfg.bowl_wall + cfg.bowl_depth
+        super().__init__(cfg, device=device, dtype=dtype)
+        held = self.particle_count * self.particle_mass * 1000.0
+        if cfg.target_grams_max > held:
+            raise ConfigError(f"pouring: target_grams_max = {cfg.target_grams_max:g} g is more than the cup holds "
+                              f"({held:g} g at resolution {cfg.resolution:g}); lower it or fill the cup higher")
 
     # ---------------------------------------------------------------- objects and poses
     def build_objects(self) -> list[SceneObject]:
@@ -193,13 +196,11 @@ class PouringScene(Scene):
         cup_args = dict(inner_radius=cfg.cup_inner_radius, height=cfg.cup_height, wall=cfg.cup_wall,
                         bottom=cfg.cup_floor)
         bowl_args = dict(inner_radius=cfg.bowl_inner_radius, depth=cfg.bowl_depth, wall=cfg.bowl_wall)
-        ground_mesh = trimesh.creation.box(extents=(4.0, 1.0, 4.0))
-        ground_mesh.apply_translation((0.0, -0.5, 0.0))
         return [
             SceneObject("cup", RevolvedSDF(geometry.cup_profile(**cup_args)), geometry.cup(**cup_args), (200, 200, 210)),
             SceneObject("bowl", RevolvedSDF(geometry.bowl_profile(**bowl_args, segments=24)),
                         geometry.bowl(**bowl_args), (190, 150, 110)),
-            SceneObject("ground", BoxSDF((2.0, 0.5, 2.0)), ground_mesh, (120, 120, 120)),
+            ground_object(),
         ]
 
     def object_poses(self, controlled: Tensor, time: float,
@@ -213,80 +214,38 @@ class PouringScene(Scene):
         a, b, _ = self.pivot_local
         px, py, _ = self.pivot
         cup_translation = torch.stack([px - (a * cos - b * sin), py - (a * sin + b * cos), zeros], dim=-1)
-        fixed = torch.tensor([[self.config.bowl_x, 0.0, 0.0], [0.0, -0.5, 0.0]], dtype=self.dtype, device=self.device)
+        fixed = torch.tensor([[self.config.bowl_x, 0.0, 0.0], GROUND_TRANSLATION], dtype=self.dtype, device=self.device)
         translation = torch.cat([cup_translation[:, None], fixed.expand(batch, 2, 3)], dim=1)
         rotation = torch.cat([cup_rotation[:, None],
                               identity_rotation(batch, 2, dtype=self.dtype, device=self.device)], dim=1)
         return translation, rotation
 
     # ---------------------------------------------------------------- initial state
-    def liquid_block(self, batch_size: int = 1, *, generator: torch.Generator | None = None) -> Tensor:
-        """Initial liquid ``(B, N, 3)`` [m]: the rest lattice in the upright cup's cavity, jittered.
+    def liquid_points(self) -> Tensor:
+        """The rest lattice in the upright cup's cavity ``(N, 3)`` float64 [m] (world frame).
 
         Lattice points (spacing ``s``, one on the axis) with radius ≤ ``cup_inner_radius − s/2`` and
         heights ``cup_floor + s/2 + k·s < cup_floor + fill_height`` (cup frame), moved to the world.
-        The jitter (``jitter · s``, uniform per axis) is drawn per batch element from ``generator``;
-        without one, a fixed pattern (seed 0) is shared by the batch, so batch elements are identical.
         """
         cfg = self.config
         s = cfg.particle_spacing
-        reach = int(math.floor(cfg.cup_inner_radius / s))
-        steps = torch.arange(-reach, reach + 1, dtype=torch.float64) * s
-        layers = int(math.ceil(cfg.fill_height / s - 0.5 - 1e-9))
-        heights = cfg.cup_floor + s * (0.5 + torch.arange(max(layers, 1), dtype=torch.float64))
-        gx, gy, gz = torch.meshgrid(steps, heights, steps, indexing="ij")
-        points = torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
-        radius = (points[:, 0] ** 2 + points[:, 2] ** 2).sqrt()
-        points = points[radius <= cfg.cup_inner_radius - 0.5 * s + 1e-9]
+        reach = lattice_count(cfg.cup_inner_radius, s)
+        layers = max(int(math.ceil(cfg.fill_height / s - 0.5 - 1e-9)), 1)
         # Upright cup: its frame is the world translated so that the pivot sits on the lip corner.
-        offset = torch.tensor([p - q for p, q in zip(self.pivot, self.pivot_local)], dtype=torch.float64)
-        points = points + offset
-        count = points.shape[0]
-        if generator is None:
-            noise = torch.rand(1, count, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-            noise = noise.expand(batch_size, count, 3)
-        else:
-            noise = torch.rand(batch_size, count, 3, generator=generator, dtype=torch.float64, device=generator.device)
-            noise = noise.cpu()
-        block = points[None] + (2.0 * noise - 1.0) * (cfg.jitter * s)
-        return block.to(dtype=self.dtype, device=self.device).contiguous()
+        offset = [p - q for p, q in zip(self.pivot, self.pivot_local)]
+        radius = cfg.cup_inner_radius - 0.5 * s + 1e-9
 
-    def initial_state(self, batch_size: int = 1, *, variation: Mapping[str, Any] | None = None,
-                      generator: torch.Generator | None = None) -> SceneState:
-        """Upright cup (θ = 0) full of resting liquid; ``variation = {"target_grams": float | (B,)}`` or sampled."""
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"pouring: batch_size must be an integer >= 1, got {batch_size!r}")
-        target = self._variation(batch_size, variation, generator)
-        positions = self.liquid_block(batch_size, generator=generator)
-        controlled = torch.zeros(batch_size, 1, dtype=self.dtype, device=self.device)
-        return self.make_state(positions, controlled, variation={"target_grams": target})
+        def in_cavity(points: Tensor) -> Tensor:
+            return ((points[:, 0] - offset[0]) ** 2 + (points[:, 2] - offset[2]) ** 2).sqrt() <= radius
 
-    def _variation(self, batch_size: int, variation: Mapping[str, Any] | None,
-                   generator: torch.Generator | None) -> Tensor:
+        return liquid_lattice((offset[0] - reach * s, offset[1] + cfg.cup_floor + 0.5 * s, offset[2] - reach * s),
+                              (2 * reach + 1, layers, 2 * reach + 1), s, keep=in_cavity,
+                              min_particles=cfg.min_particles, max_particles=cfg.max_particles,
+                              what="pouring: the cup's liquid")
+
+    def variation_specs(self) -> tuple[VariationSpec, ...]:
         cfg = self.config
-        low, high = cfg.target_grams_min, cfg.target_grams_max
-        if variation is None:
-            u = torch.rand(batch_size, generator=generator, dtype=torch.float64,
-                           device=generator.device if generator is not None else "cpu").cpu()
-            return (low + (high - low) * u).to(dtype=self.dtype, device=self.device)
-        if not isinstance(variation, Mapping):
-            raise ValueError(f"pouring: variation must be a mapping, got {type(variation).__name__}")
-        unknown = sorted(set(variation) - {"target_grams"})
-        if unknown or "target_grams" not in variation:
-            raise ValueError(f"pouring: variation needs exactly the key 'target_grams', got {sorted(variation)}")
-        value = variation["target_grams"]
-        try:
-            target = torch.as_tensor(value.detach().cpu() if isinstance(value, Tensor) else value, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError) as error:
-            raise ValueError(f"pouring: variation target_grams must be numbers, got {value!r}") from error
-        if target.dim() == 0:
-            target = target.expand(batch_size)
-        if tuple(target.shape) != (batch_size,):
-            raise ValueError(f"pouring: variation target_grams must be a number or have shape ({batch_size},), "
-                             f"got {tuple(target.shape)}")
-        if not bool(torch.isfinite(target).all()) or bool(((target < low) | (target > high)).any()):
-            raise ValueError(f"pouring: variation target_grams must lie in [{low}, {high}] g, got {target.tolist()}")
-        return target.to(dtype=self.dtype, device=self.device).clone()
+        return (VariationSpec("target_grams", "float", low=cfg.target_grams_min, high=cfg.target_grams_max, unit="g"),)
 
     # ---------------------------------------------------------------- task
     def _grams(self, mask: Tensor) -> Tensor:
@@ -330,7 +289,8 @@ class PouringScene(Scene):
         spilled = self._grams(~(in_cup | in_bowl))
         target = state.variation["target_grams"].to(self.dtype)
         return {"grams_poured": poured, "grams_spilled": spilled, "grams_in_cup": in_cup_grams,
-                "target_grams": target, "pour_error_grams": (poured - target).abs()}
+                "target_grams": target, "pour_error_grams": (poured - target).abs(),
+                "fraction_lost": self.fraction_lost(state)}
 
     @torch.no_grad()
     def scripted_control(self, state: SceneState) -> Tensor:

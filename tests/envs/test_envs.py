@@ -32,13 +32,35 @@ def _actions(env, steps: int, seed: int = 0) -> list[np.ndarray]:
     return [rng.uniform(-1.0, 1.0, shape).astype(np.float32) for _ in range(steps)]
 
 
-def test_registration_table_matches_the_scene_configs() -> None:
-    """Each id is registered with the default config's episode_steps as its time limit."""
+def test_registration_table_registers_no_time_limit() -> None:
+    """Each id has a vector entry point and no registered TimeLimit (the env's config ends episodes)."""
     for env_id in ENV_IDS:
         spec = gym.spec(env_id)
-        assert spec.max_episode_steps == load_scene_config(SCENE_OF[env_id]).episode_steps
+        assert spec.max_episode_steps is None
         assert spec.vector_entry_point is not None
     assert spnets_gym.__version__
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_config_episode_steps_above_the_default_is_not_cut(vector: bool) -> None:
+    """config={"episode_steps": 153} on Plate (default 150) truncates at step 153 in the single and vector env."""
+    config = {"episode_steps": 153, "block": [2, 2, 2]}
+    if vector:
+        env = gym.make_vec("SPNets/Plate-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                           obs_mode="state", config=config)
+    else:
+        env = gym.make("SPNets/Plate-v0", obs_mode="state", config=config)
+    env.reset(seed=0)
+    zero = np.zeros(env.action_space.shape, dtype=np.float32)
+    truncated_at = None
+    for step in range(1, 160):
+        _, _, terminated, truncated, _ = env.step(zero)
+        assert not np.any(terminated)
+        if np.any(truncated):
+            truncated_at = step
+            break
+    assert truncated_at == 153
+    env.close()
 
 
 def test_make_with_module_prefix_needs_no_prior_import() -> None:

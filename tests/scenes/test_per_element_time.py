@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from spnets_gym.scene import SceneState
+from spnets_gym.scenes.base import SceneState
 from spnets_gym.scenes import SCENES, make_scene
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from spnets_gym.config import ConfigError
-from spnets_gym.scene import SceneState
+from spnets_gym.scenes.base import SceneState
 from spnets_gym.scenes import load_scene_config, make_scene
 from spnets_gym.scenes.plate import NUM_BOWLS, PlateConfig, PlateScene
 
@@ -74,7 +74,7 @@ def test_loss_gradient_matches_central_differences():
 
 def test_metrics_on_hand_placed_particles():
     """Particles hand-placed in bowls 3 and 0, on the ground, plate, in flight, above bowl 5 give exact fractions."""
-    scene = _scene(block=(1, 1, 1))
+    scene = _scene(block=(1, 1, 1), min_particles=1)
     cfg = scene.config
     centres = scene.bowl_centres
     half_depth = cfg.bowl_wall + 0.5 * cfg.bowl_depth
@@ -122,7 +122,8 @@ def test_variation_is_used_validated_and_batches_equal_single_runs():
     point = scene.target_point(given)
     assert torch.allclose(point[:, 0::2], scene.bowl_centres[[3, 5]][:, 0::2])
     for bad in ({"target_bowl": 8}, {"target_bowl": -1}, {"target_bowl": 2.5}, {"target_bowl": [1, 2, 3]},
-                {"target": 1}, {"target_bowl": True}, {}):
+                {"target": 1}, {"target_bowl": True}, {"target_bowl": None}, {"target_bowl": "3"},
+                {"target_bowl": 2**63}, {"target_bowl": 3 + 0j}):
         with pytest.raises(ValueError):
             scene.initial_state(2, variation=bad)
 
@@ -151,5 +152,5 @@ def test_yaml_config_loads_and_bad_keys_are_rejected():
         load_scene_config("plate", {"plate_radius": -0.1})
     with pytest.raises(ValueError, match="bowl_ring_radius"):
         PlateConfig(bowl_ring_radius=0.15)
-    scene = make_scene("plate", config={"block": [2, 1, 2]})
-    assert isinstance(scene, PlateScene) and scene.initial_state(1).positions.shape == (1, 4, 3)
+    scene = make_scene("plate", config={"block": [2, 2, 2]})
+    assert isinstance(scene, PlateScene) and scene.initial_state(1).positions.shape == (1, 8, 3)

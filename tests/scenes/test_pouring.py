@@ -10,12 +10,13 @@ import torch
 
 from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.physics.transforms import local_to_world
+from spnets_gym.config import ConfigError
 from spnets_gym.scenes import load_scene_config, make_scene
 from spnets_gym.scenes.pouring import PouringConfig, PouringScene
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "scenes" / "pouring.yaml"
-#: Reduced size for the tests: 2 cm spacing, 27 particles (8 g each).
-SMALL = {"spacing": 0.02}
+#: Reduced size for the tests: 2 cm spacing, 27 particles (8 g each, 216 g: targets up to 200 g).
+SMALL = {"spacing": 0.02, "target_grams_max": 200.0}
 
 
 def small_scene(dtype: torch.dtype = torch.float32) -> PouringScene:
@@ -105,9 +106,14 @@ def test_variation_is_used_validated_and_batches_like_single_runs() -> None:
         with pytest.raises(ValueError):
             scene.initial_state(2, variation=bad)
     sampled = scene.initial_state(64, generator=torch.Generator().manual_seed(3)).variation["target_grams"]
-    assert float(sampled.min()) >= 75.0 and float(sampled.max()) <= 275.0 and float(sampled.std()) > 20.0
+    assert float(sampled.min()) >= 75.0 and float(sampled.max()) <= 200.0 and float(sampled.std()) > 20.0
+    for bad in ({"target_grams": None}, {"target_grams": True}, {"target_grams": 100 + 0j}, {"target_grams": "100"}):
+        with pytest.raises(ValueError, match="target_grams"):
+            scene.initial_state(1, variation=bad)
+    with pytest.raises(ConfigError, match="target_grams_max"):  # more than the 216 g the small cup holds
+        make_scene("pouring", config={"spacing": 0.02})
 
-    targets = [80.0, 260.0]
+    targets = [80.0, 200.0]
     controls = torch.tensor([[1.5, -0.5], [1.0, -1.5], [1.5, 0.0], [0.5, 1.5]], dtype=torch.float64)[..., None]
     batch = scene.initial_state(2, variation={"target_grams": torch.tensor(targets)})
     batch_states = scene.rollout(batch, controls)
@@ -120,16 +126,20 @@ def test_variation_is_used_validated_and_batches_like_single_runs() -> None:
             loss_batch = scene.loss(s_batch, u)[b]
             loss_single = scene.loss(s_single, u[b:b + 1])[0]
             assert abs(float((loss_batch - loss_single).detach())) <= 1e-10
-    # The switch reacts to the target: with everything poured out, a target below it gives the θ² phase.
-    emptied = scene.make_state(batch.positions - torch.tensor([0.0, 0.2, 0.0], dtype=torch.float64),
-                               torch.full((2, 1), 0.5, dtype=torch.float64), variation=batch.variation)
+    # The switch reacts to the target: with 18 of 27 particles (144 g) poured out, a target below it gives the
+    # θ² phase and one above it the lip phase.
+    moved = batch.positions.clone()
+    moved[:, :18] -= torch.tensor([0.0, 0.2, 0.0], dtype=torch.float64)
+    emptied = scene.make_state(moved, torch.full((2, 1), 0.5, dtype=torch.float64), variation=batch.variation)
     loss = scene.loss(emptied, torch.zeros(2, 1, dtype=torch.float64))
-    left = emptied.positions.shape[1] * scene.particle_mass * 1000.0  # every particle is out of the cup
+    in_cup, _ = scene._regions(emptied)  # the cup is tilted by 0.5 rad: count what it still holds
+    left = (~in_cup).sum(dim=1).double() * scene.particle_mass * 1000.0
+    assert bool((left >= 144.0).all()) and bool((left <= 170.0).all()), left
     distance = (emptied.positions - scene.lip_point(emptied)[:, None]).norm(dim=-1).mean(dim=1)
     weight = torch.sigmoid((left - torch.tensor(targets, dtype=torch.float64)) / scene.config.switch_grams)
     expected = (1 - weight) * distance + weight * 0.25
     assert torch.allclose(loss, expected, rtol=1e-12, atol=0)
-    assert float(weight[0]) > 0.999 and float(weight[1]) < 0.001  # 216 g left: past 80 g, short of 260 g
+    assert float(weight[0]) > 0.999 and float(weight[1]) < 0.001  # 144–170 g left: past 80 g, short of 200 g
 
 
 def test_config_yaml_loads_and_rejects_bad_keys(tmp_path: Path) -> None:
