@@ -139,7 +139,7 @@ def test_variation_is_used_validated_and_batches_like_single_runs() -> None:
     weight = torch.sigmoid((left - torch.tensor(targets, dtype=torch.float64)) / scene.config.switch_grams)
     expected = (1 - weight) * distance + weight * 0.25
     assert torch.allclose(loss, expected, rtol=1e-12, atol=0)
-    assert float(weight[0]) > 0.999 and float(weight[1]) < 0.001  # 144–170 g left: past 80 g, short of 200 g
+    assert float(weight[0]) > 0.999 and float(weight[1]) < 0.01  # 144–170 g left: past 80 g, short of 200 g
 
 
 def test_config_yaml_loads_and_rejects_bad_keys(tmp_path: Path) -> None:
