@@ -18,7 +18,7 @@ import torch
 from gymnasium.utils import seeding
 from torch import Tensor
 
-from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, render_fps
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsEnv"]
@@ -55,7 +55,7 @@ class SPNetsEnv(gym.Env):
         self.task = self.task_class(scene, obs_mode=obs_mode)
         self.observation_space = self.task.observation_space
         self.action_space = self.task.action_space
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / scene.timestep)}
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(scene.timestep)}
         self.render_mode = render_mode
         self.render_size = check_render_size(render_size)
         self.unstable_penalty = float(unstable_penalty)
@@ -85,9 +85,16 @@ class SPNetsEnv(gym.Env):
         return self.task.differentiable_step(state, action, checkpoint=checkpoint)
 
     def set_state(self, state: SceneState) -> None:
-        """Continue the episode from ``state`` (``B = 1``), e.g. after planning on a copy."""
+        """Continue the episode from ``state`` (``B = 1``), e.g. after planning on a copy.
+
+        Raises:
+            ValueError: not a ``B = 1`` state this scene can step (:meth:`Scene.check_state`: particle count,
+                controlled width, object poses, dtype, variation keys and values), or not finite. The env is
+                unchanged and stays usable.
+        """
         if not isinstance(state, SceneState) or state.batch_size != 1:
             raise ValueError("set_state needs a SceneState with batch size 1")
+        self.scene.check_state(state)
         if not bool(self.task.finite(state).all()):
             raise ValueError("set_state: the state is not finite")
         self.state = state.detach()
@@ -117,7 +124,7 @@ class SPNetsEnv(gym.Env):
         actions = torch.as_tensor(clipped, dtype=self.scene.dtype, device=self.scene.device)
         with torch.no_grad():
             next_state, reward = self.task.differentiable_step(self.state, actions)
-        if not bool(self.task.finite(next_state).all()):
+        if not bool(self.task.finite(next_state, reward).all()):
             # Keep the last finite state so that the observation stays inside the space.
             self._unstable = True
             _, info = self._observe(self.state, torch.ones(1, dtype=torch.bool))

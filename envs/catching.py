@@ -21,7 +21,6 @@ class CatchingTask(SceneTask):
 
     scene_name = "catching"
     moving_objects = (0, 1)
-    variation_keys = ("initial_direction", "switch_time", "rotation_sense")
 
     def task_features(self) -> list[StateFeature]:
         return [StateFeature("source_schedule", 2, -1.0, 1.0, "initial_direction and rotation_sense (±1)"),

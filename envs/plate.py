@@ -22,7 +22,6 @@ class PlateTask(SceneTask):
 
     scene_name = "plate"
     moving_objects = (0,)
-    variation_keys = ("target_bowl",)
 
     def task_features(self) -> list[StateFeature]:
         return [StateFeature("target_bowl", NUM_BOWLS, 0.0, 1.0, "one-hot target bowl (bowl k at angle 2πk/8)"),

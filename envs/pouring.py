@@ -21,14 +21,13 @@ class PouringTask(SceneTask):
 
     scene_name = "pouring"
     moving_objects = (0,)
-    variation_keys = ("target_grams",)
 
     def task_features(self) -> list[StateFeature]:
         return [StateFeature("target_fraction", 1, 0.0, 1.0, "target grams / total grams of liquid"),
                 StateFeature("liquid_fractions", 3, 0.0, 1.0, "fraction of the liquid poured, in the cup, spilled")]
 
     def task_values(self, state: SceneState, metrics: Mapping[str, Tensor]) -> list[Tensor]:
-        total = state.positions.shape[1] * self.grams_total
+        total = state.positions.shape[1] * self.grams_per_particle
         target = state.variation["target_grams"].to(state.positions.dtype)[:, None] / total
         fractions = torch.stack([metrics["grams_poured"], metrics["grams_in_cup"], metrics["grams_spilled"]], dim=-1)
         return [target, fractions.to(state.positions.dtype) / total]

@@ -77,8 +77,8 @@ class SB3VecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:
             raise RuntimeError("step_wait() called before step_async()")
-        observations, rewards, terminated, truncated, infos = self.venv.step(self._actions)
-        self._actions = None
+        actions, self._actions = self._actions, None  # a rejected step must not leave stale actions behind
+        observations, rewards, terminated, truncated, infos = self.venv.step(actions)
         dones = terminated | truncated
         split = self._split_infos(infos)
         for i in np.flatnonzero(dones):

@@ -24,11 +24,12 @@ from torch import Tensor
 
 from spnets_gym.config import ConfigError, merge
 from spnets_gym.physics.transforms import normalize_quaternion
-from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 from spnets_gym.scenes import load_scene_config, scene_class
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
+from spnets_gym.scenes.variation import real_array
 
 __all__ = ["OBS_MODES", "StateFeature", "SceneTask", "build_scene", "check_env_arguments", "check_render_size",
-           "rows_of"]
+           "render_fps", "rows_of"]
 
 #: Observation modes: the paper's camera labels, a state vector, or both in a ``Dict``.
 OBS_MODES = ("pixels", "state", "dict")
@@ -106,6 +107,11 @@ def check_env_arguments(render_mode: str | None, render_modes: Sequence[str], un
         raise ValueError(f"unstable_penalty must be a finite number, got {unstable_penalty!r}")
 
 
+def render_fps(timestep: float) -> int:
+    """Frames per second of the env's videos: one frame per step, at least 1 (``RecordVideo`` rejects 0)."""
+    return max(1, round(1.0 / timestep))
+
+
 def check_render_size(render_size: Any) -> tuple[int, int]:
     """``render_size`` as ``(width, height)`` ints ≥ 1, or ``ValueError``."""
     if (not isinstance(render_size, (tuple, list)) or len(render_size) != 2
@@ -118,7 +124,7 @@ class SceneTask:
     """Batched Gymnasium-facing logic of one scene (no episode state, no RNG).
 
     Subclasses set :attr:`scene_name`, :attr:`moving_objects` and implement :meth:`task_features` and
-    :meth:`task_values`.
+    :meth:`task_values`. The reset options are the scene's variation keys (:meth:`Scene.variation_specs`).
 
     Args:
         scene: the differentiable scene.
@@ -131,8 +137,6 @@ class SceneTask:
     scene_name: str = ""
     #: Indices of the objects whose poses change (their poses enter the state vector).
     moving_objects: tuple[int, ...] = ()
-    #: Variation keys that ``reset(options=...)`` accepts.
-    variation_keys: tuple[str, ...] = ()
 
     def __init__(self, scene: Scene, *, obs_mode: str = "pixels") -> None:
         if obs_mode not in OBS_MODES:
@@ -149,7 +153,13 @@ class SceneTask:
         state = spaces.Box(low, high, dtype=np.float32)
         self.observation_space: spaces.Space = {"pixels": pixels, "state": state,
                                                 "dict": spaces.Dict({"pixels": pixels, "state": state})}[obs_mode]
-        self.grams_total = scene.particle_mass * 1000.0
+        #: Grams of liquid per particle.
+        self.grams_per_particle = scene.particle_mass * 1000.0
+
+    @property
+    def variation_keys(self) -> tuple[str, ...]:
+        """Variation keys that ``reset(options=...)`` accepts (the scene's)."""
+        return tuple(spec.name for spec in self.scene.variation_specs())
 
     # ---------------------------------------------------------------- scene-specific
     def task_features(self) -> list[StateFeature]:
@@ -184,14 +194,15 @@ class SceneTask:
     def check_actions(self, actions: Any, batch_size: int, *, single: bool) -> np.ndarray:
         """Validated, clipped actions ``(B, C)`` float64 in ``[-1, 1]``.
 
+        Accepts real numbers (Python, NumPy or torch, ``requires_grad`` included); out-of-range values are
+        clipped.
+
         Raises:
-            ValueError: wrong shape, non-numeric, NaN or ±inf (nothing is changed before this check).
+            ValueError: wrong shape, not real numbers (strings such as ``["1"]``, bools, complex, dates and
+                durations, objects, masked arrays), NaN or ±inf. Nothing is changed before this check.
         """
         expected = (self.scene.control_dim,) if single else (batch_size, self.scene.control_dim)
-        try:
-            array = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"{self.scene_name}: action must be numeric with shape {expected}, got {actions!r}") from error
+        array = real_array(actions, f"{self.scene_name}: action (shape {expected})")
         if array.shape != expected:
             raise ValueError(f"{self.scene_name}: action must have shape {expected}, got {array.shape}")
         if not np.isfinite(array).all():
@@ -266,10 +277,15 @@ class SceneTask:
         return self.scene.metrics(state)
 
     @staticmethod
-    def finite(state: SceneState) -> Tensor:
-        """``(B,)`` bool: positions, velocities and controlled coordinates are all finite."""
-        return (torch.isfinite(state.positions).flatten(1).all(1) & torch.isfinite(state.velocities).flatten(1).all(1)
-                & torch.isfinite(state.controlled).all(1))
+    def finite(state: SceneState, rewards: Tensor | None = None) -> Tensor:
+        """``(B,)`` bool: positions, velocities, controlled coordinates (and ``rewards``, if given) are finite.
+
+        A non-finite reward from a finite state (gravity −1e25, say) is as unusable as a non-finite state:
+        the envs take the unstable path for both.
+        """
+        finite = (torch.isfinite(state.positions).flatten(1).all(1) & torch.isfinite(state.velocities).flatten(1).all(1)
+                  & torch.isfinite(state.controlled).all(1))
+        return finite if rewards is None else finite & torch.isfinite(rewards)
 
     def infos(self, state: SceneState, metrics: Mapping[str, Tensor], unstable: np.ndarray) -> list[dict[str, Any]]:
         """One info dict per element: the metrics (floats), the variation, ``time`` [s] and ``sim_unstable``."""
@@ -311,7 +327,8 @@ class SceneTask:
 def rows_of(options: Mapping[str, Any] | None, batch_size: int, keys: Sequence[str]) -> list[dict[str, Any] | None]:
     """Split vector-env reset options into one options mapping per element.
 
-    A value is a scalar (every element) or a sequence of ``batch_size`` values (one each).
+    A value is a scalar (every element) or a sequence of ``batch_size`` values (one each); the scene
+    validates each value (a ``None``, string or complex value is rejected there, naming its key).
     """
     if options is None:
         return [None] * batch_size
@@ -320,10 +337,10 @@ def rows_of(options: Mapping[str, Any] | None, batch_size: int, keys: Sequence[s
         if key not in options:
             continue
         value = options[key]
-        array = np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value)
+        array = np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value, dtype=object)
         if array.ndim == 0:
             for row in rows:
-                row[key] = array.item()
+                row[key] = value
         elif array.shape == (batch_size,):
             for row, item in zip(rows, array.tolist()):
                 row[key] = item

@@ -20,7 +20,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, rows_of
+from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, render_fps, rows_of
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsVectorEnv"]
@@ -44,8 +44,10 @@ class SPNetsVectorEnv(VectorEnv):
     Autoreset (``metadata["autoreset_mode"]``): ``NEXT_STEP`` (default, Gymnasium's): the step after a
     copy's episode ended resets that copy and returns its first observation with reward 0.
     ``DISABLED``: no automatic resets; reset copies with ``reset(options={"reset_mask": mask})`` (the
-    Stable-Baselines3 adapter does). A copy whose simulation becomes non-finite keeps its last finite
-    state, reports ``sim_unstable`` and is terminated with reward ``-unstable_penalty``.
+    Stable-Baselines3 adapter does). A copy whose simulation (or reward) becomes non-finite keeps its last
+    finite state, reports ``sim_unstable`` and is terminated with reward ``-unstable_penalty``. As in the
+    single env, it is not stepped again: in ``DISABLED`` mode, ``step`` raises ``RuntimeError`` (before
+    anything changes) until that copy is reset; in ``NEXT_STEP`` mode the next step resets it.
 
     Args:
         num_envs: number of copies ``B``.
@@ -81,7 +83,7 @@ class SPNetsVectorEnv(VectorEnv):
         self.single_action_space = self.task.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / scene.timestep), "autoreset_mode": mode}
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(scene.timestep), "autoreset_mode": mode}
         self.render_mode = render_mode
         self.render_size = check_render_size(render_size)
         self.unstable_penalty = float(unstable_penalty)
@@ -148,10 +150,13 @@ class SPNetsVectorEnv(VectorEnv):
         if self.state is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         clipped = self.task.check_actions(actions, self.num_envs, single=False)
+        if self.metadata["autoreset_mode"] == AutoresetMode.DISABLED and self._unstable.any():
+            raise RuntimeError(f"{self.task.scene_name}: copies {np.flatnonzero(self._unstable).tolist()} became "
+                               "non-finite; reset them first with reset(options={'reset_mask': mask})")
         actions_t = torch.as_tensor(clipped, dtype=self.scene.dtype, device=self.scene.device)
         with torch.no_grad():
             next_state, rewards_t = self.task.differentiable_step(self.state, actions_t)
-            finite = self.task.finite(next_state).cpu().numpy()
+            finite = self.task.finite(next_state, rewards_t).cpu().numpy()
             terminated = self.scene.terminated(next_state).cpu().numpy()
         rewards = rewards_t.detach().cpu().double().numpy()
         unstable = ~finite

@@ -430,6 +430,19 @@ class Scene(nn.Module, abc.ABC):
             states.append(state)
         return states
 
+    def horizon_loss(self, state: SceneState, controls: Tensor, *, checkpoint: bool = False,
+                     discount: float = 1.0) -> tuple[Tensor, list[SceneState]]:
+        """Roll ``controls`` ``(T, B, C)`` out from ``state``; ``(Σ_t γ^t loss(s_{t+1}, u_t) (B,), states)``.
+
+        The summed per-step task loss over the horizon that gradient MPC and policy trainers minimise
+        (differentiable w.r.t. the controls, the state and the fluid parameters), and the ``T`` states.
+        """
+        states = self.rollout(state, controls, checkpoint=checkpoint)
+        total = torch.zeros(state.batch_size, dtype=self.dtype, device=self.device)
+        for t, (next_state, control) in enumerate(zip(states, controls)):
+            total = total + (discount**t) * self.loss(next_state, control)
+        return total, states
+
     def object_distance(self, state: SceneState) -> Tensor:
         """Signed distance ``(B, N)`` [m] of every particle to the nearest object (negative: inside a wall)."""
         return scene_sdf(state.positions, state.translation, state.rotation, [obj.sdf for obj in self.objects])
