@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import numpy as np
 import torch
@@ -69,6 +69,8 @@ class CatchingConfig(SceneConfig):
         max_velocity: limit of the control ``target_cup_velocity_x`` [m/s].
         switch_times: switch times [s] sampled (uniformly) when no variation is given.
         rotation_senses: rotation senses sampled (+1 = CCW, pours from the left; −1 = CW).
+        loss: ``"landing"`` (default) or ``"paper"``: which x the loss compares with the cup's (see the
+            scene's docs).
         loss_height_scale: height scale of the loss weight ``1/(1 + max(y − rim, 0)/scale)`` [m].
         settle_speed: speed below which a particle counts as settled (termination) [m/s].
         ground_layer: particles below this height outside both cups are "on the ground" [m].
@@ -97,6 +99,7 @@ class CatchingConfig(SceneConfig):
     max_velocity: float = 0.5
     switch_times: tuple[float, ...] = PAPER_SWITCH_TIMES
     rotation_senses: tuple[int, ...] = (1,)
+    loss: Literal["landing", "paper"] = "landing"
     loss_height_scale: float = 0.1
     settle_speed: float = 0.3
     ground_layer: float = 0.03
@@ -157,12 +160,19 @@ class CatchingScene(Scene):
     Missing keys of a given variation are sampled; unknown keys and bad values raise ``ValueError``
     (:mod:`spnets_gym.scenes.variation`).
 
-    **Loss** (paper D.2), per step: over the particles that have left the source cup,
-    ``l = Σ_i a_i w_i d_i / max(Σ_i a_i, 1)`` with ``d_i = sqrt((x_i − x_cup)² + δ²) − δ``
-    (δ = 1 mm, a smooth |x_i − x_cup|), ``w_i = 1 / (1 + max(y_i − y_rim, 0)/s)`` (y_rim = the target
-    cup's rim height, s = ``loss_height_scale`` = 0.1 m). The membership ``a_i`` ∈ {0, 1} ("outside
-    the source cavity") is detached — it is a piecewise-constant set indicator; gradients flow
-    through ``x_i``, ``y_i`` and ``x_cup``.
+    **Loss** (paper D.2: the x distance of the liquid to the target cup's centre line, weighted inversely by
+    height above the cup), per step, over the particles ``i`` that are *on their way*: out of the source
+    cavity, not caught, not lost, above the target cup's rim (liquid that is caught or already on the ground
+    no longer pulls the cup):
+    ``l = Σ_i a_i w_i d_i / max(Σ_i a_i, 1)`` with ``d_i = sqrt((x̂_i − x_cup)² + δ²) − δ`` (δ = 1 mm, a
+    smooth |·|) and ``w_i = 1 / (1 + max(y_i − y_rim, 0)/s)`` (``y_rim`` the rim height, ``s`` =
+    ``loss_height_scale`` = 0.1 m). ``x̂_i`` is where particle ``i`` will cross the rim height on its
+    ballistic path, ``x̂_i = x_i + v_x,i t_i`` with ``y_i + v_y,i t_i − g t_i²/2 = y_rim`` (``loss = "landing"``,
+    the default): a stream takes ~17 steps to fall from the source, longer than the planner's 10-step
+    horizon, so the paper's current-x distance (``loss = "paper"``, where ``x̂_i = x_i`` and every released
+    particle counts, caught or not) pulls the cup towards where the stream *was*. The membership ``a_i`` is
+    detached (a piecewise-constant set indicator); gradients flow through the particles' positions and
+    velocities and ``x_cup``. The loss is exactly 0 while no liquid is in the air.
 
     **Metrics** (``(B,)``): ``fraction_caught`` (inside the target cavity: r < inner radius and
     floor ≤ y ≤ rim, in the cup's frame), ``fraction_in_source`` (inside the source cavity),
@@ -308,17 +318,38 @@ class CatchingScene(Scene):
         return (r2 < radius**2) & (local[..., 1] >= wall) & (local[..., 1] <= height)
 
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
-        """Height-weighted x distance of the released particles to the target cup's centre line ``(B,)`` [m]."""
+        """Height-weighted x distance of the liquid on its way to the target cup's centre line ``(B,)`` [m].
+
+        See the class docs (``config.loss`` selects the predicted landing x or the paper's current x).
+        """
         c = self.config
         positions = state.positions
+        rim = c.target_height
         with torch.no_grad():
-            released = (~self._in_cup(positions.detach(), state.detach(), 0)).to(positions.dtype)
-        dx = positions[..., 0] - state.translation[:, 1, 0].unsqueeze(-1)
+            detached = state.detach()
+            released = ~self._in_cup(positions.detach(), detached, 0)
+            if c.loss == "paper":
+                counted = released
+            else:
+                caught = self._in_cup(positions.detach(), detached, 1)
+                counted = released & ~caught & ~self.lost(state) & (positions.detach()[..., 1] > rim)
+            counted = counted.to(positions.dtype)
+        x_cup = state.translation[:, 1, 0].unsqueeze(-1)
+        height = torch.relu(positions[..., 1] - rim)
+        if c.loss == "paper":
+            x = positions[..., 0]
+        else:
+            g = -float(self.spnet.config.gravity[1])
+            vy = state.velocities[..., 1]
+            # Time to fall to the rim: h + vy t − g t²/2 = 0 (the larger root; h ≥ 0). The ε keeps the root's
+            # gradient finite at vy = h = 0, where the particle is already at the rim.
+            time = (vy + torch.sqrt(vy * vy + 2.0 * g * height + 1e-12)) / g
+            x = positions[..., 0] + state.velocities[..., 0] * time
+        dx = x - x_cup
         delta = 1e-3
         distance = torch.sqrt(dx * dx + delta * delta) - delta
-        above = torch.relu(positions[..., 1] - c.target_height)
-        weight = 1.0 / (1.0 + above / c.loss_height_scale)
-        return (released * weight * distance).sum(-1) / released.sum(-1).clamp_min(1.0)
+        weight = 1.0 / (1.0 + height / c.loss_height_scale)
+        return (counted * weight * distance).sum(-1) / counted.sum(-1).clamp_min(1.0)
 
     def _classify(self, state: SceneState) -> tuple[Tensor, Tensor, Tensor]:
         positions = state.positions.detach()

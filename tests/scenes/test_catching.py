@@ -51,8 +51,8 @@ def test_scripted_run_conserves_particles_and_never_enters_walls():
     assert total == pytest.approx(1.0)
 
 
-def _gradient_setup():
-    scene = CatchingScene(tiny_config(), dtype=torch.float64)
+def _gradient_setup(loss: str = "landing"):
+    scene = CatchingScene(tiny_config(loss=loss), dtype=torch.float64)
     base = scene.initial_state(1, variation=CCW_RIGHT, generator=torch.Generator().manual_seed(1))
     # 27 particles (3 x 3 x 3, 1 cm apart) falling next to the target cup's left inner wall, and 8 above its
     # rim (height-weighted loss), so the moving wall pushes the liquid within the rollout.
@@ -78,9 +78,10 @@ def _total_loss(scene, state, controls):
     return total
 
 
-def test_loss_gradient_matches_finite_differences():
+@pytest.mark.parametrize("loss", ["landing", "paper"])
+def test_loss_gradient_matches_finite_differences(loss: str):
     """d(Σ_t loss)/d(controls) over 4 steps with a moving wall pushing liquid matches central differences."""
-    scene, state = _gradient_setup()
+    scene, state = _gradient_setup(loss)
     controls = torch.tensor([0.4, 0.3, -0.2, 0.35], dtype=torch.float64).reshape(4, 1, 1).requires_grad_(True)
     (gradient,) = torch.autograd.grad(_total_loss(scene, state, controls), controls)
     eps = 1e-6
@@ -120,11 +121,23 @@ def test_metrics_of_hand_placed_particles():
     assert not bool(scene.terminated(state)[0])
     offset = scene.camera_offset(state)
     assert float(offset[0, 0]) == pytest.approx(float(state.controlled[0, 0]) - float(scene.camera.eye[0]))
-    # Loss: the particle in the source cup is excluded; one 0.1 m right of the cup, 0.1 m above its rim.
-    probe = scene.make_state(torch.tensor([[points[2], (0.1, cfg.target_height + 0.1, 0.0)]], dtype=torch.float64),
+    # Paper loss: the particle in the source cup is excluded; one 0.1 m right of the cup, 0.1 m above its rim.
+    paper = CatchingScene(tiny_config(loss="paper"), dtype=torch.float64)
+    probe = paper.make_state(torch.tensor([[points[2], (0.1, cfg.target_height + 0.1, 0.0)]], dtype=torch.float64),
                              torch.zeros(1, 1, dtype=torch.float64), variation=base.variation)
     expected = 0.5 * ((0.1**2 + 1e-6) ** 0.5 - 1e-3)
-    assert float(scene.loss(probe, torch.zeros(1, 1, dtype=torch.float64))[0]) == pytest.approx(expected, rel=1e-12)
+    assert float(paper.loss(probe, torch.zeros(1, 1, dtype=torch.float64))[0]) == pytest.approx(expected, rel=1e-12)
+    # Landing loss: the same particle moving at vx = 0.5 m/s, falling 0.1 m (t = sqrt(0.2/g)), lands 0.1 + 0.5 t
+    # from the axis; the caught and the grounded particles do not count.
+    g = -cfg.physics.gravity[1]
+    velocities = torch.zeros(1, 5, 3, dtype=torch.float64)
+    velocities[0, 0, 0] = 0.5
+    probe = scene.make_state(torch.tensor([[(0.1, cfg.target_height + 0.1, 0.0), points[0], points[2], points[3],
+                                            points[4]]], dtype=torch.float64),
+                             torch.zeros(1, 1, dtype=torch.float64), variation=base.variation, velocities=velocities)
+    landing = 0.1 + 0.5 * (2 * 0.1 / g) ** 0.5
+    expected = 0.5 * ((landing**2 + 1e-6) ** 0.5 - 1e-3)
+    assert float(scene.loss(probe, torch.zeros(1, 1, dtype=torch.float64))[0]) == pytest.approx(expected, rel=1e-6)
     settled = scene.make_state(state.positions[:, [0, 1, 3, 4]], state.controlled, variation=base.variation)
     assert bool(scene.terminated(settled)[0])
 
@@ -177,3 +190,25 @@ def test_yaml_config_loads_and_bad_keys_are_rejected(tmp_path):
         load_scene_config("catching", {"switch_times": [9.0]})
     with pytest.raises(ValueError, match="fill_height"):
         replace(CatchingConfig(), fill_height=0.5)
+
+
+def test_landing_loss_pulls_the_cup_towards_the_stream_not_the_caught_liquid():
+    """Stream falling 0.2 m right of the cup, caught liquid inside it: d loss / d control < 0 (move right)."""
+    scene = CatchingScene(tiny_config(), dtype=torch.float64)
+    base = scene.initial_state(1, variation=CCW_RIGHT)
+    rim = scene.config.target_height
+    stream = [(0.2, rim + 0.05 + 0.02 * k, 0.0) for k in range(5)]  # in the air, right of the cup
+    caught = [(-0.03, 0.03, 0.0), (-0.02, 0.03, 0.01)]              # inside the cup, left of its axis
+    grounded = [(-0.4, 0.005, 0.0)]                                  # on the ground, far left
+    positions = torch.tensor([stream + caught + grounded], dtype=torch.float64)
+    velocities = torch.zeros_like(positions)
+    velocities[..., 1] = -1.0
+    state = scene.make_state(positions, torch.zeros(1, 1, dtype=torch.float64), variation=base.variation,
+                             velocities=velocities)
+    control = torch.zeros(1, 1, dtype=torch.float64, requires_grad=True)
+    loss = scene.loss(scene.step(state, control), control)
+    (gradient,) = torch.autograd.grad(loss.sum(), control)
+    assert float(gradient) < 0.0  # increasing the cup's x velocity lowers the loss
+    # Without the stream, nothing pulls: the caught and the grounded liquid give a zero loss.
+    rest = scene.make_state(positions[:, 5:], torch.zeros(1, 1, dtype=torch.float64), variation=base.variation)
+    assert float(scene.loss(rest, torch.zeros(1, 1, dtype=torch.float64))[0]) == 0.0
