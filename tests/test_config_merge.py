@@ -122,13 +122,19 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
     from spnets_gym.simulate import FallingBlockConfig
 
     schemas = {f"scenes/{name}.yaml": scene_class(name).config_class for name in SCENES}
-    schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig})
+    from spnets_gym.policies.control import ControlConfig
+
+    schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig,
+                    "control/*.yaml": ControlConfig})
+    naming = {("env", "scene")}  # names what the file is about, even where it is the default
     checked = 0
     for pattern, cls in schemas.items():
         for path in sorted(CONFIGS.glob(pattern)):
             data = yaml.safe_load(path.read_text()) or {}
             preset = from_dict(cls, data)
             for key, _ in _leaves(data):
+                if key in naming:
+                    continue
                 try:
                     without = from_dict(cls, _without(data, key))
                 except ConfigError:
@@ -136,7 +142,7 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
                 assert without != preset, \
                     f"{path.relative_to(CONFIGS)}: {'.'.join(key)} repeats the code default (remove it)"
             checked += 1
-    assert checked >= 7
+    assert checked >= 10
 
 
 def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
