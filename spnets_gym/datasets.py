@@ -7,7 +7,9 @@ reproduce the data exactly at any parameter value. See ``docs/identify.md`` for 
 
 A :class:`FluidSequence` holds ``F`` recorded frames of one scene: particle positions and velocities
 and the object poses at every frame. Sequences are generated on demand by :func:`load_or_generate`
-and cached as ``.npz`` files keyed by a hash of everything that determines them.
+and cached as ``<scene>-<key>.npz`` files, keyed by a hash of everything that determines them, in
+``sequences/`` under the cache root of :mod:`spnets_gym.cache` (``$SPNETS_GYM_CACHE``, default
+``~/.cache/spnets_gym``). A truncated or unreadable cache file is regenerated.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ import copy
 import hashlib
 import json
 import math
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -27,21 +28,20 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from spnets_gym import cache
+from spnets_gym.cache import UNREADABLE_CACHE_ERRORS, save_npz_atomic
 from spnets_gym.config import to_dict
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet
 from spnets_gym.scene import Scene
 
 __all__ = [
-    "DEFAULT_CACHE_DIR",
     "FluidSequence",
     "TruthConfig",
+    "default_cache_dir",
     "generate_sequence",
     "load_or_generate",
     "sequence_key",
 ]
-
-#: Where :func:`load_or_generate` caches sequences unless told otherwise (gitignored).
-DEFAULT_CACHE_DIR = Path(".cache/spnets_gym/sequences")
 
 #: Bump when the generator changes in a way that changes its output (invalidates the cache).
 _GENERATOR_VERSION = 2  # 2: the truth's initial state and poses are computed in the truth's dtype
@@ -122,13 +122,10 @@ class FluidSequence:
                      for a in (self.positions, self.velocities, self.translation, self.rotation))  # type: ignore[return-value]
 
     def save(self, path: str | Path) -> None:
-        """Write the sequence as an uncompressed ``.npz`` (atomic: written next to ``path``, then renamed)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, positions=self.positions, velocities=self.velocities, translation=self.translation,
-                 rotation=self.rotation, fluid=json.dumps(to_dict(self.fluid)), timestep=self.timestep, key=self.key)
-        tmp.replace(path)
+        """Write the sequence as an uncompressed ``.npz`` (atomic: a reader sees the old file or the whole new one)."""
+        save_npz_atomic(path, positions=self.positions, velocities=self.velocities, translation=self.translation,
+                        rotation=self.rotation, fluid=json.dumps(to_dict(self.fluid)), timestep=self.timestep,
+                        key=self.key)
 
     @classmethod
     def load(cls, path: str | Path) -> FluidSequence:
@@ -217,22 +214,31 @@ def generate_sequence(scene: Scene, fluid: FluidConfig | Mapping[str, float], tr
     return sequence
 
 
+def default_cache_dir() -> Path:
+    """Folder of the cached sequences: ``sequences/`` under :func:`spnets_gym.cache.cache_root`."""
+    return cache.cache_dir("sequences")
+
+
 def load_or_generate(scene: Scene, fluid: FluidConfig | Mapping[str, float], truth: TruthConfig = TruthConfig(), *,
-                     cache_dir: str | Path | None = DEFAULT_CACHE_DIR, progress: bool = False) -> FluidSequence:
-    """The cached sequence for ``(scene, fluid, truth)``, generated (and cached) if missing.
+                     cache_dir: str | Path | None = None, use_cache: bool = True,
+                     progress: bool = False) -> FluidSequence:
+    """The cached sequence for ``(scene, fluid, truth)``, generated (and cached) if missing or unreadable.
 
     Args:
-        cache_dir: folder of the ``<scene>-<key>.npz`` files; ``None`` disables the cache.
+        cache_dir: folder of the ``<scene>-<key>.npz`` files (default: :func:`default_cache_dir`).
+        use_cache: ``False`` always generates and writes nothing.
+        progress: show a progress bar while generating.
     """
     fluid = fluid if isinstance(fluid, FluidConfig) else FluidConfig(**dict(fluid))
-    if cache_dir is None:
+    if not use_cache:
         return generate_sequence(scene, fluid, truth, progress=progress)
-    path = Path(cache_dir) / f"{scene.name}-{sequence_key(scene, fluid, truth)}.npz"
+    folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    path = folder / f"{scene.name}-{sequence_key(scene, fluid, truth)}.npz"
     if path.is_file():
         try:
             return FluidSequence.load(path)
-        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile):  # truncated or foreign: regenerate
-            path.unlink(missing_ok=True)
+        except UNREADABLE_CACHE_ERRORS:  # truncated or foreign: regenerate (the atomic save replaces it)
+            pass
     sequence = generate_sequence(scene, fluid, truth, progress=progress)
     sequence.save(path)
     return sequence

@@ -34,7 +34,6 @@ from tqdm.auto import tqdm
 from spnets_gym.camera import SOFT_IMAGE_BIAS
 from spnets_gym.config import to_dict
 from spnets_gym.datasets import (
-    DEFAULT_CACHE_DIR,
     FluidSequence,
     TruthConfig,
     load_or_generate,
@@ -122,7 +121,8 @@ class IdentifyConfig:
         noise: corruption of the observations.
         seed: seed of the frame sampling and the noise.
         dtype: the model's floating dtype.
-        cache_dir: folder of the cached ground-truth sequences.
+        cache_dir: folder of the cached ground-truth sequences (default: ``sequences/`` under the cache
+            root, :func:`spnets_gym.datasets.default_cache_dir`).
     """
 
     scene: LadleConfig = field(default_factory=LadleConfig)
@@ -141,7 +141,7 @@ class IdentifyConfig:
     noise: ObservationNoise = field(default_factory=ObservationNoise)
     seed: int = 0
     dtype: Literal["float32", "float64"] = "float32"
-    cache_dir: str = str(DEFAULT_CACHE_DIR)
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         known = FluidParams.names

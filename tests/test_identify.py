@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from spnets_gym.cache import CACHE_ENV_VAR
 from spnets_gym.config import ConfigError, from_dict, load_yaml
 from spnets_gym.datasets import (
     FluidSequence,
     TruthConfig,
+    default_cache_dir,
     generate_sequence,
     load_or_generate,
 )
@@ -175,7 +177,8 @@ def test_config_validation() -> None:
     with pytest.raises(ConfigError, match="> 0"):
         from_dict(IdentifyConfig, {"truths": [[0.0, 60.0]]})
     default = load_yaml(IdentifyConfig, ROOT / "configs/identify/ladle.yaml")
-    assert len(default.run_sequences) == 9 and default == IdentifyConfig()  # the YAML is the code defaults
+    # The YAML is the code defaults (it may pin the cache folder; the code default is the shared cache root).
+    assert len(default.run_sequences) == 9 and replace(default, cache_dir=None) == IdentifyConfig()
     finer = default.truth.iterations > default.scene.physics.iterations or default.truth.substeps > 1
     assert finer  # a higher-fidelity truth than the model: not an inverse crime
 
@@ -214,6 +217,19 @@ def test_truncated_cache_file_is_regenerated(tiny, scene, tmp_path) -> None:
     path.write_bytes(path.read_bytes()[:200])
     again = load_or_generate(scene, fluid, truth, cache_dir=tmp_path)
     np.testing.assert_array_equal(again.positions, first.positions)
+
+
+
+def test_sequences_are_cached_under_the_cache_root(tiny, scene, tmp_path, monkeypatch) -> None:
+    """Without a cache_dir, sequences go to sequences/ under $SPNETS_GYM_CACHE; use_cache=False writes nothing."""
+    monkeypatch.setenv(CACHE_ENV_VAR, str(tmp_path / "root"))
+    fluid = replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY)
+    truth = replace(tiny.truth, frames=3)
+    load_or_generate(scene, fluid, truth)
+    assert default_cache_dir() == tmp_path / "root" / "sequences"
+    assert len(list(default_cache_dir().glob("ladle-*.npz"))) == 1
+    load_or_generate(scene, fluid, replace(truth, frames=4), use_cache=False)
+    assert len(list((tmp_path / "root").rglob("*.npz"))) == 1 and not list(tmp_path.rglob("*.tmp*"))
 
 
 @pytest.mark.gpu

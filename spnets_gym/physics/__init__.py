@@ -24,7 +24,8 @@ from spnets_gym.physics.pbf import (
     rest_lattice_constants,
     water_particle_mass,
 )
-from spnets_gym.physics.sdf import SDF, BoxSDF, BoxShellSDF, GridSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.grid_sdf import GridSDF
+from spnets_gym.physics.sdf import SDF, BoxSDF, BoxShellSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import (
     axis_angle_to_quaternion,
     identity_rotation,
