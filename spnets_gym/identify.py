@@ -7,8 +7,10 @@ Adam step on the logarithms of the chosen parameters (a positive parameterisatio
 
 * ``"l1"``: mean |P̃ − P| + w_v · mean |Ṽ − V| with known particle correspondence (:func:`l1_state_loss`);
 * ``"projection"``: both states projected through the scene camera into soft images (a Gaussian per
-  particle, then a sigmoid, :meth:`PinholeCamera.soft_image`), mean |I(P̃) − I(P)| over the pixels
+  particle, then a sigmoid, :func:`soft_projection`), mean |I(P̃) − I(P)| over the pixels
   (:func:`projection_loss`); needs no correspondence and allows different particle counts.
+
+The losses live in :mod:`spnets_gym.losses` (for trainers too) and are re-exported here.
 
 ``python train.py identify --config configs/identify/ladle.yaml --out runs/identify`` runs
 :func:`run_identify`; ``docs/identify.md`` reports what it measured.
@@ -31,13 +33,13 @@ import yaml
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from spnets_gym.camera import SOFT_IMAGE_BIAS
 from spnets_gym.config import to_dict
 from spnets_gym.datasets import (
     FluidSequence,
     TruthConfig,
     load_or_generate,
 )
+from spnets_gym.losses import image_l1, l1_state_loss, projection_loss, soft_projection
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.pbf import FluidParams
 from spnets_gym.scene import Scene
@@ -54,10 +56,10 @@ __all__ = [
     "identify_sequence",
     "image_l1",
     "l1_state_loss",
-    "project",
     "projection_loss",
     "rollout_frames",
     "run_identify",
+    "soft_projection",
     "viscosity_cap_fraction",
 ]
 
@@ -182,111 +184,6 @@ class IdentifyConfig:
         return self.sequences or tuple(range(len(self.truths)))
 
 
-# ----------------------------------------------------------------------------------------------- losses
-def _check_states(name: str, positions: Tensor, velocities: Tensor | None = None) -> None:
-    if not isinstance(positions, Tensor) or positions.dim() != 3 or positions.shape[-1] != 3:
-        shape = tuple(positions.shape) if isinstance(positions, Tensor) else type(positions).__name__
-        raise ValueError(f"{name}: positions must have shape (B, N, 3), got {shape}")
-    if velocities is not None and tuple(velocities.shape) != tuple(positions.shape):
-        raise ValueError(f"{name}: velocities must have the positions' shape {tuple(positions.shape)}, "
-                         f"got {tuple(velocities.shape)}")
-
-
-def l1_state_loss(pred_positions: Tensor, pred_velocities: Tensor, true_positions: Tensor, true_velocities: Tensor,
-                  *, velocity_weight: float = 1.0, observed: Tensor | None = None) -> Tensor:
-    """``mean |P̃ − P| + w_v · mean |Ṽ − V|`` over the observed particles (paper D.1's L1 loss).
-
-    Particle ``i`` of the prediction corresponds to particle ``i`` of the truth.
-
-    Args:
-        pred_positions, pred_velocities: predicted ``(B, N, 3)`` [m], [m/s].
-        true_positions, true_velocities: observed ``(B, N, 3)`` [m], [m/s]; the same ``B`` and ``N``.
-        velocity_weight: ``w_v`` [s].
-        observed: optional ``(B, N)`` bool: particles that enter the mean (e.g. not dropped).
-
-    Returns:
-        The scalar loss [m] (a mean over batch, particles and coordinates).
-
-    Raises:
-        ValueError: mismatched shapes or particle counts, no particles, or no observed particle.
-    """
-    _check_states("l1_state_loss (prediction)", pred_positions, pred_velocities)
-    _check_states("l1_state_loss (truth)", true_positions, true_velocities)
-    if pred_positions.shape[1] != true_positions.shape[1]:
-        raise ValueError(f"l1_state_loss: the prediction has {pred_positions.shape[1]} particles and the truth "
-                         f"{true_positions.shape[1]}; the L1 loss needs the same particles in the same order "
-                         "(use the projection loss without correspondence)")
-    if pred_positions.shape[0] != true_positions.shape[0]:
-        raise ValueError(f"l1_state_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
-    if pred_positions.shape[1] == 0:
-        raise ValueError("l1_state_loss: no particles (N = 0)")
-    error = (pred_positions - true_positions).abs() + velocity_weight * (pred_velocities - true_velocities).abs()
-    if observed is None:
-        return error.mean()
-    if tuple(observed.shape) != tuple(true_positions.shape[:2]):
-        raise ValueError(f"l1_state_loss: observed must have shape {tuple(true_positions.shape[:2])}, "
-                         f"got {tuple(observed.shape)}")
-    weight = observed.to(error.dtype).unsqueeze(-1)
-    total = weight.sum() * 3
-    if float(total) == 0:
-        raise ValueError("l1_state_loss: no observed particle (observed is all False)")
-    return (error * weight).sum() / total
-
-
-def project(scene: Scene, positions: Tensor, *, sigma_px: float = 1.0, visible: Tensor | None = None) -> Tensor:
-    """Soft images ``(B, H, W)`` of particle positions ``(B, N, 3)`` [m] through the scene camera (paper D.1).
-
-    Raises:
-        ValueError: positions not ``(B, N, 3)``, or no particle at all (``N = 0``).
-    """
-    _check_states("project", positions)
-    if positions.shape[1] == 0:
-        raise ValueError("project: no particles to project (N = 0)")
-    return scene.camera.soft_image(positions, visible=visible, sigma_px=sigma_px)
-
-
-def _empty_level() -> float:
-    return 1.0 / (1.0 + math.exp(-SOFT_IMAGE_BIAS))
-
-
-def image_l1(pred_images: Tensor, true_images: Tensor, *, check_empty: bool = True) -> Tensor:
-    """Mean |I_pred − I_true| over batch and pixels of two ``(B, H, W)`` soft images (values in [0, 1]).
-
-    Raises:
-        ValueError: shapes differ, the images have no pixel, or (``check_empty``) a true image shows no
-            particle at all (every pixel at the empty level ``sigmoid(bias)``): nothing to fit.
-    """
-    if pred_images.dim() != 3 or tuple(pred_images.shape) != tuple(true_images.shape):
-        raise ValueError(f"image_l1: images must both be (B, H, W) of one shape, got {tuple(pred_images.shape)} "
-                         f"and {tuple(true_images.shape)}")
-    if pred_images.numel() == 0:
-        raise ValueError(f"image_l1: empty images (shape {tuple(pred_images.shape)})")
-    if check_empty:
-        blank = true_images.detach().flatten(1).amax(dim=1) <= _empty_level() + 1e-3
-        if bool(blank.any()):
-            raise ValueError(f"image_l1: true image(s) {torch.nonzero(blank).flatten().tolist()} are empty: no "
-                             "particle projects into the camera's view, so there is nothing to fit")
-    return (pred_images - true_images).abs().mean()
-
-
-def projection_loss(scene: Scene, pred_positions: Tensor, true_positions: Tensor, *, sigma_px: float = 1.0,
-                    true_visible: Tensor | None = None) -> Tensor:
-    """The paper's projection loss: L1 between the soft images of predicted and true positions.
-
-    No correspondence is needed: ``pred_positions`` ``(B, N, 3)`` and ``true_positions`` ``(B, M, 3)`` [m]
-    may hold different particle counts (``true_visible`` ``(B, M)`` bool hides observed particles).
-
-    Raises:
-        ValueError: bad shapes, different batch sizes, no particles, or an empty true image.
-    """
-    _check_states("projection_loss (prediction)", pred_positions)
-    _check_states("projection_loss (truth)", true_positions)
-    if pred_positions.shape[0] != true_positions.shape[0]:
-        raise ValueError(f"projection_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
-    true_images = project(scene, true_positions, sigma_px=sigma_px, visible=true_visible)
-    return image_l1(project(scene, pred_positions, sigma_px=sigma_px), true_images)
-
-
 # ---------------------------------------------------------------------------------------------- rollouts
 def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray | Sequence[int],
                    horizon: int) -> tuple[Tensor, Tensor]:
@@ -336,12 +233,12 @@ def batch_loss(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray
     if loss == "l1":
         return l1_state_loss(pred_p, pred_v, true_p, true_v, velocity_weight=velocity_weight, observed=observed)
     if loss == "projection":
-        true_images = project(scene, true_p, sigma_px=sigma_px, visible=observed)
+        true_images = soft_projection(scene, true_p, sigma_px=sigma_px, visible=observed)
         if noise.pixel_noise > 0:
             image_l1(true_images, true_images)  # the empty-image check, before noise hides it
             true_images = (true_images + gaussian(tuple(true_images.shape), noise.pixel_noise)).clamp(0.0, 1.0)
-            return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
-        return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images)
+            return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
+        return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images)
     raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
 
 

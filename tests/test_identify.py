@@ -27,8 +27,8 @@ from spnets_gym.identify import (
     identify_sequence,
     image_l1,
     l1_state_loss,
-    project,
     projection_loss,
+    soft_projection,
 )
 from spnets_gym.scenes.ladle import LadleScene
 
@@ -146,7 +146,7 @@ def test_projection_rejects_empty_images(scene) -> None:
     with pytest.raises(ValueError, match="empty"):
         projection_loss(scene, inside, behind)
     with pytest.raises(ValueError, match="no particles"):
-        project(scene, torch.zeros(2, 0, 3))
+        soft_projection(scene, torch.zeros(2, 0, 3))
     with pytest.raises(ValueError, match="empty images"):
         image_l1(torch.zeros(2, 0, 4), torch.zeros(2, 0, 4))
     with pytest.raises(ValueError, match="one shape"):
