@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import uuid
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -82,9 +82,10 @@ def atomic_path(path: str | Path, *, suffix: str = ".tmp") -> Iterator[Path]:
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=suffix)
-    os.close(fd)
-    tmp = Path(name)
+    # A unique name created with open(..., "x") rather than tempfile.mkstemp, whose 0600 mode would
+    # make cache files and run folders unreadable to anyone else; this way the umask decides as usual.
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}{suffix}")
+    tmp.open("xb").close()
     try:
         yield tmp
         os.replace(tmp, target)

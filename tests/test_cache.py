@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,9 @@ def test_save_npz_atomic_round_trips_and_replaces(tmp_path: Path) -> None:
     with np.load(path) as data:
         assert data["values"].tolist() == [1.0, 1.0, 1.0, 1.0] and str(data["key"]) == "b"
     assert sorted(p.name for p in path.parent.iterdir()) == ["grid.npz"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600: others can read the cache
 
 
 def test_atomic_path_keeps_the_old_file_when_the_writer_fails(tmp_path: Path) -> None:
