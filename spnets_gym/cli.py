@@ -1,8 +1,17 @@
 """Command-line entry point (``python train.py …`` or ``spnets-gym …``).
 
-Sub-commands:
+Sub-commands (each writes a run folder, :class:`spnets_gym.runs.RunDir`, at ``--out``):
     simulate   the quick-start job: a block of liquid falling into a box (picture, video, metrics)
     identify   learn fluid parameters from ground-truth sequences (paper §5.1; plot, table, metrics)
+    preview    a scene under its scripted controller (video, metrics); also ``python -m spnets_gym.preview``
+
+Exit status:
+    0  the job ran (and passed its own check);
+    1  the job ran and failed its own check (``simulate``: the liquid went non-finite or left the box),
+       or an unexpected error, shown with its traceback;
+    2  a usage error, found before the job starts: a bad argument, a missing config file, an unknown
+       config key or an out-of-range value (a one-line message on stderr, no traceback). A
+       :class:`~spnets_gym.config.ConfigError` raised later is a usage error too.
 """
 
 from __future__ import annotations
@@ -10,81 +19,176 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from spnets_gym.config import ConfigError, load_yaml
 
-__all__ = ["build_parser", "main"]
+__all__ = ["USAGE_ERRORS", "build_parser", "command_main", "main"]
+
+#: What is reported as a usage error (exit 2) while a command resolves its config and arguments.
+USAGE_ERRORS: tuple[type[Exception], ...] = (ConfigError, ValueError, FileNotFoundError)
+
+Job = Callable[[], int]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="train.py", description="spnets-gym: differentiable liquids for robot learning")
-    commands = parser.add_subparsers(dest="command", required=True)
-    simulate = commands.add_parser("simulate", help="simulate a block of liquid falling into a box")
-    simulate.add_argument("--config", type=Path, default=None,
-                          help="YAML file with FallingBlockConfig fields (default: built-in defaults)")
-    simulate.add_argument("--out", type=Path, default=Path("runs/falling_block"), help="output folder")
-    simulate.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
-    simulate.add_argument("--steps", type=int, default=None, help="override the number of steps")
-    simulate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    identify = commands.add_parser("identify", help="learn fluid parameters from data (paper 5.1, appendix D.1)")
-    identify.add_argument("--config", type=Path, default=None,
-                          help="YAML file with IdentifyConfig fields, e.g. configs/identify/ladle.yaml "
-                               "(default: built-in defaults)")
-    identify.add_argument("--out", type=Path, default=Path("runs/identify"), help="output folder")
-    identify.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
-    identify.add_argument("--iterations", type=int, default=None, help="override the number of Adam iterations")
-    identify.add_argument("--sequences", type=int, nargs="+", default=None,
-                          help="override which sequences (indices into truths) are run")
-    identify.add_argument("--losses", nargs="+", choices=["l1", "projection"], default=None,
-                          help="override which losses are run")
-    identify.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    return parser
+def _check_device(device: str) -> str:
+    """``device`` if torch knows it and it is available here; else a :class:`ConfigError` naming it."""
+    import torch
+
+    try:
+        kind = torch.device(device).type
+    except RuntimeError as error:
+        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda, cuda:1): {error}") from None
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device!r}: CUDA is not available in this torch build or on this machine")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"--device {device!r}: MPS is not available on this machine")
+    return device
 
 
-def _simulate(args: argparse.Namespace) -> int:
-    from dataclasses import replace
+# ----------------------------------------------------------------------------------------------- simulate
+def _simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML file with FallingBlockConfig fields (default: built-in defaults)")
+    parser.add_argument("--out", type=Path, default=Path("runs/falling_block"), help="run folder")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--steps", type=int, default=None, help="override the number of steps")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
+
+def _simulate(args: argparse.Namespace) -> Job:
     from spnets_gym.simulate import FallingBlockConfig, run_falling_block
 
     config = load_yaml(FallingBlockConfig, args.config) if args.config else FallingBlockConfig()
     if args.steps is not None:
         config = replace(config, steps=args.steps)
-    summary = run_falling_block(config, args.out, device=args.device, progress=not args.no_progress)
-    print(json.dumps({k: summary[k] for k in ("particles", "liquid_grams", "steps", "ms_per_step", "finite",
-                                               "inside_box")}, indent=2))
-    print(f"wrote {args.out / summary['files']['video']}, {args.out / 'final.png'}, {args.out / 'metrics.csv'}")
-    return 0 if summary["finite"] and summary["inside_box"] else 1
+    device = _check_device(args.device)
+
+    def job() -> int:
+        summary = run_falling_block(config, args.out, device=device, progress=not args.no_progress)
+        print(json.dumps({k: summary[k] for k in ("particles", "liquid_grams", "steps", "ms_per_step", "finite",
+                                                   "inside_box")}, indent=2))
+        print(f"wrote {args.out / summary['files']['video']}, {args.out / 'final.png'}, {args.out / 'metrics.csv'}")
+        return 0 if summary["finite"] and summary["inside_box"] else 1
+
+    return job
 
 
-def _identify(args: argparse.Namespace) -> int:
-    from dataclasses import replace
+# ----------------------------------------------------------------------------------------------- identify
+def _identify_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML file with IdentifyConfig fields, e.g. configs/identify/ladle.yaml "
+                             "(default: built-in defaults)")
+    parser.add_argument("--out", type=Path, default=Path("runs/identify"), help="run folder")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--iterations", type=int, default=None, help="override the number of Adam iterations")
+    parser.add_argument("--sequences", type=int, nargs="+", default=None,
+                        help="override which sequences (indices into truths) are run")
+    parser.add_argument("--losses", nargs="+", choices=["l1", "projection"], default=None,
+                        help="override which losses are run")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
+
+def _identify(args: argparse.Namespace) -> Job:
     from spnets_gym.identify import IdentifyConfig, run_identify
 
     config = load_yaml(IdentifyConfig, args.config) if args.config else IdentifyConfig()
     overrides = {"iterations": args.iterations, "losses": tuple(args.losses) if args.losses else None,
                  "sequences": tuple(args.sequences) if args.sequences else None}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    summary = run_identify(config, args.out, device=args.device, progress=not args.no_progress)
-    print(json.dumps({"runs": [{k: run[k] for k in ("sequence", "loss", "truth", "final", "rel_error")}
-                               for run in summary["runs"]], "wall_seconds": summary["wall_seconds"]}, indent=2))
-    print(f"wrote {args.out / 'errors.png'}, {args.out / 'final_errors.md'}, {args.out / 'summary.json'}, "
-          f"{args.out / 'history.csv'}")
-    return 0
+    device = _check_device(args.device)
+
+    def job() -> int:
+        summary = run_identify(config, args.out, device=device, progress=not args.no_progress)
+        print(json.dumps({"runs": [{k: run[k] for k in ("sequence", "loss", "truth", "final", "rel_error")}
+                                   for run in summary["runs"]], "wall_seconds": summary["wall_seconds"]}, indent=2))
+        print(f"wrote {args.out / 'errors.png'}, {args.out / 'final_errors.md'}, {args.out / 'summary.json'}, "
+              f"{args.out / 'history.csv'}")
+        return 0
+
+    return job
+
+
+# ------------------------------------------------------------------------------------------------ preview
+def _preview_arguments(parser: argparse.ArgumentParser) -> None:
+    # No choices=: listing the scenes would import them (and torch) for every --help.
+    parser.add_argument("scene", help="scene name, e.g. pouring (an unknown name lists the known ones)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default: runs/preview/<scene>), or a video path ending in .mp4 or .gif")
+    parser.add_argument("--steps", type=int, default=None, help="steps (default: the scene's episode length)")
+    parser.add_argument("--config", type=Path, default=None, help="scene YAML (default: code defaults)")
+    parser.add_argument("--every", type=int, default=2, help="write a frame every this many steps")
+    parser.add_argument("--format", choices=["mp4", "gif"], default="mp4",
+                        help="video format when --out is a folder")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scene's initial state")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _preview(args: argparse.Namespace) -> Job:
+    from spnets_gym.preview import preview_paths, run_preview
+    from spnets_gym.scenes import load_scene_config
+
+    out = args.out if args.out is not None else Path("runs/preview") / args.scene
+    preview_paths(args.scene, out, video_format=args.format)
+    if args.every < 1:
+        raise ValueError(f"--every must be >= 1, got {args.every}")
+    if args.steps is not None and args.steps < 0:
+        raise ValueError(f"--steps must be >= 0, got {args.steps}")
+    scene_config = load_scene_config(args.scene, args.config)
+
+    def job() -> int:
+        summary = run_preview(args.scene, out, steps=args.steps, config=scene_config, frame_every=args.every,
+                              seed=args.seed, progress=not args.no_progress, video_format=args.format)
+        print(json.dumps(summary, indent=2))
+        return 0
+
+    return job
+
+
+#: command -> (help, adds its arguments, resolves them into a job; raises USAGE_ERRORS)
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Job]]] = {
+    "simulate": ("simulate a block of liquid falling into a box", _simulate_arguments, _simulate),
+    "identify": ("learn fluid parameters from data (paper 5.1, appendix D.1)", _identify_arguments, _identify),
+    "preview": ("run a scene's scripted controller; write a video and its metrics", _preview_arguments, _preview),
+}
+
+
+def build_parser(prog: str = "train.py") -> argparse.ArgumentParser:
+    """The parser of all sub-commands."""
+    parser = argparse.ArgumentParser(prog=prog, description="spnets-gym: differentiable liquids for robot learning")
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name, (help_text, add_arguments, _) in COMMANDS.items():
+        add_arguments(commands.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def _execute(command: str, args: argparse.Namespace, prog: str) -> int:
+    try:
+        job = COMMANDS[command][2](args)
+    except USAGE_ERRORS as error:
+        print(f"{prog}: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        return job()
+    except ConfigError as error:  # a config problem found late is still the user's to fix, not a bug
+        print(f"{prog}: error: {error}", file=sys.stderr)
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python train.py <command> ...``; returns the exit status (see the module docstring)."""
     args = build_parser().parse_args(argv)
-    try:
-        if args.command == "simulate":
-            return _simulate(args)
-        if args.command == "identify":
-            return _identify(args)
-    except (ConfigError, ValueError, RuntimeError) as error:  # bad config, --steps, --device, empty images ...
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 2  # pragma: no cover - argparse enforces a command
+    return _execute(args.command, args, f"train.py {args.command}")
+
+
+def command_main(command: str, argv: list[str] | None = None, *, prog: str | None = None) -> int:
+    """One sub-command as a program of its own (``python -m spnets_gym.preview ...``)."""
+    help_text, add_arguments, _ = COMMANDS[command]
+    parser = argparse.ArgumentParser(prog=prog or command, description=help_text)
+    add_arguments(parser)
+    return _execute(command, parser.parse_args(argv), parser.prog)
 
 
 if __name__ == "__main__":  # pragma: no cover

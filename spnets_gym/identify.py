@@ -18,22 +18,18 @@ The losses live in :mod:`spnets_gym.losses` (for trainers too) and are re-export
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-import yaml
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from spnets_gym.config import to_dict
 from spnets_gym.datasets import (
     FluidSequence,
     TruthConfig,
@@ -42,6 +38,7 @@ from spnets_gym.datasets import (
 from spnets_gym.losses import image_l1, l1_state_loss, projection_loss, soft_projection
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.pbf import FluidParams
+from spnets_gym.runs import RunDir, as_run_dir
 from spnets_gym.scene import Scene
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 
@@ -64,6 +61,9 @@ __all__ = [
 ]
 
 LossName = Literal["l1", "projection"]
+
+#: ``progress_fn(row)``: called once per iteration (and once more after the last step) with one metrics row.
+ProgressFn = Callable[[dict], None]
 
 #: The paper's 9 sequences: (λ_c, λ_v) ∈ {0.05, 0.1, 0.15} × {30, 60, 90}.
 PAPER_TRUTHS: tuple[tuple[float, float], ...] = tuple((c, v) for c in (0.05, 0.1, 0.15) for v in (30.0, 60.0, 90.0))
@@ -291,7 +291,8 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                       truth: Sequence[float] | None = None, loss: LossName = "l1", iterations: int = 200,
                       batch_size: int = 8, horizon: int = 2, learning_rate: float = 1e-2,
                       velocity_weight: float = 1.0, sigma_px: float = 1.0, noise: ObservationNoise = ObservationNoise(),
-                      seed: int = 0, progress: bool = False, sequence_index: int = 0) -> IdentifyHistory:
+                      seed: int = 0, progress: bool = False, sequence_index: int = 0,
+                      progress_fn: ProgressFn | None = None) -> IdentifyHistory:
     """Fit ``parameters`` of ``scene.spnet.params`` to ``sequence`` with Adam on ``log λ`` (paper D.1).
 
     Each iteration draws ``batch_size`` frames uniformly from those with ``horizon`` frames after them,
@@ -308,6 +309,14 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         truth: their true values, for the history's errors (default: read from ``sequence.fluid``).
         loss: ``"l1"`` or ``"projection"``.
         seed: seeds the frame sampling and the observation noise.
+        progress: show a progress bar.
+        sequence_index: the sequence's index in the study (recorded in the history and the rows).
+        progress_fn: called with a row per iteration, ``{"sequence", "loss", "iteration", "batch_loss",
+            <parameter>..., "abs_error_<parameter>"...}``: the estimate before that iteration's step and the
+            batch loss there; a last row (``iteration == iterations``, ``batch_loss`` NaN) has the final estimate.
+
+    Returns:
+        The history: estimates at every iteration, batch losses, wall time.
 
     Raises:
         ValueError: unknown parameter, non-positive guess, a parameter whose term is off, or bad inputs.
@@ -352,8 +361,12 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         log_values.grad = grad * log_values.detach().exp()
         optimizer.step()
         losses.append(float(value.detach()))
+        if progress_fn is not None:
+            progress_fn(_row(sequence_index, loss, len(losses) - 1, losses[-1], names, values[-1], truth))
         values.append(log_values.detach().exp().numpy().copy())
         bar.set_postfix({n: f"{v:.4g}" for n, v in zip(names, values[-1])})
+    if progress_fn is not None:
+        progress_fn(_row(sequence_index, loss, len(losses), math.nan, names, values[-1], truth))
     with torch.no_grad():
         for name, value in zip(names, log_values.exp()):
             getattr(params, name).copy_(value)
@@ -362,15 +375,32 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                            sequence_index)
 
 
+def _row(sequence: int, loss: str, iteration: int, batch_loss: float, names: Sequence[str], values: np.ndarray,
+         truth: Sequence[float]) -> dict:
+    row = {"sequence": sequence, "loss": loss, "iteration": iteration, "batch_loss": batch_loss}
+    row.update({name: float(v) for name, v in zip(names, values)})
+    row.update({f"abs_error_{name}": abs(float(v) - t) for name, v, t in zip(names, values, truth)})
+    return row
+
+
 def _truth_fluid(config: IdentifyConfig, row: Sequence[float]):
     return replace(config.scene.fluid, **dict(zip(config.parameters, map(float, row))))
 
 
-def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = False) -> list[IdentifyHistory]:
+def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = False,
+             progress_fn: ProgressFn | None = None) -> list[IdentifyHistory]:
     """Run ``config``: every selected sequence (generated and cached on demand) × every loss.
 
-    The model scene is built once per sequence with the identified parameters at their initial guesses
-    (so that their terms are active) and the others from ``config.scene.fluid``.
+    The model scene is built once per (sequence, loss) with the identified parameters at their initial
+    guesses (so that their terms are active) and the others from ``config.scene.fluid``.
+
+    Args:
+        device: torch device of the model and the truth simulation.
+        progress: show progress bars.
+        progress_fn: receives every run's rows (see :func:`identify_sequence`).
+
+    Returns:
+        One history per (sequence, loss), sequences in order, then losses in ``config.losses`` order.
     """
     dtype = getattr(torch, config.dtype)
     truth_scene = LadleScene(config.scene, dtype=dtype, device=device)
@@ -387,7 +417,7 @@ def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = Fa
                 scene, sequence, config.parameters, initial, truth=row, loss=loss, iterations=config.iterations,
                 batch_size=config.batch_size, horizon=config.horizon, learning_rate=config.learning_rate,
                 velocity_weight=config.velocity_weight, sigma_px=config.sigma_px, noise=config.noise,
-                seed=config.seed + 1000 * seq, progress=progress, sequence_index=seq))
+                seed=config.seed + 1000 * seq, progress=progress, sequence_index=seq, progress_fn=progress_fn))
     return histories
 
 
@@ -446,39 +476,35 @@ def plot_errors(histories: Sequence[IdentifyHistory], path: str | Path, *, title
     plt.close(fig)
 
 
-def run_identify(config: IdentifyConfig, out_dir: str | Path, *, device: str = "cpu", progress: bool = True) -> dict:
-    """Run ``config`` and write ``config.yaml``, ``log.txt``, ``history.csv``, ``summary.json``,
-    ``final_errors.md`` and ``errors.png`` (|estimate − truth| per iteration) into ``out_dir``.
+def run_identify(config: IdentifyConfig, out: str | Path | RunDir, *, device: str = "cpu",
+                 progress: bool = True) -> dict:
+    """Run ``config``, writing the run folder ``out`` (a path, or an open :class:`RunDir`).
+
+    Files: ``config.yaml``; ``history.csv`` / ``history.jsonl`` (one row per run and iteration, written as
+    the runs go: estimates, ``abs_error_<parameter>`` and the batch loss); ``final_errors.md`` (a table);
+    ``errors.png`` (|estimate − truth| per iteration); ``summary.json``; ``log.txt``.
 
     Returns:
         The summary (also in ``summary.json``): one entry per run, plus totals.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
-    started = time.perf_counter()
-    histories = identify(config, device=device, progress=progress)
-    wall = time.perf_counter() - started
-    names = config.parameters
-    with (out / "history.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["sequence", "loss", "iteration", "batch_loss", *names, *[f"abs_error_{n}" for n in names]])
+    with as_run_dir(out, config=config) as run:
+        started = time.perf_counter()
+        histories = identify(config, device=device, progress=progress,
+                             progress_fn=lambda row: run.log_metrics(row, stream="history"))
+        wall = time.perf_counter() - started
+        names = config.parameters
+        run.write_text("final_errors.md", final_error_table(histories))
+        plot_errors(histories, run.plot_path("errors.png"), title=f"{config.iterations} iterations, "
+                    f"B={config.batch_size}, T={config.horizon}, lr={config.learning_rate}")
+        summary = {"runs": [h.summary() for h in histories], "wall_seconds": wall,
+                   "max_rel_error": {loss: {n: max(h.summary()["rel_error"][n] for h in histories
+                                                   if h.loss_name == loss)
+                                            for n in names} for loss in config.losses},
+                   "files": {"history": "history.csv", "table": "final_errors.md", "plot": "errors.png"}}
+        run.write_summary(summary)
         for h in histories:
-            for it in range(len(h.values)):
-                batch = h.losses[it] if it < len(h.losses) else float("nan")
-                writer.writerow([h.sequence, h.loss_name, it, f"{batch:.6g}", *[f"{v:.6g}" for v in h.values[it]],
-                                 *[f"{v:.6g}" for v in h.abs_error[it]]])
-    table = final_error_table(histories)
-    (out / "final_errors.md").write_text(table)
-    plot_errors(histories, out / "errors.png", title=f"{config.iterations} iterations, B={config.batch_size}, "
-                                                      f"T={config.horizon}, lr={config.learning_rate}")
-    summary = {"runs": [h.summary() for h in histories], "wall_seconds": wall,
-               "max_rel_error": {loss: {n: max(h.summary()["rel_error"][n] for h in histories if h.loss_name == loss)
-                                        for n in names} for loss in config.losses},
-               "files": {"history": "history.csv", "table": "final_errors.md", "plot": "errors.png"}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    lines = [f"{h.loss_name} seq {h.sequence}: " + ", ".join(
-        f"{n} {v0:.4g} -> {v1:.4g} (truth {t:.4g})" for n, v0, v1, t in zip(names, h.values[0], h.values[-1], h.truth))
-        + f" [{h.seconds:.1f} s]" for h in histories]
-    (out / "log.txt").write_text("\n".join(lines) + f"\ntotal {wall:.1f} s\n")
-    return summary
+            run.logger.info("%s seq %d: %s [%.1f s]", h.loss_name, h.sequence, ", ".join(
+                f"{n} {v0:.4g} -> {v1:.4g} (truth {t:.4g})"
+                for n, v0, v1, t in zip(names, h.values[0], h.values[-1], h.truth)), h.seconds)
+        run.logger.info("total %.1f s", wall)
+        return summary

@@ -1,12 +1,13 @@
 """The quick-start job: a block of liquid falls into a box; writes a picture, a video and metrics.
 
-``python train.py simulate --config configs/simulate/falling_block.yaml --out runs/falling_block``
+``python train.py simulate --config configs/simulate/falling_block.yaml --out runs/falling_block`` runs
+:func:`run_falling_block`, which writes a run folder (:class:`spnets_gym.runs.RunDir`): ``config.yaml``,
+``metrics.csv`` / ``metrics.jsonl`` (one row per video frame), ``first.png``, ``final.png``,
+``falling_block.mp4`` (or ``.gif``), ``summary.json`` and ``log.txt``.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -14,13 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from tqdm.auto import tqdm
 
-from spnets_gym.config import to_dict
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import BoxSDF
 from spnets_gym.render import View, render_frame, write_video
+from spnets_gym.runs import RunDir, as_run_dir
 
 __all__ = ["FallingBlockConfig", "block_positions", "run_falling_block"]
 
@@ -83,16 +83,22 @@ def block_positions(counts: tuple[int, ...], spacing: float, origin: tuple[float
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(1, -1, len(counts))
 
 
-def run_falling_block(config: FallingBlockConfig, out_dir: str | Path, *, device: str = "cpu",
+def run_falling_block(config: FallingBlockConfig, out: str | Path | RunDir, *, device: str = "cpu",
                       progress: bool = True) -> dict:
-    """Simulate, then write ``final.png``, ``first.png``, the video, ``metrics.csv``, ``summary.json``.
+    """Simulate ``config``, writing the run folder ``out`` (a path, or an open :class:`RunDir`).
+
+    Every ``frame_every`` steps a metrics row (``step``, ``time_s``, density ratios, speeds [m/s], top of
+    the liquid [m]) and a video frame are recorded.
 
     Returns:
-        The summary (also written as JSON): particle count, grams, wall time, density statistics.
+        The summary (also ``summary.json``): particle count, grams, wall time, whether the state stayed
+        finite and inside the box, the last metrics row and the names of the files written.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    with as_run_dir(out, config=config) as run:
+        return _run_falling_block(config, run, device=device, progress=progress)
+
+
+def _run_falling_block(config: FallingBlockConfig, run: RunDir, *, device: str, progress: bool) -> dict:
     dtype = getattr(torch, config.dtype)
     size = torch.tensor(config.box_size, dtype=dtype, device=device)
     net = SPNet(config.physics, FluidParams.from_config(config.fluid, dtype=dtype, device=device),
@@ -122,26 +128,24 @@ def run_falling_block(config: FallingBlockConfig, out_dir: str | Path, *, device
             if step % config.frame_every == 0 or step == config.steps:
                 rho = net.density(positions, translation, rotation) / net.rest_density
                 speed = velocities.norm(dim=-1)
-                rows.append({
+                row = {
                     "step": step, "time_s": step * dt,
                     "mean_density_ratio": float(rho.mean()), "max_density_ratio": float(rho.max()),
                     "mean_speed_m_s": float(speed.mean()), "max_speed_m_s": float(speed.max()),
                     "top_m": float(positions[..., 1].max()),
-                })
+                }
+                run.log_metrics(row)
+                rows.append(row)
                 frames.append(frame(step))
     wall = time.perf_counter() - started
     finite = bool(torch.isfinite(positions).all())
     inside = bool(((positions >= 0) & (positions <= size)).all())
 
-    video = write_video(frames, out / f"falling_block.{config.video_format}", fps=config.fps)
+    video = write_video(frames, run.video_path(f"falling_block.{config.video_format}"), fps=config.fps)
     import cv2
 
-    cv2.imwrite(str(out / "first.png"), cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(out / "final.png"), cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
-    with (out / "metrics.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    cv2.imwrite(str(run.plot_path("first.png")), cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(run.plot_path("final.png")), cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
     count = positions.shape[1]
     summary = {
         "particles": count,
@@ -158,5 +162,7 @@ def run_falling_block(config: FallingBlockConfig, out_dir: str | Path, *, device
     }
     if not math.isfinite(summary["ms_per_step"]):  # pragma: no cover - defensive
         summary["ms_per_step"] = None
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    run.write_summary(summary)
+    run.logger.info("%d particles, %d steps in %.1f s (%.1f ms/step); finite %s, inside the box %s",
+                    count, config.steps, wall, summary["ms_per_step"] or float("nan"), finite, inside)
     return summary

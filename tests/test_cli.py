@@ -8,6 +8,9 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
+
+from spnets_gym import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,6 +35,8 @@ def test_simulate_writes_picture_video_and_metrics(tmp_path) -> None:
     assert frames == 4  # the initial frame + steps 2, 4, 6
     rows = (out / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("step,") and len(rows) == 4
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 3
+    assert "block_particles:" in (out / "config.yaml").read_text() and "64 particles" in (out / "log.txt").read_text()
 
 
 def test_bad_config_key_is_a_clear_error(tmp_path) -> None:
@@ -45,7 +50,8 @@ def test_bad_config_key_is_a_clear_error(tmp_path) -> None:
 
 
 def test_scene_preview_writes_video_and_metrics(tmp_path) -> None:
-    """`python -m spnets_gym.preview pouring` writes a readable video and prints the scene's metrics."""
+    """`python -m spnets_gym.preview pouring --out X.gif` writes that video with X.json beside it and prints the
+    scene's metrics; a missing scene config is a usage error."""
     out = tmp_path / "pouring.gif"
     result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out), "--steps", "6",
                              "--every", "3", "--no-progress"], capture_output=True, text=True, cwd=ROOT)
@@ -88,6 +94,8 @@ def test_identify_writes_plot_table_and_metrics(tmp_path) -> None:
     assert (out / "final_errors.md").read_text().startswith("| seq | loss |")
     rows = (out / "history.csv").read_text().strip().splitlines()
     assert rows[0].startswith("sequence,loss,iteration") and len(rows) == 1 + 2 * 4
+    assert len((out / "history.jsonl").read_text().splitlines()) == 2 * 4
+    assert "l1 seq 0: viscosity" in (out / "log.txt").read_text()
     assert list((tmp_path / "cache").glob("ladle-*.npz"))
 
 
@@ -102,3 +110,67 @@ def test_identify_bad_arguments_exit_with_status_2(tmp_path) -> None:
     result = subprocess.run([sys.executable, str(ROOT / "train.py"), "identify", "--config", str(bad),
                              "--out", str(tmp_path / "run")], check=False, capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "learning_rat" in result.stderr
+
+
+def test_preview_is_a_train_py_sub_command(tmp_path, capsys) -> None:
+    """`train.py preview pouring --out FOLDER` writes a run folder: the video, per-frame metrics, config, summary
+    and log, and prints the summary as JSON on stdout."""
+    out = tmp_path / "preview"
+    code = cli.main(["preview", "pouring", "--out", str(out), "--steps", "4", "--every", "2", "--format", "gif",
+                     "--no-progress"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["steps"] == 4 and summary["video"] == str(out / "pouring.gif")
+    assert {p.name for p in out.iterdir()} >= {"pouring.gif", "metrics.csv", "metrics.jsonl", "config.yaml",
+                                               "summary.json", "log.txt"}
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("step,time_s,") and "grams_in_cup" in rows[0] and len(rows) == 1 + 3  # steps 0, 2, 4
+    assert "scene: pouring" in (out / "config.yaml").read_text()
+
+
+def test_usage_errors_exit_2_naming_the_problem(tmp_path, capsys) -> None:
+    """A bad config key, a missing config file, an unknown device or scene, and a late ConfigError exit with 2
+    and a one-line message naming the culprit."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("block_particles: [2, 2, 2]\nframe_evry: 3\n")
+    cases = [(["simulate", "--config", str(bad)], "frame_evry"),
+             (["identify", "--config", str(tmp_path / "missing.yaml")], "not found"),
+             (["simulate", "--device", "gpu0"], "'gpu0'"),
+             (["preview", "nosuch"], "unknown scene 'nosuch'")]
+    for argv, expected in cases:
+        assert cli.main([*argv, "--out", str(tmp_path / "run")]) == 2, argv
+        err = capsys.readouterr().err
+        assert expected in err and "Traceback" not in err, (argv, err)
+
+
+def test_unexpected_errors_are_not_usage_errors(tmp_path, monkeypatch, capsys) -> None:
+    """A RuntimeError (or a ValueError) raised by the job itself propagates instead of becoming exit 2, while a
+    ConfigError raised by the job is still a usage error."""
+    import spnets_gym.simulate
+
+    argv = ["simulate", "--steps", "2", "--out", str(tmp_path / "run"), "--no-progress"]
+    for error in (RuntimeError("boom: a real bug"), ValueError("a bug deep inside")):
+        def broken(*args, error=error, **kwargs):
+            raise error
+
+        monkeypatch.setattr(spnets_gym.simulate, "run_falling_block", broken)
+        with pytest.raises(type(error), match=str(error)):
+            cli.main(argv)
+
+    def late(*args, **kwargs):
+        raise cli.ConfigError("physics.gravity: expected a list")
+
+    monkeypatch.setattr(spnets_gym.simulate, "run_falling_block", late)
+    assert cli.main(argv) == 2 and "physics.gravity" in capsys.readouterr().err
+
+
+def test_a_crash_exits_1_with_its_traceback(tmp_path) -> None:
+    """Run as a program, a RuntimeError inside a command exits with status 1 and prints its traceback."""
+    script = ("import sys, spnets_gym.simulate as s\n"
+              "def boom(*a, **k):\n    raise RuntimeError('boom: a real bug')\n"
+              "s.run_falling_block = boom\n"
+              "from spnets_gym.cli import main\n"
+              f"sys.exit(main(['simulate', '--steps', '2', '--out', {str(tmp_path / 'run')!r}]))\n")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 1
+    assert "Traceback" in result.stderr and "RuntimeError: boom: a real bug" in result.stderr
