@@ -1,6 +1,6 @@
 """The scene camera: a batched, differentiable pinhole camera for observations and projection losses.
 
-Conventions (DESIGN.md §5):
+Conventions:
 
 * World coordinates are metres with **y up**.
 * Camera coordinates follow OpenCV: ``x`` right, ``y`` down, ``z`` forward (the viewing direction),

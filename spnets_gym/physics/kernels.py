@@ -8,7 +8,8 @@ the normalisation cancels in the physics.
 * ``spiky``    ``W_ρ(d, h) = 15/(π h³) (1 − d/h)²``          (density; integrates to 2 over the ball)
 * ``dspiky``   ``W_ω(d, h) = 30/(π h³) (1 − d/h) / h``       (pressure; ``= −∂W_ρ/∂d``)
 * ``cohesion`` ``W_c(d, h) = −(1+d₀)/d₀² x³ + (d₀²+d₀+1)/d₀² x² − 1``, ``x = d/h``
-  (the corrected kernel of DESIGN.md §3: −1 at 0, zero at ``d₀ h`` and at ``h``)
+  (the paper's cohesion kernel with its sign corrected: −1 at 0, zero at ``d₀ h`` and at ``h``;
+  the printed one is 4 at ``h``)
 * ``constant`` ``1`` inside the support (neighbour counting, the surface-tension indicator)
 """
 

@@ -20,7 +20,7 @@ def test_dspiky_is_negative_derivative_of_spiky() -> None:
 
 
 def test_spiky_closed_form_and_normalisation() -> None:
-    """W_ρ matches 15/(πh³)(1−d/h)² and integrates to 2 over the ball (DESIGN.md §3)."""
+    """W_ρ matches 15/(πh³)(1−d/h)² and integrates to 2 over the ball (Macklin & Müller 3-D)."""
     assert float(spiky(torch.tensor(0.0, dtype=torch.float64), H)) == pytest.approx(15 / (math.pi * H**3))
     r = torch.linspace(0, H, 20001, dtype=torch.float64)
     integral = torch.trapezoid(spiky(r, H) * 4 * math.pi * r**2, r)
