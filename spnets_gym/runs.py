@@ -250,7 +250,10 @@ class RunDir:
         return self.file(name)
 
     def subdir(self, name: str) -> Path:
-        """A sub-folder of the run (created), for jobs that write many files, e.g. ``RecordVideo(run.subdir("videos"))``."""
+        """A sub-folder of the run (created), for jobs that write many files.
+
+        Example: ``RecordVideo(env, video_folder=str(run.subdir("videos")))``.
+        """
         path = self.path / name
         path.mkdir(parents=True, exist_ok=True)
         return path
@@ -452,7 +455,7 @@ class RunDir:
         return (self.path / self.CHECKPOINTS / f"{name}.pt").is_file()
 
     def save_checkpoint(self, state: Mapping[str, Any], name: str = "latest") -> Path:
-        """Save ``state`` (state dicts, counters, RNG states...) with :func:`torch.save`, atomically; returns the path."""
+        """Save ``state`` (state dicts, counters, RNG states) with :func:`torch.save` atomically; returns the path."""
         import torch
 
         path = self.checkpoint_path(name)
