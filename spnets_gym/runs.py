@@ -28,7 +28,7 @@ iteration and checkpoints now and then; it resumes from the run's latest checkpo
 
     def train(env_spec, config: MyTrainerConfig, run: RunDir) -> tuple[Policy, list[dict]]:
         policy, optimizer, start = make_policy(env_spec, config), ..., 0
-        if run.has_checkpoint():                              # --resume: RunDir.open(path)
+        if run.resumed and run.has_checkpoint():              # --resume: RunDir.open(path)
             state = run.load_checkpoint()
             policy.load_state_dict(state["policy"]); optimizer.load_state_dict(state["optimizer"])
             start = state["iteration"] + 1
@@ -189,9 +189,16 @@ class RunDir:
             if not name or "/" in name or "\\" in name or name in (".", ".."):
                 raise ValueError(f"RunDir.create needs out= or a plain folder name=, got out=None, name={name!r}")
             out = Path(root) / name
+        earlier = (Path(out) / cls.CONFIG).is_file()
         run = cls(out, resume=False, console=console, log_level=log_level)
-        if config is not None:
-            run.write_config(config)
+        try:
+            if earlier:
+                run.logger.info("new run in %s, which holds an earlier run: its files are replaced", run.path)
+            if config is not None:
+                run.write_config(config)
+        except BaseException:
+            run.close()
+            raise
         return run
 
     @classmethod
@@ -233,6 +240,15 @@ class RunDir:
     def name(self) -> str:
         """The run folder's name."""
         return self.path.name
+
+    @property
+    def resumed(self) -> bool:
+        """Whether this run was reopened (:meth:`open`) rather than started (:meth:`create`).
+
+        A trainer resumes from :meth:`load_checkpoint` only then: a new run in an old folder must not pick
+        up that folder's stale checkpoint.
+        """
+        return self._resume
 
     # ------------------------------------------------------------------------------------------- files
     def file(self, name: str | Path) -> Path:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from spnets_gym.config import ConfigError
 from spnets_gym.runs import RunDir, as_run_dir, run_name
@@ -79,8 +80,11 @@ def test_resume_appends_truncates_and_skips_a_torn_line(tmp_path: Path) -> None:
             run.truncate_metrics(4, stream="history")
     assert (tmp_path / "history.csv").read_text().splitlines() == ["it", "0", "1", "2"]
     with RunDir.create(tmp_path, console=False) as run:
+        assert not run.resumed
         run.log_metrics({"it": 0}, stream="history")
         assert run.read_metrics("history") == [{"it": 0}]
+    with RunDir.open(tmp_path, console=False) as run:
+        assert run.resumed
     with pytest.raises(FileNotFoundError, match="no run folder"):
         RunDir.open(tmp_path / "missing")
 
@@ -110,7 +114,7 @@ def test_summary_checkpoints_and_paths(tmp_path: Path) -> None:
 
 def test_log_goes_to_log_txt_and_the_console(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The run's logger and every spnets_gym.* module logger write to log.txt and stderr (not stdout) while the
-    run is open, and not after it is closed."""
+    run is open, and not after it is closed (nor after a create() that failed)."""
     with RunDir.create(tmp_path) as run:
         run.logger.info("hello from the run")
         logging.getLogger("spnets_gym.identify").info("hello from a module")
@@ -119,6 +123,8 @@ def test_log_goes_to_log_txt_and_the_console(tmp_path: Path, capsys: pytest.Capt
     assert "hello from the run" in log and "hello from a module" in log and "after close" not in log
     captured = capsys.readouterr()
     assert "hello from the run" in captured.err and captured.out == ""
+    with pytest.raises(yaml.YAMLError):  # a config YAML cannot hold: the half-made run lets go of its handlers
+        RunDir.create(tmp_path / "bad", config={"policy": object()})
     assert not [h for h in logging.getLogger("spnets_gym").handlers if getattr(h, "_spnets_gym_console", False)]
 
 
