@@ -7,8 +7,10 @@ Adam step on the logarithms of the chosen parameters (a positive parameterisatio
 
 * ``"l1"``: mean |P̃ − P| + w_v · mean |Ṽ − V| with known particle correspondence (:func:`l1_state_loss`);
 * ``"projection"``: both states projected through the scene camera into soft images (a Gaussian per
-  particle, then a sigmoid, :meth:`PinholeCamera.soft_image`), mean |I(P̃) − I(P)| over the pixels
+  particle, then a sigmoid, :func:`soft_projection`), mean |I(P̃) − I(P)| over the pixels
   (:func:`projection_loss`); needs no correspondence and allows different particle counts.
+
+The losses live in :mod:`spnets_gym.losses` (for trainers too) and are re-exported here.
 
 ``python train.py identify --config configs/identify/ladle.yaml --out runs/identify`` runs
 :func:`run_identify`; ``docs/identify.md`` reports what it measured.
@@ -16,31 +18,27 @@ Adam step on the logarithms of the chosen parameters (a positive parameterisatio
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-import yaml
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from spnets_gym.camera import SOFT_IMAGE_BIAS
-from spnets_gym.config import to_dict
 from spnets_gym.datasets import (
-    DEFAULT_CACHE_DIR,
     FluidSequence,
     TruthConfig,
     load_or_generate,
 )
+from spnets_gym.losses import image_l1, l1_state_loss, projection_loss, soft_projection
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.pbf import FluidParams
+from spnets_gym.runs import RunDir, as_run_dir
 from spnets_gym.scene import Scene
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 
@@ -55,14 +53,17 @@ __all__ = [
     "identify_sequence",
     "image_l1",
     "l1_state_loss",
-    "project",
     "projection_loss",
     "rollout_frames",
     "run_identify",
+    "soft_projection",
     "viscosity_cap_fraction",
 ]
 
 LossName = Literal["l1", "projection"]
+
+#: ``progress_fn(row)``: called once per iteration (and once more after the last step) with one metrics row.
+ProgressFn = Callable[[dict], None]
 
 #: The paper's 9 sequences: (λ_c, λ_v) ∈ {0.05, 0.1, 0.15} × {30, 60, 90}.
 PAPER_TRUTHS: tuple[tuple[float, float], ...] = tuple((c, v) for c in (0.05, 0.1, 0.15) for v in (30.0, 60.0, 90.0))
@@ -122,7 +123,8 @@ class IdentifyConfig:
         noise: corruption of the observations.
         seed: seed of the frame sampling and the noise.
         dtype: the model's floating dtype.
-        cache_dir: folder of the cached ground-truth sequences.
+        cache_dir: folder of the cached ground-truth sequences (default: ``sequences/`` under the cache
+            root, :func:`spnets_gym.datasets.default_cache_dir`).
     """
 
     scene: LadleConfig = field(default_factory=LadleConfig)
@@ -141,7 +143,7 @@ class IdentifyConfig:
     noise: ObservationNoise = field(default_factory=ObservationNoise)
     seed: int = 0
     dtype: Literal["float32", "float64"] = "float32"
-    cache_dir: str = str(DEFAULT_CACHE_DIR)
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         known = FluidParams.names
@@ -180,111 +182,6 @@ class IdentifyConfig:
     def run_sequences(self) -> tuple[int, ...]:
         """The sequence indices that are run."""
         return self.sequences or tuple(range(len(self.truths)))
-
-
-# ----------------------------------------------------------------------------------------------- losses
-def _check_states(name: str, positions: Tensor, velocities: Tensor | None = None) -> None:
-    if not isinstance(positions, Tensor) or positions.dim() != 3 or positions.shape[-1] != 3:
-        shape = tuple(positions.shape) if isinstance(positions, Tensor) else type(positions).__name__
-        raise ValueError(f"{name}: positions must have shape (B, N, 3), got {shape}")
-    if velocities is not None and tuple(velocities.shape) != tuple(positions.shape):
-        raise ValueError(f"{name}: velocities must have the positions' shape {tuple(positions.shape)}, "
-                         f"got {tuple(velocities.shape)}")
-
-
-def l1_state_loss(pred_positions: Tensor, pred_velocities: Tensor, true_positions: Tensor, true_velocities: Tensor,
-                  *, velocity_weight: float = 1.0, observed: Tensor | None = None) -> Tensor:
-    """``mean |P̃ − P| + w_v · mean |Ṽ − V|`` over the observed particles (paper D.1's L1 loss).
-
-    Particle ``i`` of the prediction corresponds to particle ``i`` of the truth.
-
-    Args:
-        pred_positions, pred_velocities: predicted ``(B, N, 3)`` [m], [m/s].
-        true_positions, true_velocities: observed ``(B, N, 3)`` [m], [m/s]; the same ``B`` and ``N``.
-        velocity_weight: ``w_v`` [s].
-        observed: optional ``(B, N)`` bool: particles that enter the mean (e.g. not dropped).
-
-    Returns:
-        The scalar loss [m] (a mean over batch, particles and coordinates).
-
-    Raises:
-        ValueError: mismatched shapes or particle counts, no particles, or no observed particle.
-    """
-    _check_states("l1_state_loss (prediction)", pred_positions, pred_velocities)
-    _check_states("l1_state_loss (truth)", true_positions, true_velocities)
-    if pred_positions.shape[1] != true_positions.shape[1]:
-        raise ValueError(f"l1_state_loss: the prediction has {pred_positions.shape[1]} particles and the truth "
-                         f"{true_positions.shape[1]}; the L1 loss needs the same particles in the same order "
-                         "(use the projection loss without correspondence)")
-    if pred_positions.shape[0] != true_positions.shape[0]:
-        raise ValueError(f"l1_state_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
-    if pred_positions.shape[1] == 0:
-        raise ValueError("l1_state_loss: no particles (N = 0)")
-    error = (pred_positions - true_positions).abs() + velocity_weight * (pred_velocities - true_velocities).abs()
-    if observed is None:
-        return error.mean()
-    if tuple(observed.shape) != tuple(true_positions.shape[:2]):
-        raise ValueError(f"l1_state_loss: observed must have shape {tuple(true_positions.shape[:2])}, "
-                         f"got {tuple(observed.shape)}")
-    weight = observed.to(error.dtype).unsqueeze(-1)
-    total = weight.sum() * 3
-    if float(total) == 0:
-        raise ValueError("l1_state_loss: no observed particle (observed is all False)")
-    return (error * weight).sum() / total
-
-
-def project(scene: Scene, positions: Tensor, *, sigma_px: float = 1.0, visible: Tensor | None = None) -> Tensor:
-    """Soft images ``(B, H, W)`` of particle positions ``(B, N, 3)`` [m] through the scene camera (paper D.1).
-
-    Raises:
-        ValueError: positions not ``(B, N, 3)``, or no particle at all (``N = 0``).
-    """
-    _check_states("project", positions)
-    if positions.shape[1] == 0:
-        raise ValueError("project: no particles to project (N = 0)")
-    return scene.camera.soft_image(positions, visible=visible, sigma_px=sigma_px)
-
-
-def _empty_level() -> float:
-    return 1.0 / (1.0 + math.exp(-SOFT_IMAGE_BIAS))
-
-
-def image_l1(pred_images: Tensor, true_images: Tensor, *, check_empty: bool = True) -> Tensor:
-    """Mean |I_pred − I_true| over batch and pixels of two ``(B, H, W)`` soft images (values in [0, 1]).
-
-    Raises:
-        ValueError: shapes differ, the images have no pixel, or (``check_empty``) a true image shows no
-            particle at all (every pixel at the empty level ``sigmoid(bias)``): nothing to fit.
-    """
-    if pred_images.dim() != 3 or tuple(pred_images.shape) != tuple(true_images.shape):
-        raise ValueError(f"image_l1: images must both be (B, H, W) of one shape, got {tuple(pred_images.shape)} "
-                         f"and {tuple(true_images.shape)}")
-    if pred_images.numel() == 0:
-        raise ValueError(f"image_l1: empty images (shape {tuple(pred_images.shape)})")
-    if check_empty:
-        blank = true_images.detach().flatten(1).amax(dim=1) <= _empty_level() + 1e-3
-        if bool(blank.any()):
-            raise ValueError(f"image_l1: true image(s) {torch.nonzero(blank).flatten().tolist()} are empty: no "
-                             "particle projects into the camera's view, so there is nothing to fit")
-    return (pred_images - true_images).abs().mean()
-
-
-def projection_loss(scene: Scene, pred_positions: Tensor, true_positions: Tensor, *, sigma_px: float = 1.0,
-                    true_visible: Tensor | None = None) -> Tensor:
-    """The paper's projection loss: L1 between the soft images of predicted and true positions.
-
-    No correspondence is needed: ``pred_positions`` ``(B, N, 3)`` and ``true_positions`` ``(B, M, 3)`` [m]
-    may hold different particle counts (``true_visible`` ``(B, M)`` bool hides observed particles).
-
-    Raises:
-        ValueError: bad shapes, different batch sizes, no particles, or an empty true image.
-    """
-    _check_states("projection_loss (prediction)", pred_positions)
-    _check_states("projection_loss (truth)", true_positions)
-    if pred_positions.shape[0] != true_positions.shape[0]:
-        raise ValueError(f"projection_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
-    true_images = project(scene, true_positions, sigma_px=sigma_px, visible=true_visible)
-    return image_l1(project(scene, pred_positions, sigma_px=sigma_px), true_images)
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
@@ -336,12 +233,12 @@ def batch_loss(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray
     if loss == "l1":
         return l1_state_loss(pred_p, pred_v, true_p, true_v, velocity_weight=velocity_weight, observed=observed)
     if loss == "projection":
-        true_images = project(scene, true_p, sigma_px=sigma_px, visible=observed)
+        true_images = soft_projection(scene, true_p, sigma_px=sigma_px, visible=observed)
         if noise.pixel_noise > 0:
             image_l1(true_images, true_images)  # the empty-image check, before noise hides it
             true_images = (true_images + gaussian(tuple(true_images.shape), noise.pixel_noise)).clamp(0.0, 1.0)
-            return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
-        return image_l1(project(scene, pred_p, sigma_px=sigma_px), true_images)
+            return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
+        return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images)
     raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
 
 
@@ -394,7 +291,8 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                       truth: Sequence[float] | None = None, loss: LossName = "l1", iterations: int = 200,
                       batch_size: int = 8, horizon: int = 2, learning_rate: float = 1e-2,
                       velocity_weight: float = 1.0, sigma_px: float = 1.0, noise: ObservationNoise = ObservationNoise(),
-                      seed: int = 0, progress: bool = False, sequence_index: int = 0) -> IdentifyHistory:
+                      seed: int = 0, progress: bool = False, sequence_index: int = 0,
+                      progress_fn: ProgressFn | None = None) -> IdentifyHistory:
     """Fit ``parameters`` of ``scene.spnet.params`` to ``sequence`` with Adam on ``log λ`` (paper D.1).
 
     Each iteration draws ``batch_size`` frames uniformly from those with ``horizon`` frames after them,
@@ -411,6 +309,14 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         truth: their true values, for the history's errors (default: read from ``sequence.fluid``).
         loss: ``"l1"`` or ``"projection"``.
         seed: seeds the frame sampling and the observation noise.
+        progress: show a progress bar.
+        sequence_index: the sequence's index in the study (recorded in the history and the rows).
+        progress_fn: called with a row per iteration, ``{"sequence", "loss", "iteration", "batch_loss",
+            <parameter>..., "abs_error_<parameter>"...}``: the estimate before that iteration's step and the
+            batch loss there; a last row (``iteration == iterations``, ``batch_loss`` NaN) has the final estimate.
+
+    Returns:
+        The history: estimates at every iteration, batch losses, wall time.
 
     Raises:
         ValueError: unknown parameter, non-positive guess, a parameter whose term is off, or bad inputs.
@@ -455,8 +361,12 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         log_values.grad = grad * log_values.detach().exp()
         optimizer.step()
         losses.append(float(value.detach()))
+        if progress_fn is not None:
+            progress_fn(_row(sequence_index, loss, len(losses) - 1, losses[-1], names, values[-1], truth))
         values.append(log_values.detach().exp().numpy().copy())
         bar.set_postfix({n: f"{v:.4g}" for n, v in zip(names, values[-1])})
+    if progress_fn is not None:
+        progress_fn(_row(sequence_index, loss, len(losses), math.nan, names, values[-1], truth))
     with torch.no_grad():
         for name, value in zip(names, log_values.exp()):
             getattr(params, name).copy_(value)
@@ -465,15 +375,32 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                            sequence_index)
 
 
+def _row(sequence: int, loss: str, iteration: int, batch_loss: float, names: Sequence[str], values: np.ndarray,
+         truth: Sequence[float]) -> dict:
+    row = {"sequence": sequence, "loss": loss, "iteration": iteration, "batch_loss": batch_loss}
+    row.update({name: float(v) for name, v in zip(names, values)})
+    row.update({f"abs_error_{name}": abs(float(v) - t) for name, v, t in zip(names, values, truth)})
+    return row
+
+
 def _truth_fluid(config: IdentifyConfig, row: Sequence[float]):
     return replace(config.scene.fluid, **dict(zip(config.parameters, map(float, row))))
 
 
-def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = False) -> list[IdentifyHistory]:
+def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = False,
+             progress_fn: ProgressFn | None = None) -> list[IdentifyHistory]:
     """Run ``config``: every selected sequence (generated and cached on demand) × every loss.
 
-    The model scene is built once per sequence with the identified parameters at their initial guesses
-    (so that their terms are active) and the others from ``config.scene.fluid``.
+    The model scene is built once per (sequence, loss) with the identified parameters at their initial
+    guesses (so that their terms are active) and the others from ``config.scene.fluid``.
+
+    Args:
+        device: torch device of the model and the truth simulation.
+        progress: show progress bars.
+        progress_fn: receives every run's rows (see :func:`identify_sequence`).
+
+    Returns:
+        One history per (sequence, loss), sequences in order, then losses in ``config.losses`` order.
     """
     dtype = getattr(torch, config.dtype)
     truth_scene = LadleScene(config.scene, dtype=dtype, device=device)
@@ -490,7 +417,7 @@ def identify(config: IdentifyConfig, *, device: str = "cpu", progress: bool = Fa
                 scene, sequence, config.parameters, initial, truth=row, loss=loss, iterations=config.iterations,
                 batch_size=config.batch_size, horizon=config.horizon, learning_rate=config.learning_rate,
                 velocity_weight=config.velocity_weight, sigma_px=config.sigma_px, noise=config.noise,
-                seed=config.seed + 1000 * seq, progress=progress, sequence_index=seq))
+                seed=config.seed + 1000 * seq, progress=progress, sequence_index=seq, progress_fn=progress_fn))
     return histories
 
 
@@ -549,39 +476,35 @@ def plot_errors(histories: Sequence[IdentifyHistory], path: str | Path, *, title
     plt.close(fig)
 
 
-def run_identify(config: IdentifyConfig, out_dir: str | Path, *, device: str = "cpu", progress: bool = True) -> dict:
-    """Run ``config`` and write ``config.yaml``, ``log.txt``, ``history.csv``, ``summary.json``,
-    ``final_errors.md`` and ``errors.png`` (|estimate − truth| per iteration) into ``out_dir``.
+def run_identify(config: IdentifyConfig, out: str | Path | RunDir, *, device: str = "cpu",
+                 progress: bool = True) -> dict:
+    """Run ``config``, writing the run folder ``out`` (a path, or an open :class:`RunDir`).
+
+    Files: ``config.yaml``; ``history.csv`` / ``history.jsonl`` (one row per run and iteration, written as
+    the runs go: estimates, ``abs_error_<parameter>`` and the batch loss); ``final_errors.md`` (a table);
+    ``errors.png`` (|estimate − truth| per iteration); ``summary.json``; ``log.txt``.
 
     Returns:
         The summary (also in ``summary.json``): one entry per run, plus totals.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
-    started = time.perf_counter()
-    histories = identify(config, device=device, progress=progress)
-    wall = time.perf_counter() - started
-    names = config.parameters
-    with (out / "history.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["sequence", "loss", "iteration", "batch_loss", *names, *[f"abs_error_{n}" for n in names]])
+    with as_run_dir(out, config=config) as run:
+        started = time.perf_counter()
+        histories = identify(config, device=device, progress=progress,
+                             progress_fn=lambda row: run.log_metrics(row, stream="history"))
+        wall = time.perf_counter() - started
+        names = config.parameters
+        run.write_text("final_errors.md", final_error_table(histories))
+        plot_errors(histories, run.plot_path("errors.png"), title=f"{config.iterations} iterations, "
+                    f"B={config.batch_size}, T={config.horizon}, lr={config.learning_rate}")
+        summary = {"runs": [h.summary() for h in histories], "wall_seconds": wall,
+                   "max_rel_error": {loss: {n: max(h.summary()["rel_error"][n] for h in histories
+                                                   if h.loss_name == loss)
+                                            for n in names} for loss in config.losses},
+                   "files": {"history": "history.csv", "table": "final_errors.md", "plot": "errors.png"}}
+        run.write_summary(summary)
         for h in histories:
-            for it in range(len(h.values)):
-                batch = h.losses[it] if it < len(h.losses) else float("nan")
-                writer.writerow([h.sequence, h.loss_name, it, f"{batch:.6g}", *[f"{v:.6g}" for v in h.values[it]],
-                                 *[f"{v:.6g}" for v in h.abs_error[it]]])
-    table = final_error_table(histories)
-    (out / "final_errors.md").write_text(table)
-    plot_errors(histories, out / "errors.png", title=f"{config.iterations} iterations, B={config.batch_size}, "
-                                                      f"T={config.horizon}, lr={config.learning_rate}")
-    summary = {"runs": [h.summary() for h in histories], "wall_seconds": wall,
-               "max_rel_error": {loss: {n: max(h.summary()["rel_error"][n] for h in histories if h.loss_name == loss)
-                                        for n in names} for loss in config.losses},
-               "files": {"history": "history.csv", "table": "final_errors.md", "plot": "errors.png"}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    lines = [f"{h.loss_name} seq {h.sequence}: " + ", ".join(
-        f"{n} {v0:.4g} -> {v1:.4g} (truth {t:.4g})" for n, v0, v1, t in zip(names, h.values[0], h.values[-1], h.truth))
-        + f" [{h.seconds:.1f} s]" for h in histories]
-    (out / "log.txt").write_text("\n".join(lines) + f"\ntotal {wall:.1f} s\n")
-    return summary
+            run.logger.info("%s seq %d: %s [%.1f s]", h.loss_name, h.sequence, ", ".join(
+                f"{n} {v0:.4g} -> {v1:.4g} (truth {t:.4g})"
+                for n, v0, v1, t in zip(names, h.values[0], h.values[-1], h.truth)), h.seconds)
+        run.logger.info("total %.1f s", wall)
+        return summary
