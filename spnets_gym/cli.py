@@ -4,6 +4,7 @@ Sub-commands (each writes a run folder, :class:`spnets_gym.runs.RunDir`, at ``--
     simulate   the quick-start job: a block of liquid falling into a box (picture, video, metrics)
     identify   learn fluid parameters from ground-truth sequences (paper §5.1; plot, table, metrics)
     preview    a scene under its scripted controller (video, metrics); also ``python -m spnets_gym.preview``
+    evaluate   a policy (gradient MPC, scripted, zero) on a scene's paper variation set (tables, plots, videos)
 
 Exit status:
     0  the job ran (and passed its own check);
@@ -147,11 +148,79 @@ def _preview(args: argparse.Namespace) -> Job:
     return job
 
 
+# ----------------------------------------------------------------------------------------------- evaluate
+def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", default="mpc", help="mpc (gradient MPC), scripted or zero")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML file with ControlConfig fields, e.g. configs/control/pouring.yaml")
+    parser.add_argument("--scene", default=None, help="the scene (overrides the config's env.scene)")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/evaluate/<scene>_<policy>)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a few variations and steps (minutes on 2 cores; for trying it out and tests)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set mpc.iterations=3 (YAML value syntax; repeatable)")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def parse_set_options(pairs: list[str]) -> dict:
+    """``["a.b=3", "c=[1, 2]"]`` → ``{"a": {"b": 3}, "c": [1, 2]}`` (values in YAML syntax); ``ValueError`` if malformed."""
+    import yaml
+
+    result: dict = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise ValueError(f"--set expects KEY=VALUE with a dotted key, got {pair!r}")
+        node = result
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {pair!r}: {part!r} is set both as a value and as a section")
+        node[leaf] = yaml.safe_load(text)
+    return result
+
+
+def _evaluate(args: argparse.Namespace) -> Job:
+    from spnets_gym.config import from_dict, merge, read_yaml
+    from spnets_gym.policies.control import POLICIES, ControlConfig, run_control
+
+    if args.policy not in POLICIES:
+        raise ValueError(f"--policy {args.policy!r} is not one of {list(POLICIES)}")
+    data = read_yaml(args.config) if args.config else {}
+    config = from_dict(ControlConfig, data)
+    overrides = parse_set_options(args.overrides)
+    if args.scene is not None:
+        overrides.setdefault("env", {})["scene"] = args.scene
+    if args.quick:
+        overrides.setdefault("evaluation", {})["quick"] = True
+    if overrides:
+        config = merge(config, overrides)
+    if config.env.scene != "catching" and "clockwise" in config.evaluation.sets:
+        raise ValueError("evaluation.sets: 'clockwise' exists for catching only")
+    config.env.scene_config()  # a bad preset or override is a usage error, found before the job starts
+    device = _check_device(args.device)
+    out = args.out if args.out is not None else Path("runs/evaluate") / f"{config.env.scene}_{args.policy}"
+
+    def job() -> int:
+        summary = run_control(config, args.policy, out, device=device, progress=not args.no_progress)
+        headline = {name: {k: v for k, v in s.items() if not isinstance(v, dict)} for name, s in summary["sets"].items()}
+        print(json.dumps(headline, indent=2))
+        print(f"wrote {out}/: " + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in summary["sets"])
+              + ", metrics.csv, summary.json")
+        return 0
+
+    return job
+
+
 #: command -> (help, adds its arguments, resolves them into a job; raises USAGE_ERRORS)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Job]]] = {
     "simulate": ("simulate a block of liquid falling into a box", _simulate_arguments, _simulate),
     "identify": ("learn fluid parameters from data (paper 5.1, appendix D.1)", _identify_arguments, _identify),
     "preview": ("run a scene's scripted controller; write a video and its metrics", _preview_arguments, _preview),
+    "evaluate": ("evaluate a policy on a scene's paper variation set (paper 5.2, appendix D.2)",
+                 _evaluate_arguments, _evaluate),
 }
 
 

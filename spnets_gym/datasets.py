@@ -32,7 +32,7 @@ from spnets_gym import cache
 from spnets_gym.cache import UNREADABLE_CACHE_ERRORS, save_npz_atomic
 from spnets_gym.config import to_dict
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet
-from spnets_gym.scene import Scene
+from spnets_gym.scenes.base import Scene
 
 __all__ = [
     "FluidSequence",

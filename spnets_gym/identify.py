@@ -39,7 +39,7 @@ from spnets_gym.losses import image_l1, l1_state_loss, projection_loss, soft_pro
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.pbf import FluidParams
 from spnets_gym.runs import RunDir, as_run_dir
-from spnets_gym.scene import Scene
+from spnets_gym.scenes.base import Scene
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 
 __all__ = [

@@ -19,7 +19,7 @@ from torch import Tensor
 from spnets_gym.camera import SOFT_IMAGE_BIAS
 
 if TYPE_CHECKING:
-    from spnets_gym.scene import Scene
+    from spnets_gym.scenes.base import Scene
 
 __all__ = ["image_l1", "l1_state_loss", "projection_loss", "soft_projection"]
 

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from spnets_gym.render import write_video
 from spnets_gym.runs import RunDir, as_run_dir
-from spnets_gym.scene import SceneConfig
+from spnets_gym.scenes.base import SceneConfig
 from spnets_gym.scenes import load_scene_config, make_scene
 
 __all__ = ["VIDEO_SUFFIXES", "main", "preview_paths", "run_preview"]

@@ -174,3 +174,32 @@ def test_a_crash_exits_1_with_its_traceback(tmp_path) -> None:
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 1
     assert "Traceback" in result.stderr and "RuntimeError: boom: a real bug" in result.stderr
+
+
+def test_evaluate_quick_mpc_writes_its_run_folder(tmp_path: Path) -> None:
+    """``train.py evaluate --policy mpc --quick`` runs as a subprocess and writes tables, plot, video, metrics."""
+    out = tmp_path / "plate_mpc"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "evaluate", "--policy", "mpc", "--config",
+         str(ROOT / "configs/control/plate.yaml"), "--quick", "--out", str(out), "--no-progress",
+         "--set", "evaluation.quick_steps=3", "--set", "mpc.horizon=2", "--set", "env.preset=null",
+         "--set", "env.overrides={resolution: 0.5}"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    for name in ("plate_paper.md", "plate_paper.json", "plate_paper.png", "plate_paper.mp4", "metrics.csv",
+                 "summary.json", "config.yaml"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sets"]["paper"]["episodes"] == 2 and summary["policy"] == "mpc"
+    assert "target bowl" in (out / "plate_paper.md").read_text()
+
+
+def test_evaluate_usage_errors_exit_2(tmp_path: Path) -> None:
+    """An unknown policy, a bad --set path or a clockwise set on plate exit 2 naming the problem, before any work."""
+    cases = [(["--policy", "dqn"], "dqn"), (["--set", "mpc.horizn=3"], "horizn"), (["--set", "mpc"], "KEY=VALUE"),
+             (["--scene", "plate", "--set", "evaluation.sets=[clockwise]"], "clockwise")]
+    for extra, needle in cases:
+        result = subprocess.run([sys.executable, str(ROOT / "train.py"), "evaluate", "--out", str(tmp_path / "x"),
+                                 *extra], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert result.returncode == 2 and needle in result.stderr, (extra, result.stderr)
+    assert not (tmp_path / "x").exists()

@@ -57,6 +57,8 @@ class PouringConfig(SceneConfig):
         target_grams_min: [g] smallest target mass (sampling range and validation).
         target_grams_max: [g] largest target mass.
         switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
+        rotation_weight: [1/rad²·m] weight ``λ_θ`` of the rotation regulariser ``λ_θ θ²`` after the switch
+            (the paper's form is 1).
         settle_speed: [m/s] liquid outside the cup counts as settled below this speed.
         upright_angle: [rad] the cup counts as upright when its tilt is below this.
         scripted_rate: [rad/s] tilt rate of the scripted controller (≤ the 1.5 rad/s limit).
@@ -82,6 +84,7 @@ class PouringConfig(SceneConfig):
     target_grams_min: float = 75.0
     target_grams_max: float = 275.0
     switch_grams: float = 5.0
+    rotation_weight: float = 1.0
     settle_speed: float = 0.15
     upright_angle: float = 0.1
     scripted_rate: float = 0.6
@@ -90,7 +93,8 @@ class PouringConfig(SceneConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         positive = ("cup_inner_radius", "cup_height", "cup_wall", "cup_floor", "cup_elevation", "bowl_inner_radius",
-                    "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "settle_speed", "upright_angle",
+                    "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "rotation_weight", "settle_speed",
+                    "upright_angle",
                     "scripted_rate")
         require_numbers(self, positive, minimum=0.0, strict=True)
         require_numbers(self, ("bowl_x", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
@@ -144,7 +148,7 @@ class PouringScene(Scene):
     ``w = sigmoid((m_out − m*) / switch_grams)`` computed from the *hard* particle count and **detached**
     (a piecewise-constant function of the controls, so gradients stay finite and exact), and
 
-        ``l = (1 − w) · mean_i |p_i − p_lip| + w · θ²``
+        ``l = (1 − w) · mean_i |p_i − p_lip| + w · λ_θ θ²``  (``λ_θ`` = ``rotation_weight``, 1 in the paper)
 
     where ``p_lip`` is the point of the cup's inner rim nearest the bowl (world frame, follows the cup).
     Before the target has left the cup the loss pulls the liquid toward the lip (tilting the cup);
@@ -279,7 +283,7 @@ class PouringScene(Scene):
         offset = state.positions - self.lip_point(state)[:, None]
         distance = (offset * offset).sum(-1).clamp_min(1e-18).sqrt().mean(dim=1)
         angle = state.controlled[:, 0]
-        return (1.0 - weight) * distance + weight * angle * angle
+        return (1.0 - weight) * distance + weight * self.config.rotation_weight * angle * angle
 
     @torch.no_grad()
     def metrics(self, state: SceneState) -> dict[str, Tensor]:
