@@ -1,0 +1,86 @@
+#!/usr/bin/env python
+"""The plate scene's scripted score: fraction of the liquid in the target bowl after T steps, per bowl 0–7.
+
+One batch of B = 8 (``target_bowl = arange(8)``), ``scene.scripted_control``, no grad, 2 threads.
+
+    python benchmarks/plate_scripted.py [--config configs/scenes/plate.yaml] [--set key=value ...]
+                                        [--steps 160] [--seed 0] [--json results/plate_scripted.json]
+
+``--set`` overrides config keys (dotted for nested sections, YAML values), e.g.
+``--set fluid.viscosity=40 physics.viscosity_limit=1.0 bowl_depth=0.05 friction.static=0.5``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _apply(raw: dict, assignment: str) -> None:
+    import yaml
+
+    key, _, value = assignment.partition("=")
+    if not key or not _:
+        raise SystemExit(f"--set needs key=value, got {assignment!r}")
+    *parents, leaf = key.split(".")
+    node = raw
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[leaf] = yaml.safe_load(value)
+
+
+def main() -> None:
+    import torch
+    from spnets_gym.config import to_dict
+    from spnets_gym.scenes import load_scene_config, make_scene
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=None, help="scene YAML (default: the code defaults)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--steps", type=int, default=160)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--label", default="")
+    parser.add_argument("--json", type=Path, default=ROOT / "results" / "plate_scripted.json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    # Start from the full config (code defaults or the YAML), so that a nested override keeps its siblings.
+    raw = to_dict(load_scene_config("plate", args.config))
+    for assignment in args.set:
+        _apply(raw, assignment)
+    scene = make_scene("plate", raw)
+    state = scene.initial_state(8, variation={"target_bowl": torch.arange(8)},
+                                generator=torch.Generator().manual_seed(args.seed))
+    started = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(args.steps):
+            state = scene.step(state, scene.scripted_control(state))
+    seconds = time.perf_counter() - started
+    metrics = {k: v.tolist() for k, v in scene.metrics(state).items()}
+    target = metrics["fraction_in_target"]
+    print(f"plate scripted, {args.steps} steps, seed {args.seed}, {state.positions.shape[1]} particles, "
+          f"overrides {args.set or 'none'}")
+    print(f"{'bowl':>4} {'in target':>9} {'on ground':>9} {'on plate':>8}")
+    for k in range(8):
+        print(f"{k:>4} {target[k]:9.3f} {metrics['fraction_on_ground'][k]:9.3f} {metrics['fraction_on_plate'][k]:8.3f}")
+    mean = sum(target) / len(target)
+    print(f"mean {mean:9.3f}   min {min(target):.3f}   ({seconds:.1f} s, {1000 * seconds / args.steps:.0f} ms/step)")
+    record = {"label": args.label, "config": str(args.config) if args.config else None, "overrides": args.set,
+              "steps": args.steps, "seed": args.seed, "particles": state.positions.shape[1],
+              "fraction_in_target": target, "mean": mean, "min": min(target),
+              "fraction_on_ground": metrics["fraction_on_ground"], "fraction_on_plate": metrics["fraction_on_plate"],
+              "seconds": seconds}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(record, indent=2))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
