@@ -7,6 +7,17 @@ with the kernel weights. :class:`SDFCollision` uses it to push penetrating parti
 of the objects: ``R = ReLU(margin − ConvSDF_R(P))``, ``n = normalize(ConvSDF_X, ConvSDF_Y,
 ConvSDF_Z)``, ``P' = P + R·n``.
 
+Friction (not in the paper; Macklin et al. 2014, "Unified Particle Physics for Real-Time
+Applications", §6.1): with per-object Coulomb coefficients ``(μ_s, μ_k)`` and the particles'
+positions ``x₀`` at the start of the step, the particle's displacement relative to the object it
+touches is ``Δx = P' − A(x₀)``, where ``A(x₀) = T_now(T_prev⁻¹(x₀))`` is where that object carries
+the start position (``A(x₀) = x₀`` for a static object). Its tangential part
+``Δx_⊥ = Δx − (Δx·n)n`` is removed entirely while ``|Δx_⊥| < μ_s R`` (static friction) and shortened by
+``μ_k R`` otherwise (kinetic): ``P'' = P' − Δx_⊥ · min(μ_k R / |Δx_⊥|, 1)``. The penetration ``R`` is
+the normal displacement the contact resolved, so ``μR`` is the Coulomb bound ``μ·|normal impulse|/m·Δt``
+in position units. The object of a particle is the one that sets the scene SDF minimum (the argmin is
+piecewise constant and not differentiated).
+
 Shapes: particles ``locs (B, N, D)`` [m]; object poses ``translation (B, M, D)`` [m] and
 ``rotation (B, M, 4)`` quaternions ``(w, x, y, z)`` (D = 3) or ``(B, M, 1)`` angles [rad]
 (D = 2), mapping object-frame points to the world (see :mod:`spnets_gym.physics.transforms`).
@@ -16,20 +27,23 @@ Every gradient (w.r.t. particles, poses and learnable weights) is analytic, via 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
 from spnets_gym.physics.sdf import SDF
-from spnets_gym.physics.transforms import world_to_local
+from spnets_gym.physics.transforms import rotation_matrix, world_to_local
 
-__all__ = ["ConvSDF", "SDFCollision", "scene_sdf", "kernel_offsets", "normalize_guarded"]
+__all__ = ["ConvSDF", "SDFCollision", "scene_sdf", "kernel_offsets", "normalize_guarded", "check_friction"]
 
 #: Rotation parameters per object: quaternion in 3-D, angle in 2-D.
 _ROTATION_WIDTH = {3: 4, 2: 1}
 #: Below this length [SDF gradient units, ~1 for a true SDF] a normal is treated as zero.
 _NORMAL_EPS = 1e-6
+#: Below this length [m] a tangential displacement is treated as zero (finite kinetic-friction gradient).
+_TANGENT_EPS = 1e-12
 
 
 def kernel_offsets(kernel_size: Sequence[int], *, dtype: torch.dtype | None = None) -> Tensor:
@@ -50,7 +64,8 @@ def kernel_offsets(kernel_size: Sequence[int], *, dtype: torch.dtype | None = No
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(kernel_size))
 
 
-def scene_sdf(points: Tensor, translation: Tensor, rotation: Tensor, sdfs: Sequence[SDF]) -> Tensor:
+def scene_sdf(points: Tensor, translation: Tensor, rotation: Tensor, sdfs: Sequence[SDF], *,
+              with_index: bool = False) -> Tensor | tuple[Tensor, Tensor]:
     """Scene SDF ``min_m SDF_m(R_mᵀ (x − t_m))`` of world points: one batched call per object.
 
     Args:
@@ -59,12 +74,46 @@ def scene_sdf(points: Tensor, translation: Tensor, rotation: Tensor, sdfs: Seque
         rotation: ``(B, M, 4)`` quaternions (D = 3) or ``(B, M, 1)`` angles [rad] (D = 2).
         sdfs: the M object SDFs.
 
+        with_index: also return the index of the nearest object.
+
     Returns:
-        ``(B, P)`` [m] signed distance to the nearest object surface.
+        ``(B, P)`` [m] signed distance to the nearest object surface; with ``with_index`` also the
+        ``(B, P)`` long index ``m`` of that object (piecewise constant, no gradient; the distance's
+        gradient is the same as without it).
     """
     local = world_to_local(points, translation, rotation)  # (B, M, P, D)
     per_object = torch.stack([sdf(local[:, m]) for m, sdf in enumerate(sdfs)], dim=1)  # (B, M, P)
+    if with_index:
+        return per_object.amin(dim=1), per_object.detach().argmin(dim=1)
     return per_object.amin(dim=1)
+
+
+def check_friction(friction: Sequence[Sequence[float]] | None, count: int) -> tuple[tuple[float, float], ...] | None:
+    """Validate per-object friction coefficients: ``None``, or ``count`` pairs ``(static, kinetic)``, finite ≥ 0.
+
+    Returns the pairs as a tuple of float pairs (``None`` stays ``None``). Raises ``ValueError`` naming
+    the problem (wrong length, not a pair, negative, NaN or inf).
+    """
+    if friction is None:
+        return None
+    if isinstance(friction, (str, bytes)) or not isinstance(friction, Sequence):
+        raise ValueError(f"friction must be None or a sequence of (static, kinetic) pairs, got {friction!r}")
+    if len(friction) != count:
+        raise ValueError(f"friction needs one (static, kinetic) pair per object: {count} objects, "
+                         f"got {len(friction)} pairs")
+    pairs = []
+    for m, pair in enumerate(friction):
+        if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence) or len(pair) != 2:
+            raise ValueError(f"friction[{m}] must be a (static, kinetic) pair, got {pair!r}")
+        values = []
+        for name, value in zip(("static", "kinetic"), pair):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"friction[{m}] {name} coefficient must be a number, got {value!r}")
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"friction[{m}] {name} coefficient must be finite and >= 0, got {value}")
+            values.append(float(value))
+        pairs.append((values[0], values[1]))
+    return tuple(pairs)
 
 
 def _check_sdfs(sdfs: Sequence[SDF], dim: int) -> torch.nn.ModuleList:
@@ -189,17 +238,30 @@ class SDFCollision(torch.nn.Module):
     All ``1 + 2D`` samples per particle are taken in one batched scene-SDF evaluation;
     the result equals the four-ConvSDF formulation.
 
+    With ``friction`` and a ``start`` passed to :meth:`forward`, the pushed-out particles also get
+    Coulomb friction against the object they touch (see the module docstring): the tangential
+    displacement since ``start``, relative to that object's motion, is removed while it is shorter
+    than ``μ_s R`` and shortened by ``μ_k R`` otherwise. Without ``start`` (or with ``friction=None``)
+    the response is frictionless, the same computation as before friction existed.
+
     Args:
         sdfs: the M object SDFs (dimension ``dim``).
         dim: spatial dimension D (2 or 3).
         normal_step: [m] central-difference step for the normal, > 0.
         margin: [m] particles are pushed out to at least this distance from surfaces.
+        friction: ``None`` (frictionless) or M pairs ``(static, kinetic)`` of dimensionless Coulomb
+            coefficients, finite and ≥ 0, in the order of ``sdfs``.
     """
 
     def __init__(self, sdfs: Sequence[SDF], *, dim: int = 3, normal_step: float = 1e-3,
-                 margin: float = 0.0) -> None:
+                 margin: float = 0.0, friction: Sequence[Sequence[float]] | None = None) -> None:
         super().__init__()
         self.sdfs = _check_sdfs(sdfs, dim)
+        self.friction = check_friction(friction, len(self.sdfs))
+        if self.friction is not None:
+            # (M, 2) buffer: follows the module's dtype and device; row m = (μ_s, μ_k) of object m.
+            self.register_buffer("friction_coefficients", torch.tensor(self.friction, dtype=torch.float64),
+                                 persistent=False)
         self.dim = dim
         if not normal_step > 0:
             raise ValueError(f"normal_step must be > 0, got {normal_step}")
@@ -245,8 +307,13 @@ class SDFCollision(torch.nn.Module):
         if within is None:
             samples = self._samples(locs, translation, rotation)
             return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
-        batch, count, dim = locs.shape
         distance = scene_sdf(locs, translation, rotation, self.sdfs)  # (B, N)
+        return distance.unsqueeze(-1), self._near_normals(locs, translation, rotation, distance, within)
+
+    def _near_normals(self, locs: Tensor, translation: Tensor, rotation: Tensor, distance: Tensor,
+                      within: float) -> Tensor:
+        """Unit normals ``(B, N, D)`` of the particles whose SDF ``distance (B, N)`` is below ``within``; 0 elsewhere."""
+        batch, count, dim = locs.shape
         near = distance < within
         slots = int(near.sum(dim=1).max()) if count and batch else 0
         normal = torch.zeros_like(locs)
@@ -262,29 +329,100 @@ class SDFCollision(torch.nn.Module):
             values = scene_sdf(probes, translation, rotation, self.sdfs).reshape(batch, slots, 2 * dim)
             gradient = self._gradient_from(values)
             normal = normal.scatter(1, index3, normalize_guarded(gradient) * valid)
-        return distance.unsqueeze(-1), normal
+        return normal
 
     def _gradient_from(self, probes: Tensor) -> Tensor:
         """Central-difference SDF gradient ``(..., D)`` from the ``(..., 2D)`` probe values (−/+ per axis)."""
         return (probes[..., 1::2] - probes[..., 0::2]) / (2.0 * self.normal_step)
 
-    def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
-        """Resolve particle-object penetrations.
+    def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor, *, start: Tensor | None = None,
+                previous_translation: Tensor | None = None, previous_rotation: Tensor | None = None,
+                push: Tensor | None = None) -> Tensor:
+        """Resolve particle-object penetrations (with friction when the layer has it and ``start`` is given).
 
         Args:
             locs: ``(B, N, D)`` [m] particle positions.
             translation: ``(B, M, D)`` [m] object positions.
             rotation: ``(B, M, 4)`` quaternions (D = 3) or ``(B, M, 1)`` angles [rad] (D = 2).
+            start: ``(B, N, D)`` [m] the particles' positions at the start of the step, from which
+                friction measures their tangential displacement; ``None`` = frictionless.
+            previous_translation: ``(B, M, D)`` [m] object positions at the start of the step.
+            previous_rotation: ``(B, M, 4)`` or ``(B, M, 1)``: their orientations then. Without
+                previous poses the objects count as static over the step.
+            push: ``(B, N, D)`` [m] displacement that the walls gave the particles by other means since
+                the last collision pass (SPNet's boundary pressure); friction adds it to ``R·n`` as
+                the contact's normal displacement (its length bounds the friction, its direction is
+                the contact normal). ``None`` = only the penetration ``R``.
 
         Returns:
-            ``(B, N, D)`` [m] corrected positions ``P + R·n``.
+            ``(B, N, D)`` [m] corrected positions ``P + R·n`` (minus the friction correction).
         """
-        distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
-        return locs + self._penetration_from(distance) * normal
+        if start is None or self.friction is None:
+            distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
+            return locs + self._penetration_from(distance) * normal
+        _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+        if start.shape != locs.shape:
+            raise ValueError(f"start must have the shape of locs {tuple(locs.shape)}; got {tuple(start.shape)}")
+        if (previous_translation is None) != (previous_rotation is None):
+            raise ValueError("pass both previous_translation and previous_rotation, or neither")
+        if previous_translation is not None:
+            _check_inputs(locs, previous_translation, previous_rotation, self.dim, len(self.sdfs))
+        distance, index = scene_sdf(locs, translation, rotation, self.sdfs, with_index=True)  # (B, N) each
+        normal = self._near_normals(locs, translation, rotation, distance, self.margin)
+        depth = self._penetration_from(distance).unsqueeze(-1)  # (B, N, 1)
+        pushed = locs + depth * normal
+        anchor = self.carried(start, index, translation, rotation, previous_translation, previous_rotation)
+        contact = depth * normal if push is None else depth * normal + push
+        return pushed - self._friction_correction(pushed - anchor, contact, index)
+
+    def carried(self, start: Tensor, index: Tensor, translation: Tensor, rotation: Tensor,
+                previous_translation: Tensor | None = None, previous_rotation: Tensor | None = None) -> Tensor:
+        """Where object ``index`` carries each start position over the step: ``T_now(T_prev⁻¹(x₀))``.
+
+        Args:
+            start: ``(B, N, D)`` [m] positions at the start of the step.
+            index: ``(B, N)`` long, the object of each particle.
+            translation, rotation: the objects' current poses ``(B, M, D)``, ``(B, M, 4 | 1)``.
+            previous_translation, previous_rotation: their poses at the start; ``None`` = static.
+
+        Returns:
+            ``(B, N, D)`` [m]; ``start`` itself (the same tensor) when there are no previous poses.
+        """
+        if previous_translation is None:
+            return start
+        # The relative motion x ↦ A x + b of every object (A = R_now R_prevᵀ, b = t_now − A t_prev), then
+        # gathered per particle: M small matrices instead of N.
+        current = rotation_matrix(rotation, self.dim)  # (B, M, D, D)
+        previous = rotation_matrix(previous_rotation, self.dim)
+        motion = current @ previous.transpose(-1, -2)
+        offset = translation - (motion @ previous_translation.unsqueeze(-1)).squeeze(-1)  # (B, M, D)
+        batch = torch.arange(start.shape[0], device=start.device).unsqueeze(-1)  # (B, 1)
+        return (motion[batch, index] @ start.unsqueeze(-1)).squeeze(-1) + offset[batch, index]
+
+    def _friction_correction(self, displacement: Tensor, contact: Tensor, index: Tensor) -> Tensor:
+        """The friction correction ``(B, N, D)`` [m] to subtract from the pushed-out positions.
+
+        Args:
+            displacement: ``(B, N, D)`` [m] ``Δx``, the displacement relative to the touched object.
+            contact: ``(B, N, D)`` [m] the normal displacement the contact just gave (``R·n``, plus any
+                wall push): its length ``d`` bounds the friction, its direction is the normal. Zero off
+                contact: no friction there.
+            index: ``(B, N)`` the touched object (selects its coefficients).
+        """
+        coefficients = self.friction_coefficients.to(dtype=displacement.dtype)[index]  # (B, N, 2)
+        square = (contact * contact).sum(-1, keepdim=True)
+        guarded = square.clamp_min(_TANGENT_EPS**2).sqrt()
+        depth = square / guarded  # |contact|, continuous down to 0 (|contact|²/eps below eps) with a finite gradient
+        normal = contact / guarded
+        tangential = displacement - (displacement * normal).sum(-1, keepdim=True) * normal
+        length = (tangential * tangential).sum(-1, keepdim=True).clamp_min(_TANGENT_EPS**2).sqrt()
+        static = length < coefficients[..., :1] * depth  # the branch taken is not differentiated
+        kinetic = (coefficients[..., 1:] * depth / length).clamp_max(1.0)
+        return torch.where(static, torch.ones_like(kinetic), kinetic) * tangential
 
     def extra_repr(self) -> str:
         return (f"dim={self.dim}, objects={len(self.sdfs)}, normal_step={self.normal_step}, "
-                f"margin={self.margin}")
+                f"margin={self.margin}, friction={self.friction}")
 
 
 def normalize_guarded(vectors: Tensor, eps: float = _NORMAL_EPS) -> Tensor:

@@ -51,6 +51,22 @@ plane at distance σh), and the wall pushes back with the mirrored pressure
 ``δp_i = 2 ω_i (−∂ρ_wall/∂s) ∇s``. Exact for planar walls thicker than h in 3-D; an approximation near
 thin walls and corners; not applied in 2-D (the share there is another function).
 
+Friction (``SPNet(..., friction=[(μ_s, μ_k), ...])``, one pair per object; not in the paper): Coulomb
+friction in the position-based form of Macklin et al. 2014 ("Unified Particle Physics", §6.1), applied
+in every collision pass of the step (each sweep sub-step and each solver pass). A pass measures the
+particle's displacement relative to the object it touches from the start of the step,
+``Δx = P' − T_now(T_prev⁻¹(P))`` (``T_prev`` = the pose at the step's start, or ``T_now`` for a static
+object), takes its tangential part ``Δx_⊥`` and removes it entirely while ``|Δx_⊥| < μ_s d`` (static),
+else shortens it by ``μ_k d`` (kinetic). ``d`` [m] is the normal displacement the contact gave in that
+pass: the collision's penetration ``R`` plus, with ``boundary_density``, the walls' mirrored-pressure
+push of the solver pass before it (in a liquid resting on a wall that push, not the penetration,
+carries the weight, and the collision projection rarely acts). Measured from the step's start, the
+passes add up: the step removes at most ``μ_k Σ d``, and a particle on a plane under gravity gets the
+exact discrete Coulomb law, acceleration ``g (sin α − μ_k cos α)`` above the friction angle and none
+below it. The coefficients are dimensionless and not learnable; the static/kinetic choice is a branch
+(not differentiated) and the rest is differentiable w.r.t. positions, velocities and object poses.
+``None`` (or all zeros) computes no friction at all, bit for bit the frictionless step.
+
 A term that is switched off in :class:`PhysicsTerms`, or whose λ is 0 when the network is built, is not
 computed at all (:attr:`SPNet.active_terms`).
 """
@@ -65,7 +81,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
-from spnets_gym.physics.convsdf import SDFCollision
+from spnets_gym.physics.convsdf import SDFCollision, check_friction
 from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
@@ -308,14 +324,22 @@ class SPNet(nn.Module):
         params: fluid parameters (learnable); defaults to :class:`FluidParams` ``()``.
         sdfs: rigid objects as SDFs (object frame) for :class:`~spnets_gym.physics.convsdf.SDFCollision`.
             Their poses are passed to :meth:`forward` every step.
+        friction: ``None`` (frictionless) or one ``(static, kinetic)`` pair of dimensionless Coulomb
+            coefficients per SDF, finite and ≥ 0 (see the module docstring). All zeros is the same as
+            ``None``; ``"friction"`` is in :attr:`active_terms` when it is computed. Moving objects
+            carry particles only when :meth:`forward` gets their ``previous_*`` poses.
 
     ``forward(positions (B, N, D) [m], velocities (B, N, D) [m/s], translation (B, M, D) [m] | None,
     rotation (B, M, 4) quaternion | (B, M, 1) angle | None) -> (positions', velocities')``.
     """
 
     def __init__(self, config: SPNetConfig | None = None, params: FluidParams | None = None,
-                 sdfs: Sequence[SDF] = ()) -> None:
+                 sdfs: Sequence[SDF] = (), *, friction: Sequence[Sequence[float]] | None = None) -> None:
         super().__init__()
+        friction = check_friction(friction, len(sdfs))
+        if friction is not None and not any(mu for pair in friction for mu in pair):
+            friction = None  # all frictionless: not computed at all
+        self.friction: tuple[tuple[float, float], ...] | None = friction
         self.config = config = config or SPNetConfig()
         self.params = params if params is not None else FluidParams()
         lattice = rest_lattice_constants(config.smoothing_radius, config.particle_spacing, config.dim)
@@ -329,12 +353,14 @@ class SPNet(nn.Module):
         self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:
             self.collision = SDFCollision(list(sdfs), dim=config.dim, normal_step=config.collision_normal_step,
-                                          margin=config.collision_margin)
+                                          margin=config.collision_margin, friction=friction)
         values = self.params.as_dict()
         terms = config.terms
         active = {name for name in FluidParams.names if getattr(terms, name) and values[name] != 0.0}
         if self.collision is not None:
             active.add("collisions")
+            if self.collision.friction is not None:
+                active.add("friction")
             if config.boundary_density and "pressure" in active and config.dim == 3:
                 active.add("boundary_density")  # the closed-form half-space share is the 3-D one
         self.active_terms: frozenset[str] = frozenset(active)
@@ -431,6 +457,7 @@ class SPNet(nn.Module):
                previous_translation: Tensor | None, previous_rotation: Tensor | None) -> Tensor:
         """Move from ``positions`` to ``predicted`` in sub-steps, resolving collisions after each."""
         substeps = self.config.collision_substeps
+        friction = self._friction_arguments(positions, previous_translation, previous_rotation)
         if previous_translation is None:
             previous_translation, previous_rotation = translation, rotation
         step = (predicted - positions) / substeps
@@ -439,8 +466,16 @@ class SPNet(nn.Module):
             fraction = k / substeps
             t = previous_translation + fraction * (translation - previous_translation)
             r = interpolate_rotation(previous_rotation, rotation, fraction)
-            current = self.collision(current + step, t, r)
+            current = self.collision(current + step, t, r, **friction)
         return current
+
+    def _friction_arguments(self, positions: Tensor, previous_translation: Tensor | None,
+                            previous_rotation: Tensor | None) -> dict[str, Tensor | None]:
+        """Keyword arguments of every collision pass of a step: friction from the step's start, if active."""
+        if "friction" not in self.active_terms:
+            return {}
+        return {"start": positions, "previous_translation": previous_translation,
+                "previous_rotation": previous_rotation}
 
     def _boundary_density(self, wall_distance: Tensor) -> Tensor:
         """Density ``ρ₀ f(s/h)`` that solids at distance ``s`` [m] contribute (see module docs)."""
@@ -476,11 +511,20 @@ class SPNet(nn.Module):
                                     previous_rotation)
         neighbors = find_neighbors(predicted, cfg.smoothing_radius)
         flat = predicted.reshape(batch_size * count, dim)
+        friction = self._friction_arguments(positions, previous_translation, previous_rotation)
         for _ in range(cfg.iterations):
             wall = self._wall(flat, batch_size, translation, rotation)
-            flat = flat + self._position_correction(flat, neighbors, wall)
+            push = None
+            if friction and wall is not None:
+                # The walls' boundary-pressure push is a normal force too: friction counts it with the penetration.
+                correction, push = self._position_correction(flat, neighbors, wall, with_wall_push=True)
+                push = push.reshape(batch_size, count, dim)
+            else:
+                correction = self._position_correction(flat, neighbors, wall)
+            flat = flat + correction
             if self.collision is not None:
-                flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation)
+                flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation, **friction,
+                                      **({} if push is None else {"push": push}))
                 flat = flat.reshape(batch_size * count, dim)
         new_positions = flat.reshape(batch_size, count, dim)
         new_velocities = (new_positions - positions) / dt
@@ -499,9 +543,13 @@ class SPNet(nn.Module):
                                                               rotation, within=self.config.smoothing_radius)
         return distance.reshape(-1), normal.reshape(-1, dim)
 
-    def _position_correction(self, flat: Tensor, neighbors: NeighborList,
-                             wall: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """Summed, relaxed pressure + cohesion + surface-tension correction ``(B·N, D)`` [m]."""
+    def _position_correction(self, flat: Tensor, neighbors: NeighborList, wall: tuple[Tensor, Tensor] | None = None,
+                             *, with_wall_push: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Summed, relaxed pressure + cohesion + surface-tension correction ``(B·N, D)`` [m].
+
+        With ``with_wall_push`` also the share ``(B·N, D)`` [m] of it that the walls' boundary pressure
+        contributes (relaxed and limited like the rest; zero without a wall term).
+        """
         cfg = self.config
         h = cfg.smoothing_radius
         active = self.active_terms
@@ -535,18 +583,29 @@ class SPNet(nn.Module):
             count = neighbor_count if neighbor_count is not None else pair_scatter(inside, neighbors, 1.0)
             smoothing = pair_convolve(normals, inside, neighbors) - count.unsqueeze(-1) * normals
             correction = correction + (self.params.surface_tension * (h * self.tension_scale)) * smoothing
+        wall_push = torch.zeros_like(flat) if with_wall_push else None
         if wall is not None and "pressure" in active:
             sigma = (wall[0] / h).clamp(0.0, 1.0)
             push = 2.0 * omega * (15.0 * self.rest_density / h) * _boundary_moment_slope(sigma)
-            correction = correction + push.unsqueeze(-1) * wall[1]
+            push = push.unsqueeze(-1) * wall[1]
+            correction = correction + push
+            if with_wall_push:
+                wall_push = push
         if relax:
             if neighbor_count is None:
                 neighbor_count = pair_scatter((distance < h).to(flat.dtype), neighbors, 1.0)
-            correction = correction / (neighbor_count / (1.0 + cfg.relaxation)).clamp_min(1.0).unsqueeze(-1)
+            divisor = (neighbor_count / (1.0 + cfg.relaxation)).clamp_min(1.0).unsqueeze(-1)
+            correction = correction / divisor
+            if with_wall_push:
+                wall_push = wall_push / divisor
         if cfg.correction_limit is not None:
             limit = cfg.correction_limit * h
             length = (correction * correction).sum(dim=-1, keepdim=True).clamp_min(limit * limit).sqrt()
             correction = correction * (limit / length)
+            if with_wall_push:
+                wall_push = wall_push * (limit / length)
+        if with_wall_push:
+            return correction, wall_push
         return correction
 
     def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
