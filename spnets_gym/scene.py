@@ -25,13 +25,61 @@ import trimesh
 from torch import Tensor, nn
 
 from spnets_gym.camera import CameraConfig, PinholeCamera
-from spnets_gym.config import require_numbers
+from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import quaternion_to_matrix
 
-__all__ = ["SceneConfig", "SceneObject", "SceneState", "Scene"]
+__all__ = ["FrictionConfig", "ObjectFriction", "SceneConfig", "SceneObject", "SceneState", "Scene"]
+
+
+@dataclass(frozen=True)
+class ObjectFriction:
+    """Coulomb friction of one scene object, by name (dimensionless coefficients, finite, ≥ 0)."""
+
+    name: str
+    static: float
+    kinetic: float
+
+    def __post_init__(self) -> None:
+        require_numbers(self, ("static", "kinetic"), minimum=0.0)
+
+
+@dataclass(frozen=True)
+class FrictionConfig:
+    """Coulomb friction between the liquid and the scene's objects (see :mod:`spnets_gym.physics.convsdf`).
+
+    Attributes:
+        static: ``μ_s`` of every object without an override (0 = frictionless).
+        kinetic: ``μ_k`` of every object without an override.
+        objects: per-object overrides, by :attr:`SceneObject.name`.
+    """
+
+    static: float = 0.0
+    kinetic: float = 0.0
+    objects: tuple[ObjectFriction, ...] = ()
+
+    def __post_init__(self) -> None:
+        require_numbers(self, ("static", "kinetic"), minimum=0.0)
+        names = [override.name for override in self.objects]
+        duplicates = sorted({name for name in names if names.count(name) > 1})
+        if duplicates:
+            raise ValueError(f"FrictionConfig.objects names {', '.join(duplicates)} more than once")
+
+    def coefficients(self, names: Sequence[str]) -> list[tuple[float, float]] | None:
+        """``(static, kinetic)`` per object of ``names`` (in that order), or ``None`` when all are 0.
+
+        Raises:
+            ConfigError: an override names an object that is not in ``names``.
+        """
+        overrides = {override.name: (override.static, override.kinetic) for override in self.objects}
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            raise ConfigError(f"friction.objects: unknown object(s) {', '.join(map(repr, unknown))}; "
+                              f"the scene's objects are {', '.join(map(repr, names))}")
+        pairs = [overrides.get(name, (self.static, self.kinetic)) for name in names]
+        return pairs if any(mu for pair in pairs for mu in pair) else None
 
 
 @dataclass(frozen=True)
@@ -47,6 +95,7 @@ class SceneConfig:
             ``spacing`` and ``resolution``.
         fluid: fluid parameters.
         camera: the observation camera.
+        friction: Coulomb friction of the objects (default: frictionless).
     """
 
     spacing: float = 0.01
@@ -55,6 +104,7 @@ class SceneConfig:
     physics: SPNetConfig = field(default_factory=SPNetConfig)
     fluid: FluidConfig = field(default_factory=FluidConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    friction: FrictionConfig = field(default_factory=FrictionConfig)
 
     def __post_init__(self) -> None:
         require_numbers(self, ("spacing", "resolution"), minimum=0.0, strict=True)
@@ -173,8 +223,9 @@ class Scene(nn.Module, abc.ABC):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.objects: list[SceneObject] = self.build_objects()
+        friction = config.friction.coefficients([obj.name for obj in self.objects])
         self.spnet = SPNet(config.spnet_config(), FluidParams.from_config(config.fluid, dtype=dtype, device=self.device),
-                           sdfs=[obj.sdf for obj in self.objects]).to(device=self.device, dtype=dtype)
+                           sdfs=[obj.sdf for obj in self.objects], friction=friction).to(device=self.device, dtype=dtype)
         self.camera = PinholeCamera(config.camera)
 
     # ---------------------------------------------------------------- scene-specific

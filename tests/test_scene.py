@@ -120,3 +120,62 @@ def test_observation_and_picture(scene) -> None:
     picture = scene.render(state, width=160, height=120)
     assert picture.shape == (120, 160, 3) and picture.dtype == np.uint8
     assert len(np.unique(picture.reshape(-1, 3), axis=0)) > 10
+
+
+def test_friction_config_gives_one_pair_per_object_with_overrides_by_name() -> None:
+    """friction.static/kinetic is every object's default, objects[] overrides by name; the SPNet gets them in order."""
+    from spnets_gym.config import from_dict, to_dict
+    from spnets_gym.scenes.plate import PlateConfig, PlateScene
+
+    data = {"block": [1, 1, 1], "friction": {"static": 0.2, "kinetic": 0.1,
+                                              "objects": [{"name": "bowls", "static": 0.9, "kinetic": 0.7}]}}
+    config = from_dict(PlateConfig, data)
+    assert from_dict(PlateConfig, to_dict(config)) == config
+    scene = PlateScene(config)
+    assert [obj.name for obj in scene.objects] == ["plate", "bowls", "ground"]
+    assert scene.spnet.friction == ((0.2, 0.1), (0.9, 0.7), (0.2, 0.1))
+    assert "friction" in scene.spnet.active_terms
+    frictionless = from_dict(PlateConfig, {"block": [1, 1, 1], "friction": {"static": 0.0, "kinetic": 0.0}})
+    assert PlateScene(frictionless).spnet.friction is None
+    assert "friction" not in PlateScene(frictionless).spnet.active_terms
+
+
+def test_friction_config_errors_name_the_problem(scene) -> None:
+    """An override naming an unknown object, a negative or NaN coefficient and a duplicate name raise ConfigError."""
+    from dataclasses import replace
+
+    from spnets_gym.config import ConfigError, from_dict
+    from spnets_gym.scene import FrictionConfig, ObjectFriction
+
+    bad = replace(scene.config, friction=FrictionConfig(objects=(ObjectFriction("lid", 0.5, 0.5),)))
+    with pytest.raises(ConfigError, match=r"unknown object\(s\) 'lid'; the scene's objects are 'box'"):
+        SlidingBox(bad, dtype=DTYPE)
+    for data, message in (({"static": -0.1}, r"friction: FrictionConfig.static must be a finite number >= 0"),
+                          ({"objects": [{"name": "box", "static": 0.5, "kinetic": -1.0}]},
+                           r"friction.objects\[0\]: ObjectFriction.kinetic must be a finite number >= 0"),
+                          ({"kinetic": float("nan")}, r"friction.kinetic: expected a finite number"),
+                          ({"objects": [{"name": "box", "static": 0.5}]}, r"friction.objects\[0\].*kinetic"),
+                          ({"objects": [{"name": "box", "static": 0.5, "kinetic": 0.1}] * 2},
+                           "names box more than once")):
+        with pytest.raises(ConfigError, match=message):
+            from_dict(SlidingBoxConfig, {"friction": data})
+
+
+def test_friction_makes_a_sliding_box_drag_its_liquid() -> None:
+    """With μ = 1 the liquid resting in a box that starts to move follows it (2.5 of 3.3 cm in 4 steps; 0.2 cm frictionless)."""
+    from dataclasses import replace
+
+    from spnets_gym.scene import FrictionConfig
+
+    shift = {}
+    for mu in (0.0, 1.0):
+        box = SlidingBox(replace(SlidingBoxConfig(), friction=FrictionConfig(static=mu, kinetic=mu)), dtype=DTYPE)
+        state = box.initial_state(1)
+        with torch.no_grad():
+            for _ in range(8):  # settle onto the floor
+                state = box.step(state, torch.zeros(1, 1, dtype=DTYPE))
+            start = state.positions[..., 0].mean()
+            for _ in range(4):
+                state = box.step(state, torch.full((1, 1), 0.5, dtype=DTYPE))
+        shift[mu] = float(state.positions[..., 0].mean() - start)
+    assert shift[1.0] > 3.0 * shift[0.0] > 0  # 2.5 cm vs 0.2 cm of the box's 3.3 cm
