@@ -1,10 +1,11 @@
 #!/usr/bin/env python
 """The plate scene's scripted score: fraction of the liquid in the target bowl after T steps, per bowl 0–7.
 
-One batch of B = 8 (``target_bowl = arange(8)``), ``scene.scripted_control``, no grad, 2 threads.
+One batch of B = 8 (``target_bowl = arange(8)``) per seed, ``scene.scripted_control``, no grad, 2 threads;
+with several seeds the table shows the mean over the seeds and each seed's fraction.
 
     python benchmarks/plate_scripted.py [--config configs/scenes/plate.yaml] [--set key=value ...]
-                                        [--steps 160] [--seed 0] [--json results/plate_scripted.json]
+                                        [--steps 160] [--seeds 0 1 2] [--json results/plate_scripted.json]
 
 ``--set`` overrides config keys (dotted for nested sections, YAML values), e.g.
 ``--set fluid.viscosity=40 physics.viscosity_limit=1.0 bowl_depth=0.05 friction.static=0.5``.
@@ -44,7 +45,7 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=None, help="scene YAML (default: the code defaults)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     parser.add_argument("--steps", type=int, default=160)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="one B = 8 batch per seed (jitter)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--label", default="")
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "plate_scripted.json")
@@ -56,27 +57,34 @@ def main() -> None:
     for assignment in args.set:
         _apply(raw, assignment)
     scene = make_scene("plate", raw)
-    state = scene.initial_state(8, variation={"target_bowl": torch.arange(8)},
-                                generator=torch.Generator().manual_seed(args.seed))
-    started = time.perf_counter()
-    with torch.no_grad():
-        for _ in range(args.steps):
-            state = scene.step(state, scene.scripted_control(state))
-    seconds = time.perf_counter() - started
-    metrics = {k: v.tolist() for k, v in scene.metrics(state).items()}
-    target = metrics["fraction_in_target"]
-    print(f"plate scripted, {args.steps} steps, seed {args.seed}, {state.positions.shape[1]} particles, "
-          f"overrides {args.set or 'none'}")
-    print(f"{'bowl':>4} {'in target':>9} {'on ground':>9} {'on plate':>8}")
+    runs = []
+    for seed in args.seeds:
+        state = scene.initial_state(8, variation={"target_bowl": torch.arange(8)},
+                                    generator=torch.Generator().manual_seed(seed))
+        started = time.perf_counter()
+        with torch.no_grad():
+            for _ in range(args.steps):
+                state = scene.step(state, scene.scripted_control(state))
+        metrics = {k: v.tolist() for k, v in scene.metrics(state).items()}
+        runs.append({"seed": seed, "seconds": time.perf_counter() - started, **{
+            name: metrics[name] for name in ("fraction_in_target", "fraction_on_ground", "fraction_on_plate")}})
+    mean = lambda name, k: sum(run[name][k] for run in runs) / len(runs)  # noqa: E731
+    target = [mean("fraction_in_target", k) for k in range(8)]
+    seconds = sum(run["seconds"] for run in runs)
+    print(f"plate scripted, {args.steps} steps, seeds {args.seeds}, {state.positions.shape[1]} particles, "
+          f"friction {scene.spnet.friction}, overrides {args.set or 'none'}")
+    print(f"{'bowl':>4} {'in target':>9} {'on ground':>9} {'on plate':>8}" + "".join(f" {'seed ' + str(s):>7}" for s in args.seeds))
     for k in range(8):
-        print(f"{k:>4} {target[k]:9.3f} {metrics['fraction_on_ground'][k]:9.3f} {metrics['fraction_on_plate'][k]:8.3f}")
-    mean = sum(target) / len(target)
-    print(f"mean {mean:9.3f}   min {min(target):.3f}   ({seconds:.1f} s, {1000 * seconds / args.steps:.0f} ms/step)")
+        print(f"{k:>4} {target[k]:9.3f} {mean('fraction_on_ground', k):9.3f} {mean('fraction_on_plate', k):8.3f}"
+              + "".join(f" {run['fraction_in_target'][k]:7.2f}" for run in runs))
+    overall = sum(target) / len(target)
+    per_seed = [sum(run["fraction_in_target"]) / 8 for run in runs]
+    print(f"mean {overall:9.3f}   min {min(target):.3f}   per seed {' '.join(f'{m:.3f}' for m in per_seed)}   "
+          f"({seconds:.1f} s, {1000 * seconds / (args.steps * len(runs)):.0f} ms/step)")
     record = {"label": args.label, "config": str(args.config) if args.config else None, "overrides": args.set,
-              "steps": args.steps, "seed": args.seed, "particles": state.positions.shape[1],
-              "fraction_in_target": target, "mean": mean, "min": min(target),
-              "fraction_on_ground": metrics["fraction_on_ground"], "fraction_on_plate": metrics["fraction_on_plate"],
-              "seconds": seconds}
+              "steps": args.steps, "seeds": args.seeds, "particles": state.positions.shape[1],
+              "friction": scene.spnet.friction, "fraction_in_target": target, "mean": overall, "min": min(target),
+              "per_seed_mean": per_seed, "runs": runs}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(record, indent=2))
     print(f"wrote {args.json}")
