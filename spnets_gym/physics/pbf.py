@@ -42,6 +42,19 @@ Terms (units: positions in metres; "density" is the kernel-weighted particle num
   update a convex blend of a particle's and its neighbours' velocities (stable for ``a ≤ 1``). ``None``
   gives the paper's explicit update unchanged.
 
+Smooth variants (``smooth = True``; not in the paper): the step is piecewise — the pressure's
+``max(ρ − ρ₀, 0)``, the neighbour count ``Σ_j I(d_ij < h)`` and its ``max(·, 1)`` in the relaxation, the
+speed, correction and viscosity caps — so autograd gives the gradient of the branch taken, and a finite
+difference over a few mm of control can straddle many kinks. With ``smooth`` each switch becomes a C¹
+function equal to the original away from the switch, for gradient-based control:
+
+* ``max(x, 0)`` → ``x²/(2δ)`` on ``[0, δ]``, ``x − δ/2`` above (δ = 1 % of ρ₀; unchanged at and below rest);
+* the neighbour count → ``Σ_j W_ρ(d_ij) · n₀ / (ρ₀ − W_ρ(0))`` (equal to the hard count on the rest
+  lattice ``n₀``; ``W_ρ`` and its slope vanish at ``h``), and ``max(n, 1)`` → a smooth maximum;
+* the caps ``x · L / max(|x|, L)`` → ``x / (1 + (|x|/L)⁸)^{1/8}`` (≤ 0.05 % below ``x`` for ``|x| ≤ L/2``,
+  8 % below ``L`` at ``|x| = L``);
+* the viscosity blend's ``min(α, a)`` → ``(α⁻⁸ + a⁻⁸)^{−1/8}``.
+
 Solid boundaries (``boundary_density``, on by default; not in the paper): a particle at distance ``s``
 from the nearest object surface lacks the neighbours the solid displaces, so without help PBF packs the
 liquid next to walls until the kernel density reaches ρ₀ (a resting 1k-particle block loses ~40 % of
@@ -109,6 +122,23 @@ __all__ = [
 WATER_DENSITY = 1000.0  # [kg/m³]
 
 
+def _soft_cap(length: Tensor, limit: float) -> Tensor:
+    """The factor ``(1 + (|x|/L)⁸)^{−1/8}`` that softly caps a vector of ``length`` |x| at ``limit`` L."""
+    ratio = length / limit
+    return (1.0 + ratio**8) ** -0.125
+
+
+def _smooth_relu(x: Tensor, width: float) -> Tensor:
+    """C¹ ``max(x, 0)``: 0 below 0, ``x²/(2δ)`` on ``[0, δ]``, ``x − δ/2`` above (δ = ``width``)."""
+    inside = x.clamp(0.0, width)
+    return torch.where(x > width, x - 0.5 * width, inside * inside / (2.0 * width))
+
+
+def _smooth_max_one(x: Tensor, width: float = 0.25) -> Tensor:
+    """C^∞ ``max(x, 1)`` (within ``width/2`` of it): ``(x + 1 + sqrt((x − 1)² + width²)) / 2``."""
+    return 0.5 * (x + 1.0 + torch.sqrt((x - 1.0) ** 2 + width * width))
+
+
 def water_particle_mass(spacing: float) -> float:
     """Mass [kg] of one particle of water at rest ``spacing`` [m] (``1000 kg/m³ × spacing³``)."""
     return WATER_DENSITY * spacing**3
@@ -158,6 +188,8 @@ class SPNetConfig:
         tension_iterations: ``K₀`` passes at which λ_c and λ_s keep the paper's per-pass meaning; their
             corrections scale with ``K₀ / iterations`` so that a step's total does not grow with the
             number of passes (see module docs). ``None`` = the paper's form, per pass.
+        smooth: C¹ versions of the step's switches (pressure onset, neighbour count, caps; see the module
+            docs) for gradient-based control. ``False`` = the piecewise step.
     """
 
     smoothing_radius: float = 0.1
@@ -177,6 +209,7 @@ class SPNetConfig:
     boundary_density: bool = True
     tension_timestep: float | None = 1.0 / 60.0
     tension_iterations: int | None = 3
+    smooth: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -345,6 +378,9 @@ class SPNet(nn.Module):
         lattice = rest_lattice_constants(config.smoothing_radius, config.particle_spacing, config.dim)
         self.rest_density = lattice.rest_density
         self.stiffness = 1.0 / lattice.kappa  # the paper's λ_ω is params.pressure × stiffness
+        # Smooth neighbour count: Σ_j W_ρ(d_ij) scaled to equal the hard count on the rest lattice.
+        self_density = 15.0 / (math.pi * config.smoothing_radius**3)
+        self.count_per_density = lattice.neighbor_count / (lattice.rest_density - self_density)
         reference = config.tension_timestep
         self.tension_scale = 1.0 if reference is None else (config.timestep / reference) ** 2
         if config.tension_iterations is not None and config.iterations > 0:
@@ -492,11 +528,15 @@ class SPNet(nn.Module):
                            with_count: bool) -> tuple[Tensor, Tensor | None]:
         """Density ``(B·N,)`` (self included) and, optionally, the neighbour count, from one pair scatter."""
         h = self.config.smoothing_radius
+        self_term = 15.0 / (math.pi * h**3)
+        if with_count and self.config.smooth:  # the smooth count is the density's pair sum, rescaled
+            pairs = pair_scatter(spiky(distance, h), neighbors, 1.0)
+            return pairs + self_term, pairs * self.count_per_density
         columns = [spiky(distance, h)]
         if with_count:
             columns.append((distance < h).to(distance.dtype))
         sums = pair_scatter(torch.stack(columns, dim=-1), neighbors, 1.0)
-        rho = sums[:, 0] + 15.0 / (math.pi * h**3)
+        rho = sums[:, 0] + self_term
         return rho, (sums[:, 1] if with_count else None)
 
     def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None, rotation: Tensor | None,
@@ -509,7 +549,10 @@ class SPNet(nn.Module):
         velocities = velocities + dt * gravity
         if cfg.max_speed is not None:
             speed = velocities.norm(dim=-1, keepdim=True)
-            velocities = velocities * (cfg.max_speed / speed.clamp_min(cfg.max_speed))
+            if cfg.smooth:
+                velocities = velocities * _soft_cap(speed, cfg.max_speed)
+            else:
+                velocities = velocities * (cfg.max_speed / speed.clamp_min(cfg.max_speed))
         predicted = positions + dt * velocities
         if count == 0 or batch_size == 0:
             return predicted, velocities
@@ -583,7 +626,9 @@ class SPNet(nn.Module):
             rho, neighbor_count = self._density_and_count(distance, neighbors, with_count=relax)
             if wall is not None:
                 rho = rho + self._boundary_density(wall[0])
-            omega = (self.params.pressure * self.stiffness) * torch.relu(rho - self.rest_density)
+            excess = rho - self.rest_density
+            onset = _smooth_relu(excess, 0.01 * self.rest_density) if cfg.smooth else torch.relu(excess)
+            omega = (self.params.pressure * self.stiffness) * onset
             scale = scale + pair_sum(omega, neighbors) * dspiky(distance, h) * inverse_distance
         if "cohesion" in active or "surface_tension" in active:
             w_c = cohesion_kernel(distance, h, cfg.rest_fraction) * inverse_distance
@@ -608,17 +653,24 @@ class SPNet(nn.Module):
                 wall_push = push
         if relax:
             if neighbor_count is None:
-                neighbor_count = pair_scatter((distance < h).to(flat.dtype), neighbors, 1.0)
-            divisor = (neighbor_count / (1.0 + cfg.relaxation)).clamp_min(1.0).unsqueeze(-1)
+                if cfg.smooth:
+                    neighbor_count = pair_scatter(spiky(distance, h), neighbors, 1.0) * self.count_per_density
+                else:
+                    neighbor_count = pair_scatter((distance < h).to(flat.dtype), neighbors, 1.0)
+            relaxed = neighbor_count / (1.0 + cfg.relaxation)
+            divisor = (_smooth_max_one(relaxed) if cfg.smooth else relaxed.clamp_min(1.0)).unsqueeze(-1)
             correction = correction / divisor
             if with_wall_push:
                 wall_push = wall_push / divisor
         if cfg.correction_limit is not None:
             limit = cfg.correction_limit * h
-            length = (correction * correction).sum(dim=-1, keepdim=True).clamp_min(limit * limit).sqrt()
-            correction = correction * (limit / length)
+            if cfg.smooth:
+                factor = _soft_cap((correction * correction).sum(dim=-1, keepdim=True).sqrt(), limit)
+            else:
+                factor = limit / (correction * correction).sum(dim=-1, keepdim=True).clamp_min(limit * limit).sqrt()
+            correction = correction * factor
             if with_wall_push:
-                wall_push = wall_push * (limit / length)
+                wall_push = wall_push * factor
         if with_wall_push:
             return correction, wall_push
         return correction
@@ -633,6 +685,11 @@ class SPNet(nn.Module):
         dv = pair_convolve(velocities, weight, neighbors) - weight_sum.unsqueeze(-1) * velocities
         scale = cfg.timestep * self.params.viscosity / self.rest_density
         if cfg.viscosity_limit is not None:
-            scale = torch.minimum(scale.expand_as(weight_sum), cfg.viscosity_limit / weight_sum.clamp_min(1e-30))
+            cap = cfg.viscosity_limit / weight_sum.clamp_min(1e-30)
+            if cfg.smooth:
+                ratio = scale.expand_as(weight_sum) / cap.clamp_min(1e-30)  # soft min(α, a) = α (1 + (α/a)⁸)^(−1/8)
+                scale = scale * _soft_cap(ratio, 1.0)
+            else:
+                scale = torch.minimum(scale.expand_as(weight_sum), cap)
             scale = scale.unsqueeze(-1)
         return velocities + scale * dv
