@@ -26,7 +26,8 @@ import trimesh
 
 from spnets_gym.physics.sdf import BoxShellSDF
 
-__all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "open_box_sdf"]
+__all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "ladle_profile",
+           "open_box_sdf"]
 
 #: Fewest sections around the axis a solid of revolution may have.
 _MIN_SEGMENTS = 8
@@ -164,7 +165,7 @@ def _mesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
 
 
 def cup(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
-        bottom: float = 0.008, segments: int = 48) -> trimesh.Trimesh:
+        bottom: float = 0.008, foot_chamfer: float = 0.0, segments: int = 48) -> trimesh.Trimesh:
     """Open-top cylindrical cup with a flat floor (a solid of revolution).
 
     Object frame: origin at the centre of the outer bottom, y up (the cup's axis), the cup
@@ -179,6 +180,7 @@ def cup(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
         height: [m] total outer height (floor included), > ``bottom``.
         wall: [m] side-wall thickness, > 0.
         bottom: [m] floor thickness, > 0.
+        foot_chamfer: [m] 45° chamfer of the outer foot (0 = a square foot), below ``min(wall, bottom)``.
         segments: sections around the axis, an integer >= 8.
 
     Returns:
@@ -189,15 +191,18 @@ def cup(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
             ``bottom >= height`` or ``segments`` is too small.
     """
     segments = _segment_count(segments)
-    return _mesh(*_revolve(cup_profile(inner_radius=inner_radius, height=height, wall=wall, bottom=bottom),
-                           _uniform_angles(segments)))
+    profile = cup_profile(inner_radius=inner_radius, height=height, wall=wall, bottom=bottom, foot_chamfer=foot_chamfer)
+    return _mesh(*_revolve(profile, _uniform_angles(segments)))
 
 
 def cup_profile(*, inner_radius: float = 0.04, height: float = 0.1, wall: float = 0.008,
-                bottom: float = 0.008) -> np.ndarray:
+                bottom: float = 0.008, foot_chamfer: float = 0.0) -> np.ndarray:
     """The cup's wall cross-section ``(K, 2)`` in ``(r, y)`` [m]: revolve it for :func:`cup`'s solid.
 
-    Feed it to :class:`spnets_gym.physics.sdf.RevolvedSDF` for the exact signed distance.
+    Feed it to :class:`spnets_gym.physics.sdf.RevolvedSDF` for the exact signed distance. A
+    ``foot_chamfer`` > 0 cuts the outer foot at 45°: a square foot standing on the ground makes a 90°
+    concave corner where the min-SDF collision normal is ill-defined (sliding liquid gets wedged into
+    it); the chamfer's 135° corners are not.
     """
     inner_radius = _positive("inner_radius", inner_radius)
     height = _positive("height", height)
@@ -205,9 +210,13 @@ def cup_profile(*, inner_radius: float = 0.04, height: float = 0.1, wall: float 
     bottom = _positive("bottom", bottom)
     _less_than("wall", wall, "inner_radius", inner_radius)
     _less_than("bottom", bottom, "height", height)
+    chamfer = _non_negative("foot_chamfer", foot_chamfer)
+    if chamfer > 0:
+        _less_than("foot_chamfer", chamfer, "min(wall, bottom) + 1e-12", min(wall, bottom) + 1e-12)
     outer = inner_radius + wall
-    return np.array([(0.0, 0.0), (outer, 0.0), (outer, height), (inner_radius, height),
-                     (inner_radius, bottom), (0.0, bottom)])
+    foot = [(outer, 0.0)] if chamfer == 0 else [(outer - chamfer, 0.0), (outer, chamfer)]
+    return np.array([(0.0, 0.0), *foot, (outer, height), (inner_radius, height), (inner_radius, bottom),
+                     (0.0, bottom)])
 
 
 def bowl(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008,
@@ -482,6 +491,26 @@ def _handle_sections(start: np.ndarray, half_side: float, angle: float, length: 
         side = np.array([0.0, 0.0, half_side])
         sections.append(np.stack([centre - up - side, centre + up - side, centre + up + side, centre - up + side]))
     return sections
+
+
+def ladle_profile(*, bowl_radius: float, wall: float, handle_radius: float, segments: int = 6) -> np.ndarray:
+    """Closed ``(r, y)`` cross-section [m] of :func:`ladle`'s bowl (shell, collar, rim).
+
+    Same construction as the mesh: outer hemisphere from the axis to the equator ``c = bowl_radius + wall``,
+    collar up to the rim ``c + 2 handle_radius``, inner collar and inner hemisphere down to ``(0, wall)``.
+    Each quarter arc is a polyline of ``segments`` chords (6: 15° chords, which sag ≤ 0.35 mm for a 4 cm
+    radius; the SDF's cost grows with the number of edges).
+    """
+    outer = bowl_radius + wall
+    equator, rim = outer, outer + 2.0 * handle_radius
+    phi = np.linspace(0.0, math.pi / 2, segments + 1)
+    profile = [(0.0, 0.0)]
+    profile += [(outer * math.sin(p), equator - outer * math.cos(p)) for p in phi[1:]]
+    profile += [(outer, rim), (bowl_radius, rim), (bowl_radius, equator)]
+    profile += [(bowl_radius * math.sin(p), equator - bowl_radius * math.cos(p)) for p in phi[::-1][1:-1]]
+    profile.append((0.0, wall))
+    return np.array(profile)
+
 
 
 def open_box_sdf(*, inner_size: Sequence[float] = (0.3, 0.15, 0.2), wall: float = 0.01) -> BoxShellSDF:

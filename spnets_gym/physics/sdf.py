@@ -31,6 +31,7 @@ __all__ = [
     "SDF",
     "BoxSDF",
     "BowlRingSDF",
+    "CulledSDF",
     "BoxShellSDF",
     "RevolvedSDF",
     "UnionSDF",
@@ -362,6 +363,35 @@ class BowlRingSDF(SDF):
             index = torch.stack([first, (first + 1) % self.count], dim=-1)  # (..., 2)
         local = points[..., None, :] - centres[index]  # (..., 2, 3)
         return self.bowl(local).amin(dim=-1)
+
+
+class CulledSDF(SDF):
+    """An SDF evaluated exactly only near its bounding sphere; farther away, the distance to that sphere.
+
+    For points more than ``cull_distance`` outside the sphere (centre ``centre``, radius ``radius``, which
+    must contain the solid) the value is the distance to the sphere, a lower bound of the true distance
+    that is itself ≥ ``cull_distance``. Collisions (distance < margin) and boundary density (distance < h)
+    see identical values and gradients wherever they act as long as ``cull_distance`` exceeds both; the
+    expensive exact SDF is evaluated only for the near points.
+    """
+
+    def __init__(self, inner: SDF, centre: tuple[float, float, float], radius: float, cull_distance: float) -> None:
+        super().__init__(inner.dim)
+        if not (radius > 0 and cull_distance > 0):
+            raise ValueError("CulledSDF: radius and cull_distance must be > 0")
+        self.inner = inner
+        self.register_buffer("centre", torch.tensor(centre, dtype=torch.float64))
+        self.radius = float(radius)
+        self.cull_distance = float(cull_distance)
+
+    def forward(self, points: Tensor) -> Tensor:
+        self._check_points(points)
+        centre = self.centre.to(dtype=points.dtype, device=points.device)
+        bound = (points - centre).norm(dim=-1) - self.radius
+        near = bound < self.cull_distance
+        if not bool(near.any()):
+            return bound
+        return bound.masked_scatter(near, self.inner(points[near]))
 
 
 #: Names that moved to :mod:`spnets_gym.physics.grid_sdf` and :mod:`spnets_gym.cache`, still importable from here.

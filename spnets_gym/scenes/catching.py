@@ -6,7 +6,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -213,20 +212,12 @@ class CatchingScene(Scene):
                       bottom=c.source_wall)
         target = dict(inner_radius=c.target_inner_radius, height=c.target_height, wall=c.target_wall,
                       bottom=c.target_wall)
-        # The target cup's outer foot is chamfered (45°, one wall thickness): a square foot standing on the
-        # ground makes a 90° concave corner where the min-SDF collision normal is ill-defined, and liquid
-        # sliding along the ground got wedged 1 mm into the cup's base; the 135° corner of the chamfer does not.
-        target_profile = geometry.cup_profile(**target)
-        outer, chamfer = target_profile[1, 0], c.target_wall
-        target_profile = np.concatenate(
-            [target_profile[:1], [[outer - chamfer, 0.0], [outer, chamfer]], target_profile[2:]])
-        try:
-            target_mesh = geometry._mesh(*geometry._revolve(target_profile, geometry._uniform_angles(48)))
-        except Exception:  # private helpers changed: fall back to the plain cup's picture
-            target_mesh = geometry.cup(**target)
+        # The target cup stands on the ground: its foot is chamfered (see geometry.cup_profile).
+        target = dict(target, foot_chamfer=c.target_wall)
         return [
             SceneObject("source_cup", RevolvedSDF(geometry.cup_profile(**source)), geometry.cup(**source), (200, 120, 60)),
-            SceneObject("target_cup", RevolvedSDF(target_profile), target_mesh, (60, 120, 200)),
+            SceneObject("target_cup", RevolvedSDF(geometry.cup_profile(**target)), geometry.cup(**target),
+                        (60, 120, 200)),
             ground_object(),
         ]
 

@@ -16,12 +16,12 @@ from torch import Tensor
 from spnets_gym import geometry
 from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, SPNetConfig
-from spnets_gym.physics.sdf import SDF, BoxSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.sdf import BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, world_to_local
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
 from spnets_gym.scenes.parts import lattice_count, liquid_lattice
 
-__all__ = ["LadleConfig", "LadleScene", "ladle_profile", "ladle_sdf", "DEFAULT_SCRIPT"]
+__all__ = ["LadleConfig", "LadleScene", "ladle_sdf", "DEFAULT_SCRIPT"]
 
 #: Default ladle script: keyframes ``(step, x [m], bottom_y [m], tilt [deg])``. ``x`` and ``bottom_y`` place
 #: the lowest point of the upright bowl (the ladle frame's origin); the tilt turns the ladle about the
@@ -121,25 +121,6 @@ class LadleConfig(SceneConfig):
 
 
 # ------------------------------------------------------------------------------------------ geometry helpers
-def ladle_profile(*, bowl_radius: float, wall: float, handle_radius: float, segments: int = 6) -> np.ndarray:
-    """Closed ``(r, y)`` cross-section [m] of :func:`spnets_gym.geometry.ladle`'s bowl (shell, collar, rim).
-
-    Same construction as the mesh: outer hemisphere from the axis to the equator ``c = bowl_radius + wall``,
-    collar up to the rim ``c + 2 handle_radius``, inner collar and inner hemisphere down to ``(0, wall)``.
-    Each quarter arc is a polyline of ``segments`` chords (6: 15° chords, which sag ≤ 0.35 mm for a 4 cm
-    radius; the SDF's cost grows with the number of edges).
-    """
-    outer = bowl_radius + wall
-    equator, rim = outer, outer + 2.0 * handle_radius
-    phi = np.linspace(0.0, math.pi / 2, segments + 1)
-    profile = [(0.0, 0.0)]
-    profile += [(outer * math.sin(p), equator - outer * math.cos(p)) for p in phi[1:]]
-    profile += [(outer, rim), (bowl_radius, rim), (bowl_radius, equator)]
-    profile += [(bowl_radius * math.sin(p), equator - bowl_radius * math.cos(p)) for p in phi[::-1][1:-1]]
-    profile.append((0.0, wall))
-    return np.array(profile)
-
-
 def ladle_sdf(*, bowl_radius: float, wall: float, handle_radius: float, handle_length: float,
               handle_angle: float, cull_distance: float = 0.05) -> UnionSDF:
     """Physics SDF of the ladle in its frame: the revolved bowl plus two boxes for the handle.
@@ -166,42 +147,13 @@ def ladle_sdf(*, bowl_radius: float, wall: float, handle_radius: float, handle_l
     rim = outer + 2.0 * handle_radius
     bowl_centre = (0.0, 0.5 * rim, 0.0)
     bowl_bound = math.hypot(outer, 0.5 * rim)  # the bowl lies inside this sphere about bowl_centre
-    bowl = CulledSDF(RevolvedSDF(ladle_profile(bowl_radius=bowl_radius, wall=wall, handle_radius=handle_radius)),
+    bowl = CulledSDF(RevolvedSDF(geometry.ladle_profile(bowl_radius=bowl_radius, wall=wall, handle_radius=handle_radius)),
                      bowl_centre, bowl_bound, cull_distance)
     parts: list[SDF] = [bowl, root, tilted]
     translations = [(0.0, 0.0, 0.0), (0.5 * (root_start + root_end), axis_y, 0.0),
                     (float(tilted_centre[0]), float(tilted_centre[1]), 0.0)]
     rotations = [(1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (math.cos(half), 0.0, 0.0, math.sin(half))]
     return UnionSDF(parts, translations=translations, rotations=rotations)
-
-
-class CulledSDF(SDF):
-    """An SDF evaluated exactly only near its bounding sphere; farther away, the distance to that sphere.
-
-    For points more than ``cull_distance`` outside the sphere (centre ``centre``, radius ``radius``, which
-    must contain the solid) the value is the distance to the sphere, a lower bound of the true distance
-    that is itself ≥ ``cull_distance``. Collisions (distance < margin) and boundary density (distance < h)
-    see identical values and gradients wherever they act as long as ``cull_distance`` exceeds both; the
-    expensive exact SDF is evaluated only for the near points.
-    """
-
-    def __init__(self, inner: SDF, centre: tuple[float, float, float], radius: float, cull_distance: float) -> None:
-        super().__init__(inner.dim)
-        if not (radius > 0 and cull_distance > 0):
-            raise ValueError("CulledSDF: radius and cull_distance must be > 0")
-        self.inner = inner
-        self.register_buffer("centre", torch.tensor(centre, dtype=torch.float64))
-        self.radius = float(radius)
-        self.cull_distance = float(cull_distance)
-
-    def forward(self, points: Tensor) -> Tensor:
-        self._check_points(points)
-        centre = self.centre.to(dtype=points.dtype, device=points.device)
-        bound = (points - centre).norm(dim=-1) - self.radius
-        near = bound < self.cull_distance
-        if not bool(near.any()):
-            return bound
-        return bound.masked_scatter(near, self.inner(points[near]))
 
 
 def _ease(u: float) -> float:

@@ -13,7 +13,8 @@ from spnets_gym.config import ConfigError
 from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import local_to_world
 from spnets_gym.scenes import load_scene_config, make_scene
-from spnets_gym.scenes.ladle import LadleConfig, LadleScene, ladle_profile
+from spnets_gym.geometry import ladle_profile
+from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "scenes" / "ladle.yaml"
 
