@@ -79,8 +79,11 @@ class FallingBlockConfig:
 def block_positions(counts: tuple[int, ...], spacing: float, origin: tuple[float, ...], *,
                     dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> torch.Tensor:
     """Particle centres of a lattice block, ``(1, prod(counts), D)`` [m]; cells of edge ``spacing`` from ``origin``."""
-    axes = [torch.arange(n, dtype=dtype, device=device) * spacing + (o + spacing / 2) for n, o in zip(counts, origin)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(1, -1, len(counts))
+    from spnets_gym.scenes.parts import liquid_lattice  # the scenes' one lattice filler
+
+    points = liquid_lattice([o + spacing / 2 for o in origin], counts, spacing, min_particles=0,
+                            max_particles=math.prod(counts), what="the falling block")
+    return points.to(dtype=dtype, device=device).unsqueeze(0)
 
 
 def run_falling_block(config: FallingBlockConfig, out: str | Path | RunDir, *, device: str = "cpu",

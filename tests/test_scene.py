@@ -125,7 +125,7 @@ def test_friction_config_gives_one_pair_per_object_with_overrides_by_name() -> N
     from spnets_gym.config import from_dict, to_dict
     from spnets_gym.scenes.plate import PlateConfig, PlateScene
 
-    data = {"block": [1, 1, 1], "friction": {"static": 0.2, "kinetic": 0.1,
+    data = {"block": [1, 1, 1], "min_particles": 1, "friction": {"static": 0.2, "kinetic": 0.1,
                                               "objects": [{"name": "bowls", "static": 0.9, "kinetic": 0.7}]}}
     config = from_dict(PlateConfig, data)
     assert from_dict(PlateConfig, to_dict(config)) == config
@@ -133,7 +133,7 @@ def test_friction_config_gives_one_pair_per_object_with_overrides_by_name() -> N
     assert [obj.name for obj in scene.objects] == ["plate", "bowls", "ground"]
     assert scene.spnet.friction == ((0.2, 0.1), (0.9, 0.7), (0.2, 0.1))
     assert "friction" in scene.spnet.active_terms
-    frictionless = from_dict(PlateConfig, {"block": [1, 1, 1], "friction": {"static": 0.0, "kinetic": 0.0}})
+    frictionless = from_dict(PlateConfig, {"block": [1, 1, 1], "min_particles": 1, "friction": {"static": 0.0, "kinetic": 0.0}})
     assert PlateScene(frictionless).spnet.friction is None
     assert "friction" not in PlateScene(frictionless).spnet.active_terms
 
