@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import torch
 from torch import Tensor
@@ -59,6 +59,8 @@ class PouringConfig(SceneConfig):
         switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
         rotation_weight: [1/rad²·m] weight ``λ_θ`` of the rotation regulariser ``λ_θ θ²`` after the switch
             (the paper's form is 1).
+        loss: ``"in_cup"`` (default): the lip term averages over the liquid still in the cup;
+            ``"paper"``: over all the liquid (see the scene's docs).
         settle_speed: [m/s] liquid outside the cup counts as settled below this speed.
         upright_angle: [rad] the cup counts as upright when its tilt is below this.
         scripted_rate: [rad/s] tilt rate of the scripted controller (≤ the 1.5 rad/s limit).
@@ -85,6 +87,7 @@ class PouringConfig(SceneConfig):
     target_grams_max: float = 275.0
     switch_grams: float = 5.0
     rotation_weight: float = 1.0
+    loss: Literal["in_cup", "paper"] = "in_cup"
     settle_speed: float = 0.15
     upright_angle: float = 0.1
     scripted_rate: float = 0.6
@@ -149,6 +152,12 @@ class PouringScene(Scene):
     (a piecewise-constant function of the controls, so gradients stay finite and exact), and
 
         ``l = (1 − w) · mean_i |p_i − p_lip| + w · λ_θ θ²``  (``λ_θ`` = ``rotation_weight``, 1 in the paper)
+
+    where the mean runs over the particles still in the cup (``loss = "in_cup"``, the default; membership
+    detached) or over all of them (``loss = "paper"``, the paper's "all the liquid particles"). With the
+    paper's form the liquid already in the bowl keeps pulling the lip towards the bowl: a planner stops
+    tilting once that pull balances the pull of the liquid still in the cup, short of the target (89 g of
+    a 100 g target in a first MPC run, the episode then settled), and nothing poured needs a pull.
 
     where ``p_lip`` is the point of the cup's inner rim nearest the bowl (world frame, follows the cup).
     Before the target has left the cup the loss pulls the liquid toward the lip (tilting the cup);
@@ -275,13 +284,16 @@ class PouringScene(Scene):
         return state.translation[:, 0] + rotation @ lip
 
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
-        """``(1 − w)·mean_i |p_i − p_lip| + w·θ²`` with the detached switch ``w`` (see the class docs); ``(B,)``."""
+        """``(1 − w)·mean_i |p_i − p_lip| + w·λ_θ θ²`` with the detached switch ``w`` (see the class docs); ``(B,)``."""
         with torch.no_grad():
             in_cup, _ = self._regions(state)
             left = self._grams(~in_cup)
             weight = torch.sigmoid((left - state.variation["target_grams"]) / self.config.switch_grams)
+            counted = torch.ones_like(in_cup) if self.config.loss == "paper" else in_cup
+            counted = counted.to(state.positions.dtype)
         offset = state.positions - self.lip_point(state)[:, None]
-        distance = (offset * offset).sum(-1).clamp_min(1e-18).sqrt().mean(dim=1)
+        distance = (offset * offset).sum(-1).clamp_min(1e-18).sqrt()
+        distance = (counted * distance).sum(dim=1) / counted.sum(dim=1).clamp_min(1.0)
         angle = state.controlled[:, 0]
         return (1.0 - weight) * distance + weight * self.config.rotation_weight * angle * angle
 

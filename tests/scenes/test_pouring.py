@@ -135,10 +135,15 @@ def test_variation_is_used_validated_and_batches_like_single_runs() -> None:
     in_cup, _ = scene._regions(emptied)  # the cup is tilted by 0.5 rad: count what it still holds
     left = (~in_cup).sum(dim=1).double() * scene.particle_mass * 1000.0
     assert bool((left >= 144.0).all()) and bool((left <= 170.0).all()), left
-    distance = (emptied.positions - scene.lip_point(emptied)[:, None]).norm(dim=-1).mean(dim=1)
+    # The lip term averages over the liquid still in the cup (the default) or over all of it (the paper's).
+    to_lip = (emptied.positions - scene.lip_point(emptied)[:, None]).norm(dim=-1)
+    distance = (to_lip * in_cup).sum(dim=1) / in_cup.sum(dim=1)
     weight = torch.sigmoid((left - torch.tensor(targets, dtype=torch.float64)) / scene.config.switch_grams)
     expected = (1 - weight) * distance + weight * 0.25
     assert torch.allclose(loss, expected, rtol=1e-12, atol=0)
+    paper = make_scene("pouring", config={**SMALL, "loss": "paper"}, dtype=torch.float64)
+    expected_paper = (1 - weight) * to_lip.mean(dim=1) + weight * 0.25
+    assert torch.allclose(paper.loss(emptied, torch.zeros(2, 1, dtype=torch.float64)), expected_paper, rtol=1e-12, atol=0)
     assert float(weight[0]) > 0.999 and float(weight[1]) < 0.01  # 144–170 g left: past 80 g, short of 200 g
 
 
