@@ -164,7 +164,7 @@ class PouringScene(Scene):
     after, it is the rotation regulariser that turns the cup upright.
 
     **Metrics** [g]: ``grams_poured`` (in the bowl's cavity, up to one spacing above the rim plane),
-    ``grams_in_cup`` (in the cup's cavity), ``grams_spilled`` (everything else: on the ground, on the
+    ``grams_in_cup`` (in the cup's cavity, up to two spacings above its rim plane), ``grams_spilled`` (everything else: on the ground, on the
     objects' outsides, lost beyond the world bounds — and, until it lands, liquid in flight),
     ``target_grams``, ``pour_error_grams = |grams_poured − target_grams|``, and ``fraction_lost``.
 
@@ -271,7 +271,11 @@ class PouringScene(Scene):
         local = world_to_local(state.positions, state.translation[:, :2], state.rotation[:, :2])  # (B, 2, N, 3)
         cup, bowl = local[:, 0], local[:, 1]
         cup_r2 = cup[..., 0] ** 2 + cup[..., 2] ** 2
-        in_cup = (cup_r2 < cfg.cup_inner_radius**2) & (cup[..., 1] > cfg.cup_floor - 1e-6) & (cup[..., 1] < cfg.cup_height)
+        # Up to two spacings above the rim plane still counts as in the cup: in a tilted cup the liquid bulges
+        # over the rim plane before it flows out (and falls back when the cup turns back); counting it as
+        # poured would switch the loss to "turn back" early.
+        top = cfg.cup_height + 2.0 * cfg.particle_spacing
+        in_cup = (cup_r2 < cfg.cup_inner_radius**2) & (cup[..., 1] > cfg.cup_floor - 1e-6) & (cup[..., 1] < top)
         rho, centre = self._bowl_sphere
         bowl_d2 = bowl[..., 0] ** 2 + (bowl[..., 1] - centre) ** 2 + bowl[..., 2] ** 2
         in_bowl = (bowl_d2 < rho**2) & (bowl[..., 1] < self._bowl_top + cfg.particle_spacing)
