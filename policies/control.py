@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 import torch
 
@@ -82,8 +82,12 @@ def make_policy(name: str, scene: Any, config: ControlConfig) -> Policy:
 
 
 def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, device: str = "cpu",
-                progress: bool = True) -> dict[str, Any]:
-    """Evaluate ``policy_name`` as ``config`` says and write the run folder ``out``; returns the summary."""
+                progress: bool = True, make: Callable[[Any], Policy] | None = None) -> dict[str, Any]:
+    """Evaluate ``policy_name`` as ``config`` says and write the run folder ``out``; returns the summary.
+
+    ``make``: builds the policy from the env task instead of :func:`make_policy` (a trained policy read from
+    a training run: ``train.py evaluate --run``).
+    """
     from spnets_gym.runs import as_run_dir
 
     evaluation = config.evaluation
@@ -99,7 +103,7 @@ def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, dev
     summary: dict[str, Any] = {"policy": policy_name, "scene": scene.name, "sets": {}}
     with as_run_dir(out, config={"policy": policy_name, **_plain(config)}) as run:
         for name in evaluation.sets:
-            policy = make_policy(policy_name, scene, config)
+            policy = make(task) if make is not None else make_policy(policy_name, scene, config)
             variations = paper_variations(scene.name, quick=evaluation.quick, clockwise=name == "clockwise")
             label = f"{scene.name}_{name}"
             run.logger.info("evaluating %s on %s (%d variations, %s steps)", policy_name, label, len(variations),

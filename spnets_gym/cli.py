@@ -4,7 +4,8 @@ Sub-commands (each writes a run folder, :class:`spnets_gym.runs.RunDir`, at ``--
     simulate   the quick-start job: a block of liquid falling into a box (picture, video, metrics)
     identify   learn fluid parameters from ground-truth sequences (paper §5.1; plot, table, metrics)
     preview    a scene under its scripted controller (video, metrics); also ``python -m spnets_gym.preview``
-    evaluate   a policy (gradient MPC, scripted, zero) on a scene's paper variation set (tables, plots, videos)
+    evaluate   a policy (gradient MPC, scripted, zero, or a trained run's: --run) on a scene's paper variation set
+    train      train a policy: apg (analytic policy gradients), ppo or sac (Stable-Baselines3); run folder, curve, report
 
 Exit status:
     0  the job ran (and passed its own check);
@@ -151,6 +152,8 @@ def _preview(args: argparse.Namespace) -> Job:
 # ----------------------------------------------------------------------------------------------- evaluate
 def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", default="mpc", help="mpc (gradient MPC), scripted or zero")
+    parser.add_argument("--run", type=Path, default=None,
+                        help="a training run folder (train.py train ...): evaluate its trained policy on its scene")
     parser.add_argument("--config", type=Path, default=None,
                         help="YAML file with ControlConfig fields, e.g. configs/control/pouring.yaml")
     parser.add_argument("--scene", default=None, help="the scene (overrides the config's env.scene)")
@@ -186,10 +189,21 @@ def _evaluate(args: argparse.Namespace) -> Job:
     from spnets_gym.config import from_dict, merge, read_yaml
     from spnets_gym.policies.control import POLICIES, ControlConfig, run_control
 
-    if args.policy not in POLICIES:
+    make = None
+    if args.run is not None:  # a trained run: its env, its evaluation settings, its checkpoint
+        from spnets_gym.policies.training import load_run_policy, read_run_config
+
+        if args.config is not None:
+            raise ValueError("--run reads the run's config.yaml; change it with --set, not --config")
+        args.policy, trained = read_run_config(args.run)
+        config = ControlConfig(env=trained.env, evaluation=trained.evaluation)
+        run_path = args.run
+        make = lambda task: load_run_policy(run_path, task, device=device)  # noqa: E731
+    elif args.policy not in POLICIES:
         raise ValueError(f"--policy {args.policy!r} is not one of {list(POLICIES)}")
-    data = read_yaml(args.config) if args.config else {}
-    config = from_dict(ControlConfig, data)
+    else:
+        data = read_yaml(args.config) if args.config else {}
+        config = from_dict(ControlConfig, data)
     overrides = parse_set_options(args.overrides)
     if args.scene is not None:
         overrides.setdefault("env", {})["scene"] = args.scene
@@ -202,13 +216,73 @@ def _evaluate(args: argparse.Namespace) -> Job:
     config.env.scene_config()  # a bad preset or override is a usage error, found before the job starts
     device = _check_device(args.device)
     out = args.out if args.out is not None else Path("runs/evaluate") / f"{config.env.scene}_{args.policy}"
+    if args.run is not None and args.out is None:
+        out = args.run / "evaluate"
 
     def job() -> int:
-        summary = run_control(config, args.policy, out, device=device, progress=not args.no_progress)
+        summary = run_control(config, args.policy, out, device=device, progress=not args.no_progress, make=make)
         headline = {name: {k: v for k, v in s.items() if not isinstance(v, dict)} for name, s in summary["sets"].items()}
         print(json.dumps(headline, indent=2))
         print(f"wrote {out}/: " + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in summary["sets"])
               + ", metrics.csv, summary.json")
+        return 0
+
+    return job
+
+
+# -------------------------------------------------------------------------------------------------- train
+def _train_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("algorithm", help="apg (analytic policy gradients), ppo or sac (Stable-Baselines3)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML trainer config (sections env, algorithm, run, evaluation), "
+                             "e.g. configs/train/catching_apg.yaml (default: built-in defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set algorithm.iterations=3 (YAML value syntax; repeatable)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default: runs/<scene>__<algo>__<seed>__<time>, or runs/<run.name>)")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on with the run at --out from its last checkpoint (its config.yaml, plus --set)")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def _train(args: argparse.Namespace) -> Job:
+    from spnets_gym.config import read_yaml, to_dict
+    from spnets_gym.policies.training import read_run_config, resolve_train_config, run_training, train_config_class
+
+    train_config_class(args.algorithm)  # an unknown algorithm is a usage error
+    overrides = parse_set_options(args.overrides)
+    if args.resume:
+        if args.out is None:
+            raise ValueError("--resume needs --out (the run folder to go on with)")
+        if args.config is not None:
+            raise ValueError("--resume reads the run's config.yaml; change it with --set, not --config")
+        algorithm, saved = read_run_config(args.out)
+        if algorithm != args.algorithm:
+            raise ValueError(f"--resume: the run at {args.out} was trained with {algorithm!r}, not {args.algorithm!r}")
+        data = {k: v for k, v in to_dict(saved).items()}
+    else:
+        data = read_yaml(args.config) if args.config else {}
+    config = resolve_train_config(args.algorithm, data, overrides)
+    device = _check_device(args.device)
+    out = args.out
+    if out is None:
+        from spnets_gym.runs import run_name
+
+        seed = getattr(config.algorithm, "seed", 0)
+        out = Path("runs") / (config.run.name or run_name(config.env.scene, args.algorithm, seed))
+
+    def job() -> int:
+        try:
+            summary = run_training(args.algorithm, config, out, resume=args.resume, device=device,
+                                   progress=not args.no_progress)
+        except KeyboardInterrupt:
+            print(f"interrupted: the last checkpoint and the metrics are kept in {out}", file=sys.stderr)
+            return 130
+        headline = {name: {k: v for k, v in s.items() if not isinstance(v, dict)} for name, s in summary["sets"].items()}
+        print(json.dumps({"trainer": args.algorithm, "last": summary["last"], "evaluation": headline}, indent=2))
+        print(f"wrote {out}/: config.yaml, metrics.csv, learning_curve.png, checkpoints/, "
+              + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in summary["sets"]))
         return 0
 
     return job
@@ -221,6 +295,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
     "preview": ("run a scene's scripted controller; write a video and its metrics", _preview_arguments, _preview),
     "evaluate": ("evaluate a policy on a scene's paper variation set (paper 5.2, appendix D.2)",
                  _evaluate_arguments, _evaluate),
+    "train": ("train a policy: apg (analytic policy gradients, paper 5.3), ppo or sac (Stable-Baselines3)",
+              _train_arguments, _train),
 }
 
 

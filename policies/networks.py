@@ -1,0 +1,214 @@
+"""Policy networks (paper appendix D.3) and :class:`NetworkPolicy`, which runs one on the envs' observations.
+
+Two networks map an observation batch to actions ``(B, C)`` in ``(-1, 1)`` (a final ``tanh``):
+
+- :class:`CNNPolicyNet`, the paper's policy on the ``160 × 120`` camera image: one convolution (10 kernels
+  3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear ``C`` → tanh. It takes the env's ``uint8``
+  labels ``(B, H, W, 1)`` (0 / 255) or a float image ``(B, H, W)`` in ``[0, 1]`` (the differentiable soft
+  image :meth:`~spnets_gym.scenes.base.Scene.soft_observe` that the analytic-gradient trainer feeds).
+- :class:`MLPPolicyNet` on the ``obs_mode="state"`` vector ``(B, D)``.
+
+:func:`build_network` picks one from a :class:`NetworkConfig` and the observation mode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from spnets_gym.policies.base import Policy
+from spnets_gym.scenes.base import SceneState
+
+__all__ = ["NetworkConfig", "CNNPolicyNet", "MLPPolicyNet", "build_network", "image_tensor", "NetworkPolicy"]
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The policy network.
+
+    Attributes:
+        kind: ``"cnn"`` (images), ``"mlp"`` (state vectors) or ``"auto"`` (cnn for ``obs_mode="pixels"``, mlp
+            for ``"state"``).
+        conv_channels: kernels of the convolution (paper: 10).
+        conv_kernel: kernel size [px] (paper: 3).
+        conv_stride: stride [px] (paper: 2).
+        cnn_hidden: units of the hidden linear layer of the CNN (paper: 100).
+        mlp_hidden: hidden layer widths of the MLP.
+        init_scale: gain of the last layer's initial weights (small: the policy starts near zero action).
+    """
+
+    kind: Literal["auto", "cnn", "mlp"] = "auto"
+    conv_channels: int = 10
+    conv_kernel: int = 3
+    conv_stride: int = 2
+    cnn_hidden: int = 100
+    mlp_hidden: tuple[int, ...] = (64, 64)
+    init_scale: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("conv_channels", "conv_kernel", "conv_stride", "cnn_hidden"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"NetworkConfig.{name} must be an integer >= 1, got {value!r}")
+        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.mlp_hidden):
+            raise ValueError(f"NetworkConfig.mlp_hidden must be integers >= 1, got {self.mlp_hidden!r}")
+        if not (isinstance(self.init_scale, (int, float)) and self.init_scale > 0):
+            raise ValueError(f"NetworkConfig.init_scale must be a number > 0, got {self.init_scale!r}")
+
+
+def image_tensor(image: Any, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> Tensor:
+    """A float image batch ``(B, H, W)`` in ``[0, 1]`` from the env's labels or a float image.
+
+    Args:
+        image: ``uint8`` labels ``(B, H, W, 1)`` or ``(B, H, W)`` with 0 / 255 (NumPy or torch), or a float
+            image ``(B, H, W)`` (or ``(B, H, W, 1)``) already in ``[0, 1]`` (kept as is, autograd included).
+
+    Raises:
+        ValueError: not 3-D or 4-D with one channel.
+    """
+    tensor = torch.as_tensor(image, device=device)
+    if tensor.dim() == 4:
+        if tensor.shape[-1] != 1:
+            raise ValueError(f"image batch must be (B, H, W) or (B, H, W, 1), got {tuple(tensor.shape)}")
+        tensor = tensor[..., 0]
+    if tensor.dim() != 3:
+        raise ValueError(f"image batch must be (B, H, W) or (B, H, W, 1), got {tuple(tensor.shape)}")
+    if tensor.dtype == torch.uint8:
+        return tensor.to(dtype) / 255.0
+    return tensor.to(dtype)
+
+
+class CNNPolicyNet(nn.Module):
+    """The paper's image policy: conv(10, 3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear C → tanh.
+
+    Args:
+        action_dim: ``C``, the action size.
+        height: image height ``H`` [px] (the camera's; paper 120).
+        width: image width ``W`` [px] (paper 160).
+        config: layer sizes (:class:`NetworkConfig`).
+
+    Shapes: input ``(B, H, W)`` float in ``[0, 1]`` or ``(B, H, W, 1)`` uint8 0/255 → conv features
+    ``(B, 10, H', W')`` with ``H' = ⌊(H − 3) / 2⌋ + 1`` (59 for 120) and ``W' = ⌊(W − 3) / 2⌋ + 1`` (79 for
+    160) → ``(B, 100)`` → actions ``(B, C)`` in ``(-1, 1)``.
+    """
+
+    def __init__(self, action_dim: int, *, height: int = 120, width: int = 160,
+                 config: NetworkConfig | None = None) -> None:
+        super().__init__()
+        config = config if config is not None else NetworkConfig(kind="cnn")
+        self.action_dim, self.height, self.width = int(action_dim), int(height), int(width)
+        k, s = config.conv_kernel, config.conv_stride
+        if height < k or width < k:
+            raise ValueError(f"image {width} × {height} px is smaller than the {k} × {k} kernel")
+        self.conv = nn.Conv2d(1, config.conv_channels, kernel_size=k, stride=s)
+        self.feature_shape = (config.conv_channels, (height - k) // s + 1, (width - k) // s + 1)
+        features = int(np.prod(self.feature_shape))
+        self.hidden = nn.Linear(features, config.cnn_hidden)
+        self.out = nn.Linear(config.cnn_hidden, self.action_dim)
+        _small_last_layer(self.out, config.init_scale)
+
+    def forward(self, image: Tensor) -> Tensor:
+        """Actions ``(B, C)`` in ``(-1, 1)`` from an image batch (see the class docstring for the shapes)."""
+        x = image_tensor(image, dtype=self.conv.weight.dtype, device=self.conv.weight.device)
+        if tuple(x.shape[1:]) != (self.height, self.width):
+            raise ValueError(f"CNNPolicyNet expects images (B, {self.height}, {self.width}), got {tuple(x.shape)}")
+        x = torch.relu(self.conv(x[:, None]))
+        x = torch.relu(self.hidden(x.flatten(1)))
+        return torch.tanh(self.out(x))
+
+
+class MLPPolicyNet(nn.Module):
+    """A state-vector policy: ``(B, D)`` → [linear → tanh] × len(hidden) → linear C → tanh → ``(B, C)`` in ``(-1, 1)``.
+
+    Args:
+        observation_dim: ``D``, the state vector's size.
+        action_dim: ``C``.
+        config: hidden widths (:class:`NetworkConfig`).
+    """
+
+    def __init__(self, observation_dim: int, action_dim: int, *, config: NetworkConfig | None = None) -> None:
+        super().__init__()
+        config = config if config is not None else NetworkConfig(kind="mlp")
+        self.observation_dim, self.action_dim = int(observation_dim), int(action_dim)
+        layers: list[nn.Module] = []
+        width = self.observation_dim
+        for hidden in config.mlp_hidden:
+            layers += [nn.Linear(width, hidden), nn.Tanh()]
+            width = hidden
+        self.body = nn.Sequential(*layers)
+        self.out = nn.Linear(width, self.action_dim)
+        _small_last_layer(self.out, config.init_scale)
+
+    def forward(self, observation: Tensor) -> Tensor:
+        """Actions ``(B, C)`` in ``(-1, 1)`` from state vectors ``(B, D)``."""
+        x = torch.as_tensor(observation, dtype=self.out.weight.dtype, device=self.out.weight.device)
+        if x.dim() != 2 or x.shape[1] != self.observation_dim:
+            raise ValueError(f"MLPPolicyNet expects (B, {self.observation_dim}), got {tuple(x.shape)}")
+        return torch.tanh(self.out(self.body(x)))
+
+
+def _small_last_layer(layer: nn.Linear, scale: float) -> None:
+    # Brax and SB3 start policies near the zero action: large initial outputs saturate tanh (zero gradient).
+    nn.init.orthogonal_(layer.weight, gain=scale)
+    nn.init.zeros_(layer.bias)
+
+
+def build_network(config: NetworkConfig, obs_mode: str, *, action_dim: int, observation_dim: int | None = None,
+                  image_size: tuple[int, int] | None = None) -> nn.Module:
+    """The network of ``config`` for an env of observation mode ``obs_mode``.
+
+    Args:
+        config: the network settings (``kind="auto"``: CNN for pixels, MLP for state).
+        obs_mode: ``"pixels"`` or ``"state"`` (``"dict"`` is not supported by these networks).
+        action_dim: ``C``.
+        observation_dim: ``D`` (MLP).
+        image_size: ``(width, height)`` [px] (CNN).
+    """
+    kind = config.kind
+    if kind == "auto":
+        if obs_mode not in ("pixels", "state"):
+            raise ValueError(f"network kind 'auto' needs obs_mode 'pixels' or 'state', got {obs_mode!r}")
+        kind = "cnn" if obs_mode == "pixels" else "mlp"
+    if kind == "cnn":
+        if obs_mode != "pixels":
+            raise ValueError(f"a CNN policy needs obs_mode 'pixels', got {obs_mode!r}")
+        width, height = image_size if image_size is not None else (160, 120)
+        return CNNPolicyNet(action_dim, height=height, width=width, config=config)
+    if obs_mode != "state":
+        raise ValueError(f"an MLP policy needs obs_mode 'state', got {obs_mode!r}")
+    if observation_dim is None:
+        raise ValueError("an MLP policy needs observation_dim")
+    return MLPPolicyNet(observation_dim, action_dim, config=config)
+
+
+class NetworkPolicy(Policy):
+    """A policy network as a :class:`~spnets_gym.policies.base.Policy` over the envs' observations.
+
+    :meth:`act` converts what the env (or :func:`~spnets_gym.policies.evaluate.evaluate`) gives — NumPy
+    ``uint8`` labels ``(B, H, W, 1)`` or ``float32`` state vectors ``(B, D)`` — into tensors on the
+    network's device and returns actions ``(B, C)`` float32 in ``[-1, 1]`` (no gradient).
+
+    Args:
+        network: a :class:`CNNPolicyNet` or :class:`MLPPolicyNet` (or any module with that contract).
+        name: the policy's name in tables.
+    """
+
+    def __init__(self, network: nn.Module, *, name: str = "network") -> None:
+        self.network = network
+        self.name = name
+
+    def act(self, observation: Any, state: SceneState) -> np.ndarray:
+        with torch.no_grad():
+            actions = self.network(self.observation_tensor(observation))
+        return actions.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32)
+
+    def observation_tensor(self, observation: Any) -> Tensor:
+        """The network's input tensor from an env observation batch."""
+        parameter = next(self.network.parameters())
+        if isinstance(self.network, CNNPolicyNet):
+            return image_tensor(observation, dtype=parameter.dtype, device=parameter.device)
+        return torch.as_tensor(np.asarray(observation), dtype=parameter.dtype, device=parameter.device)
