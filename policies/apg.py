@@ -280,10 +280,10 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
                    "train/skipped_total": skipped_total, "time/iteration_s": time.perf_counter() - began}
             run.log_metrics(row)
+            done = iteration  # parameters and row of this iteration are complete: an interrupt keeps them
             if on_iteration is not None:
                 on_iteration(row)
             bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
-            done = iteration
             if (iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations:
                 save(iteration)
     except KeyboardInterrupt:

@@ -203,3 +203,64 @@ def test_evaluate_usage_errors_exit_2(tmp_path: Path) -> None:
                                  *extra], capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert result.returncode == 2 and needle in result.stderr, (extra, result.stderr)
     assert not (tmp_path / "x").exists()
+
+
+TINY_POURING = ["--set", "env.scene=pouring", "--set", "env.preset=null", "--set", "env.obs_mode=state",
+                "--set", "env.overrides={spacing: 0.02, target_grams_max: 200.0, episode_steps: 8}",
+                "--set", "evaluation.quick=true", "--set", "evaluation.quick_steps=3"]
+
+
+def _train(algorithm: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), "train", algorithm, "--out", str(out), "--no-progress",
+                           *TINY_POURING, *extra], capture_output=True, text=True, timeout=600, cwd=ROOT)
+
+
+def test_train_apg_writes_its_run_and_evaluate_run_reads_it(tmp_path: Path) -> None:
+    """``train.py train apg`` writes config, metrics, checkpoint, learning curve, evaluation table and video;
+    ``train.py evaluate --run`` rebuilds the trained network from the run and evaluates it on the run's scene."""
+    out = tmp_path / "apg"
+    result = _train("apg", out, "--set", "algorithm.iterations=2", "--set", "algorithm.batch_size=1",
+                    "--set", "algorithm.horizon=2", "--set", "algorithm.start.max_advance=2")
+    assert result.returncode == 0, result.stderr
+    for name in ("config.yaml", "metrics.csv", "metrics.jsonl", "checkpoints/latest.pt", "learning_curve.png",
+                 "pouring_paper.md", "pouring_paper.mp4", "eval.csv", "summary.json", "log.txt"):
+        assert (out / name).is_file(), name
+    assert (out / "config.yaml").read_text().startswith("trainer: apg")
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
+    evaluated = subprocess.run([sys.executable, str(ROOT / "train.py"), "evaluate", "--run", str(out), "--quick",
+                                "--no-progress", "--set", "evaluation.quick_steps=2", "--set", "evaluation.video=false"],
+                               capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert evaluated.returncode == 0, evaluated.stderr
+    summary = json.loads((out / "evaluate" / "summary.json").read_text())
+    assert summary["policy"] == "apg" and summary["scene"] == "pouring" and summary["sets"]["paper"]["episodes"] == 2
+
+
+@pytest.mark.parametrize("algorithm, extra", [
+    ("ppo", ["--set", "algorithm.n_steps=4", "--set", "algorithm.batch_size=8", "--set", "algorithm.n_epochs=1"]),
+    ("sac", ["--set", "algorithm.learning_starts=4", "--set", "algorithm.batch_size=8", "--set", "algorithm.log_every=8",
+             "--set", "algorithm.buffer_size=64"]),
+])
+def test_train_sb3_writes_its_run(tmp_path: Path, algorithm: str, extra: list[str]) -> None:
+    """``train.py train ppo|sac`` (MlpPolicy on the state vector, 2 batched copies) writes metrics, model, curve, report."""
+    out = tmp_path / algorithm
+    result = _train(algorithm, out, "--set", "algorithm.total_timesteps=16", "--set", "algorithm.num_envs=2",
+                    "--set", "evaluation.video=false", *extra)
+    assert result.returncode == 0, result.stderr
+    for name in ("config.yaml", "metrics.csv", "checkpoints/model.zip", "learning_curve.png", "pouring_paper.md",
+                 "summary.json"):
+        assert (out / name).is_file(), name
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows and rows[-1]["timesteps"] == 16 and json.loads(result.stdout.split("\nwrote")[0])["trainer"] == algorithm
+
+
+def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
+    """An unknown algorithm, config key, scene override or malformed --set, and --resume without a run, exit 2 before any work."""
+    out = ["--out", str(tmp_path / "x")]
+    cases = [(["dqn", *out], "dqn"), (["apg", *out, "--set", "algorithm.iteratons=3"], "iteratons"),
+             (["ppo", *out, "--set", "env.overrides={resolutoin: 2}"], "resolutoin"),
+             (["sac", *out, "--set", "algorithm"], "KEY=VALUE"), (["apg", "--resume"], "--out"),
+             (["apg", "--resume", *out], "no training run"), (["apg", *out, "--config", str(tmp_path / "no.yaml")], "not found")]
+    for extra, needle in cases:
+        assert cli.main(["train", *extra]) == 2, extra
+        assert needle in capsys.readouterr().err, extra
+    assert not (tmp_path / "x").exists()

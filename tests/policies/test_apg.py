@@ -1,0 +1,94 @@
+"""The analytic-policy-gradient trainer on a tiny pouring scene (27 particles, state observations, MLP)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from spnets_gym.envs.pouring import PouringTask
+from spnets_gym.envs.spec import EnvSpec
+from spnets_gym.policies.apg import APGConfig, StartConfig, clip_gradients, make_network, train_apg
+from spnets_gym.runs import RunDir
+
+TINY = {"spacing": 0.02, "target_grams_max": 200.0}
+SPEC = EnvSpec(scene="pouring", overrides=TINY, obs_mode="state")
+FIXED_START = StartConfig(max_advance=0, variation={"target_grams": 150.0})
+
+
+def _train(path, config: APGConfig, *, resume: bool = False, spec: EnvSpec = SPEC, **kwargs):
+    run = RunDir.open(path, console=False) if resume else RunDir.create(path, console=False)
+    with run:
+        return train_apg(spec, config, run, progress=False, **kwargs)
+
+
+def test_loss_goes_down(tmp_path) -> None:
+    """A few Adam steps through the differentiable rollout lower the loss from the same start state."""
+    config = APGConfig(iterations=4, batch_size=2, horizon=6, learning_rate=5e-2, start=FIXED_START)
+    _, rows = _train(tmp_path / "run", config)
+    losses = [r["train/loss"] for r in rows]
+    assert len(rows) == 4 and all(r["train/grad_norm"] > 0 for r in rows[:2]) and not any(r["train/skipped"] for r in rows)
+    assert min(losses[1:]) < losses[0] - 1e-4, losses
+
+
+def test_clipping_keeps_an_exploding_gradient_finite(tmp_path) -> None:
+    """A loss scaled by 1e30 gives a gradient norm far beyond float32's squares; clipping brings it to max_grad_norm."""
+    config = APGConfig(iterations=1, batch_size=1, horizon=3, loss_scale=1e30, max_grad_norm=1.0, start=FIXED_START)
+    policy, rows = _train(tmp_path / "run", config)
+    row = rows[0]
+    assert not row["train/skipped"] and 1e20 < row["train/grad_norm"] < float("inf")
+    assert row["train/grad_norm_clipped"] == pytest.approx(1.0, rel=1e-4)
+    assert all(bool(torch.isfinite(p).all()) for p in policy.network.parameters())
+    # The float64 norm is what makes this work: float32 squares of 1e20 overflow.
+    p = torch.nn.Parameter(torch.zeros(3))
+    p.grad = torch.full((3,), 1e25)
+    before, after = clip_gradients([p], 2.0)
+    assert before == pytest.approx(3**0.5 * 1e25) and after == pytest.approx(2.0) and bool(torch.isfinite(p.grad).all())
+
+
+def test_non_finite_gradient_skips_the_update(tmp_path, monkeypatch) -> None:
+    """A NaN reward skips every update: counted in the metrics, parameters and Adam state untouched."""
+    original = PouringTask.rewards
+    monkeypatch.setattr(PouringTask, "rewards", lambda self, state, control: original(self, state, control) * float("nan"))
+    config = APGConfig(iterations=2, batch_size=1, horizon=2, start=FIXED_START)
+    policy, rows = _train(tmp_path / "run", config)
+    assert [r["train/skipped"] for r in rows] == [True, True] and rows[-1]["train/skipped_total"] == 2
+    initial = make_network(SPEC.task(), config)
+    for a, b in zip(initial.state_dict().values(), policy.network.state_dict().values()):
+        assert torch.equal(a, b)
+    saved = RunDir.open(tmp_path / "run", console=False).load_checkpoint()
+    assert saved["optimizer"]["state"] == {}
+
+
+def test_resume_equals_uninterrupted(tmp_path) -> None:
+    """4 iterations straight and 2 + resume 2 give identical parameters and metrics (random start states included)."""
+    config = APGConfig(iterations=4, batch_size=2, horizon=3, learning_rate=1e-2, checkpoint_every=2,
+                       start=StartConfig(max_advance=3))
+    straight, rows = _train(tmp_path / "straight", config)
+    _train(tmp_path / "split", replace(config, iterations=2))
+    resumed, resumed_rows = _train(tmp_path / "split", config, resume=True)
+    for a, b in zip(straight.network.state_dict().values(), resumed.network.state_dict().values()):
+        assert torch.equal(a, b)
+    assert [r["train/loss"] for r in rows] == [r["train/loss"] for r in resumed_rows]
+
+
+def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
+    """KeyboardInterrupt during training checkpoints the last finished iteration and keeps its metric rows."""
+    def interrupt(row):
+        if row["iteration"] == 1:
+            raise KeyboardInterrupt
+
+    config = APGConfig(iterations=5, batch_size=1, horizon=2, checkpoint_every=10, start=FIXED_START)
+    with pytest.raises(KeyboardInterrupt):
+        _train(tmp_path / "run", config, on_iteration=interrupt)
+    run = RunDir.open(tmp_path / "run", console=False)
+    assert run.load_checkpoint()["iteration"] == 1 and len(run.read_metrics()) == 2
+
+
+def test_soft_image_gradient_reaches_the_cnn(tmp_path) -> None:
+    """With pixels and soft_image the CNN policy trains through the differentiable projection (finite, non-zero gradient)."""
+    spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="pixels")
+    config = APGConfig(iterations=1, batch_size=1, horizon=2, soft_image=True, start=FIXED_START)
+    _, rows = _train(tmp_path / "run", config, spec=spec)
+    assert not rows[0]["train/skipped"] and 0 < rows[0]["train/grad_norm"] < float("inf")

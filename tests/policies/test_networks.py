@@ -1,0 +1,39 @@
+"""The policy networks: the paper's CNN on 160 × 120 images, the MLP, and NetworkPolicy on env observations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from spnets_gym.policies.networks import CNNPolicyNet, MLPPolicyNet, NetworkConfig, NetworkPolicy, build_network
+
+
+def test_cnn_shapes_for_160_by_120() -> None:
+    """The paper's CNN: conv 10 × 3×3 stride 2 gives (B, 10, 59, 79) on 120 × 160, then 100 units, then C tanh outputs."""
+    net = CNNPolicyNet(3, height=120, width=160)
+    assert net.feature_shape == (10, 59, 79)
+    assert net.conv.out_channels == 10 and net.conv.kernel_size == (3, 3) and net.conv.stride == (2, 2)
+    assert net.hidden.in_features == 10 * 59 * 79 and net.hidden.out_features == 100 and net.out.out_features == 3
+    labels = np.zeros((4, 120, 160, 1), dtype=np.uint8)
+    labels[:, 40:60, 70:90] = 255
+    out = net(torch.as_tensor(labels))
+    assert out.shape == (4, 3) and bool((out.abs() < 1).all())
+    soft = torch.rand(2, 120, 160, requires_grad=True)  # the differentiable soft image (B, H, W)
+    net(soft).sum().backward()
+    assert soft.grad is not None and soft.grad.shape == (2, 120, 160) and net.conv.weight.grad is not None
+    with pytest.raises(ValueError, match="120, 160"):
+        net(torch.zeros(1, 60, 80))
+
+
+def test_mlp_and_network_policy_take_env_observations() -> None:
+    """build_network picks the MLP for state vectors; NetworkPolicy turns NumPy observations into float32 actions in [-1, 1]."""
+    net = build_network(NetworkConfig(), "state", action_dim=2, observation_dim=7)
+    assert isinstance(net, MLPPolicyNet)
+    policy = NetworkPolicy(net)
+    actions = policy.act(np.random.default_rng(0).normal(size=(5, 7)).astype(np.float32), state=None)
+    assert actions.shape == (5, 2) and actions.dtype == np.float32 and np.all(np.abs(actions) <= 1)
+    cnn = NetworkPolicy(build_network(NetworkConfig(), "pixels", action_dim=1, image_size=(160, 120)))
+    assert cnn.act(np.zeros((3, 120, 160, 1), dtype=np.uint8), state=None).shape == (3, 1)
+    with pytest.raises(ValueError, match="obs_mode 'pixels'"):
+        build_network(NetworkConfig(kind="cnn"), "state", action_dim=1, observation_dim=3)
