@@ -2,9 +2,12 @@
 
 Each iteration of :func:`train_apg`:
 
-1. samples ``B`` start states (:class:`StartConfig`): fresh initial states with random task variations,
-   each advanced (without gradient) by its own random number of steps under a simple behaviour (the
-   scene's scripted controller or zero control), so training sees mid-episode states;
+1. samples ``B`` start states (:class:`StartConfig`): by default fresh initial states with random task
+   variations, each advanced (without gradient) by its own random number of steps under a simple behaviour
+   (the scene's scripted controller or zero control), so training sees mid-episode states; or states drawn
+   from a pool of episodes recorded once at the start (under the scripted controller or gradient MPC —
+   the paper's recorded MPC sequences —, with Gaussian noise on the controlled coordinates, the paper's
+   perturbed target-cup x);
 2. rolls the policy out from them in **one batched differentiable rollout** of ``horizon`` steps
    (:meth:`SceneTask.differentiable_step` with the policy's actions), the observation at every step being
    the state vector (MLP) or the camera image (CNN): the binary labels of the env (no gradient — with them
@@ -27,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Literal
 
 import torch
@@ -39,7 +42,7 @@ from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "clip_gradients",
+__all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
            "network_from_checkpoint"]
 
 
@@ -48,21 +51,41 @@ class StartConfig:
     """Where each iteration's rollouts start.
 
     Attributes:
-        behaviour: control that advances the fresh initial states: ``"scripted"`` (the scene's hand-written
-            controller) or ``"zero"``.
-        max_advance: each start state is advanced by a uniform random number of steps in
-            ``[0, max_advance]`` (0: always the initial state).
+        source: ``"fresh"``: every iteration advances new initial states (random variations and jitter) by
+            ``k ~ U{min_advance, …, max_advance}`` steps under ``behaviour`` (cost: up to ``max_advance``
+            steps per iteration); ``"pool"``: once, at the start of training, ``pool_episodes`` episodes are
+            recorded under ``behaviour`` (one batch, ``max_advance`` steps) and every iteration samples
+            states of them at random steps in ``[min_advance, max_advance]`` (the paper trains from recorded
+            MPC sequences of the catching scene: ``behaviour: mpc``, ``noise``).
+        behaviour: control that advances the states: ``"scripted"`` (the scene's hand-written controller),
+            ``"zero"``, or ``"mpc"`` (gradient MPC with the default :class:`~spnets_gym.policies.mpc.MPCConfig`;
+            expensive, meant for ``source: pool``).
+        min_advance: fewest steps a start state is advanced.
+        max_advance: most steps a start state is advanced (0 with ``min_advance`` 0: always the initial state).
+        pool_episodes: episodes recorded for ``source: pool``.
+        noise: standard deviation of Gaussian noise added to the controlled coordinates of each start state
+            (units of the coordinate: m for catching's target-cup x — the paper's perturbation —, rad for angles).
         variation: fixed task variation values (e.g. ``{"rotation_sense": 1}`` for the paper's CCW-only
             training); keys not given are sampled.
     """
 
-    behaviour: Literal["scripted", "zero"] = "scripted"
+    source: Literal["fresh", "pool"] = "fresh"
+    behaviour: Literal["scripted", "zero", "mpc"] = "scripted"
+    min_advance: int = 0
     max_advance: int = 60
+    pool_episodes: int = 8
+    noise: float = 0.0
     variation: Any = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if isinstance(self.max_advance, bool) or not isinstance(self.max_advance, int) or self.max_advance < 0:
-            raise ValueError(f"StartConfig.max_advance must be an integer >= 0, got {self.max_advance!r}")
+        for name, low in (("min_advance", 0), ("max_advance", 0), ("pool_episodes", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"StartConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.min_advance > self.max_advance:
+            raise ValueError(f"StartConfig.min_advance ({self.min_advance}) must not exceed max_advance "
+                             f"({self.max_advance})")
+        require_numbers(self, ("noise",), minimum=0.0)
         if not isinstance(self.variation, dict):
             raise ValueError(f"StartConfig.variation must be a mapping of variation keys, got {self.variation!r}")
 
@@ -134,27 +157,97 @@ def make_network(task: SceneTask, config: APGConfig) -> nn.Module:
     return network.to(device=task.scene.device, dtype=task.scene.dtype)
 
 
-def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator) -> SceneState:
-    """``batch_size`` start states: fresh initial states, each advanced by its own random number of steps.
+class _Behaviour:
+    """The control ``(B, C)`` that advances start states (scripted, zero or gradient MPC)."""
 
-    Without gradient. Copy ``i`` is advanced ``k_i ~ U{0, …, max_advance}`` steps under ``config.behaviour``;
-    all copies run in one batch for ``max k_i`` steps and each is taken at its ``k_i``.
-    """
+    def __init__(self, scene: Any, name: str) -> None:
+        self.scene, self.name = scene, name
+        self.planner = None
+        if name == "mpc":
+            from spnets_gym.policies.mpc import GradientMPC
+
+            self.planner = GradientMPC(scene)
+
+    def __call__(self, state: SceneState) -> Tensor:
+        scene = self.scene
+        if self.name == "scripted":
+            return scene.scripted_control(state)
+        if self.name == "mpc":
+            with torch.enable_grad():
+                actions = self.planner.plan(state.detach())
+            return actions.detach() * torch.tensor(scene.control_limits, dtype=scene.dtype, device=scene.device)
+        return torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
+
+
+def _advance(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator,
+             keep: Callable[[int, SceneState], None]) -> None:
+    """Fresh initial states advanced ``max_advance`` steps under the behaviour; ``keep(step, state)`` sees each step."""
     scene = task.scene
+    behaviour = _Behaviour(scene, config.behaviour)
     with torch.no_grad():
         state = scene.initial_state(batch_size, variation=dict(config.variation) or None, generator=generator)
-        advance = torch.randint(0, config.max_advance + 1, (batch_size,), generator=generator).tolist()
-        taken: dict[int, SceneState] = {i: state.index([i]) for i in range(batch_size) if advance[i] == 0}
-        for step in range(1, max(advance) + 1):
-            if config.behaviour == "scripted":
-                control = scene.scripted_control(state)
-            else:
-                control = torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
-            state = scene.step(state, control)
-            for i in range(batch_size):
-                if advance[i] == step:
+        keep(0, state)
+        for step in range(1, config.max_advance + 1):
+            state = scene.step(state, behaviour(state))
+            keep(step, state)
+
+
+def _perturb(task: SceneTask, state: SceneState, noise: float, generator: torch.Generator) -> SceneState:
+    """``state`` with Gaussian noise of std ``noise`` on its controlled coordinates (object poses recomputed)."""
+    if noise == 0.0:
+        return state
+    scene = task.scene
+    delta = torch.randn(tuple(state.controlled.shape), generator=generator, dtype=torch.float64)
+    controlled = state.controlled + noise * delta.to(dtype=scene.dtype, device=scene.device)
+    translation, rotation = scene.object_poses(controlled, scene.time(state), state.variation)
+    return replace(state, controlled=controlled, translation=translation, rotation=rotation)
+
+
+def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator,
+                        pool: list[SceneState] | None = None) -> SceneState:
+    """``batch_size`` start states (without gradient), as ``config.source`` says.
+
+    Fresh: copy ``i`` is a new initial state advanced ``k_i ~ U{min_advance, …, max_advance}`` steps under
+    ``config.behaviour`` (all copies in one batch for ``max k_i`` steps, each taken at its ``k_i``). Pool:
+    ``pool[k]`` is the batch of recorded episodes at step ``min_advance + k`` (:func:`record_pool`); each copy
+    is a random episode at a random step. Then ``config.noise`` perturbs the controlled coordinates.
+    """
+    steps = torch.randint(config.min_advance, config.max_advance + 1, (batch_size,), generator=generator).tolist()
+    if config.source == "pool":
+        if pool is None:
+            raise ValueError("sample_start_states: source 'pool' needs the recorded pool (record_pool)")
+        episodes = torch.randint(0, pool[0].batch_size, (batch_size,), generator=generator).tolist()
+        rows = [pool[k - config.min_advance].index([e]) for k, e in zip(steps, episodes)]
+    else:
+        taken: dict[int, SceneState] = {}
+        last = max(steps)
+
+        def keep(step: int, state: SceneState) -> None:
+            for i, k in enumerate(steps):
+                if k == step:
                     taken[i] = state.index([i])
-        return SceneState.concatenate([taken[i] for i in range(batch_size)])
+
+        _advance(task, _up_to(config, last), batch_size, generator, keep)
+        rows = [taken[i] for i in range(batch_size)]
+    with torch.no_grad():
+        return _perturb(task, SceneState.concatenate(rows), config.noise, generator)
+
+
+def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
+    """``config`` advancing only ``max_advance`` steps (the largest step this batch needs)."""
+    return replace(config, min_advance=min(config.min_advance, max_advance), max_advance=max_advance)
+
+
+def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator) -> list[SceneState]:
+    """The start-state pool: ``pool_episodes`` episodes under the behaviour, states at steps ``min_advance…max_advance``."""
+    pool: list[SceneState] = []
+
+    def keep(step: int, state: SceneState) -> None:
+        if step >= config.min_advance:
+            pool.append(state.detach())
+
+    _advance(task, config, config.pool_episodes, generator, keep)
+    return pool
 
 
 def clip_gradients(parameters: list[nn.Parameter], max_norm: float | None) -> tuple[float, float]:
@@ -257,6 +350,12 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                              "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
                              "metrics_rows": run.row_count(), "algorithm": "apg"})
 
+    pool = None
+    if config.start.source == "pool":
+        began = time.perf_counter()
+        pool = record_pool(task, config.start, torch.Generator().manual_seed(config.seed * 1_000_003 - 1))
+        run.logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
+                        config.start.pool_episodes, len(pool), config.start.behaviour, time.perf_counter() - began)
     done = start - 1
     bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
                total=config.iterations)
@@ -264,7 +363,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         for iteration in bar:
             began = time.perf_counter()
             generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
-            state = sample_start_states(task, config.start, config.batch_size, generator)
+            state = sample_start_states(task, config.start, config.batch_size, generator, pool)
             optimizer.zero_grad(set_to_none=True)
             loss, reward, action_abs = _rollout_loss(task, network, config, state)
             norm, clipped = clip_gradients(parameters, config.max_grad_norm)

@@ -92,3 +92,23 @@ def test_soft_image_gradient_reaches_the_cnn(tmp_path) -> None:
     config = APGConfig(iterations=1, batch_size=1, horizon=2, soft_image=True, start=FIXED_START)
     _, rows = _train(tmp_path / "run", config, spec=spec)
     assert not rows[0]["train/skipped"] and 0 < rows[0]["train/grad_norm"] < float("inf")
+
+
+def test_pool_start_states_come_from_the_recorded_steps() -> None:
+    """source: pool records episodes once; samples lie at steps in [min_advance, max_advance], and noise moves
+    the controlled coordinates with the object poses recomputed from them."""
+    import dataclasses
+
+    from spnets_gym.policies.apg import record_pool, sample_start_states
+
+    task = SPEC.task()
+    config = StartConfig(source="pool", min_advance=2, max_advance=4, pool_episodes=2, noise=0.05)
+    pool = record_pool(task, config, torch.Generator().manual_seed(0))
+    assert len(pool) == 3 and pool[0].batch_size == 2 and pool[0].step == 2
+    state = sample_start_states(task, config, 5, torch.Generator().manual_seed(1), pool)
+    steps = state.steps()
+    assert state.batch_size == 5 and bool(((steps >= 2) & (steps <= 4)).all())
+    quiet = sample_start_states(task, dataclasses.replace(config, noise=0.0), 5, torch.Generator().manual_seed(1), pool)
+    assert not torch.equal(state.controlled, quiet.controlled) and torch.equal(state.positions, quiet.positions)
+    translation, _ = task.scene.object_poses(state.controlled, task.scene.time(state), state.variation)
+    assert torch.allclose(translation, state.translation)
