@@ -264,3 +264,24 @@ def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
         assert cli.main(["train", *extra]) == 2, extra
         assert needle in capsys.readouterr().err, extra
     assert not (tmp_path / "x").exists()
+
+
+def test_train_presets_resolve_and_ctrl_c_exits_130(tmp_path: Path, monkeypatch, capsys) -> None:
+    """Every configs/train preset resolves (env preset found, keys known); Ctrl-C during training exits with 130."""
+    from spnets_gym.config import read_yaml
+    from spnets_gym.policies import training
+
+    monkeypatch.chdir(ROOT)
+    presets = sorted((ROOT / "configs/train").glob("*.yaml"))
+    assert {p.stem for p in presets} >= {"catching_apg", "catching_apg_quick", "catching_ppo", "catching_sac"}
+    for path in presets:
+        algorithm = path.stem.split("_")[1]
+        config = training.resolve_train_config(algorithm, read_yaml(path))
+        assert config.env.scene == "catching" and config.env.obs_mode == "pixels"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "run_training", interrupted)
+    assert cli.main(["train", "apg", "--out", str(tmp_path / "run"), "--no-progress"]) == 130
+    assert "checkpoint" in capsys.readouterr().err

@@ -124,8 +124,11 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
     schemas = {f"scenes/{name}.yaml": scene_class(name).config_class for name in SCENES}
     from spnets_gym.policies.control import ControlConfig
 
+    from spnets_gym.policies.training import APGTrainConfig, PPOTrainConfig, SACTrainConfig
+
     schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig,
-                    "control/*.yaml": ControlConfig})
+                    "control/*.yaml": ControlConfig, "train/*_apg*.yaml": APGTrainConfig,
+                    "train/*_ppo*.yaml": PPOTrainConfig, "train/*_sac*.yaml": SACTrainConfig})
     naming = {("env", "scene")}  # names what the file is about, even where it is the default
     checked = 0
     for pattern, cls in schemas.items():
@@ -142,7 +145,7 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
                 assert without != preset, \
                     f"{path.relative_to(CONFIGS)}: {'.'.join(key)} repeats the code default (remove it)"
             checked += 1
-    assert checked >= 10
+    assert checked >= 14
 
 
 def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
