@@ -1,7 +1,14 @@
 """Policies and trainers of spnets-gym (installed as ``spnets_gym.policies``).
 
-Gradient MPC, the analytic-gradient policy trainer and the Stable-Baselines3 glue live here; until
-they land this package exports nothing.
+- :mod:`~spnets_gym.policies.base`: the :class:`Policy` interface (zero and scripted policies);
+- :mod:`~spnets_gym.policies.mpc`: gradient MPC; :mod:`~spnets_gym.policies.control`: the control job;
+- :mod:`~spnets_gym.policies.evaluate`: the one evaluation every policy goes through;
+- :mod:`~spnets_gym.policies.networks`: the paper's CNN policy, an MLP, :class:`NetworkPolicy`;
+- :mod:`~spnets_gym.policies.apg`: the analytic-policy-gradient trainer (paper §5.3);
+- :mod:`~spnets_gym.policies.sb3`: Stable-Baselines3 PPO / SAC and :class:`SB3Policy`;
+- :mod:`~spnets_gym.policies.training`: ``train.py train`` (trainer configs, run folder, final evaluation).
+
+Modules are imported on use (the package imports nothing, so ``spnets_gym.policies.apg`` works without SB3).
 """
 
 __all__: list[str] = []
