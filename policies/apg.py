@@ -291,6 +291,8 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
     window_loss: Tensor | None = None
     for t in range(horizon):
         actions = network(_observation(task, config, state, actions))
+        if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
+            return math.nan, reward_sum / max(t, 1), action_sum / max(t, 1)
         state, rewards = task.differentiable_step(state, actions, checkpoint=config.checkpoint_steps)
         step_loss = -(config.discount**t) * rewards.mean() * (config.loss_scale / horizon)
         window_loss = step_loss if window_loss is None else window_loss + step_loss

@@ -32,7 +32,7 @@ from spnets_gym.policies.control import EvaluationConfig
 from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, train_sb3
 
 __all__ = ["RunConfig", "APGTrainConfig", "PPOTrainConfig", "SACTrainConfig", "ALGORITHMS", "train_config_class",
-           "resolve_train_config", "read_run_config", "run_training", "load_run_policy", "evaluate_policy",
+           "resolve_train_config", "read_run_config", "run_training", "policy_file", "load_run_policy", "evaluate_policy",
            "plot_learning_curve"]
 
 
@@ -150,7 +150,7 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, *, title: str = 
     import matplotlib.pyplot as plt
 
     x_key = "iteration" if any("iteration" in r for r in rows) else "timesteps"
-    curves = [("train/loss", "training loss (−mean reward per step)"), ("rollout/ep_rew_mean", "mean episode return"),
+    curves = [("train/loss", "loss (−reward per step)"), ("rollout/ep_rew_mean", "mean episode return"),
               ("eval/mean_return", "evaluation return")]
     present = [(key, label) for key, label in curves
                if any(isinstance(r.get(key), (int, float)) and math.isfinite(r[key]) for r in rows)]
@@ -180,6 +180,10 @@ def evaluate_policy(policy: Policy, task: SceneTask, evaluation: EvaluationConfi
     """
     from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
 
+    import torch
+
+    if evaluation.threads is not None:
+        torch.set_num_threads(evaluation.threads)
     scene = task.scene
     steps = evaluation.max_steps
     if evaluation.quick:
@@ -199,6 +203,18 @@ def evaluate_policy(policy: Policy, task: SceneTask, evaluation: EvaluationConfi
     return summaries
 
 
+def policy_file(path: str | Path, algorithm: str) -> Path:
+    """The trained policy's checkpoint of a run (``checkpoints/latest.pt`` or ``checkpoints/model.zip``).
+
+    Raises:
+        FileNotFoundError: the run has not saved its policy yet.
+    """
+    file = Path(path) / ("checkpoints/latest.pt" if algorithm == "apg" else MODEL_FILE)
+    if not file.is_file():
+        raise FileNotFoundError(f"run {path} has no trained policy yet (no {file.relative_to(path)})")
+    return file
+
+
 def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
     """The trained policy of the run folder ``path`` for ``task`` (a :class:`NetworkPolicy` or :class:`SB3Policy`).
 
@@ -208,6 +224,7 @@ def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -
     from spnets_gym.runs import RunDir
 
     algorithm, config = read_run_config(path)
+    policy_file(path, algorithm)
     if algorithm == "apg":
         with RunDir.open(path, console=False) as run:
             state = run.load_checkpoint(map_location=device)

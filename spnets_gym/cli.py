@@ -191,11 +191,12 @@ def _evaluate(args: argparse.Namespace) -> Job:
 
     make = None
     if args.run is not None:  # a trained run: its env, its evaluation settings, its checkpoint
-        from spnets_gym.policies.training import load_run_policy, read_run_config
+        from spnets_gym.policies.training import load_run_policy, policy_file, read_run_config
 
         if args.config is not None:
             raise ValueError("--run reads the run's config.yaml; change it with --set, not --config")
         args.policy, trained = read_run_config(args.run)
+        policy_file(args.run, args.policy)  # a run without a checkpoint is a usage error, found now
         config = ControlConfig(env=trained.env, evaluation=trained.evaluation)
         run_path = args.run
         make = lambda task: load_run_policy(run_path, task, device=device)  # noqa: E731

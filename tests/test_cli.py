@@ -263,6 +263,11 @@ def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
     for extra, needle in cases:
         assert cli.main(["train", *extra]) == 2, extra
         assert needle in capsys.readouterr().err, extra
+    untrained = tmp_path / "untrained"  # a run folder whose trainer has not checkpointed yet
+    untrained.mkdir()
+    (untrained / "config.yaml").write_text("trainer: apg\n")
+    assert cli.main(["evaluate", "--run", str(untrained), "--out", str(tmp_path / "x")]) == 2
+    assert "no trained policy" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 

@@ -112,3 +112,25 @@ def test_pool_start_states_come_from_the_recorded_steps() -> None:
     assert not torch.equal(state.controlled, quiet.controlled) and torch.equal(state.positions, quiet.positions)
     translation, _ = task.scene.object_poses(state.controlled, task.scene.time(state), state.variation)
     assert torch.allclose(translation, state.translation)
+
+
+def test_non_finite_state_aborts_the_rollout_and_skips(tmp_path, monkeypatch) -> None:
+    """A non-finite observation (a blown-up state) ends the rollout early and skips the update instead of crashing."""
+    original = PouringTask.state_vector
+    monkeypatch.setattr(PouringTask, "state_vector",
+                        lambda self, *args: original(self, *args) + float("inf"))
+    policy, rows = _train(tmp_path / "run", APGConfig(iterations=1, batch_size=1, horizon=3, start=FIXED_START))
+    assert rows[0]["train/skipped"] and all(bool(torch.isfinite(p).all()) for p in policy.network.parameters())
+
+
+def test_checkpointed_steps_give_the_same_gradient_and_truncation_cuts_it(tmp_path) -> None:
+    """checkpoint_steps recomputes the physics in the backward pass without changing the gradient; truncate=1
+    (detach every step) changes it but keeps it finite."""
+    base = APGConfig(iterations=1, batch_size=1, horizon=3, start=FIXED_START, max_grad_norm=None)
+    norms = {}
+    for name, config in {"plain": base, "checkpointed": replace(base, checkpoint_steps=True),
+                         "truncated": replace(base, truncate=1)}.items():
+        _, rows = _train(tmp_path / name, config)
+        norms[name] = rows[0]["train/grad_norm"]
+    assert norms["checkpointed"] == pytest.approx(norms["plain"], rel=1e-5)
+    assert 0 < norms["truncated"] < float("inf") and norms["truncated"] != pytest.approx(norms["plain"], rel=1e-6)
