@@ -108,6 +108,9 @@ class APGConfig:
         checkpoint_steps: recompute each physics step in the backward pass (less memory, ~2× time).
         loss_scale: multiplies the loss (1; tests use huge values to check the clipping).
         checkpoint_every: save ``checkpoints/latest.pt`` every this many iterations (and at the end).
+        eval_every: evaluate the policy (the quick variation set, :func:`~spnets_gym.policies.evaluate.evaluate`)
+            every this many iterations and log an ``eval/*`` row (``None``: only the final evaluation).
+        eval_steps: step limit of those evaluations.
         seed: seed of the network's initialisation and of every iteration's start states.
         network: the policy network.
         start: the start states.
@@ -125,6 +128,8 @@ class APGConfig:
     checkpoint_steps: bool = False
     loss_scale: float = 1.0
     checkpoint_every: int = 10
+    eval_every: int | None = None
+    eval_steps: int = 30
     seed: int = 0
     network: NetworkConfig = field(default_factory=NetworkConfig)
     start: StartConfig = field(default_factory=StartConfig)
@@ -133,13 +138,16 @@ class APGConfig:
     algorithm = "apg"
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "horizon", "checkpoint_every"):
+        for name in ("iterations", "batch_size", "horizon", "checkpoint_every", "eval_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"APGConfig.{name} must be an integer >= 1, got {value!r}")
         if self.truncate is not None and (isinstance(self.truncate, bool) or not isinstance(self.truncate, int)
                                           or self.truncate < 1):
             raise ValueError(f"APGConfig.truncate must be None or an integer >= 1, got {self.truncate!r}")
+        if self.eval_every is not None and (isinstance(self.eval_every, bool) or not isinstance(self.eval_every, int)
+                                            or self.eval_every < 1):
+            raise ValueError(f"APGConfig.eval_every must be None or an integer >= 1, got {self.eval_every!r}")
         require_numbers(self, ("learning_rate", "loss_scale"), minimum=0.0, strict=True)
         require_numbers(self, ("discount",), minimum=0.0)
         if self.max_grad_norm is not None:
@@ -323,7 +331,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
-    ``train/skipped_total``, ``time/iteration_s``.
+    ``train/skipped_total``, ``time/iteration_s``; every ``eval_every`` iterations an ``iteration`` +
+    ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
     from tqdm import tqdm
 
@@ -385,6 +394,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
             if on_iteration is not None:
                 on_iteration(row)
             bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
+            if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
+                run.log_metrics({"iteration": iteration, **_evaluate_now(task, network, config)})
             if (iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations:
                 save(iteration)
     except KeyboardInterrupt:
@@ -395,6 +406,15 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     finally:
         bar.close()
     return NetworkPolicy(network, name="apg"), run.read_metrics()
+
+
+def _evaluate_now(task: SceneTask, network: nn.Module, config: APGConfig) -> dict[str, Any]:
+    """``eval/*`` headline numbers of the current network on the quick variation set (no video, no gradient)."""
+    from spnets_gym.policies.evaluate import evaluate, paper_variations, summarise
+
+    result = evaluate(NetworkPolicy(network, name="apg"), task, paper_variations(task.scene.name, quick=True),
+                      max_steps=config.eval_steps, video_index=None, progress=False)
+    return {f"eval/{k}": v for k, v in summarise(result).items() if isinstance(v, (int, float))}
 
 
 def network_from_checkpoint(task: SceneTask, config: APGConfig, state: dict[str, Any]) -> NetworkPolicy:

@@ -62,15 +62,18 @@ def test_non_finite_gradient_skips_the_update(tmp_path, monkeypatch) -> None:
 
 
 def test_resume_equals_uninterrupted(tmp_path) -> None:
-    """4 iterations straight and 2 + resume 2 give identical parameters and metrics (random start states included)."""
+    """4 iterations straight and 2 + resume 2 give identical parameters and metrics (random start states and a
+    periodic evaluation row included)."""
     config = APGConfig(iterations=4, batch_size=2, horizon=3, learning_rate=1e-2, checkpoint_every=2,
-                       start=StartConfig(max_advance=3))
+                       start=StartConfig(max_advance=3), eval_every=3, eval_steps=2)
     straight, rows = _train(tmp_path / "straight", config)
+    assert [r["iteration"] for r in rows if "eval/mean_return" in r] == [2]
     _train(tmp_path / "split", replace(config, iterations=2))
     resumed, resumed_rows = _train(tmp_path / "split", config, resume=True)
     for a, b in zip(straight.network.state_dict().values(), resumed.network.state_dict().values()):
         assert torch.equal(a, b)
-    assert [r["train/loss"] for r in rows] == [r["train/loss"] for r in resumed_rows]
+    assert [r.get("train/loss") for r in rows] == [r.get("train/loss") for r in resumed_rows]
+    assert [r.get("eval/mean_return") for r in rows] == [r.get("eval/mean_return") for r in resumed_rows]
 
 
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
