@@ -137,3 +137,13 @@ def test_checkpointed_steps_give_the_same_gradient_and_truncation_cuts_it(tmp_pa
         norms[name] = rows[0]["train/grad_norm"]
     assert norms["checkpointed"] == pytest.approx(norms["plain"], rel=1e-5)
     assert 0 < norms["truncated"] < float("inf") and norms["truncated"] != pytest.approx(norms["plain"], rel=1e-6)
+
+
+def test_pool_recorded_under_gradient_mpc() -> None:
+    """behaviour: mpc (the paper's recorded MPC sequences) records a finite pool in which the planner moved the cup."""
+    from spnets_gym.policies.apg import record_pool
+
+    pool = record_pool(SPEC.task(), StartConfig(source="pool", behaviour="mpc", max_advance=1, pool_episodes=1),
+                       torch.Generator().manual_seed(0))
+    assert len(pool) == 2 and bool(torch.isfinite(pool[1].positions).all())
+    assert float(pool[1].controlled.abs().max()) > 0
