@@ -1,0 +1,425 @@
+"""Analytic policy gradients through the differentiable scenes (paper §5.3, appendix D.3; Brax APG style).
+
+Each iteration of :func:`train_apg`:
+
+1. samples ``B`` start states (:class:`StartConfig`): by default fresh initial states with random task
+   variations, each advanced (without gradient) by its own random number of steps under a simple behaviour
+   (the scene's scripted controller or zero control), so training sees mid-episode states; or states drawn
+   from a pool of episodes recorded once at the start (under the scripted controller or gradient MPC —
+   the paper's recorded MPC sequences —, with Gaussian noise on the controlled coordinates, the paper's
+   perturbed target-cup x);
+2. rolls the policy out from them in **one batched differentiable rollout** of ``horizon`` steps
+   (:meth:`SceneTask.differentiable_step` with the policy's actions), the observation at every step being
+   the state vector (MLP) or the camera image (CNN): the binary labels of the env (no gradient — with them
+   the gradient reaches θ only through the controls) or, with ``soft_image``, the differentiable soft
+   projection :meth:`Scene.soft_observe`;
+3. minimises the mean per-step loss ``L = −(1/T) Σ_t γ^t r_t`` (averaged over the batch) with Adam.
+
+Keeping gradients usable: the state is detached every ``truncate`` steps (each window is backpropagated on
+its own, so memory holds one window), the gradient norm is clipped to ``max_grad_norm`` (computed in
+float64, so a gradient of 1e28 is clipped rather than overflowing to inf), per-step checkpointing is
+optional, and a non-finite loss or gradient skips the update (counted in ``train/skipped``; parameters
+and Adam's moments are left exactly as they were). The gradient norm is logged every iteration.
+
+Every iteration draws its randomness from a generator seeded with ``(seed, iteration)``, and a checkpoint
+holds the network, Adam and the counters, so a resumed run reproduces an uninterrupted one exactly
+(tested). ``KeyboardInterrupt`` checkpoints the last finished iteration before it propagates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Literal
+
+import torch
+from torch import Tensor, nn
+
+from spnets_gym.config import require_numbers
+from spnets_gym.envs.spec import EnvSpec
+from spnets_gym.envs.task import SceneTask
+from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
+from spnets_gym.scenes.base import SceneState
+
+__all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
+           "network_from_checkpoint"]
+
+
+@dataclass(frozen=True)
+class StartConfig:
+    """Where each iteration's rollouts start.
+
+    Attributes:
+        source: ``"fresh"``: every iteration advances new initial states (random variations and jitter) by
+            ``k ~ U{min_advance, …, max_advance}`` steps under ``behaviour`` (cost: up to ``max_advance``
+            steps per iteration); ``"pool"``: once, at the start of training, ``pool_episodes`` episodes are
+            recorded under ``behaviour`` (one batch, ``max_advance`` steps) and every iteration samples
+            states of them at random steps in ``[min_advance, max_advance]`` (the paper trains from recorded
+            MPC sequences of the catching scene: ``behaviour: mpc``, ``noise``).
+        behaviour: control that advances the states: ``"scripted"`` (the scene's hand-written controller),
+            ``"zero"``, or ``"mpc"`` (gradient MPC with the default :class:`~spnets_gym.policies.mpc.MPCConfig`;
+            expensive, meant for ``source: pool``).
+        min_advance: fewest steps a start state is advanced.
+        max_advance: most steps a start state is advanced (0 with ``min_advance`` 0: always the initial state).
+        pool_episodes: episodes recorded for ``source: pool``.
+        noise: standard deviation of Gaussian noise added to the controlled coordinates of each start state
+            (units of the coordinate: m for catching's target-cup x — the paper's perturbation —, rad for angles).
+        variation: fixed task variation values (e.g. ``{"rotation_sense": 1}`` for the paper's CCW-only
+            training); keys not given are sampled.
+    """
+
+    source: Literal["fresh", "pool"] = "fresh"
+    behaviour: Literal["scripted", "zero", "mpc"] = "scripted"
+    min_advance: int = 0
+    max_advance: int = 60
+    pool_episodes: int = 8
+    noise: float = 0.0
+    variation: Any = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, low in (("min_advance", 0), ("max_advance", 0), ("pool_episodes", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"StartConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.min_advance > self.max_advance:
+            raise ValueError(f"StartConfig.min_advance ({self.min_advance}) must not exceed max_advance "
+                             f"({self.max_advance})")
+        require_numbers(self, ("noise",), minimum=0.0)
+        if not isinstance(self.variation, dict):
+            raise ValueError(f"StartConfig.variation must be a mapping of variation keys, got {self.variation!r}")
+
+
+@dataclass(frozen=True)
+class APGConfig:
+    """Settings of :func:`train_apg`.
+
+    Attributes:
+        iterations: parameter updates (paper: 1,200).
+        batch_size: start states per iteration ``B`` (paper: 8).
+        horizon: steps ``T`` of each differentiable rollout.
+        truncate: detach the state every this many steps (``None``: backpropagate through the whole horizon).
+        learning_rate: Adam's step size (paper: 2.5e-5).
+        max_grad_norm: clip the gradient's global norm to this (``None``: no clipping).
+        discount: ``γ`` of the rollout loss.
+        soft_image: CNN only: feed the differentiable soft projection instead of the binary labels.
+        observation_gradient: let the gradient flow through the observations (state vector, soft image);
+            ``False`` detaches them (the gradient then reaches θ only through the controls).
+        checkpoint_steps: recompute each physics step in the backward pass (less memory, ~2× time).
+        loss_scale: multiplies the loss (1; tests use huge values to check the clipping).
+        checkpoint_every: save ``checkpoints/latest.pt`` every this many iterations (and at the end).
+        eval_every: evaluate the policy (the quick variation set, :func:`~spnets_gym.policies.evaluate.evaluate`)
+            every this many iterations and log an ``eval/*`` row (``None``: only the final evaluation).
+        eval_steps: step limit of those evaluations.
+        seed: seed of the network's initialisation and of every iteration's start states.
+        network: the policy network.
+        start: the start states.
+    """
+
+    iterations: int = 100
+    batch_size: int = 8
+    horizon: int = 10
+    truncate: int | None = None
+    learning_rate: float = 1e-3
+    max_grad_norm: float | None = 1.0
+    discount: float = 1.0
+    soft_image: bool = False
+    observation_gradient: bool = True
+    checkpoint_steps: bool = False
+    loss_scale: float = 1.0
+    checkpoint_every: int = 10
+    eval_every: int | None = None
+    eval_steps: int = 30
+    seed: int = 0
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    start: StartConfig = field(default_factory=StartConfig)
+
+    #: The algorithm's name on the command line.
+    algorithm = "apg"
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "horizon", "checkpoint_every", "eval_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"APGConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.truncate is not None and (isinstance(self.truncate, bool) or not isinstance(self.truncate, int)
+                                          or self.truncate < 1):
+            raise ValueError(f"APGConfig.truncate must be None or an integer >= 1, got {self.truncate!r}")
+        if self.eval_every is not None and (isinstance(self.eval_every, bool) or not isinstance(self.eval_every, int)
+                                            or self.eval_every < 1):
+            raise ValueError(f"APGConfig.eval_every must be None or an integer >= 1, got {self.eval_every!r}")
+        require_numbers(self, ("learning_rate", "loss_scale"), minimum=0.0, strict=True)
+        require_numbers(self, ("discount",), minimum=0.0)
+        if self.max_grad_norm is not None:
+            require_numbers(self, ("max_grad_norm",), minimum=0.0, strict=True)
+
+
+def make_network(task: SceneTask, config: APGConfig) -> nn.Module:
+    """The policy network for ``task``'s observation mode, initialised from ``config.seed``."""
+    camera = task.scene.config.camera
+    dim = task.observation_space.shape[0] if task.obs_mode == "state" else None
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        network = build_network(config.network, task.obs_mode, action_dim=task.scene.control_dim,
+                                observation_dim=dim, image_size=(camera.width, camera.height))
+    return network.to(device=task.scene.device, dtype=task.scene.dtype)
+
+
+class _Behaviour:
+    """The control ``(B, C)`` that advances start states (scripted, zero or gradient MPC)."""
+
+    def __init__(self, scene: Any, name: str) -> None:
+        self.scene, self.name = scene, name
+        self.planner = None
+        if name == "mpc":
+            from spnets_gym.policies.mpc import GradientMPC
+
+            self.planner = GradientMPC(scene)
+
+    def __call__(self, state: SceneState) -> Tensor:
+        scene = self.scene
+        if self.name == "scripted":
+            return scene.scripted_control(state)
+        if self.name == "mpc":
+            with torch.enable_grad():
+                actions = self.planner.plan(state.detach())
+            return actions.detach() * torch.tensor(scene.control_limits, dtype=scene.dtype, device=scene.device)
+        return torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
+
+
+def _advance(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator,
+             keep: Callable[[int, SceneState], None]) -> None:
+    """Fresh initial states advanced ``max_advance`` steps under the behaviour; ``keep(step, state)`` sees each step."""
+    scene = task.scene
+    behaviour = _Behaviour(scene, config.behaviour)
+    with torch.no_grad():
+        state = scene.initial_state(batch_size, variation=dict(config.variation) or None, generator=generator)
+        keep(0, state)
+        for step in range(1, config.max_advance + 1):
+            state = scene.step(state, behaviour(state))
+            keep(step, state)
+
+
+def _perturb(task: SceneTask, state: SceneState, noise: float, generator: torch.Generator) -> SceneState:
+    """``state`` with Gaussian noise of std ``noise`` on its controlled coordinates (object poses recomputed)."""
+    if noise == 0.0:
+        return state
+    scene = task.scene
+    delta = torch.randn(tuple(state.controlled.shape), generator=generator, dtype=torch.float64)
+    controlled = state.controlled + noise * delta.to(dtype=scene.dtype, device=scene.device)
+    translation, rotation = scene.object_poses(controlled, scene.time(state), state.variation)
+    return replace(state, controlled=controlled, translation=translation, rotation=rotation)
+
+
+def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator,
+                        pool: list[SceneState] | None = None) -> SceneState:
+    """``batch_size`` start states (without gradient), as ``config.source`` says.
+
+    Fresh: copy ``i`` is a new initial state advanced ``k_i ~ U{min_advance, …, max_advance}`` steps under
+    ``config.behaviour`` (all copies in one batch for ``max k_i`` steps, each taken at its ``k_i``). Pool:
+    ``pool[k]`` is the batch of recorded episodes at step ``min_advance + k`` (:func:`record_pool`); each copy
+    is a random episode at a random step. Then ``config.noise`` perturbs the controlled coordinates.
+    """
+    steps = torch.randint(config.min_advance, config.max_advance + 1, (batch_size,), generator=generator).tolist()
+    if config.source == "pool":
+        if pool is None:
+            raise ValueError("sample_start_states: source 'pool' needs the recorded pool (record_pool)")
+        episodes = torch.randint(0, pool[0].batch_size, (batch_size,), generator=generator).tolist()
+        rows = [pool[k - config.min_advance].index([e]) for k, e in zip(steps, episodes)]
+    else:
+        taken: dict[int, SceneState] = {}
+        last = max(steps)
+
+        def keep(step: int, state: SceneState) -> None:
+            for i, k in enumerate(steps):
+                if k == step:
+                    taken[i] = state.index([i])
+
+        _advance(task, _up_to(config, last), batch_size, generator, keep)
+        rows = [taken[i] for i in range(batch_size)]
+    with torch.no_grad():
+        return _perturb(task, SceneState.concatenate(rows), config.noise, generator)
+
+
+def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
+    """``config`` advancing only ``max_advance`` steps (the largest step this batch needs)."""
+    return replace(config, min_advance=min(config.min_advance, max_advance), max_advance=max_advance)
+
+
+def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator) -> list[SceneState]:
+    """The start-state pool: ``pool_episodes`` episodes under the behaviour, states at steps ``min_advance…max_advance``."""
+    pool: list[SceneState] = []
+
+    def keep(step: int, state: SceneState) -> None:
+        if step >= config.min_advance:
+            pool.append(state.detach())
+
+    _advance(task, config, config.pool_episodes, generator, keep)
+    return pool
+
+
+def clip_gradients(parameters: list[nn.Parameter], max_norm: float | None) -> tuple[float, float]:
+    """Clip the global gradient norm in place; returns ``(norm before, norm after)`` (``inf``/``nan`` if non-finite).
+
+    The norm is summed in float64, so float32 gradients up to ~1e38 give a finite norm and are clipped
+    (``torch.nn.utils.clip_grad_norm_`` sums squares in the gradients' dtype, which overflows at ~1e19).
+    Non-finite gradients are left untouched (the caller skips the update).
+    """
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return 0.0, 0.0
+    norm = math.sqrt(sum(float(g.detach().double().pow(2).sum()) for g in grads))
+    if not math.isfinite(norm) or max_norm is None or norm <= max_norm:
+        return norm, norm
+    scale = max_norm / (norm + 1e-12)
+    for g in grads:
+        g.mul_(scale)
+    return norm, math.sqrt(sum(float(g.detach().double().pow(2).sum()) for g in grads))
+
+
+def _observation(task: SceneTask, config: APGConfig, state: SceneState, actions: Tensor) -> Tensor:
+    """The network input of the rollout (with autograd where the config lets it through)."""
+    if task.obs_mode == "state":
+        with torch.no_grad():
+            metrics = task.metrics(state)
+        obs = task.state_vector(state, metrics, actions)
+    elif config.soft_image:
+        obs = task.scene.soft_observe(state)
+    else:
+        obs = task.scene.observe(state).to(state.positions.dtype)  # binary labels: no gradient
+    return obs if config.observation_gradient else obs.detach()
+
+
+def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state: SceneState) -> tuple[float, float, float]:
+    """Roll out, backpropagate window by window; returns ``(loss, mean reward, mean |action|)`` (grads in ``.grad``)."""
+    scene = task.scene
+    horizon, window = config.horizon, config.truncate or config.horizon
+    actions = torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
+    total, reward_sum, action_sum = 0.0, 0.0, 0.0
+    window_loss: Tensor | None = None
+    for t in range(horizon):
+        actions = network(_observation(task, config, state, actions))
+        if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
+            return math.nan, reward_sum / max(t, 1), action_sum / max(t, 1)
+        state, rewards = task.differentiable_step(state, actions, checkpoint=config.checkpoint_steps)
+        step_loss = -(config.discount**t) * rewards.mean() * (config.loss_scale / horizon)
+        window_loss = step_loss if window_loss is None else window_loss + step_loss
+        reward_sum += float(rewards.detach().mean())
+        action_sum += float(actions.detach().abs().mean())
+        if (t + 1) % window == 0 or t + 1 == horizon:
+            total += float(window_loss.detach())
+            if window_loss.requires_grad:
+                window_loss.backward()
+            window_loss = None
+            state, actions = state.detach(), actions.detach()
+    return total, reward_sum / horizon, action_sum / horizon
+
+
+def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.device | str = "cpu",
+              progress: bool = True, on_iteration: Callable[[dict[str, Any]], None] | None = None,
+              ) -> tuple[NetworkPolicy, list[dict[str, Any]]]:
+    """Train a policy network by analytic policy gradients; log into ``run``; return ``(policy, metrics rows)``.
+
+    Args:
+        env_spec: the environment (scene preset, overrides, observation mode ``"state"`` or ``"pixels"``).
+        config: the trainer's settings.
+        run: the :class:`~spnets_gym.runs.RunDir` (metrics rows, checkpoints; resumes from
+            ``checkpoints/latest.pt`` when it was reopened with ``RunDir.open``).
+        device: torch device of the simulation and the network.
+        progress: show a tqdm bar with the current loss.
+        on_iteration: called with each metrics row (a Brax-style ``progress_fn``).
+
+    Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
+    ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
+    ``train/skipped_total``, ``time/iteration_s``; every ``eval_every`` iterations an ``iteration`` +
+    ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
+    """
+    from tqdm import tqdm
+
+    task = env_spec.task(device=device)
+    if task.obs_mode not in ("state", "pixels"):
+        raise ValueError(f"train_apg needs env.obs_mode 'state' or 'pixels', got {task.obs_mode!r}")
+    network = make_network(task, config)
+    if config.soft_image and not isinstance(network, CNNPolicyNet):
+        raise ValueError("APGConfig.soft_image needs the CNN policy (env.obs_mode 'pixels')")
+    parameters = list(network.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+    start, skipped_total = 0, 0
+    if run.resumed and run.has_checkpoint():
+        saved = run.load_checkpoint(map_location=device)
+        network.load_state_dict(saved["policy"])
+        optimizer.load_state_dict(saved["optimizer"])
+        start, skipped_total = int(saved["iteration"]) + 1, int(saved["skipped_total"])
+        run.truncate_metrics(int(saved["metrics_rows"]))
+        run.logger.info("resuming apg from iteration %d", start)
+    run.logger.info("apg on %s: %d particles, %s observations, %d parameters, %d iterations of B=%d, T=%d",
+                    task.scene.name, task.scene.particle_count, task.obs_mode, sum(p.numel() for p in parameters),
+                    config.iterations, config.batch_size, config.horizon)
+
+    def save(iteration: int) -> None:
+        run.save_checkpoint({"iteration": iteration, "policy": network.state_dict(),
+                             "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
+                             "metrics_rows": run.row_count(), "algorithm": "apg"})
+
+    pool = None
+    if config.start.source == "pool":
+        began = time.perf_counter()
+        pool = record_pool(task, config.start, torch.Generator().manual_seed(config.seed * 1_000_003 - 1))
+        run.logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
+                        config.start.pool_episodes, len(pool), config.start.behaviour, time.perf_counter() - began)
+    done = start - 1
+    bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
+               total=config.iterations)
+    try:
+        for iteration in bar:
+            began = time.perf_counter()
+            generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
+            state = sample_start_states(task, config.start, config.batch_size, generator, pool)
+            optimizer.zero_grad(set_to_none=True)
+            loss, reward, action_abs = _rollout_loss(task, network, config, state)
+            norm, clipped = clip_gradients(parameters, config.max_grad_norm)
+            skip = not (math.isfinite(loss) and math.isfinite(norm))
+            if skip:
+                skipped_total += 1
+                optimizer.zero_grad(set_to_none=True)
+                run.logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
+                                   iteration, loss, norm)
+            else:
+                optimizer.step()
+            row = {"iteration": iteration, "train/loss": loss, "train/reward": reward, "train/action_abs": action_abs,
+                   "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
+                   "train/skipped_total": skipped_total, "time/iteration_s": time.perf_counter() - began}
+            run.log_metrics(row)
+            done = iteration  # parameters and row of this iteration are complete: an interrupt keeps them
+            if on_iteration is not None:
+                on_iteration(row)
+            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
+            if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
+                run.log_metrics({"iteration": iteration, **_evaluate_now(task, network, config)})
+            if (iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations:
+                save(iteration)
+    except KeyboardInterrupt:
+        if done >= start:
+            save(done)
+        run.logger.warning("interrupted after iteration %d; checkpoint and metrics kept", done)
+        raise
+    finally:
+        bar.close()
+    return NetworkPolicy(network, name="apg"), run.read_metrics()
+
+
+def _evaluate_now(task: SceneTask, network: nn.Module, config: APGConfig) -> dict[str, Any]:
+    """``eval/*`` headline numbers of the current network on the quick variation set (no video, no gradient)."""
+    from spnets_gym.policies.evaluate import evaluate, paper_variations, summarise
+
+    result = evaluate(NetworkPolicy(network, name="apg"), task, paper_variations(task.scene.name, quick=True),
+                      max_steps=config.eval_steps, video_index=None, progress=False)
+    return {f"eval/{k}": v for k, v in summarise(result).items() if isinstance(v, (int, float))}
+
+
+def network_from_checkpoint(task: SceneTask, config: APGConfig, state: dict[str, Any]) -> NetworkPolicy:
+    """The trained :class:`NetworkPolicy` from an APG checkpoint (for ``train.py evaluate --run``)."""
+    network = make_network(task, config)
+    network.load_state_dict(state["policy"])
+    network.eval()
+    return NetworkPolicy(network, name="apg")
