@@ -122,10 +122,13 @@ __all__ = [
 WATER_DENSITY = 1000.0  # [kg/m³]
 
 
-def _soft_cap(length: Tensor, limit: float) -> Tensor:
-    """The factor ``(1 + (|x|/L)⁸)^{−1/8}`` that softly caps a vector of ``length`` |x| at ``limit`` L."""
-    ratio = length / limit
-    return (1.0 + ratio**8) ** -0.125
+def _soft_cap(squared_length: Tensor, limit: float) -> Tensor:
+    """The factor ``(1 + (|x|/L)⁸)^{−1/8}`` that softly caps a vector of squared length |x|² at ``limit`` L.
+
+    Taking |x|² (not |x|) keeps the gradient finite at x = 0, where a norm's is not.
+    """
+    ratio = squared_length / (limit * limit)
+    return (1.0 + ratio**4) ** -0.125
 
 
 def _smooth_relu(x: Tensor, width: float) -> Tensor:
@@ -548,10 +551,10 @@ class SPNet(nn.Module):
         gravity = self.gravity.to(dtype=velocities.dtype, device=velocities.device)
         velocities = velocities + dt * gravity
         if cfg.max_speed is not None:
-            speed = velocities.norm(dim=-1, keepdim=True)
             if cfg.smooth:
-                velocities = velocities * _soft_cap(speed, cfg.max_speed)
+                velocities = velocities * _soft_cap((velocities * velocities).sum(dim=-1, keepdim=True), cfg.max_speed)
             else:
+                speed = velocities.norm(dim=-1, keepdim=True)
                 velocities = velocities * (cfg.max_speed / speed.clamp_min(cfg.max_speed))
         predicted = positions + dt * velocities
         if count == 0 or batch_size == 0:
@@ -665,7 +668,7 @@ class SPNet(nn.Module):
         if cfg.correction_limit is not None:
             limit = cfg.correction_limit * h
             if cfg.smooth:
-                factor = _soft_cap((correction * correction).sum(dim=-1, keepdim=True).sqrt(), limit)
+                factor = _soft_cap((correction * correction).sum(dim=-1, keepdim=True), limit)
             else:
                 factor = limit / (correction * correction).sum(dim=-1, keepdim=True).clamp_min(limit * limit).sqrt()
             correction = correction * factor
@@ -688,7 +691,7 @@ class SPNet(nn.Module):
             cap = cfg.viscosity_limit / weight_sum.clamp_min(1e-30)
             if cfg.smooth:
                 ratio = scale.expand_as(weight_sum) / cap.clamp_min(1e-30)  # soft min(α, a) = α (1 + (α/a)⁸)^(−1/8)
-                scale = scale * _soft_cap(ratio, 1.0)
+                scale = scale * _soft_cap(ratio * ratio, 1.0)
             else:
                 scale = torch.minimum(scale.expand_as(weight_sum), cap)
             scale = scale.unsqueeze(-1)

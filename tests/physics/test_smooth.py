@@ -26,7 +26,10 @@ def test_the_smooth_switches_equal_the_hard_ones_away_from_the_switch() -> None:
     assert torch.allclose(_smooth_relu(x, 0.1), torch.tensor([0.0, 0.0, 0.45, 1.95], dtype=torch.float64))
     assert abs(float(_smooth_max_one(torch.tensor(5.0))) - 5.0) < 0.01
     assert abs(float(_smooth_max_one(torch.tensor(-3.0))) - 1.0) < 0.01
-    assert float(_soft_cap(torch.tensor(0.5), 1.0)) > 0.9995 and float(_soft_cap(torch.tensor(10.0), 1.0)) * 10 < 1.01
+    assert float(_soft_cap(torch.tensor(0.25), 1.0)) > 0.9995 and float(_soft_cap(torch.tensor(100.0), 1.0)) * 10 < 1.01
+    zero = torch.zeros(3, dtype=torch.float64, requires_grad=True)  # a zero correction or velocity
+    (grad,) = torch.autograd.grad((zero * _soft_cap((zero * zero).sum(), 0.1)).sum(), zero)
+    assert torch.isfinite(grad).all()
     at = torch.tensor([0.0, 0.1], dtype=torch.float64, requires_grad=True)  # the relu's two joints
     (slope,) = torch.autograd.grad(_smooth_relu(at, 0.1).sum(), at)
     assert torch.allclose(slope, torch.tensor([0.0, 1.0], dtype=torch.float64))
@@ -47,10 +50,14 @@ def test_smooth_step_stays_close_to_the_hard_step() -> None:
 
 
 def test_smooth_step_gradcheck() -> None:
-    """gradcheck (float64) of the smooth step w.r.t. positions and velocities on 8 particles in a box."""
+    """gradcheck (float64) of the smooth step w.r.t. positions and velocities on 8 particles in a box, one of
+    them isolated and at rest (zero correction and velocity: the soft caps' gradient must stay finite)."""
     net = _net(True)
-    positions = _block()[:, :8].clone().requires_grad_(True)
-    velocities = (0.1 * torch.randn(positions.shape, generator=torch.Generator().manual_seed(3),
-                                    dtype=torch.float64)).requires_grad_(True)
+    positions = _block()[:, :8].clone()
+    positions[0, 0] = torch.tensor([0.25, -0.2, 0.25], dtype=torch.float64)
+    positions.requires_grad_(True)
+    velocities = 0.1 * torch.randn(positions.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    velocities[0, 0] = 0.0
+    velocities.requires_grad_(True)
     pose = (torch.zeros(1, 1, 3, dtype=torch.float64), torch.tensor([[[1.0, 0, 0, 0]]], dtype=torch.float64))
     assert torch.autograd.gradcheck(lambda p, v: net(p, v, *pose), (positions, velocities), eps=1e-6, atol=1e-5)
