@@ -12,11 +12,12 @@ Applications", §6.1): with per-object Coulomb coefficients ``(μ_s, μ_k)`` and
 positions ``x₀`` at the start of the step, the particle's displacement relative to the object it
 touches is ``Δx = P' − A(x₀)``, where ``A(x₀) = T_now(T_prev⁻¹(x₀))`` is where that object carries
 the start position (``A(x₀) = x₀`` for a static object). Its tangential part
-``Δx_⊥ = Δx − (Δx·n)n`` is removed entirely while ``|Δx_⊥| < μ_s R`` (static friction) and shortened by
-``μ_k R`` otherwise (kinetic): ``P'' = P' − Δx_⊥ · min(μ_k R / |Δx_⊥|, 1)``. The penetration ``R`` is
-the normal displacement the contact resolved, so ``μR`` is the Coulomb bound ``μ·|normal impulse|/m·Δt``
-in position units. The object of a particle is the one that sets the scene SDF minimum (the argmin is
-piecewise constant and not differentiated).
+``Δx_⊥ = Δx − (Δx·n)n`` is removed entirely while ``|Δx_⊥| < μ_s d`` (static friction) and shortened by
+``μ_k d`` otherwise (kinetic): ``P'' = P' − Δx_⊥ · min(μ_k d / |Δx_⊥|, 1)``. ``d`` [m] is the normal
+displacement the contact gave: the penetration ``R`` (plus a ``push`` the caller passes, e.g. SPNet's
+boundary pressure), so ``μd`` is the Coulomb bound ``μ·|normal impulse|·Δt/m`` in position units, and
+``n`` is its direction. The object of a particle is the one that sets the scene SDF minimum (the argmin
+is piecewise constant and not differentiated).
 
 Shapes: particles ``locs (B, N, D)`` [m]; object poses ``translation (B, M, D)`` [m] and
 ``rotation (B, M, 4)`` quaternions ``(w, x, y, z)`` (D = 3) or ``(B, M, 1)`` angles [rad]
@@ -42,7 +43,7 @@ __all__ = ["ConvSDF", "SDFCollision", "scene_sdf", "kernel_offsets", "normalize_
 _ROTATION_WIDTH = {3: 4, 2: 1}
 #: Below this length [SDF gradient units, ~1 for a true SDF] a normal is treated as zero.
 _NORMAL_EPS = 1e-6
-#: Below this length [m] a tangential displacement is treated as zero (finite kinetic-friction gradient).
+#: Length guard [m] of the friction's contact and tangential displacements (finite values and gradients at 0).
 _TANGENT_EPS = 1e-12
 
 
@@ -73,7 +74,6 @@ def scene_sdf(points: Tensor, translation: Tensor, rotation: Tensor, sdfs: Seque
         translation: ``(B, M, D)`` [m] object positions, ``M == len(sdfs)``.
         rotation: ``(B, M, 4)`` quaternions (D = 3) or ``(B, M, 1)`` angles [rad] (D = 2).
         sdfs: the M object SDFs.
-
         with_index: also return the index of the nearest object.
 
     Returns:
@@ -241,7 +241,7 @@ class SDFCollision(torch.nn.Module):
     With ``friction`` and a ``start`` passed to :meth:`forward`, the pushed-out particles also get
     Coulomb friction against the object they touch (see the module docstring): the tangential
     displacement since ``start``, relative to that object's motion, is removed while it is shorter
-    than ``μ_s R`` and shortened by ``μ_k R`` otherwise. Without ``start`` (or with ``friction=None``)
+    than ``μ_s d`` and shortened by ``μ_k d`` otherwise (``d`` = the penetration ``R``, plus ``push``). Without ``start`` (or with ``friction=None``)
     the response is frictionless, the same computation as before friction existed.
 
     Args:
