@@ -204,7 +204,7 @@ class PlateScene(Scene):
     plane (0.08 m; ``loss_height``): ``l = (1/N) Σ_i |p_i − g|`` [m]. It does not depend on the control.
 
     **Metrics** (fractions of the particles, ``(B,)``): ``fraction_in_bowl_k`` (inside bowl k's cavity:
-    horizontally within its opening radius of its axis and below its rim plane), ``fraction_in_target``
+    inside its inner sphere and below its rim plane), ``fraction_in_target``
     (the target bowl's), ``fraction_on_plate`` (within the plate's radius and at most the rim height
     plus 2 spacings above its top face, in the plate's frame), ``fraction_on_ground`` (in no bowl and
     below 2.5 spacings), and ``grams_in_target`` (grams).
@@ -356,12 +356,19 @@ class PlateScene(Scene):
         return squared.clamp_min(1e-24).sqrt().mean(-1)
 
     def bowl_membership(self, positions: Tensor) -> Tensor:
-        """``(B, N, 8)`` bool: particle inside bowl k's cavity (within its opening radius, below its rim plane)."""
+        """``(B, N, 8)`` bool: particle inside bowl k's cavity (inside its inner sphere, below its rim plane).
+
+        The inner sphere (radius ``ρ = (r² + depth²)/(2 depth)``, centre ``wall + ρ`` above the bowl's
+        origin; see :func:`spnets_gym.geometry.bowl`) excludes the wedge between the ground and the bowl's
+        outer surface, which lies within the opening radius too: liquid that slides under a bowl is not in it.
+        """
         cfg = self.config
-        offset = positions[:, :, None, 0::2] - self.bowl_centres[:, 0::2].to(positions.dtype)  # (B, N, 8, 2)
-        radial = offset.norm(dim=-1)
+        rho = (cfg.bowl_inner_radius**2 + cfg.bowl_depth**2) / (2.0 * cfg.bowl_depth)
+        offset = positions[:, :, None, :] - self.bowl_centres.to(positions.dtype)  # (B, N, 8, 3)
+        offset = offset - offset.new_tensor([0.0, cfg.bowl_wall + rho, 0.0])
+        inside = (offset * offset).sum(-1) < rho * rho
         below = positions[:, :, None, 1] < cfg.bowl_rim_height
-        return (radial < cfg.bowl_inner_radius) & below
+        return inside & below
 
     def on_plate(self, state: SceneState) -> Tensor:
         """``(B, N)`` bool: particle on the plate (in the plate frame: within its radius, just above its top)."""

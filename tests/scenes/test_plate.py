@@ -153,3 +153,21 @@ def test_yaml_config_loads_and_bad_keys_are_rejected():
         PlateConfig(bowl_ring_radius=0.15)
     scene = make_scene("plate", config={"block": [2, 1, 2]})
     assert isinstance(scene, PlateScene) and scene.initial_state(1).positions.shape == (1, 4, 3)
+
+
+def test_liquid_under_a_bowl_is_not_in_it():
+    """A particle on the ground in the wedge under a bowl's outer surface (within its opening radius) is not in the bowl;
+    one in the cavity at the same radius is."""
+    scene = _scene(block=(1, 1, 1))
+    cfg = scene.config
+    centre = scene.bowl_centres[2]
+    radial = torch.tensor([0.8 * cfg.bowl_inner_radius, 0.0, 0.0], dtype=torch.float64)
+    under = centre + radial + torch.tensor([0.0, 0.005, 0.0], dtype=torch.float64)
+    inside = centre + radial + torch.tensor([0.0, cfg.bowl_rim_height - 0.005, 0.0], dtype=torch.float64)
+    positions = torch.stack([under, inside])[None]
+    distance = scene.object_distance(scene.make_state(positions, torch.zeros(1, 2, dtype=torch.float64),
+                                                      variation={"target_bowl": torch.tensor([2])}))
+    assert bool((distance > 0).all())  # both are outside every solid
+    membership = scene.bowl_membership(positions)
+    assert membership[0, :, 2].tolist() == [False, True]
+    assert scene.on_ground(positions)[0].tolist() == [True, False]
