@@ -17,7 +17,7 @@ import torch
 
 from spnets_gym.config import ConfigError, merge
 from spnets_gym.envs.task import OBS_MODES, SceneTask, build_scene
-from spnets_gym.scenes import SCENES, load_scene_config
+from spnets_gym.scenes import load_scene_config
 from spnets_gym.scenes.base import SceneConfig
 
 __all__ = ["EnvSpec", "ENV_IDS", "TASKS"]
@@ -53,9 +53,8 @@ class EnvSpec:
             raise ValueError(f"EnvSpec.scene must be one of {sorted(ENV_IDS)} (scenes with an env), got {self.scene!r}")
         if not isinstance(self.overrides, dict):
             raise ValueError(f"EnvSpec.overrides must be a mapping of config keys, got {self.overrides!r}")
-        if self.obs_mode not in OBS_MODES:  # pragma: no cover - the Literal already checks it in from_dict
+        if self.obs_mode not in OBS_MODES:  # from_dict checks the Literal; direct construction does not
             raise ValueError(f"EnvSpec.obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
-        assert self.scene in SCENES
 
     @property
     def env_id(self) -> str:

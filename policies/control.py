@@ -11,12 +11,13 @@ trying it out).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal
 
 import torch
 
+from spnets_gym.config import to_dict
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.base import Policy, ScriptedPolicy, ZeroPolicy
 from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
@@ -101,7 +102,7 @@ def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, dev
     if evaluation.quick:
         steps = min(steps or evaluation.quick_steps, evaluation.quick_steps)
     summary: dict[str, Any] = {"policy": policy_name, "scene": scene.name, "sets": {}}
-    with as_run_dir(out, config={"policy": policy_name, **_plain(config)}) as run:
+    with as_run_dir(out, config={"policy": policy_name, **to_dict(config)}) as run:
         for name in evaluation.sets:
             policy = make(task) if make is not None else make_policy(policy_name, scene, config)
             variations = paper_variations(scene.name, quick=evaluation.quick, clockwise=name == "clockwise")
@@ -124,8 +125,3 @@ def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, dev
         run.write_summary(summary)
     return summary
 
-
-def _plain(config: ControlConfig) -> dict[str, Any]:
-    from spnets_gym.config import to_dict
-
-    return to_dict(replace(config))

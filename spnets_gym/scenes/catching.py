@@ -23,7 +23,6 @@ __all__ = ["CatchingConfig", "CatchingScene"]
 
 #: The paper's switch times [s] (appendix D.2).
 PAPER_SWITCH_TIMES = (3.3, 4.4, 5.6, 6.7)
-VARIATION_KEYS = ("initial_direction", "switch_time", "rotation_sense")
 
 
 def _physics() -> SPNetConfig:
