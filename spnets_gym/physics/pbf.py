@@ -8,9 +8,16 @@ The step, for particle positions ``P`` and velocities ``V`` of shape ``(B, N, D)
     pairs = neighbours(P', h)                       (once per step; reused by every iteration)
     repeat `iterations` times:
         ΔP = ΔP_pressure + ΔP_cohesion + ΔP_surface  (relaxed by the neighbour count)
+             + ΔP_constraints                        (optional, e.g. SOLVEPERCEPTION; see below)
         P' = SOLVEOBJECTCOLLISIONS(P' + ΔP)          (ConvSDF, §4.2)
     V' = (P' − P)/Δt
     V' = V' + APPLYVISCOSITY(P', V')
+
+Extra constraints (``forward(..., constraints=[c, ...])``; e.g. SOLVEPERCEPTION, paper appendix E): each is a
+callable ``c(P' (B, N, D) [m], context: ConstraintContext) -> ΔP^c (B, N, D) [m]`` called in every solver pass
+after the pressure/cohesion/surface-tension correction, whose result is added to the same sum (Figure 1,
+line 8), so the velocity update (line 11) carries it. It is not relaxed or limited by the step (a constraint
+caps itself). ``None`` or an empty list computes nothing extra: the step is bit for bit the plain one.
 
 Terms (units: positions in metres; "density" is the kernel-weighted particle number ``Σ_j W_ρ``):
 
@@ -109,6 +116,8 @@ from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import interpolate_rotation
 
 __all__ = [
+    "Constraint",
+    "ConstraintContext",
     "FluidConfig",
     "FluidParams",
     "PhysicsTerms",
@@ -145,6 +154,27 @@ def _smooth_max_one(x: Tensor, width: float = 0.25) -> Tensor:
 def water_particle_mass(spacing: float) -> float:
     """Mass [kg] of one particle of water at rest ``spacing`` [m] (``1000 kg/m³ × spacing³``)."""
     return WATER_DENSITY * spacing**3
+
+
+@dataclass(frozen=True)
+class ConstraintContext:
+    """What an extra solver constraint (see the module docs) learns about the pass it is called in.
+
+    Attributes:
+        iteration: the solver pass, 0-based (``< SPNetConfig.iterations``).
+        translation: object positions ``(B, M, D)`` [m] at the end of the step, or ``None``.
+        rotation: object orientations ``(B, M, 4)`` (or ``(B, M, 1)`` in 2-D) at the end of the step, or ``None``.
+        active: ``(B, N)`` bool of the simulated particles, or ``None`` (all).
+    """
+
+    iteration: int
+    translation: Tensor | None
+    rotation: Tensor | None
+    active: Tensor | None = None
+
+
+#: An extra solver constraint: ``(positions (B, N, D) [m], context) -> correction (B, N, D) [m]``.
+Constraint = Callable[[Tensor, ConstraintContext], Tensor]
 
 
 @dataclass(frozen=True)
@@ -408,20 +438,22 @@ class SPNet(nn.Module):
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
                 rotation: Tensor | None = None, *, previous_translation: Tensor | None = None,
                 previous_rotation: Tensor | None = None, active: Tensor | None = None,
-                checkpoint: bool = False) -> tuple[Tensor, Tensor]:
+                checkpoint: bool = False, constraints: Sequence[Constraint] | None = None) -> tuple[Tensor, Tensor]:
         """Advance the fluid by one timestep.
 
         ``translation``/``rotation`` are the objects' poses at the end of the step; the optional
         ``previous_*`` poses (at its start) let the collision sweep follow moving objects. ``active``
         (``(B, N)`` bool, optional) marks the particles that are simulated: the others keep their position,
         get zero velocity and take part in no pair (a scene's lost liquid). With ``checkpoint`` the step's
-        graph is recomputed in the backward pass.
+        graph is recomputed in the backward pass. ``constraints`` are extra solver constraints (see the
+        module docs), added to every pass's correction; inactive particles get none of theirs.
         """
         self._check_state(positions, velocities, translation, rotation, previous_translation, previous_rotation)
         if active is not None and (active.dtype != torch.bool or tuple(active.shape) != tuple(positions.shape[:2])):
             raise ValueError(f"active must be a {tuple(positions.shape[:2])} bool tensor, got "
                              f"{active.dtype} {tuple(active.shape)}")
-        args = (positions, velocities, translation, rotation, previous_translation, previous_rotation, active)
+        args = (positions, velocities, translation, rotation, previous_translation, previous_rotation, active,
+                tuple(constraints) if constraints else ())
         if checkpoint and torch.is_grad_enabled():
             return torch_checkpoint(self._step, *args, use_reentrant=False)
         return self._step(*args)
@@ -544,7 +576,7 @@ class SPNet(nn.Module):
 
     def _step(self, positions: Tensor, velocities: Tensor, translation: Tensor | None, rotation: Tensor | None,
               previous_translation: Tensor | None, previous_rotation: Tensor | None,
-              active: Tensor | None = None) -> tuple[Tensor, Tensor]:
+              active: Tensor | None = None, constraints: tuple[Constraint, ...] = ()) -> tuple[Tensor, Tensor]:
         cfg = self.config
         batch_size, count, dim = positions.shape
         dt = cfg.timestep
@@ -569,7 +601,7 @@ class SPNet(nn.Module):
             neighbors = neighbors.among(active.reshape(-1))
         flat = predicted.reshape(batch_size * count, dim)
         friction = self._friction_arguments(positions, previous_translation, previous_rotation)
-        for _ in range(cfg.iterations):
+        for iteration in range(cfg.iterations):
             wall = self._wall(flat, batch_size, translation, rotation)
             push = None
             if friction and wall is not None:
@@ -578,6 +610,10 @@ class SPNet(nn.Module):
                 push = push.reshape(batch_size, count, dim)
             else:
                 correction = self._position_correction(flat, neighbors, wall)
+            if constraints:
+                correction = correction + self._extra_correction(flat.reshape(batch_size, count, dim), constraints,
+                                                                 ConstraintContext(iteration, translation, rotation,
+                                                                                   active)).reshape(-1, dim)
             flat = flat + correction
             if self.collision is not None:
                 flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation, **friction,
@@ -593,6 +629,19 @@ class SPNet(nn.Module):
             new_positions = torch.where(keep, new_positions, positions)
             new_velocities = torch.where(keep, new_velocities, torch.zeros_like(new_velocities))
         return new_positions, new_velocities
+
+    @staticmethod
+    def _extra_correction(positions: Tensor, constraints: tuple[Constraint, ...], context: ConstraintContext) -> Tensor:
+        """The summed corrections ``(B, N, D)`` [m] of the extra constraints (zero for inactive particles)."""
+        total = None
+        for constraint in constraints:
+            delta = constraint(positions, context)
+            if delta.shape != positions.shape:
+                raise ValueError(f"a solver constraint returned shape {tuple(delta.shape)}, expected {tuple(positions.shape)}")
+            total = delta if total is None else total + delta
+        if context.active is not None:
+            total = torch.where(context.active.unsqueeze(-1), total, torch.zeros_like(total))
+        return total
 
     def _wall(self, flat: Tensor, batch_size: int, translation: Tensor | None,
               rotation: Tensor | None) -> tuple[Tensor, Tensor] | None:

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from spnets_gym.camera import CameraConfig, PinholeCamera
 from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.physics.convsdf import scene_sdf
-from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
+from spnets_gym.physics.pbf import Constraint, FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import quaternion_to_matrix
 from spnets_gym.scenes.variation import VariationSpec, parse_variation
@@ -454,11 +454,13 @@ class Scene(nn.Module, abc.ABC):
                           controlled=controlled, translation=translation, rotation=rotation, step=step,
                           variation=variation)
 
-    def step(self, state: SceneState, control: Tensor, *, checkpoint: bool = False) -> SceneState:
+    def step(self, state: SceneState, control: Tensor, *, checkpoint: bool = False,
+             constraints: Sequence[Constraint] | None = None) -> SceneState:
         """Advance by one timestep under velocity controls ``(B, C)`` (units per second); differentiable.
 
         Controls beyond ``control_limits`` are clamped (zero gradient there); lost particles (outside the
-        world bounds) stay where they are, at rest.
+        world bounds) stay where they are, at rest. ``constraints`` are extra solver constraints of this
+        step (e.g. :class:`spnets_gym.perception.SolvePerception`; see :mod:`spnets_gym.physics.pbf`).
         """
         self.check_control(control, state.batch_size)
         control = torch.maximum(torch.minimum(control, self._control_limits), -self._control_limits)
@@ -467,7 +469,7 @@ class Scene(nn.Module, abc.ABC):
         active = None if self.config.bounds is None else ~self.lost(state)
         positions, velocities = self.spnet(state.positions, state.velocities, translation, rotation,
                                            previous_translation=state.translation, previous_rotation=state.rotation,
-                                           active=active, checkpoint=checkpoint)
+                                           active=active, checkpoint=checkpoint, constraints=constraints)
         return SceneState(positions=positions, velocities=velocities, controlled=controlled, translation=translation,
                           rotation=rotation, step=state.step + 1, variation=state.variation)
 
