@@ -26,7 +26,7 @@ import trimesh
 
 from spnets_gym.physics.sdf import BoxShellSDF
 
-__all__ = ["cup", "bowl", "plate", "open_box", "ladle", "cup_profile", "bowl_profile", "plate_profile", "ladle_profile",
+__all__ = ["cup", "bottle", "bowl", "plate", "open_box", "ladle", "cup_profile", "bottle_profile", "bowl_profile", "plate_profile", "ladle_profile",
            "open_box_sdf"]
 
 #: Fewest sections around the axis a solid of revolution may have.
@@ -217,6 +217,75 @@ def cup_profile(*, inner_radius: float = 0.04, height: float = 0.1, wall: float 
     foot = [(outer, 0.0)] if chamfer == 0 else [(outer - chamfer, 0.0), (outer, chamfer)]
     return np.array([(0.0, 0.0), *foot, (outer, height), (inner_radius, height), (inner_radius, bottom),
                      (0.0, bottom)])
+
+
+def bottle(*, inner_radius: float = 0.035, height: float = 0.15, wall: float = 0.008, bottom: float = 0.008,
+           neck_radius: float = 0.015, neck_length: float = 0.03, shoulder: float = 0.03,
+           segments: int = 48) -> trimesh.Trimesh:
+    """A bottle: a cylindrical body, a conical shoulder and a narrow cylindrical neck, open at the top (revolved).
+
+    Object frame: origin at the centre of the outer bottom, y up (the axis), standing on ``y = 0``;
+    the mouth (the neck's top) is at ``y = height``. Profile and arguments: :func:`bottle_profile`.
+    **Cavity**: inside the inner surface (the body ``r < inner_radius`` above ``bottom``, narrowing
+    through the shoulder to the neck ``r < neck_radius``), e.g. ``(0, height / 3, 0)``.
+
+    Returns:
+        Watertight ``trimesh.Trimesh``.
+    """
+    segments = _segment_count(segments)
+    profile = bottle_profile(inner_radius=inner_radius, height=height, wall=wall, bottom=bottom,
+                             neck_radius=neck_radius, neck_length=neck_length, shoulder=shoulder)
+    return _mesh(*_revolve(profile, _uniform_angles(segments)))
+
+
+def bottle_profile(*, inner_radius: float = 0.035, height: float = 0.15, wall: float = 0.008, bottom: float = 0.008,
+                   neck_radius: float = 0.015, neck_length: float = 0.03, shoulder: float = 0.03) -> np.ndarray:
+    """The bottle's wall cross-section ``(K, 2)`` in ``(r, y)`` [m] (revolve it; :class:`RevolvedSDF` for the SDF).
+
+    The outer surface: the body ``r = inner_radius + wall`` up to ``height − neck_length − shoulder``, a
+    straight shoulder to the neck ``r = neck_radius + wall`` at ``height − neck_length``, the neck up to
+    ``height``. The inner surface is the outer one moved in by ``wall`` (the shoulder along its normal),
+    with a floor ``bottom`` thick.
+
+    Args:
+        inner_radius: [m] inner radius of the body, > ``neck_radius``.
+        height: [m] total outer height, mouth included.
+        wall: [m] wall thickness (body, shoulder, neck), > 0.
+        bottom: [m] floor thickness, > 0.
+        neck_radius: [m] inner radius of the neck (the mouth), > 0.
+        neck_length: [m] length of the straight neck, > 0.
+        shoulder: [m] height of the conical shoulder, > 0.
+
+    Raises:
+        ValueError: a size is not finite and > 0, or the parts do not fit (the message names them).
+    """
+    inner_radius = _positive("inner_radius", inner_radius)
+    height = _positive("height", height)
+    wall = _positive("wall", wall)
+    bottom = _positive("bottom", bottom)
+    neck_radius = _positive("neck_radius", neck_radius)
+    neck_length = _positive("neck_length", neck_length)
+    shoulder = _positive("shoulder", shoulder)
+    _less_than("neck_radius", neck_radius, "inner_radius", inner_radius)
+    body_top = height - neck_length - shoulder
+    _less_than("bottom + wall", bottom + wall, "height - neck_length - shoulder", body_top)
+    outer, neck_outer = inner_radius + wall, neck_radius + wall
+    neck_base = height - neck_length
+    # The inner shoulder: the outer shoulder line moved by `wall` along its inward normal, cut at both radii.
+    run, rise = outer - neck_outer, shoulder
+    length = math.hypot(run, rise)
+    start_r, start_y = outer - wall * rise / length, body_top - wall * run / length
+
+    def inner_height(radius: float) -> float:
+        return start_y + (start_r - radius) * rise / run
+
+    body_inner_top, neck_inner_base = inner_height(inner_radius), inner_height(neck_radius)
+    if not bottom < body_inner_top < neck_inner_base < height:
+        raise ValueError(f"bottle_profile: the wall ({wall} m) is too thick for the shoulder ({shoulder} m) and "
+                         f"neck ({neck_length} m)")
+    return np.array([(0.0, 0.0), (outer, 0.0), (outer, body_top), (neck_outer, neck_base), (neck_outer, height),
+                     (neck_radius, height), (neck_radius, neck_inner_base), (inner_radius, body_inner_top),
+                     (inner_radius, bottom), (0.0, bottom)])
 
 
 def bowl(*, inner_radius: float = 0.07, depth: float = 0.05, wall: float = 0.008,

@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
+import numpy as np
+
 import torch
 from torch import Tensor
 
@@ -54,6 +56,15 @@ class PouringConfig(SceneConfig):
         bowl_wall: [m] shell thickness of the bowl.
         bowl_x: [m] x of the bowl's axis; the pivot (the cup's outer lip on the bowl side) is at x = 0.
         fill_height: [m] height of the liquid column in the upright cup (lattice layers below it).
+        source: the source container: ``"cup"`` (default) or ``"bottle"`` (:func:`~spnets_gym.geometry.bottle`:
+            body, shoulder and narrow neck; wall and floor thickness ``cup_wall``, ``cup_floor``).
+        fill_fraction: when set, the fill height is this fraction of the source's inner height (floor to
+            mouth) instead of ``fill_height``, in (0, 1) (the perception sequences' 30/60/90 % full).
+        bottle_inner_radius: [m] inner radius of the bottle's body.
+        bottle_height: [m] outer height of the bottle (floor and neck included).
+        bottle_neck_radius: [m] inner radius of the bottle's neck (the mouth).
+        bottle_neck_length: [m] length of the bottle's straight neck.
+        bottle_shoulder: [m] height of the bottle's conical shoulder.
         target_grams_min: [g] smallest target mass (sampling range and validation).
         target_grams_max: [g] largest target mass.
         switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
@@ -83,6 +94,13 @@ class PouringConfig(SceneConfig):
     bowl_wall: float = 0.015
     bowl_x: float = -0.06
     fill_height: float = 0.07
+    source: Literal["cup", "bottle"] = "cup"
+    fill_fraction: float | None = None
+    bottle_inner_radius: float = 0.045
+    bottle_height: float = 0.15
+    bottle_neck_radius: float = 0.018
+    bottle_neck_length: float = 0.03
+    bottle_shoulder: float = 0.03
     target_grams_min: float = 75.0
     target_grams_max: float = 275.0
     switch_grams: float = 5.0
@@ -97,27 +115,84 @@ class PouringConfig(SceneConfig):
         super().__post_init__()
         positive = ("cup_inner_radius", "cup_height", "cup_wall", "cup_floor", "cup_elevation", "bowl_inner_radius",
                     "bowl_depth", "bowl_wall", "fill_height", "switch_grams", "rotation_weight", "settle_speed",
-                    "upright_angle",
-                    "scripted_rate")
+                    "upright_angle", "scripted_rate", "bottle_inner_radius", "bottle_height", "bottle_neck_radius",
+                    "bottle_neck_length", "bottle_shoulder")
         require_numbers(self, positive, minimum=0.0, strict=True)
         require_numbers(self, ("bowl_x", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
         if self.cup_wall >= self.cup_inner_radius:
             raise ValueError("PouringConfig.cup_wall must be smaller than cup_inner_radius")
         if self.bowl_wall >= self.bowl_inner_radius:
             raise ValueError("PouringConfig.bowl_wall must be smaller than bowl_inner_radius")
-        if self.cup_floor + self.fill_height >= self.cup_height:
+        if self.source not in ("cup", "bottle"):
+            raise ValueError(f"PouringConfig.source must be 'cup' or 'bottle', got {self.source!r}")
+        if self.fill_fraction is not None:
+            require_numbers(self, ("fill_fraction",), minimum=0.0, strict=True)
+            if self.fill_fraction >= 1.0:
+                raise ValueError(f"PouringConfig.fill_fraction must lie in (0, 1), got {self.fill_fraction}")
+        if self.source == "bottle":
+            self.source_profile()  # raises for a bottle whose parts do not fit
+        if self.cup_floor + self.source_fill_height >= self.source_height:
             raise ValueError("PouringConfig.fill_height must leave room below the rim: cup_floor + fill_height "
-                             f"< cup_height, got {self.cup_floor} + {self.fill_height} >= {self.cup_height}")
-        if self.fill_height < self.particle_spacing:
+                             f"< the source's height, got {self.cup_floor} + {self.source_fill_height} >= "
+                             f"{self.source_height}")
+        if self.source_fill_height < self.particle_spacing:
             raise ValueError(f"PouringConfig.fill_height must hold at least one layer ({self.particle_spacing} m)")
         if self.cup_inner_radius < self.particle_spacing:
             raise ValueError("PouringConfig.cup_inner_radius must be at least one particle spacing")
         if not 0 <= self.target_grams_min <= self.target_grams_max:
             raise ValueError("PouringConfig.target_grams_min must satisfy 0 <= target_grams_min <= target_grams_max, "
                              f"got {self.target_grams_min}, {self.target_grams_max}")
-        reach = math.hypot(self.cup_height, 2 * (self.cup_inner_radius + self.cup_wall))
-        if self.cup_elevation + self.cup_height - reach <= self.bowl_wall + self.bowl_depth:
+        reach = math.hypot(self.source_height, 2 * (self.source_radius + self.cup_wall))
+        if self.cup_elevation + self.source_height - reach <= self.bowl_wall + self.bowl_depth:
             raise ValueError("PouringConfig.cup_elevation is too low: the swinging cup would hit the bowl")
+
+    # The source container: the cup's fields or the bottle's, by `source`.
+    @property
+    def source_height(self) -> float:
+        """[m] outer height of the source container."""
+        return self.cup_height if self.source == "cup" else self.bottle_height
+
+    @property
+    def source_radius(self) -> float:
+        """[m] inner radius of the source's body (the liquid's lattice)."""
+        return self.cup_inner_radius if self.source == "cup" else self.bottle_inner_radius
+
+    @property
+    def mouth_radius(self) -> float:
+        """[m] inner radius of the source's opening (the cup's cavity, the bottle's neck)."""
+        return self.cup_inner_radius if self.source == "cup" else self.bottle_neck_radius
+
+    @property
+    def source_fill_height(self) -> float:
+        """[m] height of the liquid column in the upright source (``fill_fraction`` of its inner height, if set)."""
+        if self.fill_fraction is None:
+            return self.fill_height
+        return self.fill_fraction * (self.source_height - self.cup_floor)
+
+    def source_profile(self) -> "np.ndarray":
+        """The source container's wall cross-section ``(K, 2)`` in ``(r, y)`` [m] (cup or bottle profile)."""
+        if self.source == "cup":
+            return geometry.cup_profile(inner_radius=self.cup_inner_radius, height=self.cup_height,
+                                        wall=self.cup_wall, bottom=self.cup_floor)
+        return geometry.bottle_profile(**self._bottle_args())
+
+    def _bottle_args(self) -> dict[str, float]:
+        return dict(inner_radius=self.bottle_inner_radius, height=self.bottle_height, wall=self.cup_wall,
+                    bottom=self.cup_floor, neck_radius=self.bottle_neck_radius, neck_length=self.bottle_neck_length,
+                    shoulder=self.bottle_shoulder)
+
+    def source_mesh(self) -> "trimesh.Trimesh":
+        """The source container's mesh (object frame: outer bottom at the origin, y up)."""
+        if self.source == "cup":
+            return geometry.cup(inner_radius=self.cup_inner_radius, height=self.cup_height, wall=self.cup_wall,
+                                bottom=self.cup_floor)
+        return geometry.bottle(**self._bottle_args())
+
+    def cavity_profile(self) -> "np.ndarray":
+        """The source's cavity as a closed ``(r, y)`` polygon [m] (the inner surface, closed by the axis and mouth)."""
+        profile = self.source_profile()
+        inner = profile[5:] if self.source == "bottle" else profile[3:]  # from the mouth's inner edge to the axis
+        return np.concatenate([[(0.0, self.source_height)], inner])
 
 
 class PouringScene(Scene):
@@ -188,12 +263,16 @@ class PouringScene(Scene):
     def __init__(self, config: PouringConfig | None = None, *, device: torch.device | str | None = None,
                  dtype: torch.dtype = torch.float32) -> None:
         cfg = config if config is not None else PouringConfig()
-        outer = cfg.cup_inner_radius + cfg.cup_wall
+        outer = cfg.mouth_radius + cfg.cup_wall
         #: Pivot (world) and the cup-frame point that sits on it: the outer lip on the −x (bowl) side.
-        self.pivot = (0.0, cfg.cup_elevation + cfg.cup_height, 0.0)
-        self.pivot_local = (-outer, cfg.cup_height, 0.0)
+        self.pivot = (0.0, cfg.cup_elevation + cfg.source_height, 0.0)
+        self.pivot_local = (-outer, cfg.source_height, 0.0)
         #: Cup-frame lip point of the loss: the inner rim edge nearest the bowl.
-        self.lip_local = (-cfg.cup_inner_radius, cfg.cup_height, 0.0)
+        self.lip_local = (-cfg.mouth_radius, cfg.source_height, 0.0)
+        # The bottle's cavity (its liquid lattice and what counts as in the source); None for the cup. Set
+        # before nn.Module.__init__ (liquid_points needs it), so kept out of the module's registry (its
+        # forward casts its buffers to the points' device and dtype).
+        object.__setattr__(self, "_cavity", RevolvedSDF(cfg.cavity_profile()) if cfg.source == "bottle" else None)
         rho = (cfg.bowl_inner_radius**2 + cfg.bowl_depth**2) / (2.0 * cfg.bowl_depth)
         self._bowl_sphere = (rho, cfg.bowl_wall + rho)  # inner radius, centre height (bowl frame)
         self._bowl_top = cfg.bowl_wall + cfg.bowl_depth
@@ -206,11 +285,9 @@ class PouringScene(Scene):
     # ---------------------------------------------------------------- objects and poses
     def build_objects(self) -> list[SceneObject]:
         cfg = self.config
-        cup_args = dict(inner_radius=cfg.cup_inner_radius, height=cfg.cup_height, wall=cfg.cup_wall,
-                        bottom=cfg.cup_floor)
         bowl_args = dict(inner_radius=cfg.bowl_inner_radius, depth=cfg.bowl_depth, wall=cfg.bowl_wall)
         return [
-            SceneObject("cup", RevolvedSDF(geometry.cup_profile(**cup_args)), geometry.cup(**cup_args), (200, 200, 210)),
+            SceneObject(cfg.source, RevolvedSDF(cfg.source_profile()), cfg.source_mesh(), (200, 200, 210)),
             SceneObject("bowl", RevolvedSDF(geometry.bowl_profile(**bowl_args, segments=24)),
                         geometry.bowl(**bowl_args), (190, 150, 110)),
             ground_object(),
@@ -242,14 +319,18 @@ class PouringScene(Scene):
         """
         cfg = self.config
         s = cfg.particle_spacing
-        reach = lattice_count(cfg.cup_inner_radius, s)
-        layers = max(int(math.ceil(cfg.fill_height / s - 0.5 - 1e-9)), 1)
+        reach = lattice_count(cfg.source_radius, s)
+        layers = max(int(math.ceil(cfg.source_fill_height / s - 0.5 - 1e-9)), 1)
         # Upright cup: its frame is the world translated so that the pivot sits on the lip corner.
         offset = [p - q for p, q in zip(self.pivot, self.pivot_local)]
-        radius = cfg.cup_inner_radius - 0.5 * s + 1e-9
+        radius = cfg.source_radius - 0.5 * s + 1e-9
 
         def in_cavity(points: Tensor) -> Tensor:
-            return ((points[:, 0] - offset[0]) ** 2 + (points[:, 2] - offset[2]) ** 2).sqrt() <= radius
+            keep = ((points[:, 0] - offset[0]) ** 2 + (points[:, 2] - offset[2]) ** 2).sqrt() <= radius
+            if self._cavity is not None:  # the bottle's shoulder narrows the cavity: half a spacing from its walls
+                local = points - torch.tensor(offset, dtype=points.dtype)
+                keep = keep & (self._cavity(local) <= -0.5 * s + 1e-9)
+            return keep
 
         return liquid_lattice((offset[0] - reach * s, offset[1] + cfg.cup_floor + 0.5 * s, offset[2] - reach * s),
                               (2 * reach + 1, layers, 2 * reach + 1), s, keep=in_cavity,
@@ -274,8 +355,12 @@ class PouringScene(Scene):
         # Up to two spacings above the rim plane still counts as in the cup: in a tilted cup the liquid bulges
         # over the rim plane before it flows out (and falls back when the cup turns back); counting it as
         # poured would switch the loss to "turn back" early.
-        top = cfg.cup_height + 2.0 * cfg.particle_spacing
-        in_cup = (cup_r2 < cfg.cup_inner_radius**2) & (cup[..., 1] > cfg.cup_floor - 1e-6) & (cup[..., 1] < top)
+        top = cfg.source_height + 2.0 * cfg.particle_spacing
+        if self._cavity is None:
+            in_cup = (cup_r2 < cfg.cup_inner_radius**2) & (cup[..., 1] > cfg.cup_floor - 1e-6) & (cup[..., 1] < top)
+        else:  # in the bottle's cavity, or bulging out of the mouth
+            mouth = (cup_r2 < cfg.mouth_radius**2) & (cup[..., 1] >= cfg.source_height - 1e-6) & (cup[..., 1] < top)
+            in_cup = (self._cavity(cup) < 0) | mouth
         rho, centre = self._bowl_sphere
         bowl_d2 = bowl[..., 0] ** 2 + (bowl[..., 1] - centre) ** 2 + bowl[..., 2] ** 2
         in_bowl = (bowl_d2 < rho**2) & (bowl[..., 1] < self._bowl_top + cfg.particle_spacing)
