@@ -61,16 +61,25 @@ def distance_gradient(distance: Tensor) -> Tensor:
     """``∇D`` ``(B, 2, H, W)`` [px/px] of distance fields ``(B, H, W)`` by a fixed 2-D convolution.
 
     Channel 0 is ``∂D/∂u`` (columns), channel 1 ``∂D/∂v`` (rows): central differences
-    ``[-1/2, 0, 1/2]`` inside, one-sided at the border (replicate padding). Differentiable w.r.t.
-    ``distance`` (a plain ``conv2d``), though SOLVEPERCEPTION does not need it.
+    ``[-1/2, 0, 1/2]``, on a border padded by linear extrapolation (so that there it is the one-sided
+    difference, not half of it). Differentiable w.r.t. ``distance`` (a plain ``conv2d``), though
+    SOLVEPERCEPTION does not need it.
     """
     if distance.ndim != 3:
         raise ValueError(f"distance: expected (B, H, W), got {tuple(distance.shape)}")
     kernel = torch.zeros(2, 1, 3, 3, dtype=distance.dtype, device=distance.device)
     kernel[0, 0, 1, 0], kernel[0, 0, 1, 2] = -0.5, 0.5
     kernel[1, 0, 0, 1], kernel[1, 0, 2, 1] = -0.5, 0.5
-    padded = torch.nn.functional.pad(distance[:, None], (1, 1, 1, 1), mode="replicate")
-    return torch.nn.functional.conv2d(padded, kernel)
+    return torch.nn.functional.conv2d(_extrapolate(_extrapolate(distance[:, None], -1), -2), kernel)
+
+
+def _extrapolate(image: Tensor, dim: int) -> Tensor:
+    """``image`` padded by one pixel on both ends of ``dim``, linearly extrapolated (replicated if 1 wide)."""
+    size = image.shape[dim]
+    first, last = image.narrow(dim, 0, 1), image.narrow(dim, size - 1, 1)
+    if size > 1:
+        first, last = 2 * first - image.narrow(dim, 1, 1), 2 * last - image.narrow(dim, size - 2, 1)
+    return torch.cat([first, image, last], dim=dim)
 
 
 def correction_field(labels: Tensor, *, max_px: float = 8.0) -> Tensor:

@@ -37,8 +37,10 @@ def test_distance_field_gradient_points_at_the_nearest_liquid_pixel() -> None:
     move = field[:, rows, cols].T
     cosine = (move * to_nearest).sum(-1) / (move.norm(dim=-1) * to_nearest.norm(dim=-1)).clamp_min(1e-12)
     landing = torch.cdist(pixels + move, liquid).amin(dim=1)
-    assert float((cosine > 0.95).double().mean()) > 0.95  # the rest are near the medial axis between the blobs
-    assert float((landing < 1.5).double().mean()) > 0.95  # within a diagonal pixel
+    first, second = labels[0].nonzero()[:, 0] < 15, labels[0].nonzero()[:, 0] >= 15
+    tie = (distance[:, first].amin(dim=1) - distance[:, second].amin(dim=1)).abs() < 2.0  # the medial axis
+    assert float((cosine[~tie] > 0.95).double().mean()) > 0.97
+    assert float((landing[~tie] < 1.5).double().mean()) > 0.97  # within a diagonal pixel
 
 
 def test_perfect_model_gives_zero_correction() -> None:
