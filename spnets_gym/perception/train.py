@@ -1,0 +1,378 @@
+"""Training and evaluating SOLVEPERCEPTION: the ``train.py perceive`` job (paper appendix E.1–E.2).
+
+:func:`run_perception` does, in a :class:`~spnets_gym.runs.RunDir`:
+
+1. **data** — the training sequences and the 12 evaluation sequences (:mod:`~spnets_gym.perception.data`);
+2. **pre-training** — ``pretrain_iterations`` Adam steps on batches of random frames of the training
+   sequences with *randomly placed particles* (the frame's real liquid, subsampled to the tracker's count,
+   each particle moved by Gaussian noise and the set by a random shift): ``pretrain_passes`` SOLVEPERCEPTION
+   passes move them, and the paper's two-sided loss (:func:`~spnets_gym.perception.track.chamfer_loss`)
+   scores the result against the frame's true labels;
+3. **end to end** — ``e2e_iterations`` Adam steps, each unrolling the closed-loop tracker (SPNets with
+   SOLVEPERCEPTION in its solver loop) over a ``window`` of frames of a random training sequence and
+   back-propagating the summed loss of every frame through the physics to the blending network. A window
+   starts from the closed-loop state the pre-trained tracker reached at that frame (tracked once, before
+   this phase);
+4. **evaluation** — open loop (SPNets alone), closed loop with the untrained and with the trained
+   blending network, on every evaluation sequence: IOU of the model labels (a disc of ``iou_radius_px``
+   around each projected visible particle) against the true labels, intersection and union summed over
+   all frames; the cost per step with perception on and off; an overlay video.
+
+Run folder: ``config.yaml``, ``metrics.jsonl/.csv`` (``phase``, ``iteration``, ``loss``),
+``learning_curve.png``, ``iou.md``/``iou.json``, ``overlay.mp4``, ``checkpoints/perception.pt`` (the
+blending network), ``summary.json``, ``log.txt``. There is no ``--resume``: the reduced preset runs in minutes.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from spnets_gym.config import require_numbers
+from spnets_gym.perception.constraint import SolvePerception, SolvePerceptionConfig
+from spnets_gym.perception.data import (Sequence, SequenceConfig, evaluation_sequences, tracker_scene,
+                                        training_sequences)
+from spnets_gym.perception.track import chamfer_loss, iou_counts, model_labels, overlay, track
+from spnets_gym.runs import RunDir, as_run_dir
+from spnets_gym.scenes.base import Scene, SceneState
+
+__all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionRunConfig", "PerceptionConfig",
+           "pretrain", "train_end_to_end", "evaluate_tracking", "run_perception"]
+
+
+def _check_counts(config: Any, names: tuple[str, ...], minimum: int) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{type(config).__name__}.{name} must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PerceptionTrainingConfig:
+    """Training of the blending network; the defaults are the paper's (appendix E.1).
+
+    Attributes:
+        pretrain_iterations: Adam steps of pre-training on random frames (paper: 48,000).
+        pretrain_batch: frames per pre-training step (paper: 4).
+        pretrain_passes: SOLVEPERCEPTION passes applied to the random particles (the solver's passes per step).
+        pretrain_noise: [m] standard deviation of each random particle's offset from the real liquid.
+        pretrain_shift: [m] standard deviation of the random shift of the whole set.
+        e2e_iterations: Adam steps of end-to-end training through SPNets (paper: 3,500; batch 1).
+        window: frames unrolled per end-to-end step (paper: 30).
+        learning_rate: Adam's (paper: 1e-4, default momenta).
+        grad_clip: largest gradient norm of a step (``None``: no clipping).
+        seed: seed of the initial weights and of the sampled frames.
+    """
+
+    pretrain_iterations: int = 48_000
+    pretrain_batch: int = 4
+    pretrain_passes: int = 3
+    pretrain_noise: float = 0.01
+    pretrain_shift: float = 0.02
+    e2e_iterations: int = 3_500
+    window: int = 30
+    learning_rate: float = 1e-4
+    grad_clip: float | None = 10.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_counts(self, ("pretrain_iterations", "e2e_iterations"), 0)
+        _check_counts(self, ("pretrain_batch", "pretrain_passes", "window"), 1)
+        require_numbers(self, ("pretrain_noise", "pretrain_shift"), minimum=0.0)
+        require_numbers(self, ("learning_rate",), minimum=0.0, strict=True)
+        if self.grad_clip is not None:
+            require_numbers(self, ("grad_clip",), minimum=0.0, strict=True)
+
+
+@dataclass(frozen=True)
+class PerceptionEvaluationConfig:
+    """The evaluation (appendix E.2).
+
+    Attributes:
+        iou_radius_px: [px] disc radius of the model labels in the IOU (the paper's 5 px).
+        particle_radius_px: [px] a second IOU with discs of about a particle's projected size.
+        untrained: also track closed loop with the untrained blending network (what training adds).
+        video_sequences: evaluation sequences shown in ``overlay.mp4`` (0: no video).
+        video_scale: pixel upscaling of the video.
+    """
+
+    iou_radius_px: float = 5.0
+    particle_radius_px: float = 2.0
+    untrained: bool = True
+    video_sequences: int = 4
+    video_scale: int = 3
+
+    def __post_init__(self) -> None:
+        require_numbers(self, ("iou_radius_px", "particle_radius_px"), minimum=0.0)
+        _check_counts(self, ("video_sequences",), 0)
+        _check_counts(self, ("video_scale",), 1)
+
+
+@dataclass(frozen=True)
+class PerceptionRunConfig:
+    """The run itself: ``name`` (folder under ``runs/`` without ``--out``) and torch ``threads`` (``None``: default)."""
+
+    name: str | None = None
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.threads is not None:
+            _check_counts(self, ("threads",), 1)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """``train.py perceive``: sequences, the constraint, training, evaluation, run (YAML sections of the same names)."""
+
+    sequences: SequenceConfig = field(default_factory=SequenceConfig)
+    constraint: SolvePerceptionConfig = field(default_factory=SolvePerceptionConfig)
+    training: PerceptionTrainingConfig = field(default_factory=PerceptionTrainingConfig)
+    evaluation: PerceptionEvaluationConfig = field(default_factory=PerceptionEvaluationConfig)
+    run: PerceptionRunConfig = field(default_factory=PerceptionRunConfig)
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+class _Tracker:
+    """The tracker scene of one (source, fill), built once."""
+
+    def __init__(self, config: SequenceConfig) -> None:
+        self.config = config
+        self._scenes: dict[tuple[str, float], Scene] = {}
+
+    def scene(self, sequence: Sequence) -> Scene:
+        key = (sequence.source, sequence.fill)
+        if key not in self._scenes:
+            self._scenes[key] = tracker_scene(self.config, sequence.source, sequence.fill)
+        return self._scenes[key]
+
+
+def _frame_poses(scene: Scene, sequence: Sequence, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Object poses ``(1, M, 3)``, ``(1, M, 4)`` at frame ``frame`` (after step ``frame + 1``)."""
+    angle = sequence.controls[:frame + 1].sum(dim=0, keepdim=True).to(scene.dtype) * scene.timestep
+    return scene.object_poses(angle, (frame + 1) * scene.timestep, {})
+
+
+def _projected(perception: SolvePerception, positions: torch.Tensor, translation: torch.Tensor | None,
+               rotation: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projections ``(B, N, 2)`` (differentiable) and the ``(B, N)`` visible mask of positions."""
+    visible = perception.visible(positions, translation, rotation)
+    uv, _ = perception.camera.project(positions)
+    return uv, visible
+
+
+def _step(optimizer: torch.optim.Optimizer, perception: SolvePerception, loss: torch.Tensor,
+          grad_clip: float | None) -> float:
+    optimizer.zero_grad()
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(perception.parameters(), grad_clip if grad_clip else math.inf)
+    if torch.isfinite(norm):
+        optimizer.step()
+    return float(norm)
+
+
+# ----------------------------------------------------------------------------------------------- training
+def pretrain(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
+             tracker: _Tracker, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+    """Pre-train the blending network on random frames with randomly placed particles; the losses per step."""
+    generator = torch.Generator().manual_seed(config.seed)
+    optimizer = torch.optim.Adam(perception.parameters(), lr=config.learning_rate)
+    frames = [(s, t) for s in sequences for t in range(s.frames) if not bool(s.dropped[t]) and bool(s.true[t].any())]
+    if not frames:
+        raise ValueError("pretrain: no training frame has liquid in view")
+    losses = []
+    for iteration in tqdm(range(config.pretrain_iterations), desc="pre-training", disable=not progress, leave=False):
+        picks = torch.randint(len(frames), (config.pretrain_batch,), generator=generator)
+        batch, observed, true, poses = [], [], [], []
+        for k in picks.tolist():
+            sequence, t = frames[k]
+            scene = tracker.scene(sequence)
+            real = sequence.real_positions[t]
+            chosen = torch.randperm(real.shape[0], generator=generator)[:min(scene.particle_count, real.shape[0])]
+            points = real[chosen] + config.pretrain_noise * torch.randn(len(chosen), 3, generator=generator)
+            batch.append(points + config.pretrain_shift * torch.randn(1, 3, generator=generator))
+            observed.append(sequence.observed[t])
+            true.append(sequence.true[t])
+            poses.append(_frame_poses(scene, sequence, t))
+        count = min(len(points) for points in batch)
+        positions = torch.stack([points[:count] for points in batch])
+        translation = torch.cat([p[0] for p in poses])
+        rotation = torch.cat([p[1] for p in poses])
+        observed_t, true_t = torch.stack(observed), torch.stack(true)
+        field_t = perception.observed_field(observed_t)
+        visible = perception.visible(positions, translation, rotation)
+        for _ in range(config.pretrain_passes):
+            positions = positions + perception(positions, observed_t, field_t, visible)
+        uv, _ = perception.camera.project(positions)
+        loss = chamfer_loss(uv, visible, true_t).mean()
+        norm = _step(optimizer, perception, loss, config.grad_clip)
+        losses.append(float(loss.detach()))
+        if run is not None:
+            run.log_metrics({"phase": "pretrain", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
+    return losses
+
+
+def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
+                     tracker: _Tracker, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+    """Train through SPNets: unroll the closed-loop tracker over windows of frames; the losses per step."""
+    if config.e2e_iterations == 0:
+        return []
+    generator = torch.Generator().manual_seed(config.seed + 1)
+    optimizer = torch.optim.Adam(perception.parameters(), lr=config.learning_rate)
+    starts: dict[str, list[SceneState]] = {}
+    with torch.no_grad():  # the states each window starts from: the closed loop of the pre-trained network
+        for sequence in tqdm(sequences, desc="window starts", disable=not progress, leave=False):
+            scene = tracker.scene(sequence)
+            starts[sequence.name] = [scene.initial_state(1)] + track(scene, sequence, perception)
+    losses = []
+    for iteration in tqdm(range(config.e2e_iterations), desc="end to end", disable=not progress, leave=False):
+        sequence = sequences[int(torch.randint(len(sequences), (), generator=generator))]
+        window = min(config.window, sequence.frames)
+        start = int(torch.randint(sequence.frames - window + 1, (), generator=generator))
+        scene = tracker.scene(sequence)
+        states = track(scene, sequence, perception, state=starts[sequence.name][start].detach(), start=start,
+                       steps=window)
+        loss = torch.zeros(())
+        for t, state in zip(range(start, start + window), states):
+            uv, visible = _projected(perception, state.positions, state.translation, state.rotation)
+            loss = loss + chamfer_loss(uv, visible, sequence.true[t][None]).sum()
+        loss = loss / window
+        norm = _step(optimizer, perception, loss, config.grad_clip)
+        losses.append(float(loss.detach()))
+        if run is not None:
+            run.log_metrics({"phase": "e2e", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
+    return losses
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate_tracking(perceptions: dict[str, SolvePerception | None], sequences: list[Sequence], tracker: _Tracker,
+                      evaluation: PerceptionEvaluationConfig, *, progress: bool = False
+                      ) -> tuple[list[dict[str, Any]], dict[str, list[np.ndarray]]]:
+    """Track every sequence with every tracker (``None`` = open loop): IOU rows and overlay frames per tracker."""
+    rows, frames = [], {name: [] for name in perceptions}
+    for k, sequence in enumerate(tqdm(sequences, desc="evaluation", disable=not progress, leave=False)):
+        scene = tracker.scene(sequence)
+        row: dict[str, Any] = {"sequence": sequence.name, "source": sequence.source, "fill": sequence.fill,
+                               "frames": sequence.frames, "particles": scene.particle_count}
+        for name, perception in perceptions.items():
+            began = time.perf_counter()
+            states = track(scene, sequence, perception)
+            row[f"{name}/ms_per_step"] = 1000.0 * (time.perf_counter() - began) / sequence.frames
+            for key, radius in (("iou", evaluation.iou_radius_px), ("iou_particle", evaluation.particle_radius_px)):
+                labels = model_labels(scene, states, radius_px=radius)
+                intersection, union = iou_counts(labels, sequence.true)
+                row[f"{name}/{key}_intersection"], row[f"{name}/{key}_union"] = intersection, union
+                row[f"{name}/{key}"] = intersection / union if union else float("nan")
+                if key == "iou" and k < evaluation.video_sequences:
+                    frames[name].extend(overlay(labels, sequence.true).numpy())
+        rows.append(row)
+    return rows, frames
+
+
+def _totals(rows: list[dict[str, Any]], names: list[str], key: str) -> dict[str, float]:
+    return {name: sum(r[f"{name}/{key}_intersection"] for r in rows) / max(sum(r[f"{name}/{key}_union"] for r in rows), 1)
+            for name in names}
+
+
+def iou_table(rows: list[dict[str, Any]], names: list[str], key: str = "iou") -> str:
+    """A Markdown table: IOU [%] per sequence (container × fill) and tracker, and over all frames."""
+    header = "| container | fill | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names) + "\n"
+    body = "".join(f"| {r['source']} | {round(100 * r['fill'])} % | "
+                   + " | ".join(f"{100 * r[f'{n}/{key}']:.1f}" for n in names) + " |\n" for r in rows)
+    totals = _totals(rows, names, key)
+    return header + body + "| **all** | | " + " | ".join(f"**{100 * totals[n]:.1f}**" for n in names) + " |\n"
+
+
+def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3), dpi=110)
+    for ax, phase, title in zip(axes, ("pretrain", "e2e"), ("pre-training (random frames)", "end to end (windows)")):
+        points = [(r["iteration"], r["loss"]) for r in rows if r.get("phase") == phase]
+        if points:
+            xs, ys = zip(*points)
+            ax.plot(xs, ys, alpha=0.4)
+            width = max(1, len(ys) // 20)
+            if len(ys) > width:
+                smooth = np.convolve(ys, np.ones(width) / width, mode="valid")
+                ax.plot(xs[width - 1:], smooth)
+        ax.set(title=title, xlabel="iteration", ylabel="two-sided loss [px²]")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progress: bool = True) -> dict[str, Any]:
+    """The whole job (module docs); returns the summary written to ``summary.json``."""
+    from spnets_gym.config import to_dict
+    from spnets_gym.render import write_video
+
+    if config.run.threads is not None:
+        torch.set_num_threads(config.run.threads)
+    began = time.perf_counter()
+    with as_run_dir(out, config=to_dict(config)) as run:
+        torch.manual_seed(config.training.seed)
+        tracker = _Tracker(config.sequences)
+        run.logger.info("simulating the real liquid: %d training and %d evaluation sequences",
+                        len(config.sequences.sources) * len(config.sequences.training_fills),
+                        len(config.sequences.sources) * len(config.sequences.fills))
+        training = training_sequences(config.sequences, progress=progress)
+        evaluation = evaluation_sequences(config.sequences, progress=progress)
+        data_seconds = time.perf_counter() - began
+        probe = tracker.scene(training[0] if training else evaluation[0])
+        perception = SolvePerception(probe.camera, [obj.sdf for obj in probe.objects], config.constraint)
+        untrained = copy.deepcopy(perception)
+        pre = pretrain(perception, training, config.training, tracker, run=run, progress=progress) if training else []
+        e2e = train_end_to_end(perception, training, config.training, tracker, run=run,
+                               progress=progress) if training else []
+        run.save_checkpoint({"blend": perception.blend.state_dict(), "constraint": to_dict(config.constraint)},
+                            "perception")
+        train_seconds = time.perf_counter() - began - data_seconds
+        trackers: dict[str, SolvePerception | None] = {"open_loop": None}
+        if config.evaluation.untrained:
+            trackers["closed_untrained"] = untrained
+        trackers["closed_loop"] = perception
+        rows, frames = evaluate_tracking(trackers, evaluation, tracker, config.evaluation, progress=progress)
+        names = list(trackers)
+        for row in rows:
+            run.log_metrics({"phase": "eval", **row}, stream="eval")
+        tables = {key: iou_table(rows, names, key) for key in ("iou", "iou_particle")}
+        cost = {name: float(np.mean([r[f"{name}/ms_per_step"] for r in rows])) for name in names}
+        run.write_text("iou.md", f"# IOU [%], model discs of {config.evaluation.iou_radius_px:g} px\n\n"
+                       f"{tables['iou']}\n# IOU [%], model discs of {config.evaluation.particle_radius_px:g} px\n\n"
+                       f"{tables['iou_particle']}\n# ms per tracker step (mean over sequences)\n\n"
+                       + "".join(f"- {name}: {ms:.1f}\n" for name, ms in cost.items()))
+        totals = {key: _totals(rows, names, key) for key in ("iou", "iou_particle")}
+        run.write_json("iou.json", {"rows": rows, "totals": totals, "ms_per_step": cost})
+        _plot(run.read_metrics(), run.plot_path("learning_curve.png"))
+        files = ["config.yaml", "metrics.csv", "learning_curve.png", "iou.md", "iou.json", "checkpoints/perception.pt"]
+        if frames["open_loop"]:
+            scale = config.evaluation.video_scale
+            gap = np.full((frames["open_loop"][0].shape[0], 2, 3), 255, dtype=np.uint8)
+            video = []
+            for t in range(len(frames["open_loop"])):  # the trackers side by side, white gaps between
+                parts = [part for name in names for part in (frames[name][t], gap)][:-1]
+                video.append(np.concatenate(parts, axis=1).repeat(scale, axis=0).repeat(scale, axis=1))
+            write_video(video, run.video_path("overlay.mp4"), fps=10.0)
+            files.append("overlay.mp4")
+        summary = {"iou": totals["iou"], "iou_particle": totals["iou_particle"], "ms_per_step": cost,
+                   "pretrain_loss_first_last": [pre[0], pre[-1]] if pre else None,
+                   "e2e_loss_first_last": [e2e[0], e2e[-1]] if e2e else None,
+                   "sequences": len(evaluation), "data_seconds": data_seconds, "train_seconds": train_seconds,
+                   "wall_seconds": time.perf_counter() - began, "columns": names, "files": files}
+        run.write_summary(summary)
+        run.logger.info("IOU over all frames: %s", ", ".join(f"{n} {100 * v:.1f} %" for n, v in totals["iou"].items()))
+        return summary
