@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""spnets-gym command line: ``python train.py {simulate,identify,preview,evaluate,train} --help`` (see :mod:`spnets_gym.cli`)."""
+"""spnets-gym command line: ``python train.py {simulate,identify,preview,evaluate,train,perceive} --help`` (see :mod:`spnets_gym.cli`)."""
 
 import sys
 

@@ -6,6 +6,7 @@ Sub-commands (each writes a run folder, :class:`spnets_gym.runs.RunDir`, at ``--
     preview    a scene under its scripted controller (video, metrics); also ``python -m spnets_gym.preview``
     evaluate   a policy (gradient MPC, scripted, zero, or a trained run's: --run) on a scene's paper variation set
     train      train a policy: apg (analytic policy gradients), ppo or sac (Stable-Baselines3); run folder, curve, report
+    perceive   train SOLVEPERCEPTION (paper 5.4, App. E) and track the pouring sequences open vs closed loop (IOU table, video)
 
 Exit status:
     0  the job ran (and passed its own check);
@@ -289,6 +290,41 @@ def _train(args: argparse.Namespace) -> Job:
     return job
 
 
+# ----------------------------------------------------------------------------------------------- perceive
+def _perceive_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML file with PerceptionConfig sections (sequences, constraint, training, evaluation, "
+                             "run), e.g. configs/perception/pouring.yaml (default: built-in defaults, the paper's)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set training.window=10 (YAML value syntax; repeatable)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default: runs/perception__<seed>__<time>, or runs/<run.name>)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def _perceive(args: argparse.Namespace) -> Job:
+    from spnets_gym.config import from_dict, merge, read_yaml
+    from spnets_gym.perception.train import PerceptionConfig, run_perception
+
+    config = from_dict(PerceptionConfig, read_yaml(args.config) if args.config else {})
+    overrides = parse_set_options(args.overrides)
+    if overrides:
+        config = merge(config, overrides)
+    out = args.out
+    if out is None:
+        from spnets_gym.runs import run_name
+
+        out = Path("runs") / (config.run.name or run_name("perception", config.training.seed))
+
+    def job() -> int:
+        summary = run_perception(config, out, progress=not args.no_progress)
+        print(json.dumps({k: summary[k] for k in ("iou", "iou_particle", "ms_per_step", "wall_seconds")}, indent=2))
+        print(f"wrote {out}/: " + ", ".join(summary["files"]))
+        return 0
+
+    return job
+
+
 #: command -> (help, adds its arguments, resolves them into a job; raises USAGE_ERRORS)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Job]]] = {
     "simulate": ("simulate a block of liquid falling into a box", _simulate_arguments, _simulate),
@@ -298,6 +334,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
                  _evaluate_arguments, _evaluate),
     "train": ("train a policy: apg (analytic policy gradients, paper 5.3), ppo or sac (Stable-Baselines3)",
               _train_arguments, _train),
+    "perceive": ("train SOLVEPERCEPTION and track liquid with perception in the loop (paper 5.4, appendix E)",
+                 _perceive_arguments, _perceive),
 }
 
 

@@ -125,10 +125,12 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
     from spnets_gym.policies.control import ControlConfig
 
     from spnets_gym.policies.training import APGTrainConfig, PPOTrainConfig, SACTrainConfig
+    from spnets_gym.perception.train import PerceptionConfig
 
     schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig,
                     "control/*.yaml": ControlConfig, "train/*_apg*.yaml": APGTrainConfig,
-                    "train/*_ppo*.yaml": PPOTrainConfig, "train/*_sac*.yaml": SACTrainConfig})
+                    "train/*_ppo*.yaml": PPOTrainConfig, "train/*_sac*.yaml": SACTrainConfig,
+                    "perception/*.yaml": PerceptionConfig})
     naming = {("env", "scene")}  # names what the file is about, even where it is the default
     checked = 0
     for pattern, cls in schemas.items():
@@ -145,7 +147,7 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
                 assert without != preset, \
                     f"{path.relative_to(CONFIGS)}: {'.'.join(key)} repeats the code default (remove it)"
             checked += 1
-    assert checked >= 14
+    assert checked >= 16
 
 
 def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
