@@ -108,9 +108,10 @@ class SequenceConfig:
 
     Attributes:
         sources: source containers of the evaluation sequences.
-        fills: fill fractions of the evaluation sequences (each source × fill is one sequence).
+        fills: fill fractions of the evaluation sequences.
         frames: frames (= tracker steps) per sequence, at 30 Hz.
-        tilt_rate: [rad/s] the fixed trajectory turns the source towards the bowl at this rate ...
+        tilt_rates: [rad/s] one fixed trajectory per rate: it turns the source towards the bowl at that rate ...
+            Each source × fill × rate is one evaluation sequence (2 × 3 × 2 = 12, as in the paper).
         tilt_angle: [rad] ... up to this angle, then holds it.
         training_fills: fill fractions of the training sequences (with every source).
         training_tilt_rate: [rad/s] tilt rate of the training sequences' trajectory.
@@ -126,10 +127,10 @@ class SequenceConfig:
     sources: tuple[str, ...] = ("cup", "bottle")
     fills: tuple[float, ...] = (0.3, 0.6, 0.9)
     frames: int = 90
-    tilt_rate: float = 1.5
+    tilt_rates: tuple[float, ...] = (1.5, 1.2)
     tilt_angle: float = 2.0
     training_fills: tuple[float, ...] = (0.45, 0.75)
-    training_tilt_rate: float = 1.1
+    training_tilt_rate: float = 1.35
     true_radius_px: float = 1.5
     tracker_resolution: float = 1.0
     tracker_substeps: int = 12
@@ -146,9 +147,11 @@ class SequenceConfig:
             for fill in getattr(self, name):
                 if not (isinstance(fill, (int, float)) and 0.0 < fill < 1.0):
                     raise ValueError(f"SequenceConfig.{name}: fill fractions must lie in (0, 1), got {fill!r}")
-        if not self.sources or not self.fills:
-            raise ValueError("SequenceConfig.sources and fills must not be empty")
-        require_numbers(self, ("tilt_rate", "tilt_angle", "training_tilt_rate", "true_radius_px", "tracker_resolution"),
+        if not self.sources or not self.fills or not self.tilt_rates:
+            raise ValueError("SequenceConfig.sources, fills and tilt_rates must not be empty")
+        if not all(isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0 for rate in self.tilt_rates):
+            raise ValueError(f"SequenceConfig.tilt_rates must be finite numbers > 0, got {self.tilt_rates!r}")
+        require_numbers(self, ("tilt_angle", "training_tilt_rate", "true_radius_px", "tracker_resolution"),
                         minimum=0.0, strict=True)
         for name in ("frames", "tracker_substeps"):
             value = getattr(self, name)
@@ -262,19 +265,21 @@ def make_sequence(config: SequenceConfig, source: str, fill: float, *, rate: flo
 
 
 def evaluation_sequences(config: SequenceConfig, *, progress: bool = False) -> list[Sequence]:
-    """The evaluation set: every source × fill on the fixed pour (12 with the defaults, as in the paper)."""
-    return _sequences(config, config.fills, config.tilt_rate, 0, progress, "evaluation sequences")
+    """The evaluation set: every source × fill × tilt rate (12 with the defaults, as in the paper)."""
+    return _sequences(config, config.fills, config.tilt_rates, 0, progress, "evaluation sequences")
 
 
 def training_sequences(config: SequenceConfig, *, progress: bool = False) -> list[Sequence]:
-    """The training set: every source × training fill, on a slower pour, with other noise (never evaluated on)."""
-    return _sequences(config, config.training_fills, config.training_tilt_rate, 1000, progress, "training sequences")
+    """The training set: every source × training fill on another pour, with other noise (never evaluated on)."""
+    return _sequences(config, config.training_fills, (config.training_tilt_rate,), 1000, progress,
+                      "training sequences")
 
 
-def _sequences(config: SequenceConfig, fills: tuple[float, ...], rate: float, offset: int, progress: bool,
-               what: str) -> list[Sequence]:
+def _sequences(config: SequenceConfig, fills: tuple[float, ...], rates: tuple[float, ...], offset: int,
+               progress: bool, what: str) -> list[Sequence]:
     from tqdm.auto import tqdm
 
-    pairs = [(source, fill) for source in config.sources for fill in fills]
-    return [make_sequence(config, source, fill, rate=rate, seed=config.seed + offset + k)
-            for k, (source, fill) in enumerate(tqdm(pairs, desc=what, disable=not progress, leave=False))]
+    keys = [(source, fill, k) for source in config.sources for fill in fills for k in range(len(rates))]
+    return [make_sequence(config, source, fill, rate=rates[k], seed=config.seed + offset + n,
+                          name=f"{source}_{round(100 * fill)}" + (f"_{chr(ord('a') + k)}" if len(rates) > 1 else ""))
+            for n, (source, fill, k) in enumerate(tqdm(keys, desc=what, disable=not progress, leave=False))]

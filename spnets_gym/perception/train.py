@@ -284,11 +284,11 @@ def _totals(rows: list[dict[str, Any]], names: list[str], key: str) -> dict[str,
 
 def iou_table(rows: list[dict[str, Any]], names: list[str], key: str = "iou") -> str:
     """A Markdown table: IOU [%] per sequence (container × fill) and tracker, and over all frames."""
-    header = "| container | fill | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names) + "\n"
-    body = "".join(f"| {r['source']} | {round(100 * r['fill'])} % | "
+    header = "| sequence | container | fill | " + " | ".join(names) + " |\n|---|---|---|" + "---|" * len(names) + "\n"
+    body = "".join(f"| {r['sequence']} | {r['source']} | {round(100 * r['fill'])} % | "
                    + " | ".join(f"{100 * r[f'{n}/{key}']:.1f}" for n in names) + " |\n" for r in rows)
     totals = _totals(rows, names, key)
-    return header + body + "| **all** | | " + " | ".join(f"**{100 * totals[n]:.1f}**" for n in names) + " |\n"
+    return header + body + "| **all** | | | " + " | ".join(f"**{100 * totals[n]:.1f}**" for n in names) + " |\n"
 
 
 def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
@@ -326,9 +326,10 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
     with as_run_dir(out, config=to_dict(config)) as run:
         torch.manual_seed(config.training.seed)
         tracker = _Tracker(config.sequences)
+        sequences = config.sequences
         run.logger.info("simulating the real liquid: %d training and %d evaluation sequences",
-                        len(config.sequences.sources) * len(config.sequences.training_fills),
-                        len(config.sequences.sources) * len(config.sequences.fills))
+                        len(sequences.sources) * len(sequences.training_fills),
+                        len(sequences.sources) * len(sequences.fills) * len(sequences.tilt_rates))
         training = training_sequences(config.sequences, progress=progress)
         evaluation = evaluation_sequences(config.sequences, progress=progress)
         data_seconds = time.perf_counter() - began

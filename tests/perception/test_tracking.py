@@ -19,7 +19,7 @@ def test_closed_loop_beats_open_loop_on_a_tiny_mismatched_scene() -> None:
     At 64×48 px the model's discs are 2.5 px (the paper's 5 px at twice the resolution).
     """
     torch.manual_seed(0)
-    sequence = make_sequence(TINY, "cup", 0.9, rate=TINY.tilt_rate, seed=0)
+    sequence = make_sequence(TINY, "cup", 0.9, rate=TINY.tilt_rates[0], seed=0)
     scene = tracker_scene(TINY, "cup", 0.9)
     perception = SolvePerception(scene.camera, [obj.sdf for obj in scene.objects])
     scores = {}
