@@ -379,6 +379,24 @@ class PinholeCamera:
         v = self.fy * cam[..., 1] / safe + self.cy
         return torch.stack([u, v], dim=-1), depth
 
+    def image_shift_to_world(self, shift: Tensor, depth: Tensor) -> Tensor:
+        """World displacements ``(B, N, 3)`` [m] that move points at ``depth`` by ``shift`` pixels, parallel to the image.
+
+        ``R^T (du·z/fx, dv·z/fy, 0)``: to first order the projection of ``x + Δ`` is ``uv + shift`` and the
+        depth is unchanged. Differentiable w.r.t. both arguments (SOLVEPERCEPTION's back-projection).
+
+        Args:
+            shift: ``(B, N, 2)`` [px] as ``(du, dv)`` (column, row).
+            depth: ``(B, N)`` [m] camera-frame depths (clamped to ``near``).
+        """
+        if shift.shape[-1] != 2 or shift.shape[:-1] != depth.shape:
+            raise ValueError(f"shift (..., 2) and depth (...) must match, got {tuple(shift.shape)} and "
+                             f"{tuple(depth.shape)}")
+        z = depth.clamp_min(self.near)
+        along_camera = torch.stack([shift[..., 0] * z / self.fx, shift[..., 1] * z / self.fy, torch.zeros_like(z)],
+                                   dim=-1)
+        return along_camera @ self._rotation.to(device=shift.device, dtype=shift.dtype)  # R^T v for row vectors
+
     def _valid(self, uv: Tensor, depth: Tensor, visible: Tensor | None) -> Tensor:
         """``(B, N)`` bool: finite, in front of the near plane and (if given) visible."""
         valid = (depth > self.near) & torch.isfinite(uv).all(dim=-1) & torch.isfinite(depth)

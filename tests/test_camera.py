@@ -325,3 +325,14 @@ def test_camera_argument_validation() -> None:
         camera.label_image(torch.zeros(1, 5, 3), radius_px=-1.0)
     with pytest.raises(ValueError, match="eye_offset"):
         camera.project(torch.zeros(2, 5, 3), eye_offset=torch.zeros(3, 3))
+
+
+def test_image_shift_to_world_moves_the_projection_by_the_shift() -> None:
+    """A small world move from image_shift_to_world shifts the projection by that many pixels and keeps the depth."""
+    camera = PinholeCamera(CameraConfig())
+    points = torch.tensor([[[0.05, 0.3, 0.1], [-0.1, 0.2, -0.2]]], dtype=torch.float64)
+    uv, depth = camera.project(points)
+    shift = torch.tensor([[[0.3, -0.2], [-0.1, 0.4]]], dtype=torch.float64)
+    moved_uv, moved_depth = camera.project(points + camera.image_shift_to_world(shift, depth))
+    assert torch.allclose(moved_uv - uv, shift, atol=1e-3)
+    assert torch.allclose(moved_depth, depth, atol=1e-12)

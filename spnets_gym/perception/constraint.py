@@ -133,11 +133,7 @@ class SolvePerception(nn.Module):
         sampled = nn.functional.grid_sample(field.to(positions.dtype), grid[:, :, None, :].to(positions.dtype),
                                             mode="bilinear", padding_mode="border", align_corners=True)
         shift = sampled[..., 0].transpose(1, 2)  # (B, N, 2) [px]
-        z = depth.clamp_min(camera.near)
-        along_camera = torch.stack([shift[..., 0] * z / camera.fx, shift[..., 1] * z / camera.fy,
-                                    torch.zeros_like(z)], dim=-1)
-        rotation, _ = camera.extrinsics(device=positions.device, dtype=positions.dtype)
-        delta = self.config.stiffness * (along_camera @ rotation)  # Rᵀ v for row vectors: v @ R
+        delta = self.config.stiffness * camera.image_shift_to_world(shift, depth)
         return torch.where(valid[..., None], delta, torch.zeros_like(delta))
 
     correction = forward
