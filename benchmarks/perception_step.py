@@ -49,26 +49,28 @@ def main() -> None:
         sequence = make_sequence(config, source, args.fill, rate=config.tilt_rates[0], seed=0)
         scene = tracker_scene(config, source, args.fill)
         torch.manual_seed(0)
-        perception = SolvePerception(scene.camera, [obj.sdf for obj in scene.objects])
+        perception = SolvePerception(scene.camera)
+        sdfs = [obj.sdf for obj in scene.objects]
         times: dict[str, list[float]] = {"off": [], "on": [], "on_backward": [], "occlusion": [], "pass": []}
         for mode in ("off", "on", "on_backward"):
             state = scene.initial_state(1)
             for t in range(sequence.frames):
                 control = sequence.controls[t][None]
-                frame = perception.frame(sequence.observed[t][None]) if mode != "off" else None
+                frame = perception.frame(sequence.observed[t][None], sdfs) if mode != "off" else None
                 with torch.set_grad_enabled(mode == "on_backward"):
                     started = time.perf_counter()
                     following = scene.step(state, control, constraints=[frame] if frame else None)
                     if mode == "on_backward":
                         uv, _ = scene.camera.project(following.positions)
-                        visible = perception.visible(following.positions, following.translation, following.rotation)
+                        visible = perception.visible(following.positions, sdfs, following.translation,
+                                                     following.rotation)
                         chamfer_loss(uv, visible, sequence.true[t][None]).sum().backward()
                     times[mode].append(time.perf_counter() - started)
                 state = following.detach()
                 if mode == "on":
                     with torch.no_grad():
                         started = time.perf_counter()
-                        visible = perception.visible(state.positions, state.translation, state.rotation)
+                        visible = perception.visible(state.positions, sdfs, state.translation, state.rotation)
                         times["occlusion"].append(time.perf_counter() - started)
                         started = time.perf_counter()
                         perception(state.positions, sequence.observed[t][None], frame.field, visible)

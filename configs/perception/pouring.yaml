@@ -5,10 +5,10 @@
 sequences:
   frames: 60              # 2 s per sequence at 30 Hz (paper preset: 90, 3 s)
 training:
-  pretrain_iterations: 300  # paper: 48,000
-  e2e_iterations: 20        # paper: 3,500
+  pretrain_iterations: 1000  # paper: 48,000
+  e2e_iterations: 40        # paper: 3,500
   window: 10                # frames unrolled per end-to-end step (paper: 30)
-  learning_rate: 0.001      # paper: 1e-4; ten times larger for the 160x shorter schedule
+  learning_rate: 0.001      # paper: 1e-4; ten times larger for the 48x shorter schedule
 run:
   name: perception_pouring
   threads: 1

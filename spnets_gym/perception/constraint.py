@@ -74,18 +74,18 @@ class SolvePerceptionConfig:
 class SolvePerception(nn.Module):
     """The perception constraint; its only parameters are the blending network's (:attr:`blend`).
 
+    One network serves every scene seen through ``camera``: the objects that occlude (their SDFs) are
+    passed per frame (:meth:`frame`, :meth:`visible`), in the order of the poses the step passes.
+
     Args:
         camera: the camera the labels were seen through.
-        sdfs: the scene's object SDFs (for occlusion), in the order of the poses the step passes.
         config: settings.
     """
 
-    def __init__(self, camera: PinholeCamera, sdfs: Sequence[SDF] = (), config: SolvePerceptionConfig | None = None
-                 ) -> None:
+    def __init__(self, camera: PinholeCamera, config: SolvePerceptionConfig | None = None) -> None:
         super().__init__()
         self.config = config or SolvePerceptionConfig()
         self.camera = camera
-        self.sdfs = list(sdfs)  # not registered: the scene owns them
         self.blend = BlendNet(self.config.channels, self.config.kernel_size)
 
     def observed_field(self, observed: Tensor) -> Tensor:
@@ -93,13 +93,17 @@ class SolvePerception(nn.Module):
         self._check_labels(observed)
         return correction_field(observed, max_px=self.config.max_px)
 
-    def visible(self, positions: Tensor, translation: Tensor | None, rotation: Tensor | None, *,
+    def visible(self, positions: Tensor, sdfs: Sequence[SDF], translation: Tensor | None, rotation: Tensor | None, *,
                 eye_offset: Tensor | None = None) -> Tensor:
-        """``(B, N)`` bool: particles in front of the camera, inside the image and not hidden by an object."""
+        """``(B, N)`` bool: particles in front of the camera, inside the image and not hidden by an object.
+
+        ``sdfs`` are the scene's objects (object frame) at poses ``translation`` ``(B, M, 3)`` [m] and
+        ``rotation`` ``(B, M, 4)``.
+        """
         uv, depth = self.camera.project(positions.detach(), eye_offset=eye_offset)
         seen = self._in_image(uv, depth)
-        if self.config.occlusion and self.sdfs:
-            seen &= visible_points(positions, self.camera, self.sdfs, translation, rotation,
+        if self.config.occlusion and sdfs:
+            seen &= visible_points(positions, self.camera, sdfs, translation, rotation,
                                    min_step=self.config.occlusion_min_step, eye_offset=eye_offset)
         return seen
 
@@ -138,11 +142,15 @@ class SolvePerception(nn.Module):
 
     correction = forward
 
-    def frame(self, observed: Tensor | None, *, eye_offset: Tensor | None = None) -> PerceptionFrame | None:
-        """The solver constraint of one step that sees ``observed`` ``(B, H, W)``; ``None`` for a dropped frame."""
+    def frame(self, observed: Tensor | None, sdfs: Sequence[SDF] = (), *,
+              eye_offset: Tensor | None = None) -> PerceptionFrame | None:
+        """The solver constraint of one step that sees ``observed`` ``(B, H, W)``; ``None`` for a dropped frame.
+
+        ``sdfs`` are the scene's objects, in the order of its poses (they hide what is behind them).
+        """
         if observed is None:
             return None
-        return PerceptionFrame(self, observed, eye_offset=eye_offset)
+        return PerceptionFrame(self, observed, sdfs, eye_offset=eye_offset)
 
     def _in_image(self, uv: Tensor, depth: Tensor) -> Tensor:
         camera = self.camera
@@ -163,8 +171,10 @@ class PerceptionFrame:
     (the passes move particles by millimetres, and the sphere tracing is the constraint's dearest part).
     """
 
-    def __init__(self, perception: SolvePerception, observed: Tensor, *, eye_offset: Tensor | None = None) -> None:
+    def __init__(self, perception: SolvePerception, observed: Tensor, sdfs: Sequence[SDF] = (), *,
+                 eye_offset: Tensor | None = None) -> None:
         self.perception = perception
+        self.sdfs = list(sdfs)
         self.observed = observed
         self.field = perception.observed_field(observed)
         self.eye_offset = eye_offset
@@ -172,7 +182,7 @@ class PerceptionFrame:
 
     def __call__(self, positions: Tensor, context: ConstraintContext) -> Tensor:
         if self._visible is None or context.iteration == 0:
-            self._visible = self.perception.visible(positions, context.translation, context.rotation,
+            self._visible = self.perception.visible(positions, self.sdfs, context.translation, context.rotation,
                                                     eye_offset=self.eye_offset)
             if context.active is not None:
                 self._visible = self._visible & context.active

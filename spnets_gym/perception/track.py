@@ -44,11 +44,12 @@ def track(scene: Scene, sequence: Sequence, perception: SolvePerception | None =
             raise ValueError("track: pass the state before frame start (only frame 0 starts from the initial state)")
         state = scene.initial_state(1)
     steps = sequence.frames - start if steps is None else steps
+    sdfs = [obj.sdf for obj in scene.objects]
     states = []
     for t in range(start, start + steps):
         constraints = None
         if perception is not None and not bool(sequence.dropped[t]):
-            constraints = [perception.frame(sequence.observed[t][None].to(scene.device))]
+            constraints = [perception.frame(sequence.observed[t][None].to(scene.device), sdfs)]
         control = sequence.controls[t][None].to(dtype=scene.dtype, device=scene.device)
         state = scene.step(state, control, checkpoint=checkpoint, constraints=constraints)
         states.append(state)

@@ -160,14 +160,6 @@ def _frame_poses(scene: Scene, sequence: Sequence, frame: int) -> tuple[torch.Te
     return scene.object_poses(angle, (frame + 1) * scene.timestep, {})
 
 
-def _projected(perception: SolvePerception, positions: torch.Tensor, translation: torch.Tensor | None,
-               rotation: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Projections ``(B, N, 2)`` (differentiable) and the ``(B, N)`` visible mask of positions."""
-    visible = perception.visible(positions, translation, rotation)
-    uv, _ = perception.camera.project(positions)
-    return uv, visible
-
-
 def _step(optimizer: torch.optim.Optimizer, perception: SolvePerception, loss: torch.Tensor,
           grad_clip: float | None) -> float:
     optimizer.zero_grad()
@@ -190,7 +182,7 @@ def pretrain(perception: SolvePerception, sequences: list[Sequence], config: Per
     losses = []
     for iteration in tqdm(range(config.pretrain_iterations), desc="pre-training", disable=not progress, leave=False):
         picks = torch.randint(len(frames), (config.pretrain_batch,), generator=generator)
-        batch, observed, true, poses = [], [], [], []
+        batch, observed, true, scenes = [], [], [], []
         for k in picks.tolist():
             sequence, t = frames[k]
             scene = tracker.scene(sequence)
@@ -200,14 +192,15 @@ def pretrain(perception: SolvePerception, sequences: list[Sequence], config: Per
             batch.append(points + config.pretrain_shift * torch.randn(1, 3, generator=generator))
             observed.append(sequence.observed[t])
             true.append(sequence.true[t])
-            poses.append(_frame_poses(scene, sequence, t))
+            scenes.append((scene, sequence, t))
         count = min(len(points) for points in batch)
         positions = torch.stack([points[:count] for points in batch])
-        translation = torch.cat([p[0] for p in poses])
-        rotation = torch.cat([p[1] for p in poses])
+        # Each frame is hidden by its own objects (a cup or a bottle): visibility per batch element.
+        visible = torch.cat([perception.visible(positions[b:b + 1], [obj.sdf for obj in scene.objects],
+                                                *_frame_poses(scene, sequence, t))
+                             for b, (scene, sequence, t) in enumerate(scenes)])
         observed_t, true_t = torch.stack(observed), torch.stack(true)
         field_t = perception.observed_field(observed_t)
-        visible = perception.visible(positions, translation, rotation)
         for _ in range(config.pretrain_passes):
             positions = positions + perception(positions, observed_t, field_t, visible)
         uv, _ = perception.camera.project(positions)
@@ -240,8 +233,10 @@ def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], con
         states = track(scene, sequence, perception, state=starts[sequence.name][start].detach(), start=start,
                        steps=window)
         loss = torch.zeros(())
+        sdfs = [obj.sdf for obj in scene.objects]
         for t, state in zip(range(start, start + window), states):
-            uv, visible = _projected(perception, state.positions, state.translation, state.rotation)
+            visible = perception.visible(state.positions, sdfs, state.translation, state.rotation)
+            uv, _ = perception.camera.project(state.positions)
             loss = loss + chamfer_loss(uv, visible, sequence.true[t][None]).sum()
         loss = loss / window
         norm = _step(optimizer, perception, loss, config.grad_clip)
@@ -334,7 +329,7 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
         evaluation = evaluation_sequences(config.sequences, progress=progress)
         data_seconds = time.perf_counter() - began
         probe = tracker.scene(training[0] if training else evaluation[0])
-        perception = SolvePerception(probe.camera, [obj.sdf for obj in probe.objects], config.constraint)
+        perception = SolvePerception(probe.camera, config.constraint)
         untrained = copy.deepcopy(perception)
         pre = pretrain(perception, training, config.training, tracker, run=run, progress=progress) if training else []
         e2e = train_end_to_end(perception, training, config.training, tracker, run=run,

@@ -66,8 +66,8 @@ def test_occluded_particles_receive_no_correction() -> None:
     translation = torch.tensor([[[0.0, 0.0, -0.15]]], dtype=torch.float64)
     visible = visible_points(points, camera, [box], translation, IDENTITY)
     assert not bool(visible[0, :8].any()) and bool(visible[0, 8:].all())
-    perception = SolvePerception(camera, [box]).double()
-    assert torch.equal(perception.visible(points, translation, IDENTITY)[0, :8], torch.zeros(8, dtype=torch.bool))
+    perception = SolvePerception(camera).double()
+    assert torch.equal(perception.visible(points, [box], translation, IDENTITY)[0, :8], torch.zeros(8, dtype=torch.bool))
     observed = torch.zeros(1, 24, 32, dtype=torch.bool)
     observed[0, :, :4] = True  # liquid far to the left: everything visible is pulled
     delta = perception.correction(points, observed, perception.observed_field(observed), visible)

@@ -21,7 +21,7 @@ def test_closed_loop_beats_open_loop_on_a_tiny_mismatched_scene() -> None:
     torch.manual_seed(0)
     sequence = make_sequence(TINY, "cup", 0.9, rate=TINY.tilt_rates[0], seed=0)
     scene = tracker_scene(TINY, "cup", 0.9)
-    perception = SolvePerception(scene.camera, [obj.sdf for obj in scene.objects])
+    perception = SolvePerception(scene.camera)
     scores = {}
     with torch.no_grad():
         for name, solver in (("open", None), ("closed", perception)):
