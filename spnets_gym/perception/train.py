@@ -45,7 +45,7 @@ from spnets_gym.runs import RunDir, as_run_dir
 from spnets_gym.scenes.base import Scene, SceneState
 
 __all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionRunConfig", "PerceptionConfig",
-           "pretrain", "train_end_to_end", "evaluate_tracking", "run_perception"]
+           "pretrain", "train_end_to_end", "evaluate_tracking", "grouped_rows", "iou_table", "iou_report", "run_perception"]
 
 
 def _check_counts(config: Any, names: tuple[str, ...], minimum: int) -> None:
@@ -286,6 +286,37 @@ def iou_table(rows: list[dict[str, Any]], names: list[str], key: str = "iou") ->
     return header + body + "| **all** | | | " + " | ".join(f"**{100 * totals[n]:.1f}**" for n in names) + " |\n"
 
 
+def grouped_rows(rows: list[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+    """Rows per container × fill (the pours of one pair summed): the paper's table of 2 containers × 3 fills."""
+    groups: dict[tuple[str, float], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["source"], row["fill"]), []).append(row)
+    merged = []
+    for (source, fill), members in groups.items():
+        row: dict[str, Any] = {"sequence": f"{source}_{round(100 * fill)} ({len(members)})", "source": source,
+                               "fill": fill}
+        for name in names:
+            for key in ("iou", "iou_particle"):
+                for part in ("intersection", "union"):
+                    row[f"{name}/{key}_{part}"] = sum(m[f"{name}/{key}_{part}"] for m in members)
+                union = row[f"{name}/{key}_union"]
+                row[f"{name}/{key}"] = row[f"{name}/{key}_intersection"] / union if union else float("nan")
+        merged.append(row)
+    return merged
+
+
+def iou_report(rows: list[dict[str, Any]], names: list[str], evaluation: PerceptionEvaluationConfig,
+               cost: dict[str, float]) -> str:
+    """``iou.md``: IOU per container × fill and per sequence, at both disc radii, and the cost per step."""
+    grouped = grouped_rows(rows, names)
+    parts = []
+    for key, radius in (("iou", evaluation.iou_radius_px), ("iou_particle", evaluation.particle_radius_px)):
+        parts.append(f"# IOU [%], model discs of {radius:g} px, per container and fill\n\n{iou_table(grouped, names, key)}"
+                     f"\n## per sequence\n\n{iou_table(rows, names, key)}\n")
+    parts.append("# ms per tracker step (mean over sequences)\n\n" + "".join(f"- {n}: {ms:.1f}\n" for n, ms in cost.items()))
+    return "".join(parts)
+
+
 def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
     import matplotlib
 
@@ -345,12 +376,8 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
         names = list(trackers)
         for row in rows:
             run.log_metrics({"phase": "eval", **row}, stream="eval")
-        tables = {key: iou_table(rows, names, key) for key in ("iou", "iou_particle")}
         cost = {name: float(np.mean([r[f"{name}/ms_per_step"] for r in rows])) for name in names}
-        run.write_text("iou.md", f"# IOU [%], model discs of {config.evaluation.iou_radius_px:g} px\n\n"
-                       f"{tables['iou']}\n# IOU [%], model discs of {config.evaluation.particle_radius_px:g} px\n\n"
-                       f"{tables['iou_particle']}\n# ms per tracker step (mean over sequences)\n\n"
-                       + "".join(f"- {name}: {ms:.1f}\n" for name, ms in cost.items()))
+        run.write_text("iou.md", iou_report(rows, names, config.evaluation, cost))
         totals = {key: _totals(rows, names, key) for key in ("iou", "iou_particle")}
         run.write_json("iou.json", {"rows": rows, "totals": totals, "ms_per_step": cost})
         _plot(run.read_metrics(), run.plot_path("learning_curve.png"))
