@@ -45,7 +45,8 @@ from spnets_gym.runs import RunDir, as_run_dir
 from spnets_gym.scenes.base import Scene, SceneState
 
 __all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionRunConfig", "PerceptionConfig",
-           "pretrain", "train_end_to_end", "evaluate_tracking", "grouped_rows", "iou_table", "iou_report", "run_perception"]
+           "TrackerScenes", "pretrain", "train_end_to_end", "evaluate_tracking", "iou_totals", "grouped_rows", "iou_table",
+           "iou_report", "run_perception"]
 
 
 def _check_counts(config: Any, names: tuple[str, ...], minimum: int) -> None:
@@ -140,8 +141,8 @@ class PerceptionConfig:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-class _Tracker:
-    """The tracker scene of one (source, fill), built once."""
+class TrackerScenes:
+    """The tracker's scene of each (source, fill) of a :class:`SequenceConfig`, built once."""
 
     def __init__(self, config: SequenceConfig) -> None:
         self.config = config
@@ -172,7 +173,7 @@ def _step(optimizer: torch.optim.Optimizer, perception: SolvePerception, loss: t
 
 # ----------------------------------------------------------------------------------------------- training
 def pretrain(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
-             tracker: _Tracker, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+             tracker: TrackerScenes, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
     """Pre-train the blending network on random frames with randomly placed particles; the losses per step."""
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(perception.parameters(), lr=config.learning_rate)
@@ -213,7 +214,7 @@ def pretrain(perception: SolvePerception, sequences: list[Sequence], config: Per
 
 
 def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
-                     tracker: _Tracker, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+                     tracker: TrackerScenes, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
     """Train through SPNets: unroll the closed-loop tracker over windows of frames; the losses per step."""
     if config.e2e_iterations == 0:
         return []
@@ -248,7 +249,7 @@ def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], con
 
 # --------------------------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate_tracking(perceptions: dict[str, SolvePerception | None], sequences: list[Sequence], tracker: _Tracker,
+def evaluate_tracking(perceptions: dict[str, SolvePerception | None], sequences: list[Sequence], tracker: TrackerScenes,
                       evaluation: PerceptionEvaluationConfig, *, progress: bool = False
                       ) -> tuple[list[dict[str, Any]], dict[str, list[np.ndarray]]]:
     """Track every sequence with every tracker (``None`` = open loop): IOU rows and overlay frames per tracker."""
@@ -272,7 +273,8 @@ def evaluate_tracking(perceptions: dict[str, SolvePerception | None], sequences:
     return rows, frames
 
 
-def _totals(rows: list[dict[str, Any]], names: list[str], key: str) -> dict[str, float]:
+def iou_totals(rows: list[dict[str, Any]], names: list[str], key: str) -> dict[str, float]:
+    """IOU per tracker over all frames of all rows (intersections and unions summed)."""
     return {name: sum(r[f"{name}/{key}_intersection"] for r in rows) / max(sum(r[f"{name}/{key}_union"] for r in rows), 1)
             for name in names}
 
@@ -282,7 +284,7 @@ def iou_table(rows: list[dict[str, Any]], names: list[str], key: str = "iou") ->
     header = "| sequence | container | fill | " + " | ".join(names) + " |\n|---|---|---|" + "---|" * len(names) + "\n"
     body = "".join(f"| {r['sequence']} | {r['source']} | {round(100 * r['fill'])} % | "
                    + " | ".join(f"{100 * r[f'{n}/{key}']:.1f}" for n in names) + " |\n" for r in rows)
-    totals = _totals(rows, names, key)
+    totals = iou_totals(rows, names, key)
     return header + body + "| **all** | | | " + " | ".join(f"**{100 * totals[n]:.1f}**" for n in names) + " |\n"
 
 
@@ -351,7 +353,7 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
     began = time.perf_counter()
     with as_run_dir(out, config=to_dict(config)) as run:
         torch.manual_seed(config.training.seed)
-        tracker = _Tracker(config.sequences)
+        tracker = TrackerScenes(config.sequences)
         sequences = config.sequences
         run.logger.info("simulating the real liquid: %d training and %d evaluation sequences",
                         len(sequences.sources) * len(sequences.training_fills),
@@ -378,7 +380,7 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
             run.log_metrics({"phase": "eval", **row}, stream="eval")
         cost = {name: float(np.mean([r[f"{name}/ms_per_step"] for r in rows])) for name in names}
         run.write_text("iou.md", iou_report(rows, names, config.evaluation, cost))
-        totals = {key: _totals(rows, names, key) for key in ("iou", "iou_particle")}
+        totals = {key: iou_totals(rows, names, key) for key in ("iou", "iou_particle")}
         run.write_json("iou.json", {"rows": rows, "totals": totals, "ms_per_step": cost})
         _plot(run.read_metrics(), run.plot_path("learning_curve.png"))
         files = ["config.yaml", "metrics.csv", "learning_curve.png", "iou.md", "iou.json", "checkpoints/perception.pt"]
