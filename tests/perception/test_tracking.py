@@ -48,4 +48,4 @@ def test_chamfer_loss_is_zero_on_the_labels_and_grows_off_them() -> None:
     shifted = (uv + 2.0).requires_grad_()
     loss = chamfer_loss(shifted, valid, labels)
     loss.sum().backward()
-    assert float(loss) > 0 and float(shifted.grad.sum()) > 0
+    assert float(loss.detach()) > 0 and float(shifted.grad.sum()) > 0
