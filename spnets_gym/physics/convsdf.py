@@ -21,8 +21,11 @@ is piecewise constant and not differentiated).
 
 Shapes: particles ``locs (B, N, D)`` [m]; object poses ``translation (B, M, D)`` [m] and
 ``rotation (B, M, 4)`` quaternions ``(w, x, y, z)`` (D = 3) or ``(B, M, 1)`` angles [rad]
-(D = 2), mapping object-frame points to the world (see :mod:`spnets_gym.physics.transforms`).
-Every gradient (w.r.t. particles, poses and learnable weights) is analytic, via autograd.
+(D = 2), mapping object-frame points to the world (see :mod:`spnets_gym.physics.transforms`), or
+their rotation matrices ``(B, M, D, D)`` (a caller with many passes at one pose converts it once).
+Every gradient (w.r.t. particles, poses and learnable weights) is analytic: via autograd, or for
+:class:`SDFCollision` on CPU through :class:`~spnets_gym.physics.fused_sdf.FusedSceneSDF`, one compiled
+kernel for the whole scene SDF with an exact adjoint (``fused=False`` keeps the PyTorch reference).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import rotation_matrix, world_to_local
 
@@ -140,6 +144,8 @@ def _check_inputs(locs: Tensor, translation: Tensor, rotation: Tensor, dim: int,
         "rotation": (rotation, (batch, num_objects, _ROTATION_WIDTH[dim])),
     }
     for name, (tensor, shape) in expected.items():
+        if name == "rotation" and tuple(tensor.shape) == (batch, num_objects, dim, dim):
+            continue  # rotation matrices
         if tuple(tensor.shape) != shape:
             raise ValueError(
                 f"{name} must have shape (B, M, {shape[-1]}) = {shape} for B={batch} particle batches "
@@ -251,12 +257,17 @@ class SDFCollision(torch.nn.Module):
         margin: [m] particles are pushed out to at least this distance from surfaces.
         friction: ``None`` (frictionless) or M pairs ``(static, kinetic)`` of dimensionless Coulomb
             coefficients, finite and ≥ 0, in the order of ``sdfs``.
+        fused: evaluate the scene SDF with :class:`~spnets_gym.physics.fused_sdf.FusedSceneSDF` where it
+            can (3-D, supported objects, CPU float tensors): same values and gradients to round-off in
+            ~1/100 of the operations. ``False`` = always the PyTorch reference.
     """
 
     def __init__(self, sdfs: Sequence[SDF], *, dim: int = 3, normal_step: float = 1e-3,
-                 margin: float = 0.0, friction: Sequence[Sequence[float]] | None = None) -> None:
+                 margin: float = 0.0, friction: Sequence[Sequence[float]] | None = None,
+                 fused: bool = True) -> None:
         super().__init__()
         self.sdfs = _check_sdfs(sdfs, dim)
+        self.fused = FusedSceneSDF(self.sdfs) if fused and dim == 3 and FusedSceneSDF.supports(self.sdfs) else None
         self.friction = check_friction(friction, len(self.sdfs))
         if self.friction is not None:
             # (M, 2) buffer: follows the module's dtype and device; row m = (μ_s, μ_k) of object m.
@@ -277,10 +288,21 @@ class SDFCollision(torch.nn.Module):
     def _samples(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
         """Scene SDF ``(B, N, 1 + 2D)`` [m] at each particle and its ± steps along each axis."""
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+        if self._fusable(locs):
+            return self._fused_samples(locs, translation, rotation)[0]
         batch, num_particles, _ = locs.shape
         offsets = self.sample_offsets.to(dtype=locs.dtype, device=locs.device) * self.normal_step
         points = (locs[:, :, None, :] + offsets).reshape(batch, -1, self.dim)
         return scene_sdf(points, translation, rotation, self.sdfs).reshape(batch, num_particles, -1)
+
+    def _fusable(self, locs: Tensor) -> bool:
+        return self.fused is not None and FusedSceneSDF.accepts(locs)
+
+    def _fused_samples(self, locs: Tensor, translation: Tensor, rotation: Tensor, within: float | None = None,
+                       probes: bool = True) -> tuple[Tensor, Tensor]:
+        """Fused scene SDF ``(B, N, 1 + 2D)`` (or ``(B, N, 1)`` without ``probes``) and the nearest objects."""
+        offsets = self.sample_offsets.to(dtype=locs.dtype) * self.normal_step if probes else None
+        return self.fused(locs, translation, rotation_matrix(rotation, self.dim), offsets, within)
 
     def _penetration_from(self, distance: Tensor) -> Tensor:
         return torch.relu(self.margin - distance)
@@ -288,6 +310,8 @@ class SDFCollision(torch.nn.Module):
     def penetration(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
         """``R = ReLU(margin − SDF(P))``, ``(B, N, 1)`` [m]; arguments as in :meth:`forward`."""
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+        if self._fusable(locs):
+            return self._penetration_from(self._fused_samples(locs, translation, rotation, probes=False)[0])
         return self._penetration_from(scene_sdf(locs, translation, rotation, self.sdfs))[..., None]
 
     def normals(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
@@ -304,6 +328,9 @@ class SDFCollision(torch.nn.Module):
         the cost.
         """
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+        if self._fusable(locs):  # far particles' probes repeat their value: a zero difference, a zero normal
+            samples = self._fused_samples(locs, translation, rotation, within)[0]
+            return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
         if within is None:
             samples = self._samples(locs, translation, rotation)
             return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
@@ -367,8 +394,13 @@ class SDFCollision(torch.nn.Module):
             raise ValueError("pass both previous_translation and previous_rotation, or neither")
         if previous_translation is not None:
             _check_inputs(locs, previous_translation, previous_rotation, self.dim, len(self.sdfs))
-        distance, index = scene_sdf(locs, translation, rotation, self.sdfs, with_index=True)  # (B, N) each
-        normal = self._near_normals(locs, translation, rotation, distance, self.margin)
+        if self._fusable(locs):
+            samples, nearest = self._fused_samples(locs, translation, rotation, self.margin)
+            distance, index = samples[..., 0], nearest[..., 0]
+            normal = normalize_guarded(self._gradient_from(samples[..., 1:]))
+        else:
+            distance, index = scene_sdf(locs, translation, rotation, self.sdfs, with_index=True)  # (B, N) each
+            normal = self._near_normals(locs, translation, rotation, distance, self.margin)
         depth = self._penetration_from(distance).unsqueeze(-1)  # (B, N, 1)
         pushed = locs + depth * normal
         anchor = self.carried(start, index, translation, rotation, previous_translation, previous_rotation)

@@ -106,7 +106,7 @@ from spnets_gym.physics.pair_ops import (
     pair_sum,
 )
 from spnets_gym.physics.sdf import SDF
-from spnets_gym.physics.transforms import interpolate_rotation
+from spnets_gym.physics.transforms import interpolate_rotation, rotation_matrix
 
 __all__ = [
     "FluidConfig",
@@ -506,12 +506,14 @@ class SPNet(nn.Module):
         if previous_translation is None:
             previous_translation, previous_rotation = translation, rotation
         step = (predicted - positions) / substeps
+        # Every sub-step's pose at once: (S, B, M, ·) translations and rotation matrices.
+        fraction = torch.arange(1, substeps + 1, dtype=translation.dtype, device=translation.device) / substeps
+        fraction = fraction.reshape(substeps, 1, 1, 1)
+        t = previous_translation + fraction * (translation - previous_translation)
+        r = rotation_matrix(interpolate_rotation(previous_rotation, rotation, fraction), self.config.dim)
         current = positions
-        for k in range(1, substeps + 1):
-            fraction = k / substeps
-            t = previous_translation + fraction * (translation - previous_translation)
-            r = interpolate_rotation(previous_rotation, rotation, fraction)
-            current = self.collision(current + step, t, r, **friction)
+        for k in range(substeps):
+            current = self.collision(current + step, t[k], r[k], **friction)
         return current
 
     def _friction_arguments(self, positions: Tensor, previous_translation: Tensor | None,
@@ -519,6 +521,8 @@ class SPNet(nn.Module):
         """Keyword arguments of every collision pass of a step: friction from the step's start, if active."""
         if "friction" not in self.active_terms:
             return {}
+        if previous_rotation is not None:
+            previous_rotation = rotation_matrix(previous_rotation, self.config.dim)  # once per step
         return {"start": positions, "previous_translation": previous_translation,
                 "previous_rotation": previous_rotation}
 
@@ -569,6 +573,8 @@ class SPNet(nn.Module):
             neighbors = neighbors.among(active.reshape(-1))
         flat = predicted.reshape(batch_size * count, dim)
         friction = self._friction_arguments(positions, previous_translation, previous_rotation)
+        if rotation is not None and cfg.iterations:
+            rotation = rotation_matrix(rotation, dim)  # once for every pass at this pose
         for _ in range(cfg.iterations):
             wall = self._wall(flat, batch_size, translation, rotation)
             push = None

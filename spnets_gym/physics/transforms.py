@@ -78,7 +78,13 @@ def angle_to_matrix(angle: Tensor) -> Tensor:
 
 
 def rotation_matrix(rotation: Tensor, dim: int) -> Tensor:
-    """Rotation matrices ``(..., dim, dim)`` from quaternions (``dim == 3``) or angles (``dim == 2``)."""
+    """Rotation matrices ``(..., dim, dim)`` from quaternions (``dim == 3``) or angles (``dim == 2``).
+
+    Matrices ``(..., dim, dim)`` are returned as they are, so that a caller evaluating many points
+    against the same poses converts them once.
+    """
+    if rotation.dim() >= 2 and rotation.shape[-2:] == (dim, dim):
+        return rotation
     if dim == 3:
         if rotation.shape[-1] != 4:
             raise ValueError(f"3-D rotations are quaternions (..., 4); got shape {tuple(rotation.shape)}")
@@ -127,8 +133,11 @@ def local_to_world(points: Tensor, translation: Tensor, rotation: Tensor) -> Ten
     return points @ rot.transpose(-1, -2) + translation[:, :, None, :]
 
 
-def interpolate_rotation(start: Tensor, end: Tensor, fraction: float) -> Tensor:
+def interpolate_rotation(start: Tensor, end: Tensor, fraction: float | Tensor) -> Tensor:
     """Rotation a ``fraction`` ∈ [0, 1] of the way from ``start`` to ``end`` (same shapes).
+
+    ``fraction`` may be a tensor broadcastable against ``start[..., :1]`` (e.g. ``(S, 1, 1, 1)`` for S
+    fractions of ``(B, M, 4)`` rotations at once).
 
     Quaternions ``(..., 4)``: normalised linear interpolation along the shorter arc (the sign of
     ``end`` is flipped where ``start · end < 0``). Angles ``(..., 1)``: linear interpolation.

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from spnets_gym.physics import convsdf, pbf
+from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.pbf import FluidParams, PhysicsTerms, SPNet, SPNetConfig
 from spnets_gym.physics.sdf import BoxSDF
 
@@ -32,6 +33,13 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
     for name in PAIR_OPS + ("dspiky", "cohesion_kernel"):
         counting(pbf, name)
     counting(convsdf, "scene_sdf")
+    # The fused kernel replaces scene_sdf where it applies: count its evaluations as scene-SDF calls too.
+    fused_call = FusedSceneSDF.__call__
+
+    def counted(self, *args, **kwargs):
+        counts["scene_sdf"] += 1
+        return fused_call(self, *args, **kwargs)
+    monkeypatch.setattr(FusedSceneSDF, "__call__", counted)
     return counts
 
 

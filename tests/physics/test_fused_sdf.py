@@ -1,0 +1,170 @@
+"""The fused scene-SDF kernel equals the PyTorch reference (values, nearest object, exact gradients)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from spnets_gym.geometry import cup_profile
+from spnets_gym.physics.convsdf import SDFCollision, scene_sdf
+from spnets_gym.physics.fused_sdf import FusedSceneSDF
+from spnets_gym.physics.pbf import SPNet, SPNetConfig
+from spnets_gym.physics.sdf import BowlRingSDF, BoxSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.transforms import normalize_quaternion, rotation_matrix
+from spnets_gym.scenes import load_scene_config, make_scene
+
+DTYPE = torch.float64
+#: Steps of the scripted controller before the checked rollout, per scene.
+ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
+BOWL = [(0.0, 0.0), (0.05, 0.0), (0.06, 0.01), (0.06, 0.05), (0.055, 0.05), (0.055, 0.006), (0.0, 0.006)]
+
+
+def objects() -> list:
+    """One object of every supported kind, close together so that each is the nearest somewhere."""
+    return [RevolvedSDF(cup_profile(inner_radius=0.04, height=0.08, wall=0.004, bottom=0.006)),
+            BowlRingSDF(BOWL, ring_radius=0.2, count=8),
+            BoxSDF([0.3, 0.05, 0.3]),
+            BoxSDF([0.5, 0.4, 0.5], inside_out=True)]
+
+
+def poses(batch: int, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    translation = 0.05 * torch.randn(batch, count, 3, generator=generator, dtype=DTYPE)
+    translation[:, 2, 1] -= 0.1  # the slab under the others
+    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE)
+                                    + 0.3 * torch.randn(batch, count, 4, generator=generator, dtype=DTYPE))
+    return translation, rotation
+
+
+def points(batch: int, count: int, generator: torch.Generator) -> torch.Tensor:
+    x = 0.15 * torch.randn(batch, count, 3, generator=generator, dtype=DTYPE)
+    x[:, :4, 0::2] = 0.0  # some on an axis (r = 0 in a revolved frame before the pose moves them)
+    return x
+
+
+def test_values_index_and_gradients_equal_the_reference() -> None:
+    gen = torch.Generator().manual_seed(0)
+    sdfs = objects()
+    x = points(3, 400, gen).requires_grad_()
+    translation, rotation = (t.requires_grad_() for t in poses(3, len(sdfs), gen))
+    values, index = FusedSceneSDF(sdfs)(x, translation, rotation_matrix(rotation, 3))
+    reference, reference_index = scene_sdf(x, translation, rotation, sdfs, with_index=True)
+    assert values.shape == (3, 400, 1) and index.shape == (3, 400, 1)
+    torch.testing.assert_close(values[..., 0], reference, rtol=0, atol=1e-14)
+    assert torch.equal(index[..., 0], reference_index)
+    assert set(index.unique().tolist()) == set(range(len(sdfs)))  # every kind was the nearest somewhere
+    weight = torch.randn(reference.shape, generator=gen, dtype=DTYPE)
+    fused_grads = torch.autograd.grad((values[..., 0] * weight).sum(), (x, translation, rotation))
+    reference_grads = torch.autograd.grad((reference * weight).sum(), (x, translation, rotation))
+    for fused, ref in zip(fused_grads, reference_grads):
+        torch.testing.assert_close(fused, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_gradcheck_against_finite_differences() -> None:
+    gen = torch.Generator().manual_seed(1)
+    sdfs = objects()
+    fused = FusedSceneSDF(sdfs)
+    x = points(1, 12, gen).requires_grad_()
+    x.data[:, :4, 0::2] += 1e-3  # off the axis, where the field is smooth
+    translation, rotation = poses(1, len(sdfs), gen)
+    matrix = rotation_matrix(rotation, 3).requires_grad_()  # any matrix: local = Mᵀ (x − t)
+    translation.requires_grad_()
+    offsets = torch.tensor([[0.0, 0, 0], [1e-3, 0, 0], [0, -1e-3, 0]], dtype=DTYPE)
+    assert torch.autograd.gradcheck(lambda p, t, m: fused(p, t, m, offsets)[0], (x, translation, matrix),
+                                    eps=1e-7, atol=1e-6)
+
+
+def test_probes_beyond_within_repeat_the_particle_value() -> None:
+    gen = torch.Generator().manual_seed(2)
+    sdfs = objects()
+    x = points(2, 200, gen).requires_grad_()
+    translation, rotation = poses(2, len(sdfs), gen)
+    offsets = torch.tensor([[0.0, 0, 0], [-1e-3, 0, 0], [1e-3, 0, 0]], dtype=DTYPE)
+    values, _ = FusedSceneSDF(sdfs)(x, translation, rotation_matrix(rotation, 3), offsets, within=0.02)
+    everywhere, _ = FusedSceneSDF(sdfs)(x, translation, rotation_matrix(rotation, 3), offsets)
+    far = values[..., 0] >= 0.02
+    assert far.any() and (~far).any()
+    torch.testing.assert_close(values[~far], everywhere[~far], rtol=0, atol=0)
+    assert torch.equal(values[far][:, 1:], values[far][:, :1].expand(-1, 2))
+    difference = values[..., 2] - values[..., 1]
+    (grad,) = torch.autograd.grad((difference * far).sum(), x)
+    assert torch.equal(grad, torch.zeros_like(grad))  # a far particle's zero difference has a zero gradient
+
+
+@pytest.mark.parametrize("friction", [None, [(0.5, 0.3)] * 4])
+def test_collision_layer_fused_equals_reference(friction) -> None:
+    gen = torch.Generator().manual_seed(3)
+    sdfs = objects()
+    fused = SDFCollision(sdfs, margin=0.01, friction=friction).double()
+    reference = SDFCollision(sdfs, margin=0.01, friction=friction, fused=False).double()
+    assert fused.fused is not None and reference.fused is None
+    x = points(2, 300, gen).requires_grad_()
+    start = (x + 0.01 * torch.randn(x.shape, generator=gen, dtype=DTYPE)).detach()
+    translation, rotation = (t.requires_grad_() for t in poses(2, len(sdfs), gen))
+    extra = {} if friction is None else {"start": start}
+    out_fused = fused(x, translation, rotation, **extra)
+    out_reference = reference(x, translation, rotation, **extra)
+    assert (out_reference != x).any()  # some particles were pushed out
+    torch.testing.assert_close(out_fused, out_reference, rtol=0, atol=1e-13)
+    weight = torch.randn(x.shape, generator=gen, dtype=DTYPE)
+    grads = [torch.autograd.grad((out * weight).sum(), (x, translation, rotation))
+             for out in (out_fused, out_reference)]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    for name in ("penetration", "normals"):
+        torch.testing.assert_close(getattr(fused, name)(x, translation, rotation),
+                                   getattr(reference, name)(x, translation, rotation), rtol=0, atol=1e-12)
+    matrices = rotation_matrix(rotation, 3)  # the layer also takes rotation matrices
+    torch.testing.assert_close(fused(x, translation, matrices, **extra), out_fused, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
+def test_scene_rollout_and_its_gradient_equal_the_reference(name: str) -> None:
+    """Three steps of a paper scene (sweep, solver passes, friction) and d(loss)/d(controls), both paths."""
+    config = load_scene_config(name)
+    scene = make_scene(name, config, dtype=DTYPE)
+    assert scene.spnet.collision.fused is not None
+    state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for _ in range(ADVANCE[name]):  # until liquid touches the controlled object
+            state = scene.step(state, scene.scripted_control(state))
+    results = []
+    for fused in (True, False):
+        kernel = scene.spnet.collision.fused
+        if not fused:
+            scene.spnet.collision.fused = None
+        controls = torch.full((1, 3, scene.control_dim), 0.3, dtype=DTYPE, requires_grad=True)
+        x, loss = state, 0.0
+        for t in range(3):
+            x = scene.step(x, controls[:, t])
+            loss = loss + scene.loss(x, controls[:, t]).sum() + x.positions.sum()
+        (grad,) = torch.autograd.grad(loss, controls)
+        scene.spnet.collision.fused = kernel
+        results.append((x.positions.detach(), grad))
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-8, atol=1e-10)
+    assert results[1][1].abs().sum() > 0
+
+
+def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
+    union = UnionSDF([BoxSDF([0.1, 0.1, 0.1])])
+    assert SDFCollision([union]).fused is None
+    assert SDFCollision([BoxSDF([0.1, 0.1])], dim=2).fused is None
+    assert not FusedSceneSDF.supports([union])
+    with pytest.raises(TypeError, match="UnionSDF"):
+        FusedSceneSDF([union])
+    net = SPNet(SPNetConfig(), sdfs=[BoxSDF([0.2, 0.2, 0.2], inside_out=True)])
+    assert net.collision.fused is not None
+
+
+def test_float32_agrees_with_float64() -> None:
+    gen = torch.Generator().manual_seed(4)
+    sdfs = objects()
+    x = points(1, 300, gen)
+    translation, rotation = poses(1, len(sdfs), gen)
+    wide, _ = FusedSceneSDF(sdfs)(x, translation, rotation_matrix(rotation, 3))
+    narrow, _ = FusedSceneSDF(sdfs)(x.float(), translation.float(), rotation_matrix(rotation, 3).float())
+    assert narrow.dtype == torch.float32
+    torch.testing.assert_close(narrow.double(), wide, rtol=0, atol=1e-6)
+    assert math.isfinite(float(narrow.sum()))
