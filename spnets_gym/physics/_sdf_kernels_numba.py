@@ -14,6 +14,11 @@ measure-zero):
 * ``REVOLVED``: ``params = (first_edge, edge_count)`` into ``starts/edges (E, 2)``, ``surface (E,)``.
 * ``BOWL_RING``: ``params = (first_edge, edge_count, bowl_count, ring_radius)``.
 
+Every object also has a bounding sphere ``spheres[m] = (cx, cy, cz, radius)`` in its frame (radius
+``inf`` = none): outside it the SDF is at least the distance to the sphere, so the objects of a point are
+evaluated nearest sphere first and the rest are skipped once their sphere is farther than the best value
+so far — the same minimum, object and gradient as evaluating all of them.
+
 ``backward`` is the exact adjoint: gradients w.r.t. the particles, translations and rotation matrices.
 """
 
@@ -165,7 +170,7 @@ def _object(kind, params, px, py, pz, starts, edges, surface):
 
 
 @numba.njit(cache=True)
-def evaluate(centres, offsets, within, translation, matrix, kinds, params, starts, edges, surface,
+def evaluate(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
              values, index, grad_world, grad_local):
     """Scene SDF at ``centres[b, n] + offsets[s]`` (see module docs); probes ``s > 0`` of a particle whose
     own value is ``>= within`` are not evaluated: they get the particle's value and gradients (so a
@@ -173,7 +178,15 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, start
     batch, count, _ = centres.shape
     samples = offsets.shape[0]
     objects = kinds.shape[0]
+    sphere_world = np.empty((objects, 3))
+    bound = np.empty(objects)
+    done = np.empty(objects, dtype=np.bool_)
     for b in range(batch):
+        for m in range(objects):  # bounding-sphere centres in the world: t + R c
+            for i in range(3):
+                sphere_world[m, i] = translation[b, m, i] + (matrix[b, m, i, 0] * spheres[m, 0]
+                                                             + matrix[b, m, i, 1] * spheres[m, 1]
+                                                             + matrix[b, m, i, 2] * spheres[m, 2])
         for n in range(count):
             for s in range(samples):
                 if s > 0 and values[b, n, 0] >= within:
@@ -192,6 +205,19 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, start
                 ly = 0.0
                 lz = 0.0
                 for m in range(objects):
+                    dx = x - sphere_world[m, 0]
+                    dy = y - sphere_world[m, 1]
+                    dz = z - sphere_world[m, 2]
+                    bound[m] = math.sqrt(dx * dx + dy * dy + dz * dz) - spheres[m, 3]
+                    done[m] = False
+                for _ in range(objects):  # nearest sphere first; stop once every other sphere is farther
+                    m = -1
+                    for j in range(objects):
+                        if not done[j] and (m < 0 or bound[j] < bound[m]):
+                            m = j
+                    done[m] = True
+                    if bound[m] > best:
+                        break
                     rx = x - translation[b, m, 0]
                     ry = y - translation[b, m, 1]
                     rz = z - translation[b, m, 2]
@@ -200,7 +226,7 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, start
                     py = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1]
                     pz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2]
                     v, gx, gy, gz = _object(kinds[m], params[m], px, py, pz, starts, edges, surface)
-                    if v < best:
+                    if v < best or (v == best and m < best_m):  # a tie goes to the first object, as argmin
                         best = v
                         best_m = m
                         lx = gx

@@ -52,7 +52,7 @@ class _Program:
     def __init__(self, sdfs: Sequence[SDF], dtype: torch.dtype) -> None:
         from spnets_gym.physics import _sdf_kernels_numba as k
 
-        kinds, params, starts, edges, surface = [], [], [], [], []
+        kinds, params, spheres, starts, edges, surface = [], [], [], [], [], []
 
         def add_profile(revolved: RevolvedSDF) -> tuple[float, float]:
             first = sum(len(e) for e in edges)
@@ -62,22 +62,34 @@ class _Program:
             surface.append(revolved.surface.numpy())
             return float(first), float(revolved.starts.shape[0])
 
+        def profile_sphere(revolved: RevolvedSDF, ring: float = 0.0) -> list[float]:
+            """A sphere on the axis holding the revolved profile (swept around a ring of radius ``ring``)."""
+            r, y = revolved.starts.double().unbind(-1)
+            middle = 0.5 * float(y.min() + y.max())
+            radius = float(torch.sqrt((r + ring) ** 2 + (y - middle) ** 2).max())
+            return [0.0, middle, 0.0, radius * (1 + 1e-9) + 1e-12]  # outward rounding: never cull the nearest
+
         for sdf in sdfs:
             if isinstance(sdf, BoxSDF):
                 half = sdf.half_extents.to(dtype).double().tolist()
                 kinds.append(k.BOX)
                 params.append([*half, -1.0 if sdf.inside_out else 1.0])
+                # An inside-out box is solid all around: no bounding sphere.
+                spheres.append([0.0, 0.0, 0.0, math.inf if sdf.inside_out else math.hypot(*half) * (1 + 1e-9)])
             elif isinstance(sdf, RevolvedSDF):
                 kinds.append(k.REVOLVED)
                 params.append([*add_profile(sdf), 0.0, 0.0])
+                spheres.append(profile_sphere(sdf))
             elif isinstance(sdf, BowlRingSDF):
                 kinds.append(k.BOWL_RING)
-                ring = float(sdf.centres[0].norm())  # bowl 0 sits at (R, 0, 0)
+                ring = float(sdf.centres[0].double().norm())  # bowl 0 sits at (R, 0, 0)
                 params.append([*add_profile(sdf.bowl), float(sdf.count), ring])
+                spheres.append(profile_sphere(sdf.bowl, ring))
             else:  # pragma: no cover - guarded by FusedSceneSDF.supports
                 raise TypeError(f"no fused kernel for {type(sdf).__name__}")
         self.kinds = np.asarray(kinds, dtype=np.int64)
         self.params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+        self.spheres = np.asarray(spheres, dtype=np.float64).reshape(-1, 4)
         self.starts = np.concatenate(starts) if starts else np.zeros((1, 2))
         self.edges = np.concatenate(edges) if edges else np.ones((1, 2))
         self.surface = np.concatenate(surface) if surface else np.zeros(1, dtype=bool)
@@ -96,7 +108,7 @@ class _Evaluate(torch.autograd.Function):
         grad_local = torch.empty(batch, count, samples, 3, dtype=dtype)
         arrays = [t.detach().contiguous() for t in (centres, offsets, translation, matrix)]
         _kernels().evaluate(arrays[0].numpy(), arrays[1].numpy(), within, arrays[2].numpy(), arrays[3].numpy(),
-                            program.kinds, program.params, program.starts, program.edges, program.surface,
+                            program.kinds, program.params, program.spheres, program.starts, program.edges, program.surface,
                             values.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy())
         ctx.save_for_backward(arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local)
         ctx.within = within
