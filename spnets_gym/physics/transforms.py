@@ -33,14 +33,32 @@ def normalize_quaternion(q: Tensor, eps: float = 1e-12) -> Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
+def _quadratic_map() -> Tensor:
+    """``(16, 9)``: row-major ``R`` of a unit quaternion as a linear map of its products ``q_i q_j`` (w, x, y, z)."""
+    entries = {  # R_ab = Σ c · q_i q_j, the homogeneous form (w² + x² + y² + z² = 1 for the diagonal's 1)
+        0: {(0, 0): 1, (1, 1): 1, (2, 2): -1, (3, 3): -1}, 1: {(1, 2): 2, (0, 3): -2}, 2: {(1, 3): 2, (0, 2): 2},
+        3: {(1, 2): 2, (0, 3): 2}, 4: {(0, 0): 1, (1, 1): -1, (2, 2): 1, (3, 3): -1}, 5: {(2, 3): 2, (0, 1): -2},
+        6: {(1, 3): 2, (0, 2): -2}, 7: {(2, 3): 2, (0, 1): 2}, 8: {(0, 0): 1, (1, 1): -1, (2, 2): -1, (3, 3): 1},
+    }
+    table = torch.zeros(16, 9, dtype=torch.float64)
+    for entry, terms in entries.items():
+        for (i, j), c in terms.items():
+            table[4 * i + j, entry] = c
+    return table
+
+
+_QUADRATIC_MAP = _quadratic_map()
+
+
 def quaternion_to_matrix(q: Tensor) -> Tensor:
-    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
-    w, x, y, z = normalize_quaternion(q).unbind(-1)
-    two = 2.0
-    row0 = torch.stack([1 - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)], -1)
-    row1 = torch.stack([two * (x * y + w * z), 1 - two * (x * x + z * z), two * (y * z - w * x)], -1)
-    row2 = torch.stack([two * (x * z - w * y), two * (y * z + w * x), 1 - two * (x * x + y * y)], -1)
-    return torch.stack([row0, row1, row2], -2)
+    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order (any length ≠ 0).
+
+    ``R(q/|q|)`` written as ``(Σ c_ij q_i q_j) / |q|²``: a handful of operations for any batch shape.
+    """
+    products = (q.unsqueeze(-1) * q.unsqueeze(-2)).reshape(*q.shape[:-1], 16)
+    squared = (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
+    matrix = (products @ _QUADRATIC_MAP.to(dtype=q.dtype, device=q.device)) / squared
+    return matrix.reshape(*q.shape[:-1], 3, 3)
 
 
 def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
