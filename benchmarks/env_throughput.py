@@ -2,11 +2,14 @@
 """Env steps per second of every registered id: the single env and the batched vector env (B = 1, 4, 16).
 
     python benchmarks/env_throughput.py [--ids SPNets/Plate-v0 ...] [--batches 1 4 16] [--steps 20]
-                                        [--obs-mode pixels] [--threads 2] [--json PATH]
+                                        [--obs-mode pixels] [--threads 2] [--paths fused reference]
+                                        [--json PATH]
 
 "env steps/s" counts every copy: a vector step with B copies is B env steps. Random actions, the
 default configs, float32, no gradients, after ``--warmup`` steps; ``time.perf_counter`` around
 ``step`` only (observations, rewards and infos included). Episodes that end are reset (not timed).
+``--paths fused reference`` measures every run twice, with the fused scene-SDF kernel (the default
+physics) and with the PyTorch reference (``physics.fused_collisions: false``), in the same process.
 """
 
 from __future__ import annotations
@@ -21,15 +24,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: int, warmup: int) -> float:
+def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: int, warmup: int,
+                          fused: bool = True) -> float:
     """Env steps per second of the single env (``batch=None``) or of the vector env with ``batch`` copies."""
     import gymnasium as gym
 
+    config = {"physics": {"fused_collisions": fused}}
     if batch is None:
-        env, copies = gym.make(env_id, obs_mode=obs_mode), 1
+        env, copies = gym.make(env_id, obs_mode=obs_mode, config=config), 1
     else:
         env, copies = gym.make_vec(env_id, num_envs=batch, vectorization_mode="vector_entry_point",
-                                   obs_mode=obs_mode), batch
+                                   obs_mode=obs_mode, config=config), batch
     env.reset(seed=0)
     env.action_space.seed(0)
     elapsed = 0.0
@@ -58,19 +63,22 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--obs-mode", default="pixels", choices=["pixels", "state", "dict"])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--paths", nargs="+", default=["fused"], choices=["fused", "reference"])
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "env_throughput.json")
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     jobs = [(env_id, None) for env_id in args.ids] + [(env_id, b) for env_id in args.ids for b in args.batches]
+    jobs = [(env_id, batch, path) for env_id, batch in jobs for path in args.paths]
     records = []
-    for env_id, batch in tqdm(jobs, desc="env throughput", unit="run"):
-        rate = _env_steps_per_second(env_id, args.obs_mode, batch, args.steps, args.warmup)
+    for env_id, batch, path in tqdm(jobs, desc="env throughput", unit="run"):
+        rate = _env_steps_per_second(env_id, args.obs_mode, batch, args.steps, args.warmup, fused=path == "fused")
         records.append({"id": env_id, "kind": "single" if batch is None else "vector", "batch": batch or 1,
-                        "obs_mode": args.obs_mode, "env_steps_per_s": rate, "threads": torch.get_num_threads()})
-    print(f"\n{'id':>20} {'kind':>7} {'B':>3} {'env steps/s':>12} {'ms per vector step':>19}")
+                        "path": path, "obs_mode": args.obs_mode, "env_steps_per_s": rate,
+                        "threads": torch.get_num_threads()})
+    print(f"\n{'id':>20} {'kind':>7} {'B':>3} {'path':>9} {'env steps/s':>12} {'ms per vector step':>19}")
     for r in records:
-        print(f"{r['id']:>20} {r['kind']:>7} {r['batch']:>3} {r['env_steps_per_s']:12.1f} "
+        print(f"{r['id']:>20} {r['kind']:>7} {r['batch']:>3} {r['path']:>9} {r['env_steps_per_s']:12.1f} "
               f"{1000 * r['batch'] / r['env_steps_per_s']:19.1f}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=2))

@@ -193,6 +193,10 @@ class SPNetConfig:
             number of passes (see module docs). ``None`` = the paper's form, per pass.
         smooth: C¹ versions of the step's switches (pressure onset, neighbour count, caps; see the module
             docs) for gradient-based control. ``False`` = the piecewise step.
+        fused_collisions: evaluate the scene SDF of the collisions and walls in one compiled kernel where
+            it can (:mod:`spnets_gym.physics.fused_sdf`: CPU, 3-D, boxes and solids of revolution): the
+            same values and gradients to round-off at a fraction of the cost. ``False`` = the PyTorch
+            reference path.
     """
 
     smoothing_radius: float = 0.1
@@ -213,6 +217,7 @@ class SPNetConfig:
     tension_timestep: float | None = 1.0 / 60.0
     tension_iterations: int | None = 3
     smooth: bool = False
+    fused_collisions: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -392,7 +397,8 @@ class SPNet(nn.Module):
         self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:
             self.collision = SDFCollision(list(sdfs), dim=config.dim, normal_step=config.collision_normal_step,
-                                          margin=config.collision_margin, friction=friction)
+                                          margin=config.collision_margin, friction=friction,
+                                          fused=config.fused_collisions)
         values = self.params.as_dict()
         terms = config.terms
         active = {name for name in FluidParams.names if getattr(terms, name) and values[name] != 0.0}

@@ -1,0 +1,132 @@
+#!/usr/bin/env python
+"""Where a scene step goes: ATen operations and milliseconds, fused scene SDF against the PyTorch reference.
+
+    python benchmarks/step_profile.py [--scenes plate pouring catching] [--batch 1] [--steps 20]
+                                      [--horizon 10] [--threads 1] [--json PATH]
+
+For every scene at its default size (float32, scripted controls, after ``--advance`` steps so that the
+liquid touches the objects) and for both collision paths (``fused``: one Numba kernel for the scene SDF,
+:mod:`spnets_gym.physics.fused_sdf`; ``reference``: the PyTorch path, ``SDFCollision(fused=False)``):
+
+* ``ops/step``: ATen operations one step launches (no grad), counted with a dispatch mode;
+* ``top``: the three functions of the package whose code launches the most of them;
+* ``ms/step``: median forward time (no grad);
+* ``MPC iter``: median time of one gradient-MPC iteration, a ``--horizon``-step rollout with the scene
+  loss and its backward pass w.r.t. the controls (``B = --batch``).
+
+Both paths run in the same process on the same states, so the ratios are from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+#: Scripted steps before measuring, per scene (catching: the stream must have left the source).
+ADVANCE = {"plate": 20, "pouring": 60, "catching": 110, "ladle": 40}
+
+
+def _count_ops(step) -> tuple[int, list[tuple[str, int]]]:
+    """ATen operations of ``step()`` and the package functions that launch the most."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    leaf: collections.Counter[str] = collections.Counter()
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            frame = sys._getframe(1)
+            while frame is not None and "spnets_gym" not in frame.f_code.co_filename:
+                frame = frame.f_back
+            name = "other" if frame is None else f"{Path(frame.f_code.co_filename).stem}.{frame.f_code.co_name}"
+            leaf[name] += 1
+            return func(*args, **(kwargs or {}))
+
+    with torch.no_grad(), Count():
+        step()
+    return sum(leaf.values()), leaf.most_common(3)
+
+
+def _median_ms(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return 1000 * statistics.median(times)
+
+
+def main() -> None:
+    import torch
+
+    from spnets_gym.scenes import load_scene_config, make_scene
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=sorted(ADVANCE))
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=20, help="timed forward steps per path")
+    parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--iterations", type=int, default=5, help="timed MPC iterations per path")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_profile.json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    records = []
+    print(f"{'scene':>9} {'N':>5} {'path':>9} {'ops/step':>8} {'ms/step':>8} {'MPC iter ms':>11}  top launchers")
+    for name in args.scenes:
+        scene = make_scene(name, load_scene_config(name))
+        kernel = scene.spnet.collision.fused
+        state = scene.initial_state(args.batch, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            for _ in range(ADVANCE[name]):
+                state = scene.step(state, scene.scripted_control(state))
+        control = scene.scripted_control(state)
+
+        def forward() -> None:
+            with torch.no_grad():
+                scene.step(state, control)
+
+        def mpc_iteration() -> None:
+            controls = torch.zeros(args.horizon, args.batch, scene.control_dim, requires_grad=True)
+            loss, _ = scene.horizon_loss(state, controls)
+            loss.sum().backward()
+
+        ratios = {}
+        for path in ("reference", "fused"):
+            if path == "fused" and kernel is None:
+                continue
+            scene.spnet.collision.fused = kernel if path == "fused" else None
+            forward()  # warm-up (and the kernels' compilation)
+            mpc_iteration()
+            ops, top = _count_ops(forward)
+            ms = _median_ms(forward, args.steps)
+            mpc_ms = _median_ms(mpc_iteration, args.iterations)
+            record = {"scene": name, "path": path, "batch": args.batch, "particles": state.positions.shape[1],
+                      "ops_per_step": ops, "ms_per_step": ms, "mpc_iteration_ms": mpc_ms, "horizon": args.horizon,
+                      "top_launchers": top, "threads": args.threads}
+            records.append(record)
+            ratios[path] = record
+            launchers = ", ".join(f"{k} {v}" for k, v in top)
+            print(f"{name:>9} {record['particles']:>5} {path:>9} {ops:>8} {ms:8.2f} {mpc_ms:11.1f}  {launchers}",
+                  flush=True)
+        scene.spnet.collision.fused = kernel
+        if len(ratios) == 2:
+            ref, fused = ratios["reference"], ratios["fused"]
+            print(f"{'':>9} {'':>5} {'ratio':>9} {ref['ops_per_step'] / fused['ops_per_step']:8.1f} "
+                  f"{ref['ms_per_step'] / fused['ms_per_step']:8.2f} "
+                  f"{ref['mpc_iteration_ms'] / fused['mpc_iteration_ms']:11.2f}", flush=True)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=2))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
