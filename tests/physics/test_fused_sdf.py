@@ -156,6 +156,10 @@ def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
         FusedSceneSDF([union])
     net = SPNet(SPNetConfig(), sdfs=[BoxSDF([0.2, 0.2, 0.2], inside_out=True)])
     assert net.collision.fused is not None
+    off = SPNet(SPNetConfig(fused_collisions=False), sdfs=[BoxSDF([0.2, 0.2, 0.2], inside_out=True)])
+    assert off.collision.fused is None
+    scene = make_scene("pouring", {"physics": {"fused_collisions": False}})
+    assert scene.spnet.collision.fused is None
 
 
 def test_float32_agrees_with_float64() -> None:
