@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import torch
 from torch import Tensor
@@ -65,6 +65,10 @@ class PlateConfig(SceneConfig):
             (times ``resolution`` per axis).
         loss_height: height [m] of the loss's target point above the target bowl's centre; ``None`` = the
             bowls' rim plane (``bowl_wall + bowl_depth``), i.e. the centre of the target bowl's opening.
+        loss: ``"paper"`` (default): every particle's distance to the target point; ``"landing"``: liquid in
+            flight is scored by where it will land (its ballistic path's horizontal distance from the target
+            point when it falls to the target height), liquid already in a bowl, on the ground or lost is
+            left out (see the class docs).
         settle_speed: a particle is "slow" below this speed [m/s] (termination).
         script_dip_angle: tilt [rad] of the scripted dip towards the target bowl.
         script_hold_time: time [s] the scripted controller holds the dip before returning upright.
@@ -84,6 +88,7 @@ class PlateConfig(SceneConfig):
     bowl_segments: int = 24
     block: tuple[int, int, int] = (5, 4, 5)
     loss_height: float | None = None
+    loss: Literal["paper", "landing"] = "paper"
     settle_speed: float = 0.05
     script_dip_angle: float = 0.6
     script_hold_time: float = 0.3
@@ -108,6 +113,8 @@ class PlateConfig(SceneConfig):
             raise ValueError(f"PlateConfig.bowl_segments must be an integer >= 8, got {self.bowl_segments!r}")
         if (len(self.block) != 3 or not all(isinstance(n, int) and n >= 1 for n in self.block)):
             raise ValueError(f"PlateConfig.block must be three integers >= 1, got {self.block!r}")
+        if self.loss not in ("paper", "landing"):
+            raise ValueError(f"PlateConfig.loss must be 'paper' or 'landing', got {self.loss!r}")
         if self.loss_height is not None and not math.isfinite(self.loss_height):
             raise ValueError(f"PlateConfig.loss_height must be None or finite, got {self.loss_height!r}")
         if self.plate_height - self.plate_thickness <= self.bowl_wall + self.bowl_depth:
@@ -167,6 +174,12 @@ class PlateScene(Scene):
     **Loss** (per step, paper D.2): the mean L2 distance of the particles to the target point
     ``g = (R cos φ_k, y_g, R sin φ_k)`` above the target bowl's centre, with ``y_g`` the bowls' rim
     plane (0.08 m; ``loss_height``): ``l = (1/N) Σ_i |p_i − g|`` [m]. It does not depend on the control.
+    With ``loss = "landing"`` (not in the paper) the particles that have landed (in a bowl, on the ground,
+    lost) are left out — nothing the plate does moves them — and a particle in flight (off the plate) is
+    scored by its predicted landing point: ``x̂ = x + v t`` horizontally, with ``y + v_y t − g t²/2 = y_g``,
+    and ``l = Σ_i c_i d_i / Σ_i c_i`` over the counted particles ``c``, ``d_i`` the landing point's horizontal
+    distance from ``g`` in flight and ``|p_i − g|`` on the plate. With a 10-step horizon (0.17 s) the
+    paper's loss sees a thrown blob only half-way down; this one sees where it lands.
 
     **Metrics** (fractions of the particles, ``(B,)``): ``fraction_in_bowl_k`` (inside bowl k's cavity:
     inside its inner sphere and below its rim plane), ``fraction_in_target``
@@ -279,10 +292,27 @@ class PlateScene(Scene):
         return torch.stack([centre[:, 0], height, centre[:, 2]], dim=-1)
 
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
-        """``(1/N) Σ_i |p_i − g|`` [m] with ``g`` the target point (control-independent)."""
-        difference = state.positions - self.target_point(state)[:, None, :]
-        squared = (difference * difference).sum(-1)
-        return squared.clamp_min(1e-24).sqrt().mean(-1)
+        """``(B,)`` [m]: ``(1/N) Σ_i |p_i − g|`` with ``g`` the target point, or the landing loss (class docs)."""
+        target = self.target_point(state)[:, None, :]
+        difference = state.positions - target
+        distance = (difference * difference).sum(-1).clamp_min(1e-24).sqrt()
+        if self.config.loss == "paper":
+            return distance.mean(-1)
+        with torch.no_grad():
+            detached = state.detach()
+            in_bowl = self.bowl_membership(detached.positions)
+            landed = in_bowl.any(-1) | self.on_ground(detached.positions, in_bowl) | self.lost(detached)
+            flying = ~landed & ~self.on_plate(detached)
+            counted = (~landed).to(distance.dtype)
+        g = -float(self.spnet.config.gravity[1])
+        height = torch.relu(difference[..., 1])
+        vy = state.velocities[..., 1]
+        # Time to fall to the target height (the larger root; the ε keeps its gradient finite at vy = h = 0).
+        time = (vy + torch.sqrt(vy * vy + 2.0 * g * height + 1e-12)) / g
+        landing = difference[..., 0::2] + state.velocities[..., 0::2] * time.unsqueeze(-1)
+        miss = (landing * landing).sum(-1).clamp_min(1e-24).sqrt()
+        per_particle = torch.where(flying, miss, distance)
+        return (counted * per_particle).sum(-1) / counted.sum(-1).clamp_min(1.0)
 
     def bowl_membership(self, positions: Tensor) -> Tensor:
         """``(B, N, 8)`` bool: particle inside bowl k's cavity (inside its inner sphere, below its rim plane).

@@ -172,3 +172,31 @@ def test_liquid_under_a_bowl_is_not_in_it():
     membership = scene.bowl_membership(positions)
     assert membership[0, :, 2].tolist() == [False, True]
     assert scene.on_ground(positions)[0].tolist() == [True, False]
+
+
+def test_landing_loss_scores_flight_by_its_landing_point_and_leaves_landed_liquid_out():
+    """Hand-placed particles: one in flight towards the target bowl (closed-form landing), one in the bowl."""
+    scene = _scene(loss="landing", block=(2, 2, 2))
+    cfg = scene.config
+    variation = {"target_bowl": torch.tensor([0])}
+    target = scene.target_point(scene.initial_state(1, variation=variation))[0]  # bowl 0 lies along +x
+    flying = (0.10, cfg.target_height + 0.1, 0.0)  # 0.1 m above the target height, short of the bowl
+    in_bowl = (float(target[0]), cfg.bowl_wall + 0.02, 0.0)
+    positions = torch.tensor([[flying, in_bowl]], dtype=torch.float64)
+    velocities = torch.zeros(1, 2, 3, dtype=torch.float64)
+    velocities[0, 0, 0] = 0.5
+    velocities.requires_grad_()
+    state = scene.make_state(positions, torch.zeros(1, 2, dtype=torch.float64), variation=variation,
+                             velocities=velocities)
+    assert bool(scene.bowl_membership(positions)[0, 1, 0]) and not bool(scene.on_plate(state)[0, 0])
+    g = -cfg.physics.gravity[1]
+    landing = 0.10 + 0.5 * (2 * 0.1 / g) ** 0.5
+    loss = scene.loss(state, torch.zeros(1, 2, dtype=torch.float64))
+    assert float(loss.detach()[0]) == pytest.approx(abs(float(target[0]) - landing), rel=1e-6)  # the bowl's particle: out
+    (grad,) = torch.autograd.grad(loss.sum(), velocities)
+    assert float(grad[0, 0, 0]) < 0  # throwing it faster towards the bowl lowers the loss
+    assert float(grad[0, 1].abs().sum()) == 0.0  # landed liquid pulls nothing
+    paper = _scene(block=(2, 2, 2)).loss(state, torch.zeros(1, 2, dtype=torch.float64))
+    assert float(paper[0]) != pytest.approx(float(loss.detach()[0]))
+    with pytest.raises(ValueError, match="loss"):
+        PlateConfig(loss="landed")
