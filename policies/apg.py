@@ -35,6 +35,7 @@ from typing import Any, Callable, Literal
 
 import torch
 from torch import Tensor, nn
+from tqdm import tqdm
 
 from spnets_gym.config import require_numbers
 from spnets_gym.envs.spec import EnvSpec
@@ -67,6 +68,10 @@ class StartConfig:
             (units of the coordinate: m for catching's target-cup x — the paper's perturbation —, rad for angles).
         variation: fixed task variation values (e.g. ``{"rotation_sense": 1}`` for the paper's CCW-only
             training); keys not given are sampled.
+        paper_set: the episodes are the scene's paper evaluation set
+            (:func:`~spnets_gym.policies.evaluate.paper_variations`; catching: the 8 CCW sequences, as the
+            paper trains on) instead of sampled variations: a pool records each of them once (``pool_episodes``
+            is then the set's size), fresh starts draw one of them per copy. Excludes ``variation``.
     """
 
     source: Literal["fresh", "pool"] = "fresh"
@@ -76,6 +81,7 @@ class StartConfig:
     pool_episodes: int = 8
     noise: float = 0.0
     variation: Any = field(default_factory=dict)
+    paper_set: bool = False
 
     def __post_init__(self) -> None:
         for name, low in (("min_advance", 0), ("max_advance", 0), ("pool_episodes", 1)):
@@ -88,6 +94,10 @@ class StartConfig:
         require_numbers(self, ("noise",), minimum=0.0)
         if not isinstance(self.variation, dict):
             raise ValueError(f"StartConfig.variation must be a mapping of variation keys, got {self.variation!r}")
+        if not isinstance(self.paper_set, bool):
+            raise ValueError(f"StartConfig.paper_set must be true or false, got {self.paper_set!r}")
+        if self.paper_set and self.variation:
+            raise ValueError("StartConfig: give either paper_set or variation, not both")
 
 
 @dataclass(frozen=True)
@@ -187,15 +197,33 @@ class _Behaviour:
         return torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
 
 
-def _advance(task: SceneTask, config: StartConfig, batch_size: int, generator: torch.Generator,
-             keep: Callable[[int, SceneState], None]) -> None:
-    """Fresh initial states advanced ``max_advance`` steps under the behaviour; ``keep(step, state)`` sees each step."""
+def _start_variation(task: SceneTask, config: StartConfig, batch_size: int | None,
+                     generator: torch.Generator) -> tuple[int, dict[str, Any] | None]:
+    """The batch size and the variation of the initial states (``batch_size=None``: a pool's episodes)."""
+    if not config.paper_set:
+        return (config.pool_episodes if batch_size is None else batch_size), dict(config.variation) or None
+    from spnets_gym.policies.evaluate import paper_variations
+
+    variations = paper_variations(task.scene.name)
+    if batch_size is not None:  # fresh starts: one of the set per copy, at random
+        picks = torch.randint(0, len(variations), (batch_size,), generator=generator).tolist()
+        variations = [variations[k] for k in picks]
+    return len(variations), {key: [v[key] for v in variations] for key in variations[0]}
+
+
+def _advance(task: SceneTask, config: StartConfig, batch_size: int | None, generator: torch.Generator,
+             keep: Callable[[int, SceneState], None], progress: str | None = None) -> None:
+    """Initial states advanced ``max_advance`` steps under the behaviour; ``keep(step, state)`` sees each step.
+
+    ``batch_size=None`` records a pool (``pool_episodes``, or the paper set); ``progress`` names a bar.
+    """
     scene = task.scene
     behaviour = _Behaviour(scene, config.behaviour)
+    batch_size, variation = _start_variation(task, config, batch_size, generator)
     with torch.no_grad():
-        state = scene.initial_state(batch_size, variation=dict(config.variation) or None, generator=generator)
+        state = scene.initial_state(batch_size, variation=variation, generator=generator)
         keep(0, state)
-        for step in range(1, config.max_advance + 1):
+        for step in tqdm(range(1, config.max_advance + 1), desc=progress, disable=progress is None, leave=False):
             state = scene.step(state, behaviour(state))
             keep(step, state)
 
@@ -246,15 +274,19 @@ def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
     return replace(config, min_advance=min(config.min_advance, max_advance), max_advance=max_advance)
 
 
-def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator) -> list[SceneState]:
-    """The start-state pool: ``pool_episodes`` episodes under the behaviour, states at steps ``min_advance…max_advance``."""
+def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator,
+                progress: bool = False) -> list[SceneState]:
+    """The start-state pool: the episodes under the behaviour, states at steps ``min_advance…max_advance``.
+
+    ``pool_episodes`` episodes of sampled variations, or the scene's paper set (``paper_set``).
+    """
     pool: list[SceneState] = []
 
     def keep(step: int, state: SceneState) -> None:
         if step >= config.min_advance:
             pool.append(state.detach())
 
-    _advance(task, config, config.pool_episodes, generator, keep)
+    _advance(task, config, None, generator, keep, progress=f"recording {config.behaviour} pool" if progress else None)
     return pool
 
 
@@ -334,8 +366,6 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     ``train/skipped_total``, ``time/iteration_s``; every ``eval_every`` iterations an ``iteration`` +
     ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
-    from tqdm import tqdm
-
     task = env_spec.task(device=device)
     if task.obs_mode not in ("state", "pixels"):
         raise ValueError(f"train_apg needs env.obs_mode 'state' or 'pixels', got {task.obs_mode!r}")
@@ -364,9 +394,10 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     pool = None
     if config.start.source == "pool":
         began = time.perf_counter()
-        pool = record_pool(task, config.start, torch.Generator().manual_seed(config.seed * 1_000_003 - 1))
+        pool = record_pool(task, config.start, torch.Generator().manual_seed(config.seed * 1_000_003 - 1),
+                           progress=progress)
         run.logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
-                        config.start.pool_episodes, len(pool), config.start.behaviour, time.perf_counter() - began)
+                        pool[0].batch_size, len(pool), config.start.behaviour, time.perf_counter() - began)
     done = start - 1
     bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
                total=config.iterations)

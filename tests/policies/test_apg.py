@@ -147,3 +147,20 @@ def test_pool_recorded_under_gradient_mpc() -> None:
                        torch.Generator().manual_seed(0))
     assert len(pool) == 2 and bool(torch.isfinite(pool[1].positions).all())
     assert float(pool[1].controlled.abs().max()) > 0
+
+
+def test_paper_set_pool_records_each_paper_variation_once() -> None:
+    """paper_set: the pool's episodes are the scene's paper set (pouring: the 11 targets), fresh starts draw from it."""
+    from spnets_gym.policies.apg import record_pool, sample_start_states
+    from spnets_gym.policies.evaluate import paper_variations
+
+    task = EnvSpec(scene="pouring", obs_mode="state").task()  # the default cup holds the 275 g target
+    targets = [v["target_grams"] for v in paper_variations("pouring")]
+    config = StartConfig(source="pool", max_advance=1, paper_set=True)
+    pool = record_pool(task, config, torch.Generator().manual_seed(0))
+    assert pool[0].batch_size == len(targets) == 11
+    assert pool[0].variation["target_grams"].tolist() == pytest.approx(targets)
+    fresh = sample_start_states(task, StartConfig(max_advance=1, paper_set=True), 4, torch.Generator().manual_seed(1))
+    assert all(any(abs(g - t) < 1e-9 for t in targets) for g in fresh.variation["target_grams"].tolist())
+    with pytest.raises(ValueError, match="paper_set or variation"):
+        StartConfig(paper_set=True, variation={"target_grams": 100.0})
