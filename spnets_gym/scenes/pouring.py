@@ -56,7 +56,11 @@ class PouringConfig(SceneConfig):
         fill_height: [m] height of the liquid column in the upright cup (lattice layers below it).
         target_grams_min: [g] smallest target mass (sampling range and validation).
         target_grams_max: [g] largest target mass.
-        switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass.
+        switch_grams: [g] width of the smooth loss switch (sigmoid) at the target mass (default 1 g, about one
+            particle: the paper's switch is a step). The regulariser's gradient is ~50× the lip term's, so
+            even a weight w ≈ 0.02 turns a planner back: with 5 g, w reached that 20 g before the target,
+            and gradient MPC undershot every one of the 11 paper targets (mean error 7 g, 10 of 11 within
+            11 g); with 1 g, 4 g before it (mean 2.5 g, all 11 within 5 g; ``docs/control.md``).
         rotation_weight: [1/rad²·m] weight ``λ_θ`` of the rotation regulariser ``λ_θ θ²`` after the switch
             (the paper's form is 1).
         loss: ``"in_cup"`` (default): the lip term averages over the liquid still in the cup;
@@ -85,7 +89,7 @@ class PouringConfig(SceneConfig):
     fill_height: float = 0.07
     target_grams_min: float = 75.0
     target_grams_max: float = 275.0
-    switch_grams: float = 5.0
+    switch_grams: float = 1.0
     rotation_weight: float = 1.0
     loss: Literal["in_cup", "paper"] = "in_cup"
     settle_speed: float = 0.15
