@@ -113,7 +113,7 @@ from spnets_gym.physics.pair_ops import (
     pair_sum,
 )
 from spnets_gym.physics.sdf import SDF
-from spnets_gym.physics.transforms import interpolate_rotation
+from spnets_gym.physics.transforms import interpolate_rotation, rotation_matrix
 
 __all__ = [
     "Constraint",
@@ -163,7 +163,9 @@ class ConstraintContext:
     Attributes:
         iteration: the solver pass, 0-based (``< SPNetConfig.iterations``).
         translation: object positions ``(B, M, D)`` [m] at the end of the step, or ``None``.
-        rotation: object orientations ``(B, M, 4)`` (or ``(B, M, 1)`` in 2-D) at the end of the step, or ``None``.
+        rotation: object orientations at the end of the step as the collisions use them — rotation matrices
+            ``(B, M, D, D)`` (converted once per step; :func:`~spnets_gym.physics.transforms.rotation_matrix`
+            and everything built on it take them as they take quaternions) — or ``None``.
         active: ``(B, N)`` bool of the simulated particles, or ``None`` (all).
     """
 
@@ -223,6 +225,10 @@ class SPNetConfig:
             number of passes (see module docs). ``None`` = the paper's form, per pass.
         smooth: C¹ versions of the step's switches (pressure onset, neighbour count, caps; see the module
             docs) for gradient-based control. ``False`` = the piecewise step.
+        fused_collisions: evaluate the scene SDF of the collisions and walls in one compiled kernel where
+            it can (:mod:`spnets_gym.physics.fused_sdf`: CPU, 3-D, boxes and solids of revolution): the
+            same values and gradients to round-off at a fraction of the cost. ``False`` = the PyTorch
+            reference path.
     """
 
     smoothing_radius: float = 0.1
@@ -243,6 +249,7 @@ class SPNetConfig:
     tension_timestep: float | None = 1.0 / 60.0
     tension_iterations: int | None = 3
     smooth: bool = False
+    fused_collisions: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -422,7 +429,8 @@ class SPNet(nn.Module):
         self.collision: SDFCollision | None = None
         if config.terms.collisions and len(sdfs) > 0:
             self.collision = SDFCollision(list(sdfs), dim=config.dim, normal_step=config.collision_normal_step,
-                                          margin=config.collision_margin, friction=friction)
+                                          margin=config.collision_margin, friction=friction,
+                                          fused=config.fused_collisions)
         values = self.params.as_dict()
         terms = config.terms
         active = {name for name in FluidParams.names if getattr(terms, name) and values[name] != 0.0}
@@ -538,12 +546,14 @@ class SPNet(nn.Module):
         if previous_translation is None:
             previous_translation, previous_rotation = translation, rotation
         step = (predicted - positions) / substeps
+        # Every sub-step's pose at once: (S, B, M, ·) translations and rotation matrices.
+        fraction = torch.arange(1, substeps + 1, dtype=translation.dtype, device=translation.device) / substeps
+        fraction = fraction.reshape(substeps, 1, 1, 1)
+        t = previous_translation + fraction * (translation - previous_translation)
+        r = rotation_matrix(interpolate_rotation(previous_rotation, rotation, fraction), self.config.dim)
         current = positions
-        for k in range(1, substeps + 1):
-            fraction = k / substeps
-            t = previous_translation + fraction * (translation - previous_translation)
-            r = interpolate_rotation(previous_rotation, rotation, fraction)
-            current = self.collision(current + step, t, r, **friction)
+        for k in range(substeps):
+            current = self.collision(current + step, t[k], r[k], **friction)
         return current
 
     def _friction_arguments(self, positions: Tensor, previous_translation: Tensor | None,
@@ -551,6 +561,8 @@ class SPNet(nn.Module):
         """Keyword arguments of every collision pass of a step: friction from the step's start, if active."""
         if "friction" not in self.active_terms:
             return {}
+        if previous_rotation is not None:
+            previous_rotation = rotation_matrix(previous_rotation, self.config.dim)  # once per step
         return {"start": positions, "previous_translation": previous_translation,
                 "previous_rotation": previous_rotation}
 
@@ -601,6 +613,8 @@ class SPNet(nn.Module):
             neighbors = neighbors.among(active.reshape(-1))
         flat = predicted.reshape(batch_size * count, dim)
         friction = self._friction_arguments(positions, previous_translation, previous_rotation)
+        if rotation is not None and cfg.iterations:
+            rotation = rotation_matrix(rotation, dim)  # once for every pass at this pose
         for iteration in range(cfg.iterations):
             wall = self._wall(flat, batch_size, translation, rotation)
             push = None

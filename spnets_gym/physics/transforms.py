@@ -33,14 +33,32 @@ def normalize_quaternion(q: Tensor, eps: float = 1e-12) -> Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
+def _quadratic_map() -> Tensor:
+    """``(16, 9)``: row-major ``R`` of a unit quaternion as a linear map of its products ``q_i q_j`` (w, x, y, z)."""
+    entries = {  # R_ab = Σ c · q_i q_j, the homogeneous form (w² + x² + y² + z² = 1 for the diagonal's 1)
+        0: {(0, 0): 1, (1, 1): 1, (2, 2): -1, (3, 3): -1}, 1: {(1, 2): 2, (0, 3): -2}, 2: {(1, 3): 2, (0, 2): 2},
+        3: {(1, 2): 2, (0, 3): 2}, 4: {(0, 0): 1, (1, 1): -1, (2, 2): 1, (3, 3): -1}, 5: {(2, 3): 2, (0, 1): -2},
+        6: {(1, 3): 2, (0, 2): -2}, 7: {(2, 3): 2, (0, 1): 2}, 8: {(0, 0): 1, (1, 1): -1, (2, 2): -1, (3, 3): 1},
+    }
+    table = torch.zeros(16, 9, dtype=torch.float64)
+    for entry, terms in entries.items():
+        for (i, j), c in terms.items():
+            table[4 * i + j, entry] = c
+    return table
+
+
+_QUADRATIC_MAP = _quadratic_map()
+
+
 def quaternion_to_matrix(q: Tensor) -> Tensor:
-    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
-    w, x, y, z = normalize_quaternion(q).unbind(-1)
-    two = 2.0
-    row0 = torch.stack([1 - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)], -1)
-    row1 = torch.stack([two * (x * y + w * z), 1 - two * (x * x + z * z), two * (y * z - w * x)], -1)
-    row2 = torch.stack([two * (x * z - w * y), two * (y * z + w * x), 1 - two * (x * x + y * y)], -1)
-    return torch.stack([row0, row1, row2], -2)
+    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order (any length ≠ 0).
+
+    ``R(q/|q|)`` written as ``(Σ c_ij q_i q_j) / |q|²``: a handful of operations for any batch shape.
+    """
+    products = (q.unsqueeze(-1) * q.unsqueeze(-2)).reshape(*q.shape[:-1], 16)
+    squared = (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
+    matrix = (products @ _QUADRATIC_MAP.to(dtype=q.dtype, device=q.device)) / squared
+    return matrix.reshape(*q.shape[:-1], 3, 3)
 
 
 def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
@@ -78,7 +96,13 @@ def angle_to_matrix(angle: Tensor) -> Tensor:
 
 
 def rotation_matrix(rotation: Tensor, dim: int) -> Tensor:
-    """Rotation matrices ``(..., dim, dim)`` from quaternions (``dim == 3``) or angles (``dim == 2``)."""
+    """Rotation matrices ``(..., dim, dim)`` from quaternions (``dim == 3``) or angles (``dim == 2``).
+
+    Matrices ``(..., dim, dim)`` are returned as they are, so that a caller evaluating many points
+    against the same poses converts them once.
+    """
+    if rotation.dim() >= 2 and rotation.shape[-2:] == (dim, dim):
+        return rotation
     if dim == 3:
         if rotation.shape[-1] != 4:
             raise ValueError(f"3-D rotations are quaternions (..., 4); got shape {tuple(rotation.shape)}")
@@ -127,8 +151,11 @@ def local_to_world(points: Tensor, translation: Tensor, rotation: Tensor) -> Ten
     return points @ rot.transpose(-1, -2) + translation[:, :, None, :]
 
 
-def interpolate_rotation(start: Tensor, end: Tensor, fraction: float) -> Tensor:
+def interpolate_rotation(start: Tensor, end: Tensor, fraction: float | Tensor) -> Tensor:
     """Rotation a ``fraction`` ∈ [0, 1] of the way from ``start`` to ``end`` (same shapes).
+
+    ``fraction`` may be a tensor broadcastable against ``start[..., :1]`` (e.g. ``(S, 1, 1, 1)`` for S
+    fractions of ``(B, M, 4)`` rotations at once).
 
     Quaternions ``(..., 4)``: normalised linear interpolation along the shorter arc (the sign of
     ``end`` is flipped where ``start · end < 0``). Angles ``(..., 1)``: linear interpolation.
