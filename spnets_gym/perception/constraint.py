@@ -23,7 +23,6 @@ as ``model_radius_px ≥ √2`` (the four pixels a bilinear sample reads are the
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -98,7 +97,7 @@ class SolvePerception(nn.Module):
         """``(B, N)`` bool: particles in front of the camera, inside the image and not hidden by an object.
 
         ``sdfs`` are the scene's objects (object frame) at poses ``translation`` ``(B, M, 3)`` [m] and
-        ``rotation`` ``(B, M, 4)``.
+        ``rotation`` (quaternions ``(B, M, 4)`` or matrices ``(B, M, 3, 3)``).
         """
         uv, depth = self.camera.project(positions.detach(), eye_offset=eye_offset)
         seen = self._in_image(uv, depth)

@@ -29,12 +29,12 @@ from torch import Tensor
 from spnets_gym.camera import CameraConfig
 from spnets_gym.config import require_numbers
 from spnets_gym.perception.occlusion import visible_points
-from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms
+from spnets_gym.physics.pbf import FluidConfig
 from spnets_gym.scenes.base import FrictionConfig
 from spnets_gym.scenes.pouring import PouringConfig, PouringScene
 
 __all__ = ["RealLiquidConfig", "LabelNoiseConfig", "SequenceConfig", "Sequence", "tracker_scene", "real_scene",
-           "make_sequence", "evaluation_sequences", "training_sequences", "add_label_noise"]
+           "pour_controls", "make_sequence", "evaluation_sequences", "training_sequences", "add_label_noise"]
 
 FRAME_RATE = 30.0  # [Hz] the paper's observations and tracker steps
 

@@ -41,7 +41,7 @@ def visible_points(points: Tensor, camera: PinholeCamera, sdfs: Sequence[SDF], t
         camera: the observing camera (its centre is the ray origin).
         sdfs: the objects' SDFs (object frame), in the order of ``translation``/``rotation``.
         translation: object positions ``(B, M, 3)`` [m]; ``None`` (or no ``sdfs``) = nothing occludes.
-        rotation: object orientations ``(B, M, 4)`` (quaternions w, x, y, z).
+        rotation: object orientations, quaternions ``(B, M, 4)`` (w, x, y, z) or matrices ``(B, M, 3, 3)``.
         min_step: smallest sphere-tracing step [m], > 0 (walls thinner than this may be missed).
         end_margin: length [m] of the ray's end at the point that is not tested, >= 0.
         max_steps: most sphere-tracing steps per ray.

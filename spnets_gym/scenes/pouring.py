@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
 import numpy as np
-
 import torch
+import trimesh
 from torch import Tensor
 
 from spnets_gym import geometry
@@ -173,7 +173,7 @@ class PouringConfig(SceneConfig):
             return self.fill_height
         return self.fill_fraction * (self.source_height - self.cup_floor)
 
-    def source_profile(self) -> "np.ndarray":
+    def source_profile(self) -> np.ndarray:
         """The source container's wall cross-section ``(K, 2)`` in ``(r, y)`` [m] (cup or bottle profile)."""
         if self.source == "cup":
             return geometry.cup_profile(inner_radius=self.cup_inner_radius, height=self.cup_height,
@@ -185,14 +185,14 @@ class PouringConfig(SceneConfig):
                     bottom=self.cup_floor, neck_radius=self.bottle_neck_radius, neck_length=self.bottle_neck_length,
                     shoulder=self.bottle_shoulder)
 
-    def source_mesh(self) -> "trimesh.Trimesh":
+    def source_mesh(self) -> trimesh.Trimesh:
         """The source container's mesh (object frame: outer bottom at the origin, y up)."""
         if self.source == "cup":
             return geometry.cup(inner_radius=self.cup_inner_radius, height=self.cup_height, wall=self.cup_wall,
                                 bottom=self.cup_floor)
         return geometry.bottle(**self._bottle_args())
 
-    def cavity_profile(self) -> "np.ndarray":
+    def cavity_profile(self) -> np.ndarray:
         """The source's cavity as a closed ``(r, y)`` polygon [m] (the inner surface, closed by the axis and mouth)."""
         profile = self.source_profile()
         inner = profile[5:] if self.source == "bottle" else profile[3:]  # from the mouth's inner edge to the axis
