@@ -12,7 +12,9 @@ Near a surface the steps shrink to ``min_step``, so a wall thicker than ``min_st
 always entered (the scenes' walls are 1.5 cm; the default is 3 mm) and a ray that only grazes a
 surface may count as hidden. The last ``end_margin`` of the segment is left out so that a particle
 resting against a wall, or a hair inside it, is not hidden by that wall's own surface. Rays still
-running after ``max_steps`` count as visible.
+running after ``max_steps`` count as visible. The SDF is evaluated by the physics' compiled scene SDF
+(:class:`~spnets_gym.physics.fused_sdf.FusedSceneSDF`) where it applies (CPU, the scenes' shapes), else by
+:func:`~spnets_gym.physics.convsdf.scene_sdf` (``fused=False`` forces that; the same values to round-off).
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ from torch import Tensor
 
 from spnets_gym.camera import PinholeCamera
 from spnets_gym.physics.convsdf import scene_sdf
+from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.sdf import SDF
+from spnets_gym.physics.transforms import rotation_matrix
 
 __all__ = ["visible_points"]
 
@@ -33,7 +37,7 @@ __all__ = ["visible_points"]
 @torch.no_grad()
 def visible_points(points: Tensor, camera: PinholeCamera, sdfs: Sequence[SDF], translation: Tensor | None,
                    rotation: Tensor | None, *, min_step: float = 0.003, end_margin: float = 0.002,
-                   max_steps: int = 96, eye_offset: Tensor | None = None) -> Tensor:
+                   max_steps: int = 96, eye_offset: Tensor | None = None, fused: bool = True) -> Tensor:
     """``(B, N)`` bool: no object lies between the camera centre and the point.
 
     Args:
@@ -46,6 +50,7 @@ def visible_points(points: Tensor, camera: PinholeCamera, sdfs: Sequence[SDF], t
         end_margin: length [m] of the ray's end at the point that is not tested, >= 0.
         max_steps: most sphere-tracing steps per ray.
         eye_offset: optional per-batch camera translation ``(B, 3)`` [m] (see :meth:`PinholeCamera.project`).
+        fused: use the compiled scene SDF where it applies.
 
     Returns:
         ``(B, N)`` bool on the points' device. Not differentiable (a visibility mask).
@@ -68,11 +73,21 @@ def visible_points(points: Tensor, camera: PinholeCamera, sdfs: Sequence[SDF], t
     direction = offset / length.clamp_min(1e-12)[..., None]
     along = torch.zeros_like(reach)
     running = reach > 0
+    kernel = FusedSceneSDF(sdfs) if fused and FusedSceneSDF.supports(sdfs) and FusedSceneSDF.accepts(points) else None
+    if kernel is not None:
+        matrix = rotation_matrix(rotation, 3).to(points.dtype)
+        translation = translation.to(points.dtype)
+
+    def distance_at(where: Tensor) -> Tensor:
+        if kernel is not None:
+            return kernel(where, translation, matrix)[0][..., 0]
+        return scene_sdf(where, translation, rotation, sdfs)
+
     for _ in range(max_steps):
         if not bool(running.any()):
             break
         where = eye[:, None] + direction * along[..., None]  # (B, N, 3); finished rays are evaluated too (cheap)
-        distance = scene_sdf(where, translation, rotation, sdfs)
+        distance = distance_at(where)
         hit = running & (distance < 0)
         visible &= ~hit
         along = along + distance.clamp_min(min_step)

@@ -96,3 +96,18 @@ def test_constraint_gradcheck_positions_and_blend_weights() -> None:
         return torch.func.functional_call(perception, dict(zip(names, values)), (points, observed, field, visible))
 
     assert torch.autograd.gradcheck(of_weights, weights, eps=1e-6, atol=1e-6)
+
+
+def test_occlusion_fused_and_reference_sdf_agree() -> None:
+    """The compiled scene SDF and the PyTorch reference hide the same particles (cup and bottle, tilted 1.2 rad)."""
+    from spnets_gym.perception.data import SequenceConfig, tracker_scene
+
+    for source in ("cup", "bottle"):
+        scene = tracker_scene(SequenceConfig(tracker_resolution=0.8), source, 0.6)
+        state = scene.initial_state(1)
+        translation, rotation = scene.object_poses(torch.tensor([[1.2]]), 0.0, {})
+        sdfs = [obj.sdf for obj in scene.objects]
+        points = state.positions + 0.02 * torch.randn(state.positions.shape, generator=torch.Generator().manual_seed(0))
+        masks = [visible_points(points, scene.camera, sdfs, translation, rotation, fused=fused) for fused in (True, False)]
+        assert torch.equal(masks[0], masks[1])
+        assert 0 < int(masks[0].sum()) < points.shape[1]
