@@ -49,9 +49,9 @@ def test_constraint_is_added_every_pass_and_moves_the_velocity() -> None:
     moved = net(positions, velocities, *_poses(), constraints=[constraint])
     assert [c.iteration for c in calls] == list(range(net.config.iterations))
     assert calls[0].translation is not None
-    drift = (moved[0] - plain[0]).mean(dim=1)[0]
+    drift = (moved[0] - plain[0]).detach().mean(dim=1)[0]
     assert abs(float(drift[0]) - net.config.iterations * 1e-3) < 3e-4  # pairs move together: pressure barely changes
-    assert float((moved[1] - plain[1]).mean(dim=1)[0, 0]) > 0.5 * net.config.iterations * 1e-3 / net.config.timestep
+    assert float((moved[1] - plain[1]).detach().mean(dim=1)[0, 0]) > 0.5 * net.config.iterations * 1e-3 / net.config.timestep
 
 
 def test_inactive_particles_get_no_constraint_correction() -> None:
