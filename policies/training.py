@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from spnets_gym.config import ConfigError, from_dict, merge, to_dict
+from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, to_dict
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.apg import APGConfig, network_from_checkpoint, train_apg
@@ -130,12 +130,11 @@ def read_run_config(path: str | Path) -> tuple[str, TrainConfig]:
         FileNotFoundError: no run folder or no ``config.yaml``.
         ConfigError: the config is not a training run's.
     """
-    import yaml
 
     file = Path(path) / "config.yaml"
     if not file.is_file():
         raise FileNotFoundError(f"no training run at {path} (no config.yaml)")
-    data = yaml.safe_load(file.read_text()) or {}
+    data = load_yaml_text(file.read_text()) or {}
     algorithm = data.get("trainer") if isinstance(data, dict) else None
     if algorithm not in ALGORITHMS:
         raise ConfigError(f"{file}: not a training run (trainer: {algorithm!r}; expected one of {list(ALGORITHMS)})")

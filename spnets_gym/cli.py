@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from spnets_gym.config import ConfigError, load_yaml
+from spnets_gym.config import ConfigError, load_yaml, load_yaml_text
 
 __all__ = ["USAGE_ERRORS", "build_parser", "command_main", "main"]
 
@@ -168,8 +168,6 @@ def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def parse_set_options(pairs: list[str]) -> dict:
     """``["a.b=3", "c=[1, 2]"]`` → ``{"a": {"b": 3}, "c": [1, 2]}`` (values in YAML syntax); ``ValueError`` if malformed."""
-    import yaml
-
     result: dict = {}
     for pair in pairs:
         key, sep, text = pair.partition("=")
@@ -181,7 +179,7 @@ def parse_set_options(pairs: list[str]) -> dict:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ValueError(f"--set {pair!r}: {part!r} is set both as a value and as a section")
-        node[leaf] = yaml.safe_load(text)
+        node[leaf] = load_yaml_text(text)
     return result
 
 

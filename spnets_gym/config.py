@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -143,6 +144,29 @@ def merge(config: T, overrides: Mapping[str, Any] | None, *, path: str = "") -> 
     return from_dict(type(config), overrides, path=path, base=config)
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 floats: ``1e-3``, ``1E5`` and ``2e+2`` are numbers, not strings.
+
+    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``), so ``learning_rate: 1e-3`` would be the
+    string ``"1e-3"`` and fail validation.
+    """
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                |[-+]?\.(?:inf|Inf|INF)
+                |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def load_yaml_text(text: Any) -> Any:
+    """Parse YAML text (or a stream) like ``yaml.safe_load``, with YAML 1.2 floats (``1e-3`` is a number)."""
+    return yaml.load(text, Loader=_Loader)
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a YAML file (empty for an empty file); ``ConfigError`` otherwise."""
     path = Path(path)
@@ -150,7 +174,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file not found: {path}")
     with path.open() as handle:
         try:
-            data = yaml.safe_load(handle)
+            data = load_yaml_text(handle)
         except yaml.YAMLError as error:
             raise ConfigError(f"{path}: not valid YAML: {error}") from error
     if data is None:

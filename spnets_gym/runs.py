@@ -63,7 +63,7 @@ from typing import Any, TypeVar, overload
 import yaml
 
 from spnets_gym.cache import atomic_path
-from spnets_gym.config import ConfigError, from_dict, to_dict
+from spnets_gym.config import ConfigError, from_dict, load_yaml_text, to_dict
 
 __all__ = ["RunDir", "as_run_dir", "run_name"]
 
@@ -311,7 +311,7 @@ class RunDir:
         path = self.path / self.CONFIG
         if not path.is_file():
             raise FileNotFoundError(f"run {self.path} has no {self.CONFIG}")
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        data = load_yaml_text(path.read_text(encoding="utf-8")) or {}
         if section is not None:
             if not isinstance(data, Mapping) or section not in data:
                 sections = sorted(data) if isinstance(data, Mapping) else []

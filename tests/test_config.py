@@ -59,3 +59,17 @@ def test_shipped_configs_load() -> None:
     assert paths
     for path in paths:
         load_yaml(FallingBlockConfig, path)
+
+
+def test_yaml_reads_exponent_floats_without_a_dot(tmp_path) -> None:
+    """YAML 1.2 floats: ``1e-3`` is a number in files and in ``--set`` (PyYAML's 1.1 rules made it a string)."""
+    from spnets_gym.cli import parse_set_options
+    from spnets_gym.config import load_yaml_text, read_yaml
+
+    assert load_yaml_text("a: 1e-3\nb: 2.5e-5\nc: 1E5\nd: -3e+2\ne: 7\nf: 1e3x\ng: .5") == {
+        "a": 1e-3, "b": 2.5e-5, "c": 1e5, "d": -300.0, "e": 7, "f": "1e3x", "g": 0.5}
+    assert isinstance(load_yaml_text("e: 7")["e"], int)
+    path = tmp_path / "c.yaml"
+    path.write_text("learning_rate: 1e-3\n")
+    assert read_yaml(path) == {"learning_rate": 1e-3}
+    assert parse_set_options(["algorithm.learning_rate=1e-3"]) == {"algorithm": {"learning_rate": 1e-3}}
