@@ -258,8 +258,8 @@ class SDFCollision(torch.nn.Module):
         friction: ``None`` (frictionless) or M pairs ``(static, kinetic)`` of dimensionless Coulomb
             coefficients, finite and ≥ 0, in the order of ``sdfs``.
         fused: evaluate the scene SDF with :class:`~spnets_gym.physics.fused_sdf.FusedSceneSDF` where it
-            can (3-D, supported objects, CPU float tensors): same values and gradients to round-off in
-            ~1/100 of the operations. ``False`` = always the PyTorch reference.
+            can (3-D, supported objects, CPU float tensors): same values and gradients to round-off, a
+            dozen operations per query instead of ~200. ``False`` = always the PyTorch reference.
     """
 
     def __init__(self, sdfs: Sequence[SDF], *, dim: int = 3, normal_step: float = 1e-3,
@@ -304,6 +304,16 @@ class SDFCollision(torch.nn.Module):
         offsets = self.sample_offsets.to(dtype=locs.dtype) * self.normal_step if probes else None
         return self.fused(locs, translation, rotation_matrix(rotation, self.dim), offsets, within)
 
+    def _fused_contact(self, locs: Tensor, translation: Tensor, rotation: Tensor,
+                       within: float | None) -> tuple[Tensor, Tensor, Tensor]:
+        """Fused scene SDF ``(B, N, 1)``, unit normals ``(B, N, D)`` and nearest object ``(B, N)``.
+
+        Particles whose SDF is ``>= within`` have their probes repeat their own value: a zero difference,
+        so a zero normal (value and gradient), as the reference's masked normals.
+        """
+        samples, nearest = self._fused_samples(locs, translation, rotation, within)
+        return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:])), nearest[..., 0]
+
     def _penetration_from(self, distance: Tensor) -> Tensor:
         return torch.relu(self.margin - distance)
 
@@ -328,9 +338,8 @@ class SDFCollision(torch.nn.Module):
         the cost.
         """
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
-        if self._fusable(locs):  # far particles' probes repeat their value: a zero difference, a zero normal
-            samples = self._fused_samples(locs, translation, rotation, within)[0]
-            return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
+        if self._fusable(locs):
+            return self._fused_contact(locs, translation, rotation, within)[:2]
         if within is None:
             samples = self._samples(locs, translation, rotation)
             return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:]))
@@ -395,9 +404,8 @@ class SDFCollision(torch.nn.Module):
         if previous_translation is not None:
             _check_inputs(locs, previous_translation, previous_rotation, self.dim, len(self.sdfs))
         if self._fusable(locs):
-            samples, nearest = self._fused_samples(locs, translation, rotation, self.margin)
-            distance, index = samples[..., 0], nearest[..., 0]
-            normal = normalize_guarded(self._gradient_from(samples[..., 1:]))
+            distance, normal, index = self._fused_contact(locs, translation, rotation, self.margin)
+            distance = distance[..., 0]
         else:
             distance, index = scene_sdf(locs, translation, rotation, self.sdfs, with_index=True)  # (B, N) each
             normal = self._near_normals(locs, translation, rotation, distance, self.margin)
