@@ -25,7 +25,8 @@ from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "from_dict", "merge", "read_yaml", "load_yaml", "to_dict", "require_numbers", "field_default"]
+__all__ = ["ConfigError", "from_dict", "merge", "read_yaml", "load_yaml", "to_dict", "require_numbers", "require_integers",
+           "field_default"]
 
 T = TypeVar("T")
 
@@ -220,3 +221,15 @@ def require_numbers(config: Any, names: Sequence[str], *, minimum: float | None 
         if not ok:
             bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum:g}"
             raise ValueError(f"{owner}.{name} must be a finite number{bound}, got {value!r}")
+
+
+def require_integers(config: Any, names: Sequence[str], *, minimum: int = 0) -> None:
+    """Check that each field ``names`` of ``config`` is an integer (not a bool) ``>= minimum``.
+
+    For ``__post_init__`` range checks; raises ``ValueError("<Class>.<field> must be an integer >= ...")``.
+    """
+    owner = type(config).__name__
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")

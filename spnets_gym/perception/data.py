@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from spnets_gym.camera import CameraConfig
-from spnets_gym.config import require_numbers
+from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.perception.occlusion import visible_points
 from spnets_gym.physics.pbf import FluidConfig
 from spnets_gym.scenes.base import FrictionConfig
@@ -69,10 +69,7 @@ class RealLiquidConfig:
     def __post_init__(self) -> None:
         require_numbers(self, ("resolution",), minimum=0.0, strict=True)
         require_numbers(self, ("pressure", "viscosity", "cohesion", "friction"), minimum=0.0)
-        for name in ("substeps", "iterations"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"RealLiquidConfig.{name} must be an integer >= 1, got {value!r}")
+        require_integers(self, ("substeps", "iterations"), minimum=1)
 
 
 @dataclass(frozen=True)
@@ -153,10 +150,7 @@ class SequenceConfig:
             raise ValueError(f"SequenceConfig.tilt_rates must be finite numbers > 0, got {self.tilt_rates!r}")
         require_numbers(self, ("tilt_angle", "training_tilt_rate", "true_radius_px", "tracker_resolution"),
                         minimum=0.0, strict=True)
-        for name in ("frames", "tracker_substeps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"SequenceConfig.{name} must be an integer >= 1, got {value!r}")
+        require_integers(self, ("frames", "tracker_substeps"), minimum=1)
 
 
 @dataclass

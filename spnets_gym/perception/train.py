@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from spnets_gym.config import require_numbers
+from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.perception.constraint import SolvePerception, SolvePerceptionConfig
 from spnets_gym.perception.data import (Sequence, SequenceConfig, evaluation_sequences, tracker_scene,
                                         training_sequences)
@@ -47,13 +47,6 @@ from spnets_gym.scenes.base import Scene, SceneState
 __all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionRunConfig", "PerceptionConfig",
            "TrackerScenes", "pretrain", "train_end_to_end", "evaluate_tracking", "iou_totals", "grouped_rows", "iou_table",
            "iou_report", "run_perception"]
-
-
-def _check_counts(config: Any, names: tuple[str, ...], minimum: int) -> None:
-    for name in names:
-        value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise ValueError(f"{type(config).__name__}.{name} must be an integer >= {minimum}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -85,8 +78,8 @@ class PerceptionTrainingConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_counts(self, ("pretrain_iterations", "e2e_iterations"), 0)
-        _check_counts(self, ("pretrain_batch", "pretrain_passes", "window"), 1)
+        require_integers(self, ("pretrain_iterations", "e2e_iterations"), minimum=0)
+        require_integers(self, ("pretrain_batch", "pretrain_passes", "window"), minimum=1)
         require_numbers(self, ("pretrain_noise", "pretrain_shift"), minimum=0.0)
         require_numbers(self, ("learning_rate",), minimum=0.0, strict=True)
         if self.grad_clip is not None:
@@ -113,8 +106,8 @@ class PerceptionEvaluationConfig:
 
     def __post_init__(self) -> None:
         require_numbers(self, ("iou_radius_px", "particle_radius_px"), minimum=0.0)
-        _check_counts(self, ("video_sequences",), 0)
-        _check_counts(self, ("video_scale",), 1)
+        require_integers(self, ("video_sequences",), minimum=0)
+        require_integers(self, ("video_scale",), minimum=1)
 
 
 @dataclass(frozen=True)
@@ -126,7 +119,7 @@ class PerceptionRunConfig:
 
     def __post_init__(self) -> None:
         if self.threads is not None:
-            _check_counts(self, ("threads",), 1)
+            require_integers(self, ("threads",), minimum=1)
 
 
 @dataclass(frozen=True)
