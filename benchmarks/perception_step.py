@@ -76,7 +76,8 @@ def main() -> None:
                         perception(state.positions, sequence.observed[t][None], frame.field, visible)
                         times["pass"].append(time.perf_counter() - started)
         record = {"source": source, "fill": args.fill, "frames": args.frames, "particles": scene.particle_count,
-                  "iterations": scene.spnet.config.iterations, "collision_substeps": scene.spnet.config.collision_substeps,
+                  "iterations": scene.spnet.config.iterations,
+                  "collision_substeps": scene.spnet.config.collision_substeps,
                   "threads": args.threads, **{f"{k}_ms": _median_ms(v) for k, v in times.items()}}
         record["on_over_off"] = record["on_ms"] / record["off_ms"]
         records.append(record)

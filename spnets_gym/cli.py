@@ -6,7 +6,7 @@ Sub-commands (each writes a run folder, :class:`spnets_gym.runs.RunDir`, at ``--
     preview    a scene under its scripted controller (video, metrics); also ``python -m spnets_gym.preview``
     evaluate   a policy (gradient MPC, scripted, zero, or a trained run's: --run) on a scene's paper variation set
     train      train a policy: apg (analytic policy gradients), ppo or sac (Stable-Baselines3); run folder, curve, report
-    perceive   train SOLVEPERCEPTION (paper 5.4, App. E) and track the pouring sequences open vs closed loop (IOU table, video)
+    perceive   train SOLVEPERCEPTION (paper 5.4, App. E); track the pours open vs closed loop (IOU table, video)
 
 Exit status:
     0  the job ran (and passed its own check);

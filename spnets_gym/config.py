@@ -25,8 +25,8 @@ from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "from_dict", "merge", "read_yaml", "load_yaml", "to_dict", "require_numbers", "require_integers",
-           "field_default"]
+__all__ = ["ConfigError", "from_dict", "merge", "read_yaml", "load_yaml", "to_dict", "require_numbers",
+           "require_integers", "field_default"]
 
 T = TypeVar("T")
 

@@ -26,8 +26,8 @@ import trimesh
 
 from spnets_gym.physics.sdf import BoxShellSDF
 
-__all__ = ["cup", "bottle", "bowl", "plate", "open_box", "ladle", "cup_profile", "bottle_profile", "bowl_profile", "plate_profile", "ladle_profile",
-           "open_box_sdf"]
+__all__ = ["cup", "bottle", "bowl", "plate", "open_box", "ladle", "cup_profile", "bottle_profile", "bowl_profile",
+           "plate_profile", "ladle_profile", "open_box_sdf"]
 
 #: Fewest sections around the axis a solid of revolution may have.
 _MIN_SEGMENTS = 8

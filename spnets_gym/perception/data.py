@@ -93,7 +93,8 @@ class LabelNoiseConfig:
     def __post_init__(self) -> None:
         require_numbers(self, ("flip", "blobs", "blob_min_px", "blob_max_px", "drop"), minimum=0.0)
         if self.flip > 1 or self.drop > 1:
-            raise ValueError(f"LabelNoiseConfig.flip and drop are probabilities in [0, 1], got {self.flip}, {self.drop}")
+            raise ValueError(f"LabelNoiseConfig.flip and drop are probabilities in [0, 1], got {self.flip}, "
+                             f"{self.drop}")
         if self.blob_min_px > self.blob_max_px:
             raise ValueError(f"LabelNoiseConfig.blob_min_px ({self.blob_min_px}) must not exceed blob_max_px "
                              f"({self.blob_max_px})")
@@ -186,10 +187,12 @@ def _scene_config(config: SequenceConfig, source: str, fill: float, *, resolutio
     base = PouringConfig()
     return PouringConfig(source=source, fill_fraction=fill, resolution=resolution, camera=config.camera,
                          target_grams_min=0.0, target_grams_max=0.0, episode_steps=config.frames,
-                         physics=replace(base.physics, timestep=1.0 / FRAME_RATE, collision_substeps=config.tracker_substeps))
+                         physics=replace(base.physics, timestep=1.0 / FRAME_RATE,
+                                         collision_substeps=config.tracker_substeps))
 
 
-def tracker_scene(config: SequenceConfig, source: str, fill: float, *, dtype: torch.dtype = torch.float32) -> PouringScene:
+def tracker_scene(config: SequenceConfig, source: str, fill: float, *,
+                  dtype: torch.dtype = torch.float32) -> PouringScene:
     """The tracker's pouring scene: the pouring scene's physics at Δt = 1/30 s, its own particle count."""
     return PouringScene(_scene_config(config, source, fill, resolution=config.tracker_resolution), dtype=dtype)
 
@@ -229,7 +232,8 @@ def add_label_noise(labels: Tensor, noise: LabelNoiseConfig, generator: torch.Ge
     for t in range(frames):
         for _ in range(int(counts[t])):
             centre = torch.rand(2, generator=generator) * torch.tensor([height - 1.0, width - 1.0])
-            radius = noise.blob_min_px + float(torch.rand((), generator=generator)) * (noise.blob_max_px - noise.blob_min_px)
+            spread = noise.blob_max_px - noise.blob_min_px
+            radius = noise.blob_min_px + float(torch.rand((), generator=generator)) * spread
             disc = (rows - centre[0]) ** 2 + (cols - centre[1]) ** 2 <= radius**2
             noisy[t] = noisy[t] | disc if bool(torch.rand((), generator=generator) < 0.5) else noisy[t] & ~disc
     dropped = torch.rand(frames, generator=generator) < noise.drop
