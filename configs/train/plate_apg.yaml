@@ -3,6 +3,7 @@
 # from a pool of the 8 target bowls recorded once under the scripted dip (steps 0-60, the tilt perturbed by
 # 0.05 rad), 300 iterations of B = 8, T = 10; evaluated on the 8 bowls.
 # python train.py train apg --config configs/train/plate_apg.yaml --out runs/plate_apg
+# Status: one run, the policy does not learn the task (docs/learning.md); kept as the experiment's record.
 # Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
 env:
   scene: plate

@@ -3,6 +3,7 @@
 # start states from a pool of the 11 paper targets recorded once under the scripted pourer (steps 0-150, the
 # cup's angle perturbed by 0.05 rad), 300 iterations of B = 8, T = 10; evaluated on the 11 targets.
 # python train.py train apg --config configs/train/pouring_apg.yaml --out runs/pouring_apg
+# Status: one run, the policy does not learn the task (docs/learning.md); kept as the experiment's record.
 # Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
 env:
   scene: pouring
