@@ -40,7 +40,7 @@ from tqdm import tqdm
 from spnets_gym.config import require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
-from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
+from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, ValueNet, build_network
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
@@ -101,6 +101,35 @@ class StartConfig:
 
 
 @dataclass(frozen=True)
+class CriticConfig:
+    """A learned value for the tail of every window (SHAC-style: Xu et al., ICLR 2022).
+
+    With a critic the actor minimises ``Σ_{t<k} γ^t l_t + γ^k V(x_k)`` over each window of ``k`` steps
+    (``truncate``, or the whole horizon), so what lies beyond the window still shapes the gradient; ``V`` is
+    differentiable w.r.t. the state, so the tail's gradient reaches θ through the window's last state. The
+    critic sees the task's state vector (the env's ``state`` observation, whatever the policy sees: an
+    asymmetric critic for the CNN) and is fitted after every iteration to the rollout's bootstrapped
+    returns ``G_t = Σ_{t≤j<T} γ^{j−t} l_j + γ^{T−t} V(x_T)`` (mean squared error, targets detached).
+
+    Attributes:
+        hidden: hidden layer widths of the value MLP.
+        learning_rate: Adam's step size for the critic.
+        updates: critic gradient steps per iteration, on that iteration's rollout.
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    learning_rate: float = 1e-3
+    updates: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.updates, bool) or not isinstance(self.updates, int) or self.updates < 1:
+            raise ValueError(f"CriticConfig.updates must be an integer >= 1, got {self.updates!r}")
+        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"CriticConfig.hidden must be integers >= 1, got {self.hidden!r}")
+        require_numbers(self, ("learning_rate",), minimum=0.0, strict=True)
+
+
+@dataclass(frozen=True)
 class APGConfig:
     """Settings of :func:`train_apg`.
 
@@ -124,6 +153,7 @@ class APGConfig:
         seed: seed of the network's initialisation and of every iteration's start states.
         network: the policy network.
         start: the start states.
+        critic: ``None`` (plain APG, the paper) or a learned value for the windows' tails (:class:`CriticConfig`).
     """
 
     iterations: int = 100
@@ -143,6 +173,7 @@ class APGConfig:
     seed: int = 0
     network: NetworkConfig = field(default_factory=NetworkConfig)
     start: StartConfig = field(default_factory=StartConfig)
+    critic: CriticConfig | None = None
 
     #: The algorithm's name on the command line.
     algorithm = "apg"
@@ -162,6 +193,9 @@ class APGConfig:
         require_numbers(self, ("discount",), minimum=0.0)
         if self.max_grad_norm is not None:
             require_numbers(self, ("max_grad_norm",), minimum=0.0, strict=True)
+        if self.critic is not None and not self.discount < 1.0:
+            raise ValueError(f"APGConfig: a critic needs discount < 1 (the bootstrapped value of an undiscounted "
+                             f"tail need not be finite), got discount {self.discount}")
 
 
 def make_network(task: SceneTask, config: APGConfig) -> nn.Module:
@@ -322,29 +356,82 @@ def _observation(task: SceneTask, config: APGConfig, state: SceneState, actions:
     return obs if config.observation_gradient else obs.detach()
 
 
-def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state: SceneState) -> tuple[float, float, float]:
-    """Roll out, backpropagate window by window; returns ``(loss, mean reward, mean |action|)`` (grads in ``.grad``)."""
+def _critic_input(task: SceneTask, state: SceneState, actions: Tensor) -> Tensor:
+    """The critic's input: the task's state vector ``(B, D)`` (differentiable w.r.t. the state)."""
+    with torch.no_grad():
+        metrics = task.metrics(state)
+    return task.state_vector(state, metrics, actions)
+
+
+class _Rollout:
+    """What one rollout leaves for the critic: its inputs ``x_0 … x_T`` and per-step losses, detached."""
+
+    def __init__(self) -> None:
+        self.inputs: list[Tensor] = []
+        self.losses: list[Tensor] = []
+
+
+def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state: SceneState,
+                  critic: nn.Module | None = None, record: _Rollout | None = None) -> tuple[float, float, float]:
+    """Roll out, backpropagate window by window; returns ``(loss, mean reward, mean |action|)`` (grads in ``.grad``).
+
+    With a ``critic`` every window's loss gets the tail ``γ^k V(x_k)`` at its last state (SHAC), and
+    ``record`` collects the critic's training data.
+    """
     scene = task.scene
     horizon, window = config.horizon, config.truncate or config.horizon
+    scale = config.loss_scale / horizon
     actions = torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
     total, reward_sum, action_sum = 0.0, 0.0, 0.0
     window_loss: Tensor | None = None
+    if record is not None:
+        record.inputs.append(_critic_input(task, state, actions).detach())
     for t in range(horizon):
         actions = network(_observation(task, config, state, actions))
         if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
             return math.nan, reward_sum / max(t, 1), action_sum / max(t, 1)
         state, rewards = task.differentiable_step(state, actions, checkpoint=config.checkpoint_steps)
-        step_loss = -(config.discount**t) * rewards.mean() * (config.loss_scale / horizon)
+        step_loss = -(config.discount**t) * rewards.mean() * scale
         window_loss = step_loss if window_loss is None else window_loss + step_loss
         reward_sum += float(rewards.detach().mean())
         action_sum += float(actions.detach().abs().mean())
+        if record is not None:
+            record.losses.append(-rewards.detach())
+            record.inputs.append(_critic_input(task, state, actions).detach())
         if (t + 1) % window == 0 or t + 1 == horizon:
+            if critic is not None:  # the tail beyond the window, through the window's last state
+                tail = critic(_critic_input(task, state, actions)).mean()
+                window_loss = window_loss + config.discount**(t + 1) * tail * scale
             total += float(window_loss.detach())
             if window_loss.requires_grad:
                 window_loss.backward()
             window_loss = None
             state, actions = state.detach(), actions.detach()
     return total, reward_sum / horizon, action_sum / horizon
+
+
+def fit_critic(critic: nn.Module, optimizer: torch.optim.Optimizer, rollout: _Rollout, discount: float,
+               updates: int) -> float:
+    """Fit ``critic`` to the rollout's bootstrapped returns; returns the last mean squared error.
+
+    ``G_t = Σ_{t≤j<T} γ^{j−t} l_j + γ^{T−t} V(x_T)`` with ``l_j`` the per-step losses and ``V(x_T)`` the
+    critic's own (detached) value of the last state.
+    """
+    with torch.no_grad():
+        returns = [critic(rollout.inputs[-1])]
+        for loss in reversed(rollout.losses):
+            returns.append(loss + discount * returns[-1])
+        targets = torch.stack(returns[::-1])  # (T + 1, B): G_0 … G_T
+    inputs = torch.stack(rollout.inputs)  # (T + 1, B, D)
+    error = math.nan
+    for _ in range(updates):
+        optimizer.zero_grad(set_to_none=True)
+        values = critic(inputs.reshape(-1, inputs.shape[-1])).reshape(targets.shape)
+        mse = ((values - targets) ** 2).mean()
+        mse.backward()
+        optimizer.step()
+        error = float(mse.detach())
+    return error
 
 
 def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.device | str = "cpu",
@@ -374,11 +461,21 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         raise ValueError("APGConfig.soft_image needs the CNN policy (env.obs_mode 'pixels')")
     parameters = list(network.parameters())
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+    critic = critic_optimizer = None
+    if config.critic is not None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed + 1)
+            critic = ValueNet(sum(f.size for f in task.features), tuple(config.critic.hidden))
+        critic = critic.to(device=task.scene.device, dtype=task.scene.dtype)
+        critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic.learning_rate)
     start, skipped_total = 0, 0
     if run.resumed and run.has_checkpoint():
         saved = run.load_checkpoint(map_location=device)
         network.load_state_dict(saved["policy"])
         optimizer.load_state_dict(saved["optimizer"])
+        if critic is not None:
+            critic.load_state_dict(saved["critic"])
+            critic_optimizer.load_state_dict(saved["critic_optimizer"])
         start, skipped_total = int(saved["iteration"]) + 1, int(saved["skipped_total"])
         run.truncate_metrics(int(saved["metrics_rows"]))
         run.logger.info("resuming apg from iteration %d", start)
@@ -387,9 +484,12 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                     config.iterations, config.batch_size, config.horizon)
 
     def save(iteration: int) -> None:
-        run.save_checkpoint({"iteration": iteration, "policy": network.state_dict(),
-                             "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
-                             "metrics_rows": run.row_count(), "algorithm": "apg"})
+        checkpoint = {"iteration": iteration, "policy": network.state_dict(),
+                      "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
+                      "metrics_rows": run.row_count(), "algorithm": "apg"}
+        if critic is not None:
+            checkpoint.update(critic=critic.state_dict(), critic_optimizer=critic_optimizer.state_dict())
+        run.save_checkpoint(checkpoint)
 
     pool = None
     if config.start.source == "pool":
@@ -407,7 +507,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
             generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
             state = sample_start_states(task, config.start, config.batch_size, generator, pool)
             optimizer.zero_grad(set_to_none=True)
-            loss, reward, action_abs = _rollout_loss(task, network, config, state)
+            record = _Rollout() if critic is not None else None
+            loss, reward, action_abs = _rollout_loss(task, network, config, state, critic, record)
             norm, clipped = clip_gradients(parameters, config.max_grad_norm)
             skip = not (math.isfinite(loss) and math.isfinite(norm))
             if skip:
@@ -419,7 +520,12 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                 optimizer.step()
             row = {"iteration": iteration, "train/loss": loss, "train/reward": reward, "train/action_abs": action_abs,
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
-                   "train/skipped_total": skipped_total, "time/iteration_s": time.perf_counter() - began}
+                   "train/skipped_total": skipped_total}
+            if critic is not None:
+                complete = not skip and len(record.losses) == config.horizon
+                row["train/critic_loss"] = (fit_critic(critic, critic_optimizer, record, config.discount,
+                                                       config.critic.updates) if complete else math.nan)
+            row["time/iteration_s"] = time.perf_counter() - began
             run.log_metrics(row)
             done = iteration  # parameters and row of this iteration are complete: an interrupt keeps them
             if on_iteration is not None:

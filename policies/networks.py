@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["NetworkConfig", "CNNPolicyNet", "MLPPolicyNet", "build_network", "image_tensor", "NetworkPolicy"]
+__all__ = ["NetworkConfig", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network", "image_tensor", "NetworkPolicy"]
 
 
 @dataclass(frozen=True)
@@ -149,6 +149,34 @@ class MLPPolicyNet(nn.Module):
         if x.dim() != 2 or x.shape[1] != self.observation_dim:
             raise ValueError(f"MLPPolicyNet expects (B, {self.observation_dim}), got {tuple(x.shape)}")
         return torch.tanh(self.out(self.body(x)))
+
+
+class ValueNet(nn.Module):
+    """A state-value critic: ``(B, D)`` state vectors → [linear → tanh] × len(hidden) → linear 1 → ``(B,)``.
+
+    Unbounded output (a cost-to-go in the loss's units); used by the APG trainer's SHAC-style tail.
+
+    Args:
+        observation_dim: ``D``, the state vector's size.
+        hidden: hidden layer widths.
+    """
+
+    def __init__(self, observation_dim: int, hidden: tuple[int, ...] = (64, 64)) -> None:
+        super().__init__()
+        self.observation_dim = int(observation_dim)
+        layers: list[nn.Module] = []
+        width = self.observation_dim
+        for units in hidden:
+            layers += [nn.Linear(width, units), nn.Tanh()]
+            width = units
+        self.body = nn.Sequential(*layers)
+        self.out = nn.Linear(width, 1)
+
+    def forward(self, observation: Tensor) -> Tensor:
+        """Values ``(B,)`` of state vectors ``(B, D)``."""
+        if observation.dim() != 2 or observation.shape[1] != self.observation_dim:
+            raise ValueError(f"ValueNet expects (B, {self.observation_dim}), got {tuple(observation.shape)}")
+        return self.out(self.body(observation))[:, 0]
 
 
 def _small_last_layer(layer: nn.Linear, scale: float) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import pytest
@@ -164,3 +165,33 @@ def test_paper_set_pool_records_each_paper_variation_once() -> None:
     assert all(any(abs(g - t) < 1e-9 for t in targets) for g in fresh.variation["target_grams"].tolist())
     with pytest.raises(ValueError, match="paper_set or variation"):
         StartConfig(paper_set=True, variation={"target_grams": 100.0})
+
+
+def test_critic_fits_the_returns_and_shapes_the_actor_gradient(tmp_path) -> None:
+    """SHAC-style tail: the critic's error falls over iterations, a resumed run equals an uninterrupted one,
+    and a critic adds the tail's gradient (a truncated window gets a different actor gradient with one)."""
+    from spnets_gym.policies.apg import CriticConfig, _rollout_loss
+
+    config = APGConfig(iterations=6, batch_size=2, horizon=4, truncate=2, discount=0.95, checkpoint_every=3,
+                       start=FIXED_START, critic=CriticConfig(hidden=(16,), learning_rate=1e-2, updates=10))
+    _, rows = _train(tmp_path / "full", config)
+    errors = [r["train/critic_loss"] for r in rows if "train/critic_loss" in r]
+    assert len(errors) == 6 and all(math.isfinite(e) for e in errors) and errors[-1] < errors[0]
+    _train(tmp_path / "half", replace(config, iterations=3))
+    _, resumed = _train(tmp_path / "half", config, resume=True)
+    assert [r["train/loss"] for r in resumed] == pytest.approx([r["train/loss"] for r in rows], rel=1e-6)
+
+    task = SPEC.task()
+    network = make_network(task, config)
+    from spnets_gym.policies.apg import sample_start_states
+    from spnets_gym.policies.networks import ValueNet
+
+    state = sample_start_states(task, FIXED_START, 2, torch.Generator().manual_seed(0))
+    grads = []
+    for critic in (None, ValueNet(sum(f.size for f in task.features), (8,)).to(task.scene.dtype)):
+        network.zero_grad()
+        _rollout_loss(task, network, config, state, critic)
+        grads.append(torch.cat([p.grad.flatten() for p in network.parameters()]))
+    assert not torch.allclose(grads[0], grads[1])
+    with pytest.raises(ValueError, match="discount < 1"):
+        APGConfig(critic=CriticConfig())
