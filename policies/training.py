@@ -30,28 +30,11 @@ from spnets_gym.policies.apg import APGConfig, network_from_checkpoint, train_ap
 from spnets_gym.policies.base import Policy
 from spnets_gym.policies.control import EvaluationConfig
 from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, train_sb3
+from spnets_gym.runs import RunConfig
 
 __all__ = ["RunConfig", "APGTrainConfig", "PPOTrainConfig", "SACTrainConfig", "ALGORITHMS", "train_config_class",
            "resolve_train_config", "read_run_config", "run_training", "policy_file", "load_run_policy", "evaluate_policy",
            "plot_learning_curve"]
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """The run itself.
-
-    Attributes:
-        name: folder name under ``runs/`` when ``--out`` is not given (``None``: ``<scene>__<algo>__<seed>__<time>``).
-        threads: torch threads (``None``: torch's default).
-    """
-
-    name: str | None = None
-    threads: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
-                                         or self.threads < 1):
-            raise ValueError(f"RunConfig.threads must be None or an integer >= 1, got {self.threads!r}")
 
 
 def _pixels() -> EnvSpec:

@@ -57,6 +57,7 @@ import json
 import logging
 import time
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar, overload
 
@@ -65,7 +66,7 @@ import yaml
 from spnets_gym.cache import atomic_path
 from spnets_gym.config import ConfigError, from_dict, load_yaml_text, to_dict
 
-__all__ = ["RunDir", "as_run_dir", "run_name"]
+__all__ = ["RunConfig", "RunDir", "as_run_dir", "run_name"]
 
 T = TypeVar("T")
 
@@ -118,6 +119,24 @@ def _scalar(key: str, value: Any) -> bool | int | float | str | None:
 def _csv_cell(value: Any) -> Any:
     return "" if value is None else value
 
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The ``run`` section of a job's config (trainers, perception).
+
+    Attributes:
+        name: folder name under ``runs/`` when ``--out`` is not given (``None``: the job's own default name).
+        threads: torch threads (``None``: torch's default).
+    """
+
+    name: str | None = None
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
+                                         or self.threads < 1):
+            raise ValueError(f"RunConfig.threads must be None or an integer >= 1, got {self.threads!r}")
 
 class RunDir:
     """The output folder of one run (layout in the module docstring).

@@ -279,10 +279,11 @@ def test_train_presets_resolve_and_ctrl_c_exits_130(tmp_path: Path, monkeypatch,
     monkeypatch.chdir(ROOT)
     presets = sorted((ROOT / "configs/train").glob("*.yaml"))
     assert {p.stem for p in presets} >= {"catching_apg", "catching_apg_quick", "catching_ppo", "catching_sac"}
-    for path in presets:
-        algorithm = path.stem.split("_")[1]
+    for path in presets:  # <scene>_<algorithm>[_variant].yaml
+        scene, algorithm = path.stem.split("_")[:2]
         config = training.resolve_train_config(algorithm, read_yaml(path))
-        assert config.env.scene == "catching" and config.env.obs_mode == "pixels"
+        assert config.env.scene == scene
+        assert config.env.obs_mode == ("pixels" if scene == "catching" else "state")
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

@@ -41,10 +41,10 @@ from spnets_gym.perception.constraint import SolvePerception, SolvePerceptionCon
 from spnets_gym.perception.data import (Sequence, SequenceConfig, evaluation_sequences, tracker_scene,
                                         training_sequences)
 from spnets_gym.perception.track import chamfer_loss, iou_counts, model_labels, overlay, track
-from spnets_gym.runs import RunDir, as_run_dir
+from spnets_gym.runs import RunConfig, RunDir, as_run_dir
 from spnets_gym.scenes.base import Scene, SceneState
 
-__all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionRunConfig", "PerceptionConfig",
+__all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionConfig",
            "TrackerScenes", "pretrain", "train_end_to_end", "evaluate_tracking", "iou_totals", "grouped_rows", "iou_table",
            "iou_report", "run_perception"]
 
@@ -111,18 +111,6 @@ class PerceptionEvaluationConfig:
 
 
 @dataclass(frozen=True)
-class PerceptionRunConfig:
-    """The run itself: ``name`` (folder under ``runs/`` without ``--out``) and torch ``threads`` (``None``: default)."""
-
-    name: str | None = None
-    threads: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.threads is not None:
-            require_integers(self, ("threads",), minimum=1)
-
-
-@dataclass(frozen=True)
 class PerceptionConfig:
     """``train.py perceive``: sequences, the constraint, training, evaluation, run (YAML sections of the same names)."""
 
@@ -130,7 +118,7 @@ class PerceptionConfig:
     constraint: SolvePerceptionConfig = field(default_factory=SolvePerceptionConfig)
     training: PerceptionTrainingConfig = field(default_factory=PerceptionTrainingConfig)
     evaluation: PerceptionEvaluationConfig = field(default_factory=PerceptionEvaluationConfig)
-    run: PerceptionRunConfig = field(default_factory=PerceptionRunConfig)
+    run: RunConfig = field(default_factory=RunConfig)
 
 
 # ------------------------------------------------------------------------------------------------ helpers

@@ -23,22 +23,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from spnets_gym.physics._compiled import compiled_kernels
+
 from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxSDF, RevolvedSDF
 
 __all__ = ["FusedSceneSDF", "fused_kernels_available"]
 
-_KERNELS = None
-
 
 def _kernels():
-    global _KERNELS
-    if _KERNELS is None:
-        try:
-            from spnets_gym.physics import _sdf_kernels_numba as kernels
-        except ImportError:  # pragma: no cover - exercised only without numba
-            kernels = False
-        _KERNELS = kernels
-    return _KERNELS
+    return compiled_kernels("_sdf_kernels_numba")
 
 
 def fused_kernels_available() -> bool:

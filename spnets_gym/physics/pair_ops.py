@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from spnets_gym.physics._compiled import compiled_kernels
 from spnets_gym.physics.neighbors import NeighborList
 
 __all__ = [
@@ -33,18 +34,9 @@ __all__ = [
     "pair_convolve",
 ]
 
-_KERNELS = None
-
 
 def _kernels():
-    global _KERNELS
-    if _KERNELS is None:
-        try:
-            from spnets_gym.physics import _pair_kernels_numba as kernels
-        except ImportError:  # pragma: no cover - exercised only without numba
-            kernels = False
-        _KERNELS = kernels
-    return _KERNELS
+    return compiled_kernels("_pair_kernels_numba")
 
 
 def _parallel(name: str, pairs: int):
