@@ -15,7 +15,9 @@ quick variation set), shows a tqdm bar with the mean episode return, and saves t
 env's observations as they are), so ``evaluate`` and ``train.py evaluate --run`` run it.
 
 Resuming (``--resume``) loads ``checkpoints/model.zip`` and learns the remaining steps
-(``reset_num_timesteps=False``); SAC's replay buffer is not saved, so a resumed SAC run refills it.
+(``reset_num_timesteps=False``); SAC's replay buffer is saved beside the model
+(``checkpoints/replay_buffer.pkl``) and reloaded. A resumed run starts new episodes (the envs are not
+saved mid-episode), so it is not step for step the uninterrupted run.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ __all__ = ["PPOConfig", "SACConfig", "SB3Policy", "RunDirCallback", "train_sb3",
 
 #: The saved model inside a run folder.
 MODEL_FILE = "checkpoints/model.zip"
+#: SAC's replay buffer, saved with the model.
+REPLAY_BUFFER_FILE = "checkpoints/replay_buffer.pkl"
 
 PolicyName = Literal["auto", "CnnPolicy", "MlpPolicy", "MultiInputPolicy"]
 
@@ -268,6 +272,8 @@ class RunDirCallback(BaseCallback):
         path = self.run.path / MODEL_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
         self.model.save(str(path))
+        if isinstance(self.config, SACConfig):
+            self.model.save_replay_buffer(str(self.run.path / REPLAY_BUFFER_FILE))
         self.run.write_json("checkpoints/model.json", {"timesteps": self.num_timesteps,
                                                        "metrics_rows": self.run.row_count(),
                                                        "algorithm": self.config.algorithm})
@@ -319,6 +325,9 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, run: Any, *, dev
     tensorboard = str(run.subdir("tensorboard")) if importlib.util.find_spec("tensorboard") else None
     if run.resumed and model_path.is_file():
         model = algorithm.load(str(model_path), env=venv, device=device)
+        buffer_path = run.path / REPLAY_BUFFER_FILE
+        if isinstance(config, SACConfig) and buffer_path.is_file():
+            model.load_replay_buffer(str(buffer_path))
         saved = run.read_json("checkpoints/model.json")
         run.truncate_metrics(int(saved["metrics_rows"]))
         run.logger.info("resuming %s from %d steps", config.algorithm, model.num_timesteps)

@@ -8,7 +8,8 @@ import numpy as np
 
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.evaluate import evaluate
-from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SB3Policy, policy_class_name, train_sb3
+from spnets_gym.policies.sb3 import (MODEL_FILE, REPLAY_BUFFER_FILE, PPOConfig, SACConfig, SB3Policy, policy_class_name,
+                                    train_sb3)
 from spnets_gym.runs import RunDir
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0, "episode_steps": 8}
@@ -32,3 +33,18 @@ def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path) -> None:
     with RunDir.open(tmp_path / "run", console=False) as run:
         policy, rows = train_sb3(spec, replace(config, total_timesteps=24), run, progress=False)
     assert policy.model.num_timesteps == 24 and [r["timesteps"] for r in rows if "rollout/ep_len_mean" in r] == [8, 16, 24]
+
+
+def test_sac_saves_its_replay_buffer_and_a_resumed_run_reloads_it(tmp_path) -> None:
+    """SAC on state vectors: the buffer is saved beside the model; --resume starts with it full, not empty."""
+    spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="state")
+    config = SACConfig(total_timesteps=12, num_envs=2, learning_starts=4, batch_size=4, buffer_size=100,
+                       log_every=4, checkpoint_every=100)
+    with RunDir.create(tmp_path / "run", console=False) as run:
+        policy, _ = train_sb3(spec, config, run, progress=False)
+    saved = policy.model.replay_buffer.size()
+    assert saved > 0 and (tmp_path / "run" / REPLAY_BUFFER_FILE).is_file()
+    with RunDir.open(tmp_path / "run", console=False) as run:
+        policy, _ = train_sb3(spec, replace(config, total_timesteps=16), run, progress=False)
+    assert policy.model.num_timesteps == 16
+    assert policy.model.replay_buffer.size() == saved + 4 // config.num_envs  # kept the old transitions
