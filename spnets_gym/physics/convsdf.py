@@ -286,10 +286,8 @@ class SDFCollision(torch.nn.Module):
         self.register_buffer("sample_offsets", torch.cat([torch.zeros(1, dim), steps]))
 
     def _samples(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
-        """Scene SDF ``(B, N, 1 + 2D)`` [m] at each particle and its ± steps along each axis."""
+        """Scene SDF ``(B, N, 1 + 2D)`` [m] at each particle and its ± steps along each axis (PyTorch path)."""
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
-        if self._fusable(locs):
-            return self._fused_samples(locs, translation, rotation)[0]
         batch, num_particles, _ = locs.shape
         offsets = self.sample_offsets.to(dtype=locs.dtype, device=locs.device) * self.normal_step
         points = (locs[:, :, None, :] + offsets).reshape(batch, -1, self.dim)
