@@ -16,7 +16,7 @@ from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, world_to_local
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
-from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, lattice_count, liquid_lattice
+from spnets_gym.scenes.parts import GROUND_TRANSLATION, fall_time, ground_object, lattice_count, liquid_lattice
 from spnets_gym.scenes.variation import VariationSpec
 
 __all__ = ["CatchingConfig", "CatchingScene"]
@@ -329,11 +329,7 @@ class CatchingScene(Scene):
         if c.loss == "paper":
             x = positions[..., 0]
         else:
-            g = -float(self.spnet.config.gravity[1])
-            vy = state.velocities[..., 1]
-            # Time to fall to the rim: h + vy t − g t²/2 = 0 (the larger root; h ≥ 0). The ε keeps the root's
-            # gradient finite at vy = h = 0, where the particle is already at the rim.
-            time = (vy + torch.sqrt(vy * vy + 2.0 * g * height + 1e-12)) / g
+            time = fall_time(state.velocities[..., 1], height, -float(self.spnet.config.gravity[1]))  # to the rim
             x = positions[..., 0] + state.velocities[..., 0] * time
         dx = x - x_cup
         delta = 1e-3
@@ -390,9 +386,7 @@ class CatchingScene(Scene):
             caught, in_source, _ = self._classify(state)
             height = positions[..., 1] - rim
             falling = ~caught & ~in_source & (height > 0)
-            vy = velocities[..., 1]
-            # Time to fall to the rim: y + vy t − g t²/2 = rim.
-            t_land = (vy + torch.sqrt(vy * vy + 2.0 * g * height.clamp_min(0.0))) / g
+            t_land = fall_time(velocities[..., 1], height.clamp_min(0.0), g, eps=0.0)  # to the rim
             landing = positions[..., 0] + velocities[..., 0] * t_land
             weight = falling.to(self.dtype) * torch.exp(-t_land / 0.1)
             total = weight.sum(-1)

@@ -19,7 +19,8 @@ from spnets_gym.config import ConfigError
 from spnets_gym.physics.sdf import BoxSDF
 from spnets_gym.scenes.base import SceneObject
 
-__all__ = ["GROUND_HALF_EXTENTS", "lattice_count", "liquid_lattice", "jittered", "ground_object", "GROUND_TRANSLATION"]
+__all__ = ["GROUND_HALF_EXTENTS", "lattice_count", "liquid_lattice", "jittered", "ground_object", "GROUND_TRANSLATION",
+           "fall_time"]
 
 #: Half extents [m] of the ground box; its top face is ``y = 0``.
 GROUND_HALF_EXTENTS = (2.0, 0.5, 2.0)
@@ -92,3 +93,12 @@ def ground_object(color: tuple[int, int, int] = (120, 120, 120)) -> SceneObject:
     """
     mesh = trimesh.creation.box(extents=[2.0 * e for e in GROUND_HALF_EXTENTS])
     return SceneObject("ground", BoxSDF(GROUND_HALF_EXTENTS), mesh, color)
+
+
+def fall_time(vy: Tensor, height: Tensor, gravity: float, eps: float = 1e-12) -> Tensor:
+    """Time [s] for a ballistic particle ``height`` [m] (≥ 0) above a plane to reach it: ``h + v_y t − g t²/2 = 0``.
+
+    The larger root ``(v_y + sqrt(v_y² + 2 g h + ε)) / g`` (``gravity`` = g > 0 [m/s²], ``vy`` [m/s]); the ε
+    keeps the root's gradient finite at ``v_y = h = 0``, where the particle is already on the plane.
+    """
+    return (vy + torch.sqrt(vy * vy + 2.0 * gravity * height + eps)) / gravity

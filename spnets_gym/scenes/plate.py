@@ -16,7 +16,7 @@ from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import BowlRingSDF, RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, quaternion_to_matrix
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
-from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, liquid_lattice
+from spnets_gym.scenes.parts import GROUND_TRANSLATION, fall_time, ground_object, liquid_lattice
 from spnets_gym.scenes.variation import VariationSpec
 
 __all__ = ["PlateConfig", "PlateScene", "NUM_BOWLS"]
@@ -304,11 +304,7 @@ class PlateScene(Scene):
             landed = in_bowl.any(-1) | self.on_ground(detached.positions, in_bowl) | self.lost(detached)
             flying = ~landed & ~self.on_plate(detached)
             counted = (~landed).to(distance.dtype)
-        g = -float(self.spnet.config.gravity[1])
-        height = torch.relu(difference[..., 1])
-        vy = state.velocities[..., 1]
-        # Time to fall to the target height (the larger root; the ε keeps its gradient finite at vy = h = 0).
-        time = (vy + torch.sqrt(vy * vy + 2.0 * g * height + 1e-12)) / g
+        time = fall_time(state.velocities[..., 1], torch.relu(difference[..., 1]), -float(self.spnet.config.gravity[1]))
         landing = difference[..., 0::2] + state.velocities[..., 0::2] * time.unsqueeze(-1)
         miss = (landing * landing).sum(-1).clamp_min(1e-24).sqrt()
         per_particle = torch.where(flying, miss, distance)
