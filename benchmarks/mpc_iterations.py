@@ -30,7 +30,7 @@ ADVANCE = {"plate": 20, "pouring": 60, "catching": 110}
 def main() -> None:
     import torch
 
-    from spnets_gym.policies.evaluate import paper_variations
+    from spnets_gym.policies.evaluate import paper_variations, stack_variations
     from spnets_gym.policies.mpc import GradientMPC, MPCConfig
     from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -47,8 +47,8 @@ def main() -> None:
     for name in args.scenes:
         scene = make_scene(name, load_scene_config(name))
         variations = paper_variations(name)
-        variation = {key: [v[key] for v in variations] for key in variations[0]}
-        state = scene.initial_state(len(variations), variation=variation, generator=torch.Generator().manual_seed(0))
+        state = scene.initial_state(len(variations), variation=stack_variations(variations),
+                                    generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
             for _ in range(ADVANCE[name]):
                 state = scene.step(state, scene.scripted_control(state))

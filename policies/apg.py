@@ -236,13 +236,13 @@ def _start_variation(task: SceneTask, config: StartConfig, batch_size: int | Non
     """The batch size and the variation of the initial states (``batch_size=None``: a pool's episodes)."""
     if not config.paper_set:
         return (config.pool_episodes if batch_size is None else batch_size), dict(config.variation) or None
-    from spnets_gym.policies.evaluate import paper_variations
+    from spnets_gym.policies.evaluate import paper_variations, stack_variations
 
     variations = paper_variations(task.scene.name)
     if batch_size is not None:  # fresh starts: one of the set per copy, at random
         picks = torch.randint(0, len(variations), (batch_size,), generator=generator).tolist()
         variations = [variations[k] for k in picks]
-    return len(variations), {key: [v[key] for v in variations] for key in variations[0]}
+    return len(variations), stack_variations(variations)
 
 
 def _advance(task: SceneTask, config: StartConfig, batch_size: int | None, generator: torch.Generator,

@@ -27,7 +27,7 @@ from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["EpisodeResult", "Evaluation", "paper_variations", "evaluate", "summarise", "write_report",
+__all__ = ["EpisodeResult", "Evaluation", "paper_variations", "stack_variations", "evaluate", "summarise", "write_report",
            "POUR_TOLERANCE_GRAMS"]
 
 #: The paper's pouring band: every pour within 11 g of its target.
@@ -89,7 +89,8 @@ def paper_variations(scene: str, *, quick: bool = False, clockwise: bool = False
     raise ValueError(f"no paper variation set for scene {scene!r}; expected plate, pouring or catching")
 
 
-def _stack(variations: Sequence[Mapping[str, Any]]) -> dict[str, list[Any]]:
+def stack_variations(variations: Sequence[Mapping[str, Any]]) -> dict[str, list[Any]]:
+    """One batched variation ``{key: [value per copy]}`` from per-copy mappings (all with the same keys)."""
     keys = sorted(variations[0])
     if any(sorted(v) != keys for v in variations):
         raise ValueError(f"every variation must have the same keys, got {[sorted(v) for v in variations]}")
@@ -127,7 +128,7 @@ def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, 
     batch = len(variations)
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        state = scene.initial_state(batch, variation=_stack(variations), generator=generator)
+        state = scene.initial_state(batch, variation=stack_variations(variations), generator=generator)
     policy.reset(batch)
     alive = np.arange(batch)  # original episode index of every row of the batch
     returns = np.zeros(batch)
