@@ -343,24 +343,22 @@ def clip_gradients(parameters: list[nn.Parameter], max_norm: float | None) -> tu
     return norm, math.sqrt(sum(float(g.detach().double().pow(2).sum()) for g in grads))
 
 
+def _state_vector(task: SceneTask, state: SceneState, actions: Tensor) -> Tensor:
+    """The task's state vector ``(B, D)`` (differentiable w.r.t. the state): state observation, critic input."""
+    with torch.no_grad():
+        metrics = task.metrics(state)
+    return task.state_vector(state, metrics, actions)
+
+
 def _observation(task: SceneTask, config: APGConfig, state: SceneState, actions: Tensor) -> Tensor:
     """The network input of the rollout (with autograd where the config lets it through)."""
     if task.obs_mode == "state":
-        with torch.no_grad():
-            metrics = task.metrics(state)
-        obs = task.state_vector(state, metrics, actions)
+        obs = _state_vector(task, state, actions)
     elif config.soft_image:
         obs = task.scene.soft_observe(state)
     else:
         obs = task.scene.observe(state).to(state.positions.dtype)  # binary labels: no gradient
     return obs if config.observation_gradient else obs.detach()
-
-
-def _critic_input(task: SceneTask, state: SceneState, actions: Tensor) -> Tensor:
-    """The critic's input: the task's state vector ``(B, D)`` (differentiable w.r.t. the state)."""
-    with torch.no_grad():
-        metrics = task.metrics(state)
-    return task.state_vector(state, metrics, actions)
 
 
 class _Rollout:
@@ -385,7 +383,7 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
     total, reward_sum, action_sum = 0.0, 0.0, 0.0
     window_loss: Tensor | None = None
     if record is not None:
-        record.inputs.append(_critic_input(task, state, actions).detach())
+        record.inputs.append(_state_vector(task, state, actions).detach())
     for t in range(horizon):
         actions = network(_observation(task, config, state, actions))
         if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
@@ -397,10 +395,10 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
         action_sum += float(actions.detach().abs().mean())
         if record is not None:
             record.losses.append(-rewards.detach())
-            record.inputs.append(_critic_input(task, state, actions).detach())
+            record.inputs.append(_state_vector(task, state, actions).detach())
         if (t + 1) % window == 0 or t + 1 == horizon:
             if critic is not None:  # the tail beyond the window, through the window's last state
-                tail = critic(_critic_input(task, state, actions)).mean()
+                tail = critic(_state_vector(task, state, actions)).mean()
                 window_loss = window_loss + config.discount**(t + 1) * tail * scale
             total += float(window_loss.detach())
             if window_loss.requires_grad:
