@@ -43,7 +43,9 @@ __all__ = [
     "World",
     "block_lattice",
     "box_world",
+    "MID_TASK_STEPS",
     "make_world",
+    "mid_task_state",
     "run_world",
     "scene_world",
 ]
@@ -52,6 +54,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CASES = ("settling_block", "dam_break", "resting_liquid")
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 BASE_TIMESTEP = 1.0 / 60.0
+#: Scripted steps that bring each scene to mid-task, where the liquid touches the objects (catching: the
+#: stream has left the source; before ~step 80 its loss is 0).
+MID_TASK_STEPS = {"plate": 20, "pouring": 60, "catching": 110, "ladle": 40}
 
 
 def block_lattice(counts: tuple[int, int, int], spacing: float, origin: tuple[float, float, float], *,
@@ -201,6 +206,15 @@ def scene_world(name: str, *, resolution: float = 1.0, dtype: torch.dtype = torc
                   metrics_fn=metrics)
     world.extra["scene"] = scene
     return world
+
+
+def mid_task_state(scene: Any, batch_size: int, variation: dict[str, Any] | None = None):
+    """``batch_size`` copies of a scene (seed 0) advanced :data:`MID_TASK_STEPS` steps by its scripted controller."""
+    state = scene.initial_state(batch_size, variation=variation, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for _ in range(MID_TASK_STEPS[scene.name]):
+            state = scene.step(state, scene.scripted_control(state))
+    return state
 
 
 def make_world(case: str, *, resolution: float = 1, dtype: torch.dtype = torch.float64,

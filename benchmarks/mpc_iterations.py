@@ -5,7 +5,7 @@
                                         [--steps 5] [--threads 1] [--json PATH]
 
 For each scene: the paper's variation set in one batch (plate B = 8, pouring B = 11, catching B = 8),
-advanced by the scripted controller to mid-task (``ADVANCE`` steps), then ``--steps`` real steps of
+advanced by the scripted controller to mid-task (``benchmarks.cases.MID_TASK_STEPS``), then ``--steps`` real steps of
 :class:`~spnets_gym.policies.mpc.GradientMPC` (paper settings, T = 10) at each iteration count, all from
 the same state in the same process. The time of a whole evaluation scales with this per-step cost
 (an episode's length barely depends on the iterations); ``docs/control.md`` reports both.
@@ -24,18 +24,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-ADVANCE = {"plate": 20, "pouring": 60, "catching": 110}
 
 
 def main() -> None:
     import torch
 
+    from benchmarks.cases import mid_task_state
     from spnets_gym.policies.evaluate import paper_variations, stack_variations
     from spnets_gym.policies.mpc import GradientMPC, MPCConfig
     from spnets_gym.scenes import load_scene_config, make_scene
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=sorted(ADVANCE))
+    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=["plate", "pouring", "catching"])
     parser.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
@@ -47,11 +47,7 @@ def main() -> None:
     for name in args.scenes:
         scene = make_scene(name, load_scene_config(name))
         variations = paper_variations(name)
-        state = scene.initial_state(len(variations), variation=stack_variations(variations),
-                                    generator=torch.Generator().manual_seed(0))
-        with torch.no_grad():
-            for _ in range(ADVANCE[name]):
-                state = scene.step(state, scene.scripted_control(state))
+        state = mid_task_state(scene, len(variations), stack_variations(variations))
         base = None
         for iterations in args.iterations:
             planner = GradientMPC(scene, replace(MPCConfig(), iterations=iterations))

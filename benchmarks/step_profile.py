@@ -30,8 +30,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-#: Scripted steps before measuring, per scene (catching: the stream must have left the source).
-ADVANCE = {"plate": 20, "pouring": 60, "catching": 110, "ladle": 40}
 
 
 def _count_ops(step) -> tuple[int, list[tuple[str, int]]]:
@@ -67,10 +65,11 @@ def _median_ms(function, repeats: int) -> float:
 def main() -> None:
     import torch
 
+    from benchmarks.cases import MID_TASK_STEPS, mid_task_state
     from spnets_gym.scenes import load_scene_config, make_scene
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=sorted(ADVANCE))
+    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=sorted(MID_TASK_STEPS))
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--steps", type=int, default=20, help="timed forward steps per path")
     parser.add_argument("--horizon", type=int, default=10)
@@ -84,10 +83,7 @@ def main() -> None:
     for name in args.scenes:
         scene = make_scene(name, load_scene_config(name))
         kernel = scene.spnet.collision.fused
-        state = scene.initial_state(args.batch, generator=torch.Generator().manual_seed(0))
-        with torch.no_grad():
-            for _ in range(ADVANCE[name]):
-                state = scene.step(state, scene.scripted_control(state))
+        state = mid_task_state(scene, args.batch)
         control = scene.scripted_control(state)
 
         def forward() -> None:
