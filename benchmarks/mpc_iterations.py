@@ -35,7 +35,8 @@ def main() -> None:
     from spnets_gym.scenes import load_scene_config, make_scene
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=["plate", "pouring", "catching"])
+    paper_scenes = ["plate", "pouring", "catching"]
+    parser.add_argument("--scenes", nargs="+", default=paper_scenes, choices=paper_scenes)
     parser.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
