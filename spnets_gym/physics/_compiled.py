@@ -6,6 +6,10 @@ import functools
 import importlib
 from types import ModuleType
 
+import numpy as np
+import torch
+from torch import Tensor
+
 
 @functools.cache
 def compiled_kernels(module: str) -> ModuleType | None:
@@ -15,3 +19,20 @@ def compiled_kernels(module: str) -> ModuleType | None:
         return importlib.import_module(f"spnets_gym.physics.{module}")
     except ImportError:  # pragma: no cover - exercised only without numba
         return None
+
+
+_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64}
+
+
+def host_array(tensor: Tensor) -> np.ndarray:
+    """A C-contiguous NumPy view of a CPU tensor for a kernel (no autograd; a copy only if not contiguous)."""
+    if tensor.requires_grad:
+        tensor = tensor.detach()
+    return tensor.contiguous().numpy()
+
+
+def host_tensor(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = False) -> Tensor:
+    """A new CPU tensor for a kernel to write, allocated by NumPy (no ATen operation: per-call overhead
+    matters at the paper scenes' sizes); zero-filled with ``zero``."""
+    allocate = np.zeros if zero else np.empty
+    return torch.from_numpy(allocate(shape, dtype=_NUMPY_DTYPES[dtype]))

@@ -11,8 +11,10 @@ index at a tie — where autograd splits a tie's gradient evenly, this takes the
 measure-zero):
 
 * ``BOX``: ``params = (hx, hy, hz, sign)``, ``sign = −1`` for ``inside_out``.
-* ``REVOLVED``: ``params = (first_edge, edge_count)`` into ``starts/edges (E, 2)``, ``surface (E,)``.
-* ``BOWL_RING``: ``params = (first_edge, edge_count, bowl_count, ring_radius)``.
+* ``REVOLVED``: ``params = (first_edge, edge_count)`` into ``starts (E, 2)``, ``edges (E, 3)`` (edge vector,
+  inverse squared length), ``surface (E,)``.
+* ``BOWL_RING``: ``params = (first_edge, edge_count, bowl_count, first_bowl)``; the bowls' centres ``(x, z)`` are
+  rows ``first_bowl …`` of ``ring (K, 2)``.
 
 Every object also has a bounding sphere ``spheres[m] = (cx, cy, cz, radius)`` in its frame (radius
 ``inf`` = none): outside it the SDF is at least the distance to the sphere, so the objects of a point are
@@ -54,10 +56,10 @@ def _revolved(px, py, pz, first, count, starts, edges, surface):
         sy = starts[k, 1]
         er = edges[k, 0]
         ey = edges[k, 1]
+        inverse = edges[k, 2]  # 1 / |edge|²
         o_r = radial - sr
         o_y = py - sy
-        length2 = er * er + ey * ey
-        raw = (o_r * er + o_y * ey) / length2
+        raw = (o_r * er + o_y * ey) * inverse
         along = min(max(raw, 0.0), 1.0)
         gr = o_r - along * er
         gy = o_y - along * ey
@@ -68,14 +70,14 @@ def _revolved(px, py, pz, first, count, starts, edges, surface):
             best_gy = gy
             # d along / dq where the clamp passes the gradient (torch.clamp: inclusive bounds)
             best_free = 0.0 <= raw <= 1.0
-            best_along_r = er / length2
-            best_along_y = ey / length2
+            best_along_r = er * inverse
+            best_along_y = ey * inverse
             best_er = er
             best_ey = ey
-        y1 = sy + ey
-        if (py >= sy) != (py >= y1):
-            t = (py - sy) / (ey if ey != 0.0 else 1.0)
-            if sr + t * er > radial:
+        if (py >= sy) != (py >= sy + ey):  # the edge spans the point's height (so ey ≠ 0)
+            # the ray r > radial at height py crosses it where D = sr + t·er − radial > 0, t = (py − sy)/ey;
+            # ey·D = (sr − radial)·ey + o_y·er, so ey²·D > 0 tests it without a division
+            if ((sr - radial) * ey + o_y * er) * ey > 0.0:
                 crossings += 1
     distance = math.sqrt(best) if best > 0.0 else 0.0
     if distance > 0.0:
@@ -142,25 +144,39 @@ def _box(px, py, pz, hx, hy, hz, sign):
 
 
 @numba.njit(cache=True, inline="always")
-def _object(kind, params, px, py, pz, starts, edges, surface):
+def _object(kind, params, m, px, py, pz, starts, edges, surface, ring):
+    """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
+    visit costs reference counting) at an object-frame point."""
     if kind == BOX:
-        return _box(px, py, pz, params[0], params[1], params[2], params[3])
-    first = int(params[0])
-    count = int(params[1])
+        return _box(px, py, pz, params[m, 0], params[m, 1], params[m, 2], params[m, 3])
+    first = int(params[m, 0])
+    count = int(params[m, 1])
     if kind == REVOLVED:
         return _revolved(px, py, pz, first, count, starts, edges, surface)
-    bowls = int(params[2])
-    ring = params[3]
-    azimuth = math.atan2(pz, px) % TWO_PI
-    a = int(math.floor(azimuth * (bowls / TWO_PI))) % bowls
+    bowls = int(params[m, 2])
+    row = int(params[m, 3])
+    # The two bowls whose angles bracket the azimuth (those of BowlRingSDF's atan2 sector): the one
+    # angularly nearest (largest dot product with its centre) and its neighbour on the point's side.
+    # Dot products, not atan2/%: a libm call anywhere in the kernel's loop slows every object's visit ~3×.
+    nearest = 0
+    best_dot = -np.inf
+    for k in range(bowls):
+        dot = ring[row + k, 0] * px + ring[row + k, 1] * pz
+        if dot > best_dot:
+            best_dot = dot
+            nearest = k
+    before = nearest - 1 if nearest > 0 else bowls - 1
+    after = nearest + 1 if nearest < bowls - 1 else 0
+    dot_before = ring[row + before, 0] * px + ring[row + before, 1] * pz
+    dot_after = ring[row + after, 0] * px + ring[row + after, 1] * pz
+    other = after if dot_after >= dot_before else before
     best_value = np.inf
     gx = 0.0
     gy = 0.0
     gz = 0.0
-    for k in (a, (a + 1) % bowls):
-        angle = TWO_PI * k / bowls
-        v, hx, hy, hz = _revolved(px - ring * math.cos(angle), py, pz - ring * math.sin(angle), first, count,
-                                  starts, edges, surface)
+    for j in range(2):
+        k = row + (nearest if j == 0 else other)
+        v, hx, hy, hz = _revolved(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface)
         if v < best_value:
             best_value = v
             gx = hx
@@ -169,77 +185,159 @@ def _object(kind, params, px, py, pz, starts, edges, surface):
     return best_value, gx, gy, gz
 
 
+@numba.njit(cache=True, inline="always")
+def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surface, ring):
+    """``(value, gx, gy, gz)`` of object ``m`` (of kind ``kind``) of batch element ``b`` at world point
+    ``(x, y, z)``, with the gradient in the object's frame."""
+    rx = x - translation[b, m, 0]
+    ry = y - translation[b, m, 1]
+    rz = z - translation[b, m, 2]
+    # local = Rᵀ (x − t): local_j = Σ_i rel_i R_ij
+    px = rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0]
+    py = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1]
+    pz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2]
+    return _object(kind, params, m, px, py, pz, starts, edges, surface, ring)
+
+
+@numba.njit(cache=True, inline="always")
+def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
+           bound, reach, values, index, grad_local):
+    """Visit object ``m`` at every sample of batch element ``b`` that it may be nearest to, keeping the minimum.
+
+    ``probes = 0``: the particles themselves (``s = 0``), skipped where the object's sphere is farther than the
+    best value so far. ``probes = 1``: the probes ``s ≥ 1`` of the particles below ``within`` whose own nearest
+    object is ``m`` (it initialises their minimum). ``probes = 2``: the same probes for the other objects,
+    skipped where ``bound − |o_s|`` (a lower bound at the probe) exceeds the best so far. Inlined with a
+    constant ``kind`` and ``probes``, so each loop holds one object kind's code (the compiler keeps a small
+    loop's values in registers; one loop over every kind ran ~3× slower per visit).
+    """
+    count = centres.shape[1]
+    samples = offsets.shape[0]
+    for n in range(count):
+        if probes == 0:
+            start = 0
+            stop = 1
+        else:
+            if values[b, n, 0] >= within or (index[b, n, 0] == m) != (probes == 1):
+                continue
+            start = 1
+            stop = samples
+        for s in range(start, stop):
+            if probes != 1 and bound[n, m] - reach[s] > values[b, n, s]:
+                continue
+            v, gx, gy, gz = _visit(kind, b, m, centres[b, n, 0] + offsets[s, 0], centres[b, n, 1] + offsets[s, 1],
+                                   centres[b, n, 2] + offsets[s, 2], translation, matrix, params, starts, edges,
+                                   surface, ring)
+            best = values[b, n, s]
+            if probes == 1 or v < best or (v == best and m < index[b, n, s]):  # a tie goes to the first object
+                values[b, n, s] = v
+                index[b, n, s] = m
+                grad_local[b, n, s, 0] = gx
+                grad_local[b, n, s, 1] = gy
+                grad_local[b, n, s, 2] = gz
+
+
+@numba.njit(cache=True, inline="always")
+def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
+                ring, bound, reach, values, index, grad_local):
+    """:func:`_sweep` with ``kind`` made a compile-time constant (one specialised loop per kind)."""
+    if kind == BOX:
+        _sweep(BOX, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
+               bound, reach, values, index, grad_local)
+    elif kind == REVOLVED:
+        _sweep(REVOLVED, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
+               ring, bound, reach, values, index, grad_local)
+    else:
+        _sweep(BOWL_RING, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
+               ring, bound, reach, values, index, grad_local)
+
+
+@numba.njit(cache=True, inline="always")
+def _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+                  ring, reach, values, index, grad_world, grad_local):
+    """:func:`evaluate` for batch element ``b``."""
+    count = centres.shape[1]
+    samples = offsets.shape[0]
+    objects = kinds.shape[0]
+    bound = np.empty((count, objects))
+    for m in range(objects):
+        # the bounding sphere's centre in the world, t + R c, and every particle's distance to it
+        wx = translation[b, m, 0] + (matrix[b, m, 0, 0] * spheres[m, 0] + matrix[b, m, 0, 1] * spheres[m, 1]
+                                     + matrix[b, m, 0, 2] * spheres[m, 2])
+        wy = translation[b, m, 1] + (matrix[b, m, 1, 0] * spheres[m, 0] + matrix[b, m, 1, 1] * spheres[m, 1]
+                                     + matrix[b, m, 1, 2] * spheres[m, 2])
+        wz = translation[b, m, 2] + (matrix[b, m, 2, 0] * spheres[m, 0] + matrix[b, m, 2, 1] * spheres[m, 1]
+                                     + matrix[b, m, 2, 2] * spheres[m, 2])
+        for n in range(count):
+            dx = centres[b, n, 0] - wx
+            dy = centres[b, n, 1] - wy
+            dz = centres[b, n, 2] - wz
+            bound[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - spheres[m, 3]
+    for n in range(count):
+        for s in range(samples):
+            values[b, n, s] = np.inf
+            index[b, n, s] = 0
+            for c in range(3):
+                grad_local[b, n, s, c] = 0.0
+    for probes in range(3 if samples > 1 else 1):
+        for m in range(objects):
+            _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
+                        edges, surface, ring, bound, reach, values, index, grad_local)
+    for n in range(count):
+        copied = values[b, n, 0] >= within
+        for s in range(samples):
+            if s > 0 and copied:
+                values[b, n, s] = values[b, n, 0]
+                index[b, n, s] = index[b, n, 0]
+                for c in range(3):
+                    grad_local[b, n, s, c] = grad_local[b, n, 0, c]
+            m = index[b, n, s]
+            lx = grad_local[b, n, s, 0]
+            ly = grad_local[b, n, s, 1]
+            lz = grad_local[b, n, s, 2]
+            for i in range(3):  # world gradient R · local gradient
+                grad_world[b, n, s, i] = (matrix[b, m, i, 0] * lx + matrix[b, m, i, 1] * ly
+                                          + matrix[b, m, i, 2] * lz)
+
+
 @numba.njit(cache=True)
-def evaluate(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+def _reach(offsets):
+    """``|o_s|`` of every probe offset."""
+    reach = np.empty(offsets.shape[0])
+    for s in range(offsets.shape[0]):
+        reach[s] = math.sqrt(offsets[s, 0] ** 2 + offsets[s, 1] ** 2 + offsets[s, 2] ** 2)
+    return reach
+
+
+@numba.njit(cache=True)
+def evaluate(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring,
              values, index, grad_world, grad_local):
     """Scene SDF at ``centres[b, n] + offsets[s]`` (see module docs); probes ``s > 0`` of a particle whose
     own value is ``>= within`` are not evaluated: they get the particle's value and gradients (so a
-    finite difference over them is exactly 0, value and gradient)."""
-    batch, count, _ = centres.shape
-    samples = offsets.shape[0]
-    objects = kinds.shape[0]
-    sphere_world = np.empty((objects, 3))
-    bound = np.empty(objects)
-    done = np.empty(objects, dtype=np.bool_)
-    for b in range(batch):
-        for m in range(objects):  # bounding-sphere centres in the world: t + R c
-            for i in range(3):
-                sphere_world[m, i] = translation[b, m, i] + (matrix[b, m, i, 0] * spheres[m, 0]
-                                                             + matrix[b, m, i, 1] * spheres[m, 1]
-                                                             + matrix[b, m, i, 2] * spheres[m, 2])
-        for n in range(count):
-            for s in range(samples):
-                if s > 0 and values[b, n, 0] >= within:
-                    values[b, n, s] = values[b, n, 0]
-                    index[b, n, s] = index[b, n, 0]
-                    for c in range(3):
-                        grad_world[b, n, s, c] = grad_world[b, n, 0, c]
-                        grad_local[b, n, s, c] = grad_local[b, n, 0, c]
-                    continue
-                x = centres[b, n, 0] + offsets[s, 0]
-                y = centres[b, n, 1] + offsets[s, 1]
-                z = centres[b, n, 2] + offsets[s, 2]
-                best = np.inf
-                best_m = 0
-                lx = 0.0
-                ly = 0.0
-                lz = 0.0
-                for m in range(objects):
-                    dx = x - sphere_world[m, 0]
-                    dy = y - sphere_world[m, 1]
-                    dz = z - sphere_world[m, 2]
-                    bound[m] = math.sqrt(dx * dx + dy * dy + dz * dz) - spheres[m, 3]
-                    done[m] = False
-                for _ in range(objects):  # nearest sphere first; stop once every other sphere is farther
-                    m = -1
-                    for j in range(objects):
-                        if not done[j] and (m < 0 or bound[j] < bound[m]):
-                            m = j
-                    done[m] = True
-                    if bound[m] > best:
-                        break
-                    rx = x - translation[b, m, 0]
-                    ry = y - translation[b, m, 1]
-                    rz = z - translation[b, m, 2]
-                    # local = Rᵀ (x − t): local_j = Σ_i rel_i R_ij
-                    px = rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0]
-                    py = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1]
-                    pz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2]
-                    v, gx, gy, gz = _object(kinds[m], params[m], px, py, pz, starts, edges, surface)
-                    if v < best or (v == best and m < best_m):  # a tie goes to the first object, as argmin
-                        best = v
-                        best_m = m
-                        lx = gx
-                        ly = gy
-                        lz = gz
-                values[b, n, s] = best
-                index[b, n, s] = best_m
-                grad_local[b, n, s, 0] = lx
-                grad_local[b, n, s, 1] = ly
-                grad_local[b, n, s, 2] = lz
-                for i in range(3):  # world gradient R · local gradient
-                    grad_world[b, n, s, i] = (matrix[b, best_m, i, 0] * lx + matrix[b, best_m, i, 1] * ly
-                                              + matrix[b, best_m, i, 2] * lz)
+    finite difference over them is exactly 0, value and gradient).
+
+    Object by object (see :func:`_sweep`): first every particle, skipping objects whose bounding sphere is
+    farther than the best value so far; then the probes, starting from the particle's nearest object and
+    skipping every other object whose sphere is farther than ``best + |o_s|`` from the particle (a lower
+    bound of its SDF at the probe) — the same minimum and object as visiting all of them."""
+    reach = _reach(offsets)
+    for b in range(centres.shape[0]):
+        _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
+                      surface, ring, reach, values, index, grad_world, grad_local)
+
+
+@numba.njit(cache=True, parallel=True)
+def evaluate_parallel(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+                      ring, values, index, grad_world, grad_local):
+    """:func:`evaluate` with the batch elements shared between threads (worth it from a few thousand particles)."""
+    reach = _reach(offsets)
+    for b in numba.prange(centres.shape[0]):
+        _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
+                      surface, ring, reach, values, index, grad_world, grad_local)
+
+
+#: Particles (batch × count) from which :func:`evaluate_parallel` is used for a batch of two or more.
+PARALLEL_MIN_PARTICLES = 2048
 
 
 @numba.njit(cache=True)
@@ -265,3 +363,102 @@ def backward(grad_values, centres, offsets, within, values, translation, index, 
                     rel = centres[b, n, i] + offsets[probe, i] - translation[b, m, i]
                     for j in range(3):
                         grad_matrix[b, m, i, j] += g * rel * grad_local[b, n, s, j]
+
+
+@numba.njit(cache=True)
+def surface(values, centres, step, eps, margin, collide, distance, normal, positions):
+    """Distance and unit normal of every particle from its ``1 + 6`` samples (the particle, then −/+ ``step``
+    along x, y, z), as :meth:`SDFCollision.distance_and_normal`: ``g_a = (v₊ − v₋)/(2·step)``,
+    ``n = g / sqrt(max(|g|², eps²))``. With ``collide`` it writes the pushed-out positions
+    ``x + max(margin − v₀, 0)·n`` instead (``distance`` and ``normal`` are then scratch)."""
+    batch, count, _ = values.shape
+    width = 2.0 * step
+    for b in range(batch):
+        for n in range(count):
+            gx = (values[b, n, 2] - values[b, n, 1]) / width
+            gy = (values[b, n, 4] - values[b, n, 3]) / width
+            gz = (values[b, n, 6] - values[b, n, 5]) / width
+            square = gx * gx + gy * gy + gz * gz
+            length = math.sqrt(square if square > eps * eps else eps * eps)
+            nx = gx / length
+            ny = gy / length
+            nz = gz / length
+            v = values[b, n, 0]
+            if collide:
+                depth = margin - v
+                if depth < 0.0:
+                    depth = 0.0
+                positions[b, n, 0] = depth * nx + centres[b, n, 0]
+                positions[b, n, 1] = depth * ny + centres[b, n, 1]
+                positions[b, n, 2] = depth * nz + centres[b, n, 2]
+            else:
+                distance[b, n, 0] = v
+                normal[b, n, 0] = nx
+                normal[b, n, 1] = ny
+                normal[b, n, 2] = nz
+
+
+@numba.njit(cache=True)
+def surface_backward(values, step, eps, within, margin, collide, grad_distance, grad_normal, grad_positions,
+                     grad_values, grad_centres):
+    """Adjoint of :func:`surface`: writes ``grad_values (B, N, 7)`` and, with ``collide``, adds the direct
+    ``∂x'/∂x = I`` share to ``grad_centres``. Mirrors autograd's conventions at the kinks: no gradient
+    through ``max(margin − v₀, 0)`` at 0 or below, nor through the clamp of ``|g|²`` at or below ``eps²``.
+    A particle whose probes were not evaluated (``v₀ >= within``) has a normal that is identically 0: its
+    probes get exactly 0 (not ``±a/(eps·2·step)``, which would cancel in the evaluate adjoint only to
+    round-off of a ~1e9 factor)."""
+    batch, count, _ = values.shape
+    width = 2.0 * step
+    for b in range(batch):
+        for n in range(count):
+            gx = (values[b, n, 2] - values[b, n, 1]) / width
+            gy = (values[b, n, 4] - values[b, n, 3]) / width
+            gz = (values[b, n, 6] - values[b, n, 5]) / width
+            square = gx * gx + gy * gy + gz * gz
+            clamped = square <= eps * eps
+            length = eps if clamped else math.sqrt(square)
+            nx = gx / length
+            ny = gy / length
+            nz = gz / length
+            if collide:
+                px = grad_positions[b, n, 0]
+                py = grad_positions[b, n, 1]
+                pz = grad_positions[b, n, 2]
+                grad_centres[b, n, 0] += px
+                grad_centres[b, n, 1] += py
+                grad_centres[b, n, 2] += pz
+                depth = margin - values[b, n, 0]
+                if depth > 0.0:
+                    g0 = -(px * nx + py * ny + pz * nz)
+                    ax = depth * px
+                    ay = depth * py
+                    az = depth * pz
+                else:
+                    g0 = 0.0
+                    ax = 0.0
+                    ay = 0.0
+                    az = 0.0
+            else:
+                g0 = grad_distance[b, n, 0]
+                ax = grad_normal[b, n, 0]
+                ay = grad_normal[b, n, 1]
+                az = grad_normal[b, n, 2]
+            if not clamped:  # d(g/|g|)/dg = (I − n nᵀ)/|g|
+                along = ax * nx + ay * ny + az * nz
+                ax -= along * nx
+                ay -= along * ny
+                az -= along * nz
+            if values[b, n, 0] >= within:
+                ax = 0.0
+                ay = 0.0
+                az = 0.0
+            ax /= length * width
+            ay /= length * width
+            az /= length * width
+            grad_values[b, n, 0] = g0
+            grad_values[b, n, 1] = -ax
+            grad_values[b, n, 2] = ax
+            grad_values[b, n, 3] = -ay
+            grad_values[b, n, 4] = ay
+            grad_values[b, n, 5] = -az
+            grad_values[b, n, 6] = az

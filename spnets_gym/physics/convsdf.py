@@ -296,12 +296,6 @@ class SDFCollision(torch.nn.Module):
     def _fusable(self, locs: Tensor) -> bool:
         return self.fused is not None and FusedSceneSDF.accepts(locs)
 
-    def _fused_samples(self, locs: Tensor, translation: Tensor, rotation: Tensor, within: float | None = None,
-                       probes: bool = True) -> tuple[Tensor, Tensor]:
-        """Fused scene SDF ``(B, N, 1 + 2D)`` (or ``(B, N, 1)`` without ``probes``) and the nearest objects."""
-        offsets = self.sample_offsets.to(dtype=locs.dtype) * self.normal_step if probes else None
-        return self.fused(locs, translation, rotation_matrix(rotation, self.dim), offsets, within)
-
     def _fused_contact(self, locs: Tensor, translation: Tensor, rotation: Tensor,
                        within: float | None) -> tuple[Tensor, Tensor, Tensor]:
         """Fused scene SDF ``(B, N, 1)``, unit normals ``(B, N, D)`` and nearest object ``(B, N)``.
@@ -309,8 +303,8 @@ class SDFCollision(torch.nn.Module):
         Particles whose SDF is ``>= within`` have their probes repeat their own value: a zero difference,
         so a zero normal (value and gradient), as the reference's masked normals.
         """
-        samples, nearest = self._fused_samples(locs, translation, rotation, within)
-        return samples[..., :1], normalize_guarded(self._gradient_from(samples[..., 1:])), nearest[..., 0]
+        return self.fused.surface(locs, translation, rotation_matrix(rotation, self.dim), self.normal_step,
+                                  _NORMAL_EPS, within)
 
     def _penetration_from(self, distance: Tensor) -> Tensor:
         return torch.relu(self.margin - distance)
@@ -319,7 +313,7 @@ class SDFCollision(torch.nn.Module):
         """``R = ReLU(margin − SDF(P))``, ``(B, N, 1)`` [m]; arguments as in :meth:`forward`."""
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
         if self._fusable(locs):
-            return self._penetration_from(self._fused_samples(locs, translation, rotation, probes=False)[0])
+            return self._penetration_from(self.fused(locs, translation, rotation_matrix(rotation, self.dim))[0])
         return self._penetration_from(scene_sdf(locs, translation, rotation, self.sdfs))[..., None]
 
     def normals(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
@@ -392,6 +386,10 @@ class SDFCollision(torch.nn.Module):
             ``(B, N, D)`` [m] corrected positions ``P + R·n`` (minus the friction correction).
         """
         if start is None or self.friction is None:
+            if self._fusable(locs):
+                _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
+                return self.fused.collide(locs, translation, rotation_matrix(rotation, self.dim), self.normal_step,
+                                          _NORMAL_EPS, self.margin)
             distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
             return locs + self._penetration_from(distance) * normal
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor
 
 from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxSDF, RevolvedSDF
 
@@ -40,18 +40,20 @@ def fused_kernels_available() -> bool:
 
 
 class _Program:
-    """The objects as flat arrays for the kernel: kinds ``(M,)``, params ``(M, 4)``, profile edges ``(E, 2)``."""
+    """The objects as flat arrays for the kernel: kinds ``(M,)``, params ``(M, 4)``, profile edges ``(E, 3)``
+    (the edge vector and its inverse squared length), bowl-ring centres ``ring (K, 2)``."""
 
     def __init__(self, sdfs: Sequence[SDF], dtype: torch.dtype) -> None:
         from spnets_gym.physics import _sdf_kernels_numba as k
 
-        kinds, params, spheres, starts, edges, surface = [], [], [], [], [], []
+        kinds, params, spheres, starts, edges, surface, ring = [], [], [], [], [], [], []
 
         def add_profile(revolved: RevolvedSDF) -> tuple[float, float]:
             first = sum(len(e) for e in edges)
             # The reference casts the buffers to the points' dtype: the same rounding here.
             starts.append(revolved.starts.to(dtype).double().numpy())
-            edges.append(revolved.edges.to(dtype).double().numpy())
+            edge = revolved.edges.to(dtype).double().numpy()
+            edges.append(np.concatenate([edge, 1.0 / (edge * edge).sum(axis=1, keepdims=True)], axis=1))
             surface.append(revolved.surface.numpy())
             return float(first), float(revolved.starts.shape[0])
 
@@ -75,34 +77,65 @@ class _Program:
                 spheres.append(profile_sphere(sdf))
             elif isinstance(sdf, BowlRingSDF):
                 kinds.append(k.BOWL_RING)
-                ring = float(sdf.centres[0].double().norm())  # bowl 0 sits at (R, 0, 0)
-                params.append([*add_profile(sdf.bowl), float(sdf.count), ring])
-                spheres.append(profile_sphere(sdf.bowl, ring))
+                radius = float(sdf.centres[0].double().norm())  # bowl 0 sits at (R, 0, 0)
+                params.append([*add_profile(sdf.bowl), float(sdf.count), float(sum(len(r) for r in ring))])
+                ring.append(sdf.centres[:, [0, 2]].to(dtype).double().numpy())  # the reference's rounding
+                spheres.append(profile_sphere(sdf.bowl, radius))
             else:  # pragma: no cover - guarded by FusedSceneSDF.supports
                 raise TypeError(f"no fused kernel for {type(sdf).__name__}")
         self.kinds = np.asarray(kinds, dtype=np.int64)
         self.params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
         self.spheres = np.asarray(spheres, dtype=np.float64).reshape(-1, 4)
         self.starts = np.concatenate(starts) if starts else np.zeros((1, 2))
-        self.edges = np.concatenate(edges) if edges else np.ones((1, 2))
+        self.edges = np.concatenate(edges) if edges else np.ones((1, 3))
         self.surface = np.concatenate(surface) if surface else np.zeros(1, dtype=bool)
+        self.ring = np.concatenate(ring) if ring else np.zeros((1, 2))
+
+
+def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
+              program: _Program) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
+    """Run the kernel: the contiguous inputs, then values and nearest object ``(B, N, S)``, world and local gradients."""
+    batch, count, _ = centres.shape
+    samples = offsets.shape[0]
+    dtype = centres.dtype
+    values = host_tensor((batch, count, samples), dtype)
+    index = host_tensor((batch, count, samples), torch.int64)
+    grad_world = host_tensor((batch, count, samples, 3), dtype)
+    grad_local = host_tensor((batch, count, samples, 3), dtype)
+    arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
+    kernels = _kernels()
+    parallel = batch > 1 and batch * count >= kernels.PARALLEL_MIN_PARTICLES
+    (kernels.evaluate_parallel if parallel else kernels.evaluate)(
+        arrays[0], arrays[1], within, arrays[2], arrays[3], program.kinds, program.params, program.spheres,
+        program.starts, program.edges, program.surface, program.ring, values.numpy(), index.numpy(),
+        grad_world.numpy(), grad_local.numpy())
+    return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
+
+
+def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float, objects: int,
+             grad_centres: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Gradients w.r.t. centres, translations and rotation matrices from ``grad_values (B, N, S)``.
+
+    ``saved`` are the tensors :func:`_evaluate` returned (centres, offsets, translation, values, index, world
+    and local gradients); ``grad_centres`` (added to, if given) carries any direct share of the caller.
+    """
+    centres, offsets, translation, values, index, grad_world, grad_local = saved
+    batch = centres.shape[0]
+    if grad_centres is None:
+        grad_centres = host_tensor(tuple(centres.shape), centres.dtype, zero=True)
+    grad_translation = host_tensor((batch, objects, 3), centres.dtype, zero=True)
+    grad_matrix = host_tensor((batch, objects, 3, 3), centres.dtype, zero=True)
+    _kernels().backward(host_array(grad_values), centres.numpy(), offsets.numpy(), within,
+                        values.numpy(), translation.numpy(), index.numpy(), grad_world.numpy(),
+                        grad_local.numpy(), grad_centres.numpy(), grad_translation.numpy(), grad_matrix.numpy())
+    return grad_centres, grad_translation, grad_matrix
 
 
 class _Evaluate(torch.autograd.Function):
     @staticmethod
     def forward(ctx, centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
                 program: _Program) -> tuple[Tensor, Tensor]:
-        batch, count, _ = centres.shape
-        samples = offsets.shape[0]
-        dtype = centres.dtype
-        values = torch.empty(batch, count, samples, dtype=dtype)
-        index = torch.empty(batch, count, samples, dtype=torch.long)
-        grad_world = torch.empty(batch, count, samples, 3, dtype=dtype)
-        grad_local = torch.empty(batch, count, samples, 3, dtype=dtype)
-        arrays = [t.detach().contiguous() for t in (centres, offsets, translation, matrix)]
-        _kernels().evaluate(arrays[0].numpy(), arrays[1].numpy(), within, arrays[2].numpy(), arrays[3].numpy(),
-                            program.kinds, program.params, program.spheres, program.starts, program.edges, program.surface,
-                            values.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy())
+        arrays, values, index, grad_world, grad_local = _evaluate(centres, translation, matrix, offsets, within, program)
         ctx.save_for_backward(arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local)
         ctx.within = within
         ctx.objects = translation.shape[1]
@@ -112,15 +145,56 @@ class _Evaluate(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_values: Tensor, _grad_index: Tensor):
-        centres, offsets, translation, values, index, grad_world, grad_local = ctx.saved_tensors
+        return (*_adjoint(grad_values, ctx.saved_tensors, ctx.within, ctx.objects), None, None, None)
+
+
+def _zeros_if_none(grad: Tensor | None, like_shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    return host_tensor(like_shape, dtype, zero=True) if grad is None else grad.contiguous()
+
+
+class _Surface(torch.autograd.Function):
+    """Distance and unit normal from the particle and its 6 axis probes; or, with ``collide``, the push-out."""
+
+    @staticmethod
+    def forward(ctx, centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
+                program: _Program, step: float, eps: float, margin: float, collide: bool):
+        arrays, values, index, grad_world, grad_local = _evaluate(centres, translation, matrix, offsets, within, program)
         batch, count, _ = centres.shape
-        grad_centres = torch.zeros_like(centres)
-        grad_translation = torch.zeros(batch, ctx.objects, 3, dtype=centres.dtype)
-        grad_matrix = torch.zeros(batch, ctx.objects, 3, 3, dtype=centres.dtype)
-        _kernels().backward(grad_values.contiguous().numpy(), centres.numpy(), offsets.numpy(), ctx.within,
-                            values.numpy(), translation.numpy(), index.numpy(), grad_world.numpy(),
-                            grad_local.numpy(), grad_centres.numpy(), grad_translation.numpy(), grad_matrix.numpy())
-        return grad_centres, grad_translation, grad_matrix, None, None, None
+        dtype = centres.dtype
+        distance = host_tensor((batch, count, 1), dtype)
+        normal = host_tensor((batch, count, 3), dtype)
+        positions = host_tensor((batch, count, 3), dtype) if collide else normal
+        _kernels().surface(values.numpy(), arrays[0].numpy(), step, eps, margin, collide,
+                           distance.numpy(), normal.numpy(), positions.numpy())
+        ctx.save_for_backward(arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local)
+        ctx.constants = (within, translation.shape[1], step, eps, margin, collide)
+        nearest = index[..., 0]
+        ctx.mark_non_differentiable(nearest)
+        if collide:
+            return positions, nearest
+        return distance, normal, nearest
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, *grads: Tensor | None):
+        within, objects, step, eps, margin, collide = ctx.constants
+        saved = ctx.saved_tensors
+        centres, values = saved[0], saved[3]
+        batch, count, samples = values.shape
+        dtype = values.dtype
+        if collide:
+            grad_distance = grad_normal = host_tensor((1, 1, 3), dtype)  # unused
+            grad_positions = _zeros_if_none(grads[0], (batch, count, 3), dtype)
+        else:
+            grad_distance = _zeros_if_none(grads[0], (batch, count, 1), dtype)
+            grad_normal = _zeros_if_none(grads[1], (batch, count, 3), dtype)
+            grad_positions = grad_normal  # unused
+        grad_values = host_tensor((batch, count, samples), dtype)
+        grad_centres = host_tensor((batch, count, 3), dtype, zero=True)
+        _kernels().surface_backward(values.numpy(), step, eps, within, margin, collide, grad_distance.numpy(),
+                                    grad_normal.numpy(), grad_positions.numpy(), grad_values.numpy(),
+                                    grad_centres.numpy())
+        return (*_adjoint(grad_values, saved, within, objects, grad_centres), *([None] * 7))
 
 
 class FusedSceneSDF:
@@ -136,6 +210,7 @@ class FusedSceneSDF:
             raise TypeError(f"FusedSceneSDF supports BoxSDF (3-D), RevolvedSDF and BowlRingSDF; got {kinds}")
         self.sdfs = list(sdfs)
         self._programs: dict[torch.dtype, _Program] = {}
+        self._axis_probes: dict[tuple[torch.dtype, float], Tensor] = {}
 
     @staticmethod
     def supports(sdfs: Sequence[SDF]) -> bool:
@@ -165,10 +240,50 @@ class FusedSceneSDF:
             values ``(B, N, S)`` [m] and the nearest object's index ``(B, N, S)`` (long, no gradient).
         """
         dtype = centres.dtype
-        program = self._programs.get(dtype)
-        if program is None:
-            program = self._programs[dtype] = _Program(self.sdfs, dtype)
         if offsets is None:
             offsets = torch.zeros(1, 3, dtype=dtype)
         cutoff = math.inf if within is None else float(within)
-        return _Evaluate.apply(centres, translation.to(dtype), matrix.to(dtype), offsets.to(dtype), cutoff, program)
+        return _Evaluate.apply(centres, translation.to(dtype), matrix.to(dtype), offsets.to(dtype), cutoff,
+                               self._program(dtype))
+
+    def surface(self, centres: Tensor, translation: Tensor, matrix: Tensor, step: float, eps: float,
+                within: float | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Scene SDF, unit outward normal and nearest object of every particle, in one kernel call.
+
+        The normal is the normalised central difference over ``±step`` [m] along each axis,
+        ``g / sqrt(max(|g|², eps²))``; with ``within`` [m] it is taken only where the SDF is below it (zero
+        elsewhere, value and gradient). Other arguments as in :meth:`__call__`.
+
+        Returns:
+            distance ``(B, N, 1)`` [m], normal ``(B, N, 3)``, nearest object ``(B, N)`` (long, no gradient).
+        """
+        dtype = centres.dtype
+        cutoff = math.inf if within is None else float(within)
+        return _Surface.apply(centres, translation.to(dtype), matrix.to(dtype), self._probes(dtype, step), cutoff,
+                              self._program(dtype), float(step), float(eps), 0.0, False)
+
+    def collide(self, centres: Tensor, translation: Tensor, matrix: Tensor, step: float, eps: float,
+                margin: float) -> Tensor:
+        """Particles pushed out of the objects, ``x + max(margin − sdf(x), 0) · n(x)`` ``(B, N, 3)`` [m].
+
+        ``n`` is :meth:`surface`'s normal (probes only where ``sdf < margin``). The same values and
+        gradients as composing the push from :meth:`surface`, in one kernel call.
+        """
+        dtype = centres.dtype
+        return _Surface.apply(centres, translation.to(dtype), matrix.to(dtype), self._probes(dtype, step),
+                              float(margin), self._program(dtype), float(step), float(eps), float(margin), True)[0]
+
+    def _program(self, dtype: torch.dtype) -> _Program:
+        program = self._programs.get(dtype)
+        if program is None:
+            program = self._programs[dtype] = _Program(self.sdfs, dtype)
+        return program
+
+    def _probes(self, dtype: torch.dtype, step: float) -> Tensor:
+        """The particle and its −/+ ``step`` probes along x, y, z: offsets ``(7, 3)`` [m]."""
+        probes = self._axis_probes.get((dtype, step))
+        if probes is None:
+            eye = torch.eye(3, dtype=dtype)
+            steps = torch.stack([-eye, eye], dim=1).reshape(6, 3) * step
+            probes = self._axis_probes[(dtype, step)] = torch.cat([torch.zeros(1, 3, dtype=dtype), steps])
+        return probes

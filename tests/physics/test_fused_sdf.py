@@ -119,6 +119,51 @@ def test_collision_layer_fused_equals_reference(friction) -> None:
     torch.testing.assert_close(fused(x, translation, matrices, **extra), out_fused, rtol=0, atol=1e-14)
 
 
+@pytest.mark.parametrize("within", [None, 0.02])
+def test_distance_and_normal_fused_equal_the_reference(within) -> None:
+    """The one-call surface kernel (distance, normal, nearest object) against the PyTorch reference."""
+    gen = torch.Generator().manual_seed(5)
+    sdfs = objects()
+    fused = SDFCollision(sdfs).double()
+    reference = SDFCollision(sdfs, fused=False).double()
+    x = points(2, 300, gen).requires_grad_()
+    translation, rotation = (t.requires_grad_() for t in poses(2, len(sdfs), gen))
+    outputs = [layer.distance_and_normal(x, translation, rotation, within=within) for layer in (fused, reference)]
+    for a, b in zip(*outputs):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    if within is not None:
+        far = outputs[1][0][..., 0] >= within
+        assert far.any() and (~far).any()
+        assert torch.equal(outputs[0][1][far], torch.zeros_like(outputs[0][1][far]))
+    weights = [torch.randn(t.shape, generator=gen, dtype=DTYPE) for t in outputs[1]]
+    grads = [torch.autograd.grad(sum((t * w).sum() for t, w in zip(out, weights)), (x, translation, rotation))
+             for out in outputs]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_surface_and_collide_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(6)
+    sdfs = objects()
+    kernel = FusedSceneSDF(sdfs)
+    x = points(1, 40, gen)
+    x[:, :4, 0::2] += 1e-3  # off the axis, where the field is smooth
+    translation, rotation = poses(1, len(sdfs), gen)
+    matrix = rotation_matrix(rotation, 3).requires_grad_()
+    translation.requires_grad_()
+    x.requires_grad_()
+    margin = 0.03  # deep enough that several particles are pushed out
+
+    def surface(p, t, m):
+        distance, normal, _ = kernel.surface(p, t, m, 1e-3, 1e-6, within=0.05)
+        return distance, normal
+
+    assert (kernel.collide(x, translation, matrix, 1e-3, 1e-6, margin) != x).any()
+    assert torch.autograd.gradcheck(surface, (x, translation, matrix), eps=1e-7, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda p, t, m: kernel.collide(p, t, m, 1e-3, 1e-6, margin),
+                                    (x, translation, matrix), eps=1e-7, atol=1e-5)
+
+
 @pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
 def test_scene_rollout_and_its_gradient_equal_the_reference(name: str) -> None:
     """Three steps of a paper scene (sweep, solver passes, friction) and d(loss)/d(controls), both paths."""

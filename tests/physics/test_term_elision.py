@@ -34,12 +34,11 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
         counting(pbf, name)
     counting(convsdf, "scene_sdf")
     # The fused kernel replaces scene_sdf where it applies: count its evaluations as scene-SDF calls too.
-    fused_call = FusedSceneSDF.__call__
-
-    def counted(self, *args, **kwargs):
-        counts["scene_sdf"] += 1
-        return fused_call(self, *args, **kwargs)
-    monkeypatch.setattr(FusedSceneSDF, "__call__", counted)
+    for method in ("__call__", "surface", "collide"):
+        def counted(self, *args, _original=getattr(FusedSceneSDF, method), **kwargs):
+            counts["scene_sdf"] += 1
+            return _original(self, *args, **kwargs)
+        monkeypatch.setattr(FusedSceneSDF, method, counted)
     return counts
 
 
@@ -63,8 +62,10 @@ def test_switched_off_term_is_not_computed_and_equals_lambda_zero(term: str, cal
     """Off via PhysicsTerms: fewer pair/kernel calls, none of the term's own; state equal to λ = 0 computed."""
     p, v, translation, rotation = scene()
     box = [BoxSDF([0.2, 0.2, 0.2], inside_out=True)]
-    lean = SPNet(SPNetConfig(terms=PhysicsTerms(**{term: False})), FluidParams(**LAMBDAS, dtype=DTYPE), sdfs=box)
-    full = SPNet(SPNetConfig(), FluidParams(**{**LAMBDAS, term: 0.0}, dtype=DTYPE), sdfs=box)
+    # The PyTorch reference pass (the fused pass elides a term by a flag inside one kernel call).
+    lean = SPNet(SPNetConfig(terms=PhysicsTerms(**{term: False}), fused_solver=False),
+                 FluidParams(**LAMBDAS, dtype=DTYPE), sdfs=box)
+    full = SPNet(SPNetConfig(fused_solver=False), FluidParams(**{**LAMBDAS, term: 0.0}, dtype=DTYPE), sdfs=box)
     full.active_terms = ALL  # compute the term (and the walls' density) with λ = 0
     assert term not in lean.active_terms
     if term == "pressure":
