@@ -103,6 +103,7 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
 from spnets_gym.physics.convsdf import SDFCollision, check_friction
 from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
+from spnets_gym.physics.fused_pass import FusedSolverPass, fused_viscosity
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
@@ -229,6 +230,11 @@ class SPNetConfig:
             it can (:mod:`spnets_gym.physics.fused_sdf`: CPU, 3-D, boxes and solids of revolution): the
             same values and gradients to round-off at a fraction of the cost. ``False`` = the PyTorch
             reference path.
+        fused_solver: compute each solver pass's pressure/cohesion correction (with the walls' density and
+            push, relaxation and cap), and the viscosity, each in one compiled kernel with an exact adjoint
+            where it can (:mod:`spnets_gym.physics.fused_pass`: CPU float tensors; the pass not with surface
+            tension or the friction's wall-push output); the same values and gradients to round-off.
+            ``False`` = the PyTorch reference path.
     """
 
     smoothing_radius: float = 0.1
@@ -250,6 +256,7 @@ class SPNetConfig:
     tension_iterations: int | None = 3
     smooth: bool = False
     fused_collisions: bool = True
+    fused_solver: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity", tuple(float(g) for g in self.gravity))
@@ -441,6 +448,15 @@ class SPNet(nn.Module):
             if config.boundary_density and "pressure" in active and config.dim == 3:
                 active.add("boundary_density")  # the closed-form half-space share is the 3-D one
         self.active_terms: frozenset[str] = frozenset(active)
+        self._fused_pass: FusedSolverPass | None = None
+        if config.fused_solver and FusedSolverPass.available() and "surface_tension" not in active:
+            h = config.smoothing_radius
+            self._fused_pass = FusedSolverPass(
+                smoothing_radius=h, distance_floor=DISTANCE_FLOOR * h, rest_density=self.rest_density,
+                stiffness=self.stiffness, tension=h * self.tension_scale, count_per_density=self.count_per_density,
+                rest_fraction=config.rest_fraction, relaxation=config.relaxation,
+                correction_limit=None if config.correction_limit is None else config.correction_limit * h,
+                pressure="pressure" in active, cohesion="cohesion" in active, smooth=config.smooth)
 
     # ------------------------------------------------------------------ public API
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
@@ -674,6 +690,8 @@ class SPNet(nn.Module):
         With ``with_wall_push`` also the share ``(B·N, D)`` [m] of it that the walls' boundary pressure
         contributes (relaxed and limited like the rest; zero without a wall term).
         """
+        if self._fused_pass is not None and not with_wall_push and FusedSolverPass.accepts(flat):
+            return self._fused_pass(flat, neighbors, wall, self.params.pressure, self.params.cohesion)
         cfg = self.config
         h = cfg.smoothing_radius
         active = self.active_terms
@@ -744,6 +762,11 @@ class SPNet(nn.Module):
     def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
         cfg = self.config
         h = cfg.smoothing_radius
+        if cfg.fused_solver and FusedSolverPass.available() and FusedSolverPass.accepts(flat):
+            return fused_viscosity(flat, velocities, neighbors, self.params.viscosity, smoothing_radius=h,
+                                   distance_floor=DISTANCE_FLOOR * h, timestep=cfg.timestep,
+                                   rest_density=self.rest_density, viscosity_limit=cfg.viscosity_limit,
+                                   smooth=cfg.smooth)
         _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
         weight = spiky(distance, h)
         # Σ_j (v_j − v_i) W_ij = Σ_j W_ij v_j − (Σ_j W_ij) v_i.

@@ -145,10 +145,12 @@ def test_disabled_terms_are_not_computed(monkeypatch: pytest.MonkeyPatch) -> Non
     monkeypatch.setattr(pbf, "cohesion_kernel", counting("cohesion", pbf.cohesion_kernel))
     monkeypatch.setattr(pbf, "dspiky", counting("dspiky", pbf.dspiky))
     positions, velocities = small_scene()
-    lean = SPNet(SPNetConfig(), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
-    off = SPNet(SPNetConfig(terms=PhysicsTerms(pressure=False, cohesion=False, surface_tension=False)),
+    # The PyTorch reference path (the fused pass has no per-term kernel calls to count).
+    lean = SPNet(SPNetConfig(fused_solver=False), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
+    off = SPNet(SPNetConfig(terms=PhysicsTerms(pressure=False, cohesion=False, surface_tension=False),
+                            fused_solver=False),
                 FluidParams(dtype=DTYPE))
-    full = SPNet(SPNetConfig(), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
+    full = SPNet(SPNetConfig(fused_solver=False), FluidParams(cohesion=0.0, surface_tension=0.0, dtype=DTYPE))
     full.active_terms = frozenset({"pressure", "cohesion", "surface_tension", "viscosity"})  # force the λ = 0 path
     calls.update(cohesion=0, dspiky=0)  # building the nets evaluates kernels on the rest lattice
     assert lean.active_terms == {"pressure", "viscosity"}

@@ -19,7 +19,7 @@ def test_a_bad_pour_stays_inside_the_bounds_and_is_counted_lost() -> None:
     state = scene.initial_state(1, variation={"target_grams": 100.0}, generator=torch.Generator().manual_seed(0))
     lost_seen = []
     with torch.no_grad():
-        for t in range(160):
+        for t in range(220):  # the last particle leaves between steps ~130 and ~195 (float32 round-off decides)
             state = scene.step(state, torch.full((1, 1), 1.5 if t < 100 else 0.0))
             lost_seen.append(float(scene.metrics(state)["fraction_lost"][0]))
     bounds = scene.config.bounds

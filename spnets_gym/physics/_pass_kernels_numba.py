@@ -1,0 +1,438 @@
+"""Compiled (Numba) kernels behind :mod:`spnets_gym.physics.fused_pass`: one PBF solver pass's position
+correction (pressure with the walls' boundary density and push, cohesion, relaxation, correction cap) and
+its exact adjoint. CPU only, no autograd here; the equations are :meth:`SPNet._position_correction`'s
+(see :mod:`spnets_gym.physics.pbf`) and so are autograd's conventions at the kinks, mirrored below:
+
+* ``max(1 − d/h, 0)`` and ``clamp(s/h, 0, 1)`` pass the gradient at their bounds (``torch.clamp``);
+* ``relu`` passes none at 0; the smooth onset's clamp passes it on ``[0, δ]``;
+* the distance floor passes none at or below the floor, and ``1/d`` is 0 there with a zero gradient;
+* the hard cap's ``clamp_min(|c|², L²)`` passes it at equality; the hard neighbour count has none.
+
+``constants`` (float64, see :data:`CONSTANTS`) carries the scalars, ``flags`` (int64) the switches.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+#: Indices into ``constants``.
+(H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SELF, COUNT_SCALE, RELAX, LIMIT, A_COH,
+ B_COH) = range(13)
+CONSTANTS = 13
+#: Indices into ``flags``.
+PRESSURE, COHESION, WALL, RELAXED, LIMITED, SMOOTH = range(6)
+FLAGS = 6
+
+#: Onset width of the smooth pressure as a fraction of ρ₀ (as ``SPNet``'s ``_smooth_relu`` call).
+ONSET = 0.01
+#: Width of the smooth ``max(x, 1)`` (as ``pbf._smooth_max_one``).
+MAX_ONE_WIDTH = 0.25
+
+
+@numba.njit(cache=True)
+def _forward(points, first, second, wall_distance, wall_normal, constants, flags):
+    """Every intermediate of the pass; see the module docs. Returns a tuple of arrays."""
+    count, dim = points.shape
+    pairs = first.shape[0]
+    h = constants[H]
+    floor = constants[FLOOR]
+    rest = constants[REST]
+    spiky_c = 15.0 / (math.pi * h**3)
+    dspiky_c = 30.0 / (math.pi * h**4)
+    pressure = flags[PRESSURE] != 0
+    cohesion = flags[COHESION] != 0
+    wall = flags[WALL] != 0
+    relaxed = flags[RELAXED] != 0
+    smooth = flags[SMOOTH] != 0
+    delta = np.empty((pairs, dim))
+    distance = np.empty(pairs)
+    inverse = np.empty(pairs)
+    density_pairs = np.zeros(count)  # Σ_j W_ρ(d_ij)
+    hard_count = np.zeros(count)  # Σ_j I(d_ij < h)
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        total = 0.0
+        for c in range(dim):
+            d = points[a, c] - points[b, c]
+            delta[p, c] = d
+            total += d * d
+        r = math.sqrt(total if total > floor * floor else floor * floor)
+        distance[p] = r
+        inverse[p] = 1.0 / r if r > floor else 0.0
+        q = 1.0 - r / h
+        if q < 0.0:
+            q = 0.0
+        w = spiky_c * q * q
+        density_pairs[a] += w
+        density_pairs[b] += w
+        if r < h:
+            hard_count[a] += 1.0
+            hard_count[b] += 1.0
+    omega = np.zeros(count)
+    sigma = np.zeros(count)
+    if pressure:
+        onset_width = ONSET * rest
+        for i in range(count):
+            rho = density_pairs[i] + constants[SELF]
+            if wall:
+                s = wall_distance[i] / h
+                s = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
+                sigma[i] = s
+                s2 = s * s
+                moment = s * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + s * (1.0 / 6.0 - s / 20.0)))
+                rho += rest * 0.5 * (1.0 - 30.0 * moment)
+            excess = rho - rest
+            if smooth:
+                if excess > onset_width:
+                    onset = excess - 0.5 * onset_width
+                else:
+                    inside = 0.0 if excess < 0.0 else excess
+                    onset = inside * inside / (2.0 * onset_width)
+            else:
+                onset = excess if excess > 0.0 else 0.0
+            omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset
+    scale = np.zeros(pairs)
+    raw = np.zeros((count, dim))
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        r = distance[p]
+        s = 0.0
+        if pressure:
+            q = 1.0 - r / h
+            if q < 0.0:
+                q = 0.0
+            s += (omega[a] + omega[b]) * (dspiky_c * q) * inverse[p]
+        if cohesion:
+            x = r / h
+            wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0 if x < 1.0 else 0.0
+            s -= (constants[COHESION_LAMBDA] * constants[TENSION]) * (wc * inverse[p])
+        scale[p] = s
+        for c in range(dim):
+            v = s * delta[p, c]
+            raw[a, c] += v
+            raw[b, c] -= v
+    if pressure and wall:
+        push_c = 15.0 * rest / h
+        for i in range(count):
+            s = sigma[i]
+            slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
+            k = 2.0 * omega[i] * push_c * slope
+            for c in range(dim):
+                raw[i, c] += k * wall_normal[i, c]
+    divisor = np.ones(count)
+    if relaxed:
+        for i in range(count):
+            n = density_pairs[i] * constants[COUNT_SCALE] if smooth else hard_count[i]
+            x = n / (1.0 + constants[RELAX])
+            if smooth:
+                divisor[i] = 0.5 * (x + 1.0 + math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
+            else:
+                divisor[i] = x if x > 1.0 else 1.0
+    factor = np.ones(count)
+    out = np.empty((count, dim))
+    limit = constants[LIMIT]
+    for i in range(count):
+        square = 0.0
+        for c in range(dim):
+            v = raw[i, c] / divisor[i]
+            out[i, c] = v
+            square += v * v
+        if flags[LIMITED] != 0:
+            if smooth:
+                ratio = square / (limit * limit)
+                factor[i] = (1.0 + ratio**4) ** -0.125
+            else:
+                factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
+            for c in range(dim):
+                out[i, c] *= factor[i]
+    return delta, distance, inverse, density_pairs, omega, sigma, scale, raw, divisor, factor, out
+
+
+@numba.njit(cache=True)
+def forward(points, first, second, wall_distance, wall_normal, constants, flags, out):
+    """The pass's correction ``(B·N, D)`` [m] into ``out``."""
+    out[:, :] = _forward(points, first, second, wall_distance, wall_normal, constants, flags)[-1]
+
+
+@numba.njit(cache=True)
+def backward(grad_out, points, first, second, wall_distance, wall_normal, constants, flags,
+             grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """Adjoint of :func:`forward`: writes ``grad_points (B·N, D)``, ``grad_wall_distance (B·N,)``,
+    ``grad_wall_normal (B·N, D)`` and ``grad_parameters (2,)`` = ∂/∂(λ_ω, λ_c)."""
+    (delta, distance, inverse, density_pairs, omega, sigma, scale, raw, divisor, factor,
+     out) = _forward(points, first, second, wall_distance, wall_normal, constants, flags)
+    count, dim = points.shape
+    pairs = first.shape[0]
+    h = constants[H]
+    floor = constants[FLOOR]
+    rest = constants[REST]
+    limit = constants[LIMIT]
+    spiky_c = 15.0 / (math.pi * h**3)
+    dspiky_c = 30.0 / (math.pi * h**4)
+    pressure = flags[PRESSURE] != 0
+    cohesion = flags[COHESION] != 0
+    wall = flags[WALL] != 0
+    relaxed = flags[RELAXED] != 0
+    smooth = flags[SMOOTH] != 0
+    grad_raw = np.empty((count, dim))  # ∂L/∂(the correction before relaxation)
+    grad_density_pairs = np.zeros(count)  # ∂L/∂(Σ_j W_ρ) through the smooth count
+    for i in range(count):
+        # the cap: out = c f(|c|²), c = raw / divisor
+        dot = 0.0
+        for c in range(dim):
+            dot += grad_out[i, c] * (raw[i, c] / divisor[i])
+        slope = 0.0
+        if flags[LIMITED] != 0:
+            square = 0.0
+            for c in range(dim):
+                v = raw[i, c] / divisor[i]
+                square += v * v
+            if smooth:
+                ratio = square / (limit * limit)
+                slope = -0.5 * ratio**3 * (1.0 + ratio**4) ** -1.125 / (limit * limit)
+            elif square >= limit * limit:
+                slope = -0.5 * factor[i] / square
+        grad_divisor = 0.0
+        for c in range(dim):
+            g = factor[i] * grad_out[i, c] + 2.0 * dot * slope * (raw[i, c] / divisor[i])
+            grad_raw[i, c] = g / divisor[i]
+            grad_divisor -= g * raw[i, c] / (divisor[i] * divisor[i])
+        if relaxed and smooth:
+            x = density_pairs[i] * constants[COUNT_SCALE] / (1.0 + constants[RELAX])
+            smooth_slope = 0.5 * (1.0 + (x - 1.0) / math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
+            grad_density_pairs[i] = grad_divisor * smooth_slope * constants[COUNT_SCALE] / (1.0 + constants[RELAX])
+    grad_omega = np.zeros(count)
+    grad_sigma = np.zeros(count)
+    for i in range(count):
+        grad_wall_normal[i, :] = 0.0
+    if pressure and wall:
+        push_c = 15.0 * rest / h
+        for i in range(count):
+            s = sigma[i]
+            slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
+            curvature = -s + 2.0 * s * s - s * s * s
+            along = 0.0
+            for c in range(dim):
+                along += wall_normal[i, c] * grad_raw[i, c]
+                grad_wall_normal[i, c] = 2.0 * omega[i] * push_c * slope * grad_raw[i, c]
+            grad_omega[i] += 2.0 * push_c * slope * along
+            grad_sigma[i] += 2.0 * omega[i] * push_c * curvature * along
+    grad_distance = np.zeros(pairs)
+    grad_delta = np.empty((pairs, dim))
+    grad_cohesion = 0.0
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        r = distance[p]
+        grad_scale = 0.0
+        for c in range(dim):
+            g = grad_raw[a, c] - grad_raw[b, c]
+            grad_scale += g * delta[p, c]
+            grad_delta[p, c] = scale[p] * g
+        inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
+        if pressure:
+            q = 1.0 - r / h
+            falloff_slope = -1.0 / h
+            if q < 0.0:
+                q = 0.0
+                falloff_slope = 0.0
+            w = dspiky_c * q
+            grad_omega[a] += grad_scale * w * inverse[p]
+            grad_omega[b] += grad_scale * w * inverse[p]
+            pair_omega = omega[a] + omega[b]
+            grad_distance[p] += grad_scale * pair_omega * (dspiky_c * falloff_slope * inverse[p] + w * inverse_slope)
+        if cohesion:
+            x = r / h
+            if x < 1.0:
+                wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0
+                wc_slope = (3.0 * constants[A_COH] * x + 2.0 * constants[B_COH]) * x / h
+            else:
+                wc = 0.0
+                wc_slope = 0.0
+            grad_cohesion -= grad_scale * constants[TENSION] * wc * inverse[p]
+            grad_distance[p] -= (grad_scale * constants[COHESION_LAMBDA] * constants[TENSION]
+                                 * (wc_slope * inverse[p] + wc * inverse_slope))
+    grad_pressure = 0.0
+    if pressure:
+        onset_width = ONSET * rest
+        for i in range(count):
+            rho = density_pairs[i] + constants[SELF]
+            if wall:
+                s = sigma[i]
+                s2 = s * s
+                moment = s * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + s * (1.0 / 6.0 - s / 20.0)))
+                rho += rest * 0.5 * (1.0 - 30.0 * moment)
+            excess = rho - rest
+            if smooth:
+                if excess > onset_width:
+                    onset = excess - 0.5 * onset_width
+                    onset_slope = 1.0
+                else:
+                    inside = 0.0 if excess < 0.0 else excess
+                    onset = inside * inside / (2.0 * onset_width)
+                    onset_slope = inside / onset_width
+            else:
+                onset = excess if excess > 0.0 else 0.0
+                onset_slope = 1.0 if excess > 0.0 else 0.0
+            grad_pressure += grad_omega[i] * constants[STIFFNESS] * onset
+            grad_rho = grad_omega[i] * (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset_slope
+            grad_density_pairs[i] += grad_rho
+            if wall:
+                s = sigma[i]
+                slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
+                grad_sigma[i] -= grad_rho * 15.0 * rest * slope
+    for i in range(count):
+        grad_wall_distance[i] = 0.0
+        if wall:
+            s = wall_distance[i] / h
+            if 0.0 <= s <= 1.0:
+                grad_wall_distance[i] = grad_sigma[i] / h
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        r = distance[p]
+        q = 1.0 - r / h
+        if q >= 0.0:
+            grad_distance[p] += (grad_density_pairs[a] + grad_density_pairs[b]) * spiky_c * 2.0 * q * (-1.0 / h)
+    for i in range(count):
+        for c in range(dim):
+            grad_points[i, c] = 0.0
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        r = distance[p]
+        radial = grad_distance[p] / r if r > floor else 0.0
+        for c in range(dim):
+            g = grad_delta[p, c] + radial * delta[p, c]
+            grad_points[a, c] += g
+            grad_points[b, c] -= g
+    grad_parameters[0] = grad_pressure
+    grad_parameters[1] = grad_cohesion
+
+
+@numba.njit(cache=True)
+def _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth):
+    """Pair weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and each particle's factor."""
+    count, dim = points.shape
+    pairs = first.shape[0]
+    spiky_c = 15.0 / (math.pi * h**3)
+    weight = np.empty(pairs)
+    distance = np.empty(pairs)
+    weight_sum = np.zeros(count)
+    change = np.zeros((count, dim))
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        total = 0.0
+        for c in range(dim):
+            d = points[a, c] - points[b, c]
+            total += d * d
+        r = math.sqrt(total if total > floor * floor else floor * floor)
+        distance[p] = r
+        q = 1.0 - r / h
+        if q < 0.0:
+            q = 0.0
+        w = spiky_c * q * q
+        weight[p] = w
+        weight_sum[a] += w
+        weight_sum[b] += w
+        for c in range(dim):
+            change[a, c] += w * velocities[b, c]
+            change[b, c] += w * velocities[a, c]
+    factor = np.empty(count)
+    for i in range(count):
+        for c in range(dim):
+            change[i, c] -= weight_sum[i] * velocities[i, c]
+        if not limited:
+            factor[i] = scale
+            continue
+        cap = limit / (weight_sum[i] if weight_sum[i] > 1e-30 else 1e-30)
+        if smooth:
+            ratio = scale / (cap if cap > 1e-30 else 1e-30)
+            factor[i] = scale * (1.0 + (ratio * ratio) ** 4) ** -0.125
+        else:
+            factor[i] = scale if scale < cap else cap
+    return distance, weight, weight_sum, change, factor
+
+
+@numba.njit(cache=True)
+def viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth, out):
+    """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``)."""
+    count, dim = points.shape
+    factor_change = _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth)
+    change = factor_change[3]
+    factor = factor_change[4]
+    for i in range(count):
+        for c in range(dim):
+            out[i, c] = velocities[i, c] + factor[i] * change[i, c]
+
+
+@numba.njit(cache=True)
+def viscosity_backward(grad_out, points, velocities, first, second, h, floor, scale, limit, limited, smooth,
+                       grad_points, grad_velocities, grad_scale):
+    """Adjoint of :func:`viscosity_forward`: writes ``grad_points``, ``grad_velocities`` and ``grad_scale (1,)``
+    (∂/∂s with ``s = Δt λ_v / ρ₀``). ``min(s, cap)`` splits the gradient evenly at a tie, as ``torch.minimum``."""
+    count, dim = points.shape
+    pairs = first.shape[0]
+    distance, weight, weight_sum, change, factor = _viscosity_forward(points, velocities, first, second, h, floor,
+                                                                      scale, limit, limited, smooth)
+    spiky_c = 15.0 / (math.pi * h**3)
+    scaled = np.empty((count, dim))  # s_i G_i
+    grad_sum = np.zeros(count)  # ∂L/∂S_i
+    total_scale = 0.0
+    for i in range(count):
+        grad_factor = 0.0
+        for c in range(dim):
+            grad_velocities[i, c] = grad_out[i, c] - weight_sum[i] * factor[i] * grad_out[i, c]
+            scaled[i, c] = factor[i] * grad_out[i, c]
+            grad_factor += grad_out[i, c] * change[i, c]
+            grad_sum[i] -= scaled[i, c] * velocities[i, c]
+        if not limited:
+            total_scale += grad_factor
+            continue
+        clamped = weight_sum[i] if weight_sum[i] > 1e-30 else 1e-30
+        cap = limit / clamped
+        cap_slope = -limit / (clamped * clamped) if weight_sum[i] >= 1e-30 else 0.0  # ∂cap/∂S
+        if smooth:
+            guarded = cap if cap > 1e-30 else 1e-30
+            ratio = scale / guarded
+            x = ratio * ratio
+            soft = (1.0 + x**4) ** -0.125
+            soft_slope = -0.5 * x**3 * (1.0 + x**4) ** -1.125  # d soft / d x
+            ratio_cap = -scale / (guarded * guarded) if cap >= 1e-30 else 0.0  # ∂ratio/∂cap
+            total_scale += grad_factor * (soft + scale * soft_slope * 2.0 * ratio / guarded)
+            grad_sum[i] += grad_factor * scale * soft_slope * 2.0 * ratio * ratio_cap * cap_slope
+        elif scale < cap:
+            total_scale += grad_factor
+        elif scale > cap:
+            grad_sum[i] += grad_factor * cap_slope
+        else:
+            total_scale += 0.5 * grad_factor
+            grad_sum[i] += 0.5 * grad_factor * cap_slope
+    grad_scale[0] = total_scale
+    for i in range(count):
+        for c in range(dim):
+            grad_points[i, c] = 0.0
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        w = weight[p]
+        grad_weight = grad_sum[a] + grad_sum[b]
+        for c in range(dim):
+            grad_velocities[b, c] += w * scaled[a, c]
+            grad_velocities[a, c] += w * scaled[b, c]
+            grad_weight += scaled[a, c] * velocities[b, c] + scaled[b, c] * velocities[a, c]
+        r = distance[p]
+        q = 1.0 - r / h
+        if q < 0.0 or r <= floor:
+            continue
+        radial = grad_weight * spiky_c * 2.0 * q * (-1.0 / h) / r
+        for c in range(dim):
+            g = radial * (points[a, c] - points[b, c])
+            grad_points[a, c] += g
+            grad_points[b, c] -= g

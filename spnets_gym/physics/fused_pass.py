@@ -1,0 +1,200 @@
+"""One PBF solver pass's position correction, and the step's viscosity, each in one compiled kernel with an
+exact hand-written adjoint.
+
+:meth:`SPNet._position_correction <spnets_gym.physics.pbf.SPNet>` is the reference: pair geometry, the
+density (with the walls' boundary share), the pressure ω, the pair scale of pressure and cohesion, the
+antisymmetric scatter, the walls' mirrored push, the neighbour-count relaxation and the correction cap —
+about 100 ATen operations a pass, which at the paper scenes' sizes (100–2,000 particles) cost more than
+the arithmetic. :class:`FusedSolverPass` computes the same correction in one Numba call and its
+gradients (w.r.t. the positions, the walls' distance and normal, λ_ω and λ_c) in another, tested equal to
+autograd through the reference in float64 (:mod:`tests.physics.test_fused_pass`).
+
+:func:`fused_viscosity` does the same for ``SPNet._viscosity`` (its pair weights, the convolution of the
+velocities and the per-particle cap; gradients w.r.t. positions, velocities and λ_v).
+
+Covered: pressure, cohesion, boundary density and push, relaxation, correction limit, viscosity with or
+without its cap, the smooth variants, any dimension. Not covered (the caller keeps the reference path): surface tension, the
+friction's separate wall-push output, non-CPU or non-float tensors, and double backward.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor
+from spnets_gym.physics.neighbors import NeighborList
+
+__all__ = ["FusedSolverPass", "fused_viscosity"]
+
+
+def _kernels():
+    return compiled_kernels("_pass_kernels_numba")
+
+
+class _Pass(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
+                first: Tensor, second: Tensor, constants: np.ndarray, flags: np.ndarray) -> Tensor:
+        arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
+        out = host_tensor(tuple(points.shape), points.dtype)
+        _kernels().forward(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        ctx.constants = constants
+        ctx.flags = flags
+        ctx.parameter_dtypes = (pressure.dtype, cohesion.dtype)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        points, wall_distance, wall_normal, first, second = ctx.saved_tensors
+        grad_points = host_tensor(tuple(points.shape), points.dtype)
+        grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
+        grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
+        grad_parameters = np.zeros(2)
+        _kernels().backward(host_array(grad_out), points.numpy(), first.numpy(), second.numpy(),
+                            wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags, grad_points.numpy(),
+                            grad_wall_distance.numpy(), grad_wall_normal.numpy(), grad_parameters)
+        has_wall = bool(ctx.flags[_kernels().WALL])
+        pressure_dtype, cohesion_dtype = ctx.parameter_dtypes
+        return (grad_points,
+                grad_wall_distance.reshape(wall_distance.shape) if has_wall else None,
+                grad_wall_normal if has_wall else None,
+                torch.tensor(grad_parameters[0], dtype=pressure_dtype),
+                torch.tensor(grad_parameters[1], dtype=cohesion_dtype),
+                None, None, None, None)
+
+
+class FusedSolverPass:
+    """The position correction of one solver pass (see the module docs) for one network's constants.
+
+    Args:
+        smoothing_radius: ``h`` [m].
+        distance_floor: [m] distances are floored here (the reference's ``DISTANCE_FLOOR · h``).
+        rest_density: ``ρ₀`` (kernel-weighted particle number, self included).
+        stiffness: ``κ⁻¹``; ω = λ_ω κ⁻¹ max(ρ − ρ₀, 0).
+        tension: ``h · (Δt/Δt₀)² · K₀/K``, the factor of λ_c in the cohesion scale [m].
+        count_per_density: the smooth neighbour count per unit of ``Σ_j W_ρ``.
+        rest_fraction: cohesion rest distance ``d₀`` as a fraction of ``h``.
+        relaxation: ``r`` of the neighbour-count relaxation, or ``None`` (off).
+        correction_limit: [m] cap of a pass's correction of a particle, or ``None`` (off).
+        pressure, cohesion: whether each term is computed.
+        smooth: the C¹ variants of the switches.
+    """
+
+    def __init__(self, *, smoothing_radius: float, distance_floor: float, rest_density: float, stiffness: float,
+                 tension: float, count_per_density: float, rest_fraction: float, relaxation: float | None,
+                 correction_limit: float | None, pressure: bool, cohesion: bool, smooth: bool) -> None:
+        k = _kernels()
+        h = float(smoothing_radius)
+        d0 = float(rest_fraction)
+        constants = np.zeros(k.CONSTANTS)
+        constants[k.H] = h
+        constants[k.FLOOR] = distance_floor
+        constants[k.REST] = rest_density
+        constants[k.STIFFNESS] = stiffness
+        constants[k.TENSION] = tension
+        constants[k.SELF] = 15.0 / (math.pi * h**3)
+        constants[k.COUNT_SCALE] = count_per_density
+        constants[k.RELAX] = 0.0 if relaxation is None else relaxation
+        constants[k.LIMIT] = 1.0 if correction_limit is None else correction_limit
+        constants[k.A_COH] = -(1.0 + d0) / d0**2  # as kernels.cohesion
+        constants[k.B_COH] = (d0**2 + d0 + 1.0) / d0**2
+        self._constants = constants
+        flags = np.zeros(k.FLAGS, dtype=np.int64)
+        flags[k.PRESSURE] = pressure
+        flags[k.COHESION] = cohesion
+        flags[k.RELAXED] = relaxation is not None
+        flags[k.LIMITED] = correction_limit is not None
+        flags[k.SMOOTH] = smooth
+        self._flags = {False: flags, True: flags.copy()}
+        self._flags[True][k.WALL] = 1
+        self._no_wall = {}
+
+    @staticmethod
+    def available() -> bool:
+        """Whether the compiled kernels can be used (Numba importable)."""
+        return bool(_kernels())
+
+    @staticmethod
+    def accepts(points: Tensor) -> bool:
+        """Whether ``points`` can go through the kernel: CPU, float32 or float64."""
+        return points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64)
+
+    def __call__(self, points: Tensor, neighbors: NeighborList, wall: tuple[Tensor, Tensor] | None,
+                 pressure: Tensor, cohesion: Tensor) -> Tensor:
+        """The relaxed, limited correction ``(B·N, D)`` [m] of ``points (B·N, D)`` [m].
+
+        Args:
+            points: flat particle positions.
+            neighbors: their pair list (radius ≥ h).
+            wall: the distance ``(B·N,)`` [m] to the nearest object and its outward normal ``(B·N, D)``, or
+                ``None`` (no boundary density); used only with pressure.
+            pressure, cohesion: λ_ω and λ_c (0-d tensors, differentiable).
+        """
+        k = _kernels()
+        constants = self._constants.copy()
+        constants[k.PRESSURE_LAMBDA] = float(pressure.detach())
+        constants[k.COHESION_LAMBDA] = float(cohesion.detach())
+        if wall is None:
+            wall_distance, wall_normal = self._placeholders(points.dtype, points.shape[-1])
+        else:
+            wall_distance, wall_normal = wall
+        return _Pass.apply(points, wall_distance, wall_normal, pressure, cohesion, neighbors.first, neighbors.second,
+                           constants, self._flags[wall is not None])
+
+    def _placeholders(self, dtype: torch.dtype, dim: int) -> tuple[Tensor, Tensor]:
+        """Unread wall arrays for a pass without walls."""
+        key = (dtype, dim)
+        if key not in self._no_wall:
+            self._no_wall[key] = (torch.zeros(1, dtype=dtype), torch.zeros(1, dim, dtype=dtype))
+        return self._no_wall[key]
+
+
+class _Viscosity(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor,
+                constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
+        arrays = [host_array(t) for t in (points, velocities)]
+        out = host_tensor(tuple(velocities.shape), velocities.dtype)
+        h, floor, scale, limit, limited, smooth = constants
+        _kernels().viscosity_forward(arrays[0], arrays[1], first.numpy(), second.numpy(), h, floor, scale, limit,
+                                     limited, smooth, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        ctx.constants = constants
+        ctx.per_viscosity = per_viscosity
+        ctx.viscosity_dtype = viscosity.dtype
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        points, velocities, first, second = ctx.saved_tensors
+        h, floor, scale, limit, limited, smooth = ctx.constants
+        grad_points = host_tensor(tuple(points.shape), points.dtype)
+        grad_velocities = host_tensor(tuple(velocities.shape), velocities.dtype)
+        grad_scale = np.zeros(1)
+        _kernels().viscosity_backward(host_array(grad_out), points.numpy(), velocities.numpy(), first.numpy(),
+                                      second.numpy(), h, floor, scale, limit, limited, smooth, grad_points.numpy(),
+                                      grad_velocities.numpy(), grad_scale)
+        grad_viscosity = torch.tensor(grad_scale[0] * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
+        return grad_points, grad_velocities, grad_viscosity, None, None, None, None
+
+
+def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList, viscosity: Tensor, *,
+                    smoothing_radius: float, distance_floor: float, timestep: float, rest_density: float,
+                    viscosity_limit: float | None, smooth: bool) -> Tensor:
+    """``SPNet._viscosity`` in one kernel call: ``v_i + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` ``(B·N, D)`` [m/s].
+
+    ``s_i = Δt λ_v / ρ₀``, capped at ``viscosity_limit / Σ_j W_ρ(d_ij)`` (softly with ``smooth``) when a limit
+    is given. ``points (B·N, D)`` [m], ``velocities (B·N, D)`` [m/s], ``viscosity`` λ_v (0-d, differentiable).
+    """
+    scale = timestep * float(viscosity.detach()) / rest_density  # as the reference: (Δt λ_v) / ρ₀
+    limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
+    constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
+    return _Viscosity.apply(points, velocities, viscosity, neighbors.first, neighbors.second, constants,
+                            timestep / rest_density)

@@ -1,0 +1,208 @@
+"""The fused solver pass equals the PyTorch reference of SPNet's position correction (values and exact gradients)."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+from spnets_gym.physics.fused_pass import FusedSolverPass, fused_viscosity
+from spnets_gym.physics.kernels import spiky
+from spnets_gym.physics.neighbors import find_neighbors
+from spnets_gym.physics.pair_ops import pair_geometry, pair_scatter
+from spnets_gym.physics.pbf import FluidParams, PhysicsTerms, SPNet, SPNetConfig
+from spnets_gym.physics.sdf import BoxSDF
+from spnets_gym.scenes import load_scene_config, make_scene
+
+DTYPE = torch.float64
+SPACING = 0.05
+BOX = BoxSDF([0.3, 0.3, 0.3], inside_out=True)
+#: Steps of the scripted controller before the checked rollout, per scene.
+ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
+
+
+def _nets(**overrides) -> tuple[SPNet, SPNet]:
+    """The same network with the fused pass and with the reference (identical parameters)."""
+    terms = overrides.pop("terms", PhysicsTerms(surface_tension=False))
+    params = dict(pressure=4.0, cohesion=0.15, surface_tension=0.0, viscosity=0.0)
+    nets = []
+    for fused in (True, False):
+        config = SPNetConfig(smoothing_radius=2 * SPACING, particle_spacing=SPACING, terms=terms,
+                             fused_solver=fused, **overrides)
+        nets.append(SPNet(config, FluidParams(**params, dtype=DTYPE), sdfs=[BOX]).double())
+    assert nets[0]._fused_pass is not None and nets[1]._fused_pass is None
+    return nets[0], nets[1]
+
+
+def _compressed_block(generator: torch.Generator, batch: int = 2) -> torch.Tensor:
+    """A jittered block packed tighter than rest against the box's floor: densities above and below ρ₀."""
+    axis = torch.arange(5, dtype=DTYPE) * 0.8 * SPACING
+    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(1, -1, 3)
+    grid = grid - torch.tensor([0.1, 0.29, 0.1], dtype=DTYPE)  # near the floor at y = −0.3
+    return grid + 0.01 * torch.randn(batch, grid.shape[1], 3, generator=generator, dtype=DTYPE)
+
+
+def _correction(net: SPNet, points: torch.Tensor, with_wall: bool):
+    """The pass's correction, its inputs (flat points, wall distance and normal) and the network's λ."""
+    batch, count, dim = points.shape
+    flat = points.reshape(-1, dim).clone().requires_grad_()
+    neighbors = find_neighbors(points, net.config.smoothing_radius)
+    wall = None
+    if with_wall:
+        translation = torch.zeros(batch, 1, 3, dtype=DTYPE)
+        rotation = torch.tensor([1.0, 0, 0, 0], dtype=DTYPE).expand(batch, 1, 4)
+        distance, normal = net.collision.distance_and_normal(points, translation, rotation, within=net.config.smoothing_radius)
+        wall = (distance.reshape(-1).detach().requires_grad_(), normal.reshape(-1, dim).detach().requires_grad_())
+    return net._position_correction(flat, neighbors, wall), flat, wall
+
+
+CASES = [dict(smooth=s, relaxation=r, correction_limit=c)
+         for s, r, c in itertools.product([False, True], [1.0, None], [0.1, 0.02, None])]
+
+
+@pytest.mark.parametrize("overrides", CASES, ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()))
+@pytest.mark.parametrize("with_wall", [True, False])
+def test_correction_and_gradients_equal_the_reference(overrides: dict, with_wall: bool) -> None:
+    fused, reference = _nets(**overrides)
+    points = _compressed_block(torch.Generator().manual_seed(0))
+    results = []
+    for net in (fused, reference):
+        correction, flat, wall = _correction(net, points, with_wall)
+        weight = torch.randn(correction.shape, generator=torch.Generator().manual_seed(1), dtype=DTYPE)
+        inputs = [flat, net.params.pressure, net.params.cohesion] + ([] if wall is None else list(wall))
+        grads = torch.autograd.grad((correction * weight).sum(), inputs)
+        results.append((correction.detach(), grads))
+    (a, grads_a), (b, grads_b) = results
+    assert b.abs().max() > 1e-4  # the pass moves particles
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-14)
+    for name, ga, gb in zip(["points", "pressure", "cohesion", "wall distance", "wall normal"], grads_a, grads_b):
+        assert gb.abs().max() > 0, name
+        torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-11, msg=lambda m: f"{name}: {m}")
+
+
+def test_the_cases_straddle_the_correction_cap() -> None:
+    """With ``correction_limit = 0.1`` some particles are capped and some are not (both branches are checked)."""
+    fused, _ = _nets(correction_limit=0.1)
+    correction, _, _ = _correction(fused, _compressed_block(torch.Generator().manual_seed(0)), with_wall=True)
+    length = correction.detach().norm(dim=-1)
+    limit = 0.1 * fused.config.smoothing_radius
+    assert (length > limit * (1 - 1e-9)).any() and (length < 0.99 * limit).any()
+
+
+@pytest.mark.parametrize("terms", [PhysicsTerms(cohesion=False, surface_tension=False),
+                                   PhysicsTerms(pressure=False, surface_tension=False)], ids=["no-cohesion", "no-pressure"])
+def test_single_terms_equal_the_reference(terms: PhysicsTerms) -> None:
+    fused, reference = _nets(terms=terms)
+    points = _compressed_block(torch.Generator().manual_seed(2))
+    outputs = [_correction(net, points, with_wall=False) for net in (fused, reference)]
+    torch.testing.assert_close(outputs[0][0], outputs[1][0], rtol=0, atol=1e-14)
+    grads = [torch.autograd.grad(out[0].square().sum(), out[1])[0] for out in outputs]
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=1e-11)
+
+
+def test_gradcheck_of_the_pass() -> None:
+    fused, _ = _nets(smooth=True)
+    points = _compressed_block(torch.Generator().manual_seed(3), batch=1)[:, :40]
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    flat = points.reshape(-1, 3).clone().requires_grad_()
+    generator = torch.Generator().manual_seed(4)
+    distance = (0.05 * torch.rand(flat.shape[0], generator=generator, dtype=DTYPE)).requires_grad_()
+    normal = torch.nn.functional.normalize(torch.randn(flat.shape, generator=generator, dtype=DTYPE), dim=-1)
+    normal.requires_grad_()
+    pressure = fused.params.pressure.detach().clone().requires_grad_()
+    cohesion = fused.params.cohesion.detach().clone().requires_grad_()
+
+    def correction(p, d, n, lp, lc):
+        return fused._fused_pass(p, neighbors, (d, n), lp, lc)
+
+    assert torch.autograd.gradcheck(correction, (flat, distance, normal, pressure, cohesion), eps=1e-7, atol=1e-6)
+
+
+def test_surface_tension_and_friction_keep_the_reference_path() -> None:
+    tension = SPNet(SPNetConfig(), FluidParams(surface_tension=0.001))
+    assert tension._fused_pass is None
+    assert SPNet(SPNetConfig())._fused_pass is not None
+    assert SPNet(SPNetConfig(fused_solver=False))._fused_pass is None
+    assert not FusedSolverPass.accepts(torch.zeros(2, 3, dtype=torch.int64))
+
+
+@pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
+def test_scene_rollout_and_its_gradient_equal_the_reference(name: str) -> None:
+    """Three steps of a paper scene and d(loss)/d(controls), the fused pass against the reference."""
+    scene = make_scene(name, load_scene_config(name), dtype=DTYPE)
+    kernel = scene.spnet._fused_pass
+    assert kernel is not None
+    state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for _ in range(ADVANCE[name]):  # until liquid touches the controlled object
+            state = scene.step(state, scene.scripted_control(state))
+    results = []
+    for fused in (True, False):
+        scene.spnet._fused_pass = kernel if fused else None
+        controls = torch.full((1, 3, scene.control_dim), 0.3, dtype=DTYPE, requires_grad=True)
+        x, loss = state, 0.0
+        for t in range(3):
+            x = scene.step(x, controls[:, t])
+            loss = loss + scene.loss(x, controls[:, t]).sum() + x.positions.sum()
+        (grad,) = torch.autograd.grad(loss, controls)
+        results.append((x.positions.detach(), grad))
+    scene.spnet._fused_pass = kernel
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-8, atol=1e-10)
+    assert results[1][1].abs().sum() > 0
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+@pytest.mark.parametrize("limit", [None, 1.0, 2.0])
+def test_viscosity_and_its_gradients_equal_the_reference(smooth: bool, limit: float | None) -> None:
+    """The fused viscosity (weights, velocity convolution, per-particle cap) against ``SPNet._viscosity``."""
+    fused, reference = _nets(smooth=smooth, viscosity_limit=limit)
+    generator = torch.Generator().manual_seed(7)
+    points = _compressed_block(generator)
+    velocities = torch.randn(points.shape, generator=generator, dtype=DTYPE)
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    results = []
+    for net in (fused, reference):
+        net.params.viscosity.data.fill_(120.0)  # the paper's largest λ_v: the cap binds for dense particles
+        flat = points.reshape(-1, 3).clone().requires_grad_()
+        v = velocities.reshape(-1, 3).clone().requires_grad_()
+        out = net._viscosity(flat, v, neighbors)
+        weight = torch.randn(out.shape, generator=torch.Generator().manual_seed(8), dtype=DTYPE)
+        grads = torch.autograd.grad((out * weight).sum(), (flat, v, net.params.viscosity))
+        results.append((out.detach(), grads))
+    (a, grads_a), (b, grads_b) = results
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
+    for name, ga, gb in zip(["points", "velocities", "viscosity"], grads_a, grads_b):
+        assert gb.abs().max() > 0, name
+        torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-11, msg=lambda m: f"{name}: {m}")
+
+
+def test_viscosity_cap_binds_for_some_particles_only() -> None:
+    """With λ_v = 120 and limits 1 and 2 the cap binds somewhere and not everywhere (both branches are checked)."""
+    fused, _ = _nets()
+    points = _compressed_block(torch.Generator().manual_seed(7))
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    _, distance = pair_geometry(points.reshape(-1, 3), neighbors, 1e-9)
+    weight_sum = pair_scatter(spiky(distance, fused.config.smoothing_radius), neighbors, 1.0)
+    alpha = fused.config.timestep * 120.0 / fused.rest_density * weight_sum
+    for limit in (1.0, 2.0):
+        assert (alpha > limit).any() and (alpha < limit).any()
+
+
+def test_viscosity_gradcheck() -> None:
+    fused, _ = _nets(smooth=True, viscosity_limit=2.0)
+    generator = torch.Generator().manual_seed(9)
+    points = _compressed_block(generator, batch=1)[:, :40]
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    flat = points.reshape(-1, 3).clone().requires_grad_()
+    velocities = torch.randn(flat.shape, generator=generator, dtype=DTYPE).requires_grad_()
+    viscosity = torch.tensor(120.0, dtype=DTYPE, requires_grad=True)
+    h = fused.config.smoothing_radius
+
+    def step(p, v, lam):
+        return fused_viscosity(p, v, neighbors, lam, smoothing_radius=h, distance_floor=1e-7 * h,
+                               timestep=fused.config.timestep, rest_density=fused.rest_density, viscosity_limit=2.0,
+                               smooth=True)
+
+    assert torch.autograd.gradcheck(step, (flat, velocities, viscosity), eps=1e-7, atol=1e-6)
