@@ -4,12 +4,16 @@
 Each copy has its own RNG (seeded ``seed + i``), variation, step counter and time limit; the physics of
 all copies runs in one call. Copies are independent: copy ``i`` equals a single env reset with
 ``seed + i`` and stepped with the same actions (tested to float64 round-off).
+
+:meth:`SPNetsVectorEnv.state_dict` / :meth:`~SPNetsVectorEnv.load_state_dict` save and restore everything
+that decides the env's future (the batched scene state, each copy's RNG, the last actions, the episode
+flags): a restored env steps and resets exactly as the saved one would have (a trainer's exact resume).
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -195,6 +199,64 @@ class SPNetsVectorEnv(VectorEnv):
         width, height = self.render_size
         return tuple(self.scene.render(self.state, i, width=width, height=height) for i in range(self.num_envs))
 
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that decides this env's future steps and resets, for :meth:`load_state_dict`.
+
+        Keys: ``"num_envs"``; ``"scene"`` (the scene's name); ``"state"``, the batched scene state as a mapping of
+        its fields (``positions (B, N, 3)`` [m], ``velocities (B, N, 3)`` [m/s], ``controlled (B, C)``,
+        ``translation (B, M, 3)`` [m], ``rotation (B, M, 4)``, ``step (B,)`` long, ``variation {key: (B,)}``);
+        ``"rngs"``, each copy's NumPy bit-generator state (what its next resets draw); ``"actions" (B, C)``,
+        the last actions in ``[-1, 1]`` (part of the state observation); ``"ended"`` and ``"unstable"``, ``(B,)``
+        bool tensors (next-step autoreset, copies that must be reset). Tensors are copies; the mapping holds only
+        tensors, numbers, strings, lists and dicts (``torch.load(..., weights_only=True)`` reads it back).
+
+        Raises:
+            gymnasium.error.ResetNeeded: the env has not been reset yet.
+        """
+        if self.state is None:
+            raise gym.error.ResetNeeded("state_dict() needs a reset env: call reset() first")
+        state = _with_step_tensor(self.state)
+        scene_state = {f.name: getattr(state, f.name) for f in fields(state)}
+        scene_state = {key: ({k: v.detach().clone() for k, v in value.items()} if key == "variation"
+                             else value.detach().clone()) for key, value in scene_state.items()}
+        return {"num_envs": self.num_envs, "scene": self.scene.name, "state": scene_state,
+                "rngs": [copy.deepcopy(rng.bit_generator.state) for rng in self._rngs],
+                "actions": self._actions.detach().clone(), "ended": torch.from_numpy(self._ended.copy()),
+                "unstable": torch.from_numpy(self._unstable.copy())}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Continue from a :meth:`state_dict` of an env of this scene, copy count and config.
+
+        Tensors are moved to this env's device. The env is unchanged if anything does not fit.
+
+        Raises:
+            ValueError: another scene or copy count, a scene state this scene cannot step
+                (:meth:`Scene.check_state`: particle count, object poses, dtype, variation), an unknown bit
+                generator, or actions / flags of the wrong shape.
+        """
+        if state.get("scene") != self.scene.name or state.get("num_envs") != self.num_envs:
+            raise ValueError(f"load_state_dict: the state is of {state.get('num_envs')!r} copies of scene "
+                             f"{state.get('scene')!r}; this env has {self.num_envs} copies of {self.scene.name!r}")
+        device = self.scene.device
+        values = dict(state["state"])
+        variation = {key: value.to(device) for key, value in values.pop("variation").items()}
+        scene_state = SceneState(**{key: value.to(device) for key, value in values.items()}, variation=variation)
+        self.scene.check_state(scene_state)
+        if scene_state.batch_size != self.num_envs:
+            raise ValueError(f"load_state_dict: the scene state has {scene_state.batch_size} copies, expected "
+                             f"{self.num_envs}")
+        rngs = [_generator(rng) for rng in state["rngs"]]
+        actions = state["actions"].to(device=device, dtype=self.scene.dtype)
+        ended, unstable = (state[key].cpu().numpy().astype(bool) for key in ("ended", "unstable"))
+        if (len(rngs) != self.num_envs or tuple(actions.shape) != tuple(self._actions.shape)
+                or ended.shape != (self.num_envs,) or unstable.shape != (self.num_envs,)):
+            raise ValueError(f"load_state_dict: expected {self.num_envs} RNGs, actions {tuple(self._actions.shape)} "
+                             f"and ({self.num_envs},) flags; got {len(rngs)}, {tuple(actions.shape)}, "
+                             f"{ended.shape} and {unstable.shape}")
+        self.state, self._rngs, self._actions = scene_state, rngs, actions.clone()
+        self._ended, self._unstable = ended.copy(), unstable.copy()
+
     # ---------------------------------------------------------------- helpers
     def _replace_rows(self, state: SceneState | None, rows: dict[int, SceneState]) -> SceneState:
         """``state`` with the copies in ``rows`` replaced (a per-copy ``step`` tensor in the result)."""
@@ -213,3 +275,14 @@ class SPNetsVectorEnv(VectorEnv):
 
 def _with_step_tensor(state: SceneState) -> SceneState:
     return replace(state, step=state.steps())
+
+
+def _generator(state: Mapping[str, Any]) -> np.random.Generator:
+    """A NumPy generator in the bit-generator ``state`` saved by :meth:`SPNetsVectorEnv.state_dict`."""
+    name = state.get("bit_generator") if isinstance(state, Mapping) else None
+    kind = getattr(np.random, name, None) if isinstance(name, str) else None
+    if not (isinstance(kind, type) and issubclass(kind, np.random.BitGenerator)):
+        raise ValueError(f"load_state_dict: not a NumPy bit-generator state: {state!r}")
+    bit_generator = kind()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)

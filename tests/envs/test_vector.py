@@ -193,3 +193,35 @@ def test_vector_env_steps_on_cuda() -> None:
     venv.reset(seed=0)
     obs, rewards, *_ = venv.step(np.zeros((2, 2), np.float32))
     assert venv.observation_space.contains(obs) and np.isfinite(rewards).all()
+
+
+def test_vector_state_dict_continues_exactly() -> None:
+    """A fresh env loaded with state_dict() mid-episode steps, autoresets and draws new episodes bit for bit as
+    the saved one (torch.save round trip with weights_only); another copy count is refused."""
+    import io
+
+    def make(num_envs: int = 2):
+        return _vector("SPNets/Pouring-v0", num_envs, obs_mode="state", max_episode_steps=3,
+                       config={"spacing": 0.02, "target_grams_max": 200.0})
+
+    rng = np.random.default_rng(0)
+    actions = [rng.uniform(-1, 1, (2, 1)).astype(np.float32) for _ in range(6)]
+    venv = make()
+    venv.reset(seed=3)
+    venv.step(actions[0])
+    venv.step(actions[1])
+    buffer = io.BytesIO()
+    torch.save(venv.unwrapped.state_dict(), buffer)
+    expected = [venv.step(a) for a in actions[2:]]  # crosses the time limit: a NEXT_STEP reset draws from the RNGs
+    restored = make()
+    buffer.seek(0)
+    restored.unwrapped.load_state_dict(torch.load(buffer, weights_only=True))
+    for a, (obs, rewards, terminated, truncated, _) in zip(actions[2:], expected):
+        got = restored.step(a)
+        np.testing.assert_array_equal(got[0], obs)
+        np.testing.assert_array_equal(got[1], rewards)
+        assert (got[2] == terminated).all() and (got[3] == truncated).all()
+    assert torch.equal(restored.unwrapped.state.positions, venv.unwrapped.state.positions)
+    np.testing.assert_array_equal(restored.reset()[0], venv.reset()[0])  # the RNGs went on alike
+    with pytest.raises(ValueError, match="copies"):
+        make(3).unwrapped.load_state_dict(venv.unwrapped.state_dict())
