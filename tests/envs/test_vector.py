@@ -225,3 +225,33 @@ def test_vector_state_dict_continues_exactly() -> None:
     np.testing.assert_array_equal(restored.reset()[0], venv.reset()[0])  # the RNGs went on alike
     with pytest.raises(ValueError, match="copies"):
         make(3).unwrapped.load_state_dict(venv.unwrapped.state_dict())
+
+
+def test_sb3_vec_env_state_dict_through_vec_monitor() -> None:
+    """vec_env_state_dict over VecMonitor(SB3VecEnv): a restored stack returns the last observations and goes on
+    with the same steps and episode returns; a wrapper with unknown state (VecNormalize) is refused by name."""
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from spnets_gym.envs.sb3 import load_vec_env_state_dict, make_sb3_vec_env, vec_env_state_dict
+
+    def make():
+        return VecMonitor(make_sb3_vec_env("SPNets/Plate-v0", num_envs=2, obs_mode="state", max_episode_steps=3))
+
+    actions = np.full((2, 2), 0.3, np.float32)
+    venv = make()
+    venv.seed(5)
+    venv.reset()
+    last, *_ = venv.step(actions)
+    state = vec_env_state_dict(venv)
+    expected = [venv.step(actions) for _ in range(3)]
+    restored = make()
+    np.testing.assert_array_equal(load_vec_env_state_dict(restored, state), last)
+    for obs, rewards, dones, infos in expected:
+        got = restored.step(actions)
+        np.testing.assert_array_equal(got[0], obs)
+        np.testing.assert_array_equal(got[1], rewards)
+        assert (got[2] == dones).all()
+        assert [i.get("episode", {}).get("r") for i in got[3]] == [i.get("episode", {}).get("r") for i in infos]
+    assert any("episode" in info for info in expected[-2][3])
+    with pytest.raises(ValueError, match="VecNormalize"):
+        vec_env_state_dict(VecNormalize(make()))
