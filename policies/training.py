@@ -8,7 +8,8 @@ and :func:`run_training` writes the run folder::
 
     config.yaml          the resolved config (with ``trainer: <algo>`` at the top)
     metrics.jsonl/.csv   one row per iteration (apg) or rollout (ppo, sac), plus eval/* rows
-    checkpoints/         latest.pt (apg) or model.zip + model.json (ppo, sac)
+    checkpoints/         latest.pt (apg: everything; ppo, sac: the env, random streams and counters beside
+                         SB3's model.zip and SAC's replay_buffer.pkl), for an exact --resume
     learning_curve.png   the training metric (and eval/mean_return) against iterations or steps
     <scene>_<set>.md/.json/.png/.mp4   the final evaluation (policies.evaluate: tables, plot, video)
     summary.json, log.txt
@@ -29,7 +30,7 @@ from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.apg import APGConfig, network_from_checkpoint, train_apg
 from spnets_gym.policies.base import Policy
 from spnets_gym.policies.control import EvaluationConfig
-from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, train_sb3
+from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, check_resume, train_sb3
 from spnets_gym.runs import RunConfig
 
 __all__ = ["RunConfig", "APGTrainConfig", "PPOTrainConfig", "SACTrainConfig", "ALGORITHMS", "train_config_class",
@@ -230,6 +231,8 @@ def run_training(algorithm: str, config: TrainConfig, out: str | Path, *, resume
     written = {"trainer": algorithm, **to_dict(config)}
     run = RunDir.open(out) if resume else RunDir.create(out)
     with run:
+        if resume and algorithm != "apg":  # a refused setting must not overwrite the run's config.yaml first
+            check_resume(run, config.env, config.algorithm)
         run.write_config(written)
         if algorithm == "apg":
             policy, rows = train_apg(config.env, config.algorithm, run, device=device, progress=progress)

@@ -241,7 +241,8 @@ def test_train_apg_writes_its_run_and_evaluate_run_reads_it(tmp_path: Path) -> N
              "--set", "algorithm.buffer_size=64"]),
 ])
 def test_train_sb3_writes_its_run(tmp_path: Path, algorithm: str, extra: list[str]) -> None:
-    """``train.py train ppo|sac`` (MlpPolicy on the state vector, 2 batched copies) writes metrics, model, curve, report."""
+    """``train.py train ppo|sac`` (MlpPolicy on the state vector, 2 batched copies) writes metrics, model, curve,
+    report; ``--resume`` with a changed ``num_envs`` exits 2 naming it and leaves ``config.yaml`` alone."""
     out = tmp_path / algorithm
     result = _train(algorithm, out, "--set", "algorithm.total_timesteps=16", "--set", "algorithm.num_envs=2",
                     "--set", "evaluation.video=false", *extra)
@@ -251,6 +252,10 @@ def test_train_sb3_writes_its_run(tmp_path: Path, algorithm: str, extra: list[st
         assert (out / name).is_file(), name
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows and rows[-1]["timesteps"] == 16 and json.loads(result.stdout.split("\nwrote")[0])["trainer"] == algorithm
+    config = (out / "config.yaml").read_text()
+    resumed = _train(algorithm, out, "--resume", "--set", "algorithm.num_envs=3")
+    assert resumed.returncode == 2 and "algorithm.num_envs is 3" in resumed.stderr, resumed.stderr
+    assert (out / "config.yaml").read_text() == config  # the refused setting was not written
 
 
 def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
