@@ -208,9 +208,10 @@ def main() -> None:
         args.box_duration, args.scene_duration = 0.5, 1.0
 
     import torch
+    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
-    torch.set_num_threads(1)
+    set_threads(1)
     dtype = getattr(torch, args.dtype)
     # Warm the JIT-compiled neighbour search and pair kernels so the first timed run is not charged for it.
     simulate("settling_block", resolution=1, iterations=1, timestep=1 / 60, duration=0.05, dtype=dtype)

@@ -8,8 +8,9 @@
 "env steps/s" counts every copy: a vector step with B copies is B env steps. Random actions, the
 default configs, float32, no gradients, after ``--warmup`` steps; ``time.perf_counter`` around
 ``step`` only (observations, rewards and infos included). Episodes that end are reset (not timed).
-``--paths fused reference`` measures every run twice, with the fused scene-SDF kernel (the default
-physics) and with the PyTorch reference (``physics.fused_collisions: false``), in the same process.
+``--paths fused reference`` measures every run twice, with the compiled kernels (the default physics: the
+fused scene SDF, solver passes and viscosity) and with the PyTorch reference
+(``physics.fused_collisions: false``, ``fused_solver: false``), in the same process.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: 
     """Env steps per second of the single env (``batch=None``) or of the vector env with ``batch`` copies."""
     import gymnasium as gym
 
-    config = {"physics": {"fused_collisions": fused}}
+    config = {"physics": {} if fused else {"fused_collisions": False, "fused_solver": False}}
     if batch is None:
         env, copies = gym.make(env_id, obs_mode=obs_mode, config=config), 1
     else:
@@ -51,6 +52,7 @@ def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: 
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
     from tqdm import tqdm
 
     import spnets_gym  # noqa: F401  (registers the ids)
@@ -67,7 +69,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "env_throughput.json")
     args = parser.parse_args()
     if args.threads is not None:
-        torch.set_num_threads(args.threads)
+        set_threads(args.threads)
     jobs = [(env_id, None) for env_id in args.ids] + [(env_id, b) for env_id in args.ids for b in args.batches]
     jobs = [(env_id, batch, path) for env_id, batch in jobs for path in args.paths]
     records = []

@@ -116,9 +116,10 @@ def main() -> None:
     args = parser.parse_args()
 
     import torch
+    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
-    torch.set_num_threads(1)
+    set_threads(1)
     grid = [(c, t) for c in args.cases for t in args.horizons]
     records = [measure(c, t, args.eps) for c, t in tqdm(grid, desc="horizons", unit="run")]
     lines = ["| case | T | ‖∂L/∂λ‖ | ‖∂L/∂v₀‖ | ∇L·u | central FD | rel. diff | checkpoint vs plain | s (plain / ckpt) |",

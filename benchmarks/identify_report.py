@@ -30,6 +30,7 @@ import torch
 
 from spnets_gym.config import load_yaml
 from spnets_gym.identify import IdentifyConfig, ObservationNoise, run_identify
+from spnets_gym.physics import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--velocity-noise", type=float, default=0.06, help="[m/s]")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
+    set_threads(1)
     base = load_yaml(IdentifyConfig, args.config)
     stages = _stage_configs(base, args)
     args.out.mkdir(parents=True, exist_ok=True)

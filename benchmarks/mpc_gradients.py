@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from spnets_gym.physics import set_threads
 from spnets_gym.scenes import make_scene
 
 SCENES = {"plate": {}, "pouring": {}, "catching": {}}
@@ -93,7 +94,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("results/mpc_gradients.json"))
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     variants = {"off": [False], "on": [True], "both": [False, True]}[args.smooth]
     rows, start = [], time.perf_counter()
     for scene_name in args.scenes:

@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
 
     from benchmarks.cases import mid_task_state
     from spnets_gym.policies.evaluate import paper_variations, stack_variations
@@ -42,7 +43,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "mpc_iterations.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     records = []
     print(f"{'scene':>9} {'B':>3} {'iterations':>10} {'s/step':>8} {'ratio to 1':>10}")
     for name in args.scenes:

@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
 
     from spnets_gym.config import from_dict, read_yaml
     from spnets_gym.perception import SolvePerception
@@ -40,7 +41,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "perception_blend.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     config = from_dict(PerceptionConfig, read_yaml(args.config))
     sequences = evaluation_sequences(config.sequences, progress=True)
     tracker = TrackerScenes(config.sequences)

@@ -29,6 +29,7 @@ def _median_ms(times: list[float]) -> float:
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
 
     from spnets_gym.perception import SolvePerception
     from spnets_gym.perception.data import SequenceConfig, make_sequence, tracker_scene
@@ -40,7 +41,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "perception_step.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     config = SequenceConfig(frames=args.frames)
     records = []
     print(f"{'source':>7} {'particles':>9} {'off ms':>8} {'on ms':>8} {'on/off':>7} {'on+bwd ms':>10} "

@@ -86,13 +86,14 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import torch
+    from spnets_gym.physics import set_threads
     from tqdm import tqdm
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=ROOT / "results")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="of the dam break runs")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    set_threads(1)
     dtype = getattr(torch, args.dtype)
     jobs = [("dam", (r, f, k)) for r in (1, 2) for f in FLUIDS for k in (3, 16)] + [("rest", run) for run in REST_RUNS]
     dams, rests = [], []

@@ -38,6 +38,7 @@ def _apply(raw: dict, assignment: str) -> None:
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
     from spnets_gym.config import to_dict
     from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -50,7 +51,7 @@ def main() -> None:
     parser.add_argument("--label", default="")
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "plate_scripted.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
 
     # Start from the full config (code defaults or the YAML), so that a nested override keeps its siblings.
     raw = to_dict(load_scene_config("plate", args.config))

@@ -25,6 +25,7 @@ from benchmarks.plate_scripted import _apply  # noqa: E402
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
 
     from spnets_gym.config import to_dict
     from spnets_gym.scenes import SCENES, load_scene_config, make_scene
@@ -40,7 +41,7 @@ def main() -> None:
     parser.add_argument("--label", default="")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
 
     raw = to_dict(load_scene_config(args.scene, args.config))
     for assignment in args.set:

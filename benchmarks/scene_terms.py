@@ -119,10 +119,11 @@ def main() -> None:
     args = parser.parse_args()
 
     import torch
+    from spnets_gym.physics import set_threads
 
     from spnets_gym.scenes import make_scene
 
-    torch.set_num_threads(1)
+    set_threads(1)
     records = []
     for name in args.scenes:
         scene = make_scene(name, ROOT / "configs" / "scenes" / f"{name}.yaml")

@@ -324,9 +324,10 @@ def main() -> None:
         args.duration, args.long_steps = 0.5, 200
 
     import torch
+    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
-    torch.set_num_threads(1)
+    set_threads(1)
     started = time.perf_counter()
     cases = [c for c in build_cases(args) if c[0] in args.sweeps]
     records = []

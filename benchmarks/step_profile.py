@@ -4,9 +4,10 @@
     python benchmarks/step_profile.py [--scenes plate pouring catching] [--batch 1] [--steps 20]
                                       [--horizon 10] [--threads 1] [--json PATH]
 
-For every scene at its default size (float32, scripted controls, after ``--advance`` steps so that the
-liquid touches the objects) and for both collision paths (``fused``: one Numba kernel for the scene SDF,
-:mod:`spnets_gym.physics.fused_sdf`; ``reference``: the PyTorch path, ``SDFCollision(fused=False)``):
+For every scene at its default size (float32, scripted controls, after ``MID_TASK_STEPS`` steps so that
+the liquid touches the objects) and for both physics paths (``fused``: the compiled kernels,
+:mod:`spnets_gym.physics.fused_sdf` for the scene SDF and :mod:`spnets_gym.physics.fused_pass` for the solver
+passes and the viscosity; ``reference``: the PyTorch path, ``physics.fused_collisions/fused_solver: false``):
 
 * ``ops/step``: ATen operations one step launches (no grad), counted with a dispatch mode;
 * ``top``: the three functions of the package whose code launches the most of them;
@@ -30,6 +31,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+
+
+#: The two physics paths: the compiled kernels (the default) and the PyTorch reference they are tested against.
+PATHS = {"reference": {"fused_collisions": False, "fused_solver": False}, "fused": {}}
 
 
 def _count_ops(step) -> tuple[int, list[tuple[str, int]]]:
@@ -64,9 +69,10 @@ def _median_ms(function, repeats: int) -> float:
 
 def main() -> None:
     import torch
+    from spnets_gym.physics import set_threads
 
     from benchmarks.cases import MID_TASK_STEPS, mid_task_state
-    from spnets_gym.scenes import load_scene_config, make_scene
+    from spnets_gym.scenes import make_scene
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=["plate", "pouring", "catching"], choices=sorted(MID_TASK_STEPS))
@@ -77,29 +83,25 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_profile.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     records = []
     print(f"{'scene':>9} {'N':>5} {'path':>9} {'ops/step':>8} {'ms/step':>8} {'MPC iter ms':>11}  top launchers")
     for name in args.scenes:
-        scene = make_scene(name, load_scene_config(name))
-        kernel = scene.spnet.collision.fused
-        state = mid_task_state(scene, args.batch)
-        control = scene.scripted_control(state)
-
-        def forward() -> None:
-            with torch.no_grad():
-                scene.step(state, control)
-
-        def mpc_iteration() -> None:
-            controls = torch.zeros(args.horizon, args.batch, scene.control_dim, requires_grad=True)
-            loss, _ = scene.horizon_loss(state, controls)
-            loss.sum().backward()
-
         ratios = {}
-        for path in ("reference", "fused"):
-            if path == "fused" and kernel is None:
-                continue
-            scene.spnet.collision.fused = kernel if path == "fused" else None
+        for path, physics in PATHS.items():
+            scene = make_scene(name, {"physics": physics})
+            state = mid_task_state(scene, args.batch)
+            control = scene.scripted_control(state)
+
+            def forward() -> None:
+                with torch.no_grad():
+                    scene.step(state, control)
+
+            def mpc_iteration() -> None:
+                controls = torch.zeros(args.horizon, args.batch, scene.control_dim, requires_grad=True)
+                loss, _ = scene.horizon_loss(state, controls)
+                loss.sum().backward()
+
             forward()  # warm-up (and the kernels' compilation)
             mpc_iteration()
             ops, top = _count_ops(forward)
@@ -113,12 +115,10 @@ def main() -> None:
             launchers = ", ".join(f"{k} {v}" for k, v in top)
             print(f"{name:>9} {record['particles']:>5} {path:>9} {ops:>8} {ms:8.2f} {mpc_ms:11.1f}  {launchers}",
                   flush=True)
-        scene.spnet.collision.fused = kernel
-        if len(ratios) == 2:
-            ref, fused = ratios["reference"], ratios["fused"]
-            print(f"{'':>9} {'':>5} {'ratio':>9} {ref['ops_per_step'] / fused['ops_per_step']:8.1f} "
-                  f"{ref['ms_per_step'] / fused['ms_per_step']:8.2f} "
-                  f"{ref['mpc_iteration_ms'] / fused['mpc_iteration_ms']:11.2f}", flush=True)
+        ref, fused = ratios["reference"], ratios["fused"]
+        print(f"{'':>9} {'':>5} {'ratio':>9} {ref['ops_per_step'] / fused['ops_per_step']:8.1f} "
+              f"{ref['ms_per_step'] / fused['ms_per_step']:8.2f} "
+              f"{ref['mpc_iteration_ms'] / fused['mpc_iteration_ms']:11.2f}", flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=2))
     print(f"wrote {args.json}")

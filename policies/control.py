@@ -19,6 +19,7 @@ import torch
 
 from spnets_gym.config import to_dict
 from spnets_gym.envs.spec import EnvSpec
+from spnets_gym.physics import set_threads
 from spnets_gym.policies.base import Policy, ScriptedPolicy, ZeroPolicy
 from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
 from spnets_gym.policies.mpc import MPCConfig, MPCPolicy
@@ -93,7 +94,7 @@ def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, dev
 
     evaluation = config.evaluation
     if evaluation.threads is not None:
-        torch.set_num_threads(evaluation.threads)
+        set_threads(evaluation.threads)
     task = config.env.task(device=device)
     scene = task.scene
     if "clockwise" in evaluation.sets and scene.name != "catching":

@@ -164,9 +164,10 @@ def evaluate_policy(policy: Policy, task: SceneTask, evaluation: EvaluationConfi
     from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
 
     import torch
+    from spnets_gym.physics import set_threads
 
     if evaluation.threads is not None:
-        torch.set_num_threads(evaluation.threads)
+        set_threads(evaluation.threads)
     scene = task.scene
     steps = evaluation.max_steps
     if evaluation.quick:
@@ -223,11 +224,12 @@ def run_training(algorithm: str, config: TrainConfig, out: str | Path, *, resume
     propagates after the trainer has saved its checkpoint (the command line exits with 130).
     """
     import torch
+    from spnets_gym.physics import set_threads
 
     from spnets_gym.runs import RunDir
 
     if config.run.threads is not None:
-        torch.set_num_threads(config.run.threads)
+        set_threads(config.run.threads)
     written = {"trainer": algorithm, **to_dict(config)}
     run = RunDir.open(out) if resume else RunDir.create(out)
     with run:

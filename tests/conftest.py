@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import numba
 import pytest
 import torch
+
+from spnets_gym.physics import set_threads
 
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    """Tests use tiny systems: one torch thread avoids thread start-up costs (restored afterwards)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    """Tests use tiny systems: one thread (torch's and the compiled kernels') avoids thread start-up costs
+    (restored afterwards)."""
+    threads = torch.get_num_threads(), numba.get_num_threads()
+    set_threads(1)
     yield
-    torch.set_num_threads(threads)
+    torch.set_num_threads(threads[0])
+    numba.set_num_threads(threads[1])

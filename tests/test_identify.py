@@ -30,6 +30,7 @@ from spnets_gym.identify import (
     projection_loss,
     soft_projection,
 )
+from spnets_gym.physics import set_threads
 from spnets_gym.scenes.ladle import LadleScene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +45,7 @@ def tiny(tmp_path_factory) -> IdentifyConfig:
 
 @pytest.fixture(scope="module")
 def scene(tiny) -> LadleScene:
-    torch.set_num_threads(1)
+    set_threads(1)
     fluid = replace(tiny.scene.fluid, viscosity=0.7 * TRUE_VISCOSITY)
     return LadleScene(replace(tiny.scene, fluid=fluid))
 

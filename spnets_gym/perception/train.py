@@ -41,6 +41,7 @@ from spnets_gym.perception.constraint import SolvePerception, SolvePerceptionCon
 from spnets_gym.perception.data import (Sequence, SequenceConfig, evaluation_sequences, tracker_scene,
                                         training_sequences)
 from spnets_gym.perception.track import chamfer_loss, iou_counts, model_labels, overlay, track
+from spnets_gym.physics import set_threads
 from spnets_gym.runs import RunConfig, RunDir, as_run_dir
 from spnets_gym.scenes.base import Scene, SceneState
 
@@ -330,7 +331,7 @@ def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progre
     from spnets_gym.render import write_video
 
     if config.run.threads is not None:
-        torch.set_num_threads(config.run.threads)
+        set_threads(config.run.threads)
     began = time.perf_counter()
     with as_run_dir(out, config=to_dict(config)) as run:
         torch.manual_seed(config.training.seed)

@@ -10,6 +10,7 @@ pair scatter/gather primitives); knows nothing of Gymnasium or Stable-Baselines3
   :class:`GridSDF` (sampled, from trimesh meshes, cached on disk).
 """
 
+from spnets_gym.physics._compiled import set_threads
 from spnets_gym.physics.convsdf import ConvSDF, SDFCollision
 from spnets_gym.physics.convsp import ConvSP
 from spnets_gym.physics.kernels import KERNELS, cohesion, constant, dspiky, get_kernel, spiky
@@ -34,6 +35,7 @@ from spnets_gym.physics.transforms import (
 )
 
 __all__ = [
+    "set_threads",
     "ConvSP",
     "ConvSDF",
     "SDFCollision",

@@ -21,7 +21,7 @@ def compiled_kernels(module: str) -> ModuleType | None:
         return None
 
 
-_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64}
+_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64, torch.bool: np.bool_}
 
 
 def host_array(tensor: Tensor) -> np.ndarray:
@@ -36,3 +36,20 @@ def host_tensor(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = Fals
     matters at the paper scenes' sizes); zero-filled with ``zero``."""
     allocate = np.zeros if zero else np.empty
     return torch.from_numpy(allocate(shape, dtype=_NUMPY_DTYPES[dtype]))
+
+
+def set_threads(count: int) -> None:
+    """Use ``count`` threads for the step: torch's intra-op pool and the compiled kernels' (Numba's) pool.
+
+    Numba's pool is capped at the threads it started with (``NUMBA_NUM_THREADS``, the core count by default).
+    Several jobs sharing a machine should each ask for fewer threads than cores: a parallel kernel whose
+    threads wait for a busy core runs several times slower than a serial one.
+    """
+    if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+        raise ValueError(f"threads must be an integer >= 1, got {count!r}")
+    torch.set_num_threads(count)
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - exercised only without numba
+        return
+    numba.set_num_threads(min(count, numba.config.NUMBA_NUM_THREADS))

@@ -16,8 +16,10 @@ measure-zero):
 * ``BOWL_RING``: ``params = (first_edge, edge_count, bowl_count, first_bowl)``; the bowls' centres ``(x, z)`` are
   rows ``first_bowl …`` of ``ring (K, 2)``.
 
-Every object also has a bounding sphere ``spheres[m] = (cx, cy, cz, radius)`` in its frame (radius
-``inf`` = none): outside it the SDF is at least the distance to the sphere, so the objects of a point are
+Every object also has a bounding sphere ``spheres[m] = (cx, cy, cz, radius, ring)`` in its frame (radius
+``inf`` = none; ``ring > 0``: every sphere of that radius whose centre lies on the horizontal circle of
+radius ``ring`` around ``c``, which holds each bowl of a ring, a far tighter bound than one sphere around
+them all): outside it the SDF is at least the distance to the sphere, so the objects of a point are
 evaluated nearest sphere first and the rest are skipped once their sphere is farther than the best value
 so far — the same minimum, object and gradient as evaluating all of them.
 
@@ -201,7 +203,7 @@ def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surf
 
 @numba.njit(cache=True, inline="always")
 def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-           bound, reach, values, index, grad_local):
+           bound, reach, values, index, grad_local, gradients, active):
     """Visit object ``m`` at every sample of batch element ``b`` that it may be nearest to, keeping the minimum.
 
     ``probes = 0``: the particles themselves (``s = 0``), skipped where the object's sphere is farther than the
@@ -215,6 +217,8 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
     samples = offsets.shape[0]
     for n in range(count):
         if probes == 0:
+            if active.shape[0] > 0 and not active[b, n]:  # left at +inf: passed through (see evaluate)
+                continue
             start = 0
             stop = 1
         else:
@@ -232,65 +236,68 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
             if probes == 1 or v < best or (v == best and m < index[b, n, s]):  # a tie goes to the first object
                 values[b, n, s] = v
                 index[b, n, s] = m
-                grad_local[b, n, s, 0] = gx
-                grad_local[b, n, s, 1] = gy
-                grad_local[b, n, s, 2] = gz
+                if gradients:
+                    grad_local[b, n, s, 0] = gx
+                    grad_local[b, n, s, 1] = gy
+                    grad_local[b, n, s, 2] = gz
 
 
 @numba.njit(cache=True, inline="always")
 def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-                ring, bound, reach, values, index, grad_local):
+                ring, bound, reach, values, index, grad_local, gradients, active):
     """:func:`_sweep` with ``kind`` made a compile-time constant (one specialised loop per kind)."""
     if kind == BOX:
         _sweep(BOX, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-               bound, reach, values, index, grad_local)
+               bound, reach, values, index, grad_local, gradients, active)
     elif kind == REVOLVED:
         _sweep(REVOLVED, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local)
+               ring, bound, reach, values, index, grad_local, gradients, active)
     else:
         _sweep(BOWL_RING, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local)
+               ring, bound, reach, values, index, grad_local, gradients, active)
 
 
 @numba.njit(cache=True, inline="always")
 def _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
-                  ring, reach, values, index, grad_world, grad_local):
+                  ring, reach, values, index, grad_world, grad_local, gradients, active):
     """:func:`evaluate` for batch element ``b``."""
     count = centres.shape[1]
     samples = offsets.shape[0]
     objects = kinds.shape[0]
     bound = np.empty((count, objects))
     for m in range(objects):
-        # the bounding sphere's centre in the world, t + R c, and every particle's distance to it
-        wx = translation[b, m, 0] + (matrix[b, m, 0, 0] * spheres[m, 0] + matrix[b, m, 0, 1] * spheres[m, 1]
-                                     + matrix[b, m, 0, 2] * spheres[m, 2])
-        wy = translation[b, m, 1] + (matrix[b, m, 1, 0] * spheres[m, 0] + matrix[b, m, 1, 1] * spheres[m, 1]
-                                     + matrix[b, m, 1, 2] * spheres[m, 2])
-        wz = translation[b, m, 2] + (matrix[b, m, 2, 0] * spheres[m, 0] + matrix[b, m, 2, 1] * spheres[m, 1]
-                                     + matrix[b, m, 2, 2] * spheres[m, 2])
+        # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
         for n in range(count):
-            dx = centres[b, n, 0] - wx
-            dy = centres[b, n, 1] - wy
-            dz = centres[b, n, 2] - wz
-            bound[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - spheres[m, 3]
+            rx = centres[b, n, 0] - translation[b, m, 0]
+            ry = centres[b, n, 1] - translation[b, m, 1]
+            rz = centres[b, n, 2] - translation[b, m, 2]
+            qx = rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0] - spheres[m, 0]
+            qy = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1] - spheres[m, 1]
+            qz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2] - spheres[m, 2]
+            across = math.sqrt(qx * qx + qz * qz) - spheres[m, 4]
+            bound[n, m] = math.sqrt(across * across + qy * qy) - spheres[m, 3]
     for n in range(count):
         for s in range(samples):
             values[b, n, s] = np.inf
             index[b, n, s] = 0
-            for c in range(3):
-                grad_local[b, n, s, c] = 0.0
+            if gradients:
+                for c in range(3):
+                    grad_local[b, n, s, c] = 0.0
     for probes in range(3 if samples > 1 else 1):
         for m in range(objects):
             _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
-                        edges, surface, ring, bound, reach, values, index, grad_local)
+                        edges, surface, ring, bound, reach, values, index, grad_local, gradients, active)
     for n in range(count):
         copied = values[b, n, 0] >= within
         for s in range(samples):
             if s > 0 and copied:
                 values[b, n, s] = values[b, n, 0]
                 index[b, n, s] = index[b, n, 0]
-                for c in range(3):
-                    grad_local[b, n, s, c] = grad_local[b, n, 0, c]
+                if gradients:
+                    for c in range(3):
+                        grad_local[b, n, s, c] = grad_local[b, n, 0, c]
+            if not gradients:
+                continue
             m = index[b, n, s]
             lx = grad_local[b, n, s, 0]
             ly = grad_local[b, n, s, 1]
@@ -309,9 +316,9 @@ def _reach(offsets):
     return reach
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def evaluate(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring,
-             values, index, grad_world, grad_local):
+             values, index, grad_world, grad_local, gradients, active):
     """Scene SDF at ``centres[b, n] + offsets[s]`` (see module docs); probes ``s > 0`` of a particle whose
     own value is ``>= within`` are not evaluated: they get the particle's value and gradients (so a
     finite difference over them is exactly 0, value and gradient).
@@ -319,25 +326,20 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
     Object by object (see :func:`_sweep`): first every particle, skipping objects whose bounding sphere is
     farther than the best value so far; then the probes, starting from the particle's nearest object and
     skipping every other object whose sphere is farther than ``best + |o_s|`` from the particle (a lower
-    bound of its SDF at the probe) — the same minimum and object as visiting all of them."""
-    reach = _reach(offsets)
-    for b in range(centres.shape[0]):
-        _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
-                      surface, ring, reach, values, index, grad_world, grad_local)
+    bound of its SDF at the probe) — the same minimum and object as visiting all of them.
 
+    ``active (B, N)`` bool (or empty: all) marks the particles to evaluate; the others get ``+inf`` (nearest
+    object 0, zero gradients), which every caller reads as "far from everything". With ``gradients`` false,
+    ``grad_world`` and ``grad_local`` are not written (no backward will need them;
+    they may be empty).
 
-@numba.njit(cache=True, parallel=True)
-def evaluate_parallel(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
-                      ring, values, index, grad_world, grad_local):
-    """:func:`evaluate` with the batch elements shared between threads (worth it from a few thousand particles)."""
+    The batch elements are shared between Numba's threads (``numba.set_num_threads``; measured: 2.0× at
+    B = 16 on 2 cores, no cost at B = 1). One compiled kernel, not a serial twin: it takes ~30 s to compile.
+    """
     reach = _reach(offsets)
     for b in numba.prange(centres.shape[0]):
         _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
-                      surface, ring, reach, values, index, grad_world, grad_local)
-
-
-#: Particles (batch × count) from which :func:`evaluate_parallel` is used for a batch of two or more.
-PARALLEL_MIN_PARTICLES = 2048
+                      surface, ring, reach, values, index, grad_world, grad_local, gradients, active)
 
 
 @numba.njit(cache=True)
@@ -365,19 +367,28 @@ def backward(grad_values, centres, offsets, within, values, translation, index, 
                         grad_matrix[b, m, i, j] += g * rel * grad_local[b, n, s, j]
 
 
+@numba.njit(cache=True, inline="always")
+def _central_difference(values, b, n, width, within):
+    """``(v₊ − v₋)/width`` along x, y, z from the probes of particle ``n``; 0 where they were not evaluated."""
+    if values[b, n, 0] >= within:
+        return 0.0, 0.0, 0.0
+    return ((values[b, n, 2] - values[b, n, 1]) / width, (values[b, n, 4] - values[b, n, 3]) / width,
+            (values[b, n, 6] - values[b, n, 5]) / width)
+
+
 @numba.njit(cache=True)
-def surface(values, centres, step, eps, margin, collide, distance, normal, positions):
+def surface(values, centres, step, eps, within, margin, collide, distance, normal, positions):
     """Distance and unit normal of every particle from its ``1 + 6`` samples (the particle, then −/+ ``step``
     along x, y, z), as :meth:`SDFCollision.distance_and_normal`: ``g_a = (v₊ − v₋)/(2·step)``,
     ``n = g / sqrt(max(|g|², eps²))``. With ``collide`` it writes the pushed-out positions
-    ``x + max(margin − v₀, 0)·n`` instead (``distance`` and ``normal`` are then scratch)."""
+    ``x + max(margin − v₀, 0)·n`` instead (``distance`` and ``normal`` are then scratch). Where ``v₀ >= within``
+    the probes repeat ``v₀`` (see :func:`evaluate`): their difference is 0, also for a particle not evaluated
+    (``v₀ = +inf``, whose ``inf − inf`` would be NaN)."""
     batch, count, _ = values.shape
     width = 2.0 * step
     for b in range(batch):
         for n in range(count):
-            gx = (values[b, n, 2] - values[b, n, 1]) / width
-            gy = (values[b, n, 4] - values[b, n, 3]) / width
-            gz = (values[b, n, 6] - values[b, n, 5]) / width
+            gx, gy, gz = _central_difference(values, b, n, width, within)
             square = gx * gx + gy * gy + gz * gz
             length = math.sqrt(square if square > eps * eps else eps * eps)
             nx = gx / length
@@ -411,9 +422,7 @@ def surface_backward(values, step, eps, within, margin, collide, grad_distance, 
     width = 2.0 * step
     for b in range(batch):
         for n in range(count):
-            gx = (values[b, n, 2] - values[b, n, 1]) / width
-            gy = (values[b, n, 4] - values[b, n, 3]) / width
-            gz = (values[b, n, 6] - values[b, n, 5]) / width
+            gx, gy, gz = _central_difference(values, b, n, width, within)
             square = gx * gx + gy * gy + gz * gz
             clamped = square <= eps * eps
             length = eps if clamped else math.sqrt(square)
@@ -462,3 +471,58 @@ def surface_backward(values, step, eps, within, margin, collide, grad_distance, 
             grad_values[b, n, 4] = ay
             grad_values[b, n, 5] = -az
             grad_values[b, n, 6] = az
+
+
+@numba.njit(cache=True)
+def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, threshold, active):
+    """Which particles the sweep from ``start`` to ``end (B, N, 3)`` [m] may bring within ``threshold`` [m] of an
+    object, into ``active (B, N)``.
+
+    ``values (B, N, 1)`` is the scene SDF at ``start`` with the objects at their start poses. Every object's
+    SDF is 1-Lipschitz in its own frame, and a point on the segment, seen from an object interpolated between
+    its poses (translation linear, rotation along the geodesic from ``matrix0`` to ``matrix1``, of angle θ),
+    moves in that frame by at most ``|end − start| + |t₁ − t₀| + θ·|start − t₀|``; so a particle whose start
+    value minus the largest such move exceeds ``threshold`` stays beyond it at every sub-step.
+    """
+    batch, count, _ = start.shape
+    objects = translation0.shape[1]
+    angle = np.empty(objects)
+    shift = np.empty(objects)
+    for b in range(batch):
+        for m in range(objects):
+            trace = 0.0
+            for i in range(3):
+                for j in range(3):
+                    trace += matrix1[b, m, i, j] * matrix0[b, m, i, j]  # trace(R₁ R₀ᵀ)
+            cosine = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
+            angle[m] = math.acos(cosine) * (1.0 + 1e-6) + 1e-9  # rounded outward: a bound, never below
+            dx = translation1[b, m, 0] - translation0[b, m, 0]
+            dy = translation1[b, m, 1] - translation0[b, m, 1]
+            dz = translation1[b, m, 2] - translation0[b, m, 2]
+            shift[m] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        for n in range(count):
+            tx = end[b, n, 0] - start[b, n, 0]
+            ty = end[b, n, 1] - start[b, n, 1]
+            tz = end[b, n, 2] - start[b, n, 2]
+            travel = math.sqrt(tx * tx + ty * ty + tz * tz)
+            motion = 0.0
+            for m in range(objects):
+                rx = start[b, n, 0] - translation0[b, m, 0]
+                ry = start[b, n, 1] - translation0[b, m, 1]
+                rz = start[b, n, 2] - translation0[b, m, 2]
+                move = shift[m] + angle[m] * math.sqrt(rx * rx + ry * ry + rz * rz)
+                if move > motion:
+                    motion = move
+            active[b, n] = values[b, n, 0] - travel - motion <= threshold
+
+
+@numba.njit(cache=True)
+def may_touch_after(distance, displacement, threshold, active):
+    """``active[i] = distance[i] − |displacement[i]| <= threshold``: whether a particle at scene-SDF value
+    ``distance (P,)`` [m] may come within ``threshold`` [m] of an object when it moves by ``displacement
+    (P, D)`` [m] (the SDF is 1-Lipschitz)."""
+    for i in range(distance.shape[0]):
+        total = 0.0
+        for c in range(displacement.shape[1]):
+            total += displacement[i, c] * displacement[i, c]
+        active[i] = distance[i] - math.sqrt(total) <= threshold

@@ -363,9 +363,19 @@ class SDFCollision(torch.nn.Module):
         """Central-difference SDF gradient ``(..., D)`` from the ``(..., 2D)`` probe values (−/+ per axis)."""
         return (probes[..., 1::2] - probes[..., 0::2]) / (2.0 * self.normal_step)
 
+    def may_touch(self, start: Tensor, end: Tensor, translation0: Tensor, rotation0: Tensor, translation1: Tensor,
+                  rotation1: Tensor, threshold: float) -> Tensor | None:
+        """``(B, N)`` bool: the particles that may come within ``threshold`` [m] of an object on their way from
+        ``start`` to ``end`` ``(B, N, D)`` [m] while the objects move from pose 0 to pose 1 (see
+        :meth:`FusedSceneSDF.may_touch`), for :meth:`forward`'s ``near``; ``None`` off the fused path."""
+        if not self._fusable(start):
+            return None
+        return self.fused.may_touch(start, end, translation0, rotation_matrix(rotation0, self.dim), translation1,
+                                    rotation_matrix(rotation1, self.dim), threshold)
+
     def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor, *, start: Tensor | None = None,
                 previous_translation: Tensor | None = None, previous_rotation: Tensor | None = None,
-                push: Tensor | None = None) -> Tensor:
+                push: Tensor | None = None, near: Tensor | None = None) -> Tensor:
         """Resolve particle-object penetrations (with friction when the layer has it and ``start`` is given).
 
         Args:
@@ -381,6 +391,9 @@ class SDFCollision(torch.nn.Module):
                 the last collision pass (SPNet's boundary pressure); friction adds it to ``R·n`` as
                 the contact's normal displacement (its length bounds the friction, its direction is
                 the contact normal). ``None`` = only the penetration ``R``.
+            near: ``(B, N)`` bool, optional: ``False`` marks particles the caller has proven to stay at least
+                ``margin`` from every object (e.g. with :meth:`may_touch`); the fused frictionless path passes
+                them through without evaluating them — what the push gives them anyway. Ignored elsewhere.
 
         Returns:
             ``(B, N, D)`` [m] corrected positions ``P + R·n`` (minus the friction correction).
@@ -389,7 +402,7 @@ class SDFCollision(torch.nn.Module):
             if self._fusable(locs):
                 _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
                 return self.fused.collide(locs, translation, rotation_matrix(rotation, self.dim), self.normal_step,
-                                          _NORMAL_EPS, self.margin)
+                                          _NORMAL_EPS, self.margin, near)
             distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
             return locs + self._penetration_from(distance) * normal
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))

@@ -58,11 +58,11 @@ class _Program:
             return float(first), float(revolved.starts.shape[0])
 
         def profile_sphere(revolved: RevolvedSDF, ring: float = 0.0) -> list[float]:
-            """A sphere on the axis holding the revolved profile (swept around a ring of radius ``ring``)."""
+            """A sphere on the axis holding the revolved profile, its centre swept around a ring of radius ``ring``."""
             r, y = revolved.starts.double().unbind(-1)
             middle = 0.5 * float(y.min() + y.max())
-            radius = float(torch.sqrt((r + ring) ** 2 + (y - middle) ** 2).max())
-            return [0.0, middle, 0.0, radius * (1 + 1e-9) + 1e-12]  # outward rounding: never cull the nearest
+            radius = float(torch.sqrt(r**2 + (y - middle) ** 2).max())
+            return [0.0, middle, 0.0, radius * (1 + 1e-9) + 1e-12, ring]  # outward rounding: never cull the nearest
 
         for sdf in sdfs:
             if isinstance(sdf, BoxSDF):
@@ -70,7 +70,7 @@ class _Program:
                 kinds.append(k.BOX)
                 params.append([*half, -1.0 if sdf.inside_out else 1.0])
                 # An inside-out box is solid all around: no bounding sphere.
-                spheres.append([0.0, 0.0, 0.0, math.inf if sdf.inside_out else math.hypot(*half) * (1 + 1e-9)])
+                spheres.append([0.0, 0.0, 0.0, math.inf if sdf.inside_out else math.hypot(*half) * (1 + 1e-9), 0.0])
             elif isinstance(sdf, RevolvedSDF):
                 kinds.append(k.REVOLVED)
                 params.append([*add_profile(sdf), 0.0, 0.0])
@@ -85,31 +85,58 @@ class _Program:
                 raise TypeError(f"no fused kernel for {type(sdf).__name__}")
         self.kinds = np.asarray(kinds, dtype=np.int64)
         self.params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
-        self.spheres = np.asarray(spheres, dtype=np.float64).reshape(-1, 4)
+        self.spheres = np.asarray(spheres, dtype=np.float64).reshape(-1, 5)
         self.starts = np.concatenate(starts) if starts else np.zeros((1, 2))
         self.edges = np.concatenate(edges) if edges else np.ones((1, 3))
         self.surface = np.concatenate(surface) if surface else np.zeros(1, dtype=bool)
         self.ring = np.concatenate(ring) if ring else np.zeros((1, 2))
 
 
+def _needs_grad(*tensors: Tensor) -> bool:
+    """Whether autograd will ask for a gradient of a result computed from ``tensors``."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+#: ``active`` of a kernel call that evaluates every particle.
+_EVERY_PARTICLE = np.zeros((0, 0), dtype=np.bool_)
+
+
 def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
-              program: _Program) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
-    """Run the kernel: the contiguous inputs, then values and nearest object ``(B, N, S)``, world and local gradients."""
+              program: _Program, gradients: bool = True,
+              active: Tensor | None = None) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
+    """Run the kernel: the contiguous inputs, then values and nearest object ``(B, N, S)``, world and local
+    gradients ``(B, N, S, 3)`` (empty without ``gradients``: a forward-only call neither writes nor keeps them).
+    Particles where ``active (B, N)`` is false are not evaluated (value ``+inf``)."""
     batch, count, _ = centres.shape
     samples = offsets.shape[0]
     dtype = centres.dtype
     values = host_tensor((batch, count, samples), dtype)
     index = host_tensor((batch, count, samples), torch.int64)
-    grad_world = host_tensor((batch, count, samples, 3), dtype)
-    grad_local = host_tensor((batch, count, samples, 3), dtype)
+    shape = (batch, count, samples, 3) if gradients else (0, 0, 0, 3)
+    grad_world = host_tensor(shape, dtype)
+    grad_local = host_tensor(shape, dtype)
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
-    kernels = _kernels()
-    parallel = batch > 1 and batch * count >= kernels.PARALLEL_MIN_PARTICLES
-    (kernels.evaluate_parallel if parallel else kernels.evaluate)(
+    _kernels().evaluate(
         arrays[0], arrays[1], within, arrays[2], arrays[3], program.kinds, program.params, program.spheres,
         program.starts, program.edges, program.surface, program.ring, values.numpy(), index.numpy(),
-        grad_world.numpy(), grad_local.numpy())
+        grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active))
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
+
+
+def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
+             step: float, eps: float, margin: float, collide: bool, gradients: bool, active: Tensor | None = None):
+    """:func:`_evaluate` and the surface kernel: the evaluation's results, then distance ``(B, N, 1)``, normal
+    ``(B, N, 3)`` and (with ``collide``; else the normal again) the pushed-out positions ``(B, N, 3)``."""
+    evaluation = _evaluate(centres, translation, matrix, offsets, within, program, gradients, active)
+    arrays, values = evaluation[0], evaluation[1]
+    batch, count, _ = centres.shape
+    dtype = centres.dtype
+    distance = host_tensor((batch, count, 1), dtype)
+    normal = host_tensor((batch, count, 3), dtype)
+    positions = host_tensor((batch, count, 3), dtype) if collide else normal
+    _kernels().surface(values.numpy(), arrays[0].numpy(), step, eps, within, margin, collide, distance.numpy(),
+                       normal.numpy(), positions.numpy())
+    return evaluation, distance, normal, positions
 
 
 def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float, objects: int,
@@ -157,15 +184,10 @@ class _Surface(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
-                program: _Program, step: float, eps: float, margin: float, collide: bool):
-        arrays, values, index, grad_world, grad_local = _evaluate(centres, translation, matrix, offsets, within, program)
-        batch, count, _ = centres.shape
-        dtype = centres.dtype
-        distance = host_tensor((batch, count, 1), dtype)
-        normal = host_tensor((batch, count, 3), dtype)
-        positions = host_tensor((batch, count, 3), dtype) if collide else normal
-        _kernels().surface(values.numpy(), arrays[0].numpy(), step, eps, margin, collide,
-                           distance.numpy(), normal.numpy(), positions.numpy())
+                program: _Program, step: float, eps: float, margin: float, collide: bool, active: Tensor | None):
+        evaluation, distance, normal, positions = _surface(centres, translation, matrix, offsets, within, program, step,
+                                                           eps, margin, collide, True, active)
+        arrays, values, index, grad_world, grad_local = evaluation
         ctx.save_for_backward(arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local)
         ctx.constants = (within, translation.shape[1], step, eps, margin, collide)
         nearest = index[..., 0]
@@ -194,7 +216,7 @@ class _Surface(torch.autograd.Function):
         _kernels().surface_backward(values.numpy(), step, eps, within, margin, collide, grad_distance.numpy(),
                                     grad_normal.numpy(), grad_positions.numpy(), grad_values.numpy(),
                                     grad_centres.numpy())
-        return (*_adjoint(grad_values, saved, within, objects, grad_centres), *([None] * 7))
+        return (*_adjoint(grad_values, saved, within, objects, grad_centres), *([None] * 8))
 
 
 class FusedSceneSDF:
@@ -243,8 +265,11 @@ class FusedSceneSDF:
         if offsets is None:
             offsets = torch.zeros(1, 3, dtype=dtype)
         cutoff = math.inf if within is None else float(within)
-        return _Evaluate.apply(centres, translation.to(dtype), matrix.to(dtype), offsets.to(dtype), cutoff,
-                               self._program(dtype))
+        translation, matrix, offsets = translation.to(dtype), matrix.to(dtype), offsets.to(dtype)
+        if _needs_grad(centres, translation, matrix):
+            return _Evaluate.apply(centres, translation, matrix, offsets, cutoff, self._program(dtype))
+        values, index = _evaluate(centres, translation, matrix, offsets, cutoff, self._program(dtype), False)[1:3]
+        return values, index
 
     def surface(self, centres: Tensor, translation: Tensor, matrix: Tensor, step: float, eps: float,
                 within: float | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -257,21 +282,67 @@ class FusedSceneSDF:
         Returns:
             distance ``(B, N, 1)`` [m], normal ``(B, N, 3)``, nearest object ``(B, N)`` (long, no gradient).
         """
-        dtype = centres.dtype
         cutoff = math.inf if within is None else float(within)
-        return _Surface.apply(centres, translation.to(dtype), matrix.to(dtype), self._probes(dtype, step), cutoff,
-                              self._program(dtype), float(step), float(eps), 0.0, False)
+        return self._surface_call(centres, translation, matrix, step, eps, cutoff, 0.0, False, None)
 
     def collide(self, centres: Tensor, translation: Tensor, matrix: Tensor, step: float, eps: float,
-                margin: float) -> Tensor:
+                margin: float, near: Tensor | None = None) -> Tensor:
         """Particles pushed out of the objects, ``x + max(margin − sdf(x), 0) · n(x)`` ``(B, N, 3)`` [m].
 
         ``n`` is :meth:`surface`'s normal (probes only where ``sdf < margin``). The same values and
-        gradients as composing the push from :meth:`surface`, in one kernel call.
+        gradients as composing the push from :meth:`surface`, in one kernel call. ``near (B, N)`` bool
+        (optional) may mark particles known to be at least ``margin`` from every object (e.g. by
+        :meth:`may_touch`) as false: they are not evaluated and pass through unchanged, which is exactly
+        what the push gives them (value and gradient).
         """
+        return self._surface_call(centres, translation, matrix, step, eps, float(margin), float(margin), True,
+                                  near)[0]
+
+    def may_touch(self, start: Tensor, end: Tensor, translation0: Tensor, matrix0: Tensor, translation1: Tensor,
+                     matrix1: Tensor, threshold: float) -> Tensor:
+        """Which particles may come within ``threshold`` [m] of an object on their way from ``start`` to ``end``.
+
+        Args:
+            start, end: ``(B, N, 3)`` [m] the particles' positions before and after the move.
+            translation0, matrix0: the objects' poses when the move starts, ``(B, M, 3)`` [m], ``(B, M, 3, 3)``.
+            translation1, matrix1: their poses at its end (in between: translation linear, rotation along the
+                geodesic, as :func:`~spnets_gym.physics.transforms.interpolate_rotation`).
+            threshold: [m].
+
+        Returns:
+            ``(B, N)`` bool, false only where a proven bound (``_sdf_kernels_numba.may_touch``: every SDF
+            here is 1-Lipschitz) keeps the particle beyond ``threshold`` all the way; no gradient.
+        """
+        dtype = start.dtype
+        with torch.no_grad():
+            values = self(start, translation0, matrix0)[0]
+        active = host_tensor(tuple(start.shape[:2]), torch.bool)
+        _kernels().may_touch(host_array(values), host_array(start), host_array(end), host_array(translation0.to(dtype)),
+                             host_array(matrix0.to(dtype)), host_array(translation1.to(dtype)),
+                             host_array(matrix1.to(dtype)), float(threshold), active.numpy())
+        return active
+
+    @staticmethod
+    def may_touch_after(distance: Tensor, displacement: Tensor, threshold: float) -> Tensor:
+        """``(P,)`` bool: whether particles at scene-SDF value ``distance (P,)`` [m] may come within ``threshold``
+        [m] of an object when they move by ``displacement (P, D)`` [m] with the objects at rest (the SDF is
+        1-Lipschitz); for :meth:`collide`'s ``near``. No gradient."""
+        active = host_tensor((distance.shape[0],), torch.bool)
+        _kernels().may_touch_after(host_array(distance), host_array(displacement), float(threshold), active.numpy())
+        return active
+
+    def _surface_call(self, centres: Tensor, translation: Tensor, matrix: Tensor, step: float, eps: float,
+                      within: float, margin: float, collide: bool, active: Tensor | None) -> tuple[Tensor, ...]:
+        """:class:`_Surface` through autograd where a gradient is wanted, else straight (no graph, no gradient
+        arrays): ``(positions, nearest)`` with ``collide``, else ``(distance, normal, nearest)``."""
         dtype = centres.dtype
-        return _Surface.apply(centres, translation.to(dtype), matrix.to(dtype), self._probes(dtype, step),
-                              float(margin), self._program(dtype), float(step), float(eps), float(margin), True)[0]
+        translation, matrix = translation.to(dtype), matrix.to(dtype)
+        arguments = (self._probes(dtype, step), within, self._program(dtype), float(step), float(eps), margin, collide)
+        if _needs_grad(centres, translation, matrix):
+            return _Surface.apply(centres, translation, matrix, *arguments, active)
+        evaluation, distance, normal, positions = _surface(centres, translation, matrix, *arguments, False, active)
+        nearest = evaluation[2][..., 0]
+        return (positions, nearest) if collide else (distance, normal, nearest)
 
     def _program(self, dtype: torch.dtype) -> _Program:
         program = self._programs.get(dtype)

@@ -104,6 +104,7 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 from spnets_gym.physics.convsdf import SDFCollision, check_friction
 from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.fused_pass import FusedSolverPass, fused_viscosity
+from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
@@ -130,6 +131,9 @@ __all__ = [
 ]
 
 WATER_DENSITY = 1000.0  # [kg/m³]
+#: [m] added to the collision margin when a bound decides that a particle cannot reach an object this step
+#: (covers float32 round-off of the sub-step positions, ~1e-6 m; a bound that is this loose skips nothing wrong).
+NEAR_SLACK = 1e-5
 
 
 def _soft_cap(squared_length: Tensor, limit: float) -> Tensor:
@@ -567,9 +571,14 @@ class SPNet(nn.Module):
         fraction = fraction.reshape(substeps, 1, 1, 1)
         t = previous_translation + fraction * (translation - previous_translation)
         r = rotation_matrix(interpolate_rotation(previous_rotation, rotation, fraction), self.config.dim)
+        near = {}
+        if not friction:  # particles that stay beyond the margin all the way are passed through unevaluated
+            mask = self.collision.may_touch(positions, predicted, previous_translation, previous_rotation, t[-1], r[-1],
+                                            self.config.collision_margin + NEAR_SLACK)
+            near = {} if mask is None else {"near": mask}
         current = positions
         for k in range(substeps):
-            current = self.collision(current + step, t[k], r[k], **friction)
+            current = self.collision(current + step, t[k], r[k], **friction, **near)
         return current
 
     def _friction_arguments(self, positions: Tensor, previous_translation: Tensor | None,
@@ -644,10 +653,16 @@ class SPNet(nn.Module):
                 correction = correction + self._extra_correction(flat.reshape(batch_size, count, dim), constraints,
                                                                  ConstraintContext(iteration, translation, rotation,
                                                                                    active)).reshape(-1, dim)
+            near = {}
+            if wall is not None and not friction and self.collision.fused is not None and FusedSceneSDF.accepts(flat):
+                # The walls' distance is exact at the pass's start: a particle whose correction is shorter than
+                # its distance minus the margin cannot be pushed (the SDF is 1-Lipschitz).
+                mask = FusedSceneSDF.may_touch_after(wall[0], correction, cfg.collision_margin + NEAR_SLACK)
+                near = {"near": mask.reshape(batch_size, count)}
             flat = flat + correction
             if self.collision is not None:
                 flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation, **friction,
-                                      **({} if push is None else {"push": push}))
+                                      **({} if push is None else {"push": push}), **near)
                 flat = flat.reshape(batch_size * count, dim)
         new_positions = flat.reshape(batch_size, count, dim)
         new_velocities = (new_positions - positions) / dt

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from spnets_gym.geometry import cup_profile
+from spnets_gym.physics import set_threads
 from spnets_gym.physics.convsdf import SDFCollision, scene_sdf
 from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.pbf import SPNet, SPNetConfig
 from spnets_gym.physics.sdf import BowlRingSDF, BoxSDF, RevolvedSDF, UnionSDF
-from spnets_gym.physics.transforms import normalize_quaternion, rotation_matrix
+from spnets_gym.physics.transforms import interpolate_rotation, normalize_quaternion, rotation_matrix
 from spnets_gym.scenes import load_scene_config, make_scene
 
 DTYPE = torch.float64
@@ -217,3 +218,75 @@ def test_float32_agrees_with_float64() -> None:
     assert narrow.dtype == torch.float32
     torch.testing.assert_close(narrow.double(), wide, rtol=0, atol=1e-6)
     assert math.isfinite(float(narrow.sum()))
+
+
+def test_threads_do_not_change_the_result() -> None:
+    """The kernel shares batch elements between threads: the same values with one thread and with two."""
+    numba = pytest.importorskip("numba")
+    gen = torch.Generator().manual_seed(7)
+    sdfs = objects()
+    x = points(4, 100, gen)
+    translation, rotation = poses(4, len(sdfs), gen)
+    kernel = FusedSceneSDF(sdfs)
+    results = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        set_threads(threads)
+        results.append(kernel.surface(x, translation, rotation_matrix(rotation, 3), 1e-3, 1e-6, within=0.02))
+    set_threads(1)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_set_threads_rejects_a_bad_count() -> None:
+    with pytest.raises(ValueError, match="threads"):
+        set_threads(0)
+
+
+def test_forward_only_calls_equal_the_differentiable_ones() -> None:
+    """Without a gradient to compute, the kernel skips autograd and the gradient arrays: the same values."""
+    gen = torch.Generator().manual_seed(8)
+    sdfs = objects()
+    kernel = FusedSceneSDF(sdfs)
+    x = points(2, 200, gen).requires_grad_()
+    translation, rotation = poses(2, len(sdfs), gen)
+    matrix = rotation_matrix(rotation, 3)
+    offsets = kernel._probes(DTYPE, 1e-3)
+    calls = {"values": lambda: kernel(x, translation, matrix, offsets, within=0.02),
+             "surface": lambda: kernel.surface(x, translation, matrix, 1e-3, 1e-6, within=0.02),
+             "collide": lambda: (kernel.collide(x, translation, matrix, 1e-3, 1e-6, 0.02),)}
+    for name, call in calls.items():
+        differentiable = call()
+        assert differentiable[0].requires_grad, name
+        with torch.no_grad():
+            forward_only = call()
+        assert not forward_only[0].requires_grad, name
+        for a, b in zip(differentiable, forward_only):
+            assert torch.equal(a.detach(), b), name
+
+
+def test_may_touch_is_a_proven_bound_and_skips_far_particles() -> None:
+    """A particle marked far stays beyond the threshold at every point of its move (brute force over 50
+    sub-steps of the interpolated poses); most particles of a wide cloud are far; the push ignores them."""
+    gen = torch.Generator().manual_seed(9)
+    sdfs = objects()
+    kernel = FusedSceneSDF(sdfs)
+    start = points(2, 400, gen)
+    end = start + 0.005 * torch.randn(start.shape, generator=gen, dtype=DTYPE)
+    t0, q0 = poses(2, len(sdfs), gen)
+    t1 = t0 + 0.002 * torch.randn(t0.shape, generator=gen, dtype=DTYPE)
+    q1 = normalize_quaternion(q0 + 0.01 * torch.randn(q0.shape, generator=gen, dtype=DTYPE))
+    threshold = 0.01
+    near = kernel.may_touch(start, end, t0, rotation_matrix(q0, 3), t1, rotation_matrix(q1, 3), threshold)
+    assert near.dtype == torch.bool and near.shape == (2, 400)
+    assert 0.3 < float((~near).float().mean()) < 0.95  # the bound is not vacuous, nor everything
+    fractions = torch.linspace(0, 1, 51, dtype=DTYPE)
+    closest = torch.full(near.shape, math.inf, dtype=DTYPE)
+    for f in fractions:
+        t = t0 + f * (t1 - t0)
+        q = interpolate_rotation(q0, q1, f)
+        closest = torch.minimum(closest, scene_sdf(start + f * (end - start), t, q, sdfs))
+    assert bool((closest[~near] > threshold).all())
+    assert bool((closest <= threshold)[near].any())  # and it keeps the ones that do come close
+    pushed = kernel.collide(end, t1, rotation_matrix(q1, 3), 1e-3, 1e-6, threshold)
+    skipping = kernel.collide(end, t1, rotation_matrix(q1, 3), 1e-3, 1e-6, threshold, near)
+    assert torch.equal(pushed, skipping)
