@@ -1,6 +1,6 @@
 """Compiled (Numba) kernels behind :mod:`spnets_gym.physics.fused_pass`: one PBF solver pass's position
-correction (pressure with the walls' boundary density and push, cohesion, relaxation, correction cap) and
-its exact adjoint. CPU only, no autograd here; the equations are :meth:`SPNet._position_correction`'s
+correction (pressure with the walls' boundary density and push, cohesion, surface tension, relaxation,
+correction cap) and its exact adjoint. CPU only, no autograd here; the equations are :meth:`SPNet._position_correction`'s
 (see :mod:`spnets_gym.physics.pbf`) and so are autograd's conventions at the kinks, mirrored below:
 
 * ``max(1 − d/h, 0)`` and ``clamp(s/h, 0, 1)`` pass the gradient at their bounds (``torch.clamp``);
@@ -19,12 +19,12 @@ import numba
 import numpy as np
 
 #: Indices into ``constants``.
-(H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SELF, COUNT_SCALE, RELAX, LIMIT, A_COH,
- B_COH) = range(13)
-CONSTANTS = 13
+(H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SURFACE_LAMBDA, SELF, COUNT_SCALE, RELAX,
+ LIMIT, A_COH, B_COH) = range(14)
+CONSTANTS = 14
 #: Indices into ``flags``.
-PRESSURE, COHESION, WALL, RELAXED, LIMITED, SMOOTH = range(6)
-FLAGS = 6
+PRESSURE, COHESION, WALL, RELAXED, LIMITED, SMOOTH, SURFACE = range(7)
+FLAGS = 7
 
 #: Onset width of the smooth pressure as a fraction of ρ₀ (as ``SPNet``'s ``_smooth_relu`` call).
 ONSET = 0.01
@@ -47,6 +47,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
     wall = flags[WALL] != 0
     relaxed = flags[RELAXED] != 0
     smooth = flags[SMOOTH] != 0
+    surface = flags[SURFACE] != 0
     delta = np.empty((pairs, dim))
     distance = np.empty(pairs)
     inverse = np.empty(pairs)
@@ -116,6 +117,30 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
             v = s * delta[p, c]
             raw[a, c] += v
             raw[b, c] -= v
+    # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
+    # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
+    normals = np.zeros((count, dim))
+    surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
+    if surface:
+        for p in range(pairs):
+            x = distance[p] / h
+            wc = ((constants[A_COH] * x + constants[B_COH]) * x * x - 1.0 if x < 1.0 else 0.0) * inverse[p]
+            for c in range(dim):
+                v = wc * delta[p, c]
+                normals[first[p], c] += v
+                normals[second[p], c] -= v
+        smoothing = np.zeros((count, dim))
+        for p in range(pairs):
+            if distance[p] < h:
+                a = first[p]
+                b = second[p]
+                for c in range(dim):
+                    smoothing[a, c] += normals[b, c]
+                    smoothing[b, c] += normals[a, c]
+        coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
+        for i in range(count):
+            for c in range(dim):
+                raw[i, c] += coefficient * (smoothing[i, c] - surface_count[i] * normals[i, c])
     if pressure and wall:
         push_c = 15.0 * rest / h
         for i in range(count):
@@ -150,7 +175,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
                 factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
             for c in range(dim):
                 out[i, c] *= factor[i]
-    return delta, distance, inverse, density_pairs, omega, sigma, scale, raw, divisor, factor, out
+    return delta, distance, inverse, density_pairs, omega, sigma, scale, normals, surface_count, raw, divisor, factor, out
 
 
 @numba.njit(cache=True)
@@ -163,8 +188,8 @@ def forward(points, first, second, wall_distance, wall_normal, constants, flags,
 def backward(grad_out, points, first, second, wall_distance, wall_normal, constants, flags,
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """Adjoint of :func:`forward`: writes ``grad_points (B·N, D)``, ``grad_wall_distance (B·N,)``,
-    ``grad_wall_normal (B·N, D)`` and ``grad_parameters (2,)`` = ∂/∂(λ_ω, λ_c)."""
-    (delta, distance, inverse, density_pairs, omega, sigma, scale, raw, divisor, factor,
+    ``grad_wall_normal (B·N, D)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
+    (delta, distance, inverse, density_pairs, omega, sigma, scale, normals, surface_count, raw, divisor, factor,
      out) = _forward(points, first, second, wall_distance, wall_normal, constants, flags)
     count, dim = points.shape
     pairs = first.shape[0]
@@ -179,6 +204,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
     wall = flags[WALL] != 0
     relaxed = flags[RELAXED] != 0
     smooth = flags[SMOOTH] != 0
+    surface = flags[SURFACE] != 0
     grad_raw = np.empty((count, dim))  # ∂L/∂(the correction before relaxation)
     grad_density_pairs = np.zeros(count)  # ∂L/∂(Σ_j W_ρ) through the smooth count
     for i in range(count):
@@ -225,6 +251,56 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
     grad_distance = np.zeros(pairs)
     grad_delta = np.empty((pairs, dim))
     grad_cohesion = 0.0
+    grad_surface = 0.0
+    if surface:
+        # raw += k (Σ_j I_ij n_j − c_i n_i), k = λ_s h τ, n_i = Σ_j w_ij (p_i − p_j) with w = W_c(d)/d
+        coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
+        grad_normals = np.zeros((count, dim))
+        for i in range(count):
+            along = 0.0
+            for c in range(dim):
+                along += grad_raw[i, c] * normals[i, c]
+                grad_normals[i, c] -= coefficient * surface_count[i] * grad_raw[i, c]
+            if smooth and relaxed and pressure:  # the smooth count is c = Σ_j W_ρ · scale
+                grad_density_pairs[i] -= coefficient * along * constants[COUNT_SCALE]
+        for p in range(pairs):
+            if distance[p] < h:
+                a = first[p]
+                b = second[p]
+                for c in range(dim):
+                    grad_normals[b, c] += coefficient * grad_raw[a, c]
+                    grad_normals[a, c] += coefficient * grad_raw[b, c]
+        smoothing_dot = 0.0  # Σ_i grad_raw_i · (Σ_j I_ij n_j − c_i n_i), for ∂/∂λ_s
+        for i in range(count):
+            for c in range(dim):
+                smoothing_dot -= grad_raw[i, c] * surface_count[i] * normals[i, c]
+        for p in range(pairs):
+            if distance[p] < h:
+                a = first[p]
+                b = second[p]
+                for c in range(dim):
+                    smoothing_dot += grad_raw[a, c] * normals[b, c] + grad_raw[b, c] * normals[a, c]
+        grad_surface = smoothing_dot * constants[TENSION]
+        for p in range(pairs):
+            a = first[p]
+            b = second[p]
+            x = distance[p] / h
+            if x < 1.0:
+                wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0
+                wc_slope = (3.0 * constants[A_COH] * x + 2.0 * constants[B_COH]) * x / h
+            else:
+                wc = 0.0
+                wc_slope = 0.0
+            grad_weight = 0.0
+            for c in range(dim):
+                g = grad_normals[a, c] - grad_normals[b, c]
+                grad_weight += g * delta[p, c]
+                grad_delta[p, c] = wc * inverse[p] * g
+            grad_distance[p] += grad_weight * (wc_slope * inverse[p] - wc * inverse[p] * inverse[p])
+    else:
+        for p in range(pairs):
+            for c in range(dim):
+                grad_delta[p, c] = 0.0
     for p in range(pairs):
         a = first[p]
         b = second[p]
@@ -233,7 +309,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
         for c in range(dim):
             g = grad_raw[a, c] - grad_raw[b, c]
             grad_scale += g * delta[p, c]
-            grad_delta[p, c] = scale[p] * g
+            grad_delta[p, c] += scale[p] * g
         inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
         if pressure:
             q = 1.0 - r / h
@@ -313,6 +389,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             grad_points[b, c] -= g
     grad_parameters[0] = grad_pressure
     grad_parameters[1] = grad_cohesion
+    grad_parameters[2] = grad_surface
 
 
 @numba.njit(cache=True)

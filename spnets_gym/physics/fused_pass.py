@@ -3,18 +3,19 @@ exact hand-written adjoint.
 
 :meth:`SPNet._position_correction <spnets_gym.physics.pbf.SPNet>` is the reference: pair geometry, the
 density (with the walls' boundary share), the pressure ω, the pair scale of pressure and cohesion, the
-antisymmetric scatter, the walls' mirrored push, the neighbour-count relaxation and the correction cap —
+antisymmetric scatter, the surface tension's normals and their smoothing, the walls' mirrored push, the
+neighbour-count relaxation and the correction cap —
 about 100 ATen operations a pass, which at the paper scenes' sizes (100–2,000 particles) cost more than
 the arithmetic. :class:`FusedSolverPass` computes the same correction in one Numba call and its
-gradients (w.r.t. the positions, the walls' distance and normal, λ_ω and λ_c) in another, tested equal to
+gradients (w.r.t. the positions, the walls' distance and normal, λ_ω, λ_c and λ_s) in another, tested equal to
 autograd through the reference in float64 (:mod:`tests.physics.test_fused_pass`).
 
 :func:`fused_viscosity` does the same for ``SPNet._viscosity`` (its pair weights, the convolution of the
 velocities and the per-particle cap; gradients w.r.t. positions, velocities and λ_v).
 
-Covered: pressure, cohesion, boundary density and push, relaxation, correction limit, viscosity with or
-without its cap, the smooth variants, any dimension. Not covered (the caller keeps the reference path): surface tension, the
-friction's separate wall-push output, non-CPU or non-float tensors, and double backward.
+Covered: pressure, cohesion, surface tension, boundary density and push, relaxation, correction limit,
+viscosity with or without its cap, the smooth variants, any dimension. Not covered (the caller keeps the
+reference path): the friction's separate wall-push output, non-CPU or non-float tensors, and double backward.
 """
 
 from __future__ import annotations
@@ -38,14 +39,15 @@ def _kernels():
 class _Pass(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
-                first: Tensor, second: Tensor, constants: np.ndarray, flags: np.ndarray) -> Tensor:
+                surface_tension: Tensor, first: Tensor, second: Tensor, constants: np.ndarray,
+                flags: np.ndarray) -> Tensor:
         arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
         out = host_tensor(tuple(points.shape), points.dtype)
         _kernels().forward(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags, out.numpy())
         ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.constants = constants
         ctx.flags = flags
-        ctx.parameter_dtypes = (pressure.dtype, cohesion.dtype)
+        ctx.parameter_dtypes = (pressure.dtype, cohesion.dtype, surface_tension.dtype)
         return out
 
     @staticmethod
@@ -55,18 +57,16 @@ class _Pass(torch.autograd.Function):
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
         grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
-        grad_parameters = np.zeros(2)
+        grad_parameters = np.zeros(3)
         _kernels().backward(host_array(grad_out), points.numpy(), first.numpy(), second.numpy(),
                             wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags, grad_points.numpy(),
                             grad_wall_distance.numpy(), grad_wall_normal.numpy(), grad_parameters)
         has_wall = bool(ctx.flags[_kernels().WALL])
-        pressure_dtype, cohesion_dtype = ctx.parameter_dtypes
+        parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
                 grad_wall_distance.reshape(wall_distance.shape) if has_wall else None,
                 grad_wall_normal if has_wall else None,
-                torch.tensor(grad_parameters[0], dtype=pressure_dtype),
-                torch.tensor(grad_parameters[1], dtype=cohesion_dtype),
-                None, None, None, None)
+                *parameters, None, None, None, None)
 
 
 class FusedSolverPass:
@@ -77,18 +77,19 @@ class FusedSolverPass:
         distance_floor: [m] distances are floored here (the reference's ``DISTANCE_FLOOR · h``).
         rest_density: ``ρ₀`` (kernel-weighted particle number, self included).
         stiffness: ``κ⁻¹``; ω = λ_ω κ⁻¹ max(ρ − ρ₀, 0).
-        tension: ``h · (Δt/Δt₀)² · K₀/K``, the factor of λ_c in the cohesion scale [m].
+        tension: ``h · (Δt/Δt₀)² · K₀/K``, the factor of λ_c and λ_s in their corrections [m].
         count_per_density: the smooth neighbour count per unit of ``Σ_j W_ρ``.
         rest_fraction: cohesion rest distance ``d₀`` as a fraction of ``h``.
         relaxation: ``r`` of the neighbour-count relaxation, or ``None`` (off).
         correction_limit: [m] cap of a pass's correction of a particle, or ``None`` (off).
-        pressure, cohesion: whether each term is computed.
+        pressure, cohesion, surface_tension: whether each term is computed.
         smooth: the C¹ variants of the switches.
     """
 
     def __init__(self, *, smoothing_radius: float, distance_floor: float, rest_density: float, stiffness: float,
                  tension: float, count_per_density: float, rest_fraction: float, relaxation: float | None,
-                 correction_limit: float | None, pressure: bool, cohesion: bool, smooth: bool) -> None:
+                 correction_limit: float | None, pressure: bool, cohesion: bool, surface_tension: bool,
+                 smooth: bool) -> None:
         k = _kernels()
         h = float(smoothing_radius)
         d0 = float(rest_fraction)
@@ -111,6 +112,7 @@ class FusedSolverPass:
         flags[k.RELAXED] = relaxation is not None
         flags[k.LIMITED] = correction_limit is not None
         flags[k.SMOOTH] = smooth
+        flags[k.SURFACE] = surface_tension
         self._flags = {False: flags, True: flags.copy()}
         self._flags[True][k.WALL] = 1
         self._no_wall = {}
@@ -126,7 +128,7 @@ class FusedSolverPass:
         return points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64)
 
     def __call__(self, points: Tensor, neighbors: NeighborList, wall: tuple[Tensor, Tensor] | None,
-                 pressure: Tensor, cohesion: Tensor) -> Tensor:
+                 pressure: Tensor, cohesion: Tensor, surface_tension: Tensor) -> Tensor:
         """The relaxed, limited correction ``(B·N, D)`` [m] of ``points (B·N, D)`` [m].
 
         Args:
@@ -134,18 +136,19 @@ class FusedSolverPass:
             neighbors: their pair list (radius ≥ h).
             wall: the distance ``(B·N,)`` [m] to the nearest object and its outward normal ``(B·N, D)``, or
                 ``None`` (no boundary density); used only with pressure.
-            pressure, cohesion: λ_ω and λ_c (0-d tensors, differentiable).
+            pressure, cohesion, surface_tension: λ_ω, λ_c and λ_s (0-d tensors, differentiable).
         """
         k = _kernels()
         constants = self._constants.copy()
         constants[k.PRESSURE_LAMBDA] = float(pressure.detach())
         constants[k.COHESION_LAMBDA] = float(cohesion.detach())
+        constants[k.SURFACE_LAMBDA] = float(surface_tension.detach())
         if wall is None:
             wall_distance, wall_normal = self._placeholders(points.dtype, points.shape[-1])
         else:
             wall_distance, wall_normal = wall
-        return _Pass.apply(points, wall_distance, wall_normal, pressure, cohesion, neighbors.first, neighbors.second,
-                           constants, self._flags[wall is not None])
+        return _Pass.apply(points, wall_distance, wall_normal, pressure, cohesion, surface_tension, neighbors.first,
+                           neighbors.second, constants, self._flags[wall is not None])
 
     def _placeholders(self, dtype: torch.dtype, dim: int) -> tuple[Tensor, Tensor]:
         """Unread wall arrays for a pass without walls."""

@@ -234,10 +234,10 @@ class SPNetConfig:
             it can (:mod:`spnets_gym.physics.fused_sdf`: CPU, 3-D, boxes and solids of revolution): the
             same values and gradients to round-off at a fraction of the cost. ``False`` = the PyTorch
             reference path.
-        fused_solver: compute each solver pass's pressure/cohesion correction (with the walls' density and
-            push, relaxation and cap), and the viscosity, each in one compiled kernel with an exact adjoint
-            where it can (:mod:`spnets_gym.physics.fused_pass`: CPU float tensors; the pass not with surface
-            tension or the friction's wall-push output); the same values and gradients to round-off.
+        fused_solver: compute each solver pass's correction (pressure with the walls' density and push,
+            cohesion, surface tension, relaxation and cap), and the viscosity, each in one compiled kernel with
+            an exact adjoint where it can (:mod:`spnets_gym.physics.fused_pass`: CPU float tensors; the pass
+            not with the friction's wall-push output); the same values and gradients to round-off.
             ``False`` = the PyTorch reference path.
     """
 
@@ -453,14 +453,15 @@ class SPNet(nn.Module):
                 active.add("boundary_density")  # the closed-form half-space share is the 3-D one
         self.active_terms: frozenset[str] = frozenset(active)
         self._fused_pass: FusedSolverPass | None = None
-        if config.fused_solver and FusedSolverPass.available() and "surface_tension" not in active:
+        if config.fused_solver and FusedSolverPass.available():
             h = config.smoothing_radius
             self._fused_pass = FusedSolverPass(
                 smoothing_radius=h, distance_floor=DISTANCE_FLOOR * h, rest_density=self.rest_density,
                 stiffness=self.stiffness, tension=h * self.tension_scale, count_per_density=self.count_per_density,
                 rest_fraction=config.rest_fraction, relaxation=config.relaxation,
                 correction_limit=None if config.correction_limit is None else config.correction_limit * h,
-                pressure="pressure" in active, cohesion="cohesion" in active, smooth=config.smooth)
+                pressure="pressure" in active, cohesion="cohesion" in active,
+                surface_tension="surface_tension" in active, smooth=config.smooth)
 
     # ------------------------------------------------------------------ public API
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
@@ -706,7 +707,8 @@ class SPNet(nn.Module):
         contributes (relaxed and limited like the rest; zero without a wall term).
         """
         if self._fused_pass is not None and not with_wall_push and FusedSolverPass.accepts(flat):
-            return self._fused_pass(flat, neighbors, wall, self.params.pressure, self.params.cohesion)
+            return self._fused_pass(flat, neighbors, wall, self.params.pressure, self.params.cohesion,
+                                    self.params.surface_tension)
         cfg = self.config
         h = cfg.smoothing_radius
         active = self.active_terms

@@ -23,9 +23,10 @@ ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
 
 
 def _nets(**overrides) -> tuple[SPNet, SPNet]:
-    """The same network with the fused pass and with the reference (identical parameters)."""
-    terms = overrides.pop("terms", PhysicsTerms(surface_tension=False))
-    params = dict(pressure=4.0, cohesion=0.15, surface_tension=0.0, viscosity=0.0)
+    """The same network with the fused pass and with the reference (identical parameters; surface tension
+    0.002, the block benchmark's)."""
+    terms = overrides.pop("terms", PhysicsTerms())
+    params = dict(pressure=4.0, cohesion=0.15, surface_tension=0.002, viscosity=0.0)
     nets = []
     for fused in (True, False):
         config = SPNetConfig(smoothing_radius=2 * SPACING, particle_spacing=SPACING, terms=terms,
@@ -70,13 +71,15 @@ def test_correction_and_gradients_equal_the_reference(overrides: dict, with_wall
     for net in (fused, reference):
         correction, flat, wall = _correction(net, points, with_wall)
         weight = torch.randn(correction.shape, generator=torch.Generator().manual_seed(1), dtype=DTYPE)
-        inputs = [flat, net.params.pressure, net.params.cohesion] + ([] if wall is None else list(wall))
+        inputs = [flat, net.params.pressure, net.params.cohesion, net.params.surface_tension]
+        inputs += [] if wall is None else list(wall)
         grads = torch.autograd.grad((correction * weight).sum(), inputs)
         results.append((correction.detach(), grads))
     (a, grads_a), (b, grads_b) = results
     assert b.abs().max() > 1e-4  # the pass moves particles
     torch.testing.assert_close(a, b, rtol=0, atol=1e-14)
-    for name, ga, gb in zip(["points", "pressure", "cohesion", "wall distance", "wall normal"], grads_a, grads_b):
+    names = ["points", "pressure", "cohesion", "surface tension", "wall distance", "wall normal"]
+    for name, ga, gb in zip(names, grads_a, grads_b):
         assert gb.abs().max() > 0, name
         torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-11, msg=lambda m: f"{name}: {m}")
 
@@ -91,7 +94,10 @@ def test_the_cases_straddle_the_correction_cap() -> None:
 
 
 @pytest.mark.parametrize("terms", [PhysicsTerms(cohesion=False, surface_tension=False),
-                                   PhysicsTerms(pressure=False, surface_tension=False)], ids=["no-cohesion", "no-pressure"])
+                                   PhysicsTerms(pressure=False, surface_tension=False),
+                                   PhysicsTerms(surface_tension=False),
+                                   PhysicsTerms(pressure=False, cohesion=False)],
+                         ids=["no-cohesion", "no-pressure", "no-surface-tension", "surface-tension-only"])
 def test_single_terms_equal_the_reference(terms: PhysicsTerms) -> None:
     fused, reference = _nets(terms=terms)
     points = _compressed_block(torch.Generator().manual_seed(2))
@@ -110,19 +116,17 @@ def test_gradcheck_of_the_pass() -> None:
     distance = (0.05 * torch.rand(flat.shape[0], generator=generator, dtype=DTYPE)).requires_grad_()
     normal = torch.nn.functional.normalize(torch.randn(flat.shape, generator=generator, dtype=DTYPE), dim=-1)
     normal.requires_grad_()
-    pressure = fused.params.pressure.detach().clone().requires_grad_()
-    cohesion = fused.params.cohesion.detach().clone().requires_grad_()
+    lambdas = [getattr(fused.params, name).detach().clone().requires_grad_()
+               for name in ("pressure", "cohesion", "surface_tension")]
 
-    def correction(p, d, n, lp, lc):
-        return fused._fused_pass(p, neighbors, (d, n), lp, lc)
+    def correction(p, d, n, lp, lc, ls):
+        return fused._fused_pass(p, neighbors, (d, n), lp, lc, ls)
 
-    assert torch.autograd.gradcheck(correction, (flat, distance, normal, pressure, cohesion), eps=1e-7, atol=1e-6)
+    assert torch.autograd.gradcheck(correction, (flat, distance, normal, *lambdas), eps=1e-7, atol=1e-6)
 
 
-def test_surface_tension_and_friction_keep_the_reference_path() -> None:
-    tension = SPNet(SPNetConfig(), FluidParams(surface_tension=0.001))
-    assert tension._fused_pass is None
-    assert SPNet(SPNetConfig())._fused_pass is not None
+def test_the_switch_and_the_dtypes_of_the_fused_path() -> None:
+    assert SPNet(SPNetConfig(), FluidParams(surface_tension=0.001))._fused_pass is not None
     assert SPNet(SPNetConfig(fused_solver=False))._fused_pass is None
     assert not FusedSolverPass.accepts(torch.zeros(2, 3, dtype=torch.int64))
 
