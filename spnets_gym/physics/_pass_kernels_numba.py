@@ -32,22 +32,65 @@ ONSET = 0.01
 MAX_ONE_WIDTH = 0.25
 
 
+@numba.njit(cache=True, inline="always")
+def _scalars(constants):
+    """``h``, the distance floor, ``ρ₀`` and the spiky kernels' normalisations ``15/(π h³)``, ``30/(π h⁴)``."""
+    h = constants[H]
+    return h, constants[FLOOR], constants[REST], 15.0 / (math.pi * h**3), 30.0 / (math.pi * h**4)
+
+
+@numba.njit(cache=True, inline="always")
+def _switches(flags):
+    """The terms that are on: pressure, cohesion, walls, relaxation, smooth variants, surface tension."""
+    return (flags[PRESSURE] != 0, flags[COHESION] != 0, flags[WALL] != 0, flags[RELAXED] != 0, flags[SMOOTH] != 0,
+            flags[SURFACE] != 0)
+
+
+@numba.njit(cache=True, inline="always")
+def _falloff(r, h):
+    """``(max(1 − r/h, 0), its slope)``: the spiky kernels' factor; the slope passes at the bound (``clamp``)."""
+    q = 1.0 - r / h
+    if q < 0.0:
+        return 0.0, 0.0
+    return q, -1.0 / h
+
+
+@numba.njit(cache=True, inline="always")
+def _cohesion(r, h, a, b):
+    """``(W_c(r), dW_c/dr)`` of ``kernels.cohesion`` (``a``, ``b`` its cubic's coefficients); 0 from ``h`` on."""
+    x = r / h
+    if x >= 1.0:
+        return 0.0, 0.0
+    return (a * x + b) * x * x - 1.0, (3.0 * a * x + 2.0 * b) * x / h
+
+
+@numba.njit(cache=True, inline="always")
+def _moment(s):
+    """``G(σ)``, ``G'(σ)`` and ``G''(σ)`` of the walls' boundary density (``pbf._boundary_moment``)."""
+    s2 = s * s
+    return (s * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + s * (1.0 / 6.0 - s / 20.0))),
+            1.0 / 12.0 + s2 * (-0.5 + s * (2.0 / 3.0 - s / 4.0)),
+            -s + 2.0 * s2 - s2 * s)
+
+
+@numba.njit(cache=True, inline="always")
+def _onset(excess, width, smooth):
+    """``(max(x, 0), slope)`` or, with ``smooth``, ``pbf._smooth_relu``'s C¹ version of width ``width``."""
+    if not smooth:
+        return (excess, 1.0) if excess > 0.0 else (0.0, 0.0)
+    if excess > width:
+        return excess - 0.5 * width, 1.0
+    inside = 0.0 if excess < 0.0 else excess
+    return inside * inside / (2.0 * width), inside / width
+
+
 @numba.njit(cache=True)
 def _forward(points, first, second, wall_distance, wall_normal, constants, flags):
     """Every intermediate of the pass; see the module docs. Returns a tuple of arrays."""
     count, dim = points.shape
     pairs = first.shape[0]
-    h = constants[H]
-    floor = constants[FLOOR]
-    rest = constants[REST]
-    spiky_c = 15.0 / (math.pi * h**3)
-    dspiky_c = 30.0 / (math.pi * h**4)
-    pressure = flags[PRESSURE] != 0
-    cohesion = flags[COHESION] != 0
-    wall = flags[WALL] != 0
-    relaxed = flags[RELAXED] != 0
-    smooth = flags[SMOOTH] != 0
-    surface = flags[SURFACE] != 0
+    h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
+    pressure, cohesion, wall, relaxed, smooth, surface = _switches(flags)
     delta = np.empty((pairs, dim))
     distance = np.empty(pairs)
     inverse = np.empty(pairs)
@@ -64,9 +107,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
         r = math.sqrt(total if total > floor * floor else floor * floor)
         distance[p] = r
         inverse[p] = 1.0 / r if r > floor else 0.0
-        q = 1.0 - r / h
-        if q < 0.0:
-            q = 0.0
+        q = _falloff(r, h)[0]
         w = spiky_c * q * q
         density_pairs[a] += w
         density_pairs[b] += w
@@ -74,28 +115,19 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
             hard_count[a] += 1.0
             hard_count[b] += 1.0
     omega = np.zeros(count)
+    onset = np.zeros(count)
+    onset_slope = np.zeros(count)
     sigma = np.zeros(count)
     if pressure:
-        onset_width = ONSET * rest
         for i in range(count):
             rho = density_pairs[i] + constants[SELF]
             if wall:
                 s = wall_distance[i] / h
                 s = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
                 sigma[i] = s
-                s2 = s * s
-                moment = s * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + s * (1.0 / 6.0 - s / 20.0)))
-                rho += rest * 0.5 * (1.0 - 30.0 * moment)
-            excess = rho - rest
-            if smooth:
-                if excess > onset_width:
-                    onset = excess - 0.5 * onset_width
-                else:
-                    inside = 0.0 if excess < 0.0 else excess
-                    onset = inside * inside / (2.0 * onset_width)
-            else:
-                onset = excess if excess > 0.0 else 0.0
-            omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset
+                rho += rest * 0.5 * (1.0 - 30.0 * _moment(s)[0])
+            onset[i], onset_slope[i] = _onset(rho - rest, ONSET * rest, smooth)
+            omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset[i]
     scale = np.zeros(pairs)
     raw = np.zeros((count, dim))
     for p in range(pairs):
@@ -104,13 +136,9 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
         r = distance[p]
         s = 0.0
         if pressure:
-            q = 1.0 - r / h
-            if q < 0.0:
-                q = 0.0
-            s += (omega[a] + omega[b]) * (dspiky_c * q) * inverse[p]
+            s += (omega[a] + omega[b]) * (dspiky_c * _falloff(r, h)[0]) * inverse[p]
         if cohesion:
-            x = r / h
-            wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0 if x < 1.0 else 0.0
+            wc = _cohesion(r, h, constants[A_COH], constants[B_COH])[0]
             s -= (constants[COHESION_LAMBDA] * constants[TENSION]) * (wc * inverse[p])
         scale[p] = s
         for c in range(dim):
@@ -123,8 +151,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
     surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
     if surface:
         for p in range(pairs):
-            x = distance[p] / h
-            wc = ((constants[A_COH] * x + constants[B_COH]) * x * x - 1.0 if x < 1.0 else 0.0) * inverse[p]
+            wc = _cohesion(distance[p], h, constants[A_COH], constants[B_COH])[0] * inverse[p]
             for c in range(dim):
                 v = wc * delta[p, c]
                 normals[first[p], c] += v
@@ -144,9 +171,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
     if pressure and wall:
         push_c = 15.0 * rest / h
         for i in range(count):
-            s = sigma[i]
-            slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
-            k = 2.0 * omega[i] * push_c * slope
+            k = 2.0 * omega[i] * push_c * _moment(sigma[i])[1]
             for c in range(dim):
                 raw[i, c] += k * wall_normal[i, c]
     divisor = np.ones(count)
@@ -175,7 +200,8 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
                 factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
             for c in range(dim):
                 out[i, c] *= factor[i]
-    return delta, distance, inverse, density_pairs, omega, sigma, scale, normals, surface_count, raw, divisor, factor, out
+    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
+            raw, divisor, factor, out)
 
 
 @numba.njit(cache=True)
@@ -189,22 +215,13 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """Adjoint of :func:`forward`: writes ``grad_points (B·N, D)``, ``grad_wall_distance (B·N,)``,
     ``grad_wall_normal (B·N, D)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
-    (delta, distance, inverse, density_pairs, omega, sigma, scale, normals, surface_count, raw, divisor, factor,
-     out) = _forward(points, first, second, wall_distance, wall_normal, constants, flags)
+    (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
+     divisor, factor, out) = _forward(points, first, second, wall_distance, wall_normal, constants, flags)
     count, dim = points.shape
     pairs = first.shape[0]
-    h = constants[H]
-    floor = constants[FLOOR]
-    rest = constants[REST]
+    h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
     limit = constants[LIMIT]
-    spiky_c = 15.0 / (math.pi * h**3)
-    dspiky_c = 30.0 / (math.pi * h**4)
-    pressure = flags[PRESSURE] != 0
-    cohesion = flags[COHESION] != 0
-    wall = flags[WALL] != 0
-    relaxed = flags[RELAXED] != 0
-    smooth = flags[SMOOTH] != 0
-    surface = flags[SURFACE] != 0
+    pressure, cohesion, wall, relaxed, smooth, surface = _switches(flags)
     grad_raw = np.empty((count, dim))  # ∂L/∂(the correction before relaxation)
     grad_density_pairs = np.zeros(count)  # ∂L/∂(Σ_j W_ρ) through the smooth count
     for i in range(count):
@@ -239,9 +256,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
     if pressure and wall:
         push_c = 15.0 * rest / h
         for i in range(count):
-            s = sigma[i]
-            slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
-            curvature = -s + 2.0 * s * s - s * s * s
+            _, slope, curvature = _moment(sigma[i])
             along = 0.0
             for c in range(dim):
                 along += wall_normal[i, c] * grad_raw[i, c]
@@ -284,13 +299,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
         for p in range(pairs):
             a = first[p]
             b = second[p]
-            x = distance[p] / h
-            if x < 1.0:
-                wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0
-                wc_slope = (3.0 * constants[A_COH] * x + 2.0 * constants[B_COH]) * x / h
-            else:
-                wc = 0.0
-                wc_slope = 0.0
+            wc, wc_slope = _cohesion(distance[p], h, constants[A_COH], constants[B_COH])
             grad_weight = 0.0
             for c in range(dim):
                 g = grad_normals[a, c] - grad_normals[b, c]
@@ -312,56 +321,25 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             grad_delta[p, c] += scale[p] * g
         inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
         if pressure:
-            q = 1.0 - r / h
-            falloff_slope = -1.0 / h
-            if q < 0.0:
-                q = 0.0
-                falloff_slope = 0.0
+            q, falloff_slope = _falloff(r, h)
             w = dspiky_c * q
             grad_omega[a] += grad_scale * w * inverse[p]
             grad_omega[b] += grad_scale * w * inverse[p]
             pair_omega = omega[a] + omega[b]
             grad_distance[p] += grad_scale * pair_omega * (dspiky_c * falloff_slope * inverse[p] + w * inverse_slope)
         if cohesion:
-            x = r / h
-            if x < 1.0:
-                wc = (constants[A_COH] * x + constants[B_COH]) * x * x - 1.0
-                wc_slope = (3.0 * constants[A_COH] * x + 2.0 * constants[B_COH]) * x / h
-            else:
-                wc = 0.0
-                wc_slope = 0.0
+            wc, wc_slope = _cohesion(r, h, constants[A_COH], constants[B_COH])
             grad_cohesion -= grad_scale * constants[TENSION] * wc * inverse[p]
             grad_distance[p] -= (grad_scale * constants[COHESION_LAMBDA] * constants[TENSION]
                                  * (wc_slope * inverse[p] + wc * inverse_slope))
     grad_pressure = 0.0
     if pressure:
-        onset_width = ONSET * rest
         for i in range(count):
-            rho = density_pairs[i] + constants[SELF]
-            if wall:
-                s = sigma[i]
-                s2 = s * s
-                moment = s * (1.0 / 12.0 + s2 * (-1.0 / 6.0 + s * (1.0 / 6.0 - s / 20.0)))
-                rho += rest * 0.5 * (1.0 - 30.0 * moment)
-            excess = rho - rest
-            if smooth:
-                if excess > onset_width:
-                    onset = excess - 0.5 * onset_width
-                    onset_slope = 1.0
-                else:
-                    inside = 0.0 if excess < 0.0 else excess
-                    onset = inside * inside / (2.0 * onset_width)
-                    onset_slope = inside / onset_width
-            else:
-                onset = excess if excess > 0.0 else 0.0
-                onset_slope = 1.0 if excess > 0.0 else 0.0
-            grad_pressure += grad_omega[i] * constants[STIFFNESS] * onset
-            grad_rho = grad_omega[i] * (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset_slope
+            grad_pressure += grad_omega[i] * constants[STIFFNESS] * onset[i]
+            grad_rho = grad_omega[i] * (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset_slope[i]
             grad_density_pairs[i] += grad_rho
             if wall:
-                s = sigma[i]
-                slope = 1.0 / 12.0 + s * s * (-0.5 + s * (2.0 / 3.0 - s / 4.0))
-                grad_sigma[i] -= grad_rho * 15.0 * rest * slope
+                grad_sigma[i] -= grad_rho * 15.0 * rest * _moment(sigma[i])[1]
     for i in range(count):
         grad_wall_distance[i] = 0.0
         if wall:
@@ -369,12 +347,8 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             if 0.0 <= s <= 1.0:
                 grad_wall_distance[i] = grad_sigma[i] / h
     for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = distance[p]
-        q = 1.0 - r / h
-        if q >= 0.0:
-            grad_distance[p] += (grad_density_pairs[a] + grad_density_pairs[b]) * spiky_c * 2.0 * q * (-1.0 / h)
+        q, falloff_slope = _falloff(distance[p], h)
+        grad_distance[p] += (grad_density_pairs[first[p]] + grad_density_pairs[second[p]]) * spiky_c * 2.0 * q * falloff_slope
     for i in range(count):
         for c in range(dim):
             grad_points[i, c] = 0.0
@@ -411,9 +385,7 @@ def _viscosity_forward(points, velocities, first, second, h, floor, scale, limit
             total += d * d
         r = math.sqrt(total if total > floor * floor else floor * floor)
         distance[p] = r
-        q = 1.0 - r / h
-        if q < 0.0:
-            q = 0.0
+        q = _falloff(r, h)[0]
         w = spiky_c * q * q
         weight[p] = w
         weight_sum[a] += w
@@ -505,10 +477,10 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
             grad_velocities[a, c] += w * scaled[b, c]
             grad_weight += scaled[a, c] * velocities[b, c] + scaled[b, c] * velocities[a, c]
         r = distance[p]
-        q = 1.0 - r / h
-        if q < 0.0 or r <= floor:
+        q, falloff_slope = _falloff(r, h)
+        if r <= floor:
             continue
-        radial = grad_weight * spiky_c * 2.0 * q * (-1.0 / h) / r
+        radial = grad_weight * spiky_c * 2.0 * q * falloff_slope / r
         for c in range(dim):
             g = radial * (points[a, c] - points[b, c])
             grad_points[a, c] += g

@@ -376,6 +376,16 @@ def _central_difference(values, b, n, width, within):
             (values[b, n, 6] - values[b, n, 5]) / width)
 
 
+@numba.njit(cache=True, inline="always")
+def _unit_normal(values, b, n, width, within, eps):
+    """``(nx, ny, nz, length, clamped)``: the central difference ``g`` over ``length = sqrt(max(|g|², eps²))``
+    (``normalize_guarded``), and whether the clamp acted (``|g|² <= eps²``: no gradient through it)."""
+    gx, gy, gz = _central_difference(values, b, n, width, within)
+    square = gx * gx + gy * gy + gz * gz
+    length = math.sqrt(square if square > eps * eps else eps * eps)
+    return gx / length, gy / length, gz / length, length, square <= eps * eps
+
+
 @numba.njit(cache=True)
 def surface(values, centres, step, eps, within, margin, collide, distance, normal, positions):
     """Distance and unit normal of every particle from its ``1 + 6`` samples (the particle, then −/+ ``step``
@@ -388,12 +398,7 @@ def surface(values, centres, step, eps, within, margin, collide, distance, norma
     width = 2.0 * step
     for b in range(batch):
         for n in range(count):
-            gx, gy, gz = _central_difference(values, b, n, width, within)
-            square = gx * gx + gy * gy + gz * gz
-            length = math.sqrt(square if square > eps * eps else eps * eps)
-            nx = gx / length
-            ny = gy / length
-            nz = gz / length
+            nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
             v = values[b, n, 0]
             if collide:
                 depth = margin - v
@@ -422,13 +427,7 @@ def surface_backward(values, step, eps, within, margin, collide, grad_distance, 
     width = 2.0 * step
     for b in range(batch):
         for n in range(count):
-            gx, gy, gz = _central_difference(values, b, n, width, within)
-            square = gx * gx + gy * gy + gz * gz
-            clamped = square <= eps * eps
-            length = eps if clamped else math.sqrt(square)
-            nx = gx / length
-            ny = gy / length
-            nz = gz / length
+            nx, ny, nz, length, clamped = _unit_normal(values, b, n, width, within, eps)
             if collide:
                 px = grad_positions[b, n, 0]
                 py = grad_positions[b, n, 1]

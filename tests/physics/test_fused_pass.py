@@ -18,8 +18,6 @@ from spnets_gym.scenes import load_scene_config, make_scene
 DTYPE = torch.float64
 SPACING = 0.05
 BOX = BoxSDF([0.3, 0.3, 0.3], inside_out=True)
-#: Steps of the scripted controller before the checked rollout, per scene.
-ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
 
 
 def _nets(**overrides) -> tuple[SPNet, SPNet]:
@@ -132,29 +130,16 @@ def test_the_switch_and_the_dtypes_of_the_fused_path() -> None:
 
 
 @pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
-def test_scene_rollout_and_its_gradient_equal_the_reference(name: str) -> None:
+def test_scene_rollout_and_its_gradient_equal_the_reference(name: str, compare_paths) -> None:
     """Three steps of a paper scene and d(loss)/d(controls), the fused pass against the reference."""
     scene = make_scene(name, load_scene_config(name), dtype=DTYPE)
     kernel = scene.spnet._fused_pass
     assert kernel is not None
-    state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        for _ in range(ADVANCE[name]):  # until liquid touches the controlled object
-            state = scene.step(state, scene.scripted_control(state))
-    results = []
-    for fused in (True, False):
+
+    def switch(fused: bool) -> None:
         scene.spnet._fused_pass = kernel if fused else None
-        controls = torch.full((1, 3, scene.control_dim), 0.3, dtype=DTYPE, requires_grad=True)
-        x, loss = state, 0.0
-        for t in range(3):
-            x = scene.step(x, controls[:, t])
-            loss = loss + scene.loss(x, controls[:, t]).sum() + x.positions.sum()
-        (grad,) = torch.autograd.grad(loss, controls)
-        results.append((x.positions.detach(), grad))
-    scene.spnet._fused_pass = kernel
-    torch.testing.assert_close(results[0][0], results[1][0], rtol=0, atol=1e-12)
-    torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-8, atol=1e-10)
-    assert results[1][1].abs().sum() > 0
+
+    compare_paths(scene, switch)
 
 
 @pytest.mark.parametrize("smooth", [False, True])

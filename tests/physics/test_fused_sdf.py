@@ -17,8 +17,6 @@ from spnets_gym.physics.transforms import interpolate_rotation, normalize_quater
 from spnets_gym.scenes import load_scene_config, make_scene
 
 DTYPE = torch.float64
-#: Steps of the scripted controller before the checked rollout, per scene.
-ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
 BOWL = [(0.0, 0.0), (0.05, 0.0), (0.06, 0.01), (0.06, 0.05), (0.055, 0.05), (0.055, 0.006), (0.0, 0.006)]
 
 
@@ -166,31 +164,16 @@ def test_surface_and_collide_gradcheck() -> None:
 
 
 @pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
-def test_scene_rollout_and_its_gradient_equal_the_reference(name: str) -> None:
-    """Three steps of a paper scene (sweep, solver passes, friction) and d(loss)/d(controls), both paths."""
-    config = load_scene_config(name)
-    scene = make_scene(name, config, dtype=DTYPE)
-    assert scene.spnet.collision.fused is not None
-    state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        for _ in range(ADVANCE[name]):  # until liquid touches the controlled object
-            state = scene.step(state, scene.scripted_control(state))
-    results = []
-    for fused in (True, False):
-        kernel = scene.spnet.collision.fused
-        if not fused:
-            scene.spnet.collision.fused = None
-        controls = torch.full((1, 3, scene.control_dim), 0.3, dtype=DTYPE, requires_grad=True)
-        x, loss = state, 0.0
-        for t in range(3):
-            x = scene.step(x, controls[:, t])
-            loss = loss + scene.loss(x, controls[:, t]).sum() + x.positions.sum()
-        (grad,) = torch.autograd.grad(loss, controls)
-        scene.spnet.collision.fused = kernel
-        results.append((x.positions.detach(), grad))
-    torch.testing.assert_close(results[0][0], results[1][0], rtol=0, atol=1e-12)
-    torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-8, atol=1e-10)
-    assert results[1][1].abs().sum() > 0
+def test_scene_rollout_and_its_gradient_equal_the_reference(name: str, compare_paths) -> None:
+    """Three steps of a paper scene (sweep, solver passes) and d(loss)/d(controls), both scene-SDF paths."""
+    scene = make_scene(name, load_scene_config(name), dtype=DTYPE)
+    kernel = scene.spnet.collision.fused
+    assert kernel is not None
+
+    def switch(fused: bool) -> None:
+        scene.spnet.collision.fused = kernel if fused else None
+
+    compare_paths(scene, switch)
 
 
 def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
