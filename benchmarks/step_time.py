@@ -47,16 +47,20 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str) -> dict:
-    """Time one size in this process; returns the JSON record."""
+#: Smoothing radius [m] of the block scene (the lattice spacing is h/2).
+BLOCK_RADIUS = 0.1
+
+
+def block_world(particles: int, *, iterations: int, device: str, dtype: str):
+    """The block scene's network, its state ``(1, N, 3)`` at rest and the box's pose: ``(net, positions,
+    velocities, translation, rotation)``."""
     import torch
 
     from benchmarks.peers.taichi_pbf import make_block_scene
-    from spnets_gym.physics import BoxSDF, FluidParams, SPNet, SPNetConfig, find_neighbors
+    from spnets_gym.physics import BoxSDF, FluidParams, SPNet, SPNetConfig
 
     torch_dtype = getattr(torch, dtype)
-    baseline = _rss_mb()
-    h = 0.1
+    h = BLOCK_RADIUS
     x0, box = make_block_scene(particles, h)
     size = torch.tensor(box, dtype=torch_dtype, device=device)
     net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations),
@@ -66,7 +70,19 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     translation = (size / 2).reshape(1, 1, 3)
     rotation = torch.tensor([1.0, 0, 0, 0], dtype=torch_dtype, device=device).reshape(1, 1, 4)
     positions = torch.as_tensor(x0, dtype=torch_dtype, device=device).unsqueeze(0)
-    velocities = torch.zeros_like(positions)
+    return net, positions, torch.zeros_like(positions), translation, rotation
+
+
+def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str) -> dict:
+    """Time one size in this process; returns the JSON record."""
+    import torch
+
+    from spnets_gym.physics import find_neighbors
+
+    baseline = _rss_mb()
+    h = BLOCK_RADIUS
+    net, positions, velocities, translation, rotation = block_world(particles, iterations=iterations, device=device,
+                                                                    dtype=dtype)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
