@@ -3,8 +3,9 @@
 
 Per scene (default config, B = 1, scripted controls): the active terms, the objects, the collision
 projections per step (sweep sub-steps + one per solver pass), the calls per step of the ConvSP pair
-primitives (``pair_scatter``, ``pair_scatter_scaled``, ``pair_convolve``, ``pair_sum``) and of the ConvSDF
-scene-SDF evaluation, and the ms per step of the lean step against *everything on* (every term and the
+primitives (``pair_scatter``, ``pair_scatter_scaled``, ``pair_convolve``, ``pair_sum``: the PyTorch path),
+of the compiled passes that replace them (``FusedSolverPass``, ``fused_viscosity``) and of the scene-SDF
+evaluation (PyTorch or compiled), and the ms per step of the lean step against *everything on* (every term and the
 walls' density computed, with λ = 0 for the terms the scene leaves out, so both give the same state —
 checked in float64, ``max |Δp|``).
 
@@ -28,28 +29,36 @@ sys.path.insert(0, str(ROOT))
 
 ALL_TERMS = frozenset({"pressure", "cohesion", "surface_tension", "viscosity", "collisions", "boundary_density"})
 PAIR_OPS = ("pair_scatter", "pair_scatter_scaled", "pair_convolve", "pair_sum")
+#: The compiled pair passes that replace them (one call per solver pass, one for the viscosity).
+FUSED_PASSES = ("fused_pass", "fused_viscosity")
 
 
 @contextlib.contextmanager
 def counting():
-    """Count calls of the pair primitives (as SPNet calls them) and of the scene SDF."""
+    """Count calls of the pair primitives and compiled passes (as SPNet calls them) and of the scene SDF
+    (PyTorch or compiled)."""
     from spnets_gym.physics import convsdf, pbf
+    from spnets_gym.physics.fused_pass import FusedSolverPass
+    from spnets_gym.physics.fused_sdf import FusedSceneSDF
 
-    calls = dict.fromkeys(PAIR_OPS + ("scene_sdf",), 0)
+    calls = dict.fromkeys(PAIR_OPS + FUSED_PASSES + ("scene_sdf",), 0)
     saved = []
 
-    def wrap(module, name):
-        original = getattr(module, name)
+    def wrap(owner, name, key=None):
+        original = getattr(owner, name)
 
         def counted(*args, **kwargs):
-            calls[name] += 1
+            calls[key or name] += 1
             return original(*args, **kwargs)
-        saved.append((module, name, original))
-        setattr(module, name, counted)
+        saved.append((owner, name, original))
+        setattr(owner, name, counted)
 
-    for name in PAIR_OPS:
+    for name in PAIR_OPS + ("fused_viscosity",):
         wrap(pbf, name)
+    wrap(FusedSolverPass, "__call__", "fused_pass")
     wrap(convsdf, "scene_sdf")
+    for name in ("__call__", "surface", "collide"):
+        wrap(FusedSceneSDF, name, "scene_sdf")
     try:
         yield calls
     finally:
@@ -62,7 +71,7 @@ def everything_on(spnet):
     """Force every term on; the λ of each term the scene leaves out is set to 0 (same result)."""
     import torch
 
-    lean = spnet.active_terms
+    lean, lean_pass = spnet.active_terms, spnet._fused_pass
     saved = {name: getattr(spnet.params, name).detach().clone() for name in ("cohesion", "surface_tension",
                                                                            "viscosity", "pressure")}
     with torch.no_grad():
@@ -70,10 +79,11 @@ def everything_on(spnet):
             if name not in lean:
                 getattr(spnet.params, name).zero_()
     spnet.active_terms = ALL_TERMS
+    spnet._fused_pass = spnet._make_fused_pass()  # the compiled pass's switches follow the terms
     try:
         yield
     finally:
-        spnet.active_terms = lean
+        spnet.active_terms, spnet._fused_pass = lean, lean_pass
         with torch.no_grad():
             for name, value in saved.items():
                 getattr(spnet.params, name).copy_(value)
@@ -157,9 +167,10 @@ def main() -> None:
               f"max |Δp| {diff:.1e}", flush=True)
 
     def calls(c):
-        return f"{sum(c[k] for k in PAIR_OPS)} / {c['scene_sdf']}"
+        return f"{sum(c[k] for k in PAIR_OPS)} / {sum(c[k] for k in FUSED_PASSES)} / {c['scene_sdf']}"
 
-    lines = [("| scene | N | objects | active terms | off | projections/step | ConvSP / ConvSDF calls per step "
+    lines = [("| scene | N | objects | active terms | off | projections/step | pair primitive / compiled pass / "
+              "scene-SDF calls per step "
               "(lean → all on) | ms/step lean | ms/step all on | speed-up | max Δp all-on vs lean (float64) [m] |"),
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:

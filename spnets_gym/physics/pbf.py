@@ -452,16 +452,22 @@ class SPNet(nn.Module):
             if config.boundary_density and "pressure" in active and config.dim == 3:
                 active.add("boundary_density")  # the closed-form half-space share is the 3-D one
         self.active_terms: frozenset[str] = frozenset(active)
-        self._fused_pass: FusedSolverPass | None = None
-        if config.fused_solver and FusedSolverPass.available():
-            h = config.smoothing_radius
-            self._fused_pass = FusedSolverPass(
-                smoothing_radius=h, distance_floor=DISTANCE_FLOOR * h, rest_density=self.rest_density,
-                stiffness=self.stiffness, tension=h * self.tension_scale, count_per_density=self.count_per_density,
-                rest_fraction=config.rest_fraction, relaxation=config.relaxation,
-                correction_limit=None if config.correction_limit is None else config.correction_limit * h,
-                pressure="pressure" in active, cohesion="cohesion" in active,
-                surface_tension="surface_tension" in active, smooth=config.smooth)
+        self._fused_pass = self._make_fused_pass()
+
+    def _make_fused_pass(self) -> FusedSolverPass | None:
+        """The compiled solver pass for :attr:`active_terms` (``None`` where the PyTorch path is used)."""
+        config = self.config
+        if not (config.fused_solver and FusedSolverPass.available()):
+            return None
+        h = config.smoothing_radius
+        active = self.active_terms
+        return FusedSolverPass(
+            smoothing_radius=h, distance_floor=DISTANCE_FLOOR * h, rest_density=self.rest_density,
+            stiffness=self.stiffness, tension=h * self.tension_scale, count_per_density=self.count_per_density,
+            rest_fraction=config.rest_fraction, relaxation=config.relaxation,
+            correction_limit=None if config.correction_limit is None else config.correction_limit * h,
+            pressure="pressure" in active, cohesion="cohesion" in active,
+            surface_tension="surface_tension" in active, smooth=config.smooth)
 
     # ------------------------------------------------------------------ public API
     def forward(self, positions: Tensor, velocities: Tensor, translation: Tensor | None = None,
