@@ -485,3 +485,82 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
             g = radial * (points[a, c] - points[b, c])
             grad_points[a, c] += g
             grad_points[b, c] -= g
+
+
+# ---------------------------------------------------------------- batch elements in parallel
+# Pairs never join two batch elements, so the elements' passes are independent: the kernels below run the
+# serial ones on each element's particles and pairs, the elements shared between Numba's threads.
+
+@numba.njit(cache=True)
+def pair_blocks(first, second, per_batch, batch):
+    """``(batch + 1,)`` offsets of each batch element's pairs, or an empty array when the pairs are not
+    grouped by batch element (``first // per_batch`` non-decreasing, ``second`` in the same element)."""
+    bounds = np.zeros(batch + 1, dtype=np.int64)
+    previous = 0
+    for p in range(first.shape[0]):
+        b = first[p] // per_batch
+        if b < previous or second[p] // per_batch != b:
+            return np.zeros(0, dtype=np.int64)
+        previous = b
+        bounds[b + 1] += 1
+    for b in range(batch):
+        bounds[b + 1] += bounds[b]
+    return bounds
+
+
+@numba.njit(cache=True, inline="always")
+def _element(first, second, bounds, k, per_batch):
+    """Particle range and element-local pair indices of batch element ``k``."""
+    lo = k * per_batch
+    return lo, lo + per_batch, first[bounds[k]:bounds[k + 1]] - lo, second[bounds[k]:bounds[k + 1]] - lo
+
+
+@numba.njit(cache=True, inline="always")
+def _wall_rows(array, lo, hi, wall):
+    """The wall array's rows of an element, or its placeholder row when the pass has no walls."""
+    return array[lo:hi] if wall else array[0:1]
+
+
+@numba.njit(cache=True, parallel=True)
+def forward_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, bounds, out):
+    """:func:`forward` element by element (``bounds`` from :func:`pair_blocks`), the elements in parallel."""
+    wall = flags[WALL] != 0
+    for k in numba.prange(bounds.shape[0] - 1):
+        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
+        out[lo:hi] = _forward(points[lo:hi], f, s, _wall_rows(wall_distance, lo, hi, wall),
+                              _wall_rows(wall_normal, lo, hi, wall), constants, flags)[-1]
+
+
+@numba.njit(cache=True, parallel=True)
+def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch, bounds,
+                    grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """:func:`backward` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
+    wall = flags[WALL] != 0
+    for k in numba.prange(bounds.shape[0] - 1):
+        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
+        backward(grad_out[lo:hi], points[lo:hi], f, s, _wall_rows(wall_distance, lo, hi, wall),
+                 _wall_rows(wall_normal, lo, hi, wall), constants, flags, grad_points[lo:hi],
+                 grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
+
+
+@numba.njit(cache=True, parallel=True)
+def viscosity_forward_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch,
+                             bounds, out):
+    """:func:`viscosity_forward` element by element, the elements in parallel."""
+    for k in numba.prange(bounds.shape[0] - 1):
+        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
+        viscosity_forward(points[lo:hi], velocities[lo:hi], f, s, h, floor, scale, limit, limited, smooth, out[lo:hi])
+
+
+@numba.njit(cache=True, parallel=True)
+def viscosity_backward_blocks(grad_out, points, velocities, first, second, h, floor, scale, limit, limited, smooth,
+                              per_batch, bounds, grad_points, grad_velocities, grad_scale):
+    """:func:`viscosity_backward` element by element; ``grad_scale (B, 1)`` gets each element's share."""
+    for k in numba.prange(bounds.shape[0] - 1):
+        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
+        viscosity_backward(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, h, floor, scale, limit, limited,
+                           smooth, grad_points[lo:hi], grad_velocities[lo:hi], grad_scale[k])
+
+
+#: Particles (batch × count) from which a batch of two or more runs its elements in parallel.
+PARALLEL_MIN_PARTICLES = 1024

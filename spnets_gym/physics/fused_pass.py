@@ -36,17 +36,41 @@ def _kernels():
     return compiled_kernels("_pass_kernels_numba")
 
 
+#: The last pair list's batch-element blocks (a step's passes and its viscosity share one pair list).
+_last_blocks: list = [None, None]
+
+
+def _blocks(neighbors: NeighborList) -> tuple[int, np.ndarray] | None:
+    """``(particles per element, pair offsets (B + 1,))`` when the batch elements are worth running in parallel
+    (B ≥ 2, enough particles, the pairs grouped by element); ``None`` for the serial kernels."""
+    kernels = _kernels()
+    batch, count = neighbors.batch_size, neighbors.particle_count
+    if batch < 2 or batch * count < kernels.PARALLEL_MIN_PARTICLES:
+        return None
+    if _last_blocks[0] is not neighbors:
+        bounds = kernels.pair_blocks(neighbors.first.numpy(), neighbors.second.numpy(), count, batch)
+        _last_blocks[:] = [neighbors, (count, bounds) if bounds.shape[0] else None]
+    return _last_blocks[1]
+
+
 class _Pass(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
                 surface_tension: Tensor, first: Tensor, second: Tensor, constants: np.ndarray,
-                flags: np.ndarray) -> Tensor:
+                flags: np.ndarray, blocks: tuple[int, np.ndarray] | None) -> Tensor:
         arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
         out = host_tensor(tuple(points.shape), points.dtype)
-        _kernels().forward(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags, out.numpy())
+        kernels = _kernels()
+        if blocks is None:
+            kernels.forward(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags,
+                            out.numpy())
+        else:
+            kernels.forward_blocks(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags,
+                                   *blocks, out.numpy())
         ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.constants = constants
         ctx.flags = flags
+        ctx.blocks = blocks
         ctx.parameter_dtypes = (pressure.dtype, cohesion.dtype, surface_tension.dtype)
         return out
 
@@ -57,16 +81,23 @@ class _Pass(torch.autograd.Function):
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
         grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
-        grad_parameters = np.zeros(3)
-        _kernels().backward(host_array(grad_out), points.numpy(), first.numpy(), second.numpy(),
-                            wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags, grad_points.numpy(),
-                            grad_wall_distance.numpy(), grad_wall_normal.numpy(), grad_parameters)
-        has_wall = bool(ctx.flags[_kernels().WALL])
+        kernels = _kernels()
+        arguments = (host_array(grad_out), points.numpy(), first.numpy(), second.numpy(), wall_distance.numpy(),
+                     wall_normal.numpy(), ctx.constants, ctx.flags)
+        outputs = (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy())
+        if ctx.blocks is None:
+            grad_parameters = np.zeros(3)
+            kernels.backward(*arguments, *outputs, grad_parameters)
+        else:
+            shares = np.zeros((ctx.blocks[1].shape[0] - 1, 3))
+            kernels.backward_blocks(*arguments, *ctx.blocks, *outputs, shares)
+            grad_parameters = shares.sum(axis=0)
+        has_wall = bool(ctx.flags[kernels.WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
                 grad_wall_distance.reshape(wall_distance.shape) if has_wall else None,
                 grad_wall_normal if has_wall else None,
-                *parameters, None, None, None, None)
+                *parameters, None, None, None, None, None)
 
 
 class FusedSolverPass:
@@ -148,7 +179,7 @@ class FusedSolverPass:
         else:
             wall_distance, wall_normal = wall
         return _Pass.apply(points, wall_distance, wall_normal, pressure, cohesion, surface_tension, neighbors.first,
-                           neighbors.second, constants, self._flags[wall is not None])
+                           neighbors.second, constants, self._flags[wall is not None], _blocks(neighbors))
 
     def _placeholders(self, dtype: torch.dtype, dim: int) -> tuple[Tensor, Tensor]:
         """Unread wall arrays for a pass without walls."""
@@ -161,13 +192,17 @@ class FusedSolverPass:
 class _Viscosity(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor,
-                constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
+                constants: tuple[float, float, float, float, bool, bool], per_viscosity: float,
+                blocks: tuple[int, np.ndarray] | None) -> Tensor:
         arrays = [host_array(t) for t in (points, velocities)]
         out = host_tensor(tuple(velocities.shape), velocities.dtype)
-        h, floor, scale, limit, limited, smooth = constants
-        _kernels().viscosity_forward(arrays[0], arrays[1], first.numpy(), second.numpy(), h, floor, scale, limit,
-                                     limited, smooth, out.numpy())
+        arguments = (arrays[0], arrays[1], first.numpy(), second.numpy(), *constants)
+        if blocks is None:
+            _kernels().viscosity_forward(*arguments, out.numpy())
+        else:
+            _kernels().viscosity_forward_blocks(*arguments, *blocks, out.numpy())
         ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        ctx.blocks = blocks
         ctx.constants = constants
         ctx.per_viscosity = per_viscosity
         ctx.viscosity_dtype = viscosity.dtype
@@ -177,15 +212,20 @@ class _Viscosity(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         points, velocities, first, second = ctx.saved_tensors
-        h, floor, scale, limit, limited, smooth = ctx.constants
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_velocities = host_tensor(tuple(velocities.shape), velocities.dtype)
-        grad_scale = np.zeros(1)
-        _kernels().viscosity_backward(host_array(grad_out), points.numpy(), velocities.numpy(), first.numpy(),
-                                      second.numpy(), h, floor, scale, limit, limited, smooth, grad_points.numpy(),
-                                      grad_velocities.numpy(), grad_scale)
+        arguments = (host_array(grad_out), points.numpy(), velocities.numpy(), first.numpy(), second.numpy(),
+                     *ctx.constants)
+        if ctx.blocks is None:
+            grad_scale = np.zeros(1)
+            _kernels().viscosity_backward(*arguments, grad_points.numpy(), grad_velocities.numpy(), grad_scale)
+        else:
+            shares = np.zeros((ctx.blocks[1].shape[0] - 1, 1))
+            _kernels().viscosity_backward_blocks(*arguments, *ctx.blocks, grad_points.numpy(), grad_velocities.numpy(),
+                                                 shares)
+            grad_scale = shares.sum(axis=0)
         grad_viscosity = torch.tensor(grad_scale[0] * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
-        return grad_points, grad_velocities, grad_viscosity, None, None, None, None
+        return grad_points, grad_velocities, grad_viscosity, None, None, None, None, None
 
 
 def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList, viscosity: Tensor, *,
@@ -200,4 +240,4 @@ def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList,
     limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
     constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
     return _Viscosity.apply(points, velocities, viscosity, neighbors.first, neighbors.second, constants,
-                            timestep / rest_density)
+                            timestep / rest_density, _blocks(neighbors))

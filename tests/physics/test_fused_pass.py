@@ -7,6 +7,7 @@ import itertools
 import pytest
 import torch
 
+from spnets_gym.physics import fused_pass
 from spnets_gym.physics.fused_pass import FusedSolverPass, fused_viscosity
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.neighbors import find_neighbors
@@ -195,3 +196,32 @@ def test_viscosity_gradcheck() -> None:
                                smooth=True)
 
     assert torch.autograd.gradcheck(step, (flat, velocities, viscosity), eps=1e-7, atol=1e-6)
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_batch_elements_in_parallel_equal_the_serial_kernels(smooth: bool) -> None:
+    """A batch big enough for the per-element parallel kernels gives the serial kernels' correction, viscosity
+    and gradients to round-off (each element's sums run in the same order)."""
+    fused, _ = _nets(smooth=smooth, viscosity_limit=1.0)
+    fused.params.viscosity.data.fill_(120.0)
+    points = _compressed_block(torch.Generator().manual_seed(10), batch=12)  # 12 × 125 ≥ PARALLEL_MIN_PARTICLES
+    velocities = torch.randn(points.shape, generator=torch.Generator().manual_seed(11), dtype=DTYPE)
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    assert fused_pass._blocks(neighbors) is not None
+    results = []
+    for parallel in (True, False):
+        threshold = fused_pass._kernels().PARALLEL_MIN_PARTICLES
+        if not parallel:
+            fused_pass._kernels().PARALLEL_MIN_PARTICLES = 10**9
+        try:
+            correction, flat, wall = _correction(fused, points, with_wall=True)
+            v = velocities.reshape(-1, 3).clone().requires_grad_()
+            viscous = fused._viscosity(flat, v, neighbors)
+            weight = torch.randn(correction.shape, generator=torch.Generator().manual_seed(12), dtype=DTYPE)
+            loss = (correction * weight).sum() + (viscous * weight).sum()
+            inputs = [flat, v, *wall, fused.params.pressure, fused.params.cohesion, fused.params.viscosity]
+            results.append([correction.detach(), viscous.detach(), *torch.autograd.grad(loss, inputs)])
+        finally:
+            fused_pass._kernels().PARALLEL_MIN_PARTICLES = threshold
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
