@@ -37,14 +37,19 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from spnets_gym.config import require_numbers
+from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, ValueNet, build_network
+from spnets_gym.policies.resume import check_settings, run_settings
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
-           "network_from_checkpoint"]
+           "network_from_checkpoint", "check_resume", "RESUME_MAY_CHANGE"]
+
+#: APGConfig fields a resumed run may change: the budget and when checkpoints and evaluations happen. Any
+#: other changed setting (the learning rate, the horizon, the env …) is refused by name (``check_resume``).
+RESUME_MAY_CHANGE = ("iterations", "checkpoint_every", "eval_every", "eval_steps")
 
 
 @dataclass(frozen=True)
@@ -432,6 +437,27 @@ def fit_critic(critic: nn.Module, optimizer: torch.optim.Optimizer, rollout: _Ro
     return error
 
 
+def _check_checkpoint(saved: dict[str, Any], settings: dict[str, Any], run: Any) -> None:
+    """Refuse another algorithm's checkpoint, or a resume whose settings differ from the checkpoint's (named).
+
+    Checkpoints written before the settings were recorded are accepted as they are (nothing to compare)."""
+    if saved.get("algorithm", "apg") != "apg":
+        raise ConfigError(f"--resume: the checkpoint of {run.path} is {saved.get('algorithm')!r}'s, not 'apg''s")
+    if "settings" in saved:
+        check_settings(saved["settings"], settings, RESUME_MAY_CHANGE, run.path)
+
+
+def check_resume(run: Any, env_spec: EnvSpec, config: APGConfig) -> None:
+    """Raise what :func:`train_apg` would raise for resuming ``run`` with these settings, before any work.
+
+    Raises:
+        ConfigError: a changed setting outside :data:`RESUME_MAY_CHANGE` (named), or another algorithm's
+            checkpoint.
+    """
+    if run.resumed and run.has_checkpoint():
+        _check_checkpoint(run.load_checkpoint(), run_settings(env_spec, config, RESUME_MAY_CHANGE), run)
+
+
 def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.device | str = "cpu",
               progress: bool = True, on_iteration: Callable[[dict[str, Any]], None] | None = None,
               ) -> tuple[NetworkPolicy, list[dict[str, Any]]]:
@@ -467,8 +493,10 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         critic = critic.to(device=task.scene.device, dtype=task.scene.dtype)
         critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic.learning_rate)
     start, skipped_total = 0, 0
+    settings = run_settings(env_spec, config, RESUME_MAY_CHANGE)
     if run.resumed and run.has_checkpoint():
         saved = run.load_checkpoint(map_location=device)
+        _check_checkpoint(saved, settings, run)
         network.load_state_dict(saved["policy"])
         optimizer.load_state_dict(saved["optimizer"])
         if critic is not None:
@@ -484,7 +512,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     def save(iteration: int) -> None:
         checkpoint = {"iteration": iteration, "policy": network.state_dict(),
                       "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
-                      "metrics_rows": run.row_count(), "algorithm": "apg"}
+                      "metrics_rows": run.row_count(), "algorithm": "apg", "settings": settings}
         if critic is not None:
             checkpoint.update(critic=critic.state_dict(), critic_optimizer=critic_optimizer.state_dict())
         run.save_checkpoint(checkpoint)

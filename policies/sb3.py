@@ -59,9 +59,10 @@ except ImportError:  # pragma: no cover - without the sb3 extra the configs stil
     BaseCallback = object  # type: ignore[assignment,misc]
 
 from spnets_gym.cache import atomic_path
-from spnets_gym.config import ConfigError, require_numbers, to_dict
+from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.base import Policy
+from spnets_gym.policies.resume import check_settings, run_settings
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["PPOConfig", "SACConfig", "SB3Policy", "RunDirCallback", "train_sb3", "MODEL_FILE", "REPLAY_BUFFER_FILE",
@@ -266,23 +267,6 @@ def _kept_random_state(device: torch.device | str = "cpu") -> Iterator[None]:
         set_random_state(saved, device)
 
 
-def _first_difference(saved: Any, current: Any, path: str) -> tuple[str, Any, Any] | None:
-    """``(dotted path, saved value, current value)`` of the first difference of two plain configs, else ``None``."""
-    if isinstance(saved, Mapping) and isinstance(current, Mapping):
-        for key in list(saved) + [k for k in current if k not in saved]:
-            found = _first_difference(saved.get(key), current.get(key), f"{path}.{key}")
-            if found is not None:
-                return found
-        return None
-    return None if saved == current else (path, saved, current)
-
-
-def _run_settings(env_spec: EnvSpec, config: PPOConfig | SACConfig) -> dict[str, Any]:
-    """What decides a run's training: the env spec, its resolved scene config, the trainer config (plain)."""
-    algorithm = {k: v for k, v in to_dict(config).items() if k not in RESUME_MAY_CHANGE}
-    return {"env": to_dict(env_spec), "env.scene_config": to_dict(env_spec.scene_config()), "algorithm": algorithm}
-
-
 class RunDirCallback(BaseCallback):
     """Writes SB3's progress into a :class:`~spnets_gym.runs.RunDir`: metric rows, checkpoints, evaluations, a bar.
 
@@ -406,7 +390,7 @@ class RunDirCallback(BaseCallback):
                 model.save(str(tmp))
             state: dict[str, Any] = {"algorithm": self.config.algorithm, "timesteps": model.num_timesteps,
                                      "metrics_rows": self.run.row_count(),
-                                     "settings": _run_settings(self.env_spec, self.config),
+                                     "settings": run_settings(self.env_spec, self.config, RESUME_MAY_CHANGE),
                                      "env": vec_env_state_dict(model.get_env()),
                                      "random": random_state(model.device),
                                      "action_space": model.action_space.np_random.bit_generator.state,
@@ -489,12 +473,7 @@ def _read_checkpoint(run: Any, env_spec: EnvSpec, config: PPOConfig | SACConfig)
                           f"not {config.algorithm!r}'s")
     if not model_path.is_file():
         raise FileNotFoundError(f"run {run.path} has checkpoints/latest.pt but no {MODEL_FILE}")
-    found = _first_difference(saved["settings"], _run_settings(env_spec, config), "")
-    if found is not None:
-        name, old, new = found
-        raise ConfigError(f"--resume: {name.lstrip('.')} is {new!r}, but the run was trained with {old!r}; a "
-                          "resumed run keeps every setting that decides its training (it may change only "
-                          f"algorithm.{{{', '.join(RESUME_MAY_CHANGE)}}})")
+    check_settings(saved["settings"], run_settings(env_spec, config, RESUME_MAY_CHANGE), RESUME_MAY_CHANGE, run.path)
     return saved
 
 

@@ -28,6 +28,7 @@ from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, to_
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.apg import APGConfig, network_from_checkpoint, train_apg
+from spnets_gym.policies.apg import check_resume as check_apg_resume
 from spnets_gym.policies.base import Policy
 from spnets_gym.policies.control import EvaluationConfig
 from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, check_resume, train_sb3
@@ -233,8 +234,8 @@ def run_training(algorithm: str, config: TrainConfig, out: str | Path, *, resume
     written = {"trainer": algorithm, **to_dict(config)}
     run = RunDir.open(out) if resume else RunDir.create(out)
     with run:
-        if resume and algorithm != "apg":  # a refused setting must not overwrite the run's config.yaml first
-            check_resume(run, config.env, config.algorithm)
+        if resume:  # a refused setting must not overwrite the run's config.yaml first
+            (check_apg_resume if algorithm == "apg" else check_resume)(run, config.env, config.algorithm)
         run.write_config(written)
         if algorithm == "apg":
             policy, rows = train_apg(config.env, config.algorithm, run, device=device, progress=progress)

@@ -10,7 +10,8 @@ import torch
 
 from spnets_gym.envs.pouring import PouringTask
 from spnets_gym.envs.spec import EnvSpec
-from spnets_gym.policies.apg import APGConfig, StartConfig, clip_gradients, make_network, train_apg
+from spnets_gym.config import ConfigError
+from spnets_gym.policies.apg import APGConfig, StartConfig, check_resume, clip_gradients, make_network, train_apg
 from spnets_gym.runs import RunDir
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0}
@@ -75,6 +76,19 @@ def test_resume_equals_uninterrupted(tmp_path) -> None:
         assert torch.equal(a, b)
     assert [r.get("train/loss") for r in rows] == [r.get("train/loss") for r in resumed_rows]
     assert [r.get("eval/mean_return") for r in rows] == [r.get("eval/mean_return") for r in resumed_rows]
+
+
+def test_resume_refuses_a_changed_setting(tmp_path) -> None:
+    """A resumed run may raise its budget; a changed learning rate (which the optimizer reload would silently
+    override) is a ConfigError naming it, raised by check_resume before any work."""
+    config = APGConfig(iterations=1, batch_size=1, horizon=2, checkpoint_every=1, start=FIXED_START)
+    _train(tmp_path / "run", config)
+    run = RunDir.open(tmp_path / "run", console=False)
+    check_resume(run, SPEC, replace(config, iterations=3))  # a bigger budget is allowed
+    with pytest.raises(ConfigError, match="algorithm.learning_rate is 0.5"):
+        check_resume(run, SPEC, replace(config, learning_rate=0.5))
+    with pytest.raises(ConfigError, match="algorithm.horizon"):
+        _train(tmp_path / "run", replace(config, horizon=3), resume=True)
 
 
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
