@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from torch import Tensor
 
+from spnets_gym.config import to_dict
 from spnets_gym.physics.pbf import (
     FluidParams,
     PhysicsTerms,
@@ -35,6 +35,7 @@ from spnets_gym.physics.pbf import (
     water_particle_mass,
 )
 from spnets_gym.physics.sdf import BoxSDF
+from spnets_gym.scenes import load_scene_config
 
 __all__ = [
     "CASES",
@@ -166,7 +167,8 @@ def box_world(case: str, *, resolution: int = 1, dtype: torch.dtype = torch.floa
 
 
 def _scene_mapping(name: str, resolution: float, physics: dict[str, Any]) -> dict[str, Any]:
-    mapping = yaml.safe_load((ROOT / "configs" / "scenes" / f"{name}.yaml").read_text())
+    # Every field of the resolved preset (the YAML files hold only what differs from the code's defaults).
+    mapping = to_dict(load_scene_config(name))
     mapping["resolution"] = float(resolution)
     block = mapping.setdefault("physics", {})
     timestep = physics.get("timestep", block.get("timestep", BASE_TIMESTEP))
