@@ -373,6 +373,16 @@ class SDFCollision(torch.nn.Module):
         return self.fused.may_touch(start, end, translation0, rotation_matrix(rotation0, self.dim), translation1,
                                     rotation_matrix(rotation1, self.dim), threshold)
 
+    def sweep(self, locs: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, *,
+              near: Tensor | None = None) -> Tensor | None:
+        """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` in one kernel call (forward only): the
+        positions ``(B, N, D)`` [m], or ``None`` where the fused path does not apply or a gradient is wanted (the
+        caller then calls :meth:`forward` per sub-step). ``translations (S, B, M, D)`` [m] and rotation
+        ``matrices (S, B, M, D, D)`` are the poses of the sub-steps; ``near`` as in :meth:`forward`."""
+        if not self._fusable(locs):
+            return None
+        return self.fused.sweep(locs, step, translations, matrices, self.normal_step, _NORMAL_EPS, self.margin, near)
+
     def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor, *, start: Tensor | None = None,
                 previous_translation: Tensor | None = None, previous_rotation: Tensor | None = None,
                 push: Tensor | None = None, near: Tensor | None = None) -> Tensor:

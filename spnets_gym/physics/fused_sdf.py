@@ -322,6 +322,32 @@ class FusedSceneSDF:
                              host_array(matrix1.to(dtype)), float(threshold), active.numpy())
         return active
 
+    def sweep(self, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, normal_step: float,
+              eps: float, margin: float, near: Tensor | None = None) -> Tensor | None:
+        """``S`` sub-steps of ``x ← collide(x + step)`` at once, ``(B, N, 3)`` [m]; ``None`` when a gradient is wanted.
+
+        Args:
+            positions: ``(B, N, 3)`` [m] the start of the sweep.
+            step: ``(B, N, 3)`` [m] each sub-step's move.
+            translations, matrices: the objects' poses at the ``S`` sub-steps, ``(S, B, M, 3)`` [m] and
+                ``(S, B, M, 3, 3)``.
+            normal_step, eps, margin, near: as :meth:`collide`.
+
+        Forward only, in one kernel call: bit for bit the values of ``S`` :meth:`collide` calls (tested). Where
+        autograd would need a gradient it returns ``None``, and the caller takes the per-sub-step path.
+        """
+        if _needs_grad(positions, step, translations, matrices):
+            return None
+        dtype = positions.dtype
+        out = host_tensor(tuple(positions.shape), dtype)
+        program = self._program(dtype)
+        _kernels().sweep(host_array(positions), host_array(step.to(dtype)), host_array(translations.to(dtype)),
+                         host_array(matrices.to(dtype)), self._probes(dtype, normal_step).numpy(), float(normal_step),
+                         float(eps), float(margin), program.kinds, program.params, program.spheres, program.starts,
+                         program.edges, program.surface, program.ring,
+                         _EVERY_PARTICLE if near is None else host_array(near), out.numpy())
+        return out
+
     @staticmethod
     def may_touch_after(distance: Tensor, displacement: Tensor, threshold: float) -> Tensor:
         """``(P,)`` bool: whether particles at scene-SDF value ``distance (P,)`` [m] may come within ``threshold``

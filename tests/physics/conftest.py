@@ -12,8 +12,9 @@ import torch
 ADVANCE = {"plate": 5, "pouring": 40, "catching": 110}
 
 
-def _advanced_state(scene):
-    state = scene.initial_state(1, generator=torch.Generator().manual_seed(0))
+def _advanced_state(scene, batch: int = 1, seed: int = 0):
+    """``batch`` start states of ``scene`` advanced by its scripted controller to mid-task (:data:`ADVANCE`)."""
+    state = scene.initial_state(batch, generator=torch.Generator().manual_seed(seed))
     with torch.no_grad():
         for _ in range(ADVANCE[scene.name]):
             state = scene.step(state, scene.scripted_control(state))
@@ -50,3 +51,9 @@ def compare_paths() -> Callable:
         assert results[1][1].abs().sum() > 0
 
     return compare
+
+
+@pytest.fixture
+def advanced_state() -> Callable:
+    """``advanced_state(scene, batch=1, seed=0)``: start states advanced by the scripted controller to mid-task."""
+    return _advanced_state

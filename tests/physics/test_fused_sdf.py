@@ -273,3 +273,32 @@ def test_may_touch_is_a_proven_bound_and_skips_far_particles() -> None:
     pushed = kernel.collide(end, t1, rotation_matrix(q1, 3), 1e-3, 1e-6, threshold)
     skipping = kernel.collide(end, t1, rotation_matrix(q1, 3), 1e-3, 1e-6, threshold, near)
     assert torch.equal(pushed, skipping)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
+def test_one_call_sweep_equals_the_sub_steps(name: str, dtype: torch.dtype, advanced_state) -> None:
+    """Forward only, the sweep's sub-steps run in one kernel call: bit for bit the per-sub-step calls (moving
+    objects included: the pouring cup turns, the catching cup slides)."""
+    scene = make_scene(name, load_scene_config(name), dtype=dtype)
+    state = advanced_state(scene, batch=2, seed=3)
+    collision = scene.spnet.collision
+    original = type(collision).sweep
+    with torch.no_grad():
+        calls = []
+
+        def counted(self, *args, **kwargs):
+            result = original(self, *args, **kwargs)
+            calls.append(result is not None)
+            return result
+
+        results = []
+        for one_call in (True, False):
+            collision.sweep = (lambda *a, **k: counted(collision, *a, **k)) if one_call else (lambda *a, **k: None)
+            try:
+                results.append(scene.step(state, scene.scripted_control(state)))
+            finally:
+                del collision.sweep
+    assert calls == [True]
+    assert torch.equal(results[0].positions, results[1].positions)
+    assert torch.equal(results[0].velocities, results[1].velocities)
