@@ -8,6 +8,13 @@ nearest object and the analytic gradient — and differentiates them with a hand
 gradient w.r.t. the particles, the translations ``t_m`` and the rotation matrices ``R_m``), tested equal
 to autograd through the reference in float64.
 
+Built on it, each in one kernel call: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest object,
+the walls' query), :meth:`FusedSceneSDF.collide` (the collision push-out), both with their adjoint, and
+:meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep, forward only). :meth:`FusedSceneSDF.may_touch`
+and :meth:`FusedSceneSDF.may_touch_after` bound which particles can reach an object at all (the SDFs are
+1-Lipschitz), so that the push skips the others exactly. Calls that need no gradient skip autograd and the
+gradient arrays.
+
 Supported objects: :class:`~spnets_gym.physics.sdf.BoxSDF` (3-D), :class:`~spnets_gym.physics.sdf.RevolvedSDF`
 and :class:`~spnets_gym.physics.sdf.BowlRingSDF`; :meth:`FusedSceneSDF.supports` says whether a scene's
 objects all are. CPU tensors only (float32 or float64); the caller keeps the PyTorch path for the rest.
