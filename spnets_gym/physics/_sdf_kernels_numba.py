@@ -525,38 +525,3 @@ def may_touch_after(distance, displacement, threshold, active):
         for c in range(displacement.shape[1]):
             total += displacement[i, c] * displacement[i, c]
         active[i] = distance[i] - math.sqrt(total) <= threshold
-
-
-@numba.njit(cache=True, parallel=True)
-def sweep(positions, step, translations, matrices, offsets, normal_step, eps, margin, kinds, params, spheres, starts,
-          edges, surface, ring, active, out):
-    """The whole collision sweep, forward only: ``S`` times ``x ← x + step``, then the push of :func:`surface` with
-    the objects at sub-step ``k``'s pose (``translations (S, B, M, 3)``, ``matrices (S, B, M, 3, 3)``), into
-    ``out (B, N, 3)``. The same arithmetic as one :func:`evaluate` + :func:`surface` call per sub-step (the
-    positions and the SDF values are rounded to the positions' dtype between them, as there), without a call
-    per sub-step; batch elements in parallel."""
-    batch, count, _ = positions.shape
-    samples = offsets.shape[0]
-    width = 2.0 * normal_step
-    reach = _reach(offsets)
-    values = np.empty((batch, count, samples), dtype=positions.dtype)
-    index = np.empty((batch, count, samples), dtype=np.int64)
-    unused = np.empty((0, 0, 0, 3), dtype=positions.dtype)
-    for b in numba.prange(batch):
-        for n in range(count):
-            for c in range(3):
-                out[b, n, c] = positions[b, n, c]
-        for k in range(translations.shape[0]):
-            for n in range(count):
-                for c in range(3):
-                    out[b, n, c] += step[b, n, c]
-            _evaluate_one(b, out, offsets, margin, translations[k], matrices[k], kinds, params, spheres, starts, edges,
-                          surface, ring, reach, values, index, unused, unused, False, active)
-            for n in range(count):
-                nx, ny, nz, _, _ = _unit_normal(values, b, n, width, margin, eps)
-                depth = margin - values[b, n, 0]
-                if depth < 0.0:
-                    depth = 0.0
-                out[b, n, 0] = depth * nx + out[b, n, 0]
-                out[b, n, 1] = depth * ny + out[b, n, 1]
-                out[b, n, 2] = depth * nz + out[b, n, 2]

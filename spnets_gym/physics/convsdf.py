@@ -375,7 +375,7 @@ class SDFCollision(torch.nn.Module):
 
     def sweep(self, locs: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, *,
               near: Tensor | None = None) -> Tensor | None:
-        """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` in one kernel call (forward only): the
+        """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` without autograd (forward only): the
         positions ``(B, N, D)`` [m], or ``None`` where the fused path does not apply or a gradient is wanted (the
         caller then calls :meth:`forward` per sub-step). ``translations (S, B, M, D)`` [m] and rotation
         ``matrices (S, B, M, D, D)`` are the poses of the sub-steps; ``near`` as in :meth:`forward`."""

@@ -8,11 +8,11 @@ nearest object and the analytic gradient — and differentiates them with a hand
 gradient w.r.t. the particles, the translations ``t_m`` and the rotation matrices ``R_m``), tested equal
 to autograd through the reference in float64.
 
-Built on it, each in one kernel call: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest object,
-the walls' query), :meth:`FusedSceneSDF.collide` (the collision push-out), both with their adjoint, and
-:meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep, forward only). :meth:`FusedSceneSDF.may_touch`
-and :meth:`FusedSceneSDF.may_touch_after` bound which particles can reach an object at all (the SDFs are
-1-Lipschitz), so that the push skips the others exactly. Calls that need no gradient skip autograd and the
+Built on it: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest object, the walls' query) and
+:meth:`FusedSceneSDF.collide` (the collision push-out), each one kernel call with its adjoint, and
+:meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep without autograd, forward only).
+:meth:`FusedSceneSDF.may_touch` and :meth:`FusedSceneSDF.may_touch_after` bound which particles can reach an
+object at all (the SDFs are 1-Lipschitz), so that the push skips the others exactly. Calls that need no gradient skip autograd and the
 gradient arrays.
 
 Supported objects: :class:`~spnets_gym.physics.sdf.BoxSDF` (3-D), :class:`~spnets_gym.physics.sdf.RevolvedSDF`
@@ -340,20 +340,36 @@ class FusedSceneSDF:
                 ``(S, B, M, 3, 3)``.
             normal_step, eps, margin, near: as :meth:`collide`.
 
-        Forward only, in one kernel call: bit for bit the values of ``S`` :meth:`collide` calls (tested). Where
-        autograd would need a gradient it returns ``None``, and the caller takes the per-sub-step path.
+        Forward only, with no autograd and no tensor per sub-step: the move is an in-place NumPy add and each
+        sub-step is one :func:`evaluate` and one :func:`surface` kernel call on reused arrays — bit for bit the
+        values of ``S`` :meth:`collide` calls (tested), at a fraction of their overhead. Where autograd would need
+        a gradient it returns ``None``, and the caller takes the per-sub-step path.
         """
         if _needs_grad(positions, step, translations, matrices):
             return None
         dtype = positions.dtype
-        out = host_tensor(tuple(positions.shape), dtype)
-        program = self._program(dtype)
-        _kernels().sweep(host_array(positions), host_array(step.to(dtype)), host_array(translations.to(dtype)),
-                         host_array(matrices.to(dtype)), self._probes(dtype, normal_step).numpy(), float(normal_step),
-                         float(eps), float(margin), program.kinds, program.params, program.spheres, program.starts,
-                         program.edges, program.surface, program.ring,
-                         _EVERY_PARTICLE if near is None else host_array(near), out.numpy())
-        return out
+        kernels, program = _kernels(), self._program(dtype)
+        current = host_array(positions).copy()
+        pushed = np.empty_like(current)
+        move = host_array(step.to(dtype))
+        translations, matrices = host_array(translations.to(dtype)), host_array(matrices.to(dtype))
+        offsets = self._probes(dtype, normal_step).numpy()
+        batch, count, _ = current.shape
+        values = np.empty((batch, count, offsets.shape[0]), dtype=current.dtype)
+        index = np.empty(values.shape, dtype=np.int64)
+        unused = np.empty((0, 0, 0, 3), dtype=current.dtype)
+        distance = np.empty((batch, count, 1), dtype=current.dtype)  # written, not read: the push mode
+        normal = np.empty((batch, count, 3), dtype=current.dtype)
+        active = _EVERY_PARTICLE if near is None else host_array(near)
+        for k in range(translations.shape[0]):
+            current += move  # the dtype's rounding, as the per-sub-step path's tensor add
+            kernels.evaluate(current, offsets, float(margin), translations[k], matrices[k], program.kinds,
+                             program.params, program.spheres, program.starts, program.edges, program.surface,
+                             program.ring, values, index, unused, unused, False, active)
+            kernels.surface(values, current, float(normal_step), float(eps), float(margin), float(margin), True,
+                            distance, normal, pushed)
+            current, pushed = pushed, current
+        return torch.from_numpy(current)
 
     @staticmethod
     def may_touch_after(distance: Tensor, displacement: Tensor, threshold: float) -> Tensor:

@@ -583,7 +583,7 @@ class SPNet(nn.Module):
             mask = self.collision.may_touch(positions, predicted, previous_translation, previous_rotation, t[-1], r[-1],
                                             self.config.collision_margin + NEAR_SLACK)
             near = {} if mask is None else {"near": mask}
-            swept = self.collision.sweep(positions, step, t, r, **near)  # all sub-steps in one call, forward only
+            swept = self.collision.sweep(positions, step, t, r, **near)  # without autograd where no gradient is wanted
             if swept is not None:
                 return swept
         current = positions
