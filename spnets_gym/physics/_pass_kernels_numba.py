@@ -348,7 +348,8 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
                 grad_wall_distance[i] = grad_sigma[i] / h
     for p in range(pairs):
         q, falloff_slope = _falloff(distance[p], h)
-        grad_distance[p] += (grad_density_pairs[first[p]] + grad_density_pairs[second[p]]) * spiky_c * 2.0 * q * falloff_slope
+        density_slope = spiky_c * 2.0 * q * falloff_slope
+        grad_distance[p] += (grad_density_pairs[first[p]] + grad_density_pairs[second[p]]) * density_slope
     for i in range(count):
         for c in range(dim):
             grad_points[i, c] = 0.0

@@ -12,8 +12,8 @@ Built on it: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest ob
 :meth:`FusedSceneSDF.collide` (the collision push-out), each one kernel call with its adjoint, and
 :meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep without autograd, forward only).
 :meth:`FusedSceneSDF.may_touch` and :meth:`FusedSceneSDF.may_touch_after` bound which particles can reach an
-object at all (the SDFs are 1-Lipschitz), so that the push skips the others exactly. Calls that need no gradient skip autograd and the
-gradient arrays.
+object at all (the SDFs are 1-Lipschitz), so that the push skips the others exactly. Calls that need no
+gradient skip autograd and the gradient arrays.
 
 Supported objects: :class:`~spnets_gym.physics.sdf.BoxSDF` (3-D), :class:`~spnets_gym.physics.sdf.RevolvedSDF`
 and :class:`~spnets_gym.physics.sdf.BowlRingSDF`; :meth:`FusedSceneSDF.supports` says whether a scene's

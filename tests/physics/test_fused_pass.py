@@ -52,7 +52,8 @@ def _correction(net: SPNet, points: torch.Tensor, with_wall: bool):
     if with_wall:
         translation = torch.zeros(batch, 1, 3, dtype=DTYPE)
         rotation = torch.tensor([1.0, 0, 0, 0], dtype=DTYPE).expand(batch, 1, 4)
-        distance, normal = net.collision.distance_and_normal(points, translation, rotation, within=net.config.smoothing_radius)
+        distance, normal = net.collision.distance_and_normal(points, translation, rotation,
+                                                             within=net.config.smoothing_radius)
         wall = (distance.reshape(-1).detach().requires_grad_(), normal.reshape(-1, dim).detach().requires_grad_())
     return net._position_correction(flat, neighbors, wall), flat, wall
 
