@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -48,6 +47,8 @@ def _worker(particles: int, steps: int, checkpoint: bool) -> dict:
 
 
 def main() -> None:
+    from benchmarks.step_time import emit_record, run_worker
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--particles", type=int, default=9000)
     parser.add_argument("--steps", type=int, default=50)
@@ -55,19 +56,16 @@ def main() -> None:
     parser.add_argument("--worker", choices=["plain", "checkpoint"], default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print("RECORD " + json.dumps(_worker(args.particles, args.steps, args.worker == "checkpoint")), flush=True)
+        emit_record(_worker(args.particles, args.steps, args.worker == "checkpoint"))
         return
     records = []
     print(f"{'particles':>9} {'steps':>5} {'variant':>10} {'peak MB':>8} {'seconds':>8} {'finite':>6}")
     for variant in ("checkpoint", "plain"):
         command = [sys.executable, __file__, "--worker", variant, "--particles", str(args.particles),
                    "--steps", str(args.steps)]
-        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
-        lines = [line for line in result.stdout.splitlines() if line.startswith("RECORD ")]
-        if result.returncode != 0 or not lines:
-            print(f"{variant} failed:\n{result.stderr[-2000:]}", file=sys.stderr)
+        record = run_worker(command, variant)
+        if record is None:
             continue
-        record = json.loads(lines[-1][len("RECORD "):])
         records.append(record)
         print(f"{record['particles']:>9} {record['steps']:>5} {variant:>10} {record['peak_mb']:8.0f} "
               f"{record['seconds']:8.2f} {str(record['gradient_finite']):>6}", flush=True)

@@ -47,6 +47,26 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+#: The prefix of the line a worker process prints its JSON record on.
+RECORD_PREFIX = "RECORD "
+
+
+def emit_record(record: dict) -> None:
+    """Print a worker's result for :func:`run_worker` to read."""
+    print(RECORD_PREFIX + json.dumps(record), flush=True)
+
+
+def run_worker(command: list[str], label: str) -> dict | None:
+    """Run ``command`` (a benchmark in its worker mode) in a fresh process and return the record it emitted;
+    ``None`` (with its stderr tail printed under ``label``) when it failed."""
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    lines = [line for line in result.stdout.splitlines() if line.startswith(RECORD_PREFIX)]
+    if result.returncode != 0 or not lines:
+        print(f"{label} failed:\n{result.stderr[-2000:]}", file=sys.stderr)
+        return None
+    return json.loads(lines[-1][len(RECORD_PREFIX):])
+
+
 #: Smoothing radius [m] of the block scene (the lattice spacing is h/2).
 BLOCK_RADIUS = 0.1
 
@@ -142,7 +162,7 @@ def _worker(args: argparse.Namespace) -> None:
                                threads=int(os.environ.get("SPNETS_BENCH_THREADS", "2")))
         record["peer"] = {"name": "taichi", "forward_ms": peer["forward_ms"],
                           "max_density_ratio": peer["max_density_ratio"]}
-    print("RECORD " + json.dumps(record), flush=True)
+    emit_record(record)
 
 
 def main() -> None:
@@ -174,12 +194,9 @@ def main() -> None:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
                    "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,
                    "--dtype", args.dtype, "--peer", args.peer]
-        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
-        lines = [line for line in result.stdout.splitlines() if line.startswith("RECORD ")]
-        if result.returncode != 0 or not lines:
-            print(f"{particles:>9} failed:\n{result.stderr[-2000:]}", file=sys.stderr)
+        record = run_worker(command, f"{particles:>9}")
+        if record is None:
             continue
-        record = json.loads(lines[-1][len("RECORD "):])
         records.append(record)
         peer = record.get("peer")
         peer_ms = f"{peer['forward_ms']:8.2f}" if peer else f"{'-':>8}"
