@@ -33,20 +33,23 @@ def gather(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: floa
             out[p, c] = values[a, c] + sign * values[b, c]
 
 
+@numba.njit(cache=True, inline="always")
+def pair_offset(points, a, b, floor2, delta, p):
+    """Writes ``delta[p] = x[a] − x[b]`` and returns the floored distance ``sqrt(max(|delta|², floor²))``."""
+    total = 0.0
+    for c in range(points.shape[1]):
+        d = points[a, c] - points[b, c]
+        delta[p, c] = d
+        total += d * d
+    return np.sqrt(total if total > floor2 else floor2)
+
+
 @numba.njit(cache=True, parallel=True)
 def geometry(points: np.ndarray, first: np.ndarray, second: np.ndarray, floor2: float,
              delta: np.ndarray, distance: np.ndarray) -> None:
     """``delta[p] = x[first] − x[second]``, ``distance[p] = sqrt(max(|delta|², floor²))``."""
-    dim = points.shape[1]
     for p in numba.prange(first.shape[0]):
-        a = first[p]
-        b = second[p]
-        total = 0.0
-        for c in range(dim):
-            d = points[a, c] - points[b, c]
-            delta[p, c] = d
-            total += d * d
-        distance[p] = np.sqrt(total if total > floor2 else floor2)
+        distance[p] = pair_offset(points, first[p], second[p], floor2, delta, p)
 
 
 @numba.njit(cache=True)

@@ -18,6 +18,8 @@ import math
 import numba
 import numpy as np
 
+from spnets_gym.physics._pair_kernels_numba import pair_offset
+
 #: Indices into ``constants``.
 (H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SURFACE_LAMBDA, SELF, COUNT_SCALE, RELAX,
  LIMIT, A_COH, B_COH) = range(14)
@@ -99,12 +101,7 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
     for p in range(pairs):
         a = first[p]
         b = second[p]
-        total = 0.0
-        for c in range(dim):
-            d = points[a, c] - points[b, c]
-            delta[p, c] = d
-            total += d * d
-        r = math.sqrt(total if total > floor * floor else floor * floor)
+        r = pair_offset(points, a, b, floor * floor, delta, p)
         distance[p] = r
         inverse[p] = 1.0 / r if r > floor else 0.0
         q = _falloff(r, h)[0]
@@ -369,22 +366,20 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
 
 @numba.njit(cache=True)
 def _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth):
-    """Pair weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and each particle's factor."""
+    """Pair offsets and weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and each
+    particle's factor."""
     count, dim = points.shape
     pairs = first.shape[0]
     spiky_c = 15.0 / (math.pi * h**3)
     weight = np.empty(pairs)
+    delta = np.empty((pairs, dim))
     distance = np.empty(pairs)
     weight_sum = np.zeros(count)
     change = np.zeros((count, dim))
     for p in range(pairs):
         a = first[p]
         b = second[p]
-        total = 0.0
-        for c in range(dim):
-            d = points[a, c] - points[b, c]
-            total += d * d
-        r = math.sqrt(total if total > floor * floor else floor * floor)
+        r = pair_offset(points, a, b, floor * floor, delta, p)
         distance[p] = r
         q = _falloff(r, h)[0]
         w = spiky_c * q * q
@@ -407,16 +402,15 @@ def _viscosity_forward(points, velocities, first, second, h, floor, scale, limit
             factor[i] = scale * (1.0 + (ratio * ratio) ** 4) ** -0.125
         else:
             factor[i] = scale if scale < cap else cap
-    return distance, weight, weight_sum, change, factor
+    return delta, distance, weight, weight_sum, change, factor
 
 
 @numba.njit(cache=True)
 def viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth, out):
     """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``)."""
     count, dim = points.shape
-    factor_change = _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth)
-    change = factor_change[3]
-    factor = factor_change[4]
+    intermediates = _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth)
+    change, factor = intermediates[4], intermediates[5]
     for i in range(count):
         for c in range(dim):
             out[i, c] = velocities[i, c] + factor[i] * change[i, c]
@@ -429,8 +423,8 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
     (∂/∂s with ``s = Δt λ_v / ρ₀``). ``min(s, cap)`` splits the gradient evenly at a tie, as ``torch.minimum``."""
     count, dim = points.shape
     pairs = first.shape[0]
-    distance, weight, weight_sum, change, factor = _viscosity_forward(points, velocities, first, second, h, floor,
-                                                                      scale, limit, limited, smooth)
+    delta, distance, weight, weight_sum, change, factor = _viscosity_forward(points, velocities, first, second, h,
+                                                                             floor, scale, limit, limited, smooth)
     spiky_c = 15.0 / (math.pi * h**3)
     scaled = np.empty((count, dim))  # s_i G_i
     grad_sum = np.zeros(count)  # ∂L/∂S_i
@@ -483,7 +477,7 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
             continue
         radial = grad_weight * spiky_c * 2.0 * q * falloff_slope / r
         for c in range(dim):
-            g = radial * (points[a, c] - points[b, c])
+            g = radial * delta[p, c]
             grad_points[a, c] += g
             grad_points[b, c] -= g
 
