@@ -86,6 +86,18 @@ def _onset(excess, width, smooth):
     return inside * inside / (2.0 * width), inside / width
 
 
+@numba.njit(cache=True, inline="always")
+def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
+    """Adjoint of ``out[a] += w·δ_p``, ``out[b] −= w·δ_p``: adds ``w (g_a − g_b)`` to ``grad_delta[p]`` and returns
+    ``∂L/∂w = (g_a − g_b)·δ_p``."""
+    grad_weight = 0.0
+    for c in range(delta.shape[1]):
+        g = grad[a, c] - grad[b, c]
+        grad_weight += g * delta[p, c]
+        grad_delta[p, c] += weight * g
+    return grad_weight
+
+
 @numba.njit(cache=True)
 def _forward(points, first, second, wall_distance, wall_normal, constants, flags):
     """Every intermediate of the pass; see the module docs. Returns a tuple of arrays."""
@@ -261,7 +273,7 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             grad_omega[i] += 2.0 * push_c * slope * along
             grad_sigma[i] += 2.0 * omega[i] * push_c * curvature * along
     grad_distance = np.zeros(pairs)
-    grad_delta = np.empty((pairs, dim))
+    grad_delta = np.zeros((pairs, dim))
     grad_cohesion = 0.0
     grad_surface = 0.0
     if surface:
@@ -297,25 +309,13 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             a = first[p]
             b = second[p]
             wc, wc_slope = _cohesion(distance[p], h, constants[A_COH], constants[B_COH])
-            grad_weight = 0.0
-            for c in range(dim):
-                g = grad_normals[a, c] - grad_normals[b, c]
-                grad_weight += g * delta[p, c]
-                grad_delta[p, c] = wc * inverse[p] * g
+            grad_weight = _scatter_adjoint(grad_normals, delta, a, b, p, wc * inverse[p], grad_delta)
             grad_distance[p] += grad_weight * (wc_slope * inverse[p] - wc * inverse[p] * inverse[p])
-    else:
-        for p in range(pairs):
-            for c in range(dim):
-                grad_delta[p, c] = 0.0
     for p in range(pairs):
         a = first[p]
         b = second[p]
         r = distance[p]
-        grad_scale = 0.0
-        for c in range(dim):
-            g = grad_raw[a, c] - grad_raw[b, c]
-            grad_scale += g * delta[p, c]
-            grad_delta[p, c] += scale[p] * g
+        grad_scale = _scatter_adjoint(grad_raw, delta, a, b, p, scale[p], grad_delta)
         inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
         if pressure:
             q, falloff_slope = _falloff(r, h)
