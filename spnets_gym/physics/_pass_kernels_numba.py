@@ -486,23 +486,6 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
 # Pairs never join two batch elements, so the elements' passes are independent: the kernels below run the
 # serial ones on each element's particles and pairs, the elements shared between Numba's threads.
 
-@numba.njit(cache=True)
-def pair_blocks(first, second, per_batch, batch):
-    """``(batch + 1,)`` offsets of each batch element's pairs, or an empty array when the pairs are not
-    grouped by batch element (``first // per_batch`` non-decreasing, ``second`` in the same element)."""
-    bounds = np.zeros(batch + 1, dtype=np.int64)
-    previous = 0
-    for p in range(first.shape[0]):
-        b = first[p] // per_batch
-        if b < previous or second[p] // per_batch != b:
-            return np.zeros(0, dtype=np.int64)
-        previous = b
-        bounds[b + 1] += 1
-    for b in range(batch):
-        bounds[b + 1] += bounds[b]
-    return bounds
-
-
 @numba.njit(cache=True, inline="always")
 def _element(first, second, bounds, k, per_batch):
     """Particle range and element-local pair indices of batch element ``k``."""
@@ -518,7 +501,7 @@ def _wall_rows(array, lo, hi, wall):
 
 @numba.njit(cache=True, parallel=True)
 def forward_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, bounds, out):
-    """:func:`forward` element by element (``bounds`` from :func:`pair_blocks`), the elements in parallel."""
+    """:func:`forward` element by element (``bounds``: the pair offsets of each element), the elements in parallel."""
     wall = flags[WALL] != 0
     for k in numba.prange(bounds.shape[0] - 1):
         lo, hi, f, s = _element(first, second, bounds, k, per_batch)

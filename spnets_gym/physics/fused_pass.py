@@ -36,21 +36,15 @@ def _kernels():
     return compiled_kernels("_pass_kernels_numba")
 
 
-#: The last pair list's batch-element blocks (a step's passes and its viscosity share one pair list).
-_last_blocks: list = [None, None]
-
-
 def _blocks(neighbors: NeighborList) -> tuple[int, np.ndarray] | None:
     """``(particles per element, pair offsets (B + 1,))`` when the batch elements are worth running in parallel
-    (B ≥ 2, enough particles, the pairs grouped by element); ``None`` for the serial kernels."""
-    kernels = _kernels()
+    (B ≥ 2, enough particles, the pairs grouped by element: :attr:`NeighborList.batch_offsets`); ``None`` for the
+    serial kernels."""
     batch, count = neighbors.batch_size, neighbors.particle_count
-    if batch < 2 or batch * count < kernels.PARALLEL_MIN_PARTICLES:
+    if batch < 2 or batch * count < _kernels().PARALLEL_MIN_PARTICLES:
         return None
-    if _last_blocks[0] is not neighbors:
-        bounds = kernels.pair_blocks(neighbors.first.numpy(), neighbors.second.numpy(), count, batch)
-        _last_blocks[:] = [neighbors, (count, bounds) if bounds.shape[0] else None]
-    return _last_blocks[1]
+    offsets = neighbors.batch_offsets
+    return None if offsets is None else (count, offsets.numpy())
 
 
 class _Pass(torch.autograd.Function):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 import torch
@@ -52,6 +52,17 @@ class NeighborList:
     def pair_count(self) -> int:
         """Number of unordered pairs P."""
         return int(self.first.numel())
+
+    @cached_property
+    def batch_offsets(self) -> Tensor | None:
+        """``(B + 1,)`` int64 offsets: batch element ``b``'s pairs are ``offsets[b]:offsets[b + 1]``, where the pairs
+        are grouped by element (as :func:`find_neighbors` lists them and :meth:`among` keeps them); ``None`` where
+        they are not. Computed once per list."""
+        element = self.first // self.particle_count
+        if self.pair_count and (bool((element[1:] < element[:-1]).any())
+                                or bool((self.second // self.particle_count != element).any())):
+            return None
+        return torch.searchsorted(element, torch.arange(self.batch_size + 1, device=element.device))
 
     def among(self, members: Tensor) -> "NeighborList":
         """The pairs whose two particles are both ``members`` (``(B·N,)`` bool, flat like the indices)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from spnets_gym.physics.neighbors import brute_force_pairs, find_neighbors
+from spnets_gym.physics.neighbors import NeighborList, brute_force_pairs, find_neighbors
 
 H = 0.1
 BACKENDS = ["torch", "numba"]
@@ -70,3 +70,22 @@ def test_rejects_bad_input() -> None:
         find_neighbors(torch.zeros(4, 3), H)
     with pytest.raises(ValueError, match="radius"):
         find_neighbors(torch.zeros(1, 4, 3), 0.0)
+
+
+def test_batch_offsets_find_each_elements_pairs() -> None:
+    """The pairs come grouped by batch element; batch_offsets delimits them, survives among(), and is None for a
+    list that is not grouped."""
+    gen = torch.Generator().manual_seed(5)
+    positions = torch.rand(3, 60, 3, generator=gen, dtype=torch.float64) * 0.4
+    neighbors = find_neighbors(positions, 0.1)
+    offsets = neighbors.batch_offsets
+    assert offsets is not None and offsets.shape == (4,) and int(offsets[-1]) == neighbors.pair_count
+    for b in range(3):
+        rows = slice(int(offsets[b]), int(offsets[b + 1]))
+        assert bool((neighbors.first[rows] // 60 == b).all()) and bool((neighbors.second[rows] // 60 == b).all())
+        assert int(offsets[b + 1] - offsets[b]) == int((neighbors.first // 60 == b).sum())
+    members = torch.rand(180, generator=gen) < 0.7
+    assert neighbors.among(members).batch_offsets is not None
+    order = torch.randperm(neighbors.pair_count, generator=gen)
+    shuffled = NeighborList(neighbors.first[order], neighbors.second[order], 3, 60, 0.1)
+    assert shuffled.batch_offsets is None
