@@ -373,6 +373,14 @@ class SDFCollision(torch.nn.Module):
         return self.fused.may_touch(start, end, translation0, rotation_matrix(rotation0, self.dim), translation1,
                                     rotation_matrix(rotation1, self.dim), threshold)
 
+    def may_touch_after(self, distance: Tensor, displacement: Tensor, threshold: float) -> Tensor | None:
+        """``(P,)`` bool: the particles at scene-SDF value ``distance (P,)`` [m] that may come within ``threshold``
+        [m] of an object when they move by ``displacement (P, D)`` [m] with the objects at rest (see
+        :meth:`FusedSceneSDF.may_touch_after`); ``None`` off the fused path."""
+        if not self._fusable(displacement):
+            return None
+        return FusedSceneSDF.may_touch_after(distance, displacement, threshold)
+
     def sweep(self, locs: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, *,
               near: Tensor | None = None) -> Tensor | None:
         """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` without autograd (forward only): the

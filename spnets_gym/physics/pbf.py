@@ -104,7 +104,6 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 from spnets_gym.physics.convsdf import SDFCollision, check_friction
 from spnets_gym.physics.convsp import DISTANCE_FLOOR, pair_geometry
 from spnets_gym.physics.fused_pass import FusedSolverPass, fused_viscosity
-from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.kernels import cohesion as cohesion_kernel
 from spnets_gym.physics.kernels import dspiky, spiky
 from spnets_gym.physics.neighbors import NeighborList, find_neighbors
@@ -664,11 +663,11 @@ class SPNet(nn.Module):
                                                                  ConstraintContext(iteration, translation, rotation,
                                                                                    active)).reshape(-1, dim)
             near = {}
-            if wall is not None and not friction and self.collision.fused is not None and FusedSceneSDF.accepts(flat):
+            if wall is not None and not friction:
                 # The walls' distance is exact at the pass's start: a particle whose correction is shorter than
                 # its distance minus the margin cannot be pushed (the SDF is 1-Lipschitz).
-                mask = FusedSceneSDF.may_touch_after(wall[0], correction, cfg.collision_margin + NEAR_SLACK)
-                near = {"near": mask.reshape(batch_size, count)}
+                mask = self.collision.may_touch_after(wall[0], correction, cfg.collision_margin + NEAR_SLACK)
+                near = {} if mask is None else {"near": mask.reshape(batch_size, count)}
             flat = flat + correction
             if self.collision is not None:
                 flat = self.collision(flat.reshape(batch_size, count, dim), translation, rotation, **friction,
@@ -788,7 +787,7 @@ class SPNet(nn.Module):
     def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
         cfg = self.config
         h = cfg.smoothing_radius
-        if cfg.fused_solver and FusedSolverPass.available() and FusedSolverPass.accepts(flat):
+        if self._fused_pass is not None and FusedSolverPass.accepts(flat):  # the compiled path is on
             return fused_viscosity(flat, velocities, neighbors, self.params.viscosity, smoothing_radius=h,
                                    distance_floor=DISTANCE_FLOOR * h, timestep=cfg.timestep,
                                    rest_density=self.rest_density, viscosity_limit=cfg.viscosity_limit,
