@@ -98,6 +98,11 @@ class _Program:
         self.surface = np.concatenate(surface) if surface else np.zeros(1, dtype=bool)
         self.ring = np.concatenate(ring) if ring else np.zeros((1, 2))
 
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The program as the kernel's ``evaluate`` takes it: kinds, params, spheres, starts, edges, surface, ring."""
+        return self.kinds, self.params, self.spheres, self.starts, self.edges, self.surface, self.ring
+
 
 def _needs_grad(*tensors: Tensor) -> bool:
     """Whether autograd will ask for a gradient of a result computed from ``tensors``."""
@@ -124,8 +129,7 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     grad_local = host_tensor(shape, dtype)
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
     _kernels().evaluate(
-        arrays[0], arrays[1], within, arrays[2], arrays[3], program.kinds, program.params, program.spheres,
-        program.starts, program.edges, program.surface, program.ring, values.numpy(), index.numpy(),
+        arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
         grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active))
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
@@ -363,9 +367,8 @@ class FusedSceneSDF:
         active = _EVERY_PARTICLE if near is None else host_array(near)
         for k in range(translations.shape[0]):
             current += move  # the dtype's rounding, as the per-sub-step path's tensor add
-            kernels.evaluate(current, offsets, float(margin), translations[k], matrices[k], program.kinds,
-                             program.params, program.spheres, program.starts, program.edges, program.surface,
-                             program.ring, values, index, unused, unused, False, active)
+            kernels.evaluate(current, offsets, float(margin), translations[k], matrices[k], *program.arrays, values,
+                             index, unused, unused, False, active)
             kernels.surface(values, current, float(normal_step), float(eps), float(margin), float(margin), True,
                             distance, normal, pushed)
             current, pushed = pushed, current
