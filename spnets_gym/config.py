@@ -146,11 +146,26 @@ def merge(config: T, overrides: Mapping[str, Any] | None, *, path: str = "") -> 
 
 
 class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader with YAML 1.2 floats: ``1e-3``, ``1E5`` and ``2e+2`` are numbers, not strings.
+    """PyYAML's safe loader with YAML 1.2 floats and unique keys.
 
-    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``), so ``learning_rate: 1e-3`` would be the
-    string ``"1e-3"`` and fail validation.
+    - ``1e-3``, ``1E5`` and ``2e+2`` are numbers, not strings: PyYAML follows YAML 1.1, where a float needs a
+      dot (``1.0e-3``), so ``learning_rate: 1e-3`` would be the string ``"1e-3"`` and fail validation.
+    - A key given twice in one mapping is an error naming it and both lines (YAML requires unique keys;
+      PyYAML would silently keep the last value).
     """
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:  # the mapping's own keys (merge keys ``<<`` may be overridden)
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"duplicate key {key!r} (first on line {seen[key].line + 1})", key_node.start_mark)
+            seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.add_implicit_resolver(

@@ -73,3 +73,16 @@ def test_yaml_reads_exponent_floats_without_a_dot(tmp_path) -> None:
     path.write_text("learning_rate: 1e-3\n")
     assert read_yaml(path) == {"learning_rate": 1e-3}
     assert parse_set_options(["algorithm.learning_rate=1e-3"]) == {"algorithm": {"learning_rate": 1e-3}}
+
+
+def test_yaml_rejects_a_key_given_twice(tmp_path) -> None:
+    """A key twice in one mapping is an error naming the key and the file (PyYAML keeps the last silently);
+    the same key in different mappings, and a merge key overridden by the mapping, are fine."""
+    from spnets_gym.config import load_yaml_text, read_yaml
+
+    path = tmp_path / "twice.yaml"
+    path.write_text("algorithm:\n  action_noise: 0.3\n  critic: {hidden: [8]}\n  action_noise: 0.2\n")
+    with pytest.raises(ConfigError, match=r"(?s)twice.yaml.*duplicate key 'action_noise' \(first on line 2\)"):
+        read_yaml(path)
+    assert load_yaml_text("a: {x: 1}\nb: {x: 2}\n") == {"a": {"x": 1}, "b": {"x": 2}}
+    assert load_yaml_text("base: &b {x: 1, y: 2}\nover: {<<: *b, x: 3}\n")["over"] == {"x": 3, "y": 2}
