@@ -13,7 +13,7 @@ flags): a restored env steps and resets exactly as the saved one would have (a t
 from __future__ import annotations
 
 import copy
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -216,11 +216,7 @@ class SPNetsVectorEnv(VectorEnv):
         """
         if self.state is None:
             raise gym.error.ResetNeeded("state_dict() needs a reset env: call reset() first")
-        state = _with_step_tensor(self.state)
-        scene_state = {f.name: getattr(state, f.name) for f in fields(state)}
-        scene_state = {key: ({k: v.detach().clone() for k, v in value.items()} if key == "variation"
-                             else value.detach().clone()) for key, value in scene_state.items()}
-        return {"num_envs": self.num_envs, "scene": self.scene.name, "state": scene_state,
+        return {"num_envs": self.num_envs, "scene": self.scene.name, "state": self.state.to_dict(),
                 "rngs": [copy.deepcopy(rng.bit_generator.state) for rng in self._rngs],
                 "actions": self._actions.detach().clone(), "ended": torch.from_numpy(self._ended.copy()),
                 "unstable": torch.from_numpy(self._unstable.copy())}
@@ -239,9 +235,7 @@ class SPNetsVectorEnv(VectorEnv):
             raise ValueError(f"load_state_dict: the state is of {state.get('num_envs')!r} copies of scene "
                              f"{state.get('scene')!r}; this env has {self.num_envs} copies of {self.scene.name!r}")
         device = self.scene.device
-        values = dict(state["state"])
-        variation = {key: value.to(device) for key, value in values.pop("variation").items()}
-        scene_state = SceneState(**{key: value.to(device) for key, value in values.items()}, variation=variation)
+        scene_state = SceneState.from_dict(state["state"], device)
         self.scene.check_state(scene_state)
         if scene_state.batch_size != self.num_envs:
             raise ValueError(f"load_state_dict: the scene state has {scene_state.batch_size} copies, expected "

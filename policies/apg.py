@@ -7,13 +7,16 @@ Each iteration of :func:`train_apg`:
    (the scene's scripted controller or zero control), so training sees mid-episode states; or states drawn
    from a pool of episodes recorded once at the start (under the scripted controller or gradient MPC —
    the paper's recorded MPC sequences —, with Gaussian noise on the controlled coordinates, the paper's
-   perturbed target-cup x);
+   perturbed target-cup x); or (``source: continue``, SHAC's way) the episodes the previous iteration left,
+   those that ended replaced by fresh starts;
 2. rolls the policy out from them in **one batched differentiable rollout** of ``horizon`` steps
    (:meth:`SceneTask.differentiable_step` with the policy's actions), the observation at every step being
    the state vector (MLP) or the camera image (CNN): the binary labels of the env (no gradient — with them
    the gradient reaches θ only through the controls) or, with ``soft_image``, the differentiable soft
    projection :meth:`Scene.soft_observe`;
-3. minimises the mean per-step loss ``L = −(1/T) Σ_t γ^t r_t`` (averaged over the batch) with Adam.
+3. minimises the mean per-step loss ``L = −(1/T) Σ_t γ^t r_t`` (averaged over the batch) with Adam; with a
+   critic (:mod:`spnets_gym.policies.critic`, SHAC) each window's loss gets the target value of its last
+   state, and the critic is fitted to the rollout's TD(λ) returns after the update.
 
 Keeping gradients usable: the state is detached every ``truncate`` steps (each window is backpropagated on
 its own, so memory holds one window), the gradient norm is clipped to ``max_grad_norm`` (computed in
@@ -40,11 +43,12 @@ from tqdm import tqdm
 from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
-from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, ValueNet, build_network
+from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
+from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
 from spnets_gym.policies.resume import check_settings, run_settings
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["StartConfig", "APGConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
+__all__ = ["StartConfig", "APGConfig", "CriticConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
            "network_from_checkpoint", "check_resume", "RESUME_MAY_CHANGE"]
 
 #: APGConfig fields a resumed run may change: the budget and when checkpoints and evaluations happen. Any
@@ -62,7 +66,12 @@ class StartConfig:
             steps per iteration); ``"pool"``: once, at the start of training, ``pool_episodes`` episodes are
             recorded under ``behaviour`` (one batch, ``max_advance`` steps) and every iteration samples
             states of them at random steps in ``[min_advance, max_advance]`` (the paper trains from recorded
-            MPC sequences of the catching scene: ``behaviour: mpc``, ``noise``).
+            MPC sequences of the catching scene: ``behaviour: mpc``, ``noise``); ``"continue"`` (SHAC's way):
+            every iteration continues the ``B`` episodes where the previous iteration left them, and only the
+            episodes that ended (at the scene's time limit, terminated if ``stop_at_termination``, or a rollout
+            given up on a non-finite state) are replaced by fresh starts as above. Episodes then end inside
+            rollouts: an ended episode's later steps count for nothing, and with a critic nothing is owed
+            after the end (value 0: the evaluation ends there too, and the time is in the state vector).
         behaviour: control that advances the states: ``"scripted"`` (the scene's hand-written controller),
             ``"zero"``, or ``"mpc"`` (gradient MPC with the default :class:`~spnets_gym.policies.mpc.MPCConfig`;
             expensive, meant for ``source: pool``).
@@ -73,13 +82,18 @@ class StartConfig:
             (units of the coordinate: m for catching's target-cup x — the paper's perturbation —, rad for angles).
         variation: fixed task variation values (e.g. ``{"rotation_sense": 1}`` for the paper's CCW-only
             training); keys not given are sampled.
+        stop_at_termination: ``source: continue`` only: end an episode when the scene says it terminated
+            (the env's ``terminated``), with no cost after it. Off by default: the scenes' per-step costs
+            are ≥ 0, so a terminal value of 0 rewards ending early whatever the liquid does — dumping
+            the plate's liquid anywhere terminates its episode —; episodes then run to the time limit, as
+            the paper's fixed-horizon losses count every step.
         paper_set: the episodes are the scene's paper evaluation set
             (:func:`~spnets_gym.policies.evaluate.paper_variations`; catching: the 8 CCW sequences, as the
             paper trains on) instead of sampled variations: a pool records each of them once (``pool_episodes``
             is then the set's size), fresh starts draw one of them per copy. Excludes ``variation``.
     """
 
-    source: Literal["fresh", "pool"] = "fresh"
+    source: Literal["fresh", "pool", "continue"] = "fresh"
     behaviour: Literal["scripted", "zero", "mpc"] = "scripted"
     min_advance: int = 0
     max_advance: int = 60
@@ -87,6 +101,7 @@ class StartConfig:
     noise: float = 0.0
     variation: Any = field(default_factory=dict)
     paper_set: bool = False
+    stop_at_termination: bool = False
 
     def __post_init__(self) -> None:
         for name, low in (("min_advance", 0), ("max_advance", 0), ("pool_episodes", 1)):
@@ -101,37 +116,10 @@ class StartConfig:
             raise ValueError(f"StartConfig.variation must be a mapping of variation keys, got {self.variation!r}")
         if not isinstance(self.paper_set, bool):
             raise ValueError(f"StartConfig.paper_set must be true or false, got {self.paper_set!r}")
+        if not isinstance(self.stop_at_termination, bool):
+            raise ValueError(f"StartConfig.stop_at_termination must be true or false, got {self.stop_at_termination!r}")
         if self.paper_set and self.variation:
             raise ValueError("StartConfig: give either paper_set or variation, not both")
-
-
-@dataclass(frozen=True)
-class CriticConfig:
-    """A learned value for the tail of every window (SHAC-style: Xu et al., ICLR 2022).
-
-    With a critic the actor minimises ``Σ_{t<k} γ^t l_t + γ^k V(x_k)`` over each window of ``k`` steps
-    (``truncate``, or the whole horizon), so what lies beyond the window still shapes the gradient; ``V`` is
-    differentiable w.r.t. the state, so the tail's gradient reaches θ through the window's last state. The
-    critic sees the task's state vector (the env's ``state`` observation, whatever the policy sees: an
-    asymmetric critic for the CNN) and is fitted after every iteration to the rollout's bootstrapped
-    returns ``G_t = Σ_{t≤j<T} γ^{j−t} l_j + γ^{T−t} V(x_T)`` (mean squared error, targets detached).
-
-    Attributes:
-        hidden: hidden layer widths of the value MLP.
-        learning_rate: Adam's step size for the critic.
-        updates: critic gradient steps per iteration, on that iteration's rollout.
-    """
-
-    hidden: tuple[int, ...] = (64, 64)
-    learning_rate: float = 1e-3
-    updates: int = 4
-
-    def __post_init__(self) -> None:
-        if isinstance(self.updates, bool) or not isinstance(self.updates, int) or self.updates < 1:
-            raise ValueError(f"CriticConfig.updates must be an integer >= 1, got {self.updates!r}")
-        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ValueError(f"CriticConfig.hidden must be integers >= 1, got {self.hidden!r}")
-        require_numbers(self, ("learning_rate",), minimum=0.0, strict=True)
 
 
 @dataclass(frozen=True)
@@ -145,6 +133,9 @@ class APGConfig:
         truncate: detach the state every this many steps (``None``: backpropagate through the whole horizon).
         learning_rate: Adam's step size (paper: 2.5e-5).
         max_grad_norm: clip the gradient's global norm to this (``None``: no clipping).
+        action_noise: standard deviation of Gaussian noise added to the policy's actions in the training
+            rollouts (exploration, as SHAC's stochastic actor; the reparameterised noise keeps the gradient;
+            the env clips the sum to ``[-1, 1]``); 0: deterministic, the paper.
         discount: ``γ`` of the rollout loss.
         soft_image: CNN only: feed the differentiable soft projection instead of the binary labels.
         observation_gradient: let the gradient flow through the observations (state vector, soft image);
@@ -167,6 +158,7 @@ class APGConfig:
     truncate: int | None = None
     learning_rate: float = 1e-3
     max_grad_norm: float | None = 1.0
+    action_noise: float = 0.0
     discount: float = 1.0
     soft_image: bool = False
     observation_gradient: bool = True
@@ -195,7 +187,7 @@ class APGConfig:
                                             or self.eval_every < 1):
             raise ValueError(f"APGConfig.eval_every must be None or an integer >= 1, got {self.eval_every!r}")
         require_numbers(self, ("learning_rate", "loss_scale"), minimum=0.0, strict=True)
-        require_numbers(self, ("discount",), minimum=0.0)
+        require_numbers(self, ("discount", "action_noise"), minimum=0.0)
         if self.max_grad_norm is not None:
             require_numbers(self, ("max_grad_norm",), minimum=0.0, strict=True)
         if self.critic is not None and not self.discount < 1.0:
@@ -285,7 +277,8 @@ def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, g
     Fresh: copy ``i`` is a new initial state advanced ``k_i ~ U{min_advance, …, max_advance}`` steps under
     ``config.behaviour`` (all copies in one batch for ``max k_i`` steps, each taken at its ``k_i``). Pool:
     ``pool[k]`` is the batch of recorded episodes at step ``min_advance + k`` (:func:`record_pool`); each copy
-    is a random episode at a random step. Then ``config.noise`` perturbs the controlled coordinates.
+    is a random episode at a random step. Continue: as fresh (the trainer calls this for the episodes it
+    replaces). Then ``config.noise`` perturbs the controlled coordinates.
     """
     steps = torch.randint(config.min_advance, config.max_advance + 1, (batch_size,), generator=generator).tolist()
     if config.source == "pool":
@@ -306,6 +299,20 @@ def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, g
         rows = [taken[i] for i in range(batch_size)]
     with torch.no_grad():
         return _perturb(task, SceneState.concatenate(rows), config.noise, generator)
+
+
+def _continued_states(task: SceneTask, config: APGConfig, carried: SceneState | None, ended: Tensor | None,
+                      generator: torch.Generator) -> SceneState:
+    """``source: continue``: the carried episodes, those that ended replaced by fresh starts (all at first)."""
+    if carried is None:
+        return sample_start_states(task, config.start, config.batch_size, generator)
+    rows = ended.nonzero().flatten().tolist()
+    if not rows:
+        return carried
+    fresh = sample_start_states(task, config.start, len(rows), generator)
+    slot = {row: k for k, row in enumerate(rows)}
+    return SceneState.concatenate([fresh.index([slot[i]]) if i in slot else carried.index([i])
+                                   for i in range(carried.batch_size)])
 
 
 def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
@@ -366,75 +373,90 @@ def _observation(task: SceneTask, config: APGConfig, state: SceneState, actions:
     return obs if config.observation_gradient else obs.detach()
 
 
-class _Rollout:
-    """What one rollout leaves for the critic: its inputs ``x_0 … x_T`` and per-step losses, detached."""
+@dataclass
+class _RolloutResult:
+    """One rollout's numbers and where it left its episodes.
 
-    def __init__(self) -> None:
-        self.inputs: list[Tensor] = []
-        self.losses: list[Tensor] = []
+    Attributes:
+        loss: the summed window losses (NaN: given up on a non-finite state; no gradient then).
+        reward: mean reward per step and element.
+        action_abs: mean |action|.
+        state: the last state, detached (``None`` if given up).
+        ended: ``(B,)`` bool, the episode ended inside the rollout (only with ``ends``).
+        observations: the MLP's inputs of every step ``(T·B, D)`` for its standardisation (``None`` if it has none).
+    """
+
+    loss: float
+    reward: float
+    action_abs: float
+    state: SceneState | None = None
+    ended: Tensor | None = None
+    observations: Tensor | None = None
+
+
+def _episode_ends(task: SceneTask, state: SceneState, stop_at_termination: bool) -> Tensor:
+    """``(B,)`` bool after a step: at the scene's time limit, or (``stop_at_termination``) terminated by it."""
+    with torch.no_grad():
+        ended = state.steps() >= task.scene.config.episode_steps
+        return ended | task.scene.terminated(state) if stop_at_termination else ended
 
 
 def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state: SceneState,
-                  critic: nn.Module | None = None, record: _Rollout | None = None) -> tuple[float, float, float]:
-    """Roll out, backpropagate window by window; returns ``(loss, mean reward, mean |action|)`` (grads in ``.grad``).
+                  critic: Critic | None = None, record: RolloutRecord | None = None, *,
+                  ends: bool = False, generator: torch.Generator | None = None) -> _RolloutResult:
+    """Roll out, backpropagate window by window (gradients in ``.grad``); see :class:`_RolloutResult`.
 
-    With a ``critic`` every window's loss gets the tail ``γ^k V(x_k)`` at its last state (SHAC), and
-    ``record`` collects the critic's training data.
+    With a ``critic`` every window's loss gets the tail ``γ^k V'(x_k)`` at its last state (SHAC), and ``record``
+    collects the critic's training data. With ``ends`` an element whose episode ends (at the time limit, or
+    terminated with ``start.stop_at_termination``) stops counting: its later losses are masked out and it gets
+    no tail. ``generator`` draws the action noise.
     """
     scene = task.scene
     horizon, window = config.horizon, config.truncate or config.horizon
     scale = config.loss_scale / horizon
-    actions = torch.zeros(state.batch_size, scene.control_dim, dtype=scene.dtype, device=scene.device)
+    batch = state.batch_size
+    actions = torch.zeros(batch, scene.control_dim, dtype=scene.dtype, device=scene.device)
+    alive = torch.ones(batch, dtype=torch.bool, device=scene.device)
     total, reward_sum, action_sum = 0.0, 0.0, 0.0
     window_loss: Tensor | None = None
+    normalizer = getattr(network, "normalizer", None)
+    observed: list[Tensor] = []
     if record is not None:
         record.inputs.append(_state_vector(task, state, actions).detach())
     for t in range(horizon):
-        actions = network(_observation(task, config, state, actions))
+        observation = _observation(task, config, state, actions)
+        if normalizer is not None:
+            observed.append(observation.detach()[alive])
+        actions = network(observation)
+        if config.action_noise > 0.0:
+            noise = torch.randn(tuple(actions.shape), generator=generator, dtype=torch.float64)
+            actions = (actions + config.action_noise * noise.to(dtype=actions.dtype, device=actions.device)).clamp(-1, 1)
         if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
-            return math.nan, reward_sum / max(t, 1), action_sum / max(t, 1)
+            return _RolloutResult(math.nan, reward_sum / max(t, 1), action_sum / max(t, 1))
         state, rewards = task.differentiable_step(state, actions, checkpoint=config.checkpoint_steps)
-        step_loss = -(config.discount**t) * rewards.mean() * scale
-        window_loss = step_loss if window_loss is None else window_loss + step_loss
-        reward_sum += float(rewards.detach().mean())
+        live = alive.to(rewards.dtype)
+        step_loss = -(config.discount**t) * torch.where(alive, rewards, 0.0).mean() * scale
+        reward_sum += float((rewards.detach() * live).sum() / live.sum().clamp_min(1.0))
         action_sum += float(actions.detach().abs().mean())
+        done = alive & _episode_ends(task, state, config.start.stop_at_termination) if ends else torch.zeros_like(alive)
+        window_loss = step_loss if window_loss is None else window_loss + step_loss
         if record is not None:
             record.losses.append(-rewards.detach())
+            record.alive.append(alive)
+            record.done.append(done)
             record.inputs.append(_state_vector(task, state, actions).detach())
+        alive = alive & ~done
         if (t + 1) % window == 0 or t + 1 == horizon:
-            if critic is not None:  # the tail beyond the window, through the window's last state
-                tail = critic(_state_vector(task, state, actions)).mean()
-                window_loss = window_loss + config.discount**(t + 1) * tail * scale
+            if critic is not None and bool(alive.any()):  # the tail beyond the window, through its last state
+                value = critic.target(_state_vector(task, state, actions))
+                window_loss = window_loss + config.discount**(t + 1) * torch.where(alive, value, 0.0).mean() * scale
             total += float(window_loss.detach())
             if window_loss.requires_grad:
                 window_loss.backward()
             window_loss = None
             state, actions = state.detach(), actions.detach()
-    return total, reward_sum / horizon, action_sum / horizon
-
-
-def fit_critic(critic: nn.Module, optimizer: torch.optim.Optimizer, rollout: _Rollout, discount: float,
-               updates: int) -> float:
-    """Fit ``critic`` to the rollout's bootstrapped returns; returns the last mean squared error.
-
-    ``G_t = Σ_{t≤j<T} γ^{j−t} l_j + γ^{T−t} V(x_T)`` with ``l_j`` the per-step losses and ``V(x_T)`` the
-    critic's own (detached) value of the last state.
-    """
-    with torch.no_grad():
-        returns = [critic(rollout.inputs[-1])]
-        for loss in reversed(rollout.losses):
-            returns.append(loss + discount * returns[-1])
-        targets = torch.stack(returns[::-1])  # (T + 1, B): G_0 … G_T
-    inputs = torch.stack(rollout.inputs)  # (T + 1, B, D)
-    error = math.nan
-    for _ in range(updates):
-        optimizer.zero_grad(set_to_none=True)
-        values = critic(inputs.reshape(-1, inputs.shape[-1])).reshape(targets.shape)
-        mse = ((values - targets) ** 2).mean()
-        mse.backward()
-        optimizer.step()
-        error = float(mse.detach())
-    return error
+    observations = torch.cat(observed) if observed else None
+    return _RolloutResult(total, reward_sum / horizon, action_sum / horizon, state, ~alive, observations)
 
 
 def _check_checkpoint(saved: dict[str, Any], settings: dict[str, Any], run: Any) -> None:
@@ -474,7 +496,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
-    ``train/skipped_total``, ``time/iteration_s``; every ``eval_every`` iterations an ``iteration`` +
+    ``train/skipped_total``, ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
+    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every`` iterations an ``iteration`` +
     ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
     task = env_spec.task(device=device)
@@ -485,13 +508,13 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         raise ValueError("APGConfig.soft_image needs the CNN policy (env.obs_mode 'pixels')")
     parameters = list(network.parameters())
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
-    critic = critic_optimizer = None
+    critic = None
     if config.critic is not None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(config.seed + 1)
-            critic = ValueNet(sum(f.size for f in task.features), tuple(config.critic.hidden))
-        critic = critic.to(device=task.scene.device, dtype=task.scene.dtype)
-        critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic.learning_rate)
+        critic = Critic(sum(f.size for f in task.features), config.critic, seed=config.seed + 1,
+                        device=task.scene.device, dtype=task.scene.dtype)
+    continuing = config.start.source == "continue"
+    carried: SceneState | None = None  # "continue": the episodes the last iteration left, and which ended
+    ended: Tensor | None = None
     start, skipped_total = 0, 0
     settings = run_settings(env_spec, config, RESUME_MAY_CHANGE)
     if run.resumed and run.has_checkpoint():
@@ -501,7 +524,9 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         optimizer.load_state_dict(saved["optimizer"])
         if critic is not None:
             critic.load_state_dict(saved["critic"])
-            critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        if saved.get("carried") is not None:
+            carried = SceneState.from_dict(saved["carried"]["state"], task.scene.device)
+            ended = saved["carried"]["ended"].to(task.scene.device)
         start, skipped_total = int(saved["iteration"]) + 1, int(saved["skipped_total"])
         run.truncate_metrics(int(saved["metrics_rows"]))
         run.logger.info("resuming apg from iteration %d", start)
@@ -514,7 +539,9 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                       "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
                       "metrics_rows": run.row_count(), "algorithm": "apg", "settings": settings}
         if critic is not None:
-            checkpoint.update(critic=critic.state_dict(), critic_optimizer=critic_optimizer.state_dict())
+            checkpoint["critic"] = critic.state_dict()
+        if carried is not None:
+            checkpoint["carried"] = {"state": carried.to_dict(), "ended": ended.clone()}
         run.save_checkpoint(checkpoint)
 
     pool = None
@@ -531,10 +558,14 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         for iteration in bar:
             began = time.perf_counter()
             generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
-            state = sample_start_states(task, config.start, config.batch_size, generator, pool)
+            if continuing:
+                state = _continued_states(task, config, carried, ended, generator)
+            else:
+                state = sample_start_states(task, config.start, config.batch_size, generator, pool)
             optimizer.zero_grad(set_to_none=True)
-            record = _Rollout() if critic is not None else None
-            loss, reward, action_abs = _rollout_loss(task, network, config, state, critic, record)
+            record = RolloutRecord() if critic is not None else None
+            result = _rollout_loss(task, network, config, state, critic, record, ends=continuing, generator=generator)
+            loss, reward, action_abs = result.loss, result.reward, result.action_abs
             norm, clipped = clip_gradients(parameters, config.max_grad_norm)
             skip = not (math.isfinite(loss) and math.isfinite(norm))
             if skip:
@@ -544,13 +575,19 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
                                    iteration, loss, norm)
             else:
                 optimizer.step()
+            if result.observations is not None:
+                network.normalizer.update(result.observations)
+            if continuing:
+                carried, ended = result.state, result.ended
             row = {"iteration": iteration, "train/loss": loss, "train/reward": reward, "train/action_abs": action_abs,
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
                    "train/skipped_total": skipped_total}
+            if continuing:
+                row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
             if critic is not None:
-                complete = not skip and len(record.losses) == config.horizon
-                row["train/critic_loss"] = (fit_critic(critic, critic_optimizer, record, config.discount,
-                                                       config.critic.updates) if complete else math.nan)
+                complete = not skip and record.complete
+                row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
+                                            else math.nan)
             row["time/iteration_s"] = time.perf_counter() - began
             run.log_metrics(row)
             done = iteration  # parameters and row of this iteration are complete: an interrupt keeps them

@@ -23,7 +23,8 @@ from torch import Tensor, nn
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["NetworkConfig", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network", "image_tensor", "NetworkPolicy"]
+__all__ = ["NetworkConfig", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
+           "image_tensor", "NetworkPolicy"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,8 @@ class NetworkConfig:
         cnn_hidden: units of the hidden linear layer of the CNN (paper: 100).
         mlp_hidden: hidden layer widths of the MLP.
         init_scale: gain of the last layer's initial weights (small: the policy starts near zero action).
+        normalize_observations: MLP only: standardise the state vector with running statistics
+            (:class:`RunningNormalizer`; the trainer updates them, a saved network keeps them).
     """
 
     kind: Literal["auto", "cnn", "mlp"] = "auto"
@@ -48,6 +51,7 @@ class NetworkConfig:
     cnn_hidden: int = 100
     mlp_hidden: tuple[int, ...] = (64, 64)
     init_scale: float = 0.01
+    normalize_observations: bool = False
 
     def __post_init__(self) -> None:
         for name in ("conv_channels", "conv_kernel", "conv_stride", "cnn_hidden"):
@@ -58,6 +62,52 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.mlp_hidden must be integers >= 1, got {self.mlp_hidden!r}")
         if not (isinstance(self.init_scale, (int, float)) and self.init_scale > 0):
             raise ValueError(f"NetworkConfig.init_scale must be a number > 0, got {self.init_scale!r}")
+        if not isinstance(self.normalize_observations, bool):
+            raise ValueError(f"NetworkConfig.normalize_observations must be true or false, got "
+                             f"{self.normalize_observations!r}")
+
+
+class RunningNormalizer(nn.Module):
+    """``(x − mean) / sqrt(max(var, eps))`` clipped to ``±clip``, with running statistics of what :meth:`update` saw.
+
+    The statistics are buffers (saved with the owning network's ``state_dict``) merged batch by batch
+    (Chan et al.'s parallel variance); before the first update the map is the identity within ``±clip``.
+    Between updates the map is affine with fixed coefficients (gradients flow through it).
+
+    Args:
+        dim: ``D``, the feature count.
+        clip: bound of the standardised values.
+        eps: floor of the variance (a constant feature stays finite).
+    """
+
+    def __init__(self, dim: int, *, clip: float = 10.0, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.clip, self.eps = float(clip), float(eps)
+        self.register_buffer("mean", torch.zeros(int(dim)))
+        self.register_buffer("var", torch.ones(int(dim)))
+        self.register_buffer("count", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        """Merge the rows of ``x`` ``(..., D)`` into the statistics."""
+        x = x.detach().reshape(-1, self.mean.shape[0]).to(torch.float64)
+        n = float(x.shape[0])
+        if n == 0:
+            return
+        count, mean, var = float(self.count), self.mean.double(), self.var.double()
+        batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
+        total = count + n
+        delta = batch_mean - mean
+        merged_mean = mean + delta * (n / total)
+        merged_var = (var * count + batch_var * n + delta * delta * (count * n / total)) / total
+        self.mean.copy_(merged_mean)
+        self.var.copy_(merged_var)
+        self.count.fill_(total)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Standardised ``x`` ``(..., D)``."""
+        scale = self.var.clamp_min(self.eps).rsqrt()
+        return ((x - self.mean) * scale).clamp(-self.clip, self.clip)
 
 
 def image_tensor(image: Any, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> Tensor:
@@ -142,12 +192,15 @@ class MLPPolicyNet(nn.Module):
         self.body = nn.Sequential(*layers)
         self.out = nn.Linear(width, self.action_dim)
         _small_last_layer(self.out, config.init_scale)
+        self.normalizer = RunningNormalizer(self.observation_dim) if config.normalize_observations else None
 
     def forward(self, observation: Tensor) -> Tensor:
         """Actions ``(B, C)`` in ``(-1, 1)`` from state vectors ``(B, D)``."""
         x = torch.as_tensor(observation, dtype=self.out.weight.dtype, device=self.out.weight.device)
         if x.dim() != 2 or x.shape[1] != self.observation_dim:
             raise ValueError(f"MLPPolicyNet expects (B, {self.observation_dim}), got {tuple(x.shape)}")
+        if self.normalizer is not None:
+            x = self.normalizer(x)
         return torch.tanh(self.out(self.body(x)))
 
 

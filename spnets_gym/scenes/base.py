@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import abc
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -230,6 +230,21 @@ class SceneState:
         if isinstance(self.step, Tensor):
             return self.step
         return torch.full((self.batch_size,), self.step, dtype=torch.long, device=self.positions.device)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The state as a mapping of detached tensor copies (``step`` as a ``(B,)`` long tensor, ``variation`` a
+        mapping); :func:`torch.load` with ``weights_only=True`` reads it back, :meth:`from_dict` rebuilds it."""
+        values: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
+        values["step"] = self.steps()
+        values["variation"] = {k: v.detach().clone() for k, v in self.variation.items()}
+        return {k: (v if k == "variation" else v.detach().clone()) for k, v in values.items()}
+
+    @staticmethod
+    def from_dict(values: Mapping[str, Any], device: torch.device | str | None = None) -> "SceneState":
+        """The state saved by :meth:`to_dict`, its tensors on ``device`` (``None``: where they are)."""
+        values = dict(values)
+        variation = {k: v.to(device) for k, v in values.pop("variation").items()}
+        return SceneState(**{k: v.to(device) for k, v in values.items()}, variation=variation)
 
     @staticmethod
     def concatenate(states: Sequence["SceneState"]) -> "SceneState":

@@ -74,6 +74,11 @@ class PouringConfig(SceneConfig):
             11 g); with 1 g, 4 g before it (mean 2.5 g, all 11 within 5 g; ``docs/control.md``).
         rotation_weight: [1/rad²·m] weight ``λ_θ`` of the rotation regulariser ``λ_θ θ²`` after the switch
             (the paper's form is 1).
+        overshoot_weight: [m] weight ``λ_o`` of a per-step penalty ``λ_o · max(0, m_out − m*) / m_total`` on
+            the liquid that has left the cup beyond the target (0, the paper: its loss does not see an
+            overshoot, a planner that turns back in time does not need it). A hard count, so it adds no
+            gradient: it is the task's real cost for learners that estimate values (a critic), which the
+            paper's loss alone would teach to pour out everything.
         loss: ``"in_cup"`` (default): the lip term averages over the liquid still in the cup;
             ``"paper"``: over all the liquid (see the scene's docs).
         settle_speed: [m/s] liquid outside the cup counts as settled below this speed.
@@ -109,6 +114,7 @@ class PouringConfig(SceneConfig):
     target_grams_max: float = 275.0
     switch_grams: float = 1.0
     rotation_weight: float = 1.0
+    overshoot_weight: float = 0.0
     loss: Literal["in_cup", "paper"] = "in_cup"
     settle_speed: float = 0.15
     upright_angle: float = 0.1
@@ -123,6 +129,7 @@ class PouringConfig(SceneConfig):
                     "bottle_neck_length", "bottle_shoulder")
         require_numbers(self, positive, minimum=0.0, strict=True)
         require_numbers(self, ("bowl_x", "target_grams_min", "target_grams_max", "scripted_lead_grams"))
+        require_numbers(self, ("overshoot_weight",), minimum=0.0)
         if self.cup_wall >= self.cup_inner_radius:
             raise ValueError("PouringConfig.cup_wall must be smaller than cup_inner_radius")
         if self.bowl_wall >= self.bowl_inner_radius:
@@ -231,6 +238,8 @@ class PouringScene(Scene):
     (a piecewise-constant function of the controls, so gradients stay finite and exact), and
 
         ``l = (1 − w) · mean_i |p_i − p_lip| + w · λ_θ θ²``  (``λ_θ`` = ``rotation_weight``, 1 in the paper)
+
+    plus, with ``overshoot_weight`` ``λ_o`` > 0 (not the paper's), ``λ_o · max(0, m_out − m*) / m_total``
 
     where the mean runs over the particles still in the cup (``loss = "in_cup"``, the default; membership
     detached) or over all of them (``loss = "paper"``, the paper's "all the liquid particles"). With the
@@ -381,14 +390,17 @@ class PouringScene(Scene):
         with torch.no_grad():
             in_cup, _ = self._regions(state)
             left = self._grams(~in_cup)
-            weight = torch.sigmoid((left - state.variation["target_grams"]) / self.config.switch_grams)
+            excess = left - state.variation["target_grams"]
+            weight = torch.sigmoid(excess / self.config.switch_grams)
+            total = in_cup.shape[1] * self.particle_mass * 1000.0
+            overshoot = self.config.overshoot_weight * excess.clamp_min(0.0) / total
             counted = torch.ones_like(in_cup) if self.config.loss == "paper" else in_cup
             counted = counted.to(state.positions.dtype)
         offset = state.positions - self.lip_point(state)[:, None]
         distance = (offset * offset).sum(-1).clamp_min(1e-18).sqrt()
         distance = (counted * distance).sum(dim=1) / counted.sum(dim=1).clamp_min(1.0)
         angle = state.controlled[:, 0]
-        return (1.0 - weight) * distance + weight * self.config.rotation_weight * angle * angle
+        return (1.0 - weight) * distance + weight * self.config.rotation_weight * angle * angle + overshoot
 
     @torch.no_grad()
     def metrics(self, state: SceneState) -> dict[str, Tensor]:

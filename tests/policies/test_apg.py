@@ -12,6 +12,7 @@ from spnets_gym.envs.pouring import PouringTask
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.config import ConfigError
 from spnets_gym.policies.apg import APGConfig, StartConfig, check_resume, clip_gradients, make_network, train_apg
+from spnets_gym.policies.networks import NetworkConfig
 from spnets_gym.runs import RunDir
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0}
@@ -184,28 +185,111 @@ def test_paper_set_pool_records_each_paper_variation_once() -> None:
 def test_critic_fits_the_returns_and_shapes_the_actor_gradient(tmp_path) -> None:
     """SHAC-style tail: the critic's error falls over iterations, a resumed run equals an uninterrupted one,
     and a critic adds the tail's gradient (a truncated window gets a different actor gradient with one)."""
-    from spnets_gym.policies.apg import CriticConfig, _rollout_loss
+    from spnets_gym.policies.apg import CriticConfig, _rollout_loss, sample_start_states
+    from spnets_gym.policies.critic import Critic
 
     config = APGConfig(iterations=6, batch_size=2, horizon=4, truncate=2, discount=0.95, checkpoint_every=3,
-                       start=FIXED_START, critic=CriticConfig(hidden=(16,), learning_rate=1e-2, updates=10))
+                       start=FIXED_START, critic=CriticConfig(hidden=(16,), learning_rate=1e-2, updates=10,
+                                                              minibatches=2))
     _, rows = _train(tmp_path / "full", config)
     errors = [r["train/critic_loss"] for r in rows if "train/critic_loss" in r]
     assert len(errors) == 6 and all(math.isfinite(e) for e in errors) and errors[-1] < errors[0]
     _train(tmp_path / "half", replace(config, iterations=3))
     _, resumed = _train(tmp_path / "half", config, resume=True)
     assert [r["train/loss"] for r in resumed] == pytest.approx([r["train/loss"] for r in rows], rel=1e-6)
+    assert [r["train/critic_loss"] for r in resumed] == pytest.approx(errors, rel=1e-6)
 
     task = SPEC.task()
     network = make_network(task, config)
-    from spnets_gym.policies.apg import sample_start_states
-    from spnets_gym.policies.networks import ValueNet
-
     state = sample_start_states(task, FIXED_START, 2, torch.Generator().manual_seed(0))
     grads = []
-    for critic in (None, ValueNet(sum(f.size for f in task.features), (8,)).to(task.scene.dtype)):
+    critic = Critic(sum(f.size for f in task.features), CriticConfig(hidden=(8,)), seed=0, device="cpu",
+                    dtype=task.scene.dtype)
+    for tail in (None, critic):
         network.zero_grad()
-        _rollout_loss(task, network, config, state, critic)
+        _rollout_loss(task, network, config, state, tail)
         grads.append(torch.cat([p.grad.flatten() for p in network.parameters()]))
     assert not torch.allclose(grads[0], grads[1])
     with pytest.raises(ValueError, match="discount < 1"):
         APGConfig(critic=CriticConfig())
+    for bad in ({"td_lambda": 1.5}, {"target_tau": 0.0}, {"minibatches": 0}, {"normalize": "yes"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            CriticConfig(**bad)
+
+
+def test_continue_source_carries_episodes_and_replaces_the_ended(tmp_path) -> None:
+    """``source: continue``: each iteration starts where the last one stopped; an episode that reaches the time
+    limit inside a rollout stops counting there and is replaced by a fresh start; resuming is exact."""
+    from spnets_gym.policies.apg import CriticConfig, _continued_states, _rollout_loss
+    from spnets_gym.policies.critic import RolloutRecord
+
+    spec = EnvSpec(scene="pouring", overrides={**TINY, "episode_steps": 5}, obs_mode="state")
+    start = StartConfig(source="continue", max_advance=0, variation={"target_grams": 150.0})
+    config = APGConfig(iterations=4, batch_size=2, horizon=3, discount=0.9, checkpoint_every=2, start=start,
+                       critic=CriticConfig(hidden=(8,), updates=2, minibatches=1),
+                       network=NetworkConfig(normalize_observations=True))
+    task = spec.task()
+    network = make_network(task, config)
+    state = _continued_states(task, config, None, None, torch.Generator().manual_seed(0))
+    assert state.steps().tolist() == [0, 0]
+    record = RolloutRecord()
+    first = _rollout_loss(task, network, config, state, None, record, ends=True)
+    assert first.state.steps().tolist() == [3, 3] and first.ended.tolist() == [False, False]
+    assert first.observations.shape == (3 * 2, network.observation_dim) and record.complete
+    carried = _continued_states(task, config, first.state, first.ended, torch.Generator().manual_seed(1))
+    assert carried.steps().tolist() == [3, 3]
+    record = RolloutRecord()
+    second = _rollout_loss(task, network, config, carried, None, record, ends=True)
+    # steps 4 and 5: the episode ends with the second step of this rollout (step 5 = the time limit)
+    assert [a.tolist() for a in record.alive] == [[True, True], [True, True], [False, False]]
+    assert [d.tolist() for d in record.done] == [[False, False], [True, True], [False, False]]
+    assert second.ended.tolist() == [True, True] and second.observations.shape[0] == 2 * 2
+    replaced = _continued_states(task, config, second.state, torch.tensor([True, False]),
+                                 torch.Generator().manual_seed(2))
+    assert replaced.steps().tolist() == [0, 6]
+
+    _, rows = _train(tmp_path / "full", config, spec=spec)
+    assert [r["train/episodes_ended"] for r in rows if "train/episodes_ended" in r] == [0, 2, 0, 2]
+    _train(tmp_path / "half", replace(config, iterations=2), spec=spec)
+    _, resumed = _train(tmp_path / "half", config, resume=True, spec=spec)
+    keys = ("train/loss", "train/critic_loss", "train/grad_norm")
+    assert [r[k] for r in resumed for k in keys] == pytest.approx([r[k] for r in rows for k in keys], rel=1e-6)
+
+
+def test_action_noise_explores_reproducibly_and_keeps_the_gradient() -> None:
+    """``action_noise``: the same generator seed gives the same rollout, another seed another one; gradients flow."""
+    from spnets_gym.policies.apg import _rollout_loss, sample_start_states
+
+    config = APGConfig(batch_size=2, horizon=3, action_noise=0.3, start=FIXED_START)
+    task = SPEC.task()
+    network = make_network(task, config)
+    state = sample_start_states(task, FIXED_START, 2, torch.Generator().manual_seed(0))
+    losses = []
+    for seed in (1, 1, 2):
+        network.zero_grad()
+        losses.append(_rollout_loss(task, network, config, state, generator=torch.Generator().manual_seed(seed)).loss)
+        assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in network.parameters())
+    assert losses[0] == losses[1] != losses[2]
+    with pytest.raises(ValueError, match="action_noise"):
+        APGConfig(action_noise=-0.1)
+
+
+def test_termination_ends_a_continued_episode_only_when_asked(monkeypatch) -> None:
+    """``stop_at_termination``: a terminated episode stops counting (nothing owed after it); by default the
+    episode runs on to the time limit (the scenes' costs are >= 0: ending with nothing owed rewards ending)."""
+    from spnets_gym.policies.apg import _continued_states, _rollout_loss
+    from spnets_gym.policies.critic import RolloutRecord
+    from spnets_gym.scenes.pouring import PouringScene
+
+    monkeypatch.setattr(PouringScene, "terminated", lambda self, state: torch.tensor([True, False]))
+    for stop in (False, True):
+        start = StartConfig(source="continue", max_advance=0, variation={"target_grams": 150.0},
+                            stop_at_termination=stop)
+        config = APGConfig(batch_size=2, horizon=2, start=start)
+        task = SPEC.task()
+        state = _continued_states(task, config, None, None, torch.Generator().manual_seed(0))
+        record = RolloutRecord()
+        result = _rollout_loss(task, make_network(task, config), config, state, None, record, ends=True)
+        assert result.ended.tolist() == [stop, False]
+        assert [d.tolist() for d in record.done] == ([[True, False], [False, False]] if stop else [[False, False]] * 2)
+        assert record.alive[1].tolist() == [not stop, True]

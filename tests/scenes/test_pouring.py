@@ -161,3 +161,24 @@ def test_config_yaml_loads_and_rejects_bad_keys(tmp_path: Path) -> None:
         PouringConfig(cup_wall=0.0)
     with pytest.raises(ValueError, match="fill_height"):
         PouringConfig(fill_height=0.2)
+
+
+def test_overshoot_weight_adds_the_excess_fraction_without_gradient() -> None:
+    """``overshoot_weight`` adds ``λ_o · max(0, m_out − m*) / m_total`` (0 by default, the paper's loss)."""
+    base = make_scene("pouring", dtype=torch.float64)
+    weighted = make_scene("pouring", {"overshoot_weight": 2.0}, dtype=torch.float64)
+    state = base.initial_state(2, variation={"target_grams": torch.tensor([100.0, 275.0], dtype=torch.float64)})
+    positions = state.positions.clone()
+    positions[:, : 200, 1] = 0.005  # 200 of the 343 particles on the ground: 200 g have left the cup
+    positions = positions.requires_grad_(True)
+    state = base.make_state(positions, state.controlled, variation=state.variation)
+    control = torch.zeros(2, 1, dtype=torch.float64)
+    difference = weighted.loss(state, control) - base.loss(state, control)
+    total = base.particle_count * base.particle_mass * 1000.0
+    gram = base.particle_mass * 1000.0
+    assert difference.tolist() == pytest.approx([2.0 * (200 * gram - 100.0) / total, 0.0], abs=1e-12)
+    grad_base, = torch.autograd.grad(base.loss(state, control).sum(), positions)
+    grad_weighted, = torch.autograd.grad(weighted.loss(state, control).sum(), positions)
+    assert torch.equal(grad_base, grad_weighted)
+    with pytest.raises(Exception, match="overshoot_weight"):
+        make_scene("pouring", {"overshoot_weight": -1.0})
