@@ -257,6 +257,9 @@ def build_network(config: NetworkConfig, obs_mode: str, *, action_dim: int, obse
     if kind == "cnn":
         if obs_mode != "pixels":
             raise ValueError(f"a CNN policy needs obs_mode 'pixels', got {obs_mode!r}")
+        if config.normalize_observations:
+            raise ValueError("NetworkConfig.normalize_observations standardises state vectors: it needs the MLP "
+                             "(obs_mode 'state'), not the CNN")
         width, height = image_size if image_size is not None else (160, 120)
         return CNNPolicyNet(action_dim, height=height, width=width, config=config)
     if obs_mode != "state":

@@ -4,7 +4,7 @@
 # continue) so that training needs neither MPC data nor short episodes; a new episode starts 0-120 steps
 # into a scripted pour (data for the critic on what pouring leads to), and Gaussian action noise explores.
 # The reward is the paper's loss re-weighted for a value learner (docs/learning.md): the turn-back term
-# θ² at 0.05 instead of 1 (at 1, turning back from a pour costs more than never pouring, ~40 against ~9
+# θ² at 0.05 instead of 1 (at 1, a pour and its turn back cost more than never pouring, ~20 against ~9.5
 # discounted), plus the task's overshoot cost (overshoot_weight; the paper's loss does not see an
 # overshoot). Targets sampled in [75, 275] g; evaluated on the 11 paper targets.
 # python train.py train apg --config configs/train/pouring_apg_shac.yaml --out runs/pouring_shac

@@ -37,3 +37,7 @@ def test_mlp_and_network_policy_take_env_observations() -> None:
     assert cnn.act(np.zeros((3, 120, 160, 1), dtype=np.uint8), state=None).shape == (3, 1)
     with pytest.raises(ValueError, match="obs_mode 'pixels'"):
         build_network(NetworkConfig(kind="cnn"), "state", action_dim=1, observation_dim=3)
+    with pytest.raises(ValueError, match="normalize_observations"):
+        build_network(NetworkConfig(normalize_observations=True), "pixels", action_dim=1, image_size=(160, 120))
+    with pytest.raises(ValueError, match="normalize_observations"):
+        NetworkConfig(normalize_observations=1)
