@@ -510,7 +510,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     critic = None
     if config.critic is not None:
-        critic = Critic(sum(f.size for f in task.features), config.critic, seed=config.seed + 1,
+        critic = Critic(task.features, config.critic, seed=config.seed + 1,
                         device=task.scene.device, dtype=task.scene.dtype)
     continuing = config.start.source == "continue"
     carried: SceneState | None = None  # "continue": the episodes the last iteration left, and which ended

@@ -17,11 +17,13 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import torch
 from torch import Tensor
 
-from spnets_gym.config import require_numbers
+from spnets_gym.config import ConfigError, require_numbers
+from spnets_gym.envs.task import StateFeature
 from spnets_gym.policies.networks import RunningNormalizer, ValueNet
 
 __all__ = ["CriticConfig", "RolloutRecord", "Critic", "lambda_returns"]
@@ -40,6 +42,9 @@ class CriticConfig:
         target_tau: fraction of the way the target critic moves to the critic after each fit (1: no separate
             target; SHAC: 0.8, its ``α = 0.2``).
         normalize: standardise the critic's input with running statistics.
+        features: names of the state vector's blocks the critic sees (``None``: all of them; e.g.
+            ``[time, controlled, control, target_fraction, liquid_fractions]`` keeps the value's input gradient
+            to the controlled coordinates, away from the particle statistics).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -49,6 +54,7 @@ class CriticConfig:
     td_lambda: float = 0.95
     target_tau: float = 0.8
     normalize: bool = True
+    features: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("updates", "minibatches"):
@@ -64,6 +70,9 @@ class CriticConfig:
                 raise ValueError(f"CriticConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not isinstance(self.normalize, bool):
             raise ValueError(f"CriticConfig.normalize must be true or false, got {self.normalize!r}")
+        if self.features is not None and (not self.features or not all(isinstance(f, str) for f in self.features)):
+            raise ValueError(f"CriticConfig.features must be None or a non-empty list of block names, got "
+                             f"{self.features!r}")
 
 
 @dataclass
@@ -115,16 +124,27 @@ class Critic:
     """The value ``V``, its target copy ``V'`` and the input standardisation they share.
 
     Args:
-        input_dim: ``D``, the state vector's size.
-        config: the critic's settings.
+        features: the state vector's blocks, in order (:meth:`SceneTask.state_features`).
+        config: the critic's settings (``config.features`` selects blocks).
         seed: seed of ``V``'s initialisation (``V'`` starts equal to it).
         device: torch device.
         dtype: floating dtype (the scene's).
     """
 
-    def __init__(self, input_dim: int, config: CriticConfig, *, seed: int, device: torch.device | str,
-                 dtype: torch.dtype) -> None:
+    def __init__(self, features: Sequence[StateFeature], config: CriticConfig, *, seed: int,
+                 device: torch.device | str, dtype: torch.dtype) -> None:
         self.config = config
+        names = [f.name for f in features]
+        unknown = sorted(set(config.features or ()) - set(names))
+        if unknown:
+            raise ConfigError(f"critic.features: unknown state-vector block(s) {unknown}; this task has {names}")
+        starts = [0]
+        for feature in features:
+            starts.append(starts[-1] + feature.size)
+        chosen = [k for k, name in enumerate(names) if config.features is None or name in config.features]
+        #: Columns of the state vector the critic reads.
+        self.columns = torch.tensor([c for k in chosen for c in range(starts[k], starts[k + 1])], device=device)
+        input_dim = len(self.columns)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.net = ValueNet(input_dim, tuple(config.hidden)).to(device=device, dtype=dtype)
@@ -133,6 +153,7 @@ class Critic:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
 
     def _input(self, x: Tensor) -> Tensor:
+        x = x.index_select(-1, self.columns)
         return self.normalizer(x) if self.normalizer is not None else x
 
     def value(self, x: Tensor) -> Tensor:
@@ -158,7 +179,7 @@ class Critic:
         alive = torch.stack(record.alive)
         rows, goals = inputs[:-1][alive], targets[alive]
         if self.normalizer is not None:
-            self.normalizer.update(rows)
+            self.normalizer.update(rows.index_select(-1, self.columns))
         count = rows.shape[0]
         error = math.nan
         for _ in range(cfg.updates):

@@ -203,7 +203,7 @@ def test_critic_fits_the_returns_and_shapes_the_actor_gradient(tmp_path) -> None
     network = make_network(task, config)
     state = sample_start_states(task, FIXED_START, 2, torch.Generator().manual_seed(0))
     grads = []
-    critic = Critic(sum(f.size for f in task.features), CriticConfig(hidden=(8,)), seed=0, device="cpu",
+    critic = Critic(task.features, CriticConfig(hidden=(8,)), seed=0, device="cpu",
                     dtype=task.scene.dtype)
     for tail in (None, critic):
         network.zero_grad()

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
+
+from spnets_gym.config import ConfigError
+from spnets_gym.envs.task import StateFeature
 
 from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord, lambda_returns
 from spnets_gym.policies.networks import MLPPolicyNet, NetworkConfig, RunningNormalizer
@@ -71,11 +76,12 @@ def test_critic_fit_lowers_its_error_and_moves_the_target_by_tau() -> None:
         record.alive.append(torch.ones(batch, dtype=torch.bool))
         record.done.append(torch.zeros(batch, dtype=torch.bool))
     config = CriticConfig(hidden=(16,), learning_rate=1e-2, updates=20, minibatches=4, target_tau=0.5)
-    critic = Critic(dim, config, seed=0, device="cpu", dtype=torch.float32)
+    features = [StateFeature("x", dim, -math.inf, math.inf, "test")]
+    critic = Critic(features, config, seed=0, device="cpu", dtype=torch.float32)
     before = [p.clone() for p in critic.target_net.parameters()]
     errors = [critic.fit(record, 0.5, torch.Generator().manual_seed(k)) for k in range(5)]
     assert errors[-1] < 0.5 * errors[0]
-    critic_two = Critic(dim, config, seed=0, device="cpu", dtype=torch.float32)
+    critic_two = Critic(features, config, seed=0, device="cpu", dtype=torch.float32)
     critic_two.fit(record, 0.5, torch.Generator().manual_seed(0))
     for old, target, current in zip(before, critic_two.target_net.parameters(), critic_two.net.parameters()):
         assert torch.allclose(target, 0.5 * old + 0.5 * current)
@@ -83,3 +89,18 @@ def test_critic_fit_lowers_its_error_and_moves_the_target_by_tau() -> None:
     record.alive = [torch.ones(batch, dtype=torch.bool)] + [torch.zeros(batch, dtype=torch.bool)] * (steps - 1)
     critic_two.fit(record, 0.5, torch.Generator().manual_seed(0))
     assert float(critic_two.normalizer.count) == steps * batch + batch
+
+
+def test_critic_features_select_blocks_of_the_state_vector() -> None:
+    """``features`` keeps only the named blocks: the value ignores the others and has no gradient w.r.t. them."""
+    features = [StateFeature("a", 2, 0.0, 1.0, ""), StateFeature("b", 3, 0.0, 1.0, ""), StateFeature("c", 1, 0.0, 1.0, "")]
+    critic = Critic(features, CriticConfig(hidden=(4,), features=("a", "c")), seed=0, device="cpu",
+                    dtype=torch.float64)
+    assert critic.columns.tolist() == [0, 1, 5] and critic.net.observation_dim == 3
+    x = torch.rand(4, 6, dtype=torch.float64, requires_grad=True)
+    critic.target(x).sum().backward()
+    assert bool((x.grad[:, 2:5] == 0).all()) and bool((x.grad[:, [0, 1, 5]] != 0).any())
+    with pytest.raises(ConfigError, match=r"unknown state-vector block\(s\) \['d'\]"):
+        Critic(features, CriticConfig(features=("a", "d")), seed=0, device="cpu", dtype=torch.float64)
+    with pytest.raises(ValueError, match="features"):
+        CriticConfig(features=())
