@@ -9,7 +9,10 @@ re-raised with the key path. Defaults live in code, so an installed wheel works 
 trainer configs): a mapping is merged key by key over a *base* config. Keys it does not name keep the
 base's value, and a nested section (a dataclass-valued field) given as a mapping is merged the same way
 over the base's section — the section of *this* config class (e.g. ``PouringConfig().physics``, with its
-six collision sub-steps), never the section class's own defaults. Lists and scalars replace whole.
+six collision sub-steps), never the section class's own defaults. A free-form mapping field (an env's
+``overrides``, a start ``variation``) merges key by key over the base's mapping in the same way, so
+``--set env.overrides.physics.smooth=true`` adds to a trainer config's overrides instead of dropping them.
+Lists and scalars replace whole.
 Without an explicit base the base is the class's defaults.
 """
 
@@ -53,11 +56,20 @@ def field_default(cls: type, name: str) -> Any:
     raise KeyError(name)
 
 
+def _merged_mapping(base: Mapping[str, Any], value: Mapping[str, Any]) -> dict[str, Any]:
+    """``value`` merged key by key over ``base`` (nested mappings the same way; anything else replaces)."""
+    merged = dict(base)
+    for key, item in value.items():
+        below = merged.get(key)
+        merged[key] = _merged_mapping(below, item) if isinstance(below, Mapping) and isinstance(item, Mapping) else item
+    return merged
+
+
 def _convert(value: Any, annotation: Any, path: str, base: Any = dataclasses.MISSING) -> Any:
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
-    if annotation is Any:
-        return value
+    if annotation is Any:  # free-form (EnvSpec.overrides, StartConfig.variation): mappings merge key by key too
+        return _merged_mapping(base, value) if isinstance(base, Mapping) and isinstance(value, Mapping) else value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None

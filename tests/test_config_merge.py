@@ -162,3 +162,24 @@ def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
     else:
         copy.pop(path[0])
     return copy
+
+
+def test_free_form_mappings_merge_key_by_key() -> None:
+    """An env's ``overrides`` (and a start ``variation``) merge over the base's mapping, nested keys too:
+    ``--set env.overrides.physics.smooth=true`` keeps the trainer config's other overrides."""
+    from spnets_gym.cli import parse_set_options
+    from spnets_gym.config import from_dict, merge
+    from spnets_gym.policies.training import APGTrainConfig
+
+    base = from_dict(APGTrainConfig, {"env": {"scene": "pouring", "obs_mode": "state",
+                                              "overrides": {"switch_grams": 2.0, "physics": {"iterations": 4}}},
+                                      "algorithm": {"start": {"variation": {"target_grams": 100.0}}}})
+    for option in ("env.overrides.physics.smooth=true", "env.overrides={physics: {smooth: true}}"):
+        merged = merge(base, parse_set_options([option]))
+        assert merged.env.overrides == {"switch_grams": 2.0, "physics": {"iterations": 4, "smooth": True}}
+    assert base.env.overrides == {"switch_grams": 2.0, "physics": {"iterations": 4}}  # the base is untouched
+    merged = merge(base, parse_set_options(["env.overrides.physics.iterations=2"]))
+    assert merged.env.overrides["physics"] == {"iterations": 2}
+    assert merged.env.scene_config().physics.iterations == 2
+    merged = merge(base, {"algorithm": {"start": {"variation": {"target_grams": 150.0, "extra": 1}}}})
+    assert merged.algorithm.start.variation == {"target_grams": 150.0, "extra": 1}

@@ -10,10 +10,8 @@ env:
   obs_mode: state
 algorithm:
   iterations: 600
-  batch_size: 8
   horizon: 16
   discount: 0.99
-  learning_rate: 1.0e-3
   action_noise: 0.2
   observation_gradient: false
   checkpoint_every: 50

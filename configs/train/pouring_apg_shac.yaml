@@ -18,10 +18,8 @@ env:
     rotation_weight: 0.05
 algorithm:
   iterations: 500
-  batch_size: 8
   horizon: 16
   discount: 0.99
-  learning_rate: 1.0e-3
   action_noise: 0.2
   observation_gradient: false
   checkpoint_every: 50
