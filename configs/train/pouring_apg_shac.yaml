@@ -29,6 +29,8 @@ algorithm:
     normalize_observations: true
   critic:
     learning_rate: 2.0e-3
+    # not the particle statistics: through them the value's input gradient swamps the actor's (docs/learning.md)
+    features: [time, controlled, control, target_fraction, liquid_fractions]
   start:
     source: continue
     max_advance: 120
