@@ -3,6 +3,7 @@
 # from the level plate (start.source: continue) to the 150-step time limit, Gaussian action noise for
 # exploration, the target bowl sampled; evaluated on the 8 bowls.
 # python train.py train apg --config configs/train/plate_apg_shac.yaml --out runs/plate_shac
+# Status: one run, not learned: 7.4 % in the target bowl (docs/learning.md).
 # Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
 env:
   scene: plate

@@ -8,6 +8,7 @@
 # discounted), plus the task's overshoot cost (overshoot_weight; the paper's loss does not see an
 # overshoot). Targets sampled in [75, 275] g; evaluated on the 11 paper targets.
 # python train.py train apg --config configs/train/pouring_apg_shac.yaml --out runs/pouring_shac
+# Status: one run, not learned: it pours more for larger targets, far too little (docs/learning.md).
 # Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
 env:
   scene: pouring
