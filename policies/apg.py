@@ -45,11 +45,11 @@ from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
 from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
-from spnets_gym.policies.resume import check_settings, run_settings
+from spnets_gym.policies.resume import StopRequest, check_settings, ctrl_c_stops_at_update_end, run_settings
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["StartConfig", "APGConfig", "CriticConfig", "train_apg", "make_network", "sample_start_states", "record_pool", "clip_gradients",
-           "network_from_checkpoint", "check_resume", "RESUME_MAY_CHANGE"]
+__all__ = ["StartConfig", "APGConfig", "CriticConfig", "train_apg", "make_network", "sample_start_states",
+           "record_pool", "clip_gradients", "network_from_checkpoint", "check_resume", "RESUME_MAY_CHANGE"]
 
 #: APGConfig fields a resumed run may change: the budget and when checkpoints and evaluations happen. Any
 #: other changed setting (the learning rate, the horizon, the env …) is refused by name (``check_resume``).
@@ -430,7 +430,8 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
         actions = network(observation)
         if config.action_noise > 0.0:
             noise = torch.randn(tuple(actions.shape), generator=generator, dtype=torch.float64)
-            actions = (actions + config.action_noise * noise.to(dtype=actions.dtype, device=actions.device)).clamp(-1, 1)
+            noise = config.action_noise * noise.to(dtype=actions.dtype, device=actions.device)
+            actions = (actions + noise).clamp(-1.0, 1.0)
         if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
             return _RolloutResult(math.nan, reward_sum / max(t, 1), action_sum / max(t, 1))
         state, rewards = task.differentiable_step(state, actions, checkpoint=config.checkpoint_steps)
@@ -497,7 +498,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
     ``train/skipped_total``, ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
-    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every`` iterations an ``iteration`` +
+    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every`` iterations
+    an ``iteration`` +
     ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
     task = env_spec.task(device=device)
@@ -552,56 +554,73 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
         run.logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
                         pool[0].batch_size, len(pool), config.start.behaviour, time.perf_counter() - began)
     done = start - 1
+    whole = True  # the training state is that of the end of iteration `done`, not of a half-done update
+    saved_at = start - 1
+    stop = StopRequest(run)
     bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
                total=config.iterations)
     try:
-        for iteration in bar:
-            began = time.perf_counter()
-            generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
-            if continuing:
-                state = _continued_states(task, config, carried, ended, generator)
-            else:
-                state = sample_start_states(task, config.start, config.batch_size, generator, pool)
-            optimizer.zero_grad(set_to_none=True)
-            record = RolloutRecord() if critic is not None else None
-            result = _rollout_loss(task, network, config, state, critic, record, ends=continuing, generator=generator)
-            loss, reward, action_abs = result.loss, result.reward, result.action_abs
-            norm, clipped = clip_gradients(parameters, config.max_grad_norm)
-            skip = not (math.isfinite(loss) and math.isfinite(norm))
-            if skip:
-                skipped_total += 1
+        with ctrl_c_stops_at_update_end(stop):
+            for iteration in bar:
+                whole = False
+                began = time.perf_counter()
+                generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
+                if continuing:
+                    state = _continued_states(task, config, carried, ended, generator)
+                else:
+                    state = sample_start_states(task, config.start, config.batch_size, generator, pool)
                 optimizer.zero_grad(set_to_none=True)
-                run.logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
-                                   iteration, loss, norm)
-            else:
-                optimizer.step()
-            if result.observations is not None:
-                network.normalizer.update(result.observations)
-            if continuing:
-                carried, ended = result.state, result.ended
-            row = {"iteration": iteration, "train/loss": loss, "train/reward": reward, "train/action_abs": action_abs,
-                   "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
-                   "train/skipped_total": skipped_total}
-            if continuing:
-                row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
-            if critic is not None:
-                complete = not skip and record.complete
-                row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
-                                            else math.nan)
-            row["time/iteration_s"] = time.perf_counter() - began
-            run.log_metrics(row)
-            done = iteration  # parameters and row of this iteration are complete: an interrupt keeps them
-            if on_iteration is not None:
-                on_iteration(row)
-            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
-            if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
-                run.log_metrics({"iteration": iteration, **_evaluate_now(task, network, config)})
-            if (iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations:
-                save(iteration)
+                record = RolloutRecord() if critic is not None else None
+                result = _rollout_loss(task, network, config, state, critic, record, ends=continuing,
+                                       generator=generator)
+                loss, reward, action_abs = result.loss, result.reward, result.action_abs
+                norm, clipped = clip_gradients(parameters, config.max_grad_norm)
+                skip = not (math.isfinite(loss) and math.isfinite(norm))
+                if skip:
+                    skipped_total += 1
+                    optimizer.zero_grad(set_to_none=True)
+                    run.logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
+                                       iteration, loss, norm)
+                else:
+                    optimizer.step()
+                if result.observations is not None:
+                    network.normalizer.update(result.observations)
+                if continuing:
+                    carried, ended = result.state, result.ended
+                row = {"iteration": iteration, "train/loss": loss, "train/reward": reward,
+                       "train/action_abs": action_abs,
+                       "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
+                       "train/skipped_total": skipped_total}
+                if continuing:
+                    row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
+                if critic is not None:
+                    complete = not skip and record.complete
+                    row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
+                                                else math.nan)
+                row["time/iteration_s"] = time.perf_counter() - began
+                run.log_metrics(row)
+                done, whole = iteration, True  # parameters and row of this iteration are complete
+                if on_iteration is not None:
+                    on_iteration(row)
+                bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
+                if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
+                    run.log_metrics({"iteration": iteration, **_evaluate_now(task, network, config)})
+                if ((iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations
+                        or stop.stop_requested):
+                    stop.saving = True
+                    save(iteration)
+                    saved_at, stop.saving = iteration, False
+                if stop.stop_requested:
+                    raise KeyboardInterrupt
     except KeyboardInterrupt:
-        if done >= start:
+        if whole and done >= start and saved_at != done:
             save(done)
-        run.logger.warning("interrupted after iteration %d; checkpoint and metrics kept", done)
+            saved_at = done
+        if whole:
+            run.logger.warning("interrupted after iteration %d; checkpoint and metrics kept", done)
+        else:  # a second Ctrl-C inside an update: its state is half-way, the last checkpoint stays
+            run.logger.warning("interrupted inside iteration %d; the checkpoint of iteration %s and its metric rows "
+                               "are kept", done + 1, saved_at if saved_at >= 0 else "(none written)")
         raise
     finally:
         bar.close()

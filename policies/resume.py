@@ -9,14 +9,17 @@ the saved learning rate, or silently took a new one, would not continue the inte
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from spnets_gym.config import ConfigError, to_dict
 from spnets_gym.envs.spec import EnvSpec
 
-__all__ = ["check_settings", "run_settings"]
+__all__ = ["check_settings", "run_settings", "StopTarget", "StopRequest", "ctrl_c_stops_at_update_end"]
 
 
 def run_settings(env_spec: EnvSpec, config: Any, may_change: Sequence[str]) -> dict[str, Any]:
@@ -47,3 +50,57 @@ def check_settings(saved: Mapping[str, Any], current: Mapping[str, Any], may_cha
         raise ConfigError(f"--resume: {name.lstrip('.')} is {new!r}, but the run was trained with {old!r} "
                           f"({run_path}); a resumed run keeps every setting that decides its training (it may "
                           f"change only algorithm.{{{', '.join(may_change)}}})")
+
+
+class StopTarget(Protocol):
+    """What :func:`ctrl_c_stops_at_update_end` needs of a training loop."""
+
+    #: Set by the first Ctrl-C: the loop checkpoints at the end of the current update and stops.
+    stop_requested: bool
+    #: True while the loop writes its checkpoint (a second Ctrl-C then waits for it).
+    saving: bool
+    #: The run folder (its logger).
+    run: Any
+
+    def request_stop(self) -> None:
+        """Ask the loop to stop at the end of its current update."""
+
+
+class StopRequest:
+    """A plain :class:`StopTarget` for a loop of iterations (the analytic-gradient trainer)."""
+
+    def __init__(self, run: Any, what: str = "iteration") -> None:
+        self.run, self.what = run, what
+        self.stop_requested = False
+        self.saving = False
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+        self.run.logger.warning("Ctrl-C: stopping after the current %s with a checkpoint; Ctrl-C again stops at "
+                                "once and keeps the previous checkpoint", self.what)
+
+
+@contextlib.contextmanager
+def ctrl_c_stops_at_update_end(target: StopTarget) -> Iterator[None]:
+    """While training: the first Ctrl-C asks ``target`` to stop at the end of the current update (so the
+    checkpoint it writes there is of a whole update), a second one stops at once (``KeyboardInterrupt``; not
+    while a checkpoint is being written). Only in the main thread, where Python delivers signals, and not
+    where SIGINT is ignored."""
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous is signal.SIG_IGN:
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        if not target.stop_requested:
+            target.request_stop()
+        elif target.saving:
+            target.run.logger.warning("Ctrl-C: writing the checkpoint, stopping right after it")
+        else:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)

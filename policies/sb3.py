@@ -42,8 +42,6 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import random
-import signal
-import threading
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -62,7 +60,7 @@ from spnets_gym.cache import atomic_path
 from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.base import Policy
-from spnets_gym.policies.resume import check_settings, run_settings
+from spnets_gym.policies.resume import check_settings, ctrl_c_stops_at_update_end, run_settings
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["PPOConfig", "SACConfig", "SB3Policy", "RunDirCallback", "train_sb3", "MODEL_FILE", "REPLAY_BUFFER_FILE",
@@ -426,31 +424,6 @@ class RunDirCallback(BaseCallback):
         return summary
 
 
-@contextlib.contextmanager
-def _ctrl_c_stops_at_update_end(callback: RunDirCallback) -> Iterator[None]:
-    """While training: the first Ctrl-C asks ``callback`` to stop at the next update's end, a second one stops
-    at once (``KeyboardInterrupt``; not while a checkpoint is being written). Only in the main thread, where
-    Python delivers signals, and not where SIGINT is ignored."""
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is not threading.main_thread() or previous is signal.SIG_IGN:
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        if not callback.stop_requested:
-            callback.request_stop()
-        elif callback.saving:
-            callback.run.logger.warning("Ctrl-C: writing the checkpoint, stopping right after it")
-        else:
-            raise KeyboardInterrupt
-
-    signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-
-
 def _read_checkpoint(run: Any, env_spec: EnvSpec, config: PPOConfig | SACConfig) -> dict[str, Any] | None:
     """The resumed run's ``latest.pt``, checked against the current settings; ``None`` for a new run or none saved.
 
@@ -585,7 +558,7 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, run: Any, *, dev
                 callback.load_state_dict(saved["callback"])
             remaining = config.total_timesteps - model.num_timesteps
             if remaining > 0:
-                with _ctrl_c_stops_at_update_end(callback):
+                with ctrl_c_stops_at_update_end(callback):
                     model.learn(remaining, callback=callback, reset_num_timesteps=saved is None,
                                 tb_log_name=config.algorithm)
     except KeyboardInterrupt:

@@ -105,6 +105,38 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
     assert run.load_checkpoint()["iteration"] == 1 and len(run.read_metrics()) == 2
 
 
+@pytest.mark.parametrize("signals", [1, 2])
+def test_ctrl_c_inside_an_iteration_resumes_exactly(tmp_path, monkeypatch, signals) -> None:
+    """A real SIGINT inside an update: the first lets the iteration finish and checkpoints it there; a second
+    stops at once and keeps the previous checkpoint (never one of a half-done update). Either way ``--resume``
+    reproduces the uninterrupted run."""
+    import os
+    import signal
+
+    config = APGConfig(iterations=5, batch_size=1, horizon=3, checkpoint_every=2, start=FIXED_START)
+    _, full = _train(tmp_path / "full", config)
+    original = PouringTask.differentiable_step
+    calls = {"n": 0}
+
+    def step(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3 * 2 + 2:  # inside iteration 2 (its second step), before its update
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGINT)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(PouringTask, "differentiable_step", step)
+    with pytest.raises(KeyboardInterrupt):
+        _train(tmp_path / "cut", config)
+    monkeypatch.setattr(PouringTask, "differentiable_step", original)
+    run = RunDir.open(tmp_path / "cut", console=False)
+    kept = 2 if signals == 1 else 1  # finished and checkpointed, or the periodic checkpoint before it
+    assert run.load_checkpoint()["iteration"] == kept and len(run.read_metrics()) >= kept + 1
+    _, resumed = _train(tmp_path / "cut", config, resume=True)
+    assert [r["train/loss"] for r in resumed] == pytest.approx([r["train/loss"] for r in full], rel=1e-6)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_soft_image_gradient_reaches_the_cnn(tmp_path) -> None:
     """With pixels and soft_image the CNN policy trains through the differentiable projection (finite, non-zero gradient)."""
     spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="pixels")
