@@ -4,7 +4,7 @@
 # continued from their start to the 480-step time limit (start.source: continue): no MPC or scripted data,
 # no sampled mid-episode starts. Evaluated on the 8 CCW and the 8 CW sequences.
 # python train.py train apg --config configs/train/catching_apg_shac.yaml --out runs/catching_shac
-# Status: one run, the CNN saturated by iteration 29 and stopped learning (docs/learning.md).
+# Status: two runs (lr 1e-3, 2e-4), the CNN saturated by iteration 29 / 34 and stopped learning (docs/learning.md).
 # Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
 env:
   scene: catching
