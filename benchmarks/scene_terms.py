@@ -71,19 +71,18 @@ def everything_on(spnet):
     """Force every term on; the λ of each term the scene leaves out is set to 0 (same result)."""
     import torch
 
-    lean, lean_pass = spnet.active_terms, spnet._fused_pass
+    lean = spnet.active_terms
     saved = {name: getattr(spnet.params, name).detach().clone() for name in ("cohesion", "surface_tension",
                                                                            "viscosity", "pressure")}
     with torch.no_grad():
         for name in saved:
             if name not in lean:
                 getattr(spnet.params, name).zero_()
-    spnet.active_terms = ALL_TERMS
-    spnet._fused_pass = spnet._make_fused_pass()  # the compiled pass's switches follow the terms
+    spnet.active_terms = ALL_TERMS  # the compiled pass follows (SPNet.active_terms)
     try:
         yield
     finally:
-        spnet.active_terms, spnet._fused_pass = lean, lean_pass
+        spnet.active_terms = lean
         with torch.no_grad():
             for name, value in saved.items():
                 getattr(spnet.params, name).copy_(value)

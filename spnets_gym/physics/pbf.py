@@ -450,7 +450,17 @@ class SPNet(nn.Module):
                 active.add("friction")
             if config.boundary_density and "pressure" in active and config.dim == 3:
                 active.add("boundary_density")  # the closed-form half-space share is the 3-D one
-        self.active_terms: frozenset[str] = frozenset(active)
+        self.active_terms = frozenset(active)
+
+    @property
+    def active_terms(self) -> frozenset[str]:
+        """The terms this network computes (the others are skipped, not computed with λ = 0)."""
+        return self._active_terms
+
+    @active_terms.setter
+    def active_terms(self, terms: frozenset[str]) -> None:
+        # The compiled solver pass is specialised for the terms: it follows them wherever they are set.
+        self._active_terms = frozenset(terms)
         self._fused_pass = self._make_fused_pass()
 
     def _make_fused_pass(self) -> FusedSolverPass | None:

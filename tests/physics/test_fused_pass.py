@@ -129,6 +129,13 @@ def test_the_switch_and_the_dtypes_of_the_fused_path() -> None:
     assert SPNet(SPNetConfig(), FluidParams(surface_tension=0.001))._fused_pass is not None
     assert SPNet(SPNetConfig(fused_solver=False))._fused_pass is None
     assert not FusedSolverPass.accepts(torch.zeros(2, 3, dtype=torch.int64))
+    # the compiled pass is specialised for the active terms and follows them when they are set
+    from spnets_gym.physics import _pass_kernels_numba as k
+
+    net = SPNet(SPNetConfig(), FluidParams(surface_tension=0.0))
+    assert net._fused_pass._flags[False][k.SURFACE] == 0
+    net.active_terms = net.active_terms | {"surface_tension"}
+    assert net._fused_pass._flags[False][k.SURFACE] == 1 and "surface_tension" in net.active_terms
 
 
 @pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
