@@ -362,10 +362,11 @@ def _state_vector(task: SceneTask, state: SceneState, actions: Tensor) -> Tensor
     return task.state_vector(state, metrics, actions)
 
 
-def _observation(task: SceneTask, config: APGConfig, state: SceneState, actions: Tensor) -> Tensor:
-    """The network input of the rollout (with autograd where the config lets it through)."""
+def _observation(task: SceneTask, config: APGConfig, state: SceneState, vector: Tensor | None) -> Tensor:
+    """The network input of the rollout (with autograd where the config lets it through); ``vector`` is the
+    state's :func:`_state_vector` (the input of an MLP; ``None`` for the CNN)."""
     if task.obs_mode == "state":
-        obs = _state_vector(task, state, actions)
+        obs = vector
     elif config.soft_image:
         obs = task.scene.soft_observe(state)
     else:
@@ -421,10 +422,14 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
     window_loss: Tensor | None = None
     normalizer = getattr(network, "normalizer", None)
     observed: list[Tensor] = []
+    # The state vector of the current state, computed once per step for whoever reads it: the MLP's input,
+    # the critic's data and the window's tail.
+    wants_vector = task.obs_mode == "state" or critic is not None or record is not None
+    vector = _state_vector(task, state, actions) if wants_vector else None
     if record is not None:
-        record.inputs.append(_state_vector(task, state, actions).detach())
+        record.inputs.append(vector.detach())
     for t in range(horizon):
-        observation = _observation(task, config, state, actions)
+        observation = _observation(task, config, state, vector)
         if normalizer is not None:
             observed.append(observation.detach()[alive])
         actions = network(observation)
@@ -441,21 +446,23 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
         action_sum += float(actions.detach().abs().mean())
         done = alive & _episode_ends(task, state, config.start.stop_at_termination) if ends else torch.zeros_like(alive)
         window_loss = step_loss if window_loss is None else window_loss + step_loss
+        vector = _state_vector(task, state, actions) if wants_vector else None
         if record is not None:
             record.losses.append(-rewards.detach())
             record.alive.append(alive)
             record.done.append(done)
-            record.inputs.append(_state_vector(task, state, actions).detach())
+            record.inputs.append(vector.detach())
         alive = alive & ~done
         if (t + 1) % window == 0 or t + 1 == horizon:
             if critic is not None and bool(alive.any()):  # the tail beyond the window, through its last state
-                value = critic.target(_state_vector(task, state, actions))
+                value = critic.target(vector)
                 window_loss = window_loss + config.discount**(t + 1) * torch.where(alive, value, 0.0).mean() * scale
             total += float(window_loss.detach())
             if window_loss.requires_grad:
                 window_loss.backward()
             window_loss = None
             state, actions = state.detach(), actions.detach()
+            vector = vector.detach() if vector is not None else None
     observations = torch.cat(observed) if observed else None
     return _RolloutResult(total, reward_sum / horizon, action_sum / horizon, state, ~alive, observations)
 
