@@ -142,9 +142,10 @@ class Critic:
         for feature in features:
             starts.append(starts[-1] + feature.size)
         chosen = [k for k, name in enumerate(names) if config.features is None or name in config.features]
-        #: Columns of the state vector the critic reads.
-        self.columns = torch.tensor([c for k in chosen for c in range(starts[k], starts[k + 1])], device=device)
-        input_dim = len(self.columns)
+        columns = [c for k in chosen for c in range(starts[k], starts[k + 1])]
+        #: Columns of the state vector the critic reads (``None``: all of them, no selection).
+        self.columns = None if config.features is None else torch.tensor(columns, device=device)
+        input_dim = len(columns)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.net = ValueNet(input_dim, tuple(config.hidden)).to(device=device, dtype=dtype)
@@ -152,8 +153,11 @@ class Critic:
         self.normalizer = RunningNormalizer(input_dim).to(device=device, dtype=dtype) if config.normalize else None
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
 
+    def _columns(self, x: Tensor) -> Tensor:
+        return x if self.columns is None else x.index_select(-1, self.columns)
+
     def _input(self, x: Tensor) -> Tensor:
-        x = x.index_select(-1, self.columns)
+        x = self._columns(x)
         return self.normalizer(x) if self.normalizer is not None else x
 
     def value(self, x: Tensor) -> Tensor:
@@ -179,7 +183,7 @@ class Critic:
         alive = torch.stack(record.alive)
         rows, goals = inputs[:-1][alive], targets[alive]
         if self.normalizer is not None:
-            self.normalizer.update(rows.index_select(-1, self.columns))
+            self.normalizer.update(self._columns(rows))
         count = rows.shape[0]
         error = math.nan
         for _ in range(cfg.updates):
