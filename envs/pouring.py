@@ -58,8 +58,8 @@ class PouringEnv(SPNetsEnv):
     cup's inner lip nearest the bowl, ``θ`` the cup angle and ``w = sigmoid((m_out − m*)/switch_grams)``
     the (detached) switch from "bring the liquid to the lip" to "turn upright" once the target mass
     ``m*`` has left the cup; with the scene's ``overshoot_weight`` ``λ_o`` > 0 (not the paper's) also
-    ``−λ_o · max(0, m_out − m*) / m_total`` (a hard count: no gradient). ``info["grams_poured"]``, ``info["grams_spilled"]`` and
-    ``info["pour_error_grams"]`` are the task metrics.
+    ``−λ_o · max(0, m_out − m*) / m_total`` (a hard count: no gradient). ``info["grams_poured"]``,
+    ``info["grams_spilled"]`` and ``info["pour_error_grams"]`` are the task metrics.
 
     ## Starting State
 
