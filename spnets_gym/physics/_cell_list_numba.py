@@ -2,8 +2,9 @@
 
 Integer work only: it lists pairs and filters them by distance, so no gradient passes through it.
 Particles are binned into a dense cell grid (counting sort, batch index in the key), then every
-particle scans its own cell and the half shell of neighbour cells in parallel, writing its
-neighbours into its own row of a fixed-width table, which is compacted into flat pair arrays.
+particle scans its own cell and the half shell of neighbour cells in parallel (row by row: a row of
+cells along the last axis is one contiguous range of the sorted particles), writing its neighbours
+into its own row of a fixed-width table, which is compacted into flat pair arrays.
 :func:`dense_pairs` returns ``None`` when the grid would be too large (particles spread far apart)
 or a row overflows (extreme compression); the caller then uses the PyTorch path. Imported lazily.
 """
@@ -12,15 +13,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-
-
-@numba.njit(cache=True, inline="always")
-def _close(points: np.ndarray, a: int, b: int, radius2: float) -> bool:
-    total = 0.0
-    for axis in range(points.shape[1]):
-        diff = points[a, axis] - points[b, axis]
-        total += diff * diff
-    return total < radius2
 
 
 @numba.njit(cache=True)
@@ -67,30 +59,36 @@ def _dense_cells(points, batch_size, radius, max_cells):
 
 
 @numba.njit(cache=True, parallel=True)
-def _dense_table(sorted_points, sorted_keys, starts, deltas, radius2, table):
+def _dense_table(sorted_points, sorted_keys, starts, row_first, row_last, radius2, table):
     """One pass: the half-shell neighbours of each sorted particle into its row of ``table``.
 
-    Returns the per-particle counts; a count above the table width marks an overflow (rows then
-    hold only the first ``width`` neighbours).
+    The half shell is walked row by row: the cells of a row differ only along the last axis (key stride 1), so
+    their particles are one contiguous range of the sorted order, ``starts[key + row_first[r]]`` to
+    ``starts[key + row_last[r] + 1]``; row 0 is the particle's own row, from the particle after it. Every
+    candidate is written to the next free column and kept by advancing the count when it is close (no branch on
+    the distance: it is unpredictable). Returns the per-particle counts; a count above ``table.shape[1] − 1``
+    marks an overflow (the last column is scratch).
     """
     total = sorted_points.shape[0]
-    width = table.shape[1]
+    scratch = table.shape[1] - 1
     counts = np.zeros(total, dtype=np.int64)
+    planar = sorted_points.shape[1] == 2
     for a in numba.prange(total):
         key = sorted_keys[a]
+        # the particle's coordinates in registers (a 2-D point has z = 0 here); an inner loop over the axes
+        # would run ~2× slower
+        x = sorted_points[a, 0]
+        y = sorted_points[a, 1]
+        z = 0.0 if planar else sorted_points[a, 2]
         found = 0
-        for b in range(a + 1, starts[key + 1]):
-            if _close(sorted_points, a, b, radius2):
-                if found < width:
-                    table[a, found] = b
-                found += 1
-        for s in range(deltas.shape[0]):
-            other = key + deltas[s]
-            for b in range(starts[other], starts[other + 1]):
-                if _close(sorted_points, a, b, radius2):
-                    if found < width:
-                        table[a, found] = b
-                    found += 1
+        for r in range(row_first.shape[0]):
+            low = a + 1 if r == 0 else starts[key + row_first[r]]
+            for b in range(low, starts[key + row_last[r] + 1]):
+                dx = x - sorted_points[b, 0]
+                dy = y - sorted_points[b, 1]
+                dz = 0.0 if planar else z - sorted_points[b, 2]
+                table[a, min(found, scratch)] = b
+                found += dx * dx + dy * dy + dz * dz < radius2
         counts[a] = found
     return counts
 
@@ -113,6 +111,27 @@ _PARALLEL_MIN_PARTICLES = 2048
 _TABLE_WIDTH = 48
 
 
+def _shell_rows(half_shell: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The half shell ``(K, D)`` as rows of cells that differ only along the last axis, in the shell's
+    (lexicographic) order: each row's first and last cell as key offsets ``(R,)``; row 0 is the particle's own
+    (its own cell and the next). Walking them visits the cells, and so lists the pairs, in the same order as the
+    shell itself."""
+    rows: dict[tuple[int, ...], list[int]] = {}
+    for offset in half_shell.tolist():
+        rows.setdefault(tuple(offset[:-1]), []).append(offset[-1])
+    own = (0,) * (half_shell.shape[1] - 1)
+    if next(iter(rows), None) != own or rows[own] != [1]:
+        raise ValueError("the half shell must start with the particle's own row, (0, …, 0, 1)")
+    first, last = [], []
+    for head, tail in rows.items():
+        if tail != list(range(tail[0], tail[-1] + 1)):
+            raise ValueError(f"half-shell row {head} is not contiguous along the last axis: {tail}")
+        base = int(np.dot(np.asarray([*head, 0]), strides))
+        first.append(base + tail[0])
+        last.append(base + tail[-1])
+    return np.asarray(first, dtype=np.int64), np.asarray(last, dtype=np.int64)
+
+
 def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: np.ndarray,
                 max_cells: int) -> tuple[np.ndarray, np.ndarray] | None:
     """All pairs closer than ``radius`` through a dense cell grid, or ``None`` when the grid would exceed ``max_cells``.
@@ -125,20 +144,21 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
         max_cells: largest grid (B × cells per batch) to allocate.
 
     Returns:
-        ``(first, second)`` flat particle indices of every unordered pair.
+        ``(first, second, batch_offsets)``: flat particle indices of every unordered pair, grouped by batch element
+        (element ``b``'s pairs are ``batch_offsets[b]:batch_offsets[b + 1]``, ``(B + 1,)``).
     """
     built = _dense_cells(points, batch_size, float(radius), max_cells)
     if built is None:
         return None
     keys, strides, starts, order = built
-    deltas = (half_shell * strides[None, :]).sum(axis=1)
+    row_first, row_last = _shell_rows(half_shell, strides)
     sorted_points = np.ascontiguousarray(points[order])
     sorted_keys = keys[order]
     radius2 = float(radius) * float(radius)
-    table = np.empty((sorted_points.shape[0], _TABLE_WIDTH), dtype=np.int64)
+    table = np.empty((sorted_points.shape[0], _TABLE_WIDTH + 1), dtype=np.int64)  # + the scratch column
     parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
-    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, starts, deltas, radius2,
-                                                                 table)
+    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, starts, row_first,
+                                                                 row_last, radius2, table)
     offsets = np.zeros(counts.shape[0], dtype=np.int64)
     if counts.shape[0] > 1:
         offsets[1:] = np.cumsum(counts[:-1])
@@ -148,4 +168,8 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     first = np.empty(total, dtype=np.int64)
     second = np.empty(total, dtype=np.int64)
     (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second)
-    return first, second
+    # The keys are batch-major, so the sorted slots (and their pairs) are grouped by element: element b's slots
+    # start at its first cell's start.
+    cells_per_batch = (starts.shape[0] - 1) // batch_size
+    slot_offsets = np.append(offsets, total)
+    return first, second, slot_offsets[starts[np.arange(batch_size + 1) * cells_per_batch]]

@@ -15,7 +15,7 @@ recomputed from the current positions, so gradients flow through them; pair indi
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
@@ -47,6 +47,8 @@ class NeighborList:
     batch_size: int
     particle_count: int
     radius: float
+    #: :attr:`batch_offsets` where the search that listed the pairs already knows them (else computed on demand).
+    known_batch_offsets: Tensor | None = field(default=None, repr=False, compare=False)
 
     @property
     def pair_count(self) -> int:
@@ -58,6 +60,8 @@ class NeighborList:
         """``(B + 1,)`` int64 offsets: batch element ``b``'s pairs are ``offsets[b]:offsets[b + 1]``, where the pairs
         are grouped by element (as :func:`find_neighbors` lists them and :meth:`among` keeps them); ``None`` where
         they are not. Computed once per list."""
+        if self.known_batch_offsets is not None:
+            return self.known_batch_offsets
         element = self.first // self.particle_count
         if self.pair_count and (bool((element[1:] < element[:-1]).any())
                                 or bool((self.second // self.particle_count != element).any())):
@@ -65,7 +69,10 @@ class NeighborList:
         return torch.searchsorted(element, torch.arange(self.batch_size + 1, device=element.device))
 
     def among(self, members: Tensor) -> "NeighborList":
-        """The pairs whose two particles are both ``members`` (``(B·N,)`` bool, flat like the indices)."""
+        """The pairs whose two particles are both ``members`` (``(B·N,)`` bool, flat like the indices); this list
+        itself when every particle is one."""
+        if bool(members.all()):
+            return self
         keep = members[self.first] & members[self.second]
         return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius)
 
@@ -182,8 +189,8 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
         flat = points.reshape(-1, dim).contiguous().numpy()
         pairs = compiled.dense_pairs(flat, batch_size, float(radius), half_shell, max_cells)
         if pairs is not None:
-            return NeighborList(torch.from_numpy(pairs[0]), torch.from_numpy(pairs[1]), batch_size, count,
-                                float(radius))
+            return NeighborList(*(torch.from_numpy(a) for a in pairs[:2]), batch_size, count, float(radius),
+                                known_batch_offsets=torch.from_numpy(pairs[2]))
 
     keys, stride = _cell_keys(points, batch_size, radius)
     keys_sorted, order = torch.sort(keys)

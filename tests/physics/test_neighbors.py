@@ -89,3 +89,38 @@ def test_batch_offsets_find_each_elements_pairs() -> None:
     order = torch.randperm(neighbors.pair_count, generator=gen)
     shuffled = NeighborList(neighbors.first[order], neighbors.second[order], 3, 60, 0.1)
     assert shuffled.batch_offsets is None
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_search_offsets_equal_those_computed_from_the_pairs(backend: str) -> None:
+    """The compiled search hands over the offsets it knows; they equal the ones computed from the pairs, also with
+    empty elements and elements without pairs. among() with every particle a member is the list itself."""
+    gen = torch.Generator().manual_seed(6)
+    positions = torch.rand(5, 40, 3, generator=gen, dtype=torch.float64) * 0.4
+    lattice = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 3, indexing="ij"), dim=-1).reshape(-1, 3)[:40]
+    positions[1] = 0.15 * lattice  # farther apart than the radius: no pairs in element 1
+    positions[3] = positions[3, :1]  # all coincident
+    neighbors = find_neighbors(positions, 0.1, backend=backend)
+    assert (neighbors.known_batch_offsets is not None) == (backend == "numba")
+    recomputed = NeighborList(neighbors.first, neighbors.second, 5, 40, 0.1).batch_offsets
+    assert torch.equal(neighbors.batch_offsets, recomputed)
+    assert int(recomputed[2] - recomputed[1]) == 0 and int(recomputed[4] - recomputed[3]) == 40 * 39 // 2
+    assert neighbors.among(torch.ones(200, dtype=torch.bool)) is neighbors
+
+
+@pytest.mark.parametrize("crowd", [48, 49])
+def test_a_full_table_row_and_an_overflowing_one(crowd: int) -> None:
+    """``crowd + 1`` coincident particles: the first has ``crowd`` half-shell neighbours. A row of exactly the
+    table's width (48) stays on the compiled search, one more hands over to PyTorch; both list every pair.
+    Candidates tested after a full row (written to the scratch column, then dropped) corrupt nothing."""
+    gen = torch.Generator().manual_seed(7)
+    spread = torch.rand(1, 200, 3, generator=gen, dtype=torch.float64) * 0.6
+    # The crowd at one corner of a cell, and three particles at its far corner: in the same cell, listed after the
+    # crowd, but farther than H from it.
+    crowd_at = torch.full((1, crowd + 1, 3), 0.801, dtype=torch.float64)
+    far_corner = torch.full((1, 3, 3), 0.899, dtype=torch.float64) + 1e-4 * torch.arange(3.0)[None, :, None]
+    positions = torch.cat([crowd_at, far_corner, spread], dim=1)
+    neighbors = find_neighbors(positions, H, backend="numba")
+    assert (neighbors.known_batch_offsets is not None) == (crowd == 48)
+    found = {(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())}
+    assert len(found) == neighbors.pair_count and found == brute_force_pairs(positions, H)
