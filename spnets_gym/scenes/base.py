@@ -26,9 +26,10 @@ that call the scene get the physics of the env (whose ``Box(-1, 1)`` actions map
 from __future__ import annotations
 
 import abc
+import functools
 import math
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -256,6 +257,37 @@ class SceneState:
         return replace(first, positions=cat("positions"), velocities=cat("velocities"), controlled=cat("controlled"),
                        translation=cat("translation"), rotation=cat("rotation"), step=step,
                        variation={k: torch.cat([s.variation[k] for s in states]) for k in first.variation})
+
+
+def _state_key(state: SceneState) -> tuple:
+    """What identifies a state's positions and object poses: each tensor's storage address, view geometry and
+    version counter (bumped by every in-place change, shared with its views and detached aliases)."""
+    return tuple((t.data_ptr(), t.shape, t.stride(), t.dtype, t.device, t._version)
+                 for t in (state.positions, state.translation, state.rotation))
+
+
+def memoized_on_state(method: Callable[[Any, SceneState], Any]) -> Callable[[Any, SceneState], Any]:
+    """A one-slot memo for a scene method that computes masks from a state's positions and object poses alone
+    (no gradient): a step's reward, metrics and termination ask for them of the same state, and get them once.
+
+    The memo keeps detached aliases of the keyed tensors, so their storage cannot be freed and reused by another
+    state while the key is held (an address is then only ever this storage); an in-place change misses. The
+    result is shared between the callers: they must not change it in place."""
+    slot = f"_memo_{method.__name__}"
+
+    @functools.wraps(method)
+    def memoized(self: Any, state: SceneState) -> Any:
+        key = _state_key(state)
+        held = self.__dict__.get(slot)
+        if held is not None and held[0] == key:
+            return held[2]
+        with torch.no_grad():
+            value = method(self, state)
+        self.__dict__[slot] = (key, (state.positions.detach(), state.translation.detach(), state.rotation.detach()),
+                               value)
+        return value
+
+    return memoized
 
 
 class Scene(nn.Module, abc.ABC):

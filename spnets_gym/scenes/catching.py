@@ -15,7 +15,8 @@ from spnets_gym.config import require_numbers
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, world_to_local
-from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.base import (Scene, SceneConfig, SceneObject, SceneState, WorldBounds,
+                                    memoized_on_state)
 from spnets_gym.scenes.parts import GROUND_TRANSLATION, fall_time, ground_object, lattice_count, liquid_lattice
 from spnets_gym.scenes.variation import VariationSpec
 
@@ -337,6 +338,7 @@ class CatchingScene(Scene):
         weight = 1.0 / (1.0 + height / c.loss_height_scale)
         return (counted * weight * distance).sum(-1) / counted.sum(-1).clamp_min(1.0)
 
+    @memoized_on_state
     def _classify(self, state: SceneState) -> tuple[Tensor, Tensor, Tensor]:
         positions = state.positions.detach()
         detached = state.detach()

@@ -17,7 +17,8 @@ from spnets_gym.config import ConfigError, require_numbers
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, identity_rotation, quaternion_to_matrix, world_to_local
-from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.base import (Scene, SceneConfig, SceneObject, SceneState, WorldBounds,
+                                    memoized_on_state)
 from spnets_gym.scenes.parts import GROUND_TRANSLATION, ground_object, lattice_count, liquid_lattice
 from spnets_gym.scenes.variation import VariationSpec
 
@@ -359,6 +360,7 @@ class PouringScene(Scene):
         """Grams ``(B,)`` of the particles selected by the ``(B, N)`` mask."""
         return mask.sum(dim=1).to(self.dtype) * (self.particle_mass * 1000.0)
 
+    @memoized_on_state
     def _regions(self, state: SceneState) -> tuple[Tensor, Tensor]:
         """``(B, N)`` bool masks: particles in the cup's cavity, and in the bowl's cavity."""
         cfg = self.config
