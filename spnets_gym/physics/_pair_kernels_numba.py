@@ -34,10 +34,11 @@ def gather(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: floa
 
 
 @numba.njit(cache=True, inline="always")
-def pair_offset(points, a, b, floor2, delta, p):
-    """Writes ``delta[p] = x[a] − x[b]`` and returns the floored distance ``sqrt(max(|delta|², floor²))``."""
+def pair_offset(points, a, b, floor2, delta, p, dim):
+    """Writes ``delta[p] = x[a] − x[b]`` (``dim`` axes) and returns the floored distance ``sqrt(max(|delta|², floor²))``.
+    Inlined: a constant ``dim`` unrolls the loop."""
     total = 0.0
-    for c in range(points.shape[1]):
+    for c in range(dim):
         d = points[a, c] - points[b, c]
         delta[p, c] = d
         total += d * d
@@ -49,7 +50,7 @@ def geometry(points: np.ndarray, first: np.ndarray, second: np.ndarray, floor2: 
              delta: np.ndarray, distance: np.ndarray) -> None:
     """``delta[p] = x[first] − x[second]``, ``distance[p] = sqrt(max(|delta|², floor²))``."""
     for p in numba.prange(first.shape[0]):
-        distance[p] = pair_offset(points, first[p], second[p], floor2, delta, p)
+        distance[p] = pair_offset(points, first[p], second[p], floor2, delta, p, points.shape[1])
 
 
 @numba.njit(cache=True)

@@ -14,7 +14,8 @@ autograd through the reference in float64 (:mod:`tests.physics.test_fused_pass`)
 velocities and the per-particle cap; gradients w.r.t. positions, velocities and λ_v).
 
 Covered: pressure, cohesion, surface tension, boundary density and push, relaxation, correction limit,
-viscosity with or without its cap, the smooth variants, any dimension. Not covered (the caller keeps the
+viscosity with or without its cap, the smooth variants, 3-D and 2-D points (padded with z = 0 for the
+kernels, which are written for three axes). Not covered (the caller keeps the
 reference path): the friction's separate wall-push output, non-CPU or non-float tensors, and double backward.
 """
 
@@ -34,6 +35,12 @@ __all__ = ["FusedSolverPass", "fused_viscosity"]
 
 def _kernels():
     return compiled_kernels("_pass_kernels_numba")
+
+
+def _padded(tensor: Tensor) -> Tensor:
+    """``(P, D)`` as ``(P, 3)``: the kernels take 3-D points; a 2-D one gets z = 0, which changes no sum."""
+    dim = tensor.shape[-1]
+    return tensor if dim == 3 else torch.nn.functional.pad(tensor, (0, 3 - dim))
 
 
 def _blocks(neighbors: NeighborList) -> tuple[int, np.ndarray] | None:
@@ -169,18 +176,19 @@ class FusedSolverPass:
         constants[k.COHESION_LAMBDA] = float(cohesion.detach())
         constants[k.SURFACE_LAMBDA] = float(surface_tension.detach())
         if wall is None:
-            wall_distance, wall_normal = self._placeholders(points.dtype, points.shape[-1])
+            wall_distance, wall_normal = self._placeholders(points.dtype)
         else:
-            wall_distance, wall_normal = wall
-        return _Pass.apply(points, wall_distance, wall_normal, pressure, cohesion, surface_tension, neighbors.first,
-                           neighbors.second, constants, self._flags[wall is not None], _blocks(neighbors))
+            wall_distance, wall_normal = wall[0], _padded(wall[1])
+        correction = _Pass.apply(_padded(points), wall_distance, wall_normal, pressure, cohesion, surface_tension,
+                                 neighbors.first, neighbors.second, constants, self._flags[wall is not None],
+                                 _blocks(neighbors))
+        return correction if points.shape[-1] == 3 else correction[:, :points.shape[-1]]
 
-    def _placeholders(self, dtype: torch.dtype, dim: int) -> tuple[Tensor, Tensor]:
+    def _placeholders(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """Unread wall arrays for a pass without walls."""
-        key = (dtype, dim)
-        if key not in self._no_wall:
-            self._no_wall[key] = (torch.zeros(1, dtype=dtype), torch.zeros(1, dim, dtype=dtype))
-        return self._no_wall[key]
+        if dtype not in self._no_wall:
+            self._no_wall[dtype] = (torch.zeros(1, dtype=dtype), torch.zeros(1, 3, dtype=dtype))
+        return self._no_wall[dtype]
 
 
 class _Viscosity(torch.autograd.Function):
@@ -233,5 +241,6 @@ def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList,
     scale = timestep * float(viscosity.detach()) / rest_density  # as the reference: (Δt λ_v) / ρ₀
     limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
     constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
-    return _Viscosity.apply(points, velocities, viscosity, neighbors.first, neighbors.second, constants,
-                            timestep / rest_density, _blocks(neighbors))
+    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, neighbors.first, neighbors.second,
+                           constants, timestep / rest_density, _blocks(neighbors))
+    return out if velocities.shape[-1] == 3 else out[:, :velocities.shape[-1]]

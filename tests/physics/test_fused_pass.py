@@ -233,3 +233,41 @@ def test_batch_elements_in_parallel_equal_the_serial_kernels(smooth: bool) -> No
             fused_pass._kernels().PARALLEL_MIN_PARTICLES = threshold
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
+
+
+def test_two_dimensional_points_equal_the_reference() -> None:
+    """The kernels are written for three axes; 2-D points go through them padded with z = 0: the pass (with
+    cohesion and surface tension) and the viscosity equal the 2-D reference, values and gradients."""
+    nets = []
+    for fused in (True, False):
+        config = SPNetConfig(smoothing_radius=2 * SPACING, particle_spacing=SPACING, gravity=(0.0, -9.8),
+                             fused_solver=fused)
+        nets.append(SPNet(config, FluidParams(pressure=4.0, cohesion=0.15, surface_tension=0.002, viscosity=60.0,
+                                              dtype=DTYPE)).double())
+    assert nets[0]._fused_pass is not None and nets[1]._fused_pass is None
+    generator = torch.Generator().manual_seed(9)
+    axis = torch.arange(6, dtype=DTYPE) * 0.8 * SPACING
+    grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(1, -1, 2)
+    points = grid + 0.01 * torch.randn(2, grid.shape[1], 2, generator=generator, dtype=DTYPE)
+    velocities = torch.randn(points.shape, generator=generator, dtype=DTYPE)
+    neighbors = find_neighbors(points, nets[0].config.smoothing_radius)
+    results = []
+    for net in nets:
+        flat = points.reshape(-1, 2).clone().requires_grad_()
+        v = velocities.reshape(-1, 2).clone().requires_grad_()
+        correction = net._position_correction(flat, neighbors)
+        out = net._viscosity(flat, v, neighbors)
+        assert correction.shape == out.shape == flat.shape
+        weights = [torch.randn(t.shape, generator=torch.Generator().manual_seed(10), dtype=DTYPE)
+                   for t in (correction, out)]
+        loss = (correction * weights[0]).sum() + (out * weights[1]).sum()
+        grads = torch.autograd.grad(loss, (flat, v, net.params.pressure, net.params.cohesion,
+                                           net.params.surface_tension, net.params.viscosity))
+        results.append((correction.detach(), out.detach(), grads))
+    (pass_a, out_a, grads_a), (pass_b, out_b, grads_b) = results
+    assert pass_b.abs().max() > 1e-4
+    torch.testing.assert_close(pass_a, pass_b, rtol=0, atol=1e-14)
+    torch.testing.assert_close(out_a, out_b, rtol=0, atol=1e-13)
+    for ga, gb in zip(grads_a, grads_b):
+        assert gb.abs().max() > 0
+        torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-11)
