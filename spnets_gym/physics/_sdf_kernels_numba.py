@@ -36,6 +36,8 @@ import numpy as np
 BOX = 0
 REVOLVED = 1
 BOWL_RING = 2
+#: The fewest particles of one element that :func:`evaluate` gives a thread of their own.
+CHUNK_PARTICLES = 2048
 TWO_PI = 2.0 * math.pi
 
 
@@ -203,8 +205,9 @@ def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surf
 
 @numba.njit(cache=True, inline="always")
 def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-           bound, reach, values, index, grad_local, gradients, active):
-    """Visit object ``m`` at every sample of batch element ``b`` that it may be nearest to, keeping the minimum.
+           bound, reach, values, index, grad_local, gradients, active, lo, hi):
+    """Visit object ``m`` at every sample of particles ``lo … hi − 1`` of batch element ``b`` that it may be nearest
+    to, keeping the minimum (``bound`` holds those particles' rows).
 
     ``probes = 0``: the particles themselves (``s = 0``), skipped where the object's sphere is farther than the
     best value so far. ``probes = 1``: the probes ``s ≥ 1`` of the particles below ``within`` whose own nearest
@@ -213,9 +216,8 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
     constant ``kind`` and ``probes``, so each loop holds one object kind's code (the compiler keeps a small
     loop's values in registers; one loop over every kind ran ~3× slower per visit).
     """
-    count = centres.shape[1]
     samples = offsets.shape[0]
-    for n in range(count):
+    for n in range(lo, hi):
         if probes == 0:
             if active.shape[0] > 0 and not active[b, n]:  # left at +inf: passed through (see evaluate)
                 continue
@@ -227,7 +229,7 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
             start = 1
             stop = samples
         for s in range(start, stop):
-            if probes != 1 and bound[n, m] - reach[s] > values[b, n, s]:
+            if probes != 1 and bound[n - lo, m] - reach[s] > values[b, n, s]:
                 continue
             v, gx, gy, gz = _visit(kind, b, m, centres[b, n, 0] + offsets[s, 0], centres[b, n, 1] + offsets[s, 1],
                                    centres[b, n, 2] + offsets[s, 2], translation, matrix, params, starts, edges,
@@ -244,30 +246,29 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
 
 @numba.njit(cache=True, inline="always")
 def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-                ring, bound, reach, values, index, grad_local, gradients, active):
+                ring, bound, reach, values, index, grad_local, gradients, active, lo, hi):
     """:func:`_sweep` with ``kind`` made a compile-time constant (one specialised loop per kind)."""
     if kind == BOX:
         _sweep(BOX, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-               bound, reach, values, index, grad_local, gradients, active)
+               bound, reach, values, index, grad_local, gradients, active, lo, hi)
     elif kind == REVOLVED:
         _sweep(REVOLVED, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local, gradients, active)
+               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
     else:
         _sweep(BOWL_RING, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local, gradients, active)
+               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
 
 
 @numba.njit(cache=True, inline="always")
-def _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
-                  ring, reach, values, index, grad_world, grad_local, gradients, active):
-    """:func:`evaluate` for batch element ``b``."""
-    count = centres.shape[1]
+def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
+                  surface, ring, reach, values, index, grad_world, grad_local, gradients, active):
+    """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b``."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
-    bound = np.empty((count, objects))
+    bound = np.empty((hi - lo, objects))
     for m in range(objects):
         # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
-        for n in range(count):
+        for n in range(lo, hi):
             rx = centres[b, n, 0] - translation[b, m, 0]
             ry = centres[b, n, 1] - translation[b, m, 1]
             rz = centres[b, n, 2] - translation[b, m, 2]
@@ -275,8 +276,8 @@ def _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, param
             qy = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1] - spheres[m, 1]
             qz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2] - spheres[m, 2]
             across = math.sqrt(qx * qx + qz * qz) - spheres[m, 4]
-            bound[n, m] = math.sqrt(across * across + qy * qy) - spheres[m, 3]
-    for n in range(count):
+            bound[n - lo, m] = math.sqrt(across * across + qy * qy) - spheres[m, 3]
+    for n in range(lo, hi):
         for s in range(samples):
             values[b, n, s] = np.inf
             index[b, n, s] = 0
@@ -286,8 +287,8 @@ def _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, param
     for probes in range(3 if samples > 1 else 1):
         for m in range(objects):
             _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
-                        edges, surface, ring, bound, reach, values, index, grad_local, gradients, active)
-    for n in range(count):
+                        edges, surface, ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+    for n in range(lo, hi):
         copied = values[b, n, 0] >= within
         for s in range(samples):
             if s > 0 and copied:
@@ -318,7 +319,7 @@ def _reach(offsets):
 
 @numba.njit(cache=True, parallel=True)
 def evaluate(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring,
-             values, index, grad_world, grad_local, gradients, active):
+             values, index, grad_world, grad_local, gradients, active, chunks):
     """Scene SDF at ``centres[b, n] + offsets[s]`` (see module docs); probes ``s > 0`` of a particle whose
     own value is ``>= within`` are not evaluated: they get the particle's value and gradients (so a
     finite difference over them is exactly 0, value and gradient).
@@ -334,12 +335,25 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
     they may be empty).
 
     The batch elements are shared between Numba's threads (``numba.set_num_threads``; measured: 2.0× at
-    B = 16 on 2 cores, no cost at B = 1). One compiled kernel, not a serial twin: it takes ~30 s to compile.
+    B = 16 on 2 cores, no cost at B = 1); each element's particles are split into ``chunks`` parts, which share
+    them too where there are fewer elements than threads (:func:`chunks_for`; every particle's result is its own:
+    the same values). One compiled kernel, not a serial twin: it takes ~30 s to compile.
     """
     reach = _reach(offsets)
-    for b in numba.prange(centres.shape[0]):
-        _evaluate_one(b, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
-                      surface, ring, reach, values, index, grad_world, grad_local, gradients, active)
+    batch, count = centres.shape[0], centres.shape[1]
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        _evaluate_one(b, count * part // chunks, count * (part + 1) // chunks, centres, offsets, within, translation,
+                      matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values, index, grad_world,
+                      grad_local, gradients, active)
+
+
+def chunks_for(batch: int, count: int) -> int:
+    """The parts to split each of ``batch`` elements of ``count`` particles into for :func:`evaluate`: enough to
+    give every Numba thread work, none under :data:`CHUNK_PARTICLES` particles (plain Python: a thread count read
+    inside the kernel would keep it out of Numba's cache)."""
+    return min(max(numba.get_num_threads() // max(batch, 1), 1), max(count // CHUNK_PARTICLES, 1))
 
 
 @numba.njit(cache=True)

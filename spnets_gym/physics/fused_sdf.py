@@ -130,7 +130,8 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
     _kernels().evaluate(
         arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
-        grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active))
+        grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active),
+        _kernels().chunks_for(batch, count))
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
 
@@ -365,10 +366,11 @@ class FusedSceneSDF:
         distance = np.empty((batch, count, 1), dtype=current.dtype)  # written, not read: the push mode
         normal = np.empty((batch, count, 3), dtype=current.dtype)
         active = _EVERY_PARTICLE if near is None else host_array(near)
+        chunks = kernels.chunks_for(batch, count)
         for k in range(translations.shape[0]):
             current += move  # the dtype's rounding, as the per-sub-step path's tensor add
             kernels.evaluate(current, offsets, float(margin), translations[k], matrices[k], *program.arrays, values,
-                             index, unused, unused, False, active)
+                             index, unused, unused, False, active, chunks)
             kernels.surface(values, current, float(normal_step), float(eps), float(margin), float(margin), True,
                             distance, normal, pushed)
             current, pushed = pushed, current

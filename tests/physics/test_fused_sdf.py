@@ -203,13 +203,15 @@ def test_float32_agrees_with_float64() -> None:
     assert math.isfinite(float(narrow.sum()))
 
 
-def test_threads_do_not_change_the_result() -> None:
-    """The kernel shares batch elements between threads: the same values with one thread and with two."""
+@pytest.mark.parametrize("batch, count", [(4, 100), (1, 4500)])
+def test_threads_do_not_change_the_result(batch: int, count: int) -> None:
+    """The kernel shares batch elements between threads, or splits one element's particles into chunks for them
+    (B = 1 and 4,500 particles: two chunks at two threads): the same values with one thread and with two."""
     numba = pytest.importorskip("numba")
     gen = torch.Generator().manual_seed(7)
     sdfs = objects()
-    x = points(4, 100, gen)
-    translation, rotation = poses(4, len(sdfs), gen)
+    x = points(batch, count, gen)
+    translation, rotation = poses(batch, len(sdfs), gen)
     kernel = FusedSceneSDF(sdfs)
     results = []
     for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
