@@ -14,6 +14,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from spnets_gym.physics._compiled import compiled_twin
+
 
 @numba.njit(cache=True)
 def _dense_cells(points, batch_size, radius, max_cells):
@@ -103,8 +105,8 @@ def _compact_table(table, counts, offsets, order, first, second):
 
 
 # Serial twins for small systems (a parallel region costs more than the work there).
-_dense_table_serial = numba.njit(cache=True)(_dense_table.py_func)
-_compact_table_serial = numba.njit(cache=True)(_compact_table.py_func)
+_dense_table_serial = compiled_twin(_dense_table, "_serial")
+_compact_table_serial = compiled_twin(_compact_table, "_serial")
 _PARALLEL_MIN_PARTICLES = 2048
 
 #: Row width of the one-pass neighbour table (half-shell neighbours per particle: ~13 at rest).

@@ -21,6 +21,23 @@ def compiled_kernels(module: str) -> ModuleType | None:
         return None
 
 
+def compiled_twin(dispatcher, suffix: str, **options):
+    """``dispatcher``'s Python function compiled again with other options (e.g. ``parallel=True``), as a copy named
+    ``<name><suffix>``: Numba's on-disk cache keys a function by its name and bytecode, not by its options, so a
+    twin compiled from the same function would load the other's machine code."""
+    import types
+
+    import numba
+
+    function = dispatcher.py_func
+    name = function.__name__ + suffix
+    code = function.__code__.replace(co_name=name, co_qualname=function.__qualname__ + suffix)
+    twin = types.FunctionType(code, function.__globals__, name, function.__defaults__, function.__closure__)
+    twin.__qualname__ = function.__qualname__ + suffix
+    twin.__doc__ = function.__doc__
+    return numba.njit(cache=True, **options)(twin)
+
+
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64, torch.bool: np.bool_}
 
 
