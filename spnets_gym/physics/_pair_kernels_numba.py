@@ -10,6 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from spnets_gym.physics._compiled import compiled_twin
+
 
 @numba.njit(cache=True)
 def scatter(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: float, out: np.ndarray) -> None:
@@ -96,9 +98,9 @@ def cross_dot(grad: np.ndarray, values: np.ndarray, first: np.ndarray, second: n
 
 # Serial twins of the parallel kernels: below a few thousand pairs a parallel region costs more
 # than the work (and under CPU contention a thread wake-up can cost milliseconds).
-geometry_serial = numba.njit(cache=True)(geometry.py_func)
-gather_serial = numba.njit(cache=True)(gather.py_func)
-cross_dot_serial = numba.njit(cache=True)(cross_dot.py_func)
+geometry_serial = compiled_twin(geometry, "_serial")
+gather_serial = compiled_twin(gather, "_serial")
+cross_dot_serial = compiled_twin(cross_dot, "_serial")
 
 #: Pair count from which the parallel kernels are used.
 PARALLEL_MIN_PAIRS = 16384

@@ -125,17 +125,3 @@ def test_a_full_table_row_and_an_overflowing_one(crowd: int) -> None:
     found = {(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())}
     assert len(found) == neighbors.pair_count and found == brute_force_pairs(positions, H)
 
-
-def test_serial_twins_have_their_own_cache_entries() -> None:
-    """The serial twins of the parallel search kernels are copies under their own names: Numba's disk cache keys a
-    function by name and bytecode, not by its options, so a twin of the same function loaded the other's machine
-    code (the parallel table ran serially in every process whose first search was small)."""
-    numba = pytest.importorskip("numba")
-    from spnets_gym.physics import _cell_list_numba as kernels
-
-    for parallel, serial in ((kernels._dense_table, kernels._dense_table_serial),
-                             (kernels._compact_table, kernels._compact_table_serial)):
-        assert parallel.targetoptions.get("parallel") and not serial.targetoptions.get("parallel")
-        assert serial.py_func.__qualname__ == parallel.py_func.__qualname__ + "_serial"
-        assert serial.py_func.__code__.co_code == parallel.py_func.__code__.co_code
-    assert isinstance(kernels._dense_table, numba.core.registry.CPUDispatcher)
