@@ -104,10 +104,12 @@ def _compact_table(table, counts, offsets, order, first, second):
             second[out + k] = order[table[a, k]]
 
 
-# Serial twins for small systems (a parallel region costs more than the work there).
+# Serial twins for small systems (a parallel region costs more than the work there). Measured with both twins
+# compiled apart (2 threads, plate and pouring frames): the parallel table is faster from ~400 particles on
+# (400: 20 against 29 µs; 1,600: 56 against 122 µs).
 _dense_table_serial = compiled_twin(_dense_table, "_serial")
 _compact_table_serial = compiled_twin(_compact_table, "_serial")
-_PARALLEL_MIN_PARTICLES = 2048
+_PARALLEL_MIN_PARTICLES = 512
 
 #: Row width of the one-pass neighbour table (half-shell neighbours per particle: ~13 at rest).
 _TABLE_WIDTH = 48
