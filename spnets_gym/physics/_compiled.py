@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import importlib
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ def compiled_kernels(module: str) -> ModuleType | None:
         return None
 
 
-def compiled_twin(dispatcher, suffix: str, **options):
+def compiled_twin(dispatcher: Any, suffix: str, **options: Any) -> Any:
     """``dispatcher``'s Python function compiled again with other options (e.g. ``parallel=True``), as a copy named
     ``<name><suffix>``: Numba's on-disk cache keys a function by its name and bytecode, not by its options, so a
     twin compiled from the same function would load the other's machine code."""

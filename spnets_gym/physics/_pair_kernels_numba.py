@@ -37,8 +37,8 @@ def gather(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: floa
 
 @numba.njit(cache=True, inline="always")
 def pair_offset(points, a, b, floor2, delta, p, dim):
-    """Writes ``delta[p] = x[a] − x[b]`` (``dim`` axes) and returns the floored distance ``sqrt(max(|delta|², floor²))``.
-    Inlined: a constant ``dim`` unrolls the loop."""
+    """Writes ``delta[p] = x[a] − x[b]`` (``dim`` axes) and returns the floored distance
+    ``sqrt(max(|delta|², floor²))``. Inlined: a constant ``dim`` unrolls the loop."""
     total = 0.0
     for c in range(dim):
         d = points[a, c] - points[b, c]

@@ -9,7 +9,7 @@ correction cap) and its exact adjoint. CPU only, no autograd here; the equations
 * the hard cap's ``clamp_min(|c|², L²)`` passes it at equality; the hard neighbour count has none.
 
 ``constants`` (float64, see :data:`CONSTANTS`) carries the scalars, ``flags`` (int64) the switches. Points are
-3-D (:data:`DIM`, a compile-time constant, so every loop over the axes is unrolled: 1.2–1.4× faster kernels
+3-D (:data:`DIM`, a compile-time constant, so every loop over the axes is unrolled: 1.15–1.6× faster kernels
 than with the axis count read from the arrays); the caller pads 2-D points with z = 0, which gives the same
 sums.
 """

@@ -259,11 +259,14 @@ class SceneState:
                        variation={k: torch.cat([s.variation[k] for s in states]) for k in first.variation})
 
 
-def _state_key(state: SceneState) -> tuple:
+def _state_key(state: SceneState) -> tuple | None:
     """What identifies a state's positions and object poses: each tensor's storage address, view geometry and
-    version counter (bumped by every in-place change, shared with its views and detached aliases)."""
-    return tuple((t.data_ptr(), t.shape, t.stride(), t.dtype, t.device, t._version)
-                 for t in (state.positions, state.translation, state.rotation))
+    version counter (bumped by every in-place change, shared with its views and detached aliases); ``None`` for
+    inference-mode tensors, which have no version counter."""
+    tensors = (state.positions, state.translation, state.rotation)
+    if any(t.is_inference() for t in tensors):
+        return None
+    return tuple((t.data_ptr(), t.shape, t.stride(), t.dtype, t.device, t._version) for t in tensors)
 
 
 def memoized_on_state(method: Callable[[Any, SceneState], Any]) -> Callable[[Any, SceneState], Any]:
@@ -279,12 +282,13 @@ def memoized_on_state(method: Callable[[Any, SceneState], Any]) -> Callable[[Any
     def memoized(self: Any, state: SceneState) -> Any:
         key = _state_key(state)
         held = self.__dict__.get(slot)
-        if held is not None and held[0] == key:
+        if key is not None and held is not None and held[0] == key:
             return held[2]
         with torch.no_grad():
             value = method(self, state)
-        self.__dict__[slot] = (key, (state.positions.detach(), state.translation.detach(), state.rotation.detach()),
-                               value)
+        if key is not None:
+            self.__dict__[slot] = (key, (state.positions.detach(), state.translation.detach(),
+                                         state.rotation.detach()), value)
         return value
 
     return memoized

@@ -47,6 +47,15 @@ def test_a_changed_or_new_state_is_recomputed() -> None:
     assert owner.calls == 4
 
 
+def test_inference_mode_states_are_computed_every_time() -> None:
+    """Inference tensors have no version counter: no memo, the same values."""
+    owner = _Counting()
+    with torch.inference_mode():
+        state = _state()
+        first = owner.centroid(state)
+        assert torch.equal(owner.centroid(state), first) and owner.calls == 2
+
+
 def test_pouring_masks_follow_the_state() -> None:
     """The pouring scene's region masks are memoized: the same masks for the same state, new ones for a new state."""
     scene = make_scene("pouring")
