@@ -106,7 +106,7 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("signals", [1, 2])
-def test_ctrl_c_inside_an_iteration_resumes_exactly(tmp_path, monkeypatch, signals) -> None:
+def test_ctrl_c_inside_an_iteration_resumes_exactly(tmp_path, monkeypatch, signals, python_sigint) -> None:
     """A real SIGINT inside an update: the first lets the iteration finish and checkpoints it there; a second
     stops at once and keeps the previous checkpoint (never one of a half-done update). Either way ``--resume``
     reproduces the uninterrupted run."""

@@ -93,7 +93,7 @@ def _step_hook(monkeypatch, call: int, action) -> None:
     monkeypatch.setattr(SPNetsVectorEnv, "step", step)
 
 
-def test_ppo_ctrl_c_and_resume_equal_an_uninterrupted_run(tmp_path, monkeypatch) -> None:
+def test_ppo_ctrl_c_and_resume_equal_an_uninterrupted_run(tmp_path, monkeypatch, python_sigint) -> None:
     """PPO on pixels (CnnPolicy, VecTransposeImage): a SIGINT mid-rollout stops at the end of that rollout's
     update with a checkpoint there; --resume then gives bit-identical networks and the same metric rows as an
     uninterrupted run (episodes of 3 steps, one of them spanning the interruption)."""
