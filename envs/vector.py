@@ -254,10 +254,11 @@ class SPNetsVectorEnv(VectorEnv):
     # ---------------------------------------------------------------- helpers
     def _replace_rows(self, state: SceneState | None, rows: dict[int, SceneState]) -> SceneState:
         """``state`` with the copies in ``rows`` replaced (a per-copy ``step`` tensor in the result)."""
-        if state is not None and not rows:
-            return state if isinstance(state.step, torch.Tensor) else _with_step_tensor(state)
-        pieces = [rows[i] if i in rows else state.index([i]) for i in range(self.num_envs)]  # type: ignore[union-attr]
-        return _with_step_tensor(SceneState.concatenate(pieces))
+        if state is None:
+            state = SceneState.concatenate([rows[i] for i in range(self.num_envs)])
+        else:
+            state = state.with_rows(rows)
+        return state if isinstance(state.step, torch.Tensor) else _with_step_tensor(state)
 
     def _observe(self, state: SceneState) -> tuple[Any, dict[str, Any]]:
         with torch.no_grad():

@@ -310,9 +310,7 @@ def _continued_states(task: SceneTask, config: APGConfig, carried: SceneState | 
     if not rows:
         return carried
     fresh = sample_start_states(task, config.start, len(rows), generator)
-    slot = {row: k for k, row in enumerate(rows)}
-    return SceneState.concatenate([fresh.index([slot[i]]) if i in slot else carried.index([i])
-                                   for i in range(carried.batch_size)])
+    return carried.with_rows({row: fresh.index([k]) for k, row in enumerate(rows)})
 
 
 def _up_to(config: StartConfig, max_advance: int) -> StartConfig:

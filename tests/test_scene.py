@@ -110,6 +110,17 @@ def test_state_index_and_concatenate_round_trip(scene) -> None:
         assert torch.equal(getattr(joined, name), getattr(state, name))
 
 
+def test_with_rows_replaces_only_the_given_elements(scene) -> None:
+    """with_rows swaps in batches of one at their indices, keeps the others, and is the state itself for none."""
+    state = scene.initial_state(3)
+    other = scene.step(scene.initial_state(1), torch.zeros(1, scene.control_dim))
+    mixed = state.with_rows({1: other})
+    assert state.with_rows({}) is state
+    assert torch.equal(mixed.positions[1], other.positions[0])
+    assert torch.equal(mixed.positions[[0, 2]], state.positions[[0, 2]])
+    assert mixed.steps().tolist() == [0, 1, 0]
+
+
 def test_observation_and_picture(scene) -> None:
     """observe gives (B, H, W) bool labels; render gives an RGB picture with the liquid drawn."""
     state = scene.initial_state(2)

@@ -247,6 +247,13 @@ class SceneState:
         variation = {k: v.to(device) for k, v in values.pop("variation").items()}
         return SceneState(**{k: v.to(device) for k, v in values.items()}, variation=variation)
 
+    def with_rows(self, rows: Mapping[int, "SceneState"]) -> "SceneState":
+        """This batch with element ``i`` replaced by ``rows[i]`` (a batch of one) for every key of ``rows``; itself
+        when there are none."""
+        if not rows:
+            return self
+        return SceneState.concatenate([rows[i] if i in rows else self.index([i]) for i in range(self.batch_size)])
+
     @staticmethod
     def concatenate(states: Sequence["SceneState"]) -> "SceneState":
         """Stack states (same variation keys) into one batch; different steps give a per-element ``step``."""
