@@ -21,7 +21,10 @@ Every object also has a bounding sphere ``spheres[m] = (cx, cy, cz, radius, ring
 radius ``ring`` around ``c``, which holds each bowl of a ring, a far tighter bound than one sphere around
 them all): outside it the SDF is at least the distance to the sphere, so the objects of a point are
 evaluated nearest sphere first and the rest are skipped once their sphere is farther than the best value
-so far — the same minimum, object and gradient as evaluating all of them.
+so far — the same minimum, object and gradient as evaluating all of them. A probe near its particle skips an
+object by a tighter bound where the object's SDF is exact (boxes, revolved profiles: 1-Lipschitz): its value at
+the particle less the probe's offset (:data:`LIPSCHITZ`, :data:`SLACK`). In the paper scenes' walls query that
+skips most objects at every probe (14–18 % faster calls).
 
 ``backward`` is the exact adjoint: gradients w.r.t. the particles, translations and rotation matrices.
 """
@@ -39,6 +42,11 @@ BOWL_RING = 2
 #: The fewest particles of one element that :func:`evaluate` gives a thread of their own.
 CHUNK_PARTICLES = 2048
 TWO_PI = 2.0 * math.pi
+#: A probe at ``o`` from its particle sees an object's SDF at least ``v − |o|·LIPSCHITZ − SLACK`` if ``v`` is the SDF
+#: at the particle, or the distance to the object's bounding sphere (exact SDFs are 1-Lipschitz; the slack covers
+#: a float32 rotation matrix's norm, up to ~1 + 1e-7, and float64 round-off).
+LIPSCHITZ = 1.0 + 1e-6
+SLACK = 1e-9
 
 
 @numba.njit(cache=True, inline="always")
@@ -212,7 +220,9 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
     ``probes = 0``: the particles themselves (``s = 0``), skipped where the object's sphere is farther than the
     best value so far. ``probes = 1``: the probes ``s ≥ 1`` of the particles below ``within`` whose own nearest
     object is ``m`` (it initialises their minimum). ``probes = 2``: the same probes for the other objects,
-    skipped where ``bound − |o_s|`` (a lower bound at the probe) exceeds the best so far. Inlined with a
+    skipped where ``bound − |o_s|`` (a lower bound at the probe) exceeds the best so far; ``bound`` is the
+    object's sphere distance, or its value at the particle once ``probes = 0`` visited it (not for a bowl ring,
+    whose two-bowl choice by azimuth is not proven 1-Lipschitz). Inlined with a
     constant ``kind`` and ``probes``, so each loop holds one object kind's code (the compiler keeps a small
     loop's values in registers; one loop over every kind ran ~3× slower per visit).
     """
@@ -229,11 +239,13 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
             start = 1
             stop = samples
         for s in range(start, stop):
-            if probes != 1 and bound[n - lo, m] - reach[s] > values[b, n, s]:
+            if probes != 1 and bound[n - lo, m] - reach[s] * LIPSCHITZ - SLACK > values[b, n, s]:
                 continue
             v, gx, gy, gz = _visit(kind, b, m, centres[b, n, 0] + offsets[s, 0], centres[b, n, 1] + offsets[s, 1],
                                    centres[b, n, 2] + offsets[s, 2], translation, matrix, params, starts, edges,
                                    surface, ring)
+            if probes == 0 and kind != BOWL_RING:
+                bound[n - lo, m] = v  # the object's own value: a far tighter bound at the probes than its sphere
             best = values[b, n, s]
             if probes == 1 or v < best or (v == best and m < index[b, n, s]):  # a tie goes to the first object
                 values[b, n, s] = v
@@ -269,6 +281,8 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
     for m in range(objects):
         # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
         for n in range(lo, hi):
+            if active.shape[0] > 0 and not active[b, n]:  # never visited: no bound needed
+                continue
             rx = centres[b, n, 0] - translation[b, m, 0]
             ry = centres[b, n, 1] - translation[b, m, 1]
             rz = centres[b, n, 2] - translation[b, m, 2]
@@ -277,13 +291,12 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
             qz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2] - spheres[m, 2]
             across = math.sqrt(qx * qx + qz * qz) - spheres[m, 4]
             bound[n - lo, m] = math.sqrt(across * across + qy * qy) - spheres[m, 3]
-    for n in range(lo, hi):
-        for s in range(samples):
-            values[b, n, s] = np.inf
-            index[b, n, s] = 0
-            if gradients:
-                for c in range(3):
-                    grad_local[b, n, s, c] = 0.0
+    for n in range(lo, hi):  # the probes s ≥ 1 are written by their first visit (probes = 1) or copied below
+        values[b, n, 0] = np.inf
+        index[b, n, 0] = 0
+        if gradients:
+            for c in range(3):
+                grad_local[b, n, 0, c] = 0.0
     for probes in range(3 if samples > 1 else 1):
         for m in range(objects):
             _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
@@ -326,8 +339,9 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
 
     Object by object (see :func:`_sweep`): first every particle, skipping objects whose bounding sphere is
     farther than the best value so far; then the probes, starting from the particle's nearest object and
-    skipping every other object whose sphere is farther than ``best + |o_s|`` from the particle (a lower
-    bound of its SDF at the probe) — the same minimum and object as visiting all of them.
+    skipping every other object whose sphere (or, for an exact SDF, whose value at the particle) is above
+    ``best + |o_s|`` (a lower bound of its SDF at the probe) — the same minimum and object as visiting all of
+    them.
 
     ``active (B, N)`` bool (or empty: all) marks the particles to evaluate; the others get ``+inf`` (nearest
     object 0, zero gradients), which every caller reads as "far from everything". With ``gradients`` false,

@@ -91,6 +91,33 @@ def test_probes_beyond_within_repeat_the_particle_value() -> None:
     assert torch.equal(grad, torch.zeros_like(grad))  # a far particle's zero difference has a zero gradient
 
 
+def test_probes_across_a_gap_equal_every_probe_on_its_own() -> None:
+    """Probes skip an object by its value at the particle (1-Lipschitz); where the nearest object changes
+    between the particle and its probes, every probe still gets the minimum over all objects. The matrices
+    are float32 rotations in float64 (norm 1 ± 1e-7), which the bound's slack covers."""
+    gen = torch.Generator().manual_seed(5)
+    cup = RevolvedSDF(cup_profile(inner_radius=0.04, height=0.08, wall=0.004, bottom=0.006))
+    sdfs = [BoxSDF([0.05, 0.05, 0.05]), BoxSDF([0.05, 0.05, 0.05]), cup]
+    batch = 3
+    translation = torch.tensor([[-0.06, 0.0, 0.0], [0.06, 0.0, 0.0], [0.0, 0.2, 0.0]], dtype=DTYPE).repeat(batch, 1, 1)
+    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0]) + 0.05 * torch.randn(batch, 3, 4, generator=gen))
+    matrix = rotation_matrix(rotation, 3).to(DTYPE)  # float32 rounding: not exactly orthonormal
+    x = torch.rand(batch, 300, 3, generator=gen, dtype=DTYPE) * 0.08 - 0.04
+    x[:, :150, 0] = 0.004 * torch.randn(batch, 150, generator=gen, dtype=DTYPE)  # near the middle of the gap
+    x[:, 150:, :] += torch.tensor([0.0, 0.2, 0.0], dtype=DTYPE)  # in and around the cup
+    offsets = torch.tensor([[0.0, 0, 0], [-3e-3, 0, 0], [3e-3, 0, 0], [0, -3e-3, 0], [0, 3e-3, 0],
+                            [0, 0, -3e-3], [0, 0, 3e-3]], dtype=DTYPE)
+    fused = FusedSceneSDF(sdfs)
+    values, index = fused(x, translation, matrix, offsets, within=0.05)
+    near = values[..., 0] < 0.05
+    probes = (x[:, :, None, :] + offsets).reshape(batch, -1, 3)  # every probe as a particle: no probe bound
+    alone, alone_index = (t.reshape(values.shape) for t in fused(probes, translation, matrix))
+    torch.testing.assert_close(values[near], alone[near], rtol=0, atol=0)
+    assert torch.equal(index[near], alone_index[near])
+    flips = (index[..., 1:] != index[..., :1]) & near[..., None]
+    assert flips.sum() > 20  # the nearest object does change between particles and their probes
+
+
 @pytest.mark.parametrize("friction", [None, [(0.5, 0.3)] * 4])
 def test_collision_layer_fused_equals_reference(friction) -> None:
     gen = torch.Generator().manual_seed(3)
