@@ -15,11 +15,47 @@ from torch import Tensor
 @functools.cache
 def compiled_kernels(module: str) -> ModuleType | None:
     """The kernel module ``spnets_gym.physics.<module>`` (e.g. ``"_pair_kernels_numba"``), or ``None``
-    where it cannot be imported (no Numba): the callers then take their PyTorch path."""
+    where it cannot be imported (no Numba): the callers then take their PyTorch path. The first one loaded
+    also tunes the allocator (:func:`retain_freed_memory`)."""
     try:
-        return importlib.import_module(f"spnets_gym.physics.{module}")
+        kernels = importlib.import_module(f"spnets_gym.physics.{module}")
     except ImportError:  # pragma: no cover - exercised only without numba
         return None
+    retain_freed_memory()
+    return kernels
+
+
+#: Set to ``0`` to leave the C allocator's settings alone (see :func:`retain_freed_memory`).
+MALLOC_ENV = "SPNETS_GYM_RETAIN_MEMORY"
+#: glibc ``mallopt`` parameters and the values :func:`retain_freed_memory` sets: freed memory up to 1 GiB stays in
+#: the process (``M_TRIM_THRESHOLD``), and blocks up to 32 MiB (the most glibc allows) come from the heap, not
+#: from fresh pages (``M_MMAP_THRESHOLD``).
+MALLOPT = {-1: 1 << 30, -3: 32 << 20}
+
+
+@functools.cache
+def retain_freed_memory() -> bool:
+    """Keep the memory the kernels free for their next call, instead of handing it back to the OS (glibc only;
+    once per process; returns whether it was set).
+
+    Every step allocates its pair arrays afresh: 10–25 MB at 9k–30k particles. glibc returns such blocks to the
+    OS when they are freed, and the next step touches new pages: ~1,900 page faults a step at 9k particles and
+    ~5,700 at 30k, each several µs in a virtual machine (the 30k block: 79–101 ms a step against 57 ms with the
+    memory kept; measured on the 2-core development VM). The settings are the process's, so this is done once,
+    and not at all where ``SPNETS_GYM_RETAIN_MEMORY=0``, on other C libraries, or where ``mallopt`` refuses.
+    """
+    import ctypes
+    import ctypes.util
+    import os
+
+    if os.environ.get(MALLOC_ENV, "1") == "0":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        return False
+    return all(mallopt(parameter, value) == 1 for parameter, value in MALLOPT.items())
 
 
 def compiled_twin(dispatcher: Any, suffix: str, **options: Any) -> Any:

@@ -8,7 +8,7 @@ import pytest
 numba = pytest.importorskip("numba")
 
 from spnets_gym.physics import _cell_list_numba, _pair_kernels_numba  # noqa: E402
-from spnets_gym.physics._compiled import compiled_twin  # noqa: E402
+from spnets_gym.physics._compiled import MALLOC_ENV, compiled_twin, retain_freed_memory  # noqa: E402
 
 TWINS = [(_cell_list_numba._dense_table, _cell_list_numba._dense_table_serial),
          (_cell_list_numba._compact_table, _cell_list_numba._compact_table_serial),
@@ -41,3 +41,21 @@ def test_a_twin_computes_what_the_original_computes() -> None:
     twin(2.0, x, got)
     assert np.array_equal(expected, got) and twin.py_func.__name__ == "_axpy_serial"
     assert twin.py_func.__globals__ is _axpy.__globals__
+
+
+@pytest.mark.skipif(not retain_freed_memory(), reason="glibc's mallopt only")
+def test_freed_kernel_memory_is_reused_without_page_faults() -> None:
+    """With the allocator tuned (as loading the kernels does), a 16 MB block freed and allocated again reuses
+    its pages; glibc's default hands it back to the OS (its heap is trimmed) and faults ~500 fresh pages in."""
+    import resource
+
+    size = 2 * 1024 * 1024  # float64: 16 MB
+    np.ones(size)  # allocated, touched and freed
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    np.ones(size)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < 100  # glibc alone: ~500 here
+
+
+def test_the_allocator_is_left_alone_when_asked(monkeypatch) -> None:
+    monkeypatch.setenv(MALLOC_ENV, "0")
+    assert retain_freed_memory.__wrapped__() is False
