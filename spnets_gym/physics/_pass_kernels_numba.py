@@ -12,6 +12,16 @@ correction cap) and its exact adjoint. CPU only, no autograd here; the equations
 3-D (:data:`DIM`, a compile-time constant, so every loop over the axes is unrolled: 1.15–1.6× faster kernels
 than with the axis count read from the arrays); the caller pads 2-D points with z = 0, which gives the same
 sums.
+
+**Threads: the pairs in chunks, scattered in two phases.** The pair list is cut into contiguous chunks such
+that every particle's pairs lie in at most two consecutive chunks (``bounds``: :attr:`~spnets_gym.physics.\
+neighbors.NeighborList.scatter_chunks`; the compiled neighbour search lists pairs grouped by a sorted slot with
+the other particle's slot a bounded distance ahead, so such chunks exist). Then the even chunks scatter their
+pairs at once, on different threads, followed by the odd chunks: no two threads ever add to the same particle.
+Per-particle loops run over all particles, shared between the threads. Each pair is computed once, as
+serially. With one chunk (``*_serial``, the kernels compiled without threads, for small systems) the sums run
+in pair order; with more, a particle's two chunks add in phase order: the results depend on the chunks, never
+on the thread count.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ import math
 import numba
 import numpy as np
 
+from spnets_gym.physics._compiled import compiled_twin
 from spnets_gym.physics._pair_kernels_numba import pair_offset
 
 #: Indices into ``constants``.
@@ -101,6 +112,19 @@ def _onset(excess, width, smooth):
 
 
 @numba.njit(cache=True, inline="always")
+def _phase(bounds, phase, c):
+    """The pair range of chunk ``2c + phase``: the chunks of one phase share no particle."""
+    k = 2 * c + phase
+    return bounds[k], bounds[k + 1]
+
+
+@numba.njit(cache=True, inline="always")
+def _in_phase(bounds, phase):
+    """How many chunks phase 0 (the even ones) or phase 1 (the odd ones) has."""
+    return (bounds.shape[0] - phase) // 2
+
+
+@numba.njit(cache=True, inline="always")
 def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
     """Adjoint of ``out[a] += w·δ_p``, ``out[b] −= w·δ_p``: adds ``w (g_a − g_b)`` to ``grad_delta[p]`` and returns
     ``∂L/∂w = (g_a − g_b)·δ_p``."""
@@ -112,38 +136,43 @@ def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
     return grad_weight
 
 
-@numba.njit(cache=True)
-def _forward(points, first, second, wall_distance, wall_normal, constants, flags):
-    """Every intermediate of the pass; see the module docs. Returns a tuple of arrays."""
+@numba.njit(cache=True, parallel=True)
+def intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
+    """The pass's correction ``(B·N, 3)`` [m] into ``out``; returns every intermediate (a tuple of arrays) for
+    :func:`backward`. ``bounds``: the pair chunks (see the module docs)."""
     count = _count(points)
-    dim = DIM
     pairs = first.shape[0]
     h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
     pressure, cohesion, wall, relaxed, smooth, surface = _switches(flags)
-    delta = np.empty((pairs, dim))
+    a_coh = constants[A_COH]
+    b_coh = constants[B_COH]
+    delta = np.empty((pairs, DIM))
     distance = np.empty(pairs)
     inverse = np.empty(pairs)
     density_pairs = np.zeros(count)  # Σ_j W_ρ(d_ij)
     hard_count = np.zeros(count)  # Σ_j I(d_ij < h)
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
-        distance[p] = r
-        inverse[p] = 1.0 / r if r > floor else 0.0
-        q = _falloff(r, h)[0]
-        w = spiky_c * q * q
-        density_pairs[a] += w
-        density_pairs[b] += w
-        if r < h:
-            hard_count[a] += 1.0
-            hard_count[b] += 1.0
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            for p in range(lo, hi):
+                a = first[p]
+                b = second[p]
+                r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
+                distance[p] = r
+                inverse[p] = 1.0 / r if r > floor else 0.0
+                q = _falloff(r, h)[0]
+                w = spiky_c * q * q
+                density_pairs[a] += w
+                density_pairs[b] += w
+                if r < h:
+                    hard_count[a] += 1.0
+                    hard_count[b] += 1.0
     omega = np.zeros(count)
     onset = np.zeros(count)
     onset_slope = np.zeros(count)
     sigma = np.zeros(count)
     if pressure:
-        for i in range(count):
+        for i in numba.prange(count):
             rho = density_pairs[i] + constants[SELF]
             if wall:
                 s = wall_distance[i] / h
@@ -153,68 +182,74 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
             onset[i], onset_slope[i] = _onset(rho - rest, ONSET * rest, smooth)
             omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset[i]
     scale = np.zeros(pairs)
-    raw = np.zeros((count, dim))
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = distance[p]
-        s = 0.0
-        if pressure:
-            s += (omega[a] + omega[b]) * (dspiky_c * _falloff(r, h)[0]) * inverse[p]
-        if cohesion:
-            wc = _cohesion(r, h, constants[A_COH], constants[B_COH])[0]
-            s -= (constants[COHESION_LAMBDA] * constants[TENSION]) * (wc * inverse[p])
-        scale[p] = s
-        for c in range(dim):
-            v = s * delta[p, c]
-            raw[a, c] += v
-            raw[b, c] -= v
-    # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
-    # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
-    normals = np.zeros((count, dim))
-    surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
-    if surface:
-        for p in range(pairs):
-            wc = _cohesion(distance[p], h, constants[A_COH], constants[B_COH])[0] * inverse[p]
-            for c in range(dim):
-                v = wc * delta[p, c]
-                normals[first[p], c] += v
-                normals[second[p], c] -= v
-        smoothing = np.zeros((count, dim))
-        for p in range(pairs):
-            if distance[p] < h:
+    raw = np.zeros((count, DIM))
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            for p in range(lo, hi):
                 a = first[p]
                 b = second[p]
-                for c in range(dim):
-                    smoothing[a, c] += normals[b, c]
-                    smoothing[b, c] += normals[a, c]
+                r = distance[p]
+                s = 0.0
+                if pressure:
+                    s += (omega[a] + omega[b]) * (dspiky_c * _falloff(r, h)[0]) * inverse[p]
+                if cohesion:
+                    wc = _cohesion(r, h, a_coh, b_coh)[0]
+                    s -= (constants[COHESION_LAMBDA] * constants[TENSION]) * (wc * inverse[p])
+                scale[p] = s
+                for k in range(DIM):
+                    v = s * delta[p, k]
+                    raw[a, k] += v
+                    raw[b, k] -= v
+    # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
+    # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
+    normals = np.zeros((count, DIM))
+    surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
+    if surface:
+        for phase in range(2):
+            for c in numba.prange(_in_phase(bounds, phase)):
+                lo, hi = _phase(bounds, phase, c)
+                for p in range(lo, hi):
+                    wc = _cohesion(distance[p], h, a_coh, b_coh)[0] * inverse[p]
+                    for k in range(DIM):
+                        v = wc * delta[p, k]
+                        normals[first[p], k] += v
+                        normals[second[p], k] -= v
+        smoothing = np.zeros((count, DIM))
+        for phase in range(2):
+            for c in numba.prange(_in_phase(bounds, phase)):
+                lo, hi = _phase(bounds, phase, c)
+                for p in range(lo, hi):
+                    if distance[p] < h:
+                        a = first[p]
+                        b = second[p]
+                        for k in range(DIM):
+                            smoothing[a, k] += normals[b, k]
+                            smoothing[b, k] += normals[a, k]
         coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
-        for i in range(count):
-            for c in range(dim):
-                raw[i, c] += coefficient * (smoothing[i, c] - surface_count[i] * normals[i, c])
-    if pressure and wall:
-        push_c = 15.0 * rest / h
-        for i in range(count):
-            k = 2.0 * omega[i] * push_c * _moment(sigma[i])[1]
-            for c in range(dim):
-                raw[i, c] += k * wall_normal[i, c]
+        for i in numba.prange(count):
+            for k in range(DIM):
+                raw[i, k] += coefficient * (smoothing[i, k] - surface_count[i] * normals[i, k])
     divisor = np.ones(count)
-    if relaxed:
-        for i in range(count):
+    factor = np.ones(count)
+    limit = constants[LIMIT]
+    push_c = 15.0 * rest / h
+    for i in numba.prange(count):
+        if pressure and wall:
+            push = 2.0 * omega[i] * push_c * _moment(sigma[i])[1]
+            for k in range(DIM):
+                raw[i, k] += push * wall_normal[i, k]
+        if relaxed:
             n = density_pairs[i] * constants[COUNT_SCALE] if smooth else hard_count[i]
             x = n / (1.0 + constants[RELAX])
             if smooth:
                 divisor[i] = 0.5 * (x + 1.0 + math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
             else:
                 divisor[i] = x if x > 1.0 else 1.0
-    factor = np.ones(count)
-    out = np.empty((count, dim))
-    limit = constants[LIMIT]
-    for i in range(count):
         square = 0.0
-        for c in range(dim):
-            v = raw[i, c] / divisor[i]
-            out[i, c] = v
+        for k in range(DIM):
+            v = raw[i, k] / divisor[i]
+            out[i, k] = v
             square += v * v
         if flags[LIMITED] != 0:
             if smooth:
@@ -222,43 +257,41 @@ def _forward(points, first, second, wall_distance, wall_normal, constants, flags
                 factor[i] = (1.0 + ratio**4) ** -0.125
             else:
                 factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
-            for c in range(dim):
-                out[i, c] *= factor[i]
+            for k in range(DIM):
+                out[i, k] *= factor[i]
     return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
-            raw, divisor, factor, out)
+            raw, divisor, factor)
 
 
-@numba.njit(cache=True)
-def forward(points, first, second, wall_distance, wall_normal, constants, flags, out):
-    """The pass's correction ``(B·N, D)`` [m] into ``out``."""
-    out[:, :] = _forward(points, first, second, wall_distance, wall_normal, constants, flags)[-1]
-
-
-@numba.njit(cache=True)
-def backward(grad_out, points, first, second, wall_distance, wall_normal, constants, flags,
-             grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
-    """Adjoint of :func:`forward`: writes ``grad_points (B·N, D)``, ``grad_wall_distance (B·N,)``,
-    ``grad_wall_normal (B·N, D)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
-    (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
-     divisor, factor, out) = _forward(points, first, second, wall_distance, wall_normal, constants, flags)
+@numba.njit(cache=True, parallel=True)
+def backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+             delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
+             raw, divisor, factor, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """Adjoint of :func:`intermediates` (whose results it takes): writes ``grad_points (B·N, 3)``,
+    ``grad_wall_distance (B·N,)``, ``grad_wall_normal (B·N, 3)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
     count = _count(points)
-    dim = DIM
     pairs = first.shape[0]
+    chunks = bounds.shape[0] - 1
     h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
     limit = constants[LIMIT]
     pressure, cohesion, wall, relaxed, smooth, surface = _switches(flags)
-    grad_raw = np.empty((count, dim))  # ∂L/∂(the correction before relaxation)
+    a_coh = constants[A_COH]
+    b_coh = constants[B_COH]
+    push_c = 15.0 * rest / h
+    grad_raw = np.empty((count, DIM))  # ∂L/∂(the correction before relaxation)
     grad_density_pairs = np.zeros(count)  # ∂L/∂(Σ_j W_ρ) through the smooth count
-    for i in range(count):
+    grad_omega = np.zeros(count)
+    grad_sigma = np.zeros(count)
+    for i in numba.prange(count):
         # the cap: out = c f(|c|²), c = raw / divisor
         dot = 0.0
-        for c in range(dim):
-            dot += grad_out[i, c] * (raw[i, c] / divisor[i])
+        for k in range(DIM):
+            dot += grad_out[i, k] * (raw[i, k] / divisor[i])
         slope = 0.0
         if flags[LIMITED] != 0:
             square = 0.0
-            for c in range(dim):
-                v = raw[i, c] / divisor[i]
+            for k in range(DIM):
+                v = raw[i, k] / divisor[i]
                 square += v * v
             if smooth:
                 ratio = square / (limit * limit)
@@ -266,197 +299,197 @@ def backward(grad_out, points, first, second, wall_distance, wall_normal, consta
             elif square >= limit * limit:
                 slope = -0.5 * factor[i] / square
         grad_divisor = 0.0
-        for c in range(dim):
-            g = factor[i] * grad_out[i, c] + 2.0 * dot * slope * (raw[i, c] / divisor[i])
-            grad_raw[i, c] = g / divisor[i]
-            grad_divisor -= g * raw[i, c] / (divisor[i] * divisor[i])
+        for k in range(DIM):
+            g = factor[i] * grad_out[i, k] + 2.0 * dot * slope * (raw[i, k] / divisor[i])
+            grad_raw[i, k] = g / divisor[i]
+            grad_divisor -= g * raw[i, k] / (divisor[i] * divisor[i])
         if relaxed and smooth:
             x = density_pairs[i] * constants[COUNT_SCALE] / (1.0 + constants[RELAX])
             smooth_slope = 0.5 * (1.0 + (x - 1.0) / math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
             grad_density_pairs[i] = grad_divisor * smooth_slope * constants[COUNT_SCALE] / (1.0 + constants[RELAX])
-    grad_omega = np.zeros(count)
-    grad_sigma = np.zeros(count)
-    for i in range(count):
-        grad_wall_normal[i, :] = 0.0
-    if pressure and wall:
-        push_c = 15.0 * rest / h
-        for i in range(count):
-            _, slope, curvature = _moment(sigma[i])
+        for k in range(DIM):
+            grad_wall_normal[i, k] = 0.0
+        if pressure and wall:
+            _, wall_slope, curvature = _moment(sigma[i])
             along = 0.0
-            for c in range(dim):
-                along += wall_normal[i, c] * grad_raw[i, c]
-                grad_wall_normal[i, c] = 2.0 * omega[i] * push_c * slope * grad_raw[i, c]
-            grad_omega[i] += 2.0 * push_c * slope * along
+            for k in range(DIM):
+                along += wall_normal[i, k] * grad_raw[i, k]
+                grad_wall_normal[i, k] = 2.0 * omega[i] * push_c * wall_slope * grad_raw[i, k]
+            grad_omega[i] += 2.0 * push_c * wall_slope * along
             grad_sigma[i] += 2.0 * omega[i] * push_c * curvature * along
     grad_distance = np.zeros(pairs)
-    grad_delta = np.zeros((pairs, dim))
-    grad_cohesion = 0.0
+    grad_delta = np.zeros((pairs, DIM))
     grad_surface = 0.0
     if surface:
         # raw += k (Σ_j I_ij n_j − c_i n_i), k = λ_s h τ, n_i = Σ_j w_ij (p_i − p_j) with w = W_c(d)/d
         coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
-        grad_normals = np.zeros((count, dim))
-        for i in range(count):
+        grad_normals = np.zeros((count, DIM))
+        for i in numba.prange(count):
             along = 0.0
-            for c in range(dim):
-                along += grad_raw[i, c] * normals[i, c]
-                grad_normals[i, c] -= coefficient * surface_count[i] * grad_raw[i, c]
+            for k in range(DIM):
+                along += grad_raw[i, k] * normals[i, k]
+                grad_normals[i, k] -= coefficient * surface_count[i] * grad_raw[i, k]
             if smooth and relaxed and pressure:  # the smooth count is c = Σ_j W_ρ · scale
                 grad_density_pairs[i] -= coefficient * along * constants[COUNT_SCALE]
-        for p in range(pairs):
-            if distance[p] < h:
-                a = first[p]
-                b = second[p]
-                for c in range(dim):
-                    grad_normals[b, c] += coefficient * grad_raw[a, c]
-                    grad_normals[a, c] += coefficient * grad_raw[b, c]
-        smoothing_dot = 0.0  # Σ_i grad_raw_i · (Σ_j I_ij n_j − c_i n_i), for ∂/∂λ_s
-        for i in range(count):
-            for c in range(dim):
-                smoothing_dot -= grad_raw[i, c] * surface_count[i] * normals[i, c]
-        for p in range(pairs):
-            if distance[p] < h:
-                a = first[p]
-                b = second[p]
-                for c in range(dim):
-                    smoothing_dot += grad_raw[a, c] * normals[b, c] + grad_raw[b, c] * normals[a, c]
-        grad_surface = smoothing_dot * constants[TENSION]
-        for p in range(pairs):
-            a = first[p]
-            b = second[p]
-            wc, wc_slope = _cohesion(distance[p], h, constants[A_COH], constants[B_COH])
-            grad_weight = _scatter_adjoint(grad_normals, delta, a, b, p, wc * inverse[p], grad_delta)
+        smoothing_dot = np.zeros(chunks)  # Σ_i grad_raw_i · (Σ_j I_ij n_j − c_i n_i), for ∂/∂λ_s, by chunk
+        for i in range(count):  # serial (3 products a particle): the first chunk's sum starts with it
+            for k in range(DIM):
+                smoothing_dot[0] -= grad_raw[i, k] * surface_count[i] * normals[i, k]
+        for phase in range(2):
+            for c in numba.prange(_in_phase(bounds, phase)):
+                lo, hi = _phase(bounds, phase, c)
+                dot = smoothing_dot[2 * c + phase]
+                for p in range(lo, hi):
+                    if distance[p] < h:
+                        a = first[p]
+                        b = second[p]
+                        for k in range(DIM):
+                            grad_normals[b, k] += coefficient * grad_raw[a, k]
+                            grad_normals[a, k] += coefficient * grad_raw[b, k]
+                            dot += grad_raw[a, k] * normals[b, k] + grad_raw[b, k] * normals[a, k]
+                smoothing_dot[2 * c + phase] = dot
+        for k in range(chunks):
+            grad_surface += smoothing_dot[k]
+        grad_surface *= constants[TENSION]
+        for p in numba.prange(pairs):
+            wc, wc_slope = _cohesion(distance[p], h, a_coh, b_coh)
+            grad_weight = _scatter_adjoint(grad_normals, delta, first[p], second[p], p, wc * inverse[p], grad_delta)
             grad_distance[p] += grad_weight * (wc_slope * inverse[p] - wc * inverse[p] * inverse[p])
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = distance[p]
-        grad_scale = _scatter_adjoint(grad_raw, delta, a, b, p, scale[p], grad_delta)
-        inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
+    cohesion_by_chunk = np.zeros(chunks)
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            grad_cohesion = 0.0
+            for p in range(lo, hi):
+                a = first[p]
+                b = second[p]
+                r = distance[p]
+                grad_scale = _scatter_adjoint(grad_raw, delta, a, b, p, scale[p], grad_delta)
+                inverse_slope = -inverse[p] * inverse[p]  # d(1/d)/dd (0 at the floor)
+                if pressure:
+                    q, falloff_slope = _falloff(r, h)
+                    w = dspiky_c * q
+                    grad_omega[a] += grad_scale * w * inverse[p]
+                    grad_omega[b] += grad_scale * w * inverse[p]
+                    pair_omega = omega[a] + omega[b]
+                    grad_distance[p] += grad_scale * pair_omega * (dspiky_c * falloff_slope * inverse[p]
+                                                                   + w * inverse_slope)
+                if cohesion:
+                    wc, wc_slope = _cohesion(r, h, a_coh, b_coh)
+                    grad_cohesion -= grad_scale * constants[TENSION] * wc * inverse[p]
+                    grad_distance[p] -= (grad_scale * constants[COHESION_LAMBDA] * constants[TENSION]
+                                         * (wc_slope * inverse[p] + wc * inverse_slope))
+            cohesion_by_chunk[2 * c + phase] = grad_cohesion
+    pressure_share = np.zeros(count)
+    for i in numba.prange(count):
         if pressure:
-            q, falloff_slope = _falloff(r, h)
-            w = dspiky_c * q
-            grad_omega[a] += grad_scale * w * inverse[p]
-            grad_omega[b] += grad_scale * w * inverse[p]
-            pair_omega = omega[a] + omega[b]
-            grad_distance[p] += grad_scale * pair_omega * (dspiky_c * falloff_slope * inverse[p] + w * inverse_slope)
-        if cohesion:
-            wc, wc_slope = _cohesion(r, h, constants[A_COH], constants[B_COH])
-            grad_cohesion -= grad_scale * constants[TENSION] * wc * inverse[p]
-            grad_distance[p] -= (grad_scale * constants[COHESION_LAMBDA] * constants[TENSION]
-                                 * (wc_slope * inverse[p] + wc * inverse_slope))
-    grad_pressure = 0.0
-    if pressure:
-        for i in range(count):
-            grad_pressure += grad_omega[i] * constants[STIFFNESS] * onset[i]
+            pressure_share[i] = grad_omega[i] * constants[STIFFNESS] * onset[i]
             grad_rho = grad_omega[i] * (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset_slope[i]
             grad_density_pairs[i] += grad_rho
             if wall:
                 grad_sigma[i] -= grad_rho * 15.0 * rest * _moment(sigma[i])[1]
-    for i in range(count):
         grad_wall_distance[i] = 0.0
         if wall:
             s = wall_distance[i] / h
             if 0.0 <= s <= 1.0:
                 grad_wall_distance[i] = grad_sigma[i] / h
-    for p in range(pairs):
+        for k in range(DIM):
+            grad_points[i, k] = 0.0
+    for p in numba.prange(pairs):
         q, falloff_slope = _falloff(distance[p], h)
         density_slope = spiky_c * 2.0 * q * falloff_slope
         grad_distance[p] += (grad_density_pairs[first[p]] + grad_density_pairs[second[p]]) * density_slope
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            for p in range(lo, hi):
+                a = first[p]
+                b = second[p]
+                r = distance[p]
+                radial = grad_distance[p] / r if r > floor else 0.0
+                for k in range(DIM):
+                    g = grad_delta[p, k] + radial * delta[p, k]
+                    grad_points[a, k] += g
+                    grad_points[b, k] -= g
+    grad_pressure = 0.0
     for i in range(count):
-        for c in range(dim):
-            grad_points[i, c] = 0.0
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = distance[p]
-        radial = grad_distance[p] / r if r > floor else 0.0
-        for c in range(dim):
-            g = grad_delta[p, c] + radial * delta[p, c]
-            grad_points[a, c] += g
-            grad_points[b, c] -= g
+        grad_pressure += pressure_share[i]
+    grad_cohesion = 0.0
+    for k in range(chunks):
+        grad_cohesion += cohesion_by_chunk[k]
     grad_parameters[0] = grad_pressure
     grad_parameters[1] = grad_cohesion
     grad_parameters[2] = grad_surface
 
 
-@numba.njit(cache=True)
-def _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth):
-    """Pair offsets and weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and each
-    particle's factor."""
+@numba.njit(cache=True, parallel=True)
+def viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
+    """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``); returns
+    the pair offsets, distances and weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and
+    each particle's factor, for :func:`viscosity_backward`."""
     count = _count(points)
-    dim = DIM
     pairs = first.shape[0]
     spiky_c = 15.0 / (math.pi * h**3)
     weight = np.empty(pairs)
-    delta = np.empty((pairs, dim))
+    delta = np.empty((pairs, DIM))
     distance = np.empty(pairs)
     weight_sum = np.zeros(count)
-    change = np.zeros((count, dim))
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
-        distance[p] = r
-        q = _falloff(r, h)[0]
-        w = spiky_c * q * q
-        weight[p] = w
-        weight_sum[a] += w
-        weight_sum[b] += w
-        for c in range(dim):
-            change[a, c] += w * velocities[b, c]
-            change[b, c] += w * velocities[a, c]
+    change = np.zeros((count, DIM))
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            for p in range(lo, hi):
+                a = first[p]
+                b = second[p]
+                r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
+                distance[p] = r
+                q = _falloff(r, h)[0]
+                w = spiky_c * q * q
+                weight[p] = w
+                weight_sum[a] += w
+                weight_sum[b] += w
+                for k in range(DIM):
+                    change[a, k] += w * velocities[b, k]
+                    change[b, k] += w * velocities[a, k]
     factor = np.empty(count)
-    for i in range(count):
-        for c in range(dim):
-            change[i, c] -= weight_sum[i] * velocities[i, c]
+    for i in numba.prange(count):
+        for k in range(DIM):
+            change[i, k] -= weight_sum[i] * velocities[i, k]
         if not limited:
             factor[i] = scale
-            continue
-        cap = limit / (weight_sum[i] if weight_sum[i] > 1e-30 else 1e-30)
-        if smooth:
-            ratio = scale / (cap if cap > 1e-30 else 1e-30)
-            factor[i] = scale * (1.0 + (ratio * ratio) ** 4) ** -0.125
         else:
-            factor[i] = scale if scale < cap else cap
+            cap = limit / (weight_sum[i] if weight_sum[i] > 1e-30 else 1e-30)
+            if smooth:
+                ratio = scale / (cap if cap > 1e-30 else 1e-30)
+                factor[i] = scale * (1.0 + (ratio * ratio) ** 4) ** -0.125
+            else:
+                factor[i] = scale if scale < cap else cap
+        for k in range(DIM):
+            out[i, k] = velocities[i, k] + factor[i] * change[i, k]
     return delta, distance, weight, weight_sum, change, factor
 
 
-@numba.njit(cache=True)
-def viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth, out):
-    """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``)."""
+@numba.njit(cache=True, parallel=True)
+def viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
+                       delta, distance, weight, weight_sum, change, factor, grad_points, grad_velocities, grad_scale):
+    """Adjoint of :func:`viscosity_intermediates` (whose results it takes): writes ``grad_points``,
+    ``grad_velocities`` and ``grad_scale (1,)`` (∂/∂s with ``s = Δt λ_v / ρ₀``). ``min(s, cap)`` splits the
+    gradient evenly at a tie, as ``torch.minimum``."""
     count = _count(points)
-    dim = DIM
-    intermediates = _viscosity_forward(points, velocities, first, second, h, floor, scale, limit, limited, smooth)
-    change, factor = intermediates[4], intermediates[5]
-    for i in range(count):
-        for c in range(dim):
-            out[i, c] = velocities[i, c] + factor[i] * change[i, c]
-
-
-@numba.njit(cache=True)
-def viscosity_backward(grad_out, points, velocities, first, second, h, floor, scale, limit, limited, smooth,
-                       grad_points, grad_velocities, grad_scale):
-    """Adjoint of :func:`viscosity_forward`: writes ``grad_points``, ``grad_velocities`` and ``grad_scale (1,)``
-    (∂/∂s with ``s = Δt λ_v / ρ₀``). ``min(s, cap)`` splits the gradient evenly at a tie, as ``torch.minimum``."""
-    count = _count(points)
-    dim = DIM
-    pairs = first.shape[0]
-    delta, distance, weight, weight_sum, change, factor = _viscosity_forward(points, velocities, first, second, h,
-                                                                             floor, scale, limit, limited, smooth)
     spiky_c = 15.0 / (math.pi * h**3)
-    scaled = np.empty((count, dim))  # s_i G_i
+    scaled = np.empty((count, DIM))  # s_i G_i
     grad_sum = np.zeros(count)  # ∂L/∂S_i
-    total_scale = 0.0
-    for i in range(count):
+    scale_share = np.zeros(count)
+    for i in numba.prange(count):
         grad_factor = 0.0
-        for c in range(dim):
-            grad_velocities[i, c] = grad_out[i, c] - weight_sum[i] * factor[i] * grad_out[i, c]
-            scaled[i, c] = factor[i] * grad_out[i, c]
-            grad_factor += grad_out[i, c] * change[i, c]
-            grad_sum[i] -= scaled[i, c] * velocities[i, c]
+        for k in range(DIM):
+            grad_velocities[i, k] = grad_out[i, k] - weight_sum[i] * factor[i] * grad_out[i, k]
+            scaled[i, k] = factor[i] * grad_out[i, k]
+            grad_factor += grad_out[i, k] * change[i, k]
+            grad_sum[i] -= scaled[i, k] * velocities[i, k]
+            grad_points[i, k] = 0.0
         if not limited:
-            total_scale += grad_factor
+            scale_share[i] = grad_factor
             continue
         clamped = weight_sum[i] if weight_sum[i] > 1e-30 else 1e-30
         cap = limit / clamped
@@ -468,48 +501,91 @@ def viscosity_backward(grad_out, points, velocities, first, second, h, floor, sc
             soft = (1.0 + x**4) ** -0.125
             soft_slope = -0.5 * x**3 * (1.0 + x**4) ** -1.125  # d soft / d x
             ratio_cap = -scale / (guarded * guarded) if cap >= 1e-30 else 0.0  # ∂ratio/∂cap
-            total_scale += grad_factor * (soft + scale * soft_slope * 2.0 * ratio / guarded)
+            scale_share[i] = grad_factor * (soft + scale * soft_slope * 2.0 * ratio / guarded)
             grad_sum[i] += grad_factor * scale * soft_slope * 2.0 * ratio * ratio_cap * cap_slope
         elif scale < cap:
-            total_scale += grad_factor
+            scale_share[i] = grad_factor
         elif scale > cap:
             grad_sum[i] += grad_factor * cap_slope
         else:
-            total_scale += 0.5 * grad_factor
+            scale_share[i] = 0.5 * grad_factor
             grad_sum[i] += 0.5 * grad_factor * cap_slope
-    grad_scale[0] = total_scale
+    for phase in range(2):
+        for c in numba.prange(_in_phase(bounds, phase)):
+            lo, hi = _phase(bounds, phase, c)
+            for p in range(lo, hi):
+                a = first[p]
+                b = second[p]
+                w = weight[p]
+                grad_weight = grad_sum[a] + grad_sum[b]
+                for k in range(DIM):
+                    grad_velocities[b, k] += w * scaled[a, k]
+                    grad_velocities[a, k] += w * scaled[b, k]
+                    grad_weight += scaled[a, k] * velocities[b, k] + scaled[b, k] * velocities[a, k]
+                r = distance[p]
+                q, falloff_slope = _falloff(r, h)
+                if r <= floor:
+                    continue
+                radial = grad_weight * spiky_c * 2.0 * q * falloff_slope / r
+                for k in range(DIM):
+                    g = radial * delta[p, k]
+                    grad_points[a, k] += g
+                    grad_points[b, k] -= g
+    total = 0.0
     for i in range(count):
-        for c in range(dim):
-            grad_points[i, c] = 0.0
-    for p in range(pairs):
-        a = first[p]
-        b = second[p]
-        w = weight[p]
-        grad_weight = grad_sum[a] + grad_sum[b]
-        for c in range(dim):
-            grad_velocities[b, c] += w * scaled[a, c]
-            grad_velocities[a, c] += w * scaled[b, c]
-            grad_weight += scaled[a, c] * velocities[b, c] + scaled[b, c] * velocities[a, c]
-        r = distance[p]
-        q, falloff_slope = _falloff(r, h)
-        if r <= floor:
-            continue
-        radial = grad_weight * spiky_c * 2.0 * q * falloff_slope / r
-        for c in range(dim):
-            g = radial * delta[p, c]
-            grad_points[a, c] += g
-            grad_points[b, c] -= g
+        total += scale_share[i]
+    grad_scale[0] = total
 
+
+@numba.njit(cache=True)
+def scatter_chunks(first, second, count, target, fewest):
+    """Pair offsets ``(K + 1,)`` of ``K`` equal contiguous chunks of the pairs such that every particle's pairs lie
+    in at most two consecutive chunks (so that the even chunks, and then the odd ones, can scatter at once): the
+    most chunks from ``target`` down to ``fewest`` that allow it, else one chunk."""
+    pairs = first.shape[0]
+    lowest = np.full(count, pairs, dtype=np.int64)  # each particle's first and last pair
+    highest = np.full(count, -1, dtype=np.int64)
+    if target >= fewest:
+        for p in range(pairs):
+            a = first[p]
+            b = second[p]
+            lowest[a] = min(lowest[a], p)
+            highest[a] = max(highest[a], p)
+            lowest[b] = min(lowest[b], p)
+            highest[b] = max(highest[b], p)
+    for chunks in range(target, fewest - 1, -1):
+        fits = True
+        for i in range(count):  # pair p is in chunk ⌊p·K / P⌋
+            if highest[i] >= 0 and (highest[i] * chunks) // pairs - (lowest[i] * chunks) // pairs > 1:
+                fits = False
+                break
+        if fits:
+            bounds = np.empty(chunks + 1, dtype=np.int64)
+            for k in range(chunks + 1):
+                bounds[k] = -((-pairs * k) // chunks)  # ⌈P·k / K⌉: the first pair p with ⌊p·K / P⌋ = k
+            return bounds
+    return np.array([0, pairs], dtype=np.int64)
+
+
+# Serial twins: below a few thousand particles a parallel region costs more than the work.
+intermediates_serial = compiled_twin(intermediates, "_serial")
+backward_serial = compiled_twin(backward, "_serial")
+viscosity_intermediates_serial = compiled_twin(viscosity_intermediates, "_serial")
+viscosity_backward_serial = compiled_twin(viscosity_backward, "_serial")
 
 # ---------------------------------------------------------------- batch elements in parallel
 # Pairs never join two batch elements, so the elements' passes are independent: the kernels below run the
-# serial ones on each element's particles and pairs, the elements shared between Numba's threads.
+# serial ones on each element's particles and pairs, the elements shared between Numba's threads. For a batch of
+# many small elements this beats chunking the pairs (no phases, each element's arrays stay in one core's cache).
 
 @numba.njit(cache=True, inline="always")
-def _element(first, second, bounds, k, per_batch):
-    """Particle range and element-local pair indices of batch element ``k``."""
+def _element(first, second, offsets, k, per_batch):
+    """Particle range, element-local pair indices and the one chunk of batch element ``k``'s pairs."""
     lo = k * per_batch
-    return lo, lo + per_batch, first[bounds[k]:bounds[k + 1]] - lo, second[bounds[k]:bounds[k + 1]] - lo
+    f = first[offsets[k]:offsets[k + 1]] - lo
+    one = np.zeros(2, dtype=np.int64)
+    one[1] = f.shape[0]
+    return lo, lo + per_batch, f, second[offsets[k]:offsets[k + 1]] - lo, one
 
 
 @numba.njit(cache=True, inline="always")
@@ -519,45 +595,60 @@ def _wall_rows(array, lo, hi, wall):
 
 
 @numba.njit(cache=True, parallel=True)
-def forward_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, bounds, out):
-    """:func:`forward` element by element (``bounds``: the pair offsets of each element), the elements in parallel."""
+def intermediates_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
+                         out):
+    """The correction of :func:`intermediates` element by element (``offsets``: each element's pair offsets), the
+    elements in parallel; the intermediates are not kept (:func:`backward_blocks` recomputes them)."""
     wall = flags[WALL] != 0
-    for k in numba.prange(bounds.shape[0] - 1):
-        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
-        out[lo:hi] = _forward(points[lo:hi], f, s, _wall_rows(wall_distance, lo, hi, wall),
-                              _wall_rows(wall_normal, lo, hi, wall), constants, flags)[-1]
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        intermediates_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                             _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi])
 
 
 @numba.njit(cache=True, parallel=True)
-def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch, bounds,
+def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
                     grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """:func:`backward` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
     wall = flags[WALL] != 0
-    for k in numba.prange(bounds.shape[0] - 1):
-        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
-        backward(grad_out[lo:hi], points[lo:hi], f, s, _wall_rows(wall_distance, lo, hi, wall),
-                 _wall_rows(wall_normal, lo, hi, wall), constants, flags, grad_points[lo:hi],
-                 grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        distance = _wall_rows(wall_distance, lo, hi, wall)
+        normal = _wall_rows(wall_normal, lo, hi, wall)
+        saved = intermediates_serial(points[lo:hi], f, s, one, distance, normal, constants, flags,
+                                     np.empty((hi - lo, DIM)))
+        backward_serial(grad_out[lo:hi], points[lo:hi], f, s, one, distance, normal, constants, flags, *saved,
+                        grad_points[lo:hi], grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
 
 
 @numba.njit(cache=True, parallel=True)
-def viscosity_forward_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch,
-                             bounds, out):
-    """:func:`viscosity_forward` element by element, the elements in parallel."""
-    for k in numba.prange(bounds.shape[0] - 1):
-        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
-        viscosity_forward(points[lo:hi], velocities[lo:hi], f, s, h, floor, scale, limit, limited, smooth, out[lo:hi])
+def viscosity_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch, offsets,
+                     out):
+    """:func:`viscosity_intermediates`' result element by element, the elements in parallel."""
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        viscosity_intermediates_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited,
+                                       smooth, out[lo:hi])
 
 
 @numba.njit(cache=True, parallel=True)
 def viscosity_backward_blocks(grad_out, points, velocities, first, second, h, floor, scale, limit, limited, smooth,
-                              per_batch, bounds, grad_points, grad_velocities, grad_scale):
+                              per_batch, offsets, grad_points, grad_velocities, grad_scale):
     """:func:`viscosity_backward` element by element; ``grad_scale (B, 1)`` gets each element's share."""
-    for k in numba.prange(bounds.shape[0] - 1):
-        lo, hi, f, s = _element(first, second, bounds, k, per_batch)
-        viscosity_backward(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, h, floor, scale, limit, limited,
-                           smooth, grad_points[lo:hi], grad_velocities[lo:hi], grad_scale[k])
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        saved = viscosity_intermediates_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit,
+                                               limited, smooth, np.empty((hi - lo, DIM)))
+        viscosity_backward_serial(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale,
+                                  limit, limited, smooth, *saved, grad_points[lo:hi], grad_velocities[lo:hi],
+                                  grad_scale[k])
 
 
 #: Particles (batch × count) from which a batch of two or more runs its elements in parallel.
 PARALLEL_MIN_PARTICLES = 1024
+#: Pairs per chunk that the threaded kernels aim at (a parallel region costs ~10 µs; a pair ~20 ns).
+CHUNK_PAIRS = 2048
+#: Most chunks a list is cut into (more than the threads, so that uneven chunks still balance).
+MAX_CHUNKS = 16
+#: Fewest chunks worth threads (two a phase); a list that allows fewer runs serially, as one chunk.
+MIN_CHUNKS = 4

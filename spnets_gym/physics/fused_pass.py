@@ -43,62 +43,110 @@ def _padded(tensor: Tensor) -> Tensor:
     return tensor if dim == 3 else torch.nn.functional.pad(tensor, (0, 3 - dim))
 
 
-def _blocks(neighbors: NeighborList) -> tuple[int, np.ndarray] | None:
-    """``(particles per element, pair offsets (B + 1,))`` when the batch elements are worth running in parallel
-    (B ≥ 2, enough particles, the pairs grouped by element: :attr:`NeighborList.batch_offsets`); ``None`` for the
-    serial kernels."""
-    batch, count = neighbors.batch_size, neighbors.particle_count
-    if batch < 2 or batch * count < _kernels().PARALLEL_MIN_PARTICLES:
-        return None
-    offsets = neighbors.batch_offsets
-    return None if offsets is None else (count, offsets.numpy())
+class _Plan:
+    """How the kernels share a call's work between the threads, and the calls that do it.
+
+    ``"blocks"``: two or more batch elements, each element's pass serial, the elements in parallel;
+    ``"chunks"``: the pairs in chunks, the even chunks and then the odd ones scattered at once
+    (:attr:`NeighborList.scatter_chunks`; one element, or elements the search did not group);
+    ``"serial"``: one thread (too few particles or pairs to pay for a parallel region).
+    """
+
+    def __init__(self, neighbors: NeighborList) -> None:
+        kernels = _kernels()
+        self.first, self.second = neighbors.first.numpy(), neighbors.second.numpy()
+        batch, count = neighbors.batch_size, neighbors.particle_count
+        offsets = neighbors.batch_offsets if batch >= 2 and batch * count >= kernels.PARALLEL_MIN_PARTICLES else None
+        if offsets is not None:
+            self.kind, self.per_batch, self.bounds = "blocks", count, offsets.numpy()
+        else:
+            self.bounds = neighbors.scatter_chunks
+            self.kind, self.per_batch = ("chunks" if self.bounds.shape[0] > 2 else "serial"), count
+
+    def _kernel(self, name: str):
+        """The chunked kernel ``name`` or its serial twin."""
+        return getattr(_kernels(), name if self.kind == "chunks" else name + "_serial")
+
+    def correction(self, points: np.ndarray, wall_distance: np.ndarray, wall_normal: np.ndarray,
+                   constants: np.ndarray, flags: np.ndarray, out: np.ndarray) -> None:
+        """The pass's correction into ``out``."""
+        if self.kind == "blocks":
+            _kernels().intermediates_blocks(points, self.first, self.second, wall_distance, wall_normal, constants,
+                                            flags, self.per_batch, self.bounds, out)
+        else:
+            self._kernel("intermediates")(points, self.first, self.second, self.bounds, wall_distance, wall_normal,
+                                          constants, flags, out)
+
+    def correction_adjoint(self, grad_out: np.ndarray, points: np.ndarray, wall_distance: np.ndarray,
+                           wall_normal: np.ndarray, constants: np.ndarray, flags: np.ndarray,
+                           outputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+        """The pass's gradients into ``outputs`` (points, wall distance, wall normal); returns ∂/∂(λ_ω, λ_c, λ_s)."""
+        if self.kind == "blocks":
+            shares = np.zeros((self.bounds.shape[0] - 1, 3))
+            _kernels().backward_blocks(grad_out, points, self.first, self.second, wall_distance, wall_normal,
+                                       constants, flags, self.per_batch, self.bounds, *outputs, shares)
+            return shares.sum(axis=0)
+        arguments = (points, self.first, self.second, self.bounds, wall_distance, wall_normal, constants, flags)
+        # The intermediates are recomputed, not kept: a rollout's backward would hold ~10 pair arrays per pass.
+        saved = self._kernel("intermediates")(*arguments, np.empty_like(points))
+        grad_parameters = np.zeros(3)
+        self._kernel("backward")(grad_out, *arguments, *saved, *outputs, grad_parameters)
+        return grad_parameters
+
+    def viscosity(self, points: np.ndarray, velocities: np.ndarray, constants: tuple, out: np.ndarray) -> None:
+        """The viscosity's new velocities into ``out``."""
+        if self.kind == "blocks":
+            _kernels().viscosity_blocks(points, velocities, self.first, self.second, *constants, self.per_batch,
+                                        self.bounds, out)
+        else:
+            self._kernel("viscosity_intermediates")(points, velocities, self.first, self.second, self.bounds,
+                                                    *constants, out)
+
+    def viscosity_adjoint(self, grad_out: np.ndarray, points: np.ndarray, velocities: np.ndarray, constants: tuple,
+                          outputs: tuple[np.ndarray, np.ndarray]) -> float:
+        """The viscosity's gradients into ``outputs`` (points, velocities); returns ∂/∂s (``s = Δt λ_v / ρ₀``)."""
+        if self.kind == "blocks":
+            shares = np.zeros((self.bounds.shape[0] - 1, 1))
+            _kernels().viscosity_backward_blocks(grad_out, points, velocities, self.first, self.second, *constants,
+                                                 self.per_batch, self.bounds, *outputs, shares)
+            return float(shares.sum())
+        arguments = (points, velocities, self.first, self.second, self.bounds, *constants)
+        saved = self._kernel("viscosity_intermediates")(*arguments, np.empty_like(velocities))
+        grad_scale = np.zeros(1)
+        self._kernel("viscosity_backward")(grad_out, *arguments, *saved, *outputs, grad_scale)
+        return float(grad_scale[0])
 
 
 class _Pass(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
-                surface_tension: Tensor, first: Tensor, second: Tensor, constants: np.ndarray,
-                flags: np.ndarray, blocks: tuple[int, np.ndarray] | None) -> Tensor:
+                surface_tension: Tensor, plan: _Plan, constants: np.ndarray, flags: np.ndarray) -> Tensor:
         arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
         out = host_tensor(tuple(points.shape), points.dtype)
-        kernels = _kernels()
-        if blocks is None:
-            kernels.forward(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags,
-                            out.numpy())
-        else:
-            kernels.forward_blocks(arrays[0], first.numpy(), second.numpy(), arrays[1], arrays[2], constants, flags,
-                                   *blocks, out.numpy())
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        plan.correction(*arrays, constants, flags, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays))
+        ctx.plan = plan
         ctx.constants = constants
         ctx.flags = flags
-        ctx.blocks = blocks
         ctx.parameter_dtypes = (pressure.dtype, cohesion.dtype, surface_tension.dtype)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, wall_distance, wall_normal, first, second = ctx.saved_tensors
+        points, wall_distance, wall_normal = ctx.saved_tensors
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
         grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
-        kernels = _kernels()
-        arguments = (host_array(grad_out), points.numpy(), first.numpy(), second.numpy(), wall_distance.numpy(),
-                     wall_normal.numpy(), ctx.constants, ctx.flags)
-        outputs = (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy())
-        if ctx.blocks is None:
-            grad_parameters = np.zeros(3)
-            kernels.backward(*arguments, *outputs, grad_parameters)
-        else:
-            shares = np.zeros((ctx.blocks[1].shape[0] - 1, 3))
-            kernels.backward_blocks(*arguments, *ctx.blocks, *outputs, shares)
-            grad_parameters = shares.sum(axis=0)
-        has_wall = bool(ctx.flags[kernels.WALL])
+        grad_parameters = ctx.plan.correction_adjoint(
+            host_array(grad_out), points.numpy(), wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags,
+            (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy()))
+        has_wall = bool(ctx.flags[_kernels().WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
                 grad_wall_distance.reshape(wall_distance.shape) if has_wall else None,
                 grad_wall_normal if has_wall else None,
-                *parameters, None, None, None, None, None)
+                *parameters, None, None, None)
 
 
 class FusedSolverPass:
@@ -180,8 +228,7 @@ class FusedSolverPass:
         else:
             wall_distance, wall_normal = wall[0], _padded(wall[1])
         correction = _Pass.apply(_padded(points), wall_distance, wall_normal, pressure, cohesion, surface_tension,
-                                 neighbors.first, neighbors.second, constants, self._flags[wall is not None],
-                                 _blocks(neighbors))
+                                 _Plan(neighbors), constants, self._flags[wall is not None])
         return correction if points.shape[-1] == 3 else correction[:, :points.shape[-1]]
 
     def _placeholders(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
@@ -193,18 +240,13 @@ class FusedSolverPass:
 
 class _Viscosity(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor,
-                constants: tuple[float, float, float, float, bool, bool], per_viscosity: float,
-                blocks: tuple[int, np.ndarray] | None) -> Tensor:
+    def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, plan: _Plan,
+                constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
         arrays = [host_array(t) for t in (points, velocities)]
         out = host_tensor(tuple(velocities.shape), velocities.dtype)
-        arguments = (arrays[0], arrays[1], first.numpy(), second.numpy(), *constants)
-        if blocks is None:
-            _kernels().viscosity_forward(*arguments, out.numpy())
-        else:
-            _kernels().viscosity_forward_blocks(*arguments, *blocks, out.numpy())
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
-        ctx.blocks = blocks
+        plan.viscosity(*arrays, constants, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays))
+        ctx.plan = plan
         ctx.constants = constants
         ctx.per_viscosity = per_viscosity
         ctx.viscosity_dtype = viscosity.dtype
@@ -213,21 +255,13 @@ class _Viscosity(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, velocities, first, second = ctx.saved_tensors
+        points, velocities = ctx.saved_tensors
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_velocities = host_tensor(tuple(velocities.shape), velocities.dtype)
-        arguments = (host_array(grad_out), points.numpy(), velocities.numpy(), first.numpy(), second.numpy(),
-                     *ctx.constants)
-        if ctx.blocks is None:
-            grad_scale = np.zeros(1)
-            _kernels().viscosity_backward(*arguments, grad_points.numpy(), grad_velocities.numpy(), grad_scale)
-        else:
-            shares = np.zeros((ctx.blocks[1].shape[0] - 1, 1))
-            _kernels().viscosity_backward_blocks(*arguments, *ctx.blocks, grad_points.numpy(), grad_velocities.numpy(),
-                                                 shares)
-            grad_scale = shares.sum(axis=0)
-        grad_viscosity = torch.tensor(grad_scale[0] * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
-        return grad_points, grad_velocities, grad_viscosity, None, None, None, None, None
+        grad_scale = ctx.plan.viscosity_adjoint(host_array(grad_out), points.numpy(), velocities.numpy(),
+                                                ctx.constants, (grad_points.numpy(), grad_velocities.numpy()))
+        grad_viscosity = torch.tensor(grad_scale * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
+        return grad_points, grad_velocities, grad_viscosity, None, None, None
 
 
 def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList, viscosity: Tensor, *,
@@ -241,6 +275,6 @@ def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList,
     scale = timestep * float(viscosity.detach()) / rest_density  # as the reference: (Δt λ_v) / ρ₀
     limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
     constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
-    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, neighbors.first, neighbors.second,
-                           constants, timestep / rest_density, _blocks(neighbors))
+    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, _Plan(neighbors), constants,
+                           timestep / rest_density)
     return out if velocities.shape[-1] == 3 else out[:, :velocities.shape[-1]]

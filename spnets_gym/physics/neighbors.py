@@ -68,6 +68,18 @@ class NeighborList:
             return None
         return torch.searchsorted(element, torch.arange(self.batch_size + 1, device=element.device))
 
+    @cached_property
+    def scatter_chunks(self) -> np.ndarray:
+        """``(K + 1,)`` int64 pair offsets (a NumPy array, CPU lists only) of contiguous chunks of the pairs such that
+        every particle's pairs lie in at most two consecutive chunks, for the compiled pass kernels' threads
+        (:mod:`spnets_gym.physics._pass_kernels_numba`); ``K = 1`` for lists too small to share. Computed once
+        per list."""
+        from spnets_gym.physics import _pass_kernels_numba as kernels
+
+        target = min(kernels.MAX_CHUNKS, self.pair_count // kernels.CHUNK_PAIRS)
+        return kernels.scatter_chunks(self.first.numpy(), self.second.numpy(), self.batch_size * self.particle_count,
+                                      target, kernels.MIN_CHUNKS)
+
     def among(self, members: Tensor) -> "NeighborList":
         """The pairs whose two particles are both ``members`` (``(B·N,)`` bool, flat like the indices); this list
         itself when every particle is one."""

@@ -7,14 +7,18 @@ import pytest
 
 numba = pytest.importorskip("numba")
 
-from spnets_gym.physics import _cell_list_numba, _pair_kernels_numba  # noqa: E402
+from spnets_gym.physics import _cell_list_numba, _pair_kernels_numba, _pass_kernels_numba  # noqa: E402
 from spnets_gym.physics._compiled import MALLOC_ENV, compiled_twin, retain_freed_memory  # noqa: E402
 
 TWINS = [(_cell_list_numba._dense_table, _cell_list_numba._dense_table_serial),
          (_cell_list_numba._compact_table, _cell_list_numba._compact_table_serial),
          (_pair_kernels_numba.geometry, _pair_kernels_numba.geometry_serial),
          (_pair_kernels_numba.gather, _pair_kernels_numba.gather_serial),
-         (_pair_kernels_numba.cross_dot, _pair_kernels_numba.cross_dot_serial)]
+         (_pair_kernels_numba.cross_dot, _pair_kernels_numba.cross_dot_serial),
+         (_pass_kernels_numba.intermediates, _pass_kernels_numba.intermediates_serial),
+         (_pass_kernels_numba.backward, _pass_kernels_numba.backward_serial),
+         (_pass_kernels_numba.viscosity_intermediates, _pass_kernels_numba.viscosity_intermediates_serial),
+         (_pass_kernels_numba.viscosity_backward, _pass_kernels_numba.viscosity_backward_serial)]
 
 
 @pytest.mark.parametrize("parallel, serial", TWINS, ids=lambda d: d.py_func.__name__)

@@ -206,33 +206,53 @@ def test_viscosity_gradcheck() -> None:
     assert torch.autograd.gradcheck(step, (flat, velocities, viscosity), eps=1e-7, atol=1e-6)
 
 
+#: Kernel settings that force each of the pass's plans (see ``fused_pass._Plan``).
+PLANS = {"blocks": {"PARALLEL_MIN_PARTICLES": 1},
+         "chunks": {"PARALLEL_MIN_PARTICLES": 10**9, "CHUNK_PAIRS": 64, "MIN_CHUNKS": 2},
+         "serial": {"PARALLEL_MIN_PARTICLES": 10**9, "CHUNK_PAIRS": 10**9}}
+
+
 @pytest.mark.parametrize("smooth", [False, True])
-def test_batch_elements_in_parallel_equal_the_serial_kernels(smooth: bool) -> None:
-    """A batch big enough for the per-element parallel kernels gives the serial kernels' correction, viscosity
-    and gradients to round-off (each element's sums run in the same order)."""
+@pytest.mark.parametrize("batch", [1, 12])
+def test_every_plan_gives_the_serial_kernels_results(smooth: bool, batch: int) -> None:
+    """The pass and viscosity (and their adjoints) with the batch elements in parallel ("blocks", B ≥ 2), with the
+    pairs in chunks scattered by the threads ("chunks"), and serially: the same correction, viscosity and gradients
+    to round-off (the plans only regroup each particle's sums). The chunks put each particle's pairs in two
+    consecutive chunks at most."""
     fused, _ = _nets(smooth=smooth, viscosity_limit=1.0)
     fused.params.viscosity.data.fill_(120.0)
-    points = _compressed_block(torch.Generator().manual_seed(10), batch=12)  # 12 × 125 ≥ PARALLEL_MIN_PARTICLES
+    points = _compressed_block(torch.Generator().manual_seed(10), batch=batch)
     velocities = torch.randn(points.shape, generator=torch.Generator().manual_seed(11), dtype=DTYPE)
-    neighbors = find_neighbors(points, fused.config.smoothing_radius)
-    assert fused_pass._blocks(neighbors) is not None
-    results = []
-    for parallel in (True, False):
-        threshold = fused_pass._kernels().PARALLEL_MIN_PARTICLES
-        if not parallel:
-            fused_pass._kernels().PARALLEL_MIN_PARTICLES = 10**9
+    kernels = fused_pass._kernels()
+    results = {}
+    for plan, settings in PLANS.items():
+        if plan == "blocks" and batch == 1:
+            continue
+        defaults = {name: getattr(kernels, name) for name in settings}
+        for name, value in settings.items():
+            setattr(kernels, name, value)
         try:
+            neighbors = find_neighbors(points, fused.config.smoothing_radius)
+            assert fused_pass._Plan(neighbors).kind == plan
+            chunks = neighbors.scatter_chunks
+            touched = torch.stack([neighbors.first, neighbors.second])
+            chunk_of = torch.bucketize(torch.arange(neighbors.pair_count), torch.from_numpy(chunks[1:]), right=True)
+            for k in range(chunks.shape[0] - 1):  # no particle in chunks k and k + 2
+                assert not torch.isin(touched[:, chunk_of == k].unique(), touched[:, chunk_of >= k + 2]).any()
             correction, flat, wall = _correction(fused, points, with_wall=True)
             v = velocities.reshape(-1, 3).clone().requires_grad_()
             viscous = fused._viscosity(flat, v, neighbors)
             weight = torch.randn(correction.shape, generator=torch.Generator().manual_seed(12), dtype=DTYPE)
             loss = (correction * weight).sum() + (viscous * weight).sum()
-            inputs = [flat, v, *wall, fused.params.pressure, fused.params.cohesion, fused.params.viscosity]
-            results.append([correction.detach(), viscous.detach(), *torch.autograd.grad(loss, inputs)])
+            inputs = [flat, v, *wall, fused.params.pressure, fused.params.cohesion, fused.params.surface_tension,
+                      fused.params.viscosity]
+            results[plan] = [correction.detach(), viscous.detach(), *torch.autograd.grad(loss, inputs)]
         finally:
-            fused_pass._kernels().PARALLEL_MIN_PARTICLES = threshold
-    for a, b in zip(*results):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
+            for name, value in defaults.items():
+                setattr(kernels, name, value)
+    for plan, values in results.items():
+        for a, b in zip(values, results["serial"]):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda m: f"{plan}: {m}")
 
 
 def test_two_dimensional_points_equal_the_reference() -> None:
