@@ -271,10 +271,11 @@ def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matri
                ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
                   surface, ring, reach, values, index, grad_world, grad_local, gradients, active):
-    """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b``."""
+    """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b`` (compiled once, called by
+    :func:`evaluate` and :func:`sweep`: inlined into both, it doubled their compile time)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
     bound = np.empty((hi - lo, objects))
@@ -414,6 +415,19 @@ def _unit_normal(values, b, n, width, within, eps):
     return gx / length, gy / length, gz / length, length, square <= eps * eps
 
 
+@numba.njit(cache=True, inline="always")
+def _push(values, centres, b, n, width, eps, within, margin, positions):
+    """``positions[b, n] = x + max(margin − v₀, 0)·n`` from particle ``n``'s samples; returns whether it moved."""
+    nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
+    depth = margin - values[b, n, 0]
+    if depth < 0.0:
+        depth = 0.0
+    positions[b, n, 0] = depth * nx + centres[b, n, 0]
+    positions[b, n, 1] = depth * ny + centres[b, n, 1]
+    positions[b, n, 2] = depth * nz + centres[b, n, 2]
+    return depth > 0.0
+
+
 @numba.njit(cache=True)
 def surface(values, centres, step, eps, within, margin, collide, distance, normal, positions):
     """Distance and unit normal of every particle from its ``1 + 6`` samples (the particle, then −/+ ``step``
@@ -426,20 +440,15 @@ def surface(values, centres, step, eps, within, margin, collide, distance, norma
     width = 2.0 * step
     for b in range(batch):
         for n in range(count):
+            if collide:
+                _push(values, centres, b, n, width, eps, within, margin, positions)
+                continue
             nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
             v = values[b, n, 0]
-            if collide:
-                depth = margin - v
-                if depth < 0.0:
-                    depth = 0.0
-                positions[b, n, 0] = depth * nx + centres[b, n, 0]
-                positions[b, n, 1] = depth * ny + centres[b, n, 1]
-                positions[b, n, 2] = depth * nz + centres[b, n, 2]
-            else:
-                distance[b, n, 0] = v
-                normal[b, n, 0] = nx
-                normal[b, n, 1] = ny
-                normal[b, n, 2] = nz
+            distance[b, n, 0] = v
+            normal[b, n, 0] = nx
+            normal[b, n, 1] = ny
+            normal[b, n, 2] = nz
 
 
 @numba.njit(cache=True)
@@ -553,3 +562,88 @@ def may_touch_after(distance, displacement, threshold, active):
         for c in range(displacement.shape[1]):
             total += displacement[i, c] * displacement[i, c]
         active[i] = distance[i] - math.sqrt(total) <= threshold
+
+
+@numba.njit(cache=True, inline="always")
+def _rotation_angle(matrix0, matrix1, b, m):
+    """The angle [rad] of ``R₁ R₀ᵀ`` (object ``m`` of element ``b``), rounded outward: a bound, never below."""
+    trace = 0.0
+    for i in range(3):
+        for j in range(3):
+            trace += matrix1[b, m, i, j] * matrix0[b, m, i, j]
+    cosine = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
+    return math.acos(cosine) * (1.0 + 1e-6) + 1e-9
+
+
+@numba.njit(cache=True, parallel=True)
+def sweep(current, move, offsets, margin, translations, matrices, kinds, params, spheres, starts, edges, surface,
+          ring, step, eps, active, skip_beyond, chunks, values, index, pushed, visited, evaluations):
+    """``S`` sub-steps ``x ← push(x + move)`` of the collision sweep in one call, forward only: ``current (B, N, 3)``
+    [m] is moved in place; ``translations (S, B, M, 3)`` and ``matrices (S, B, M, 3, 3)`` are the objects' poses at
+    the sub-steps. Bit for bit ``S`` calls of :func:`evaluate` and :func:`surface` in push mode (``within =
+    margin``) — and faster: every element's particles stay in one thread's cache for all sub-steps, and a particle
+    is evaluated only where it may be within ``skip_beyond`` [m] of an object.
+
+    That bound is kept per particle: its scene SDF when last evaluated (unless pushed), less, at every sub-step
+    since, its move and the objects' motion at it (``|Δt| + θ·|x − t|``, θ the rotation's angle; every SDF here is
+    1-Lipschitz, as :func:`may_touch` uses). A particle beyond the bound is not pushed, which the push gives it
+    anyway. ``skip_beyond = +inf`` evaluates every ``active`` particle at every sub-step. ``active (B, N)`` bool
+    (or empty: all) as in :func:`evaluate`; ``values``, ``index`` ``(B, N, 7)``, ``pushed (B, N, 3)`` and
+    ``visited (B, N)`` are scratch; ``evaluations (B · chunks,)`` gets how many particle sub-steps each job
+    evaluated.
+    """
+    reach = _reach(offsets)
+    substeps = translations.shape[0]
+    batch, count = current.shape[0], current.shape[1]
+    objects = kinds.shape[0]
+    width = 2.0 * step
+    unused = np.empty((0, 0, 0, 3), dtype=current.dtype)
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = count * part // chunks
+        hi = count * (part + 1) // chunks
+        bound = np.full(hi - lo, -np.inf)  # a lower bound of each particle's scene SDF at its position and pose
+        travel = np.empty(hi - lo)
+        for n in range(lo, hi):
+            travel[n - lo] = math.sqrt(move[b, n, 0] ** 2 + move[b, n, 1] ** 2 + move[b, n, 2] ** 2)
+        shift = np.empty(objects)
+        angle = np.empty(objects)
+        done = 0
+        for k in range(substeps):
+            if k > 0:
+                for m in range(objects):
+                    dx = translations[k, b, m, 0] - translations[k - 1, b, m, 0]
+                    dy = translations[k, b, m, 1] - translations[k - 1, b, m, 1]
+                    dz = translations[k, b, m, 2] - translations[k - 1, b, m, 2]
+                    shift[m] = math.sqrt(dx * dx + dy * dy + dz * dz) * (1.0 + 1e-6)
+                    angle[m] = _rotation_angle(matrices[k - 1], matrices[k], b, m)
+            for n in range(lo, hi):
+                if active.shape[0] > 0 and not active[b, n]:
+                    visited[b, n] = False
+                elif bound[n - lo] > -np.inf:
+                    motion = 0.0
+                    for m in range(objects):
+                        rx = current[b, n, 0] - translations[k - 1, b, m, 0]
+                        ry = current[b, n, 1] - translations[k - 1, b, m, 1]
+                        rz = current[b, n, 2] - translations[k - 1, b, m, 2]
+                        moved = shift[m] + angle[m] * math.sqrt(rx * rx + ry * ry + rz * rz)
+                        if moved > motion:
+                            motion = moved
+                    bound[n - lo] -= travel[n - lo] + motion
+                    visited[b, n] = bound[n - lo] <= skip_beyond
+                else:
+                    visited[b, n] = True
+                for c in range(3):
+                    current[b, n, c] += move[b, n, c]  # the dtype's rounding, as the per-sub-step path's add
+            _evaluate_one(b, lo, hi, current, offsets, margin, translations[k], matrices[k], kinds, params, spheres,
+                          starts, edges, surface, ring, reach, values, index, unused, unused, False, visited)
+            for n in range(lo, hi):
+                if not visited[b, n]:
+                    continue
+                done += 1
+                touched = _push(values, current, b, n, width, eps, margin, margin, pushed)
+                bound[n - lo] = -np.inf if touched else values[b, n, 0]
+                for c in range(3):
+                    current[b, n, c] = pushed[b, n, c]
+        evaluations[job] = done

@@ -245,6 +245,8 @@ class FusedSceneSDF:
         self.sdfs = list(sdfs)
         self._programs: dict[torch.dtype, _Program] = {}
         self._axis_probes: dict[tuple[torch.dtype, float], Tensor] = {}
+        #: Particle sub-steps the last :meth:`sweep` evaluated (per kernel job; for tests and benchmarks).
+        self.last_sweep_evaluations: np.ndarray | None = None
 
     @staticmethod
     def supports(sdfs: Sequence[SDF]) -> bool:
@@ -335,7 +337,8 @@ class FusedSceneSDF:
         return active
 
     def sweep(self, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, normal_step: float,
-              eps: float, margin: float, near: Tensor | None = None) -> Tensor | None:
+              eps: float, margin: float, near: Tensor | None = None,
+              skip_beyond: float | None = None) -> Tensor | None:
         """``S`` sub-steps of ``x ← collide(x + step)`` at once, ``(B, N, 3)`` [m]; ``None`` when a gradient is wanted.
 
         Args:
@@ -344,36 +347,32 @@ class FusedSceneSDF:
             translations, matrices: the objects' poses at the ``S`` sub-steps, ``(S, B, M, 3)`` [m] and
                 ``(S, B, M, 3, 3)``.
             normal_step, eps, margin, near: as :meth:`collide`.
+            skip_beyond: [m] a particle is evaluated at a sub-step only where a proven lower bound of its scene SDF
+                there (its value when last evaluated, less its moves and the objects' motion since) is at most this
+                (at least ``margin``, plus a slack for the positions' round-off); ``None`` evaluates every particle
+                at every sub-step.
 
-        Forward only, with no autograd and no tensor per sub-step: the move is an in-place NumPy add and each
-        sub-step is one :func:`evaluate` and one :func:`surface` kernel call on reused arrays — bit for bit the
-        values of ``S`` :meth:`collide` calls (tested), at a fraction of their overhead. Where autograd would need
-        a gradient it returns ``None``, and the caller takes the per-sub-step path.
+        Forward only, with no autograd: one kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep`) —
+        bit for bit the values of ``S`` :meth:`collide` calls (tested), at a fraction of their cost. Where
+        autograd would need a gradient it returns ``None``, and the caller takes the per-sub-step path.
         """
         if _needs_grad(positions, step, translations, matrices):
             return None
         dtype = positions.dtype
         kernels, program = _kernels(), self._program(dtype)
         current = host_array(positions).copy()
-        pushed = np.empty_like(current)
-        move = host_array(step.to(dtype))
         translations, matrices = host_array(translations.to(dtype)), host_array(matrices.to(dtype))
         offsets = self._probes(dtype, normal_step).numpy()
         batch, count, _ = current.shape
-        values = np.empty((batch, count, offsets.shape[0]), dtype=current.dtype)
-        index = np.empty(values.shape, dtype=np.int64)
-        unused = np.empty((0, 0, 0, 3), dtype=current.dtype)
-        distance = np.empty((batch, count, 1), dtype=current.dtype)  # written, not read: the push mode
-        normal = np.empty((batch, count, 3), dtype=current.dtype)
-        active = _EVERY_PARTICLE if near is None else host_array(near)
         chunks = kernels.chunks_for(batch, count)
-        for k in range(translations.shape[0]):
-            current += move  # the dtype's rounding, as the per-sub-step path's tensor add
-            kernels.evaluate(current, offsets, float(margin), translations[k], matrices[k], *program.arrays, values,
-                             index, unused, unused, False, active, chunks)
-            kernels.surface(values, current, float(normal_step), float(eps), float(margin), float(margin), True,
-                            distance, normal, pushed)
-            current, pushed = pushed, current
+        values = np.empty((batch, count, offsets.shape[0]), dtype=current.dtype)
+        self.last_sweep_evaluations = np.zeros(batch * chunks, dtype=np.int64)
+        kernels.sweep(current, host_array(step.to(dtype)), offsets, float(margin), translations, matrices,
+                      *program.arrays, float(normal_step), float(eps),
+                      _EVERY_PARTICLE if near is None else host_array(near),
+                      math.inf if skip_beyond is None else float(skip_beyond), chunks, values,
+                      np.empty(values.shape, dtype=np.int64), np.empty_like(current),
+                      np.empty((batch, count), dtype=np.bool_), self.last_sweep_evaluations)
         return torch.from_numpy(current)
 
     @staticmethod

@@ -589,10 +589,12 @@ class SPNet(nn.Module):
         r = rotation_matrix(interpolate_rotation(previous_rotation, rotation, fraction), self.config.dim)
         near = {}
         if not friction:  # particles that stay beyond the margin all the way are passed through unevaluated
+            reach = self.config.collision_margin + NEAR_SLACK
             mask = self.collision.may_touch(positions, predicted, previous_translation, previous_rotation, t[-1], r[-1],
-                                            self.config.collision_margin + NEAR_SLACK)
+                                            reach)
             near = {} if mask is None else {"near": mask}
-            swept = self.collision.sweep(positions, step, t, r, **near)  # without autograd where no gradient is wanted
+            # without autograd where no gradient is wanted; each sub-step evaluates only particles within reach
+            swept = self.collision.sweep(positions, step, t, r, **near, skip_beyond=reach)
             if swept is not None:
                 return swept
         current = positions

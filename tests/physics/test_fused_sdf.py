@@ -331,3 +331,32 @@ def test_one_call_sweep_equals_the_sub_steps(name: str, dtype: torch.dtype, adva
     assert calls == [True]
     assert torch.equal(results[0].positions, results[1].positions)
     assert torch.equal(results[0].velocities, results[1].velocities)
+
+
+@pytest.mark.parametrize("name", ["pouring", "catching"])
+def test_the_sweep_skips_particles_it_proves_far_and_changes_nothing(name: str, advanced_state) -> None:
+    """A particle is evaluated at a sub-step only where its last value, less its moves and the objects' motion
+    since, may be within reach: the same positions as evaluating every particle at every sub-step (bit for bit,
+    the pouring cup turning, the catching cup sliding), with fewer evaluations."""
+    scene = make_scene(name, load_scene_config(name), dtype=torch.float32)
+    state = advanced_state(scene, batch=2, seed=3)
+    collision = scene.spnet.collision
+    fused = collision.fused
+    original = type(fused).sweep
+    results, evaluations = [], []
+    with torch.no_grad():
+        for skipping in (True, False):
+            def sweep(*args, **kwargs):
+                if not skipping:
+                    kwargs["skip_beyond"] = None
+                return original(fused, *args, **kwargs)
+
+            fused.sweep = sweep
+            try:
+                results.append(scene.step(state, scene.scripted_control(state)))
+            finally:
+                del fused.sweep
+            evaluations.append(int(fused.last_sweep_evaluations.sum()))
+    assert torch.equal(results[0].positions, results[1].positions)
+    assert torch.equal(results[0].velocities, results[1].velocities)
+    assert 0 < evaluations[0] < 0.9 * evaluations[1]
