@@ -50,7 +50,7 @@ SLACK = 1e-9
 
 
 @numba.njit(cache=True, inline="always")
-def _revolved(px, py, pz, first, count, starts, edges, surface):
+def _revolved(px, py, pz, first, count, starts, edges, surface, gradients):
     """``(value, gx, gy, gz)``: the revolved profile's SDF at an object-frame point and its gradient."""
     squared_radial = px * px + pz * pz
     radial = math.sqrt(squared_radial) if squared_radial > 0.0 else 0.0
@@ -92,6 +92,9 @@ def _revolved(px, py, pz, first, count, starts, edges, surface):
             if ((sr - radial) * ey + o_y * er) * ey > 0.0:
                 crossings += 1
     distance = math.sqrt(best) if best > 0.0 else 0.0
+    sign = -1.0 if crossings % 2 == 1 else 1.0
+    if not gradients:  # a value-only call skips the gradient's divisions
+        return sign * distance, 0.0, 0.0, 0.0
     if distance > 0.0:
         ur = best_gr / distance
         uy = best_gy / distance
@@ -102,7 +105,6 @@ def _revolved(px, py, pz, first, count, starts, edges, surface):
     else:
         ur = 0.0
         uy = 0.0
-    sign = -1.0 if crossings % 2 == 1 else 1.0
     if radial > 0.0:
         gx = sign * ur * px / radial
         gz = sign * ur * pz / radial
@@ -156,7 +158,7 @@ def _box(px, py, pz, hx, hy, hz, sign):
 
 
 @numba.njit(cache=True, inline="always")
-def _object(kind, params, m, px, py, pz, starts, edges, surface, ring):
+def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
     visit costs reference counting) at an object-frame point."""
     if kind == BOX:
@@ -164,7 +166,7 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring):
     first = int(params[m, 0])
     count = int(params[m, 1])
     if kind == REVOLVED:
-        return _revolved(px, py, pz, first, count, starts, edges, surface)
+        return _revolved(px, py, pz, first, count, starts, edges, surface, gradients)
     bowls = int(params[m, 2])
     row = int(params[m, 3])
     # The two bowls whose angles bracket the azimuth (those of BowlRingSDF's atan2 sector): the one
@@ -188,7 +190,8 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring):
     gz = 0.0
     for j in range(2):
         k = row + (nearest if j == 0 else other)
-        v, hx, hy, hz = _revolved(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface)
+        v, hx, hy, hz = _revolved(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface,
+                                  gradients)
         if v < best_value:
             best_value = v
             gx = hx
@@ -198,7 +201,7 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring):
 
 
 @numba.njit(cache=True, inline="always")
-def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surface, ring):
+def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (of kind ``kind``) of batch element ``b`` at world point
     ``(x, y, z)``, with the gradient in the object's frame."""
     rx = x - translation[b, m, 0]
@@ -208,7 +211,7 @@ def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surf
     px = rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0]
     py = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1]
     pz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2]
-    return _object(kind, params, m, px, py, pz, starts, edges, surface, ring)
+    return _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients)
 
 
 @numba.njit(cache=True, inline="always")
@@ -243,7 +246,7 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
                 continue
             v, gx, gy, gz = _visit(kind, b, m, centres[b, n, 0] + offsets[s, 0], centres[b, n, 1] + offsets[s, 1],
                                    centres[b, n, 2] + offsets[s, 2], translation, matrix, params, starts, edges,
-                                   surface, ring)
+                                   surface, ring, gradients)
             if probes == 0 and kind != BOWL_RING:
                 bound[n - lo, m] = v  # the object's own value: a far tighter bound at the probes than its sphere
             best = values[b, n, s]
