@@ -306,6 +306,8 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
             _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
                         edges, surface, ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
     for n in range(lo, hi):
+        if not gradients and active.shape[0] > 0 and not active[b, n]:
+            continue  # a value-only call leaves a skipped particle's probes unwritten (nobody reads them)
         copied = values[b, n, 0] >= within
         for s in range(samples):
             if s > 0 and copied:
@@ -350,7 +352,7 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
     ``active (B, N)`` bool (or empty: all) marks the particles to evaluate; the others get ``+inf`` (nearest
     object 0, zero gradients), which every caller reads as "far from everything". With ``gradients`` false,
     ``grad_world`` and ``grad_local`` are not written (no backward will need them;
-    they may be empty).
+    they may be empty), nor are the probes ``s ≥ 1`` of the particles not evaluated (only ``v₀`` is read there).
 
     The batch elements are shared between Numba's threads (``numba.set_num_threads``; measured: 2.0× at
     B = 16 on 2 cores, no cost at B = 1); each element's particles are split into ``chunks`` parts, which share
