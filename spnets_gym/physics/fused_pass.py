@@ -44,7 +44,9 @@ def _padded(tensor: Tensor) -> Tensor:
 
 
 class _Plan:
-    """How the kernels share a call's work between the threads, and the calls that do it.
+    """How the kernels share a call's work between the threads, and the calls that do it (the pairs are passed to
+    each: a plan is kept by autograd's context, where the pair arrays, saved as tensors, can be dropped and
+    recomputed by checkpointing).
 
     ``"blocks"``: two or more batch elements, each element's pass serial, the elements in parallel;
     ``"chunks"``: the pairs in chunks, the even chunks and then the odd ones scattered at once
@@ -54,7 +56,6 @@ class _Plan:
 
     def __init__(self, neighbors: NeighborList) -> None:
         kernels = _kernels()
-        self.first, self.second = neighbors.first.numpy(), neighbors.second.numpy()
         batch, count = neighbors.batch_size, neighbors.particle_count
         offsets = neighbors.batch_offsets if batch >= 2 and batch * count >= kernels.PARALLEL_MIN_PARTICLES else None
         if offsets is not None:
@@ -67,50 +68,49 @@ class _Plan:
         """The chunked kernel ``name`` or its serial twin."""
         return getattr(_kernels(), name if self.kind == "chunks" else name + "_serial")
 
-    def correction(self, points: np.ndarray, wall_distance: np.ndarray, wall_normal: np.ndarray,
-                   constants: np.ndarray, flags: np.ndarray, out: np.ndarray) -> None:
-        """The pass's correction into ``out``."""
+    def correction(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, wall_distance: np.ndarray,
+                   wall_normal: np.ndarray, constants: np.ndarray, flags: np.ndarray, out: np.ndarray) -> None:
+        """The pass's correction into ``out``; ``pairs`` are the list's ``first`` and ``second``."""
         if self.kind == "blocks":
-            _kernels().intermediates_blocks(points, self.first, self.second, wall_distance, wall_normal, constants,
-                                            flags, self.per_batch, self.bounds, out)
+            _kernels().intermediates_blocks(points, *pairs, wall_distance, wall_normal, constants, flags,
+                                            self.per_batch, self.bounds, out)
         else:
-            self._kernel("intermediates")(points, self.first, self.second, self.bounds, wall_distance, wall_normal,
-                                          constants, flags, out)
+            self._kernel("intermediates")(points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags,
+                                          out)
 
-    def correction_adjoint(self, grad_out: np.ndarray, points: np.ndarray, wall_distance: np.ndarray,
-                           wall_normal: np.ndarray, constants: np.ndarray, flags: np.ndarray,
-                           outputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    def correction_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
+                           wall_distance: np.ndarray, wall_normal: np.ndarray, constants: np.ndarray,
+                           flags: np.ndarray, outputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
         """The pass's gradients into ``outputs`` (points, wall distance, wall normal); returns ∂/∂(λ_ω, λ_c, λ_s)."""
         if self.kind == "blocks":
             shares = np.zeros((self.bounds.shape[0] - 1, 3))
-            _kernels().backward_blocks(grad_out, points, self.first, self.second, wall_distance, wall_normal,
-                                       constants, flags, self.per_batch, self.bounds, *outputs, shares)
+            _kernels().backward_blocks(grad_out, points, *pairs, wall_distance, wall_normal, constants, flags,
+                                       self.per_batch, self.bounds, *outputs, shares)
             return shares.sum(axis=0)
-        arguments = (points, self.first, self.second, self.bounds, wall_distance, wall_normal, constants, flags)
+        arguments = (points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags)
         # The intermediates are recomputed, not kept: a rollout's backward would hold ~10 pair arrays per pass.
         saved = self._kernel("intermediates")(*arguments, np.empty_like(points))
         grad_parameters = np.zeros(3)
         self._kernel("backward")(grad_out, *arguments, *saved, *outputs, grad_parameters)
         return grad_parameters
 
-    def viscosity(self, points: np.ndarray, velocities: np.ndarray, constants: tuple, out: np.ndarray) -> None:
+    def viscosity(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, velocities: np.ndarray,
+                  constants: tuple, out: np.ndarray) -> None:
         """The viscosity's new velocities into ``out``."""
         if self.kind == "blocks":
-            _kernels().viscosity_blocks(points, velocities, self.first, self.second, *constants, self.per_batch,
-                                        self.bounds, out)
+            _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out)
         else:
-            self._kernel("viscosity_intermediates")(points, velocities, self.first, self.second, self.bounds,
-                                                    *constants, out)
+            self._kernel("viscosity_intermediates")(points, velocities, *pairs, self.bounds, *constants, out)
 
-    def viscosity_adjoint(self, grad_out: np.ndarray, points: np.ndarray, velocities: np.ndarray, constants: tuple,
-                          outputs: tuple[np.ndarray, np.ndarray]) -> float:
+    def viscosity_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
+                          velocities: np.ndarray, constants: tuple, outputs: tuple[np.ndarray, np.ndarray]) -> float:
         """The viscosity's gradients into ``outputs`` (points, velocities); returns ∂/∂s (``s = Δt λ_v / ρ₀``)."""
         if self.kind == "blocks":
             shares = np.zeros((self.bounds.shape[0] - 1, 1))
-            _kernels().viscosity_backward_blocks(grad_out, points, velocities, self.first, self.second, *constants,
-                                                 self.per_batch, self.bounds, *outputs, shares)
+            _kernels().viscosity_backward_blocks(grad_out, points, velocities, *pairs, *constants, self.per_batch,
+                                                 self.bounds, *outputs, shares)
             return float(shares.sum())
-        arguments = (points, velocities, self.first, self.second, self.bounds, *constants)
+        arguments = (points, velocities, *pairs, self.bounds, *constants)
         saved = self._kernel("viscosity_intermediates")(*arguments, np.empty_like(velocities))
         grad_scale = np.zeros(1)
         self._kernel("viscosity_backward")(grad_out, *arguments, *saved, *outputs, grad_scale)
@@ -120,11 +120,12 @@ class _Plan:
 class _Pass(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
-                surface_tension: Tensor, plan: _Plan, constants: np.ndarray, flags: np.ndarray) -> Tensor:
+                surface_tension: Tensor, first: Tensor, second: Tensor, plan: _Plan, constants: np.ndarray,
+                flags: np.ndarray) -> Tensor:
         arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
         out = host_tensor(tuple(points.shape), points.dtype)
-        plan.correction(*arrays, constants, flags, out.numpy())
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays))
+        plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.plan = plan
         ctx.constants = constants
         ctx.flags = flags
@@ -134,19 +135,19 @@ class _Pass(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, wall_distance, wall_normal = ctx.saved_tensors
+        points, wall_distance, wall_normal, first, second = ctx.saved_tensors
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
         grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
         grad_parameters = ctx.plan.correction_adjoint(
-            host_array(grad_out), points.numpy(), wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags,
+            (first.numpy(), second.numpy()), host_array(grad_out), points.numpy(), wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags,
             (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy()))
         has_wall = bool(ctx.flags[_kernels().WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
                 grad_wall_distance.reshape(wall_distance.shape) if has_wall else None,
                 grad_wall_normal if has_wall else None,
-                *parameters, None, None, None)
+                *parameters, None, None, None, None, None)
 
 
 class FusedSolverPass:
@@ -228,7 +229,8 @@ class FusedSolverPass:
         else:
             wall_distance, wall_normal = wall[0], _padded(wall[1])
         correction = _Pass.apply(_padded(points), wall_distance, wall_normal, pressure, cohesion, surface_tension,
-                                 _Plan(neighbors), constants, self._flags[wall is not None])
+                                 neighbors.first, neighbors.second, _Plan(neighbors), constants,
+                                 self._flags[wall is not None])
         return correction if points.shape[-1] == 3 else correction[:, :points.shape[-1]]
 
     def _placeholders(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
@@ -240,12 +242,12 @@ class FusedSolverPass:
 
 class _Viscosity(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, plan: _Plan,
+    def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor, plan: _Plan,
                 constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
         arrays = [host_array(t) for t in (points, velocities)]
         out = host_tensor(tuple(velocities.shape), velocities.dtype)
-        plan.viscosity(*arrays, constants, out.numpy())
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays))
+        plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out.numpy())
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.plan = plan
         ctx.constants = constants
         ctx.per_viscosity = per_viscosity
@@ -255,13 +257,14 @@ class _Viscosity(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, velocities = ctx.saved_tensors
+        points, velocities, first, second = ctx.saved_tensors
         grad_points = host_tensor(tuple(points.shape), points.dtype)
         grad_velocities = host_tensor(tuple(velocities.shape), velocities.dtype)
-        grad_scale = ctx.plan.viscosity_adjoint(host_array(grad_out), points.numpy(), velocities.numpy(),
-                                                ctx.constants, (grad_points.numpy(), grad_velocities.numpy()))
+        grad_scale = ctx.plan.viscosity_adjoint((first.numpy(), second.numpy()), host_array(grad_out),
+                                                points.numpy(), velocities.numpy(), ctx.constants,
+                                                (grad_points.numpy(), grad_velocities.numpy()))
         grad_viscosity = torch.tensor(grad_scale * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
-        return grad_points, grad_velocities, grad_viscosity, None, None, None
+        return grad_points, grad_velocities, grad_viscosity, None, None, None, None, None
 
 
 def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList, viscosity: Tensor, *,
@@ -275,6 +278,6 @@ def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList,
     scale = timestep * float(viscosity.detach()) / rest_density  # as the reference: (Δt λ_v) / ρ₀
     limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
     constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
-    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, _Plan(neighbors), constants,
-                           timestep / rest_density)
+    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, neighbors.first, neighbors.second,
+                           _Plan(neighbors), constants, timestep / rest_density)
     return out if velocities.shape[-1] == 3 else out[:, :velocities.shape[-1]]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import numpy as np
 import pytest
 import torch
 
@@ -253,6 +254,24 @@ def test_every_plan_gives_the_serial_kernels_results(smooth: bool, batch: int) -
     for plan, values in results.items():
         for a, b in zip(values, results["serial"]):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda m: f"{plan}: {m}")
+
+
+def test_the_graph_keeps_the_pairs_only_as_saved_tensors() -> None:
+    """Checkpointing drops what a node saved as tensors and recomputes it; whatever else its context holds lives as
+    long as the graph. The pass and the viscosity keep their pair list as saved tensors only: a context that held
+    the pair arrays kept every step's list through a checkpointed rollout (50 steps at 9k particles: +100 MB)."""
+    fused, _ = _nets(viscosity_limit=1.0)
+    points = _compressed_block(torch.Generator().manual_seed(13), batch=1)
+    flat = points.reshape(-1, 3).clone().requires_grad_()
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    for out in (fused._position_correction(flat, neighbors, None), fused._viscosity(flat, flat * 0.1, neighbors)):
+        node = out.grad_fn
+        assert type(node).__name__ in ("_PassBackward", "_ViscosityBackward")
+        kept = [value for value in vars(node).values()]
+        kept += [value for item in kept if hasattr(item, "__dict__") for value in vars(item).values()]
+        sizes = [value.size if isinstance(value, np.ndarray) else value.numel() for value in kept
+                 if isinstance(value, (np.ndarray, torch.Tensor))]
+        assert sum(sizes) < neighbors.pair_count / 10, sizes
 
 
 def test_two_dimensional_points_equal_the_reference() -> None:
