@@ -58,10 +58,11 @@ def retain_freed_memory() -> bool:
     return all(mallopt(parameter, value) == 1 for parameter, value in MALLOPT.items())
 
 
-def compiled_twin(dispatcher: Any, suffix: str, **options: Any) -> Any:
+def compiled_twin(dispatcher: Any, suffix: str, *, calls: dict[str, Any] | None = None, **options: Any) -> Any:
     """``dispatcher``'s Python function compiled again with other options (e.g. ``parallel=True``), as a copy named
     ``<name><suffix>``: Numba's on-disk cache keys a function by its name and bytecode, not by its options, so a
-    twin compiled from the same function would load the other's machine code."""
+    twin compiled from the same function would load the other's machine code. ``calls`` maps global names the
+    function calls to other kernels for the twin (e.g. a serial twin's callees: their serial twins)."""
     import types
 
     import numba
@@ -69,7 +70,8 @@ def compiled_twin(dispatcher: Any, suffix: str, **options: Any) -> Any:
     function = dispatcher.py_func
     name = function.__name__ + suffix
     code = function.__code__.replace(co_name=name, co_qualname=function.__qualname__ + suffix)
-    twin = types.FunctionType(code, function.__globals__, name, function.__defaults__, function.__closure__)
+    namespace = function.__globals__ if not calls else {**function.__globals__, **calls}
+    twin = types.FunctionType(code, namespace, name, function.__defaults__, function.__closure__)
     twin.__qualname__ = function.__qualname__ + suffix
     twin.__doc__ = function.__doc__
     return numba.njit(cache=True, **options)(twin)

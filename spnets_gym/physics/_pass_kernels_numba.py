@@ -567,11 +567,52 @@ def scatter_chunks(first, second, count, target, fewest):
     return np.array([0, pairs], dtype=np.int64)
 
 
+@numba.njit(cache=True)
+def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
+    """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning them to Python
+    costs ~1 µs an array, a sizeable share of a small system's pass)."""
+    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out)
+
+
+@numba.njit(cache=True)
+def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+                       grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """:func:`backward` on recomputed intermediates (not kept from the forward: a rollout's graph would hold ~10
+    pair arrays a pass)."""
+    saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+                          np.empty_like(points))
+    backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, *saved,
+             grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
+
+
+@numba.njit(cache=True)
+def viscosity(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
+    """:func:`viscosity_intermediates`' velocities into ``out``."""
+    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out)
+
+
+@numba.njit(cache=True)
+def viscosity_adjoint(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
+                      grad_points, grad_velocities, grad_scale):
+    """:func:`viscosity_backward` on recomputed intermediates."""
+    saved = viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited,
+                                    smooth, np.empty_like(velocities))
+    viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
+                       *saved, grad_points, grad_velocities, grad_scale)
+
+
 # Serial twins: below a few thousand particles a parallel region costs more than the work.
 intermediates_serial = compiled_twin(intermediates, "_serial")
 backward_serial = compiled_twin(backward, "_serial")
 viscosity_intermediates_serial = compiled_twin(viscosity_intermediates, "_serial")
 viscosity_backward_serial = compiled_twin(viscosity_backward, "_serial")
+_serial_calls = {"intermediates": intermediates_serial, "backward": backward_serial,
+                 "viscosity_intermediates": viscosity_intermediates_serial,
+                 "viscosity_backward": viscosity_backward_serial}
+correction_serial = compiled_twin(correction, "_serial", calls=_serial_calls)
+correction_adjoint_serial = compiled_twin(correction_adjoint, "_serial", calls=_serial_calls)
+viscosity_serial = compiled_twin(viscosity, "_serial", calls=_serial_calls)
+viscosity_adjoint_serial = compiled_twin(viscosity_adjoint, "_serial", calls=_serial_calls)
 
 # ---------------------------------------------------------------- batch elements in parallel
 # Pairs never join two batch elements, so the elements' passes are independent: the kernels below run the

@@ -75,8 +75,7 @@ class _Plan:
             _kernels().intermediates_blocks(points, *pairs, wall_distance, wall_normal, constants, flags,
                                             self.per_batch, self.bounds, out)
         else:
-            self._kernel("intermediates")(points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags,
-                                          out)
+            self._kernel("correction")(points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags, out)
 
     def correction_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                            wall_distance: np.ndarray, wall_normal: np.ndarray, constants: np.ndarray,
@@ -87,11 +86,9 @@ class _Plan:
             _kernels().backward_blocks(grad_out, points, *pairs, wall_distance, wall_normal, constants, flags,
                                        self.per_batch, self.bounds, *outputs, shares)
             return shares.sum(axis=0)
-        arguments = (points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags)
-        # The intermediates are recomputed, not kept: a rollout's backward would hold ~10 pair arrays per pass.
-        saved = self._kernel("intermediates")(*arguments, np.empty_like(points))
         grad_parameters = np.zeros(3)
-        self._kernel("backward")(grad_out, *arguments, *saved, *outputs, grad_parameters)
+        self._kernel("correction_adjoint")(grad_out, points, *pairs, self.bounds, wall_distance, wall_normal,
+                                           constants, flags, *outputs, grad_parameters)
         return grad_parameters
 
     def viscosity(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, velocities: np.ndarray,
@@ -100,7 +97,7 @@ class _Plan:
         if self.kind == "blocks":
             _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out)
         else:
-            self._kernel("viscosity_intermediates")(points, velocities, *pairs, self.bounds, *constants, out)
+            self._kernel("viscosity")(points, velocities, *pairs, self.bounds, *constants, out)
 
     def viscosity_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                           velocities: np.ndarray, constants: tuple, outputs: tuple[np.ndarray, np.ndarray]) -> float:
@@ -110,10 +107,9 @@ class _Plan:
             _kernels().viscosity_backward_blocks(grad_out, points, velocities, *pairs, *constants, self.per_batch,
                                                  self.bounds, *outputs, shares)
             return float(shares.sum())
-        arguments = (points, velocities, *pairs, self.bounds, *constants)
-        saved = self._kernel("viscosity_intermediates")(*arguments, np.empty_like(velocities))
         grad_scale = np.zeros(1)
-        self._kernel("viscosity_backward")(grad_out, *arguments, *saved, *outputs, grad_scale)
+        self._kernel("viscosity_adjoint")(grad_out, points, velocities, *pairs, self.bounds, *constants, *outputs,
+                                          grad_scale)
         return float(grad_scale[0])
 
 
