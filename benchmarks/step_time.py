@@ -15,8 +15,10 @@ outwards; Δt = 1/60 s, 3 solver iterations, all four terms on (λ_ω = 4, λ_c 
   reported for an exploded state.
 
 Each size runs in a fresh worker process (clean memory peaks). Prints a table and writes JSON.
+``--interleave R`` also times our forward step and the peer's alternately, R rounds of ``--steps`` steps each
+(the machine's speed can drift within minutes: this compares them at the same moments).
 
-    python benchmarks/step_time.py --sizes 1000 9000 30000 100000 --json results/step_time.json
+    python benchmarks/step_time.py --sizes 1000 9000 30000 100000 [--interleave 8] --json results/step_time.json
 """
 
 from __future__ import annotations
@@ -152,16 +154,57 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     }
 
 
+def interleaved(particles: int, *, rounds: int, steps: int, warmup: int, iterations: int, threads: int,
+                dtype: str) -> dict:
+    """Our forward step and Taichi's, alternately: ``rounds`` rounds of ``steps`` steps of each, both simulations
+    going on from round to round, on the CPU. On a machine whose speed drifts within minutes this compares the
+    two at the same moments; returns the medians over rounds of each round's median [ms] and the range of the
+    rounds' ratios (peer / ours)."""
+    import torch
+
+    from benchmarks.peers.taichi_pbf import make_taichi_block, timed_step
+
+    solver, _, ti = make_taichi_block(particles, iterations=iterations, threads=threads)
+    net, positions, velocities, translation, rotation = block_world(particles, iterations=iterations, device="cpu",
+                                                                    dtype=dtype)
+    ours, theirs = [], []
+    try:
+        with torch.no_grad():
+            for _ in range(warmup):
+                positions, velocities = net(positions, velocities, translation, rotation)
+                solver.step()
+            ti.sync()
+            for _ in range(rounds):
+                times = []
+                for _ in range(steps):
+                    started = time.perf_counter()
+                    positions, velocities = net(positions, velocities, translation, rotation)
+                    times.append(time.perf_counter() - started)
+                ours.append(1000.0 * statistics.median(times))
+                theirs.append(1000.0 * statistics.median(timed_step(solver, ti) for _ in range(steps)))
+    finally:
+        solver.destroy()
+    ratios = [peer / own for peer, own in zip(theirs, ours)]
+    return {"rounds": rounds, "steps": steps, "forward_ms": statistics.median(ours),
+            "peer_forward_ms": statistics.median(theirs), "ratio_median": statistics.median(ratios),
+            "ratio_min": min(ratios), "ratio_max": max(ratios)}
+
+
 def _worker(args: argparse.Namespace) -> None:
     record = measure(args.worker, iterations=args.iterations, steps=args.steps, warmup=args.warmup,
                      device=args.device, dtype=args.dtype)
     if args.peer == "taichi":
         from benchmarks.peers.taichi_pbf import time_taichi_pbf
 
+        threads = int(os.environ.get("SPNETS_BENCH_THREADS", "2"))
         peer = time_taichi_pbf(args.worker, iterations=args.iterations, steps=args.steps, warmup=args.warmup,
-                               threads=int(os.environ.get("SPNETS_BENCH_THREADS", "2")))
+                               threads=threads)
         record["peer"] = {"name": "taichi", "forward_ms": peer["forward_ms"],
                           "max_density_ratio": peer["max_density_ratio"]}
+        if args.interleave > 0 and args.device == "cpu":
+            record["interleaved"] = interleaved(args.worker, rounds=args.interleave, steps=args.steps,
+                                                warmup=args.warmup, iterations=args.iterations, threads=threads,
+                                                dtype=args.dtype)
     emit_record(record)
 
 
@@ -175,6 +218,8 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     parser.add_argument("--peer", default="auto", choices=["auto", "taichi", "none"],
                         help="peer timed in the same worker (auto: taichi when installed)")
+    parser.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
+                        help="with a peer, also time ours and the peer alternately in ROUNDS rounds of --steps steps")
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_time.json")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -193,7 +238,7 @@ def main() -> None:
     for particles in args.sizes:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
                    "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,
-                   "--dtype", args.dtype, "--peer", args.peer]
+                   "--dtype", args.dtype, "--peer", args.peer, "--interleave", str(args.interleave)]
         record = run_worker(command, f"{particles:>9}")
         if record is None:
             continue
@@ -205,6 +250,14 @@ def main() -> None:
         print(f"{record['particles']:>9} {record['forward_ms']:8.2f} {record['backward_ms']:8.2f} {total:6.2f} "
               f"{record['neighbor_ms']:7.2f} {1000 * record['forward_ms'] / record['particles']:8.3f} "
               f"{record['peak_mem_mb']:7.0f} {record['max_density_ratio']:5.2f} {peer_ms} {ratio}", flush=True)
+    alternated = [record for record in records if "interleaved" in record]
+    if alternated:
+        print(f"\nalternately, {args.interleave} rounds of {args.steps} steps each (medians over the rounds):")
+        print(f"{'particles':>9} {'fwd ms':>8} {'peer ms':>8} {'peer/ours':>9} {'round range':>15}")
+        for record in alternated:
+            result = record["interleaved"]
+            print(f"{record['particles']:>9} {result['forward_ms']:8.2f} {result['peer_forward_ms']:8.2f} "
+                  f"{result['ratio_median']:9.2f} {result['ratio_min']:7.2f}–{result['ratio_max']:.2f}", flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=2))
     print(f"wrote {args.json}")

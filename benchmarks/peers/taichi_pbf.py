@@ -96,34 +96,27 @@ def make_block_scene(particle_count: int, h: float) -> tuple[np.ndarray, tuple[f
     return x0.astype(np.float64), box
 
 
-def time_taichi_pbf(
+def make_taichi_block(
     particle_count: int,
     *,
     iterations: int = 3,
     h: float = 0.1,
-    steps: int = 20,
-    warmup: int = 5,
     threads: int = 2,
     relaxation: float = 0.1,
     scorr_k: float = 0.0,
     xsph_c: float = 0.0,
     unilateral: bool = True,
     max_neighbors: int = 64,
-) -> dict[str, Any]:
-    """Median wall time of one Taichi PBF forward step (ms) for ~``particle_count`` particles.
+):
+    """Taichi's PBF solver on the block scene of ``~particle_count`` particles; ``(solver, rest density, ti)``.
 
-    ``warmup`` steps (which include Taichi's JIT compilation) are run untimed,
-    then ``steps`` steps are timed one by one with ``ti.sync()`` before each
-    clock read. ``relaxation`` sets ε = relaxation · Σ|∇C|² of a rest interior
-    particle. ``unilateral`` clamps C_i = max(ρ_i/ρ0 − 1, 0) (as SPlisHSPlasH's
-    PBF does); with the paper's bilateral constraint and no s_corr the free
-    surface clusters badly at 3 iterations. ``max_density_ratio`` is max ρ/ρ0 at the final positions (grid
-    rebuilt there, outside the timed region); NaN if the state is not finite.
+    ``relaxation`` sets ε = relaxation · Σ|∇C|² of a rest interior particle. ``unilateral`` clamps
+    C_i = max(ρ_i/ρ0 − 1, 0) (as SPlisHSPlasH's PBF does); with the paper's bilateral constraint and no s_corr
+    the free surface clusters badly at 3 iterations. Call ``solver.destroy()`` when done.
     """
     ti = _import_taichi()
     _ensure_init(ti, threads)
     mod = _solver_module()
-
     x0, box = make_block_scene(particle_count, h)
     rho0, grad_sq = rest_lattice_constants(h)
     solver = mod.TaichiPBF(
@@ -132,26 +125,51 @@ def time_taichi_pbf(
         scorr_k=scorr_k, xsph_c=xsph_c, unilateral=unilateral,
         max_neighbors=max_neighbors,
     )
+    return solver, rho0, ti
+
+
+def timed_step(solver, ti) -> float:
+    """One synchronised forward step of ``solver``; its wall time [s]."""
+    t0 = time.perf_counter()
+    solver.step()
+    ti.sync()
+    return time.perf_counter() - t0
+
+
+def time_taichi_pbf(
+    particle_count: int,
+    *,
+    iterations: int = 3,
+    h: float = 0.1,
+    steps: int = 20,
+    warmup: int = 5,
+    threads: int = 2,
+    **options: Any,
+) -> dict[str, Any]:
+    """Median wall time of one Taichi PBF forward step (ms) for ~``particle_count`` particles.
+
+    ``warmup`` steps (which include Taichi's JIT compilation) are run untimed,
+    then ``steps`` steps are timed one by one with ``ti.sync()`` before each
+    clock read. ``options`` go to :func:`make_taichi_block`. ``max_density_ratio`` is max ρ/ρ0 at the final
+    positions (grid rebuilt there, outside the timed region); NaN if the state is not finite.
+    """
+    solver, rho0, ti = make_taichi_block(particle_count, iterations=iterations, h=h, threads=threads, **options)
     try:
         for _ in range(warmup):
             solver.step()
         ti.sync()
-        times = []
-        for _ in range(steps):
-            t0 = time.perf_counter()
-            solver.step()
-            ti.sync()
-            times.append(time.perf_counter() - t0)
+        times = [timed_step(solver, ti) for _ in range(steps)]
         pos = solver.positions()
         if np.isfinite(pos).all():
             ratio = float(solver.densities().max() / rho0)
         else:
             ratio = float("nan")
+        count = int(pos.shape[0])
     finally:
         solver.destroy()
     return {
         "peer": "taichi",
-        "particles": int(x0.shape[0]),
+        "particles": count,
         "iterations": int(iterations),
         "forward_ms": 1e3 * statistics.median(times) if times else float("nan"),
         "max_density_ratio": ratio,
