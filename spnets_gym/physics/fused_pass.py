@@ -136,7 +136,8 @@ class _Pass(torch.autograd.Function):
         grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
         grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
         grad_parameters = ctx.plan.correction_adjoint(
-            (first.numpy(), second.numpy()), host_array(grad_out), points.numpy(), wall_distance.numpy(), wall_normal.numpy(), ctx.constants, ctx.flags,
+            (first.numpy(), second.numpy()), host_array(grad_out), points.numpy(), wall_distance.numpy(),
+            wall_normal.numpy(), ctx.constants, ctx.flags,
             (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy()))
         has_wall = bool(ctx.flags[_kernels().WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
