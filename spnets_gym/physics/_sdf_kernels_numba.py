@@ -281,7 +281,7 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
     :func:`evaluate` and :func:`sweep`: inlined into both, it doubled their compile time)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
-    bound = np.empty((hi - lo, objects))
+    bound = np.empty((np.int64(hi - lo), objects))
     for m in range(objects):
         # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
         for n in range(lo, hi):
@@ -364,9 +364,10 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
-        _evaluate_one(b, count * part // chunks, count * (part + 1) // chunks, centres, offsets, within, translation,
-                      matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values, index, grad_world,
-                      grad_local, gradients, active)
+        # unsigned particle ranges: a possibly negative index is checked for wraparound at every access (4–7 %)
+        _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
+                      within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
+                      index, grad_world, grad_local, gradients, active)
 
 
 def chunks_for(batch: int, count: int) -> int:
@@ -606,10 +607,11 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
-        lo = count * part // chunks
-        hi = count * (part + 1) // chunks
-        bound = np.full(hi - lo, -np.inf)  # a lower bound of each particle's scene SDF at its position and pose
-        travel = np.empty(hi - lo)
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        # a lower bound of each particle's scene SDF at its position and pose
+        bound = np.full(np.int64(hi - lo), -np.inf)
+        travel = np.empty(np.int64(hi - lo))
         for n in range(lo, hi):
             travel[n - lo] = math.sqrt(move[b, n, 0] ** 2 + move[b, n, 1] ** 2 + move[b, n, 2] ** 2)
         shift = np.empty(objects)
