@@ -17,6 +17,10 @@ Covered: pressure, cohesion, surface tension, boundary density and push, relaxat
 viscosity with or without its cap, the smooth variants, 3-D and 2-D points (padded with z = 0 for the
 kernels, which are written for three axes). Not covered (the caller keeps the
 reference path): the friction's separate wall-push output, non-CPU or non-float tensors, and double backward.
+
+Threads (:class:`_Plan`): two or more batch elements run in parallel, each serially; one large element has its
+pairs cut into chunks that the threads scatter in two phases (see :mod:`spnets_gym.physics._pass_kernels_numba`);
+small systems run the serial twins.
 """
 
 from __future__ import annotations
