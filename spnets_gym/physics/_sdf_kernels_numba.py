@@ -515,6 +515,32 @@ def surface_backward(values, step, eps, within, margin, collide, grad_distance, 
             grad_values[b, n, 6] = az
 
 
+@numba.njit(cache=True, inline="always")
+def _rotation_angle(matrix0, matrix1, b, m):
+    """The angle [rad] of ``R₁ R₀ᵀ`` (object ``m`` of element ``b``), rounded outward: a bound, never below."""
+    trace = 0.0
+    for i in range(3):
+        for j in range(3):
+            trace += matrix1[b, m, i, j] * matrix0[b, m, i, j]  # trace(R₁ R₀ᵀ)
+    cosine = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
+    return math.acos(cosine) * (1.0 + 1e-6) + 1e-9
+
+
+@numba.njit(cache=True, inline="always")
+def _motion(points, translation, b, n, shift, angle):
+    """The most any object's frame moves at point ``n`` of element ``b``: ``max_m shift_m + θ_m·|x − t_m|`` [m]
+    (translation by ``shift``, rotation by ``angle`` about ``t``)."""
+    motion = 0.0
+    for m in range(shift.shape[0]):
+        rx = points[b, n, 0] - translation[b, m, 0]
+        ry = points[b, n, 1] - translation[b, m, 1]
+        rz = points[b, n, 2] - translation[b, m, 2]
+        move = shift[m] + angle[m] * math.sqrt(rx * rx + ry * ry + rz * rz)
+        if move > motion:
+            motion = move
+    return motion
+
+
 @numba.njit(cache=True)
 def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, threshold, active):
     """Which particles the sweep from ``start`` to ``end (B, N, 3)`` [m] may bring within ``threshold`` [m] of an
@@ -532,12 +558,7 @@ def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, 
     shift = np.empty(objects)
     for b in range(batch):
         for m in range(objects):
-            trace = 0.0
-            for i in range(3):
-                for j in range(3):
-                    trace += matrix1[b, m, i, j] * matrix0[b, m, i, j]  # trace(R₁ R₀ᵀ)
-            cosine = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
-            angle[m] = math.acos(cosine) * (1.0 + 1e-6) + 1e-9  # rounded outward: a bound, never below
+            angle[m] = _rotation_angle(matrix0, matrix1, b, m)
             dx = translation1[b, m, 0] - translation0[b, m, 0]
             dy = translation1[b, m, 1] - translation0[b, m, 1]
             dz = translation1[b, m, 2] - translation0[b, m, 2]
@@ -547,14 +568,7 @@ def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, 
             ty = end[b, n, 1] - start[b, n, 1]
             tz = end[b, n, 2] - start[b, n, 2]
             travel = math.sqrt(tx * tx + ty * ty + tz * tz)
-            motion = 0.0
-            for m in range(objects):
-                rx = start[b, n, 0] - translation0[b, m, 0]
-                ry = start[b, n, 1] - translation0[b, m, 1]
-                rz = start[b, n, 2] - translation0[b, m, 2]
-                move = shift[m] + angle[m] * math.sqrt(rx * rx + ry * ry + rz * rz)
-                if move > motion:
-                    motion = move
+            motion = _motion(start, translation0, b, n, shift, angle)
             active[b, n] = values[b, n, 0] - travel - motion <= threshold
 
 
@@ -568,17 +582,6 @@ def may_touch_after(distance, displacement, threshold, active):
         for c in range(displacement.shape[1]):
             total += displacement[i, c] * displacement[i, c]
         active[i] = distance[i] - math.sqrt(total) <= threshold
-
-
-@numba.njit(cache=True, inline="always")
-def _rotation_angle(matrix0, matrix1, b, m):
-    """The angle [rad] of ``R₁ R₀ᵀ`` (object ``m`` of element ``b``), rounded outward: a bound, never below."""
-    trace = 0.0
-    for i in range(3):
-        for j in range(3):
-            trace += matrix1[b, m, i, j] * matrix0[b, m, i, j]
-    cosine = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
-    return math.acos(cosine) * (1.0 + 1e-6) + 1e-9
 
 
 @numba.njit(cache=True, parallel=True)
@@ -618,6 +621,7 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
         angle = np.empty(objects)
         done = 0
         for k in range(substeps):
+            previous = translations[k - 1 if k > 0 else 0]  # the poses the bound was last moved to (a view, once)
             if k > 0:
                 for m in range(objects):
                     dx = translations[k, b, m, 0] - translations[k - 1, b, m, 0]
@@ -629,15 +633,7 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
                 if active.shape[0] > 0 and not active[b, n]:
                     visited[b, n] = False
                 elif bound[n - lo] > -np.inf:
-                    motion = 0.0
-                    for m in range(objects):
-                        rx = current[b, n, 0] - translations[k - 1, b, m, 0]
-                        ry = current[b, n, 1] - translations[k - 1, b, m, 1]
-                        rz = current[b, n, 2] - translations[k - 1, b, m, 2]
-                        moved = shift[m] + angle[m] * math.sqrt(rx * rx + ry * ry + rz * rz)
-                        if moved > motion:
-                            motion = moved
-                    bound[n - lo] -= travel[n - lo] + motion
+                    bound[n - lo] -= travel[n - lo] + _motion(current, previous, b, n, shift, angle)
                     visited[b, n] = bound[n - lo] <= skip_beyond
                 else:
                     visited[b, n] = True
