@@ -544,16 +544,18 @@ def scatter_chunks(first, second, count, target, fewest):
     in at most two consecutive chunks (so that the even chunks, and then the odd ones, can scatter at once): the
     most chunks from ``target`` down to ``fewest`` that allow it, else one chunk."""
     pairs = first.shape[0]
+    one = np.array([0, pairs], dtype=np.int64)
+    if target < fewest:
+        return one
     lowest = np.full(count, pairs, dtype=np.int64)  # each particle's first and last pair
     highest = np.full(count, -1, dtype=np.int64)
-    if target >= fewest:
-        for p in range(pairs):
-            a = first[p]
-            b = second[p]
-            lowest[a] = min(lowest[a], p)
-            highest[a] = max(highest[a], p)
-            lowest[b] = min(lowest[b], p)
-            highest[b] = max(highest[b], p)
+    for p in range(pairs):
+        a = first[p]
+        b = second[p]
+        lowest[a] = min(lowest[a], p)
+        highest[a] = max(highest[a], p)
+        lowest[b] = min(lowest[b], p)
+        highest[b] = max(highest[b], p)
     for chunks in range(target, fewest - 1, -1):
         fits = True
         for i in range(count):  # pair p is in chunk ⌊p·K / P⌋
@@ -565,7 +567,7 @@ def scatter_chunks(first, second, count, target, fewest):
             for k in range(chunks + 1):
                 bounds[k] = -((-pairs * k) // chunks)  # ⌈P·k / K⌉: the first pair p with ⌊p·K / P⌋ = k
             return bounds
-    return np.array([0, pairs], dtype=np.int64)
+    return one
 
 
 @numba.njit(cache=True)
@@ -639,51 +641,45 @@ def _wall_rows(array, lo, hi, wall):
 @numba.njit(cache=True, parallel=True)
 def intermediates_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
                          out):
-    """The correction of :func:`intermediates` element by element (``offsets``: each element's pair offsets), the
-    elements in parallel; the intermediates are not kept (:func:`backward_blocks` recomputes them)."""
+    """:func:`correction` element by element (``offsets``: each element's pair offsets), the elements in
+    parallel."""
     wall = flags[WALL] != 0
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        intermediates_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
-                             _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi])
+        correction_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                          _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi])
 
 
 @numba.njit(cache=True, parallel=True)
 def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
                     grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
-    """:func:`backward` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
+    """:func:`correction_adjoint` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
     wall = flags[WALL] != 0
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        distance = _wall_rows(wall_distance, lo, hi, wall)
-        normal = _wall_rows(wall_normal, lo, hi, wall)
-        saved = intermediates_serial(points[lo:hi], f, s, one, distance, normal, constants, flags,
-                                     np.empty((hi - lo, DIM)))
-        backward_serial(grad_out[lo:hi], points[lo:hi], f, s, one, distance, normal, constants, flags, *saved,
-                        grad_points[lo:hi], grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
+        correction_adjoint_serial(grad_out[lo:hi], points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                                  _wall_rows(wall_normal, lo, hi, wall), constants, flags, grad_points[lo:hi],
+                                  grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
 
 
 @numba.njit(cache=True, parallel=True)
 def viscosity_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch, offsets,
                      out):
-    """:func:`viscosity_intermediates`' result element by element, the elements in parallel."""
+    """:func:`viscosity` element by element, the elements in parallel."""
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        viscosity_intermediates_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited,
-                                       smooth, out[lo:hi])
+        viscosity_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited, smooth,
+                         out[lo:hi])
 
 
 @numba.njit(cache=True, parallel=True)
 def viscosity_backward_blocks(grad_out, points, velocities, first, second, h, floor, scale, limit, limited, smooth,
                               per_batch, offsets, grad_points, grad_velocities, grad_scale):
-    """:func:`viscosity_backward` element by element; ``grad_scale (B, 1)`` gets each element's share."""
+    """:func:`viscosity_adjoint` element by element; ``grad_scale (B, 1)`` gets each element's share."""
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        saved = viscosity_intermediates_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit,
-                                               limited, smooth, np.empty((hi - lo, DIM)))
-        viscosity_backward_serial(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale,
-                                  limit, limited, smooth, *saved, grad_points[lo:hi], grad_velocities[lo:hi],
-                                  grad_scale[k])
+        viscosity_adjoint_serial(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit,
+                                 limited, smooth, grad_points[lo:hi], grad_velocities[lo:hi], grad_scale[k])
 
 
 #: Particles (batch × count) from which a batch of two or more runs its elements in parallel.
