@@ -47,6 +47,16 @@ def pair_offset(points, a, b, floor2, delta, p, dim):
     return np.sqrt(total if total > floor2 else floor2)
 
 
+@numba.njit(cache=True, inline="always")
+def pair_distance(points, a, b, floor2, dim):
+    """:func:`pair_offset`'s floored distance (the same arithmetic, bit for bit), without writing the offset."""
+    total = 0.0
+    for c in range(dim):
+        d = points[a, c] - points[b, c]
+        total += d * d
+    return np.sqrt(total if total > floor2 else floor2)
+
+
 @numba.njit(cache=True, parallel=True)
 def geometry(points: np.ndarray, first: np.ndarray, second: np.ndarray, floor2: float,
              delta: np.ndarray, distance: np.ndarray) -> None:

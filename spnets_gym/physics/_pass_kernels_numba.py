@@ -32,7 +32,7 @@ import numba
 import numpy as np
 
 from spnets_gym.physics._compiled import compiled_twin
-from spnets_gym.physics._pair_kernels_numba import pair_offset
+from spnets_gym.physics._pair_kernels_numba import pair_distance, pair_offset
 
 #: Indices into ``constants``.
 (H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SURFACE_LAMBDA, SELF, COUNT_SCALE, RELAX,
@@ -126,9 +126,37 @@ def _in_phase(bounds, phase):
 
 
 @numba.njit(cache=True, inline="always")
+def _inverse(r, floor):
+    """``1/d`` of a floored pair distance: 0 at or below the floor (no direction there)."""
+    return 1.0 / r if r > floor else 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _scatter(out, points, a, b, weight):
+    """``out[a] += w·δ``, ``out[b] −= w·δ`` with the pair's offset ``δ = x_a − x_b`` (recomputed from the points:
+    cheaper than a stored ``(P, 3)`` array, and the same values)."""
+    for k in range(DIM):
+        v = weight * (points[a, k] - points[b, k])
+        out[a, k] += v
+        out[b, k] -= v
+
+
+@numba.njit(cache=True, inline="always")
+def _pair_scale(pair_omega, r, inverse, h, dspiky_c, cohesion_c, a_coh, b_coh, pressure, cohesion):
+    """The pair's pressure and cohesion scale ``s`` (the correction adds ``s·δ`` to ``a``, ``−s·δ`` to ``b``);
+    ``pair_omega = ω_a + ω_b``, ``cohesion_c = λ_c τ``."""
+    s = 0.0
+    if pressure:
+        s += pair_omega * (dspiky_c * _falloff(r, h)[0]) * inverse
+    if cohesion:
+        s -= cohesion_c * (_cohesion(r, h, a_coh, b_coh)[0] * inverse)
+    return s
+
+
+@numba.njit(cache=True, inline="always")
 def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
-    """Adjoint of ``out[a] += w·δ_p``, ``out[b] −= w·δ_p``: adds ``w (g_a − g_b)`` to ``grad_delta[p]`` and returns
-    ``∂L/∂w = (g_a − g_b)·δ_p``."""
+    """Adjoint of :func:`_scatter` (``δ = delta[p]``): adds ``w (g_a − g_b)`` to ``grad_delta[p]`` and returns
+    ``∂L/∂w = (g_a − g_b)·δ``."""
     grad_weight = 0.0
     for c in range(DIM):
         g = grad[a, c] - grad[b, c]
@@ -138,29 +166,45 @@ def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
 
 
 @numba.njit(cache=True, parallel=True)
-def intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
+def intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, keep, out):
     """The pass's correction ``(B·N, 3)`` [m] into ``out``; returns every intermediate (a tuple of arrays) for
-    :func:`backward`. ``bounds``: the pair chunks (see the module docs)."""
+    :func:`backward`. ``bounds``: the pair chunks (see the module docs).
+
+    Of the pairs only the distances are stored, and with ``keep`` (for :func:`backward`, which reads each of them
+    2–3 times) their offsets, ``1/d`` and pressure-cohesion scales. Without ``keep`` the loops recompute a pair's
+    offset from the points (the same values): a forward-only pass writes 8 bytes a pair, not 48 (4–8 % faster at 9k
+    particles). The surface normals are summed in the density's loop and smoothed in the pressure's: two pair
+    loops."""
     count = _count(points)
     pairs = first.shape[0]
     h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
     pressure, cohesion, wall, relaxed, smooth, surface = _switches(flags)
     a_coh = constants[A_COH]
     b_coh = constants[B_COH]
-    delta = np.empty((pairs, DIM))
+    cohesion_c = constants[COHESION_LAMBDA] * constants[TENSION]
     distance = np.empty(pairs)
-    inverse = np.empty(pairs)
+    delta = np.empty((pairs if keep else 0, DIM))
+    inverse = np.empty(pairs if keep else 0)
+    scale = np.empty(pairs if keep else 0)
     density_pairs = np.zeros(count)  # Σ_j W_ρ(d_ij)
     hard_count = np.zeros(count)  # Σ_j I(d_ij < h)
+    # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
+    # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
+    # The normals need only the geometry: they are summed with the density, and their smoothing with the pressure's
+    # scatter (two pair loops, not four; each sum in the same order).
+    normals = np.zeros((count, DIM))
     for phase in range(2):
         for c in numba.prange(_in_phase(bounds, phase)):
             lo, hi = _phase(bounds, phase, c)
             for p in range(lo, hi):
                 a = first[p]
                 b = second[p]
-                r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
+                if keep:
+                    r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
+                    inverse[p] = _inverse(r, floor)
+                else:
+                    r = pair_distance(points, a, b, floor * floor, DIM)
                 distance[p] = r
-                inverse[p] = 1.0 / r if r > floor else 0.0
                 q = _falloff(r, h)[0]
                 w = spiky_c * q * q
                 density_pairs[a] += w
@@ -168,6 +212,8 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                 if r < h:
                     hard_count[a] += 1.0
                     hard_count[b] += 1.0
+                if surface:
+                    _scatter(normals, points, a, b, _cohesion(r, h, a_coh, b_coh)[0] * _inverse(r, floor))
     omega = np.zeros(count)
     onset = np.zeros(count)
     onset_slope = np.zeros(count)
@@ -182,8 +228,8 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                 rho += rest * 0.5 * (1.0 - 30.0 * _moment(s)[0])
             onset[i], onset_slope[i] = _onset(rho - rest, ONSET * rest, smooth)
             omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset[i]
-    scale = np.zeros(pairs)
     raw = np.zeros((count, DIM))
+    smoothing = np.zeros((count if surface else 0, DIM))
     for phase in range(2):
         for c in numba.prange(_in_phase(bounds, phase)):
             lo, hi = _phase(bounds, phase, c)
@@ -191,42 +237,22 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                 a = first[p]
                 b = second[p]
                 r = distance[p]
-                s = 0.0
-                if pressure:
-                    s += (omega[a] + omega[b]) * (dspiky_c * _falloff(r, h)[0]) * inverse[p]
-                if cohesion:
-                    wc = _cohesion(r, h, a_coh, b_coh)[0]
-                    s -= (constants[COHESION_LAMBDA] * constants[TENSION]) * (wc * inverse[p])
-                scale[p] = s
-                for k in range(DIM):
-                    v = s * delta[p, k]
-                    raw[a, k] += v
-                    raw[b, k] -= v
-    # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
-    # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
-    normals = np.zeros((count, DIM))
+                s = _pair_scale(omega[a] + omega[b], r, inverse[p] if keep else _inverse(r, floor), h, dspiky_c,
+                                cohesion_c, a_coh, b_coh, pressure, cohesion)
+                if keep:
+                    scale[p] = s
+                    for k in range(DIM):
+                        v = s * delta[p, k]
+                        raw[a, k] += v
+                        raw[b, k] -= v
+                else:
+                    _scatter(raw, points, a, b, s)
+                if surface and r < h:
+                    for k in range(DIM):
+                        smoothing[a, k] += normals[b, k]
+                        smoothing[b, k] += normals[a, k]
     surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
     if surface:
-        for phase in range(2):
-            for c in numba.prange(_in_phase(bounds, phase)):
-                lo, hi = _phase(bounds, phase, c)
-                for p in range(lo, hi):
-                    wc = _cohesion(distance[p], h, a_coh, b_coh)[0] * inverse[p]
-                    for k in range(DIM):
-                        v = wc * delta[p, k]
-                        normals[first[p], k] += v
-                        normals[second[p], k] -= v
-        smoothing = np.zeros((count, DIM))
-        for phase in range(2):
-            for c in numba.prange(_in_phase(bounds, phase)):
-                lo, hi = _phase(bounds, phase, c)
-                for p in range(lo, hi):
-                    if distance[p] < h:
-                        a = first[p]
-                        b = second[p]
-                        for k in range(DIM):
-                            smoothing[a, k] += normals[b, k]
-                            smoothing[b, k] += normals[a, k]
         coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
         for i in numba.prange(count):
             for k in range(DIM):
@@ -260,15 +286,15 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                 factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
             for k in range(DIM):
                 out[i, k] *= factor[i]
-    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
-            raw, divisor, factor)
+    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
+            divisor, factor)
 
 
 @numba.njit(cache=True, parallel=True)
 def backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
-             delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
-             raw, divisor, factor, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
-    """Adjoint of :func:`intermediates` (whose results it takes): writes ``grad_points (B·N, 3)``,
+             delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
+             divisor, factor, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """Adjoint of :func:`intermediates` (whose results, with ``keep``, it takes): writes ``grad_points (B·N, 3)``,
     ``grad_wall_distance (B·N,)``, ``grad_wall_normal (B·N, 3)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
     count = _count(points)
     pairs = first.shape[0]
@@ -424,16 +450,15 @@ def backward(grad_out, points, first, second, bounds, wall_distance, wall_normal
 
 
 @numba.njit(cache=True, parallel=True)
-def viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
+def viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, keep,
+                            out):
     """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``); returns
-    the pair offsets, distances and weights ``W_ρ(d)``, their per-particle sums ``S``, ``Σ_j W v_j − S v_i`` and
-    each particle's factor, for :func:`viscosity_backward`."""
+    the pairs' distances (with ``keep``; else an empty array), the weights' per-particle sums ``S``,
+    ``Σ_j W v_j − S v_i`` and each particle's factor, for :func:`viscosity_backward` (which recomputes the pairs'
+    offsets and weights ``W_ρ(d)``)."""
     count = _count(points)
-    pairs = first.shape[0]
     spiky_c = 15.0 / (math.pi * h**3)
-    weight = np.empty(pairs)
-    delta = np.empty((pairs, DIM))
-    distance = np.empty(pairs)
+    distance = np.empty(first.shape[0] if keep else 0)
     weight_sum = np.zeros(count)
     change = np.zeros((count, DIM))
     for phase in range(2):
@@ -442,11 +467,11 @@ def viscosity_intermediates(points, velocities, first, second, bounds, h, floor,
             for p in range(lo, hi):
                 a = first[p]
                 b = second[p]
-                r = pair_offset(points, a, b, floor * floor, delta, p, DIM)
-                distance[p] = r
+                r = pair_distance(points, a, b, floor * floor, DIM)
+                if keep:
+                    distance[p] = r
                 q = _falloff(r, h)[0]
                 w = spiky_c * q * q
-                weight[p] = w
                 weight_sum[a] += w
                 weight_sum[b] += w
                 for k in range(DIM):
@@ -467,12 +492,12 @@ def viscosity_intermediates(points, velocities, first, second, bounds, h, floor,
                 factor[i] = scale if scale < cap else cap
         for k in range(DIM):
             out[i, k] = velocities[i, k] + factor[i] * change[i, k]
-    return delta, distance, weight, weight_sum, change, factor
+    return distance, weight_sum, change, factor
 
 
 @numba.njit(cache=True, parallel=True)
 def viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
-                       delta, distance, weight, weight_sum, change, factor, grad_points, grad_velocities, grad_scale):
+                       distance, weight_sum, change, factor, grad_points, grad_velocities, grad_scale):
     """Adjoint of :func:`viscosity_intermediates` (whose results it takes): writes ``grad_points``,
     ``grad_velocities`` and ``grad_scale (1,)`` (∂/∂s with ``s = Δt λ_v / ρ₀``). ``min(s, cap)`` splits the
     gradient evenly at a tie, as ``torch.minimum``."""
@@ -517,19 +542,19 @@ def viscosity_backward(grad_out, points, velocities, first, second, bounds, h, f
             for p in range(lo, hi):
                 a = first[p]
                 b = second[p]
-                w = weight[p]
+                r = distance[p]
+                q, falloff_slope = _falloff(r, h)
+                w = spiky_c * q * q
                 grad_weight = grad_sum[a] + grad_sum[b]
                 for k in range(DIM):
                     grad_velocities[b, k] += w * scaled[a, k]
                     grad_velocities[a, k] += w * scaled[b, k]
                     grad_weight += scaled[a, k] * velocities[b, k] + scaled[b, k] * velocities[a, k]
-                r = distance[p]
-                q, falloff_slope = _falloff(r, h)
                 if r <= floor:
                     continue
                 radial = grad_weight * spiky_c * 2.0 * q * falloff_slope / r
                 for k in range(DIM):
-                    g = radial * delta[p, k]
+                    g = radial * (points[a, k] - points[b, k])
                     grad_points[a, k] += g
                     grad_points[b, k] -= g
     total = 0.0
@@ -574,7 +599,7 @@ def scatter_chunks(first, second, count, target, fewest):
 def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
     """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning them to Python
     costs ~1 µs an array, a sizeable share of a small system's pass)."""
-    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out)
+    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, False, out)
 
 
 @numba.njit(cache=True)
@@ -582,7 +607,7 @@ def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, w
                        grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """:func:`backward` on recomputed intermediates (not kept from the forward: a rollout's graph would hold ~10
     pair arrays a pass)."""
-    saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+    saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, True,
                           np.empty_like(points))
     backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, *saved,
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
@@ -591,7 +616,8 @@ def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, w
 @numba.njit(cache=True)
 def viscosity(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
     """:func:`viscosity_intermediates`' velocities into ``out``."""
-    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out)
+    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, False,
+                            out)
 
 
 @numba.njit(cache=True)
@@ -599,7 +625,7 @@ def viscosity_adjoint(grad_out, points, velocities, first, second, bounds, h, fl
                       grad_points, grad_velocities, grad_scale):
     """:func:`viscosity_backward` on recomputed intermediates."""
     saved = viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited,
-                                    smooth, np.empty_like(velocities))
+                                    smooth, True, np.empty_like(velocities))
     viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                        *saved, grad_points, grad_velocities, grad_scale)
 
