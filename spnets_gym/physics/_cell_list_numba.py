@@ -159,7 +159,8 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     sorted_points = np.ascontiguousarray(points[order])
     sorted_keys = keys[order]
     radius2 = float(radius) * float(radius)
-    table = np.empty((sorted_points.shape[0], _TABLE_WIDTH + 1), dtype=np.int64)  # + the scratch column
+    # + the scratch column; int32 slots (fewer bytes for the one write per candidate; 9k particles: 1.8 MB, not 3.5)
+    table = np.empty((sorted_points.shape[0], _TABLE_WIDTH + 1), dtype=np.int32)
     parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
     counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, starts, row_first,
                                                                  row_last, radius2, table)

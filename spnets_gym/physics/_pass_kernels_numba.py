@@ -574,13 +574,15 @@ def scatter_chunks(first, second, count, target, fewest):
         return one
     lowest = np.full(count, pairs, dtype=np.int64)  # each particle's first and last pair
     highest = np.full(count, -1, dtype=np.int64)
-    for p in range(pairs):
+    for p in range(pairs):  # p increases: a particle's first pair is where it is first seen, its last the latest
         a = first[p]
         b = second[p]
-        lowest[a] = min(lowest[a], p)
-        highest[a] = max(highest[a], p)
-        lowest[b] = min(lowest[b], p)
-        highest[b] = max(highest[b], p)
+        if highest[a] < 0:
+            lowest[a] = p
+        if highest[b] < 0:
+            lowest[b] = p
+        highest[a] = p
+        highest[b] = p
     for chunks in range(target, fewest - 1, -1):
         fits = True
         for i in range(count):  # pair p is in chunk ⌊p·K / P⌋
