@@ -276,9 +276,11 @@ def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matri
 
 @numba.njit(cache=True)
 def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
-                  surface, ring, reach, values, index, grad_world, grad_local, gradients, active):
+                  surface, ring, reach, values, index, grad_world, grad_local, gradients, active, copy_probes):
     """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b`` (compiled once, called by
-    :func:`evaluate` and :func:`sweep`: inlined into both, it doubled their compile time)."""
+    :func:`evaluate`, :func:`evaluate_surface` and :func:`sweep`: inlined into them, it doubled their compile time).
+    Without ``copy_probes`` a value-only call (``gradients`` false) leaves the probes of a particle at or beyond
+    ``within`` unwritten: for callers that read only ``v₀`` there (:func:`_surface_rows`)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
     bound = np.empty((np.int64(hi - lo), objects))
@@ -309,6 +311,8 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
         if not gradients and active.shape[0] > 0 and not active[b, n]:
             continue  # a value-only call leaves a skipped particle's probes unwritten (nobody reads them)
         copied = values[b, n, 0] >= within
+        if copied and not gradients and not copy_probes:
+            continue
         for s in range(samples):
             if s > 0 and copied:
                 values[b, n, s] = values[b, n, 0]
@@ -367,7 +371,7 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
         # unsigned particle ranges: a possibly negative index is checked for wraparound at every access (4–7 %)
         _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
                       within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
-                      index, grad_world, grad_local, gradients, active)
+                      index, grad_world, grad_local, gradients, active, True)
 
 
 def chunks_for(batch: int, count: int) -> int:
@@ -434,34 +438,51 @@ def _push(values, centres, b, n, width, eps, within, margin, positions):
     return depth > 0.0
 
 
-@numba.njit(cache=True)
-def surface(values, centres, step, eps, within, margin, collide, distance, normal, positions):
-    """Distance and unit normal of every particle from its ``1 + 6`` samples (the particle, then −/+ ``step``
-    along x, y, z), as :meth:`SDFCollision.distance_and_normal`: ``g_a = (v₊ − v₋)/(2·step)``,
-    ``n = g / sqrt(max(|g|², eps²))``. With ``collide`` it writes the pushed-out positions
-    ``x + max(margin − v₀, 0)·n`` instead (``distance`` and ``normal`` are then scratch). Where ``v₀ >= within``
-    the probes repeat ``v₀`` (see :func:`evaluate`): their difference is 0, also for a particle not evaluated
-    (``v₀ = +inf``, whose ``inf − inf`` would be NaN)."""
-    batch, count, _ = values.shape
+@numba.njit(cache=True, inline="always")
+def _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions):
+    """Distance and unit normal of particles ``lo … hi − 1`` of element ``b`` from their ``1 + 6`` samples (the
+    particle, then −/+ ``step`` along x, y, z), as :meth:`SDFCollision.distance_and_normal`:
+    ``g_a = (v₊ − v₋)/(2·step)``, ``n = g / sqrt(max(|g|², eps²))``. With ``collide`` it writes the pushed-out
+    positions ``x + max(margin − v₀, 0)·n`` instead (``distance`` and ``normal`` are then scratch). Where
+    ``v₀ >= within`` only ``v₀`` is read (the normal is 0), also for a particle not evaluated (``v₀ = +inf``)."""
     width = 2.0 * step
-    for b in range(batch):
-        for n in range(count):
-            if collide:
-                _push(values, centres, b, n, width, eps, within, margin, positions)
-                continue
-            nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
-            v = values[b, n, 0]
-            distance[b, n, 0] = v
-            normal[b, n, 0] = nx
-            normal[b, n, 1] = ny
-            normal[b, n, 2] = nz
+    for n in range(lo, hi):
+        if collide:
+            _push(values, centres, b, n, width, eps, within, margin, positions)
+            continue
+        nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
+        distance[b, n, 0] = values[b, n, 0]
+        normal[b, n, 0] = nx
+        normal[b, n, 1] = ny
+        normal[b, n, 2] = nz
+
+
+@numba.njit(cache=True, parallel=True)
+def evaluate_surface(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+                     ring, values, index, grad_world, grad_local, gradients, active, chunks, step, eps, margin, collide,
+                     distance, normal, positions):
+    """:func:`evaluate` at the particles and their ``±step`` axis probes, then each job's particles' distance and
+    normal, or their push-out with ``collide`` (:func:`_surface_rows`), in the same thread while its samples are in
+    cache: one kernel call a walls' query or collision pass. A value-only call leaves the probes of particles at or
+    beyond ``within`` unwritten (only ``v₀`` is read there); with ``gradients`` every sample is written, for
+    :func:`backward` and :func:`surface_backward`."""
+    reach = _reach(offsets)
+    batch, count = centres.shape[0], centres.shape[1]
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
+                      surface, ring, reach, values, index, grad_world, grad_local, gradients, active, False)
+        _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
 
 
 @numba.njit(cache=True)
 def surface_backward(values, step, eps, within, margin, collide, grad_distance, grad_normal, grad_positions,
                      grad_values, grad_centres):
-    """Adjoint of :func:`surface`: writes ``grad_values (B, N, 7)`` and, with ``collide``, adds the direct
-    ``∂x'/∂x = I`` share to ``grad_centres``. Mirrors autograd's conventions at the kinks: no gradient
+    """Adjoint of :func:`evaluate_surface`'s surface part (:func:`_surface_rows`): writes ``grad_values (B, N, 7)``
+    and, with ``collide``, adds the direct ``∂x'/∂x = I`` share to ``grad_centres``. Mirrors autograd's conventions at the kinks: no gradient
     through ``max(margin − v₀, 0)`` at 0 or below, nor through the clamp of ``|g|²`` at or below ``eps²``.
     A particle whose probes were not evaluated (``v₀ >= within``) has a normal that is identically 0: its
     probes get exactly 0 (not ``±a/(eps·2·step)``, which would cancel in the evaluate adjoint only to
@@ -589,7 +610,7 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
           ring, step, eps, active, skip_beyond, chunks, values, index, pushed, visited, evaluations):
     """``S`` sub-steps ``x ← push(x + move)`` of the collision sweep in one call, forward only: ``current (B, N, 3)``
     [m] is moved in place; ``translations (S, B, M, 3)`` and ``matrices (S, B, M, 3, 3)`` are the objects' poses at
-    the sub-steps. Bit for bit ``S`` calls of :func:`evaluate` and :func:`surface` in push mode (``within =
+    the sub-steps. Bit for bit ``S`` calls of :func:`evaluate_surface` in push mode (``within =
     margin``) — and faster: every element's particles stay in one thread's cache for all sub-steps, and a particle
     is evaluated only where it may be within ``skip_beyond`` [m] of an object.
 
@@ -640,7 +661,7 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
                 for c in range(3):
                     current[b, n, c] += move[b, n, c]  # the dtype's rounding, as the per-sub-step path's add
             _evaluate_one(b, lo, hi, current, offsets, margin, translations[k], matrices[k], kinds, params, spheres,
-                          starts, edges, surface, ring, reach, values, index, unused, unused, False, visited)
+                          starts, edges, surface, ring, reach, values, index, unused, unused, False, visited, False)
             for n in range(lo, hi):
                 if not visited[b, n]:
                     continue

@@ -114,11 +114,13 @@ _EVERY_PARTICLE = np.zeros((0, 0), dtype=np.bool_)
 
 
 def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
-              program: _Program, gradients: bool = True,
-              active: Tensor | None = None) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
+              program: _Program, gradients: bool = True, active: Tensor | None = None,
+              surface: tuple | None = None) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
     """Run the kernel: the contiguous inputs, then values and nearest object ``(B, N, S)``, world and local
     gradients ``(B, N, S, 3)`` (empty without ``gradients``: a forward-only call neither writes nor keeps them).
-    Particles where ``active (B, N)`` is false are not evaluated (value ``+inf``)."""
+    Particles where ``active (B, N)`` is false are not evaluated (value ``+inf``). With ``surface`` (the surface
+    kernel's ``step, eps, margin, collide, distance, normal, positions``) the same call also writes those
+    (:func:`~spnets_gym.physics._sdf_kernels_numba.evaluate_surface`)."""
     batch, count, _ = centres.shape
     samples = offsets.shape[0]
     dtype = centres.dtype
@@ -128,26 +130,29 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     grad_world = host_tensor(shape, dtype)
     grad_local = host_tensor(shape, dtype)
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
-    _kernels().evaluate(
-        arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
-        grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active),
-        _kernels().chunks_for(batch, count))
+    kernels = _kernels()
+    common = (arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
+              grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active),
+              kernels.chunks_for(batch, count))
+    if surface is None:
+        kernels.evaluate(*common)
+    else:
+        kernels.evaluate_surface(*common, *surface)
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
              step: float, eps: float, margin: float, collide: bool, gradients: bool, active: Tensor | None = None):
-    """:func:`_evaluate` and the surface kernel: the evaluation's results, then distance ``(B, N, 1)``, normal
-    ``(B, N, 3)`` and (with ``collide``; else the normal again) the pushed-out positions ``(B, N, 3)``."""
-    evaluation = _evaluate(centres, translation, matrix, offsets, within, program, gradients, active)
-    arrays, values = evaluation[0], evaluation[1]
+    """:func:`_evaluate` with the surface computed in the same kernel call: the evaluation's results, then distance
+    ``(B, N, 1)``, normal ``(B, N, 3)`` and (with ``collide``; else the normal again) the pushed-out positions
+    ``(B, N, 3)``."""
     batch, count, _ = centres.shape
     dtype = centres.dtype
     distance = host_tensor((batch, count, 1), dtype)
     normal = host_tensor((batch, count, 3), dtype)
     positions = host_tensor((batch, count, 3), dtype) if collide else normal
-    _kernels().surface(values.numpy(), arrays[0].numpy(), step, eps, within, margin, collide, distance.numpy(),
-                       normal.numpy(), positions.numpy())
+    evaluation = _evaluate(centres, translation, matrix, offsets, within, program, gradients, active,
+                           (step, eps, margin, collide, distance.numpy(), normal.numpy(), positions.numpy()))
     return evaluation, distance, normal, positions
 
 
