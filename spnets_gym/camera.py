@@ -179,6 +179,13 @@ class CameraConfig:
         return 0.5 * self.height / math.tan(math.radians(self.fov_deg) / 2.0)
 
 
+def _label_kernels():
+    """The compiled label kernel's module, or ``None`` without Numba (then the PyTorch path runs)."""
+    from spnets_gym.physics._compiled import compiled_kernels
+
+    return compiled_kernels("spnets_gym._camera_kernels_numba")
+
+
 def _check_points(points: Tensor) -> None:
     if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:
         shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
@@ -445,7 +452,9 @@ class PinholeCamera:
         inside the image marks at least one pixel, even with ``radius_px < 0.5``). Discs overlapping
         the image border are clipped. Vectorised: each particle writes its ``(2k + 1)^2`` window,
         ``k = floor(radius_px + 0.5)``, through a flat index into a padded canvas that is then
-        cropped (memory ``O(B N k^2)``). Not differentiable (see :meth:`soft_image`).
+        cropped (memory ``O(B N k^2)``). On the CPU (with Numba) the windows are walked in one compiled call
+        instead (:mod:`spnets_gym._camera_kernels_numba`), which sets the same pixels bit for bit.
+        Not differentiable (see :meth:`soft_image`).
 
         Args:
             points: World positions ``(B, N, 3)`` [m].
@@ -465,6 +474,8 @@ class PinholeCamera:
             uv, depth = self.project(points.detach(), eye_offset=eye_offset)
             valid = self._valid(uv, depth, visible)
             half = int(math.floor(radius + 0.5))
+            if _label_kernels() is not None and uv.device.type == "cpu" and uv.dtype in (torch.float32, torch.float64):
+                return self._label_compiled(uv, valid, radius, half)
             cu, cv, cols, rows = self._window(uv, half)
             cols_b = cols[..., None, :]  # (B, N, 1, K)
             rows_b = rows[..., :, None]  # (B, N, K, 1)
@@ -482,6 +493,17 @@ class PinholeCamera:
             flat[index.reshape(-1)] = True
         image = flat[:-1].view(batch, height + 2 * pad, width + 2 * pad)
         return image[:, pad:pad + height, pad:pad + width].contiguous()
+
+    def _label_compiled(self, uv: Tensor, valid: Tensor, radius: float, half: int) -> Tensor:
+        """:meth:`label_image`'s splat in one compiled call (CPU; the same pixels as the PyTorch path, bit for bit)."""
+        scalar = np.float32 if uv.dtype == torch.float32 else np.float64
+        margin = half + 2.0  # as _window's clamp
+        image = torch.zeros(uv.shape[0], self.height, self.width, dtype=torch.bool)
+        _label_kernels().label_disc(
+            uv.contiguous().numpy(), valid.contiguous().numpy(), np.arange(-half, half + 1).astype(scalar),
+            scalar(radius * radius), radius * radius < 0.5, scalar(-margin), scalar(self.width - 1 + margin),
+            scalar(-margin), scalar(self.height - 1 + margin), scalar(0.5), image.numpy())
+        return image
 
     def soft_image(self, points: Tensor, *, visible: Tensor | None = None, sigma_px: float = 1.0,
                    gain: float = SOFT_IMAGE_GAIN, bias: float = SOFT_IMAGE_BIAS,

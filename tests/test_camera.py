@@ -194,6 +194,38 @@ def test_label_image_batches_are_independent() -> None:
     assert both[0].any() and both[1].any() and not (both[0] & both[1]).any()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_label_image_compiled_equals_pytorch_path(dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled splat (CPU) sets the PyTorch path's pixels bit for bit: radii from 0 to past a pixel, discs
+    clipped at every border, particles far outside, behind the camera, NaN and inf, a visibility mask and offsets."""
+    import spnets_gym.camera as camera_module
+
+    if camera_module._label_kernels() is None:
+        pytest.skip("no Numba: only the PyTorch path exists")
+    camera = front_camera()
+    gen = torch.Generator().manual_seed(3)
+    points = torch.cat([random_points(3, 400, seed=4),  # some beyond the borders, discs clipped there
+                        torch.tensor([[point_at(camera, -0.49, 0.5), point_at(camera, W - 0.51, H - 0.5),
+                                       point_at(camera, 1e7, 3.0), [0.05, 0.0, DEPTH + 1.0], [math.nan, 0.0, 0.0],
+                                       [math.inf, 0.0, 0.0], [0.0, -math.inf, 0.0]]], dtype=F64).expand(3, -1, -1)],
+                       dim=1).to(dtype)
+    visible = torch.rand(3, points.shape[1], generator=gen) > 0.2
+    offset = torch.tensor([[0.0, 0.0, 0.0], [0.05, -0.02, 0.1], [-0.3, 0.0, 0.0]], dtype=dtype)
+    compiled_kernels = camera_module._label_kernels
+    for radius in (0.0, 0.3, 0.5, 0.71, 1.0, 1.5, 2.6):
+        for mask in (None, visible):
+            compiled = camera.label_image(points, visible=mask, radius_px=radius, eye_offset=offset)
+            monkeypatch.setattr(camera_module, "_label_kernels", lambda: None)
+            reference = camera.label_image(points, visible=mask, radius_px=radius, eye_offset=offset)
+            monkeypatch.setattr(camera_module, "_label_kernels", compiled_kernels)
+            assert compiled.dtype == torch.bool and compiled.shape == (3, H, W)
+            assert torch.equal(compiled, reference), (radius, mask is None)
+            assert reference.any()
+    # at least one disc is clipped: a set pixel on each border
+    full = camera.label_image(points, radius_px=2.6)
+    assert full[:, 0].any() and full[:, -1].any() and full[:, :, 0].any() and full[:, :, -1].any()
+
+
 # ---------------------------------------------------------------------- soft image
 
 
