@@ -383,11 +383,11 @@ class SDFCollision(torch.nn.Module):
 
     def sweep(self, locs: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, *,
               near: Tensor | None = None, skip_beyond: float | None = None) -> Tensor | None:
-        """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` without autograd (forward only): the
-        positions ``(B, N, D)`` [m], or ``None`` where the fused path does not apply or a gradient is wanted (the
-        caller then calls :meth:`forward` per sub-step). ``translations (S, B, M, D)`` [m] and rotation
-        ``matrices (S, B, M, D, D)`` are the poses of the sub-steps; ``near`` as in :meth:`forward`;
-        ``skip_beyond`` [m] as in :meth:`FusedSceneSDF.sweep`."""
+        """``S`` frictionless sub-steps ``x ← forward(x + step, pose k)`` at once (:meth:`FusedSceneSDF.sweep`: one
+        kernel call, or one autograd node where a gradient is wanted): the positions ``(B, N, D)`` [m], or ``None``
+        where the fused path does not apply (the caller then calls :meth:`forward` per sub-step).
+        ``translations (S, B, M, D)`` [m] and rotation ``matrices (S, B, M, D, D)`` are the poses of the sub-steps;
+        ``near`` as in :meth:`forward`; ``skip_beyond`` [m] as in :meth:`FusedSceneSDF.sweep`."""
         if not self._fusable(locs):
             return None
         return self.fused.sweep(locs, step, translations, matrices, self.normal_step, _NORMAL_EPS, self.margin, near,

@@ -10,7 +10,7 @@ to autograd through the reference in float64.
 
 Built on it: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest object, the walls' query) and
 :meth:`FusedSceneSDF.collide` (the collision push-out), each one kernel call with its adjoint, and
-:meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep without autograd, forward only).
+:meth:`FusedSceneSDF.sweep` (every sub-step of the collision sweep in one kernel call, or one autograd node).
 :meth:`FusedSceneSDF.may_touch` and :meth:`FusedSceneSDF.may_touch_after` bound which particles can reach an
 object at all (the SDFs are 1-Lipschitz), so that the push skips the others exactly. Calls that need no
 gradient skip autograd and the gradient arrays.
@@ -236,6 +236,51 @@ class _Surface(torch.autograd.Function):
         return (*_adjoint(grad_values, saved, within, objects, grad_centres), *([None] * 8))
 
 
+class _Sweep(torch.autograd.Function):
+    """``S`` collision sub-steps ``x ← collide(x + step, pose k)`` as one autograd node: each sub-step one kernel call
+    (:func:`_surface` in push mode), their adjoints in reverse order in the backward — the values and gradients of
+    ``S`` :meth:`FusedSceneSDF.collide` calls, bit for bit, without their ``S`` nodes' overhead."""
+
+    @staticmethod
+    def forward(ctx, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, offsets: Tensor,
+                program: _Program, normal_step: float, eps: float, margin: float, near: Tensor | None) -> Tensor:
+        current = positions
+        saved = []
+        for k in range(translations.shape[0]):
+            evaluation, _, _, current = _surface(current + step, translations[k], matrices[k], offsets, margin, program,
+                                                 normal_step, eps, margin, True, True, near)
+            arrays, values, index, grad_world, grad_local = evaluation
+            saved += [arrays[0], arrays[2], values, index, grad_world, grad_local]
+        ctx.save_for_backward(offsets, *saved)
+        ctx.constants = (normal_step, eps, margin, translations.shape[2])
+        return current
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        normal_step, eps, margin, objects = ctx.constants
+        offsets, *saved = ctx.saved_tensors
+        substeps = len(saved) // 6
+        grad = _zeros_if_none(grad_out, tuple(saved[0].shape), saved[0].dtype)
+        batch, count, samples = saved[2].shape
+        unused = host_tensor((1, 1, 3), grad.dtype)
+        grad_step, grad_translations, grad_matrices = None, [], []
+        for k in reversed(range(substeps)):  # the adjoint of sub-step k: collide's, then the evaluation's
+            centres, translation, values, index, grad_world, grad_local = saved[6 * k:6 * k + 6]
+            grad_values = host_tensor((batch, count, samples), grad.dtype)
+            grad_centres = host_tensor((batch, count, 3), grad.dtype, zero=True)
+            _kernels().surface_backward(values.numpy(), normal_step, eps, margin, margin, True, unused.numpy(),
+                                        unused.numpy(), grad.numpy(), grad_values.numpy(), grad_centres.numpy())
+            grad, grad_translation, grad_matrix = _adjoint(
+                grad_values, (centres, offsets, translation, values, index, grad_world, grad_local), margin, objects,
+                grad_centres)
+            grad_translations.append(grad_translation)
+            grad_matrices.append(grad_matrix)
+            grad_step = grad if grad_step is None else grad_step + grad  # autograd's order: the last sub-step first
+        return (grad, grad_step, torch.stack(grad_translations[::-1]), torch.stack(grad_matrices[::-1]),
+                *([None] * 6))
+
+
 class FusedSceneSDF:
     """``min_m sdf_m`` of supported objects at particles and probe offsets, in one kernel (see module docs).
 
@@ -342,9 +387,8 @@ class FusedSceneSDF:
         return active
 
     def sweep(self, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, normal_step: float,
-              eps: float, margin: float, near: Tensor | None = None,
-              skip_beyond: float | None = None) -> Tensor | None:
-        """``S`` sub-steps of ``x ← collide(x + step)`` at once, ``(B, N, 3)`` [m]; ``None`` when a gradient is wanted.
+              eps: float, margin: float, near: Tensor | None = None, skip_beyond: float | None = None) -> Tensor:
+        """``S`` sub-steps of ``x ← collide(x + step)`` at once, ``(B, N, 3)`` [m].
 
         Args:
             positions: ``(B, N, 3)`` [m] the start of the sweep.
@@ -357,14 +401,18 @@ class FusedSceneSDF:
                 (at least ``margin``, plus a slack for the positions' round-off); ``None`` evaluates every particle
                 at every sub-step.
 
-        Forward only, with no autograd: one kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep`) —
-        bit for bit the values of ``S`` :meth:`collide` calls (tested), at a fraction of their cost. Where
-        autograd would need a gradient it returns ``None``, and the caller takes the per-sub-step path.
+        Without a gradient: one kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep`). Where autograd
+        wants one: one node (:class:`_Sweep`), a kernel call a sub-step, evaluating the ``near`` particles at every
+        one (``skip_beyond`` is not used). Either is bit for bit the values (and gradients) of ``S`` :meth:`collide`
+        calls, at a fraction of their cost (tested).
         """
-        if _needs_grad(positions, step, translations, matrices):
-            return None
         dtype = positions.dtype
-        kernels, program = _kernels(), self._program(dtype)
+        program = self._program(dtype)
+        if _needs_grad(positions, step, translations, matrices):
+            return _Sweep.apply(positions, step, translations.to(dtype), matrices.to(dtype),
+                                self._probes(dtype, normal_step), program, float(normal_step), float(eps),
+                                float(margin), near)
+        kernels = _kernels()
         current = host_array(positions).copy()
         translations, matrices = host_array(translations.to(dtype)), host_array(matrices.to(dtype))
         offsets = self._probes(dtype, normal_step).numpy()

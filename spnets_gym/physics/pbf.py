@@ -593,7 +593,7 @@ class SPNet(nn.Module):
             mask = self.collision.may_touch(positions, predicted, previous_translation, previous_rotation, t[-1], r[-1],
                                             reach)
             near = {} if mask is None else {"near": mask}
-            # without autograd where no gradient is wanted; each sub-step evaluates only particles within reach
+            # one kernel call (one autograd node where a gradient is wanted); particles beyond reach are not evaluated
             swept = self.collision.sweep(positions, step, t, r, **near, skip_beyond=reach)
             if swept is not None:
                 return swept

@@ -333,6 +333,58 @@ def test_one_call_sweep_equals_the_sub_steps(name: str, dtype: torch.dtype, adva
     assert torch.equal(results[0].velocities, results[1].velocities)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["plate", "pouring", "catching"])
+def test_differentiable_sweep_equals_the_sub_steps(name: str, dtype: torch.dtype, advanced_state) -> None:
+    """With gradients the sweep is one autograd node: the positions and the control gradients of a 3-step rollout
+    equal the per-sub-step collide calls' bit for bit."""
+    scene = make_scene(name, load_scene_config(name), dtype=dtype)
+    state = advanced_state(scene, batch=2, seed=3)
+    collision = scene.spnet.collision
+    original = type(collision).sweep
+    calls, results = [], []
+    for one_node in (True, False):
+        collision.sweep = ((lambda *a, **k: calls.append(original(collision, *a, **k)) or calls[-1]) if one_node
+                           else (lambda *a, **k: None))
+        try:
+            controls = torch.full((2, 3, scene.control_dim), 0.2, dtype=dtype, requires_grad=True)
+            x, loss = state, 0.0
+            for t in range(3):
+                x = scene.step(x, controls[:, t])
+                loss = loss + scene.loss(x, controls[:, t]).sum() + x.positions.square().sum()
+            (grad,) = torch.autograd.grad(loss, controls)
+            results.append((x.positions.detach(), grad))
+        finally:
+            del collision.sweep
+    assert len(calls) == 3 and all(c is not None and c.grad_fn is not None for c in calls)
+    assert torch.equal(results[0][0], results[1][0])
+    assert torch.equal(results[0][1], results[1][1])
+    assert results[1][1].abs().sum() > 0
+
+
+def test_differentiable_sweep_gradcheck() -> None:
+    """gradcheck (float64) of three sub-steps w.r.t. the start, the move and every sub-step's pose, some particles
+    pushed out, some masked off by ``near``."""
+    gen = torch.Generator().manual_seed(8)
+    sdfs = objects()
+    kernel = FusedSceneSDF(sdfs)
+    x = points(1, 40, gen)
+    x[:, :4, 0::2] += 1e-3  # off the axis, where the field is smooth
+    move = 0.004 * torch.randn(1, 40, 3, generator=gen, dtype=DTYPE)
+    poses_ = [poses(1, len(sdfs), gen) for _ in range(3)]
+    translations = torch.stack([p[0] for p in poses_])
+    matrices = torch.stack([rotation_matrix(p[1], 3) for p in poses_])
+    near = torch.ones(1, 40, dtype=torch.bool)
+    near[:, 30:] = False
+    margin = 0.03
+    for tensor in (x, move, translations, matrices):
+        tensor.requires_grad_()
+    swept = kernel.sweep(x, move, translations, matrices, 1e-3, 1e-6, margin, near)
+    assert swept.grad_fn is not None and ((swept - (x + 3 * move)).abs() > 1e-6).any()
+    assert torch.autograd.gradcheck(lambda p, s, t, m: kernel.sweep(p, s, t, m, 1e-3, 1e-6, margin, near),
+                                    (x, move, translations, matrices), eps=1e-7, atol=1e-5)
+
+
 @pytest.mark.parametrize("name", ["pouring", "catching"])
 def test_the_sweep_skips_particles_it_proves_far_and_changes_nothing(name: str, advanced_state) -> None:
     """A particle is evaluated at a sub-step only where its last value, less its moves and the objects' motion
