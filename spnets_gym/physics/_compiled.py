@@ -16,7 +16,8 @@ from torch import Tensor
 def compiled_kernels(module: str) -> ModuleType | None:
     """The kernel module ``spnets_gym.physics.<module>`` (e.g. ``"_pair_kernels_numba"``; a dotted name is taken
     whole, e.g. ``"spnets_gym._camera_kernels_numba"``), or ``None`` where it cannot be imported (no Numba): the
-    callers then take their PyTorch path. The first one loaded also tunes the allocator (:func:`retain_freed_memory`)."""
+    callers then take their PyTorch path. The first one loaded also tunes the allocator
+    (:func:`retain_freed_memory`)."""
     try:
         kernels = importlib.import_module(module if "." in module else f"spnets_gym.physics.{module}")
     except ImportError:  # pragma: no cover - exercised only without numba

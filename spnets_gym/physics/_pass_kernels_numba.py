@@ -286,14 +286,14 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                 factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
             for k in range(DIM):
                 out[i, k] *= factor[i]
-    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
-            divisor, factor)
+    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
+            raw, divisor, factor)
 
 
 @numba.njit(cache=True, parallel=True)
 def backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
-             delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
-             divisor, factor, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+             delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
+             raw, divisor, factor, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """Adjoint of :func:`intermediates` (whose results, with ``keep``, it takes): writes ``grad_points (B·N, 3)``,
     ``grad_wall_distance (B·N,)``, ``grad_wall_normal (B·N, 3)`` and ``grad_parameters (3,)`` = ∂/∂(λ_ω, λ_c, λ_s)."""
     count = _count(points)

@@ -132,8 +132,8 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
     kernels = _kernels()
     common = (arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
-              grad_world.numpy(), grad_local.numpy(), gradients, _EVERY_PARTICLE if active is None else host_array(active),
-              kernels.chunks_for(batch, count))
+              grad_world.numpy(), grad_local.numpy(), gradients,
+              _EVERY_PARTICLE if active is None else host_array(active), kernels.chunks_for(batch, count))
     if surface is None:
         kernels.evaluate(*common)
     else:
