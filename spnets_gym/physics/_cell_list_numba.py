@@ -1,12 +1,13 @@
 """Compiled (Numba) pair enumeration for :mod:`spnets_gym.physics.neighbors`.
 
 Integer work only: it lists pairs and filters them by distance, so no gradient passes through it.
-Particles are binned into a dense cell grid (counting sort, batch index in the key), then every
-particle scans its own cell and the half shell of neighbour cells in parallel (row by row: a row of
-cells along the last axis is one contiguous range of the sorted particles), writing its neighbours
-into its own row of a fixed-width table, which is compacted into flat pair arrays.
-:func:`dense_pairs` returns ``None`` when the grid would be too large (particles spread far apart)
-or a row overflows (extreme compression); the caller then uses the PyTorch path. Imported lazily.
+Particles are binned into a dense cell grid (counting sort), each batch element's over its own bounding box
+(the elements' grids one after the other in the key space), then every particle scans its own cell and the half
+shell of neighbour cells in parallel (row by row: a row of cells along the last axis is one contiguous range of
+the sorted particles), writing its neighbours into its own row of a fixed-width table, which is compacted into
+flat pair arrays. :func:`dense_pairs` returns ``None`` when the grids would be too large (an element's particles
+spread far apart) or a row overflows (extreme compression); the caller then uses the PyTorch path. Imported
+lazily.
 """
 
 from __future__ import annotations
@@ -19,54 +20,64 @@ from spnets_gym.physics._compiled import compiled_twin
 
 @numba.njit(cache=True)
 def _dense_cells(points, batch_size, radius, max_cells):
-    """Dense cell grid: per-particle cell key, grid strides and cell starts (counting sort), or None."""
+    """Dense cell grids, one per batch element over its particles' bounding box: per-particle cell key, each
+    element's grid strides ``(B, D)`` and first key ``(B + 1,)`` (the last: the total), cell starts (counting
+    sort); or None when the grids would hold more than ``max_cells`` cells. Within an element the keys order the
+    cells lexicographically, whatever its box: the same sorted order as one grid around every element."""
     total, dim = points.shape
     per_batch = total // batch_size
-    lowest = np.empty(dim, dtype=np.int64)
-    highest = np.empty(dim, dtype=np.int64)
+    lowest = np.empty((batch_size, dim), dtype=np.int64)
+    highest = np.empty((batch_size, dim), dtype=np.int64)
     cells = np.empty((total, dim), dtype=np.int64)
-    for c in range(dim):
-        lowest[c] = np.iinfo(np.int64).max
-        highest[c] = np.iinfo(np.int64).min
+    for e in range(batch_size):
+        for c in range(dim):
+            lowest[e, c] = np.iinfo(np.int64).max
+            highest[e, c] = np.iinfo(np.int64).min
     for i in range(total):
+        e = i // per_batch
         for c in range(dim):
             cell = np.int64(np.floor(points[i, c] / radius))
             cells[i, c] = cell
-            lowest[c] = min(lowest[c], cell)
-            highest[c] = max(highest[c], cell)
-    strides = np.empty(dim, dtype=np.int64)
-    size = 1
-    for c in range(dim - 1, -1, -1):
-        strides[c] = size
-        size *= highest[c] - lowest[c] + 3  # one empty layer on each side: ±1 offsets never wrap
-        if size * batch_size > max_cells:
-            return None
+            lowest[e, c] = min(lowest[e, c], cell)
+            highest[e, c] = max(highest[e, c], cell)
+    strides = np.empty((batch_size, dim), dtype=np.int64)
+    base = np.zeros(batch_size + 1, dtype=np.int64)
+    for e in range(batch_size):
+        size = 1
+        for c in range(dim - 1, -1, -1):
+            strides[e, c] = size
+            size *= highest[e, c] - lowest[e, c] + 3  # one empty layer on each side: ±1 offsets never wrap
+            if base[e] + size > max_cells:  # checked at every factor: the product cannot overflow
+                return None
+        base[e + 1] = base[e] + size
     keys = np.empty(total, dtype=np.int64)
     for i in range(total):
-        key = (i // per_batch) * size
+        e = i // per_batch
+        key = base[e]
         for c in range(dim):
-            key += (cells[i, c] - lowest[c] + 1) * strides[c]
+            key += (cells[i, c] - lowest[e, c] + 1) * strides[e, c]
         keys[i] = key
-    starts = np.zeros(size * batch_size + 1, dtype=np.int64)
+    starts = np.zeros(base[batch_size] + 1, dtype=np.int64)
     for i in range(total):
         starts[keys[i] + 1] += 1
-    for k in range(size * batch_size):
+    for k in range(base[batch_size]):
         starts[k + 1] += starts[k]
     fill = starts[:-1].copy()
     order = np.empty(total, dtype=np.int64)
     for i in range(total):
         order[fill[keys[i]]] = i
         fill[keys[i]] += 1
-    return keys, strides, starts, order
+    return keys, strides, base, starts, order
 
 
 @numba.njit(cache=True, parallel=True)
-def _dense_table(sorted_points, sorted_keys, starts, row_first, row_last, radius2, table):
+def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first, row_last, radius2, table):
     """One pass: the half-shell neighbours of each sorted particle into its row of ``table``.
 
     The half shell is walked row by row: the cells of a row differ only along the last axis (key stride 1), so
-    their particles are one contiguous range of the sorted order, ``starts[key + row_first[r]]`` to
-    ``starts[key + row_last[r] + 1]``; row 0 is the particle's own row, from the particle after it. Every
+    their particles are one contiguous range of the sorted order, ``starts[key + row_first[e, r]]`` to
+    ``starts[key + row_last[e, r] + 1]`` (``e`` the particle's batch element, whose grid's strides give the row's
+    key offsets); row 0 is the particle's own row, from the particle after it. Every
     candidate is written to the next free column and kept by advancing the count when it is close (no branch on
     the distance: it is unpredictable). Returns the per-particle counts; a count above ``table.shape[1] − 1``
     marks an overflow (the last column is scratch).
@@ -77,15 +88,16 @@ def _dense_table(sorted_points, sorted_keys, starts, row_first, row_last, radius
     planar = sorted_points.shape[1] == 2
     for a in numba.prange(total):
         key = sorted_keys[a]
+        e = sorted_elements[a]
         # the particle's coordinates in registers (a 2-D point has z = 0 here); an inner loop over the axes
         # would run ~2× slower
         x = sorted_points[a, 0]
         y = sorted_points[a, 1]
         z = 0.0 if planar else sorted_points[a, 2]
         found = 0
-        for r in range(row_first.shape[0]):
-            low = a + 1 if r == 0 else starts[key + row_first[r]]
-            for b in range(low, starts[key + row_last[r] + 1]):
+        for r in range(row_first.shape[1]):
+            low = a + 1 if r == 0 else starts[key + row_first[e, r]]
+            for b in range(low, starts[key + row_last[e, r] + 1]):
                 dx = x - sorted_points[b, 0]
                 dy = y - sorted_points[b, 1]
                 dz = 0.0 if planar else z - sorted_points[b, 2]
@@ -117,23 +129,24 @@ _TABLE_WIDTH = 48
 
 def _shell_rows(half_shell: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The half shell ``(K, D)`` as rows of cells that differ only along the last axis, in the shell's
-    (lexicographic) order: each row's first and last cell as key offsets ``(R,)``; row 0 is the particle's own
-    (its own cell and the next). Walking them visits the cells, and so lists the pairs, in the same order as the
-    shell itself."""
+    (lexicographic) order: each row's first and last cell as key offsets ``(B, R)`` for every element's grid
+    strides ``(B, D)``; row 0 is the particle's own (its own cell and the next). Walking them visits the cells, and
+    so lists the pairs, in the same order as the shell itself."""
     rows: dict[tuple[int, ...], list[int]] = {}
     for offset in half_shell.tolist():
         rows.setdefault(tuple(offset[:-1]), []).append(offset[-1])
     own = (0,) * (half_shell.shape[1] - 1)
     if next(iter(rows), None) != own or rows[own] != [1]:
         raise ValueError("the half shell must start with the particle's own row, (0, …, 0, 1)")
-    first, last = [], []
+    heads, first, last = [], [], []
     for head, tail in rows.items():
         if tail != list(range(tail[0], tail[-1] + 1)):
             raise ValueError(f"half-shell row {head} is not contiguous along the last axis: {tail}")
-        base = int(np.dot(np.asarray([*head, 0]), strides))
-        first.append(base + tail[0])
-        last.append(base + tail[-1])
-    return np.asarray(first, dtype=np.int64), np.asarray(last, dtype=np.int64)
+        heads.append([*head, 0])
+        first.append(tail[0])
+        last.append(tail[-1])
+    base = strides @ np.asarray(heads, dtype=np.int64).T  # (B, R): each row's key offset in each element's grid
+    return base + np.asarray(first, dtype=np.int64), base + np.asarray(last, dtype=np.int64)
 
 
 def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: np.ndarray,
@@ -145,7 +158,7 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
         batch_size: B.
         radius: cutoff [m].
         half_shell: ``(K, D)`` int64 half-shell cell offsets.
-        max_cells: largest grid (B × cells per batch) to allocate.
+        max_cells: most cells (every element's grid together) to allocate.
 
     Returns:
         ``(first, second, batch_offsets)``: flat particle indices of every unordered pair, grouped by batch element
@@ -154,16 +167,17 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     built = _dense_cells(points, batch_size, float(radius), max_cells)
     if built is None:
         return None
-    keys, strides, starts, order = built
+    keys, strides, base, starts, order = built
     row_first, row_last = _shell_rows(half_shell, strides)
     sorted_points = np.ascontiguousarray(points[order])
     sorted_keys = keys[order]
+    sorted_elements = order // (points.shape[0] // batch_size)
     radius2 = float(radius) * float(radius)
     # + the scratch column; int32 slots (fewer bytes for the one write per candidate; 9k particles: 1.8 MB, not 3.5)
     table = np.empty((sorted_points.shape[0], _TABLE_WIDTH + 1), dtype=np.int32)
     parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
-    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, starts, row_first,
-                                                                 row_last, radius2, table)
+    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, sorted_elements, starts,
+                                                                 row_first, row_last, radius2, table)
     offsets = np.zeros(counts.shape[0], dtype=np.int64)
     if counts.shape[0] > 1:
         offsets[1:] = np.cumsum(counts[:-1])
@@ -175,6 +189,5 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second)
     # The keys are batch-major, so the sorted slots (and their pairs) are grouped by element: element b's slots
     # start at its first cell's start.
-    cells_per_batch = (starts.shape[0] - 1) // batch_size
     slot_offsets = np.append(offsets, total)
-    return first, second, slot_offsets[starts[np.arange(batch_size + 1) * cells_per_batch]]
+    return first, second, slot_offsets[starts[base]]

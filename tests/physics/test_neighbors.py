@@ -125,3 +125,27 @@ def test_a_full_table_row_and_an_overflowing_one(crowd: int) -> None:
     found = {(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())}
     assert len(found) == neighbors.pair_count and found == brute_force_pairs(positions, H)
 
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_far_apart_elements_keep_the_compiled_search(dim: int) -> None:
+    """Each batch element gets a grid over its own particles: elements 500 m apart (one grid around all of them
+    would hold ~10¹¹ cells) stay on the compiled search, with every element's pairs in the dense path's order;
+    one element spread that far (a grid too large even alone) hands over to PyTorch. Both list every pair."""
+    gen = torch.Generator().manual_seed(9)
+    positions = torch.rand(3, 120, dim, generator=gen, dtype=torch.float64) * 0.5
+    positions[1] += 500.0
+    positions[2] -= 500.0
+    neighbors = find_neighbors(positions, H, backend="numba")
+    assert neighbors.known_batch_offsets is not None  # the compiled search
+    assert set(as_pairs(neighbors)) == brute_force_pairs(positions, H) and neighbors.pair_count > 0
+    for element in range(3):  # each element's list is the one it gets searched alone, in the same order
+        alone = find_neighbors(positions[element:element + 1], H, backend="numba")
+        lo, hi = neighbors.batch_offsets[element:element + 2].tolist()
+        assert torch.equal(neighbors.first[lo:hi] - 120 * element, alone.first)
+        assert torch.equal(neighbors.second[lo:hi] - 120 * element, alone.second)
+    spread = positions.clone()
+    spread[0, 0] += 1000.0  # element 0 alone now spans 1 km
+    fallback = find_neighbors(spread, H, backend="numba")
+    assert fallback.known_batch_offsets is None  # the PyTorch path
+    assert set(as_pairs(fallback)) == brute_force_pairs(spread, H)
