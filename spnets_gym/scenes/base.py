@@ -460,8 +460,10 @@ class Scene(nn.Module, abc.ABC):
                              "(a state of another scene?)")
         self.variation(batch, {key: value for key, value in state.variation.items()})
 
+    @memoized_on_state
     def lost(self, state: SceneState) -> Tensor:
-        """``(B, N)`` bool: particles outside the world bounds (no longer simulated; none without bounds)."""
+        """``(B, N)`` bool: particles outside the world bounds (no longer simulated; none without bounds). Computed
+        once a state (the step, the loss, the metrics and the termination ask); callers must not change it in place."""
         if self.config.bounds is None:
             return torch.zeros(state.positions.shape[:2], dtype=torch.bool, device=state.positions.device)
         return ~self._inside(state.positions.detach())

@@ -299,6 +299,13 @@ class CatchingScene(Scene):
         return world_to_local(positions, state.translation[:, index:index + 1],
                               state.rotation[:, index:index + 1])[:, 0]
 
+    @memoized_on_state
+    def _in_cups(self, state: SceneState) -> tuple[Tensor, Tensor]:
+        """``(B, N)`` bool each: inside the source cup's cavity, inside the target cup's (once a step: the loss, the
+        metrics and the termination ask)."""
+        positions = state.positions.detach()
+        return self._in_cup(positions, state, 0), self._in_cup(positions, state, 1)
+
     def _in_cup(self, positions: Tensor, state: SceneState, index: int) -> Tensor:
         """``(B, N)`` bool: inside the cavity of cup ``index`` (r < inner radius, floor ≤ y ≤ rim)."""
         c = self.config
@@ -317,12 +324,11 @@ class CatchingScene(Scene):
         positions = state.positions
         rim = c.target_height
         with torch.no_grad():
-            detached = state.detach()
-            released = ~self._in_cup(positions.detach(), detached, 0)
+            in_source, caught = self._in_cups(state.detach())
+            released = ~in_source
             if c.loss == "paper":
                 counted = released
             else:
-                caught = self._in_cup(positions.detach(), detached, 1)
                 counted = released & ~caught & ~self.lost(state) & (positions.detach()[..., 1] > rim)
             counted = counted.to(positions.dtype)
         x_cup = state.translation[:, 1, 0].unsqueeze(-1)
@@ -341,9 +347,8 @@ class CatchingScene(Scene):
     @memoized_on_state
     def _classify(self, state: SceneState) -> tuple[Tensor, Tensor, Tensor]:
         positions = state.positions.detach()
-        detached = state.detach()
-        caught = self._in_cup(positions, detached, 1)
-        in_source = self._in_cup(positions, detached, 0) & ~caught
+        in_cup, caught = self._in_cups(state)
+        in_source = in_cup & ~caught
         on_ground = ~caught & ~in_source & (positions[..., 1] < self.config.ground_layer)
         return caught, in_source, on_ground
 

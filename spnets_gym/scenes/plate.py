@@ -15,7 +15,7 @@ from spnets_gym.config import require_numbers
 from spnets_gym.physics.pbf import FluidConfig, PhysicsTerms, SPNetConfig
 from spnets_gym.physics.sdf import BowlRingSDF, RevolvedSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, quaternion_to_matrix
-from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
+from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds, memoized_on_state
 from spnets_gym.scenes.parts import GROUND_TRANSLATION, fall_time, ground_object, liquid_lattice
 from spnets_gym.scenes.variation import VariationSpec
 
@@ -300,7 +300,7 @@ class PlateScene(Scene):
             return distance.mean(-1)
         with torch.no_grad():
             detached = state.detach()
-            in_bowl = self.bowl_membership(detached.positions)
+            in_bowl = self._in_bowls(detached)
             landed = in_bowl.any(-1) | self.on_ground(detached.positions, in_bowl) | self.lost(detached)
             flying = ~landed & ~self.on_plate(detached)
             counted = (~landed).to(distance.dtype)
@@ -325,6 +325,12 @@ class PlateScene(Scene):
         below = positions[:, :, None, 1] < cfg.bowl_rim_height
         return inside & below
 
+    @memoized_on_state
+    def _in_bowls(self, state: SceneState) -> Tensor:
+        """:meth:`bowl_membership` of the state's positions, once a step (the loss, the metrics and the termination
+        ask for it)."""
+        return self.bowl_membership(state.positions)
+
     def on_plate(self, state: SceneState) -> Tensor:
         """``(B, N)`` bool: particle on the plate (in the plate frame: within its radius, just above its top)."""
         cfg = self.config
@@ -345,7 +351,7 @@ class PlateScene(Scene):
         positions = state.positions.detach()
         count = positions.shape[1]
         dtype = positions.dtype
-        in_bowl = self.bowl_membership(positions)  # (B, N, 8)
+        in_bowl = self._in_bowls(state)  # (B, N, 8)
         per_bowl = in_bowl.to(dtype).sum(1) / count  # (B, 8)
         target = state.variation["target_bowl"]
         in_target = per_bowl.gather(1, target[:, None])[:, 0]
@@ -363,7 +369,7 @@ class PlateScene(Scene):
     def terminated(self, state: SceneState) -> Tensor:
         with torch.no_grad():
             positions = state.positions
-            in_bowl = self.bowl_membership(positions)
+            in_bowl = self._in_bowls(state)
             landed = (in_bowl.any(-1) | self.on_ground(positions, in_bowl) | self.lost(state)).all(-1)
             slow = state.velocities.norm(dim=-1) < self.config.settle_speed
             below = positions[..., 1] < float(self.pivot[1]) - self.config.plate_radius
