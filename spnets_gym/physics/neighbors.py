@@ -86,7 +86,11 @@ class NeighborList:
         if bool(members.all()):
             return self
         keep = members[self.first] & members[self.second]
-        return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius)
+        offsets = self.known_batch_offsets
+        if offsets is not None:  # the kept pairs stay grouped by element: count them up to each element's start
+            offsets = torch.cat([offsets.new_zeros(1), torch.cumsum(keep, 0)])[offsets]
+        return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius,
+                            known_batch_offsets=offsets)
 
     def directed(self) -> tuple[Tensor, Tensor]:
         """Both directions of every pair: ``(rows, cols)`` each of shape ``(2P,)``."""

@@ -149,3 +149,20 @@ def test_far_apart_elements_keep_the_compiled_search(dim: int) -> None:
     fallback = find_neighbors(spread, H, backend="numba")
     assert fallback.known_batch_offsets is None  # the PyTorch path
     assert set(as_pairs(fallback)) == brute_force_pairs(spread, H)
+
+
+def test_among_keeps_the_element_offsets() -> None:
+    """among() hands the kept pairs' element offsets on (no search over the pairs later); they equal the ones
+    computed from the kept pairs, with elements that lose every pair and an element with none to begin with."""
+    gen = torch.Generator().manual_seed(10)
+    positions = torch.rand(4, 60, 3, generator=gen, dtype=torch.float64) * 0.3
+    positions[2] = 0.0
+    positions[2, :, 0] = 0.2 * torch.arange(60.0, dtype=torch.float64)  # no pairs in element 2
+    neighbors = find_neighbors(positions, H, backend="numba")
+    members = torch.rand(240, generator=gen) > 0.3
+    members[:60] = False  # element 0 loses every pair
+    kept = neighbors.among(members)
+    assert kept.known_batch_offsets is not None and kept.pair_count < neighbors.pair_count
+    recomputed = NeighborList(kept.first, kept.second, 4, 60, H).batch_offsets
+    assert torch.equal(kept.batch_offsets, recomputed)
+    assert int(recomputed[1]) == 0 and int(recomputed[3] - recomputed[2]) == 0 and int(recomputed[4]) > 0
