@@ -324,8 +324,8 @@ class CatchingScene(Scene):
         positions = state.positions
         rim = c.target_height
         with torch.no_grad():
-            in_source, caught = self._in_cups(state.detach())
-            released = ~in_source
+            in_source_cup, caught = self._in_cups(state.detach())
+            released = ~in_source_cup
             if c.loss == "paper":
                 counted = released
             else:
