@@ -38,8 +38,8 @@ import torch
 from torch import Tensor
 
 from spnets_gym.physics.fused_sdf import FusedSceneSDF
-from spnets_gym.physics.sdf import SDF
-from spnets_gym.physics.transforms import rotation_matrix, world_to_local
+from spnets_gym.physics.sdf import SDF, CulledSDF, UnionSDF
+from spnets_gym.physics.transforms import quaternion_to_matrix, rotation_matrix, world_to_local
 
 __all__ = ["ConvSDF", "SDFCollision", "scene_sdf", "kernel_offsets", "normalize_guarded", "check_friction"]
 
@@ -118,6 +118,38 @@ def check_friction(friction: Sequence[Sequence[float]] | None, count: int) -> tu
             values.append(float(value))
         pairs.append((values[0], values[1]))
     return tuple(pairs)
+
+
+def kernel_parts(sdfs: Sequence[SDF]) -> tuple[list[SDF], list[int], Tensor, Tensor]:
+    """The primitives the compiled scene SDF evaluates for objects ``sdfs`` (3-D): every :class:`UnionSDF`'s parts
+    (nested unions too) as objects of their own, and a :class:`CulledSDF` as its exact inner SDF (the cull only
+    lowers values beyond its distance, which exceeds the kernel radius and the margin, so the physics is the same).
+
+    Returns:
+        ``(parts, owner, translation, matrix)``: the P primitive SDFs, the object each belongs to, and each one's
+        pose in its object's frame, ``(P, 3)`` [m] and ``(P, 3, 3)`` (float64).
+    """
+    parts: list[SDF] = []
+    owner: list[int] = []
+    translations: list[Tensor] = []
+    matrices: list[Tensor] = []
+
+    def add(sdf: SDF, m: int, translation: Tensor, matrix: Tensor) -> None:
+        if isinstance(sdf, CulledSDF):
+            add(sdf.inner, m, translation, matrix)
+        elif isinstance(sdf, UnionSDF):  # x_object = R (R_k x_part + t_k) + t
+            for k, part in enumerate(sdf.parts):
+                part_matrix = quaternion_to_matrix(sdf.rotations[k].double())
+                add(part, m, translation + matrix @ sdf.translations[k].double(), matrix @ part_matrix)
+        else:
+            parts.append(sdf)
+            owner.append(m)
+            translations.append(translation)
+            matrices.append(matrix)
+
+    for m, sdf in enumerate(sdfs):
+        add(sdf, m, torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64))
+    return parts, owner, torch.stack(translations), torch.stack(matrices)
 
 
 def _check_sdfs(sdfs: Sequence[SDF], dim: int) -> torch.nn.ModuleList:
@@ -259,7 +291,8 @@ class SDFCollision(torch.nn.Module):
             coefficients, finite and ≥ 0, in the order of ``sdfs``.
         fused: evaluate the scene SDF with :class:`~spnets_gym.physics.fused_sdf.FusedSceneSDF` where it
             can (3-D, supported objects, CPU float tensors): same values and gradients to round-off, a
-            dozen operations per query instead of ~200. ``False`` = always the PyTorch reference.
+            dozen operations per query instead of ~200. Unions of supported parts are evaluated part by part
+            (:func:`kernel_parts`). ``False`` = always the PyTorch reference.
     """
 
     def __init__(self, sdfs: Sequence[SDF], *, dim: int = 3, normal_step: float = 1e-3,
@@ -267,7 +300,17 @@ class SDFCollision(torch.nn.Module):
                  fused: bool = True) -> None:
         super().__init__()
         self.sdfs = _check_sdfs(sdfs, dim)
-        self.fused = FusedSceneSDF(self.sdfs) if fused and dim == 3 and FusedSceneSDF.supports(self.sdfs) else None
+        self.fused = None
+        self._composed = False  # whether the kernel's objects are parts of the layer's (unions)
+        if fused and dim == 3:
+            parts, owner, part_translation, part_matrix = kernel_parts(self.sdfs)
+            if FusedSceneSDF.supports(parts):
+                self.fused = FusedSceneSDF(parts)
+                self._composed = owner != list(range(len(self.sdfs)))
+                if self._composed:  # each part's pose in its object's frame, and its object
+                    self.register_buffer("part_translation", part_translation, persistent=False)
+                    self.register_buffer("part_matrix", part_matrix, persistent=False)
+                    self.register_buffer("part_owner", torch.tensor(owner), persistent=False)
         self.friction = check_friction(friction, len(self.sdfs))
         if self.friction is not None:
             # (M, 2) buffer: follows the module's dtype and device; row m = (μ_s, μ_k) of object m.
@@ -296,6 +339,16 @@ class SDFCollision(torch.nn.Module):
     def _fusable(self, locs: Tensor) -> bool:
         return self.fused is not None and FusedSceneSDF.accepts(locs)
 
+    def _kernel_poses(self, translation: Tensor, matrix: Tensor) -> tuple[Tensor, Tensor]:
+        """The kernel objects' poses from the layer objects' ``(..., M, 3)`` [m] and ``(..., M, 3, 3)``: each union
+        part's composed with its object's (differentiable), ``(..., P, 3)`` and ``(..., P, 3, 3)``."""
+        if not self._composed:
+            return translation, matrix
+        owner = self.part_owner
+        rotation = matrix[..., owner, :, :]
+        offset = (rotation @ self.part_translation.to(matrix.dtype)[..., None])[..., 0]
+        return translation[..., owner, :] + offset, rotation @ self.part_matrix.to(matrix.dtype)
+
     def _fused_contact(self, locs: Tensor, translation: Tensor, rotation: Tensor,
                        within: float | None) -> tuple[Tensor, Tensor, Tensor]:
         """Fused scene SDF ``(B, N, 1)``, unit normals ``(B, N, D)`` and nearest object ``(B, N)``.
@@ -303,8 +356,10 @@ class SDFCollision(torch.nn.Module):
         Particles whose SDF is ``>= within`` have their probes repeat their own value: a zero difference,
         so a zero normal (value and gradient), as the reference's masked normals.
         """
-        return self.fused.surface(locs, translation, rotation_matrix(rotation, self.dim), self.normal_step,
-                                  _NORMAL_EPS, within)
+        distance, normal, nearest = self.fused.surface(
+            locs, *self._kernel_poses(translation, rotation_matrix(rotation, self.dim)), self.normal_step, _NORMAL_EPS,
+            within)
+        return distance, normal, (self.part_owner[nearest] if self._composed else nearest)
 
     def _penetration_from(self, distance: Tensor) -> Tensor:
         return torch.relu(self.margin - distance)
@@ -313,7 +368,8 @@ class SDFCollision(torch.nn.Module):
         """``R = ReLU(margin − SDF(P))``, ``(B, N, 1)`` [m]; arguments as in :meth:`forward`."""
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
         if self._fusable(locs):
-            return self._penetration_from(self.fused(locs, translation, rotation_matrix(rotation, self.dim))[0])
+            values = self.fused(locs, *self._kernel_poses(translation, rotation_matrix(rotation, self.dim)))[0]
+            return self._penetration_from(values)
         return self._penetration_from(scene_sdf(locs, translation, rotation, self.sdfs))[..., None]
 
     def normals(self, locs: Tensor, translation: Tensor, rotation: Tensor) -> Tensor:
@@ -370,8 +426,8 @@ class SDFCollision(torch.nn.Module):
         :meth:`FusedSceneSDF.may_touch`), for :meth:`forward`'s ``near``; ``None`` off the fused path."""
         if not self._fusable(start):
             return None
-        return self.fused.may_touch(start, end, translation0, rotation_matrix(rotation0, self.dim), translation1,
-                                    rotation_matrix(rotation1, self.dim), threshold)
+        return self.fused.may_touch(start, end, *self._kernel_poses(translation0, rotation_matrix(rotation0, self.dim)),
+                                    *self._kernel_poses(translation1, rotation_matrix(rotation1, self.dim)), threshold)
 
     def may_touch_after(self, distance: Tensor, displacement: Tensor, threshold: float) -> Tensor | None:
         """``(P,)`` bool: the particles at scene-SDF value ``distance (P,)`` [m] that may come within ``threshold``
@@ -390,8 +446,8 @@ class SDFCollision(torch.nn.Module):
         ``near`` as in :meth:`forward`; ``skip_beyond`` [m] as in :meth:`FusedSceneSDF.sweep`."""
         if not self._fusable(locs):
             return None
-        return self.fused.sweep(locs, step, translations, matrices, self.normal_step, _NORMAL_EPS, self.margin, near,
-                                skip_beyond=skip_beyond)
+        return self.fused.sweep(locs, step, *self._kernel_poses(translations, matrices), self.normal_step, _NORMAL_EPS,
+                                self.margin, near, skip_beyond=skip_beyond)
 
     def forward(self, locs: Tensor, translation: Tensor, rotation: Tensor, *, start: Tensor | None = None,
                 previous_translation: Tensor | None = None, previous_rotation: Tensor | None = None,
@@ -421,8 +477,8 @@ class SDFCollision(torch.nn.Module):
         if start is None or self.friction is None:
             if self._fusable(locs):
                 _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))
-                return self.fused.collide(locs, translation, rotation_matrix(rotation, self.dim), self.normal_step,
-                                          _NORMAL_EPS, self.margin, near)
+                poses = self._kernel_poses(translation, rotation_matrix(rotation, self.dim))
+                return self.fused.collide(locs, *poses, self.normal_step, _NORMAL_EPS, self.margin, near)
             distance, normal = self.distance_and_normal(locs, translation, rotation, within=self.margin)
             return locs + self._penetration_from(distance) * normal
         _check_inputs(locs, translation, rotation, self.dim, len(self.sdfs))

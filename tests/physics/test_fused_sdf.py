@@ -12,7 +12,7 @@ from spnets_gym.physics import set_threads
 from spnets_gym.physics.convsdf import SDFCollision, scene_sdf
 from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.pbf import SPNet, SPNetConfig
-from spnets_gym.physics.sdf import BowlRingSDF, BoxSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.sdf import BowlRingSDF, BoxShellSDF, BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import interpolate_rotation, normalize_quaternion, rotation_matrix
 from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -205,7 +205,8 @@ def test_scene_rollout_and_its_gradient_equal_the_reference(name: str, compare_p
 
 def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
     union = UnionSDF([BoxSDF([0.1, 0.1, 0.1])])
-    assert SDFCollision([union]).fused is None
+    assert SDFCollision([union]).fused is not None  # a union of supported parts goes part by part (next test)
+    assert SDFCollision([UnionSDF([BoxShellSDF([0.1, 0.1, 0.1], 0.01)])]).fused is None
     assert SDFCollision([BoxSDF([0.1, 0.1])], dim=2).fused is None
     assert not FusedSceneSDF.supports([union])
     with pytest.raises(TypeError, match="UnionSDF"):
@@ -216,6 +217,57 @@ def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
     assert off.collision.fused is None
     scene = make_scene("pouring", {"physics": {"fused_collisions": False}})
     assert scene.spnet.collision.fused is None
+
+
+def test_unions_go_to_the_kernel_part_by_part() -> None:
+    """A union of supported parts (nested, translated, rotated; a culled revolved part evaluated exactly) is
+    evaluated by the kernel as objects of its own, their poses composed with the union's: the reference's values,
+    normals, nearest objects, pushes and gradients (float64)."""
+    gen = torch.Generator().manual_seed(11)
+    cup = RevolvedSDF(cup_profile(inner_radius=0.04, height=0.08, wall=0.004, bottom=0.006))
+    inner = UnionSDF([BoxSDF([0.02, 0.01, 0.05])], translations=[[0.0, 0.03, 0.0]],
+                     rotations=[[math.cos(0.2), 0.0, math.sin(0.2), 0.0]])
+    union = UnionSDF([CulledSDF(cup, (0.0, 0.04, 0.0), 0.1, 10.0), BoxSDF([0.1, 0.01, 0.02]), inner],
+                     translations=[[0.0, 0.0, 0.0], [0.12, 0.05, 0.0], [-0.1, 0.0, 0.02]],
+                     rotations=[[1.0, 0.0, 0.0, 0.0], [math.cos(0.3), 0.0, 0.0, math.sin(0.3)], [1.0, 0.0, 0.0, 0.0]])
+    sdfs = [union, BoxSDF([0.5, 0.4, 0.5], inside_out=True)]
+    compiled, reference = SDFCollision(sdfs, margin=0.01), SDFCollision(sdfs, margin=0.01, fused=False)
+    assert compiled.fused is not None and len(compiled.fused.sdfs) == 4 and reference.fused is None
+    x = 0.12 * torch.randn(2, 300, 3, generator=gen, dtype=DTYPE)
+    translation = 0.03 * torch.randn(2, 2, 3, generator=gen, dtype=DTYPE)
+    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE) + 0.3 * torch.randn(2, 2, 4, generator=gen, dtype=DTYPE))
+    distance, normal = compiled.distance_and_normal(x, translation, rotation, within=0.05)
+    expected_distance, expected_normal = reference.distance_and_normal(x, translation, rotation, within=0.05)
+    torch.testing.assert_close(distance, expected_distance, rtol=0, atol=1e-12)
+    torch.testing.assert_close(normal, expected_normal, rtol=0, atol=1e-9)
+    nearest = compiled._fused_contact(x, translation, rotation, 0.05)[2]
+    assert torch.equal(nearest, scene_sdf(x, translation, rotation, sdfs, with_index=True)[1])
+    assert bool((nearest == 0).any()) and bool((nearest == 1).any())
+    torch.testing.assert_close(compiled(x, translation, rotation), reference(x, translation, rotation),
+                               rtol=0, atol=1e-12)
+    pushed_ones = (reference.penetration(x, translation, rotation)[0, :, 0] > 0).nonzero()[:, 0]
+    assert pushed_ones.numel() >= 5
+    points = torch.cat([x[:1, pushed_ones[:20]], x[:1, :20]], dim=1).clone().requires_grad_()
+    t = translation[:1].clone().requires_grad_()
+    q = rotation[:1].clone().requires_grad_()
+    pushed = compiled(points, t, q)
+    assert ((pushed - points).abs() > 1e-6).any()
+    gradients = torch.autograd.grad(pushed.square().sum(), (points, t, q))
+    expected = torch.autograd.grad(reference(points, t, q).square().sum(), (points, t, q))
+    for got, want in zip(gradients, expected):
+        torch.testing.assert_close(got, want, rtol=1e-8, atol=1e-9)
+    # the sweep (one kernel call; the union moving over 3 sub-steps) is the per-sub-step pushes bit for bit
+    move = 0.01 * torch.randn(2, 300, 3, generator=gen, dtype=DTYPE)
+    fractions = torch.tensor([1 / 3, 2 / 3, 1.0], dtype=DTYPE).reshape(3, 1, 1, 1)
+    translations = translation + fractions * 0.02
+    matrices = rotation_matrix(interpolate_rotation(rotation, rotation.roll(1, dims=-1), fractions), 3)
+    with torch.no_grad():
+        near = compiled.may_touch(x, x + 3 * move, translation, rotation, translations[-1], matrices[-1], 0.02)
+        swept = compiled.sweep(x, move, translations, matrices, near=near, skip_beyond=0.02)
+        current = x
+        for k in range(3):
+            current = compiled(current + move, translations[k], matrices[k])
+    assert torch.equal(swept, current) and not torch.equal(swept, x + 3 * move)
 
 
 def test_float32_agrees_with_float64() -> None:
