@@ -484,8 +484,8 @@ def surface_backward(values, step, eps, within, margin, collide, grad_distance, 
     """Adjoint of :func:`evaluate_surface`'s surface part (:func:`_surface_rows`): writes ``grad_values (B, N, 7)``
     and, with ``collide``, adds the direct ``∂x'/∂x = I`` share to ``grad_centres``. Mirrors autograd's conventions
     at the kinks: no gradient through ``max(margin − v₀, 0)`` at 0 or below, nor through the clamp of ``|g|²`` at or
-    below ``eps²``. A particle whose probes were not evaluated (``v₀ >= within``) has a normal that is identically 0: its
-    probes get exactly 0 (not ``±a/(eps·2·step)``, which would cancel in the evaluate adjoint only to
+    below ``eps²``. A particle whose probes were not evaluated (``v₀ >= within``) has a normal that is identically
+    0: its probes get exactly 0 (not ``±a/(eps·2·step)``, which would cancel in the evaluate adjoint only to
     round-off of a ~1e9 factor)."""
     batch, count, _ = values.shape
     width = 2.0 * step

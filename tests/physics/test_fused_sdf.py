@@ -235,7 +235,8 @@ def test_unions_go_to_the_kernel_part_by_part() -> None:
     assert compiled.fused is not None and len(compiled.fused.sdfs) == 4 and reference.fused is None
     x = 0.12 * torch.randn(2, 300, 3, generator=gen, dtype=DTYPE)
     translation = 0.03 * torch.randn(2, 2, 3, generator=gen, dtype=DTYPE)
-    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE) + 0.3 * torch.randn(2, 2, 4, generator=gen, dtype=DTYPE))
+    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE)
+                                    + 0.3 * torch.randn(2, 2, 4, generator=gen, dtype=DTYPE))
     distance, normal = compiled.distance_and_normal(x, translation, rotation, within=0.05)
     expected_distance, expected_normal = reference.distance_and_normal(x, translation, rotation, within=0.05)
     torch.testing.assert_close(distance, expected_distance, rtol=0, atol=1e-12)
