@@ -13,6 +13,9 @@ measure-zero):
 * ``BOX``: ``params = (hx, hy, hz, sign)``, ``sign = −1`` for ``inside_out``.
 * ``REVOLVED``: ``params = (first_edge, edge_count)`` into ``starts (E, 2)``, ``edges (E, 3)`` (edge vector,
   inverse squared length), ``surface (E,)``.
+* ``BOX_SHELL``: ``params`` (:data:`PARAMS` wide) ``= (open, outer centre, outer half, cavity centre, cavity half,
+  5 × slab centre, 5 × slab half)``, the buffers of :class:`~spnets_gym.physics.sdf.BoxShellSDF` (the slabs are read
+  only where ``open`` is 1).
 * ``BOWL_RING``: ``params = (first_edge, edge_count, bowl_count, first_bowl)``; the bowls' centres ``(x, z)`` are
   rows ``first_bowl …`` of ``ring (K, 2)``.
 
@@ -39,6 +42,9 @@ import numpy as np
 BOX = 0
 REVOLVED = 1
 BOWL_RING = 2
+BOX_SHELL = 3
+#: Columns of ``params``: the widest kind's (a box shell: its open flag, 2 boxes and 5 slabs of 6 numbers each).
+PARAMS = 43
 #: The fewest particles of one element that :func:`evaluate` gives a thread of their own.
 CHUNK_PARTICLES = 2048
 TWO_PI = 2.0 * math.pi
@@ -158,11 +164,45 @@ def _box(px, py, pz, hx, hy, hz, sign):
 
 
 @numba.njit(cache=True, inline="always")
+def _box_at(px, py, pz, params, m, first):
+    """:func:`_box` (solid) of the box whose centre and half extents are ``params[m, first:first + 6]``."""
+    return _box(px - params[m, first], py - params[m, first + 1], pz - params[m, first + 2], params[m, first + 3],
+                params[m, first + 4], params[m, first + 5], 1.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _shell(px, py, pz, params, m):
+    """``(value, gx, gy, gz)`` of :class:`~spnets_gym.physics.sdf.BoxShellSDF`: ``max(outer, −cavity)``, and with an
+    open top, the slabs' union where it is positive (outside the solid). A tie takes the first branch."""
+    outer, ox, oy, oz = _box_at(px, py, pz, params, m, 1)
+    cavity, cx, cy, cz = _box_at(px, py, pz, params, m, 7)
+    if outer >= -cavity:
+        value, gx, gy, gz = outer, ox, oy, oz
+    else:
+        value, gx, gy, gz = -cavity, -cx, -cy, -cz
+    if params[m, 0] == 0.0:
+        return value, gx, gy, gz
+    slabs = np.inf
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for k in range(5):
+        v, hx, hy, hz = _box_at(px, py, pz, params, m, 13 + 6 * k)
+        if v < slabs:
+            slabs, sx, sy, sz = v, hx, hy, hz
+    if slabs > 0.0:
+        return slabs, sx, sy, sz
+    return value, gx, gy, gz
+
+
+@numba.njit(cache=True, inline="always")
 def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
     visit costs reference counting) at an object-frame point."""
     if kind == BOX:
         return _box(px, py, pz, params[m, 0], params[m, 1], params[m, 2], params[m, 3])
+    if kind == BOX_SHELL:
+        return _shell(px, py, pz, params, m)
     first = int(params[m, 0])
     count = int(params[m, 1])
     if kind == REVOLVED:
@@ -268,6 +308,9 @@ def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matri
                bound, reach, values, index, grad_local, gradients, active, lo, hi)
     elif kind == REVOLVED:
         _sweep(REVOLVED, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
+               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+    elif kind == BOX_SHELL:
+        _sweep(BOX_SHELL, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
                ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
     else:
         _sweep(BOWL_RING, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,

@@ -15,8 +15,9 @@ Built on it: :meth:`FusedSceneSDF.surface` (distance, unit normal and nearest ob
 object at all (the SDFs are 1-Lipschitz), so that the push skips the others exactly. Calls that need no
 gradient skip autograd and the gradient arrays.
 
-Supported objects: :class:`~spnets_gym.physics.sdf.BoxSDF` (3-D), :class:`~spnets_gym.physics.sdf.RevolvedSDF`
-and :class:`~spnets_gym.physics.sdf.BowlRingSDF`; :meth:`FusedSceneSDF.supports` says whether a scene's
+Supported objects: :class:`~spnets_gym.physics.sdf.BoxSDF` (3-D), :class:`~spnets_gym.physics.sdf.BoxShellSDF`,
+:class:`~spnets_gym.physics.sdf.RevolvedSDF` and :class:`~spnets_gym.physics.sdf.BowlRingSDF` (and, through
+:func:`~spnets_gym.physics.convsdf.kernel_parts`, unions of them); :meth:`FusedSceneSDF.supports` says whether a scene's
 objects all are. CPU tensors only (float32 or float64); the caller keeps the PyTorch path for the rest.
 The gradient is first order (no double backward).
 """
@@ -32,7 +33,7 @@ from torch import Tensor
 
 from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor
 
-from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxSDF, RevolvedSDF
+from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxShellSDF, BoxSDF, RevolvedSDF
 
 __all__ = ["FusedSceneSDF", "fused_kernels_available"]
 
@@ -78,6 +79,14 @@ class _Program:
                 params.append([*half, -1.0 if sdf.inside_out else 1.0])
                 # An inside-out box is solid all around: no bounding sphere.
                 spheres.append([0.0, 0.0, 0.0, math.inf if sdf.inside_out else math.hypot(*half) * (1 + 1e-9), 0.0])
+            elif isinstance(sdf, BoxShellSDF):
+                kinds.append(k.BOX_SHELL)
+                boxes = [sdf.outer_center, sdf.outer_half, sdf.cavity_center, sdf.cavity_half]
+                slabs = [t for centre, half in zip(sdf.slab_center, sdf.slab_half) for t in (centre, half)]
+                params.append([1.0 if sdf.open_top else 0.0,
+                               *(v for t in boxes + slabs for v in t.to(dtype).double().tolist())])
+                centre = sdf.outer_center.to(dtype).double().tolist()
+                spheres.append([*centre, float(sdf.outer_half.double().norm()) * (1 + 1e-9) + 1e-12, 0.0])
             elif isinstance(sdf, RevolvedSDF):
                 kinds.append(k.REVOLVED)
                 params.append([*add_profile(sdf), 0.0, 0.0])
@@ -91,7 +100,9 @@ class _Program:
             else:  # pragma: no cover - guarded by FusedSceneSDF.supports
                 raise TypeError(f"no fused kernel for {type(sdf).__name__}")
         self.kinds = np.asarray(kinds, dtype=np.int64)
-        self.params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+        self.params = np.zeros((len(params), k.PARAMS))
+        for m, row in enumerate(params):
+            self.params[m, :len(row)] = row
         self.spheres = np.asarray(spheres, dtype=np.float64).reshape(-1, 5)
         self.starts = np.concatenate(starts) if starts else np.zeros((1, 2))
         self.edges = np.concatenate(edges) if edges else np.ones((1, 3))
@@ -291,7 +302,7 @@ class FusedSceneSDF:
     def __init__(self, sdfs: Sequence[SDF]) -> None:
         if not self.supports(sdfs):
             kinds = sorted({type(s).__name__ for s in sdfs})
-            raise TypeError(f"FusedSceneSDF supports BoxSDF (3-D), RevolvedSDF and BowlRingSDF; got {kinds}")
+            raise TypeError(f"FusedSceneSDF supports BoxSDF (3-D), BoxShellSDF, RevolvedSDF and BowlRingSDF; got {kinds}")
         self.sdfs = list(sdfs)
         self._programs: dict[torch.dtype, _Program] = {}
         self._axis_probes: dict[tuple[torch.dtype, float], Tensor] = {}
@@ -302,7 +313,8 @@ class FusedSceneSDF:
     def supports(sdfs: Sequence[SDF]) -> bool:
         """Whether every object has a fused kernel (and Numba is there to compile it)."""
         return fused_kernels_available() and len(sdfs) > 0 and all(
-            isinstance(s, (RevolvedSDF, BowlRingSDF)) or (isinstance(s, BoxSDF) and s.dim == 3) for s in sdfs)
+            isinstance(s, (RevolvedSDF, BowlRingSDF, BoxShellSDF)) or (isinstance(s, BoxSDF) and s.dim == 3)
+            for s in sdfs)
 
     @staticmethod
     def accepts(points: Tensor) -> bool:

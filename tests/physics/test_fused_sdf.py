@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -12,7 +13,7 @@ from spnets_gym.physics import set_threads
 from spnets_gym.physics.convsdf import SDFCollision, scene_sdf
 from spnets_gym.physics.fused_sdf import FusedSceneSDF
 from spnets_gym.physics.pbf import SPNet, SPNetConfig
-from spnets_gym.physics.sdf import BowlRingSDF, BoxShellSDF, BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxShellSDF, BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import interpolate_rotation, normalize_quaternion, rotation_matrix
 from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -25,14 +26,24 @@ def objects() -> list:
     return [RevolvedSDF(cup_profile(inner_radius=0.04, height=0.08, wall=0.004, bottom=0.006)),
             BowlRingSDF(BOWL, ring_radius=0.2, count=8),
             BoxSDF([0.3, 0.05, 0.3]),
-            BoxSDF([0.5, 0.4, 0.5], inside_out=True)]
+            BoxSDF([0.5, 0.4, 0.5], inside_out=True),
+            BoxShellSDF([0.06, 0.04, 0.05], 0.012, open_top=True, center=(-0.12, 0.03, 0.1)),
+            BoxShellSDF([0.03, 0.02, 0.04], 0.008, center=(0.1, -0.02, -0.12))]
 
 
 def poses(batch: int, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    translation = 0.05 * torch.randn(batch, count, 3, generator=generator, dtype=DTYPE)
-    translation[:, 2, 1] -= 0.1  # the slab under the others
-    rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE)
-                                    + 0.3 * torch.randn(batch, count, 4, generator=generator, dtype=DTYPE))
+    """Random poses near the origin; objects past the first four (the box shells) draw theirs after the others',
+    so that the first four keep the poses they had before the shells were added."""
+    def draw(objects: int) -> tuple[torch.Tensor, torch.Tensor]:
+        translation = 0.05 * torch.randn(batch, objects, 3, generator=generator, dtype=DTYPE)
+        rotation = normalize_quaternion(torch.tensor([1.0, 0, 0, 0], dtype=DTYPE)
+                                        + 0.3 * torch.randn(batch, objects, 4, generator=generator, dtype=DTYPE))
+        return translation, rotation
+
+    first, rest = draw(min(count, 4)), draw(max(count - 4, 0))
+    translation, rotation = torch.cat([first[0], rest[0]], dim=1), torch.cat([first[1], rest[1]], dim=1)
+    if count > 2:
+        translation[:, 2, 1] -= 0.1  # the slab under the others
     return translation, rotation
 
 
@@ -118,7 +129,7 @@ def test_probes_across_a_gap_equal_every_probe_on_its_own() -> None:
     assert flips.sum() > 20  # the nearest object does change between particles and their probes
 
 
-@pytest.mark.parametrize("friction", [None, [(0.5, 0.3)] * 4])
+@pytest.mark.parametrize("friction", [None, [(0.5, 0.3)] * len(objects())])
 def test_collision_layer_fused_equals_reference(friction) -> None:
     gen = torch.Generator().manual_seed(3)
     sdfs = objects()
@@ -203,10 +214,42 @@ def test_scene_rollout_and_its_gradient_equal_the_reference(name: str, compare_p
     compare_paths(scene, switch)
 
 
+def test_the_ladle_scene_goes_to_the_kernel_and_equals_the_reference() -> None:
+    """The ladle scene (a box-shell tank and a union ladle) on the compiled scene SDF: three steps from mid-task and
+    the gradient of their end state w.r.t. the start velocities equal the PyTorch reference's (float64)."""
+    scene = make_scene("ladle", load_scene_config("ladle"), dtype=DTYPE)
+    kernel = scene.spnet.collision.fused
+    assert kernel is not None and len(kernel.sdfs) == 4  # the tank, and the ladle's bowl and two handle boxes
+    state = scene.initial_state(1)
+    with torch.no_grad():
+        for _ in range(20):
+            state = scene.step(state, scene.scripted_control(state))
+    results = []
+    for compiled in (True, False):
+        scene.spnet.collision.fused = kernel if compiled else None
+        try:
+            start = state.velocities.clone().requires_grad_()
+            x = dataclasses.replace(state, velocities=start)
+            control = scene.scripted_control(state)
+            for _ in range(3):
+                x = scene.step(x, control)
+            (grad,) = torch.autograd.grad(x.positions.square().sum() + x.velocities.square().sum(), start)
+            results.append((x.positions.detach(), grad))
+        finally:
+            scene.spnet.collision.fused = kernel
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-8, atol=1e-10)
+    assert results[1][1].abs().sum() > 0
+
+
 def test_unsupported_objects_and_2d_keep_the_reference_path() -> None:
     union = UnionSDF([BoxSDF([0.1, 0.1, 0.1])])
     assert SDFCollision([union]).fused is not None  # a union of supported parts goes part by part (next test)
-    assert SDFCollision([UnionSDF([BoxShellSDF([0.1, 0.1, 0.1], 0.01)])]).fused is None
+    class Sphere(SDF):  # a kind the kernel does not have
+        def forward(self, points: torch.Tensor) -> torch.Tensor:
+            return points.norm(dim=-1) - 0.1
+
+    assert SDFCollision([UnionSDF([BoxSDF([0.1, 0.1, 0.1]), Sphere(3)])]).fused is None
     assert SDFCollision([BoxSDF([0.1, 0.1])], dim=2).fused is None
     assert not FusedSceneSDF.supports([union])
     with pytest.raises(TypeError, match="UnionSDF"):
