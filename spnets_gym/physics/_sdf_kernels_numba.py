@@ -170,10 +170,11 @@ def _box_at(px, py, pz, params, m, first):
                 params[m, first + 4], params[m, first + 5], 1.0)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _shell(px, py, pz, params, m):
     """``(value, gx, gy, gz)`` of :class:`~spnets_gym.physics.sdf.BoxShellSDF`: ``max(outer, −cavity)``, and with an
-    open top, the slabs' union where it is positive (outside the solid). A tie takes the first branch."""
+    open top, the slabs' union where it is positive (outside the solid). A tie takes the first branch. Not inlined:
+    its seven boxes inlined into every kernel's loops doubled the kernels' cold compile."""
     outer, ox, oy, oz = _box_at(px, py, pz, params, m, 1)
     cavity, cx, cy, cz = _box_at(px, py, pz, params, m, 7)
     if outer >= -cavity:
