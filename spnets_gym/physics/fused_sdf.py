@@ -207,6 +207,21 @@ def _zeros_if_none(grad: Tensor | None, like_shape: tuple[int, ...], dtype: torc
     return host_tensor(like_shape, dtype, zero=True) if grad is None else grad.contiguous()
 
 
+def _surface_adjoint(saved: Sequence[Tensor], within: float, objects: int, step: float, eps: float, margin: float,
+                     collide: bool, grad_distance: Tensor, grad_normal: Tensor,
+                     grad_positions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Adjoint of :func:`_surface`: gradients w.r.t. centres, translations and rotation matrices from those of the
+    distance and normal, or with ``collide`` of the pushed-out positions (the others are then unread).
+    ``saved`` as for :func:`_adjoint`."""
+    values = saved[3]
+    batch, count, samples = values.shape
+    grad_values = host_tensor((batch, count, samples), values.dtype)
+    grad_centres = host_tensor((batch, count, 3), values.dtype, zero=True)
+    _kernels().surface_backward(values.numpy(), step, eps, within, margin, collide, grad_distance.numpy(),
+                                grad_normal.numpy(), grad_positions.numpy(), grad_values.numpy(), grad_centres.numpy())
+    return _adjoint(grad_values, saved, within, objects, grad_centres)
+
+
 class _Surface(torch.autograd.Function):
     """Distance and unit normal from the particle and its 6 axis probes; or, with ``collide``, the push-out."""
 
@@ -229,9 +244,8 @@ class _Surface(torch.autograd.Function):
     def backward(ctx, *grads: Tensor | None):
         within, objects, step, eps, margin, collide = ctx.constants
         saved = ctx.saved_tensors
-        centres, values = saved[0], saved[3]
-        batch, count, samples = values.shape
-        dtype = values.dtype
+        batch, count, _ = saved[3].shape
+        dtype = saved[3].dtype
         if collide:
             grad_distance = grad_normal = host_tensor((1, 1, 3), dtype)  # unused
             grad_positions = _zeros_if_none(grads[0], (batch, count, 3), dtype)
@@ -239,12 +253,8 @@ class _Surface(torch.autograd.Function):
             grad_distance = _zeros_if_none(grads[0], (batch, count, 1), dtype)
             grad_normal = _zeros_if_none(grads[1], (batch, count, 3), dtype)
             grad_positions = grad_normal  # unused
-        grad_values = host_tensor((batch, count, samples), dtype)
-        grad_centres = host_tensor((batch, count, 3), dtype, zero=True)
-        _kernels().surface_backward(values.numpy(), step, eps, within, margin, collide, grad_distance.numpy(),
-                                    grad_normal.numpy(), grad_positions.numpy(), grad_values.numpy(),
-                                    grad_centres.numpy())
-        return (*_adjoint(grad_values, saved, within, objects, grad_centres), *([None] * 8))
+        return (*_surface_adjoint(saved, within, objects, step, eps, margin, collide, grad_distance, grad_normal,
+                                  grad_positions), *([None] * 8))
 
 
 class _Sweep(torch.autograd.Function):
@@ -261,8 +271,8 @@ class _Sweep(torch.autograd.Function):
             evaluation, _, _, current = _surface(current + step, translations[k], matrices[k], offsets, margin, program,
                                                  normal_step, eps, margin, True, True, near)
             arrays, values, index, grad_world, grad_local = evaluation
-            saved += [arrays[0], arrays[2], values, index, grad_world, grad_local]
-        ctx.save_for_backward(offsets, *saved)
+            saved += [arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local]  # as _Surface saves
+        ctx.save_for_backward(*saved)
         ctx.constants = (normal_step, eps, margin, translations.shape[2])
         return current
 
@@ -270,21 +280,13 @@ class _Sweep(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         normal_step, eps, margin, objects = ctx.constants
-        offsets, *saved = ctx.saved_tensors
-        substeps = len(saved) // 6
+        saved = ctx.saved_tensors
         grad = _zeros_if_none(grad_out, tuple(saved[0].shape), saved[0].dtype)
-        batch, count, samples = saved[2].shape
         unused = host_tensor((1, 1, 3), grad.dtype)
         grad_step, grad_translations, grad_matrices = None, [], []
-        for k in reversed(range(substeps)):  # the adjoint of sub-step k: collide's, then the evaluation's
-            centres, translation, values, index, grad_world, grad_local = saved[6 * k:6 * k + 6]
-            grad_values = host_tensor((batch, count, samples), grad.dtype)
-            grad_centres = host_tensor((batch, count, 3), grad.dtype, zero=True)
-            _kernels().surface_backward(values.numpy(), normal_step, eps, margin, margin, True, unused.numpy(),
-                                        unused.numpy(), grad.numpy(), grad_values.numpy(), grad_centres.numpy())
-            grad, grad_translation, grad_matrix = _adjoint(
-                grad_values, (centres, offsets, translation, values, index, grad_world, grad_local), margin, objects,
-                grad_centres)
+        for k in reversed(range(len(saved) // 7)):  # the adjoint of sub-step k, as collide's
+            grad, grad_translation, grad_matrix = _surface_adjoint(saved[7 * k:7 * k + 7], margin, objects, normal_step,
+                                                                   eps, margin, True, unused, unused, grad)
             grad_translations.append(grad_translation)
             grad_matrices.append(grad_matrix)
             grad_step = grad if grad_step is None else grad_step + grad  # autograd's order: the last sub-step first
