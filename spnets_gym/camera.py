@@ -421,13 +421,18 @@ class PinholeCamera:
         ``uv`` is clamped to a margin around the image first (so huge or clamped projections cannot
         overflow the integer cast, and stay outside the image).
         """
-        margin = half + 2.0
+        margin = self._clamp_margin(half)
         u = torch.nan_to_num(uv[..., 0], nan=-margin).clamp(-margin, self.width - 1 + margin)
         v = torch.nan_to_num(uv[..., 1], nan=-margin).clamp(-margin, self.height - 1 + margin)
         cu = torch.floor(u + 0.5).long()
         cv = torch.floor(v + 0.5).long()
         offsets = torch.arange(-half, half + 1, device=uv.device)
         return cu, cv, cu[..., None] + offsets, cv[..., None] + offsets
+
+    @staticmethod
+    def _clamp_margin(half: int) -> float:
+        """[px] how far past the image :meth:`_window` (and the compiled splat) clamp a projection."""
+        return half + 2.0
 
     def _canvas(self, batch: int, half: int, device: torch.device) -> tuple[Tensor, int]:
         """Flat offsets ``(B, 1)`` of each batch's padded canvas and the padding ``P`` [px].
@@ -497,7 +502,7 @@ class PinholeCamera:
     def _label_compiled(self, uv: Tensor, valid: Tensor, radius: float, half: int) -> Tensor:
         """:meth:`label_image`'s splat in one compiled call (CPU; the same pixels as the PyTorch path, bit for bit)."""
         scalar = np.float32 if uv.dtype == torch.float32 else np.float64
-        margin = half + 2.0  # as _window's clamp
+        margin = self._clamp_margin(half)
         image = torch.zeros(uv.shape[0], self.height, self.width, dtype=torch.bool)
         _label_kernels().label_disc(
             uv.contiguous().numpy(), valid.contiguous().numpy(), np.arange(-half, half + 1).astype(scalar),
