@@ -140,10 +140,8 @@ def time_taichi_pbf(
     particle_count: int,
     *,
     iterations: int = 3,
-    h: float = 0.1,
     steps: int = 20,
     warmup: int = 5,
-    threads: int = 2,
     **options: Any,
 ) -> dict[str, Any]:
     """Median wall time of one Taichi PBF forward step (ms) for ~``particle_count`` particles.
@@ -153,7 +151,7 @@ def time_taichi_pbf(
     clock read. ``options`` go to :func:`make_taichi_block`. ``max_density_ratio`` is max ρ/ρ0 at the final
     positions (grid rebuilt there, outside the timed region); NaN if the state is not finite.
     """
-    solver, rho0, ti = make_taichi_block(particle_count, iterations=iterations, h=h, threads=threads, **options)
+    solver, rho0, ti = make_taichi_block(particle_count, iterations=iterations, **options)
     try:
         for _ in range(warmup):
             solver.step()
