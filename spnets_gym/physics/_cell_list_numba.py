@@ -108,12 +108,17 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
 
 
 @numba.njit(cache=True, parallel=True)
-def _compact_table(table, counts, offsets, order, first, second):
+def _compact_table(table, counts, offsets, order, first, second, reach):
+    """The table's rows into the flat pair arrays (slot ``a``'s pairs at ``offsets[a]``, as original indices), and
+    each slot's reach: how far ahead in the sorted order its farthest neighbour is (0 without any). A row lists its
+    neighbours in ascending slot order (the half shell's rows in key order, each row's cells in order), so that is
+    its last entry."""
     for a in numba.prange(table.shape[0]):
         out = offsets[a]
         for k in range(counts[a]):
             first[out + k] = order[a]
             second[out + k] = order[table[a, k]]
+        reach[a] = table[a, counts[a] - 1] - a if counts[a] > 0 else 0
 
 
 # Serial twins for small systems (a parallel region costs more than the work there). Measured with both twins
@@ -161,8 +166,10 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
         max_cells: most cells (every element's grid together) to allocate.
 
     Returns:
-        ``(first, second, batch_offsets)``: flat particle indices of every unordered pair, grouped by batch element
-        (element ``b``'s pairs are ``batch_offsets[b]:batch_offsets[b + 1]``, ``(B + 1,)``).
+        ``(first, second, batch_offsets, slot_offsets, reach)``: flat particle indices of every unordered pair,
+        grouped by batch element (element ``b``'s pairs are ``batch_offsets[b]:batch_offsets[b + 1]``, ``(B + 1,)``);
+        and their layout: the pairs are grouped by the sorted slot of one particle (slot ``s``'s pairs are
+        ``slot_offsets[s]:slot_offsets[s + 1]``, ``(B·N + 1,)``), the other particle's slot at most ``reach`` ahead.
     """
     built = _dense_cells(points, batch_size, float(radius), max_cells)
     if built is None:
@@ -186,8 +193,9 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     total = int(counts.sum())
     first = np.empty(total, dtype=np.int64)
     second = np.empty(total, dtype=np.int64)
-    (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second)
+    reach = np.empty(counts.shape[0], dtype=np.int64)
+    (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second, reach)
     # The keys are batch-major, so the sorted slots (and their pairs) are grouped by element: element b's slots
     # start at its first cell's start.
     slot_offsets = np.append(offsets, total)
-    return first, second, slot_offsets[starts[base]]
+    return first, second, slot_offsets[starts[base]], slot_offsets, int(reach.max(initial=0))

@@ -571,11 +571,23 @@ def viscosity_backward(grad_out, points, velocities, first, second, bounds, h, f
     grad_scale[0] = total
 
 
+@numba.njit(cache=True, inline="always")
+def _largest_chunk_count(target, fewest):
+    """The first chunk count to try: the largest power of two ``≤ target`` (0 below ``fewest``). The counts tried
+    are powers of two, so that each phase has an even number of chunks: on 2 threads a phase of 3 or 5 chunks
+    leaves one thread idle for a chunk (the 9k block's pass: 1.25 ms in 10 chunks, 1.38 in 6, 1.07 in 8 or 4)."""
+    chunks = 1
+    while chunks * 2 <= target:
+        chunks *= 2
+    return chunks if chunks >= fewest else 0
+
+
 @numba.njit(cache=True)
 def scatter_chunks(first, second, count, target, fewest):
     """Pair offsets ``(K + 1,)`` of ``K`` equal contiguous chunks of the pairs such that every particle's pairs lie
     in at most two consecutive chunks (so that the even chunks, and then the odd ones, can scatter at once): the
-    most chunks from ``target`` down to ``fewest`` that allow it, else one chunk."""
+    most chunks that allow it, a power of two from ``target`` down to ``fewest`` (:func:`_largest_chunk_count`),
+    else one chunk. The choice never depends on the thread count, so neither do the results."""
     pairs = first.shape[0]
     one = np.array([0, pairs], dtype=np.int64)
     if target < fewest:
@@ -591,7 +603,8 @@ def scatter_chunks(first, second, count, target, fewest):
             lowest[b] = p
         highest[a] = p
         highest[b] = p
-    for chunks in range(target, fewest - 1, -1):
+    chunks = _largest_chunk_count(target, fewest)
+    while chunks >= fewest and chunks > 0:
         fits = True
         for i in range(count):  # pair p is in chunk ⌊p·K / P⌋
             if highest[i] >= 0 and (highest[i] * chunks) // pairs - (lowest[i] * chunks) // pairs > 1:
@@ -602,6 +615,41 @@ def scatter_chunks(first, second, count, target, fewest):
             for k in range(chunks + 1):
                 bounds[k] = -((-pairs * k) // chunks)  # ⌈P·k / K⌉: the first pair p with ⌊p·K / P⌋ = k
             return bounds
+        chunks //= 2
+    return one
+
+
+@numba.njit(cache=True)
+def slot_chunks(slot_offsets, reach, target, fewest):
+    """:func:`scatter_chunks` for pairs grouped by the sorted slot of one particle with the other's slot at most
+    ``reach`` ahead (the compiled search's layout: slot ``s``'s pairs are ``slot_offsets[s]:slot_offsets[s + 1]``),
+    without a pass over the pairs. A particle's pairs lie in its own slot's group and in those of the ``reach``
+    slots before it; so chunks made of whole slot groups, each but the last spanning at least ``reach`` slots, hold
+    them in two consecutive chunks at most. The chunks start at the slot groups nearest ``P·k / K``: the most
+    chunks that are that wide and not empty, a power of two from ``target`` down to ``fewest`` (as
+    :func:`scatter_chunks`), else one chunk."""
+    slots = slot_offsets.shape[0] - 1
+    pairs = slot_offsets[slots]
+    one = np.array([0, pairs], dtype=np.int64)
+    if target < fewest:
+        return one
+    chunks = _largest_chunk_count(target, fewest)
+    while chunks >= fewest and chunks > 0:
+        starts = np.empty(chunks + 1, dtype=np.int64)
+        starts[0] = 0
+        starts[chunks] = slots
+        fits = True
+        for k in range(1, chunks):
+            starts[k] = np.searchsorted(slot_offsets, -((-pairs * k) // chunks))  # the first group from ⌈P·k / K⌉ on
+            if starts[k] - starts[k - 1] < max(reach, 1) or slot_offsets[starts[k]] == slot_offsets[starts[k - 1]]:
+                fits = False
+                break
+        if fits and slot_offsets[slots] > slot_offsets[starts[chunks - 1]]:
+            bounds = np.empty(chunks + 1, dtype=np.int64)
+            for k in range(chunks + 1):
+                bounds[k] = slot_offsets[starts[k]]
+            return bounds
+        chunks //= 2
     return one
 
 

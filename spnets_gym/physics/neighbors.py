@@ -49,6 +49,11 @@ class NeighborList:
     radius: float
     #: :attr:`batch_offsets` where the search that listed the pairs already knows them (else computed on demand).
     known_batch_offsets: Tensor | None = field(default=None, repr=False, compare=False)
+    #: The compiled search's layout of the pairs, ``(slot_offsets, reach)``: grouped by the sorted slot of one
+    #: particle (slot ``s``'s pairs are ``slot_offsets[s]:slot_offsets[s + 1]``, ``(B·N + 1,)`` int64), the other
+    #: particle's slot at most ``reach`` ahead. Lets :attr:`scatter_chunks` cut the chunks without a pass over
+    #: the pairs; ``None`` where unknown.
+    known_layout: tuple[Tensor, int] | None = field(default=None, repr=False, compare=False)
 
     @property
     def pair_count(self) -> int:
@@ -73,10 +78,13 @@ class NeighborList:
         """``(K + 1,)`` int64 pair offsets (a NumPy array, CPU lists only) of contiguous chunks of the pairs such that
         every particle's pairs lie in at most two consecutive chunks, for the compiled pass kernels' threads
         (:mod:`spnets_gym.physics._pass_kernels_numba`); ``K = 1`` for lists too small to share. Computed once
-        per list."""
+        per list: from :attr:`known_layout` where the search gave one (no pass over the pairs), else from the pairs."""
         from spnets_gym.physics import _pass_kernels_numba as kernels
 
         target = min(kernels.MAX_CHUNKS, self.pair_count // kernels.CHUNK_PAIRS)
+        if self.known_layout is not None:
+            slot_offsets, reach = self.known_layout
+            return kernels.slot_chunks(slot_offsets.numpy(), reach, target, kernels.MIN_CHUNKS)
         return kernels.scatter_chunks(self.first.numpy(), self.second.numpy(), self.batch_size * self.particle_count,
                                       target, kernels.MIN_CHUNKS)
 
@@ -86,11 +94,12 @@ class NeighborList:
         if bool(members.all()):
             return self
         keep = members[self.first] & members[self.second]
-        offsets = self.known_batch_offsets
-        if offsets is not None:  # the kept pairs stay grouped by element: count them up to each element's start
-            offsets = torch.cat([offsets.new_zeros(1), torch.cumsum(keep, 0)])[offsets]
+        # The kept pairs stay grouped as they were (by element, by slot): count them up to each group's start.
+        kept_before = torch.cat([keep.new_zeros(1, dtype=torch.long), torch.cumsum(keep, 0)])
+        offsets = None if self.known_batch_offsets is None else kept_before[self.known_batch_offsets]
+        layout = None if self.known_layout is None else (kept_before[self.known_layout[0]], self.known_layout[1])
         return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius,
-                            known_batch_offsets=offsets)
+                            known_batch_offsets=offsets, known_layout=layout)
 
     def directed(self) -> tuple[Tensor, Tensor]:
         """Both directions of every pair: ``(rows, cols)`` each of shape ``(2P,)``."""
@@ -205,8 +214,10 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
         flat = points.reshape(-1, dim).contiguous().numpy()
         pairs = compiled.dense_pairs(flat, batch_size, float(radius), half_shell, max_cells)
         if pairs is not None:
-            return NeighborList(*(torch.from_numpy(a) for a in pairs[:2]), batch_size, count, float(radius),
-                                known_batch_offsets=torch.from_numpy(pairs[2]))
+            first, second, batch_offsets, slot_offsets, reach = pairs
+            return NeighborList(torch.from_numpy(first), torch.from_numpy(second), batch_size, count, float(radius),
+                                known_batch_offsets=torch.from_numpy(batch_offsets),
+                                known_layout=(torch.from_numpy(slot_offsets), reach))
 
     keys, stride = _cell_keys(points, batch_size, radius)
     keys_sorted, order = torch.sort(keys)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -166,3 +167,51 @@ def test_among_keeps_the_element_offsets() -> None:
     recomputed = NeighborList(kept.first, kept.second, 4, 60, H).batch_offsets
     assert torch.equal(kept.batch_offsets, recomputed)
     assert int(recomputed[1]) == 0 and int(recomputed[3] - recomputed[2]) == 0 and int(recomputed[4]) > 0
+
+
+def _chunk_spans(neighbors: NeighborList, bounds) -> torch.Tensor:
+    """How many chunks past its first each particle's pairs reach (0 or 1 for valid scatter chunks; −1: no pairs)."""
+    chunk_of = torch.bucketize(torch.arange(neighbors.pair_count), torch.from_numpy(bounds[1:]), right=True)
+    particles = torch.cat([neighbors.first, neighbors.second])
+    chunks = torch.cat([chunk_of, chunk_of])
+    size = neighbors.batch_size * neighbors.particle_count
+    low = torch.full((size,), 10**9, dtype=torch.long).scatter_reduce(0, particles, chunks, "amin")
+    high = torch.full((size,), -1, dtype=torch.long).scatter_reduce(0, particles, chunks, "amax")
+    return torch.where(high >= 0, high - low, -1)
+
+
+@pytest.mark.parametrize("case", ["lattice", "random batch", "plane", "kept"])
+def test_the_search_layout_cuts_scatter_chunks(case: str) -> None:
+    """The compiled search's pair layout (grouped by a sorted slot, the other particle at most ``reach`` slots
+    ahead) holds, and the chunks cut from it without a pass over the pairs put every particle's pairs in two
+    consecutive chunks at most (also after among()), as many chunks as allowed where the list is long enough."""
+    from spnets_gym.physics import _pass_kernels_numba as kernels
+
+    gen = torch.Generator().manual_seed(11)
+    axis = torch.arange(12, dtype=torch.float64) * (H / 2)
+    lattice = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(1, -1, 3)
+    positions = {"lattice": lattice + 0.004 * torch.randn(lattice.shape, generator=gen, dtype=torch.float64),
+                 "random batch": torch.rand(3, 600, 3, generator=gen, dtype=torch.float64) * 0.45,
+                 "plane": torch.rand(1, 700, 2, generator=gen, dtype=torch.float64) * 0.9,
+                 "kept": lattice}[case]
+    neighbors = find_neighbors(positions, H, backend="numba")
+    if case == "kept":
+        neighbors = neighbors.among(torch.rand(lattice.shape[1], generator=gen) > 0.2)
+    slot_offsets, reach = neighbors.known_layout
+    assert int(slot_offsets[-1]) == neighbors.pair_count and reach > 0
+    group = torch.repeat_interleave(torch.arange(slot_offsets.numel() - 1), slot_offsets.diff())
+    slot_of = torch.full((positions.shape[0] * positions.shape[1],), -1, dtype=torch.long)
+    slot_of[neighbors.first] = group  # every pair of a group has the group's particle first
+    assert torch.equal(slot_of[neighbors.first], group)
+    ahead = slot_of[neighbors.second] - group
+    known = slot_of[neighbors.second] >= 0
+    assert bool((ahead[known] > 0).all()) and int(ahead[known].max()) <= reach
+    for target in (16, 8, 4):
+        bounds = kernels.slot_chunks(slot_offsets.numpy(), reach, target, 2)
+        spans = _chunk_spans(neighbors, bounds)
+        assert int(spans.max()) <= 1 and bounds[0] == 0 and bounds[-1] == neighbors.pair_count
+        assert bool((np.diff(bounds) > 0).all())
+        if case == "lattice":
+            assert bounds.shape[0] - 1 >= min(target, 4)
+    scan = kernels.scatter_chunks(neighbors.first.numpy(), neighbors.second.numpy(), slot_of.numel(), 8, 2)
+    assert int(_chunk_spans(neighbors, scan).max()) <= 1  # the pass over the pairs, for lists without a layout
