@@ -3,8 +3,15 @@
 
 Scene (shared with the peer, ``benchmarks/peers/taichi_pbf.make_block_scene``): a cube-ish block on a
 lattice of spacing h/2 (h = 0.1 m) resting on the floor of a box twice its size, which collapses
-outwards; Δt = 1/60 s, 3 solver iterations, all four terms on (λ_ω = 4, λ_c = 0.1, λ_s = 0.002,
-λ_v = 60) plus the box collisions. After ``--warmup`` steps:
+outwards; Δt = 1/60 s, 3 solver iterations. ``--physics`` picks what our step computes:
+
+* ``full`` (the default): all four terms on (λ_ω = 4, λ_c = 0.1, λ_s = 0.002, λ_v = 60), the walls' boundary
+  density and push, and the box collisions;
+* ``peer``: what the peer computes: the pressure (the density constraint, with our relaxation) and the box
+  collisions (λ_c = λ_s = λ_v = 0 and no boundary density; the peer clamps to the box instead). The peer is the
+  same in both: it has no cohesion, surface tension or viscosity (its s_corr and XSPH are off).
+
+After ``--warmup`` steps:
 
 * ``forward_ms``  — one step under ``torch.no_grad``, over ``--steps`` consecutive steps;
 * ``backward_ms`` — one backward of a scalar loss on one step's output (positions and velocities),
@@ -73,9 +80,15 @@ def run_worker(command: list[str], label: str) -> dict | None:
 BLOCK_RADIUS = 0.1
 
 
-def block_world(particles: int, *, iterations: int, device: str, dtype: str):
-    """The block scene's network, its state ``(1, N, 3)`` at rest and the box's pose: ``(net, positions,
-    velocities, translation, rotation)``."""
+#: What our step computes for each ``--physics`` (see the module docs): the fluid's parameters and the walls'
+#: boundary density.
+PHYSICS = {"full": ({"pressure": 4.0, "cohesion": 0.1, "surface_tension": 0.002, "viscosity": 60.0}, True),
+           "peer": ({"pressure": 4.0, "cohesion": 0.0, "surface_tension": 0.0, "viscosity": 0.0}, False)}
+
+
+def block_world(particles: int, *, iterations: int, device: str, dtype: str, physics: str = "full"):
+    """The block scene's network (computing ``physics``: a key of :data:`PHYSICS`), its state ``(1, N, 3)`` at rest
+    and the box's pose: ``(net, positions, velocities, translation, rotation)``."""
     import torch
 
     from benchmarks.peers.taichi_pbf import make_block_scene
@@ -85,9 +98,10 @@ def block_world(particles: int, *, iterations: int, device: str, dtype: str):
     h = BLOCK_RADIUS
     x0, box = make_block_scene(particles, h)
     size = torch.tensor(box, dtype=torch_dtype, device=device)
-    net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations),
-                FluidParams(pressure=4.0, cohesion=0.1, surface_tension=0.002, viscosity=60.0,
-                            dtype=torch_dtype, device=device),
+    parameters, boundary_density = PHYSICS[physics]
+    net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations,
+                            boundary_density=boundary_density),
+                FluidParams(**parameters, dtype=torch_dtype, device=device),
                 sdfs=[BoxSDF((size / 2).tolist(), inside_out=True).to(device=device, dtype=torch_dtype)])
     translation = (size / 2).reshape(1, 1, 3)
     rotation = torch.tensor([1.0, 0, 0, 0], dtype=torch_dtype, device=device).reshape(1, 1, 4)
@@ -95,7 +109,8 @@ def block_world(particles: int, *, iterations: int, device: str, dtype: str):
     return net, positions, torch.zeros_like(positions), translation, rotation
 
 
-def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str) -> dict:
+def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str,
+            physics: str = "full") -> dict:
     """Time one size in this process; returns the JSON record."""
     import torch
 
@@ -104,7 +119,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     baseline = _rss_mb()
     h = BLOCK_RADIUS
     net, positions, velocities, translation, rotation = block_world(particles, iterations=iterations, device=device,
-                                                                    dtype=dtype)
+                                                                    dtype=dtype, physics=physics)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -142,6 +157,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     return {
         "particles": int(positions.shape[1]),
         "iterations": iterations,
+        "physics": physics,
         "forward_ms": ms(forward),
         "backward_ms": ms(backward),
         "neighbor_ms": ms(neighbor),
@@ -155,7 +171,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
 
 
 def interleaved(particles: int, *, rounds: int, steps: int, warmup: int, iterations: int, threads: int,
-                dtype: str) -> dict:
+                dtype: str, physics: str = "full") -> dict:
     """Our forward step and Taichi's, alternately: ``rounds`` rounds of ``steps`` steps of each, both simulations
     going on from round to round, on the CPU. On a machine whose speed drifts within minutes this compares the
     two at the same moments; returns the medians over rounds of each round's median [ms] and the range of the
@@ -166,7 +182,7 @@ def interleaved(particles: int, *, rounds: int, steps: int, warmup: int, iterati
 
     solver, _, ti = make_taichi_block(particles, iterations=iterations, threads=threads)
     net, positions, velocities, translation, rotation = block_world(particles, iterations=iterations, device="cpu",
-                                                                    dtype=dtype)
+                                                                    dtype=dtype, physics=physics)
     ours, theirs = [], []
     try:
         with torch.no_grad():
@@ -192,7 +208,7 @@ def interleaved(particles: int, *, rounds: int, steps: int, warmup: int, iterati
 
 def _worker(args: argparse.Namespace) -> None:
     record = measure(args.worker, iterations=args.iterations, steps=args.steps, warmup=args.warmup,
-                     device=args.device, dtype=args.dtype)
+                     device=args.device, dtype=args.dtype, physics=args.physics)
     if args.peer == "taichi":
         from benchmarks.peers.taichi_pbf import time_taichi_pbf
 
@@ -204,7 +220,7 @@ def _worker(args: argparse.Namespace) -> None:
         if args.interleave > 0 and args.device == "cpu":
             record["interleaved"] = interleaved(args.worker, rounds=args.interleave, steps=args.steps,
                                                 warmup=args.warmup, iterations=args.iterations, threads=threads,
-                                                dtype=args.dtype)
+                                                dtype=args.dtype, physics=args.physics)
     emit_record(record)
 
 
@@ -220,6 +236,8 @@ def main() -> None:
                         help="peer timed in the same worker (auto: taichi when installed)")
     parser.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
                         help="with a peer, also time ours and the peer alternately in ROUNDS rounds of --steps steps")
+    parser.add_argument("--physics", default="full", choices=sorted(PHYSICS),
+                        help="what our step computes: every term (full) or the peer's (peer); see above")
     parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_time.json")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -232,13 +250,15 @@ def main() -> None:
         return
 
     records = []
+    print(f"our step computes: {args.physics} physics (--physics)")
     header = (f"{'particles':>9} {'fwd ms':>8} {'bwd ms':>8} {'f+b/f':>6} {'nbr ms':>7} {'µs/ptcl':>8} "
               f"{'mem MB':>7} {'ρmax':>5} {'peer ms':>8} {'peer/ours':>9}")
     print(header)
     for particles in args.sizes:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
                    "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,
-                   "--dtype", args.dtype, "--peer", args.peer, "--interleave", str(args.interleave)]
+                   "--dtype", args.dtype, "--peer", args.peer, "--interleave", str(args.interleave),
+                   "--physics", args.physics]
         record = run_worker(command, f"{particles:>9}")
         if record is None:
             continue
