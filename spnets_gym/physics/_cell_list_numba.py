@@ -18,12 +18,20 @@ import numpy as np
 from spnets_gym.physics._compiled import compiled_twin
 
 
+#: The largest cell coordinate (in cells from the origin) the dense grid bins; a particle beyond it (1,700 km at
+#: h = 0.1 m) hands the search over to the PyTorch path, which clamps such cells. It keeps the cell arithmetic in
+#: int64: a grid's factors stay below 2²⁵, so its size, checked at every factor against ``max_cells``, cannot
+#: overflow.
+_MAX_CELL = 2.0**24
+
+
 @numba.njit(cache=True)
 def _dense_cells(points, batch_size, radius, max_cells):
     """Dense cell grids, one per batch element over its particles' bounding box: per-particle cell key, each
     element's grid strides ``(B, D)`` and first key ``(B + 1,)`` (the last: the total), cell starts (counting
-    sort); or None when the grids would hold more than ``max_cells`` cells. Within an element the keys order the
-    cells lexicographically, whatever its box: the same sorted order as one grid around every element."""
+    sort); or None when the grids would hold more than ``max_cells`` cells or a coordinate is beyond
+    :data:`_MAX_CELL` cells. Within an element the keys order the cells lexicographically, whatever its box: the
+    same sorted order as one grid around every element."""
     total, dim = points.shape
     per_batch = total // batch_size
     lowest = np.empty((batch_size, dim), dtype=np.int64)
@@ -36,7 +44,10 @@ def _dense_cells(points, batch_size, radius, max_cells):
     for i in range(total):
         e = i // per_batch
         for c in range(dim):
-            cell = np.int64(np.floor(points[i, c] / radius))
+            scaled = points[i, c] / radius
+            if not abs(scaled) < _MAX_CELL:  # beyond int64 cell arithmetic: the PyTorch path clamps such cells
+                return None
+            cell = np.int64(np.floor(scaled))
             cells[i, c] = cell
             lowest[e, c] = min(lowest[e, c], cell)
             highest[e, c] = max(highest[e, c], cell)

@@ -177,6 +177,13 @@ def _enumerate_pairs_torch(sorted_points: Tensor, cell_keys: Tensor, cell_starts
     return first[close], second[close]
 
 
+def _all_finite(points: Tensor) -> bool:
+    """Whether every coordinate is finite. One sum first (finite only where every term is; 1 operation, not the 5 of
+    ``isfinite(...).all()``: ~0.1 ms a step at 9k particles), the element-wise test only where the sum is not (a NaN
+    or inf, or finite coordinates whose sum overflows)."""
+    return bool(torch.isfinite(points.sum())) or bool(torch.isfinite(points).all())
+
+
 def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -> NeighborList:
     """All unordered pairs of particles of the same batch element closer than ``radius``.
 
@@ -203,7 +210,7 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
         empty = torch.zeros(0, dtype=torch.long, device=device)
         return NeighborList(empty, empty, batch_size, count, float(radius))
     points = positions.detach()
-    if not bool(torch.isfinite(points).all()):
+    if not _all_finite(points):
         raise ValueError("positions contain NaN or inf; cannot build a neighbour list")
     compiled = _numba_module() if backend != "torch" and device.type == "cpu" else None
     if backend == "numba" and compiled is None:

@@ -65,8 +65,14 @@ def test_empty_and_single_particle() -> None:
 
 def test_rejects_bad_input() -> None:
     """NaN positions, wrong shapes and bad radii raise ValueError naming the problem."""
-    with pytest.raises(ValueError, match="NaN"):
-        find_neighbors(torch.tensor([[[0.0, float("nan"), 0.0], [0.0, 0.0, 0.0]]]), H)
+    for bad in ([float("nan")], [float("inf")], [float("inf"), -float("inf")]):  # the last two sum to NaN
+        positions = torch.zeros(1, 4, 3)
+        positions[0, :len(bad), 1] = torch.tensor(bad)
+        with pytest.raises(ValueError, match="NaN or inf"):
+            find_neighbors(positions, H)
+    huge = torch.zeros(1, 4, 3)
+    huge[0, :2, 0] = 3e38  # finite, though their sum overflows float32: accepted
+    assert find_neighbors(huge, H).pair_count == 2
     with pytest.raises(ValueError, match="shape"):
         find_neighbors(torch.zeros(4, 3), H)
     with pytest.raises(ValueError, match="radius"):
