@@ -257,28 +257,27 @@ def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surf
 
 @numba.njit(cache=True, inline="always")
 def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-           bound, reach, values, index, grad_local, gradients, active, lo, hi):
-    """Visit object ``m`` at every sample of particles ``lo … hi − 1`` of batch element ``b`` that it may be nearest
-    to, keeping the minimum (``bound`` holds those particles' rows).
+           bound, reach, values, index, grad_local, gradients, members, count, lo):
+    """Visit object ``m`` at every sample of particles ``members[:count]`` of batch element ``b`` that it may be
+    nearest to, keeping the minimum (``bound`` holds rows ``n − lo`` of particles ``n``).
 
-    ``probes = 0``: the particles themselves (``s = 0``), skipped where the object's sphere is farther than the
-    best value so far. ``probes = 1``: the probes ``s ≥ 1`` of the particles below ``within`` whose own nearest
-    object is ``m`` (it initialises their minimum). ``probes = 2``: the same probes for the other objects,
-    skipped where ``bound − |o_s|`` (a lower bound at the probe) exceeds the best so far; ``bound`` is the
-    object's sphere distance, or its value at the particle once ``probes = 0`` visited it (not for a bowl ring,
-    whose two-bowl choice by azimuth is not proven 1-Lipschitz). Inlined with a
-    constant ``kind`` and ``probes``, so each loop holds one object kind's code (the compiler keeps a small
-    loop's values in registers; one loop over every kind ran ~3× slower per visit).
+    ``probes = 0``: the particles themselves (``s = 0``; ``members`` those evaluated), skipped where the object's
+    sphere is farther than the best value so far. ``probes = 1``: the probes ``s ≥ 1`` of the particles below
+    ``within`` (``members`` those) whose own nearest object is ``m`` (it initialises their minimum).
+    ``probes = 2``: the same probes for the other objects, skipped where ``bound − |o_s|`` (a lower bound at the
+    probe) exceeds the best so far; ``bound`` is the object's sphere distance, or its value at the particle once
+    ``probes = 0`` visited it (not for a bowl ring, whose two-bowl choice by azimuth is not proven 1-Lipschitz).
+    Inlined with a constant ``kind``, so each loop holds one object kind's code (the compiler keeps a small loop's
+    values in registers; one loop over every kind ran ~3× slower per visit).
     """
     samples = offsets.shape[0]
-    for n in range(lo, hi):
+    for i in range(count):
+        n = members[i]
         if probes == 0:
-            if active.shape[0] > 0 and not active[b, n]:  # left at +inf: passed through (see evaluate)
-                continue
             start = 0
             stop = 1
         else:
-            if values[b, n, 0] >= within or (index[b, n, 0] == m) != (probes == 1):
+            if (index[b, n, 0] == m) != (probes == 1):
                 continue
             start = 1
             stop = samples
@@ -302,20 +301,20 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
 
 @numba.njit(cache=True, inline="always")
 def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-                ring, bound, reach, values, index, grad_local, gradients, active, lo, hi):
+                ring, bound, reach, values, index, grad_local, gradients, members, count, lo):
     """:func:`_sweep` with ``kind`` made a compile-time constant (one specialised loop per kind)."""
     if kind == BOX:
         _sweep(BOX, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
-               bound, reach, values, index, grad_local, gradients, active, lo, hi)
+               bound, reach, values, index, grad_local, gradients, members, count, lo)
     elif kind == REVOLVED:
         _sweep(REVOLVED, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+               ring, bound, reach, values, index, grad_local, gradients, members, count, lo)
     elif kind == BOX_SHELL:
         _sweep(BOX_SHELL, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+               ring, bound, reach, values, index, grad_local, gradients, members, count, lo)
     else:
         _sweep(BOWL_RING, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
-               ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+               ring, bound, reach, values, index, grad_local, gradients, members, count, lo)
 
 
 @numba.njit(cache=True)
@@ -327,14 +326,22 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
     ``within`` unwritten: for callers that read only ``v₀`` there (:func:`_surface_rows`)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
+    # The phases visit lists of particles, not the whole range: first those evaluated (``active``), then those below
+    # ``within``. A collision pass evaluates ~25 % of them and probes ~10 %, the sweep's sub-steps a third: scanning
+    # the whole range in every phase and object was a quarter to a third of those calls (the same results).
+    members = np.empty(np.int64(hi - lo), dtype=np.int64)
+    count = 0
+    for n in range(lo, hi):
+        if active.shape[0] == 0 or active[b, n]:
+            members[count] = n
+            count += 1
     bound = np.empty((np.int64(hi - lo), objects))
     if objects == 1:  # never skipped (the best value so far is +inf): no sphere distances needed (the 9k block's
         bound[:, 0] = np.inf  # box: collision calls 15 % faster)
     for m in range(objects if objects > 1 else 0):
         # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
-        for n in range(lo, hi):
-            if active.shape[0] > 0 and not active[b, n]:  # never visited: no bound needed
-                continue
+        for i in range(count):
+            n = members[i]
             rx = centres[b, n, 0] - translation[b, m, 0]
             ry = centres[b, n, 1] - translation[b, m, 1]
             rz = centres[b, n, 2] - translation[b, m, 2]
@@ -349,10 +356,18 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
         if gradients:
             for c in range(3):
                 grad_local[b, n, 0, c] = 0.0
+    evaluated = count
     for probes in range(3 if samples > 1 else 1):
+        if probes == 1:  # from here on the particles below within, whose probes are evaluated
+            count = 0
+            for i in range(evaluated):
+                n = members[i]
+                if values[b, n, 0] < within:
+                    members[count] = n
+                    count += 1
         for m in range(objects):
             _sweep_kind(kinds[m], b, m, probes, centres, offsets, within, translation, matrix, params, starts,
-                        edges, surface, ring, bound, reach, values, index, grad_local, gradients, active, lo, hi)
+                        edges, surface, ring, bound, reach, values, index, grad_local, gradients, members, count, lo)
     for n in range(lo, hi):
         if not gradients and active.shape[0] > 0 and not active[b, n]:
             continue  # a value-only call leaves a skipped particle's probes unwritten (nobody reads them)
