@@ -5,9 +5,10 @@ Particles are binned into a dense cell grid (counting sort), each batch element'
 (the elements' grids one after the other in the key space), then every particle scans its own cell and the half
 shell of neighbour cells in parallel (row by row: a row of cells along the last axis is one contiguous range of
 the sorted particles), writing its neighbours into its own row of a fixed-width table, which is compacted into
-flat pair arrays. :func:`dense_pairs` returns ``None`` when the grids would be too large (an element's particles
-spread far apart) or a row overflows (extreme compression); the caller then uses the PyTorch path. Imported
-lazily.
+flat pair arrays. A row that overflows the table (a liquid compressed on impact) gets the table searched again,
+as wide as the most crowded row. :func:`dense_pairs` returns ``None`` when the grids would be too large (an
+element's particles spread far apart) or that table would be (extreme crowding); the caller then uses the PyTorch
+path. Imported lazily.
 """
 
 from __future__ import annotations
@@ -141,6 +142,10 @@ _PARALLEL_MIN_PARTICLES = 512
 
 #: Row width of the one-pass neighbour table (half-shell neighbours per particle: ~13 at rest).
 _TABLE_WIDTH = 48
+#: The most entries (particles × row width) of the wider table that an overflowing search is repeated with, unless
+#: the pairs alone are more (then 4 entries a pair): beyond, the PyTorch path. A block of 100k particles hitting
+#: the floor overflows the first table for ~20 steps; the PyTorch search took 7× the step there.
+_RETRY_ENTRIES = 1 << 25
 
 
 def _shell_rows(half_shell: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,17 +196,21 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     sorted_keys = keys[order]
     sorted_elements = order // (points.shape[0] // batch_size)
     radius2 = float(radius) * float(radius)
+    parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
+    table_kernel = _dense_table if parallel else _dense_table_serial
     # + the scratch column; int32 slots (fewer bytes for the one write per candidate; 9k particles: 1.8 MB, not 3.5)
     table = np.empty((sorted_points.shape[0], _TABLE_WIDTH + 1), dtype=np.int32)
-    parallel = sorted_points.shape[0] >= _PARALLEL_MIN_PARTICLES
-    counts = (_dense_table if parallel else _dense_table_serial)(sorted_points, sorted_keys, sorted_elements, starts,
-                                                                 row_first, row_last, radius2, table)
+    counts = table_kernel(sorted_points, sorted_keys, sorted_elements, starts, row_first, row_last, radius2, table)
+    total = int(counts.sum())
+    widest = int(counts.max(initial=0))  # an overflowing row still counts all its neighbours
+    if widest > _TABLE_WIDTH:
+        if widest * sorted_points.shape[0] > max(_RETRY_ENTRIES, 4 * total):
+            return None
+        table = np.empty((sorted_points.shape[0], widest + 1), dtype=np.int32)
+        counts = table_kernel(sorted_points, sorted_keys, sorted_elements, starts, row_first, row_last, radius2, table)
     offsets = np.zeros(counts.shape[0], dtype=np.int64)
     if counts.shape[0] > 1:
         offsets[1:] = np.cumsum(counts[:-1])
-    if counts.max(initial=0) > _TABLE_WIDTH:
-        return None
-    total = int(counts.sum())
     first = np.empty(total, dtype=np.int64)
     second = np.empty(total, dtype=np.int64)
     reach = np.empty(counts.shape[0], dtype=np.int64)

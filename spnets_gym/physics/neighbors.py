@@ -193,7 +193,8 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
         backend: ``"auto"`` (compiled Numba dense-grid search for CPU tensors when Numba is installed,
             else PyTorch), ``"numba"`` (the same, but an error without Numba) or ``"torch"``. All give
             the same pairs; the compiled search hands over to PyTorch when the particles are spread too
-            far apart for a dense grid or a particle has more than 48 half-shell neighbours.
+            far apart for a dense grid, or crowded so that its table of each particle's half-shell neighbours
+            (as wide as the most crowded particle's) would exceed 2²⁵ entries and 4 a pair.
 
     Returns:
         A :class:`NeighborList` (pairs with ``|p_i − p_j| < radius``; coincident particles included).

@@ -115,11 +115,15 @@ def test_search_offsets_equal_those_computed_from_the_pairs(backend: str) -> Non
     assert neighbors.among(torch.ones(200, dtype=torch.bool)) is neighbors
 
 
-@pytest.mark.parametrize("crowd", [48, 49])
-def test_a_full_table_row_and_an_overflowing_one(crowd: int) -> None:
+@pytest.mark.parametrize(("crowd", "beyond_the_limit"), [(48, "compiled"), (49, "torch"), (200, "compiled")])
+def test_a_full_table_row_and_an_overflowing_one(crowd: int, beyond_the_limit: str, monkeypatch) -> None:
     """``crowd + 1`` coincident particles: the first has ``crowd`` half-shell neighbours. A row of exactly the
-    table's width (48) stays on the compiled search, one more hands over to PyTorch; both list every pair.
-    Candidates tested after a full row (written to the scratch column, then dropped) corrupt nothing."""
+    table's width (48) fits; a wider one gets the table searched again as wide as it (no hand-over to PyTorch).
+    With the wider table's entry limit at 1, PyTorch lists the pairs, unless the pairs alone are a quarter of that
+    table's entries (the crowd of 200: 20k pairs). All list every pair. Candidates tested after a full row (written
+    to the scratch column, then dropped) corrupt nothing."""
+    from spnets_gym.physics import _cell_list_numba
+
     gen = torch.Generator().manual_seed(7)
     spread = torch.rand(1, 200, 3, generator=gen, dtype=torch.float64) * 0.6
     # The crowd at one corner of a cell, and three particles at its far corner: in the same cell, listed after the
@@ -127,11 +131,12 @@ def test_a_full_table_row_and_an_overflowing_one(crowd: int) -> None:
     crowd_at = torch.full((1, crowd + 1, 3), 0.801, dtype=torch.float64)
     far_corner = torch.full((1, 3, 3), 0.899, dtype=torch.float64) + 1e-4 * torch.arange(3.0)[None, :, None]
     positions = torch.cat([crowd_at, far_corner, spread], dim=1)
-    neighbors = find_neighbors(positions, H, backend="numba")
-    assert (neighbors.known_batch_offsets is not None) == (crowd == 48)
-    found = {(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())}
-    assert len(found) == neighbors.pair_count and found == brute_force_pairs(positions, H)
-
+    for limit, compiled in ((_cell_list_numba._RETRY_ENTRIES, True), (1, beyond_the_limit == "compiled")):
+        monkeypatch.setattr(_cell_list_numba, "_RETRY_ENTRIES", limit)
+        neighbors = find_neighbors(positions, H, backend="numba")
+        assert (neighbors.known_batch_offsets is not None) == compiled
+        found = {(min(a, b), max(a, b)) for a, b in zip(neighbors.first.tolist(), neighbors.second.tolist())}
+        assert len(found) == neighbors.pair_count and found == brute_force_pairs(positions, H)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
