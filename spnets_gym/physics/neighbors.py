@@ -78,13 +78,16 @@ class NeighborList:
         """``(K + 1,)`` int64 pair offsets (a NumPy array, CPU lists only) of contiguous chunks of the pairs such that
         every particle's pairs lie in at most two consecutive chunks, for the compiled pass kernels' threads
         (:mod:`spnets_gym.physics._pass_kernels_numba`); ``K = 1`` for lists too small to share. Computed once
-        per list: from :attr:`known_layout` where the search gave one (no pass over the pairs), else from the pairs."""
+        per list: from :attr:`known_layout` where the search gave one (no pass over the pairs), else, or where the
+        layout's bound allows no chunks (a small dense system whose reach spans most of its slots), from the pairs."""
         from spnets_gym.physics import _pass_kernels_numba as kernels
 
         target = min(kernels.MAX_CHUNKS, self.pair_count // kernels.CHUNK_PAIRS)
         if self.known_layout is not None:
             slot_offsets, reach = self.known_layout
-            return kernels.slot_chunks(slot_offsets.numpy(), reach, target, kernels.MIN_CHUNKS)
+            bounds = kernels.slot_chunks(slot_offsets.numpy(), reach, target, kernels.MIN_CHUNKS)
+            if bounds.shape[0] > 2 or target < kernels.MIN_CHUNKS:
+                return bounds
         return kernels.scatter_chunks(self.first.numpy(), self.second.numpy(), self.batch_size * self.particle_count,
                                       target, kernels.MIN_CHUNKS)
 
