@@ -5,10 +5,11 @@ Particles are binned into a dense cell grid (counting sort), each batch element'
 (the elements' grids one after the other in the key space), then every particle scans its own cell and the half
 shell of neighbour cells in parallel (row by row: a row of cells along the last axis is one contiguous range of
 the sorted particles), writing its neighbours into its own row of a fixed-width table, which is compacted into
-flat pair arrays. A row that overflows the table (a liquid compressed on impact) gets the table searched again,
-as wide as the most crowded row. :func:`dense_pairs` returns ``None`` when the grids would be too large (an
-element's particles spread far apart) or that table would be (extreme crowding); the caller then uses the PyTorch
-path. Imported lazily.
+flat pair arrays. Grids larger than the caller allows (an element's particles spread far apart) stay virtual:
+the particles are sorted by key and a row's particles found by bisection. A row that overflows the table (a liquid
+compressed on impact) gets the table searched again, as wide as the most crowded row. :func:`dense_pairs` returns
+``None`` when a coordinate or the keys exceed the int64 cell arithmetic, or that table would be too large
+(extreme crowding); the caller then uses the PyTorch path. Imported lazily.
 """
 
 from __future__ import annotations
@@ -26,13 +27,19 @@ from spnets_gym.physics._compiled import compiled_twin
 _MAX_CELL = 2.0**24
 
 
+#: Keys at or beyond this (every element's grid together) would risk int64 overflow: the PyTorch path then.
+_KEY_LIMIT = 1 << 62
+
+
 @numba.njit(cache=True)
 def _dense_cells(points, batch_size, radius, max_cells):
-    """Dense cell grids, one per batch element over its particles' bounding box: per-particle cell key, each
-    element's grid strides ``(B, D)`` and first key ``(B + 1,)`` (the last: the total), cell starts (counting
-    sort); or None when the grids would hold more than ``max_cells`` cells or a coordinate is beyond
-    :data:`_MAX_CELL` cells. Within an element the keys order the cells lexicographically, whatever its box: the
-    same sorted order as one grid around every element."""
+    """Cell grids, one per batch element over its particles' bounding box: per-particle cell key, each element's
+    grid strides ``(B, D)`` and first key ``(B + 1,)`` (the last: the total), cell starts and the particles in key
+    order (counting sort). Where the grids would hold more than ``max_cells`` cells (an element's particles spread
+    far apart) they stay virtual: ``starts`` is empty and the order comes from a stable sort of the keys (the same
+    order). None where a coordinate is beyond :data:`_MAX_CELL` cells or the keys beyond :data:`_KEY_LIMIT`.
+    Within an element the keys order the cells lexicographically, whatever its box: the same sorted order as one
+    grid around every element."""
     total, dim = points.shape
     per_batch = total // batch_size
     lowest = np.empty((batch_size, dim), dtype=np.int64)
@@ -58,9 +65,10 @@ def _dense_cells(points, batch_size, radius, max_cells):
         size = 1
         for c in range(dim - 1, -1, -1):
             strides[e, c] = size
-            size *= highest[e, c] - lowest[e, c] + 3  # one empty layer on each side: ±1 offsets never wrap
-            if base[e] + size > max_cells:  # checked at every factor: the product cannot overflow
+            factor = highest[e, c] - lowest[e, c] + 3  # one empty layer on each side: ±1 offsets never wrap
+            if size > (_KEY_LIMIT - base[e]) // factor:  # checked before every factor: nothing overflows
                 return None
+            size *= factor
         base[e + 1] = base[e] + size
     keys = np.empty(total, dtype=np.int64)
     for i in range(total):
@@ -69,6 +77,8 @@ def _dense_cells(points, batch_size, radius, max_cells):
         for c in range(dim):
             key += (cells[i, c] - lowest[e, c] + 1) * strides[e, c]
         keys[i] = key
+    if base[batch_size] > max_cells:  # sparse: the occupied cells are found by bisection (see _dense_table)
+        return keys, strides, base, np.empty(0, dtype=np.int64), np.argsort(keys, kind="mergesort")
     starts = np.zeros(base[batch_size] + 1, dtype=np.int64)
     for i in range(total):
         starts[keys[i] + 1] += 1
@@ -89,7 +99,8 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
     The half shell is walked row by row: the cells of a row differ only along the last axis (key stride 1), so
     their particles are one contiguous range of the sorted order, ``starts[key + row_first[e, r]]`` to
     ``starts[key + row_last[e, r] + 1]`` (``e`` the particle's batch element, whose grid's strides give the row's
-    key offsets); row 0 is the particle's own row, from the particle after it. Every
+    key offsets), or for a virtual grid (``starts`` empty) the slots of those keys found by bisection of
+    ``sorted_keys``; row 0 is the particle's own row, from the particle after it. Every
     candidate is written to the next free column and kept by advancing the count when it is close (no branch on
     the distance: it is unpredictable). Returns the per-particle counts; a count above ``table.shape[1] − 1``
     marks an overflow (the last column is scratch).
@@ -98,6 +109,7 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
     scratch = table.shape[1] - 1
     counts = np.zeros(total, dtype=np.int64)
     planar = sorted_points.shape[1] == 2
+    dense = starts.shape[0] > 0
     for a in numba.prange(total):
         key = sorted_keys[a]
         e = sorted_elements[a]
@@ -108,8 +120,13 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
         z = 0.0 if planar else sorted_points[a, 2]
         found = 0
         for r in range(row_first.shape[1]):
-            low = a + 1 if r == 0 else starts[key + row_first[e, r]]
-            for b in range(low, starts[key + row_last[e, r] + 1]):
+            if dense:
+                low = a + 1 if r == 0 else starts[key + row_first[e, r]]
+                high = starts[key + row_last[e, r] + 1]
+            else:  # a virtual grid: the row's slots by bisection of the sorted keys
+                low = a + 1 if r == 0 else np.searchsorted(sorted_keys, key + row_first[e, r])
+                high = np.searchsorted(sorted_keys, key + row_last[e, r], side="right")
+            for b in range(low, high):
                 dx = x - sorted_points[b, 0]
                 dy = y - sorted_points[b, 1]
                 dz = 0.0 if planar else z - sorted_points[b, 2]
@@ -172,14 +189,15 @@ def _shell_rows(half_shell: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray
 
 def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: np.ndarray,
                 max_cells: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """All pairs closer than ``radius`` through a dense cell grid, or ``None`` when the grid would exceed ``max_cells``.
+    """All pairs closer than ``radius`` through a cell grid (virtual beyond ``max_cells`` cells), or ``None`` (see
+    the module docs).
 
     Args:
         points: ``(B·N, D)`` flat positions (batch-major).
         batch_size: B.
         radius: cutoff [m].
         half_shell: ``(K, D)`` int64 half-shell cell offsets.
-        max_cells: most cells (every element's grid together) to allocate.
+        max_cells: most cells (every element's grid together) to allocate; beyond, the grid is virtual.
 
     Returns:
         ``(first, second, batch_offsets, slot_offsets, reach)``: flat particle indices of every unordered pair,
@@ -216,6 +234,7 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
     reach = np.empty(counts.shape[0], dtype=np.int64)
     (_compact_table if parallel else _compact_table_serial)(table, counts, offsets, order, first, second, reach)
     # The keys are batch-major, so the sorted slots (and their pairs) are grouped by element: element b's slots
-    # start at its first cell's start.
+    # start at the first key of its grid.
     slot_offsets = np.append(offsets, total)
-    return first, second, slot_offsets[starts[base]], slot_offsets, int(reach.max(initial=0))
+    return (first, second, slot_offsets[np.searchsorted(sorted_keys, base)], slot_offsets,
+            int(reach.max(initial=0)))

@@ -195,9 +195,10 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
         radius: cutoff [m], > 0.
         backend: ``"auto"`` (compiled Numba dense-grid search for CPU tensors when Numba is installed,
             else PyTorch), ``"numba"`` (the same, but an error without Numba) or ``"torch"``. All give
-            the same pairs; the compiled search hands over to PyTorch when the particles are spread too
-            far apart for a dense grid, or crowded so that its table of each particle's half-shell neighbours
-            (as wide as the most crowded particle's) would exceed 2²⁵ entries and 4 a pair.
+            the same pairs; the compiled search hands over to PyTorch only beyond its int64 cell arithmetic
+            (coordinates past 2²⁴ cells), or where particles crowd so that its table of each particle's
+            half-shell neighbours (as wide as the most crowded particle's) would exceed 2²⁵ entries and 4 a pair.
+            Particles spread too far apart for a dense grid get a virtual one (sorted keys, bisection).
 
     Returns:
         A :class:`NeighborList` (pairs with ``|p_i − p_j| < radius``; coincident particles included).
@@ -219,7 +220,7 @@ def find_neighbors(positions: Tensor, radius: float, *, backend: str = "auto") -
     compiled = _numba_module() if backend != "torch" and device.type == "cpu" else None
     if backend == "numba" and compiled is None:
         raise RuntimeError("backend='numba' needs Numba and CPU tensors")
-    if compiled is not None:  # dense grid; None when too sparse or too crowded -> PyTorch path below
+    if compiled is not None:  # a cell grid (virtual where too large); None where it cannot -> PyTorch below
         max_cells = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_PARTICLE * batch_size * count)
         half_shell = np.asarray(_half_shell_offsets(dim), dtype=np.int64)
         flat = points.reshape(-1, dim).contiguous().numpy()

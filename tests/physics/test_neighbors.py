@@ -143,7 +143,8 @@ def test_a_full_table_row_and_an_overflowing_one(crowd: int, beyond_the_limit: s
 def test_far_apart_elements_keep_the_compiled_search(dim: int) -> None:
     """Each batch element gets a grid over its own particles: elements 500 m apart (one grid around all of them
     would hold ~10¹¹ cells) stay on the compiled search, with every element's pairs in the dense path's order;
-    one element spread that far (a grid too large even alone) hands over to PyTorch. Both list every pair."""
+    one element spread that far (a grid too large even alone) gets a virtual grid, still compiled. Both list every
+    pair; a coordinate beyond the cell arithmetic (10⁸ m) hands over to PyTorch."""
     gen = torch.Generator().manual_seed(9)
     positions = torch.rand(3, 120, dim, generator=gen, dtype=torch.float64) * 0.5
     positions[1] += 500.0
@@ -157,10 +158,37 @@ def test_far_apart_elements_keep_the_compiled_search(dim: int) -> None:
         assert torch.equal(neighbors.first[lo:hi] - 120 * element, alone.first)
         assert torch.equal(neighbors.second[lo:hi] - 120 * element, alone.second)
     spread = positions.clone()
-    spread[0, 0] += 1000.0  # element 0 alone now spans 1 km
+    spread[0, 0] += 1000.0  # element 0 alone now spans 1 km: a virtual grid
+    virtual = find_neighbors(spread, H, backend="numba")
+    assert virtual.known_batch_offsets is not None  # still the compiled search
+    assert set(as_pairs(virtual)) == brute_force_pairs(spread, H)
+    spread[0, 0] += 1e8  # beyond 2^24 cells
     fallback = find_neighbors(spread, H, backend="numba")
     assert fallback.known_batch_offsets is None  # the PyTorch path
     assert set(as_pairs(fallback)) == brute_force_pairs(spread, H)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_virtual_grid_lists_the_dense_grids_pairs(dim: int, monkeypatch) -> None:
+    """With no dense grid allowed, the compiled search sorts the keys and finds each row by bisection: exactly the
+    dense grid's pairs, in the same order, and the same element offsets and layout (batches with an empty element,
+    coincident particles, particles on cell faces)."""
+    from spnets_gym.physics import neighbors as module
+
+    gen = torch.Generator().manual_seed(12)
+    positions = torch.rand(4, 150, dim, generator=gen, dtype=torch.float64) * 0.5
+    positions[1] = torch.round(positions[1] / (H / 2)) * (H / 2)  # on cell faces
+    positions[2, :20] = positions[2, :1]  # coincident
+    positions[3] = 10.0 * torch.arange(150.0, dtype=torch.float64)[:, None]  # no pairs
+    dense = find_neighbors(positions, H, backend="numba")
+    monkeypatch.setattr(module, "_DENSE_CELLS_MIN", 0)
+    monkeypatch.setattr(module, "_DENSE_CELLS_PER_PARTICLE", 0)
+    virtual = find_neighbors(positions, H, backend="numba")
+    assert virtual.known_batch_offsets is not None and virtual.pair_count > 0
+    for name in ("first", "second", "known_batch_offsets"):
+        assert torch.equal(getattr(virtual, name), getattr(dense, name)), name
+    assert torch.equal(virtual.known_layout[0], dense.known_layout[0])
+    assert virtual.known_layout[1] == dense.known_layout[1]
 
 
 def test_among_keeps_the_element_offsets() -> None:
