@@ -14,8 +14,9 @@ between it and the kernel included) and summed over ``--steps`` steps:
 * ``scene SDF``: :func:`spnets_gym.physics.fused_sdf._evaluate` (walls' queries, collisions, ``may_touch``);
 * ``collision sweep``: ``FusedSceneSDF.sweep`` (the moving objects' sub-steps; its kernel call is not in
   ``scene SDF``);
-* ``neighbour search``: ``find_neighbors`` as the step calls it (the chunking is in ``solver pass``'s first call);
-* ``the rest``: the step less those: PyTorch operations, the scene's and env's Python, the camera.
+* ``neighbour search``: ``find_neighbors`` as the step calls it;
+* ``the rest``: the step less those: PyTorch operations, the scene's and env's Python, the camera, and the pair
+  list's scatter chunks (cut once a list, before the first pass).
 
 Prints a table (ms a step, share, calls a step) and writes JSON. Medians are not meaningful here (the parts are
 summed), so run it twice on a noisy machine.
@@ -32,6 +33,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from benchmarks.step_time import PHYSICS  # noqa: E402  (after the path; step_time imports nothing heavy at the top)
 
 
 def _instrument(totals: collections.Counter, calls: collections.Counter) -> None:
@@ -95,7 +98,8 @@ def main() -> None:
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--block", type=int, default=None, metavar="N", help="the step_time block of ~N particles")
     what.add_argument("--env", default=None, metavar="ID", help="a registered env id (vector env)")
-    parser.add_argument("--physics", default="full", help="with --block: as step_time.py's --physics")
+    parser.add_argument("--physics", default="full", choices=sorted(PHYSICS),
+                        help="with --block: what the step computes, as step_time.py's --physics")
     parser.add_argument("--batch", type=int, default=16, help="with --env: copies")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=20)

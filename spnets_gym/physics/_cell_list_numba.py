@@ -20,14 +20,12 @@ import numpy as np
 from spnets_gym.physics._compiled import compiled_twin
 
 
-#: The largest cell coordinate (in cells from the origin) the dense grid bins; a particle beyond it (1,700 km at
-#: h = 0.1 m) hands the search over to the PyTorch path, which clamps such cells. It keeps the cell arithmetic in
-#: int64: a grid's factors stay below 2²⁵, so its size, checked at every factor against ``max_cells``, cannot
-#: overflow.
+#: The largest cell coordinate (in cells from the origin) the grid bins; a particle beyond it (1,700 km at
+#: h = 0.1 m) hands the search over to the PyTorch path, which clamps such cells. It keeps a cell coordinate, and
+#: so each factor of a grid's size (below 2²⁵), far inside int64.
 _MAX_CELL = 2.0**24
-
-
-#: Keys at or beyond this (every element's grid together) would risk int64 overflow: the PyTorch path then.
+#: Keys at or beyond this (every element's grid together, dense or virtual) would risk int64 overflow: the
+#: PyTorch path then. Checked before every factor of the grids' sizes.
 _KEY_LIMIT = 1 << 62
 
 
@@ -188,7 +186,7 @@ def _shell_rows(half_shell: np.ndarray, strides: np.ndarray) -> tuple[np.ndarray
 
 
 def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: np.ndarray,
-                max_cells: int) -> tuple[np.ndarray, np.ndarray] | None:
+                max_cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
     """All pairs closer than ``radius`` through a cell grid (virtual beyond ``max_cells`` cells), or ``None`` (see
     the module docs).
 
