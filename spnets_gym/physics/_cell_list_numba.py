@@ -208,7 +208,7 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
         return None
     keys, strides, base, starts, order = built
     row_first, row_last = _shell_rows(half_shell, strides)
-    sorted_points = np.ascontiguousarray(points[order])
+    sorted_points = np.take(points, order, axis=0)  # not points[order]: 14 against 82 µs at 9k particles
     sorted_keys = keys[order]
     sorted_elements = order // (points.shape[0] // batch_size)
     radius2 = float(radius) * float(radius)
