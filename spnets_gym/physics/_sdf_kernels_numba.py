@@ -245,14 +245,20 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients
 def _visit(kind, b, m, x, y, z, translation, matrix, params, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (of kind ``kind``) of batch element ``b`` at world point
     ``(x, y, z)``, with the gradient in the object's frame."""
+    px, py, pz = _local(b, m, x, y, z, translation, matrix)
+    return _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients)
+
+
+@numba.njit(cache=True, inline="always")
+def _local(b, m, x, y, z, translation, matrix):
+    """World point ``(x, y, z)`` in the frame of object ``m`` of batch element ``b``: ``Rᵀ (x − t)``."""
     rx = x - translation[b, m, 0]
     ry = y - translation[b, m, 1]
     rz = z - translation[b, m, 2]
-    # local = Rᵀ (x − t): local_j = Σ_i rel_i R_ij
-    px = rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0]
-    py = rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1]
-    pz = rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2]
-    return _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients)
+    # local_j = Σ_i rel_i R_ij
+    return (rx * matrix[b, m, 0, 0] + ry * matrix[b, m, 1, 0] + rz * matrix[b, m, 2, 0],
+            rx * matrix[b, m, 0, 1] + ry * matrix[b, m, 1, 1] + rz * matrix[b, m, 2, 1],
+            rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2])
 
 
 @numba.njit(cache=True, inline="always")
@@ -477,26 +483,52 @@ def _central_difference(values, b, n, width, within):
 
 
 @numba.njit(cache=True, inline="always")
-def _unit_normal(values, b, n, width, within, eps):
-    """``(nx, ny, nz, length, clamped)``: the central difference ``g`` over ``length = sqrt(max(|g|², eps²))``
-    (``normalize_guarded``), and whether the clamp acted (``|g|² <= eps²``: no gradient through it)."""
-    gx, gy, gz = _central_difference(values, b, n, width, within)
+def _normalized(gx, gy, gz, eps):
+    """``(nx, ny, nz, length, clamped)``: ``g`` over ``length = sqrt(max(|g|², eps²))`` (``normalize_guarded``), and
+    whether the clamp acted (``|g|² <= eps²``: no gradient through it)."""
     square = gx * gx + gy * gy + gz * gz
     length = math.sqrt(square if square > eps * eps else eps * eps)
     return gx / length, gy / length, gz / length, length, square <= eps * eps
 
 
 @numba.njit(cache=True, inline="always")
-def _push(values, centres, b, n, width, eps, within, margin, positions):
-    """``positions[b, n] = x + max(margin − v₀, 0)·n`` from particle ``n``'s samples; returns whether it moved."""
-    nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
-    depth = margin - values[b, n, 0]
+def _unit_normal(values, b, n, width, within, eps):
+    """:func:`_normalized` of particle ``n``'s central difference (:func:`_central_difference`)."""
+    gx, gy, gz = _central_difference(values, b, n, width, within)
+    return _normalized(gx, gy, gz, eps)
+
+
+@numba.njit(cache=True, inline="always")
+def _push_to(positions, centres, b, n, value, nx, ny, nz, margin):
+    """``positions[b, n] = x + max(margin − value, 0)·n``; returns whether it moved."""
+    depth = margin - value
     if depth < 0.0:
         depth = 0.0
     positions[b, n, 0] = depth * nx + centres[b, n, 0]
     positions[b, n, 1] = depth * ny + centres[b, n, 1]
     positions[b, n, 2] = depth * nz + centres[b, n, 2]
     return depth > 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _push(values, centres, b, n, width, eps, within, margin, positions):
+    """:func:`_push_to` from particle ``n``'s samples (``v₀`` and the unit normal)."""
+    nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
+    return _push_to(positions, centres, b, n, values[b, n, 0], nx, ny, nz, margin)
+
+
+@numba.njit(cache=True, inline="always")
+def _write_row(value, gx, gy, gz, centres, b, n, eps, margin, collide, distance, normal, positions):
+    """Particle ``n``'s row from its value ``v₀`` and central difference ``g``: with ``collide`` its pushed-out
+    position (:func:`_push_to`), else its distance and unit normal."""
+    nx, ny, nz, _, _ = _normalized(gx, gy, gz, eps)
+    if collide:
+        _push_to(positions, centres, b, n, value, nx, ny, nz, margin)
+        return
+    distance[b, n, 0] = value
+    normal[b, n, 0] = nx
+    normal[b, n, 1] = ny
+    normal[b, n, 2] = nz
 
 
 @numba.njit(cache=True, inline="always")
@@ -508,14 +540,55 @@ def _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide
     ``v₀ >= within`` only ``v₀`` is read (the normal is 0), also for a particle not evaluated (``v₀ = +inf``)."""
     width = 2.0 * step
     for n in range(lo, hi):
-        if collide:
-            _push(values, centres, b, n, width, eps, within, margin, positions)
-            continue
-        nx, ny, nz, _, _ = _unit_normal(values, b, n, width, within, eps)
-        distance[b, n, 0] = values[b, n, 0]
-        normal[b, n, 0] = nx
-        normal[b, n, 1] = ny
-        normal[b, n, 2] = nz
+        gx, gy, gz = _central_difference(values, b, n, width, within)
+        _write_row(values[b, n, 0], gx, gy, gz, centres, b, n, eps, margin, collide, distance, normal, positions)
+
+
+@numba.njit(cache=True)
+def _lone_sample(kind, b, x, y, z, offsets, s, translation, matrix, params, rounding):
+    """The value of the lone object (a box or a box shell: ``kind``) at sample ``s`` of the point ``(x, y, z)``, as
+    :func:`_visit` gives it, rounded to the samples' dtype (that of the array ``rounding``) as :func:`_evaluate_one`
+    stores it. Its own kinds only, and called, not inlined: :func:`_visit` inlined at the seven samples took the
+    kernel's compile from 28 to 160 s a float type, this inlined to 61 s, called to 36 s, all at the same speed."""
+    px, py, pz = _local(b, 0, x + offsets[s, 0], y + offsets[s, 1], z + offsets[s, 2], translation, matrix)
+    if kind == BOX:
+        value = _box(px, py, pz, params[0, 0], params[0, 1], params[0, 2], params[0, 3])[0]
+    else:
+        value = _shell(px, py, pz, params, 0)[0]
+    return rounding.dtype.type(value)
+
+
+@numba.njit(cache=True, inline="always")
+def _lone_rows(kind, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index, active, step, eps,
+               margin, collide, distance, normal, positions):
+    """A value-only :func:`evaluate_surface` job of a scene whose one object is of kind ``kind`` (a compile-time
+    constant): particle by particle, its value, its six probes where that is below ``within``, and its row, all in
+    registers. Bit for bit :func:`_evaluate_one` and :func:`_surface_rows` (samples rounded to their dtype as those
+    store them), which visit the objects one after the other and keep every sample in ``values`` for that: pure cost
+    for one object (the 9k block's walls' query: 0.27 → 0.17 ms, its collisions 0.047 → 0.029 ms). Of ``values``
+    and ``index`` it writes only what a value-only call's callers read: the nearest object (0)."""
+    width = 2.0 * step
+    for n in range(lo, hi):
+        index[b, n, 0] = 0
+        x = centres[b, n, 0]
+        y = centres[b, n, 1]
+        z = centres[b, n, 2]
+        value = np.inf  # a particle not evaluated, or a NaN value (which _sweep's comparison leaves at +inf)
+        if active.shape[0] == 0 or active[b, n]:
+            v = _lone_sample(kind, b, x, y, z, offsets, 0, translation, matrix, params, values)
+            if v < np.inf:
+                value = v
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        if value < within:
+            gx = (_lone_sample(kind, b, x, y, z, offsets, 2, translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, 1, translation, matrix, params, values)) / width
+            gy = (_lone_sample(kind, b, x, y, z, offsets, 4, translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, 3, translation, matrix, params, values)) / width
+            gz = (_lone_sample(kind, b, x, y, z, offsets, 6, translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, 5, translation, matrix, params, values)) / width
+        _write_row(value, gx, gy, gz, centres, b, n, eps, margin, collide, distance, normal, positions)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -525,15 +598,25 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
     """:func:`evaluate` at the particles and their ``±step`` axis probes, then each job's particles' distance and
     normal, or their push-out with ``collide`` (:func:`_surface_rows`), in the same thread while its samples are in
     cache: one kernel call a walls' query or collision pass. A value-only call leaves the probes of particles at or
-    beyond ``within`` unwritten (only ``v₀`` is read there); with ``gradients`` every sample is written, for
-    :func:`backward` and :func:`surface_backward`."""
+    beyond ``within`` unwritten (only ``v₀`` is read there); a scene of one box or box shell takes :func:`_lone_rows`
+    there (the other kinds' code, inlined at seven samples, would add to the compile time of every scene). With
+    ``gradients`` every sample is written, for :func:`backward` and :func:`surface_backward`."""
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
+    lone = kinds.shape[0] == 1 and not gradients
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
         lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
         hi = np.uint64(count * (part + 1) // chunks)
+        if lone and kinds[0] == BOX:
+            _lone_rows(BOX, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index, active,
+                       step, eps, margin, collide, distance, normal, positions)
+            continue
+        if lone and kinds[0] == BOX_SHELL:
+            _lone_rows(BOX_SHELL, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index,
+                       active, step, eps, margin, collide, distance, normal, positions)
+            continue
         _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
                       surface, ring, reach, values, index, grad_world, grad_local, gradients, active, False)
         _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
