@@ -120,6 +120,13 @@ def _onset(excess, width, smooth):
 
 
 @numba.njit(cache=True, inline="always")
+def _sigma(wall_distance, i, h):
+    """``σ = clamp(s/h, 0, 1)`` of particle ``i``'s wall distance ``s``."""
+    s = wall_distance[i] / h
+    return 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
+
+
+@numba.njit(cache=True, inline="always")
 def _phase(bounds, phase, c):
     """The pair range of chunk ``2c + phase``: the chunks of one phase share no particle. Unsigned: an index
     that may be negative is checked for wraparound at every access (the pair loops ran 10–20 % slower)."""
@@ -194,13 +201,28 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
     delta = np.empty((pairs if keep else 0, DIM))
     inverse = np.empty(pairs if keep else 0)
     scale = np.empty(pairs if keep else 0)
-    density_pairs = np.zeros(count)  # Σ_j W_ρ(d_ij)
-    hard_count = np.zeros(count)  # Σ_j I(d_ij < h)
+    kept = count if keep else 0  # the per-particle intermediates that only the backward reads
+    density_pairs = np.empty(count)  # Σ_j W_ρ(d_ij)
+    hard_count = np.empty(count)  # Σ_j I(d_ij < h)
     # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
     # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
     # The normals need only the geometry: they are summed with the density, and their smoothing with the pressure's
     # scatter (two pair loops, not four; each sum in the same order).
-    normals = np.zeros((count, DIM))
+    normals = np.empty((count, DIM))
+    omega = np.empty(count)
+    raw = np.empty((count, DIM))
+    smoothing = np.empty((count if surface else 0, DIM))
+    # Every sum zeroed in one parallel loop, not an np.zeros each: a parallel region and a pass over memory apiece
+    # (with the two last per-particle loops merged: 118 → 101 µs of the 9k block's pass that are not its pairs).
+    for i in numba.prange(count):
+        density_pairs[i] = 0.0
+        hard_count[i] = 0.0
+        omega[i] = 0.0
+        for k in range(DIM):
+            normals[i, k] = 0.0
+            raw[i, k] = 0.0
+            if surface:
+                smoothing[i, k] = 0.0
     for phase in range(2):
         for c in numba.prange(_in_phase(bounds, phase)):
             lo, hi = _phase(bounds, phase, c)
@@ -222,22 +244,22 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                     hard_count[b] += 1.0
                 if surface:
                     _scatter(normals, points, a, b, _cohesion(r, h, a_coh, b_coh)[0] * _inverse(r, floor))
-    omega = np.zeros(count)
-    onset = np.zeros(count)
-    onset_slope = np.zeros(count)
-    sigma = np.zeros(count)
+    onset = np.zeros(kept)
+    onset_slope = np.zeros(kept)
+    sigma = np.zeros(kept)
     if pressure:
         for i in numba.prange(count):
             rho = density_pairs[i] + constants[SELF]
             if wall:
-                s = wall_distance[i] / h
-                s = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
-                sigma[i] = s
+                s = _sigma(wall_distance, i, h)
+                if keep:
+                    sigma[i] = s
                 rho += rest * 0.5 * (1.0 - 30.0 * _moment(s)[0])
-            onset[i], onset_slope[i] = _onset(rho - rest, ONSET * rest, smooth)
-            omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * onset[i]
-    raw = np.zeros((count, DIM))
-    smoothing = np.zeros((count if surface else 0, DIM))
+            excess, slope = _onset(rho - rest, ONSET * rest, smooth)
+            if keep:
+                onset[i] = excess
+                onset_slope[i] = slope
+            omega[i] = (constants[PRESSURE_LAMBDA] * constants[STIFFNESS]) * excess
     for phase in range(2):
         for c in numba.prange(_in_phase(bounds, phase)):
             lo, hi = _phase(bounds, phase, c)
@@ -259,41 +281,48 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                     for k in range(DIM):
                         smoothing[a, k] += normals[b, k]
                         smoothing[b, k] += normals[a, k]
-    surface_count = density_pairs * constants[COUNT_SCALE] if (smooth and relaxed and pressure) else hard_count
-    if surface:
-        coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
-        for i in numba.prange(count):
-            for k in range(DIM):
-                raw[i, k] += coefficient * (smoothing[i, k] - surface_count[i] * normals[i, k])
-    divisor = np.ones(count)
-    factor = np.ones(count)
+    smooth_count = smooth and relaxed and pressure  # the surface's count c is the smooth one
+    surface_count = np.empty(kept)
+    divisor = np.empty(kept)
+    factor = np.empty(kept)
+    coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
     limit = constants[LIMIT]
     push_c = 15.0 * rest / h
     for i in numba.prange(count):
+        c = density_pairs[i] * constants[COUNT_SCALE] if smooth_count else hard_count[i]
+        if surface:
+            for k in range(DIM):
+                raw[i, k] += coefficient * (smoothing[i, k] - c * normals[i, k])
         if pressure and wall:
-            push = 2.0 * omega[i] * push_c * _moment(sigma[i])[1]
+            push = 2.0 * omega[i] * push_c * _moment(_sigma(wall_distance, i, h))[1]
             for k in range(DIM):
                 raw[i, k] += push * wall_normal[i, k]
+        d = 1.0
         if relaxed:
             n = density_pairs[i] * constants[COUNT_SCALE] if smooth else hard_count[i]
             x = n / (1.0 + constants[RELAX])
             if smooth:
-                divisor[i] = 0.5 * (x + 1.0 + math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
+                d = 0.5 * (x + 1.0 + math.sqrt((x - 1.0) ** 2 + MAX_ONE_WIDTH * MAX_ONE_WIDTH))
             else:
-                divisor[i] = x if x > 1.0 else 1.0
+                d = x if x > 1.0 else 1.0
         square = 0.0
         for k in range(DIM):
-            v = raw[i, k] / divisor[i]
+            v = raw[i, k] / d
             out[i, k] = v
             square += v * v
+        f = 1.0
         if flags[LIMITED] != 0:
             if smooth:
                 ratio = square / (limit * limit)
-                factor[i] = (1.0 + ratio**4) ** -0.125
+                f = (1.0 + ratio**4) ** -0.125
             else:
-                factor[i] = limit / math.sqrt(square if square > limit * limit else limit * limit)
+                f = limit / math.sqrt(square if square > limit * limit else limit * limit)
             for k in range(DIM):
-                out[i, k] *= factor[i]
+                out[i, k] *= f
+        if keep:
+            surface_count[i] = c
+            divisor[i] = d
+            factor[i] = f
     return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
             raw, divisor, factor)
 
