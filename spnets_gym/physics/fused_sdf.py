@@ -167,6 +167,37 @@ def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tens
     return evaluation, distance, normal, positions
 
 
+#: Empty gradient arrays of a forward-only kernel call, by dtype (never written).
+_NO_GRADIENTS = {np.dtype(np.float32): np.empty((0, 0, 0, 3), dtype=np.float32),
+                 np.dtype(np.float64): np.empty((0, 0, 0, 3), dtype=np.float64)}
+
+
+def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
+                     program: _Program, step: float, eps: float, margin: float, collide: bool,
+                     active: Tensor | None) -> tuple[Tensor, ...]:
+    """:func:`_surface` without a gradient: the same kernel call, its samples and nearest objects in NumPy scratch (no
+    tensors made for them or for the inputs; ~15 µs of a walls' query or collision pass's ~30 µs of Python). Returns
+    ``(positions, nearest)`` with ``collide``, else ``(distance, normal, nearest)``; ``nearest (B, N)``."""
+    points = host_array(centres)
+    batch, count, _ = points.shape
+    dtype = points.dtype
+    samples = offsets.shape[0]
+    values = np.empty((batch, count, samples), dtype=dtype)
+    index = np.empty((batch, count, samples), dtype=np.int64)
+    distance = np.empty((batch, count, 1), dtype=dtype)
+    normal = np.empty((batch, count, 3), dtype=dtype)
+    positions = np.empty((batch, count, 3), dtype=dtype) if collide else normal
+    kernels = _kernels()
+    kernels.evaluate_surface(points, offsets.numpy(), within, host_array(translation), host_array(matrix),
+                             *program.arrays, values, index, _NO_GRADIENTS[dtype], _NO_GRADIENTS[dtype], False,
+                             _EVERY_PARTICLE if active is None else host_array(active),
+                             kernels.chunks_for(batch, count), step, eps, margin, collide, distance, normal, positions)
+    nearest = torch.from_numpy(index[..., 0])
+    if collide:
+        return torch.from_numpy(positions), nearest
+    return torch.from_numpy(distance), torch.from_numpy(normal), nearest
+
+
 def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float, objects: int,
              grad_centres: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Gradients w.r.t. centres, translations and rotation matrices from ``grad_values (B, N, S)``.
@@ -460,9 +491,7 @@ class FusedSceneSDF:
         arguments = (self._probes(dtype, step), within, self._program(dtype), float(step), float(eps), margin, collide)
         if _needs_grad(centres, translation, matrix):
             return _Surface.apply(centres, translation, matrix, *arguments, active)
-        evaluation, distance, normal, positions = _surface(centres, translation, matrix, *arguments, False, active)
-        nearest = evaluation[2][..., 0]
-        return (positions, nearest) if collide else (distance, normal, nearest)
+        return _surface_forward(centres, translation, matrix, *arguments, active)
 
     def _program(self, dtype: torch.dtype) -> _Program:
         program = self._programs.get(dtype)
