@@ -81,6 +81,12 @@ def compiled_twin(dispatcher: Any, suffix: str, *, calls: dict[str, Any] | None 
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.int64: np.int64, torch.bool: np.bool_}
 
 
+def needs_grad(*tensors: Tensor) -> bool:
+    """Whether autograd will ask for a gradient of a result computed from ``tensors`` (else a kernel is called
+    straight, without an autograd node and what it saves)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def host_array(tensor: Tensor) -> np.ndarray:
     """A C-contiguous NumPy view of a CPU tensor for a kernel (no autograd; a copy only if not contiguous)."""
     if tensor.requires_grad:

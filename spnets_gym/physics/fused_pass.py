@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor, needs_grad
 from spnets_gym.physics.neighbors import NeighborList
 
 __all__ = ["FusedSolverPass", "fused_viscosity"]
@@ -117,14 +117,21 @@ class _Plan:
         return float(grad_scale[0])
 
 
+def _correction(points: Tensor, wall_distance: Tensor, wall_normal: Tensor, first: Tensor, second: Tensor, plan: _Plan,
+                constants: np.ndarray, flags: np.ndarray) -> tuple[Tensor, list[np.ndarray]]:
+    """The pass's kernel call: the correction, and the arrays it read (points, wall distance and normal)."""
+    arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
+    out = host_tensor(tuple(points.shape), points.dtype)
+    plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out.numpy())
+    return out, arrays
+
+
 class _Pass(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
                 surface_tension: Tensor, first: Tensor, second: Tensor, plan: _Plan, constants: np.ndarray,
                 flags: np.ndarray) -> Tensor:
-        arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
-        out = host_tensor(tuple(points.shape), points.dtype)
-        plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out.numpy())
+        out, arrays = _correction(points, wall_distance, wall_normal, first, second, plan, constants, flags)
         ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.plan = plan
         ctx.constants = constants
@@ -229,9 +236,12 @@ class FusedSolverPass:
             wall_distance, wall_normal = self._placeholders(points.dtype)
         else:
             wall_distance, wall_normal = wall[0], _padded(wall[1])
-        correction = _Pass.apply(_padded(points), wall_distance, wall_normal, pressure, cohesion, surface_tension,
-                                 neighbors.first, neighbors.second, _Plan(neighbors), constants,
-                                 self._flags[wall is not None])
+        arguments = (_padded(points), wall_distance, wall_normal, pressure, cohesion, surface_tension, neighbors.first,
+                     neighbors.second, _Plan(neighbors), constants, self._flags[wall is not None])
+        if needs_grad(*arguments[:6]):
+            correction = _Pass.apply(*arguments)
+        else:  # no autograd node (and nothing saved for one): ~10 µs less a pass
+            correction = _correction(*arguments[:3], *arguments[6:])[0]
         return correction if points.shape[-1] == 3 else correction[:, :points.shape[-1]]
 
     def _placeholders(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
@@ -241,13 +251,20 @@ class FusedSolverPass:
         return self._no_wall[dtype]
 
 
+def _viscosity(points: Tensor, velocities: Tensor, first: Tensor, second: Tensor, plan: _Plan,
+               constants: tuple[float, float, float, float, bool, bool]) -> tuple[Tensor, list[np.ndarray]]:
+    """The viscosity's kernel call: the new velocities, and the arrays it read (points, velocities)."""
+    arrays = [host_array(t) for t in (points, velocities)]
+    out = host_tensor(tuple(velocities.shape), velocities.dtype)
+    plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out.numpy())
+    return out, arrays
+
+
 class _Viscosity(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor, plan: _Plan,
                 constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
-        arrays = [host_array(t) for t in (points, velocities)]
-        out = host_tensor(tuple(velocities.shape), velocities.dtype)
-        plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out.numpy())
+        out, arrays = _viscosity(points, velocities, first, second, plan, constants)
         ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
         ctx.plan = plan
         ctx.constants = constants
@@ -279,6 +296,10 @@ def fused_viscosity(points: Tensor, velocities: Tensor, neighbors: NeighborList,
     scale = timestep * float(viscosity.detach()) / rest_density  # as the reference: (Δt λ_v) / ρ₀
     limit = 0.0 if viscosity_limit is None else float(viscosity_limit)
     constants = (float(smoothing_radius), float(distance_floor), scale, limit, viscosity_limit is not None, bool(smooth))
-    out = _Viscosity.apply(_padded(points), _padded(velocities), viscosity, neighbors.first, neighbors.second,
-                           _Plan(neighbors), constants, timestep / rest_density)
+    points, velocities_3d, plan = _padded(points), _padded(velocities), _Plan(neighbors)
+    if needs_grad(points, velocities_3d, viscosity):
+        out = _Viscosity.apply(points, velocities_3d, viscosity, neighbors.first, neighbors.second, plan, constants,
+                               timestep / rest_density)
+    else:
+        out = _viscosity(points, velocities_3d, neighbors.first, neighbors.second, plan, constants)[0]
     return out if velocities.shape[-1] == 3 else out[:, :velocities.shape[-1]]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor, needs_grad
 
 from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxShellSDF, BoxSDF, RevolvedSDF
 
@@ -113,11 +113,6 @@ class _Program:
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The program as the kernel's ``evaluate`` takes it: kinds, params, spheres, starts, edges, surface, ring."""
         return self.kinds, self.params, self.spheres, self.starts, self.edges, self.surface, self.ring
-
-
-def _needs_grad(*tensors: Tensor) -> bool:
-    """Whether autograd will ask for a gradient of a result computed from ``tensors``."""
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 #: ``active`` of a kernel call that evaluates every particle.
@@ -375,7 +370,7 @@ class FusedSceneSDF:
             offsets = torch.zeros(1, 3, dtype=dtype)
         cutoff = math.inf if within is None else float(within)
         translation, matrix, offsets = translation.to(dtype), matrix.to(dtype), offsets.to(dtype)
-        if _needs_grad(centres, translation, matrix):
+        if needs_grad(centres, translation, matrix):
             return _Evaluate.apply(centres, translation, matrix, offsets, cutoff, self._program(dtype))
         values, index = _evaluate(centres, translation, matrix, offsets, cutoff, self._program(dtype), False)[1:3]
         return values, index
@@ -453,7 +448,7 @@ class FusedSceneSDF:
         """
         dtype = positions.dtype
         program = self._program(dtype)
-        if _needs_grad(positions, step, translations, matrices):
+        if needs_grad(positions, step, translations, matrices):
             return _Sweep.apply(positions, step, translations.to(dtype), matrices.to(dtype),
                                 self._probes(dtype, normal_step), program, float(normal_step), float(eps),
                                 float(margin), near)
@@ -489,7 +484,7 @@ class FusedSceneSDF:
         dtype = centres.dtype
         translation, matrix = translation.to(dtype), matrix.to(dtype)
         arguments = (self._probes(dtype, step), within, self._program(dtype), float(step), float(eps), margin, collide)
-        if _needs_grad(centres, translation, matrix):
+        if needs_grad(centres, translation, matrix):
             return _Surface.apply(centres, translation, matrix, *arguments, active)
         return _surface_forward(centres, translation, matrix, *arguments, active)
 
