@@ -11,6 +11,8 @@ Conventions (used everywhere in spnets-gym):
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -50,6 +52,12 @@ def _quadratic_map() -> Tensor:
 _QUADRATIC_MAP = _quadratic_map()
 
 
+@functools.lru_cache(maxsize=None)
+def _quadratic_map_as(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """:data:`_QUADRATIC_MAP` in ``dtype`` on ``device``, converted once (a copy a call was ~10 % of a pose's)."""
+    return _QUADRATIC_MAP.to(dtype=dtype, device=device)
+
+
 def quaternion_to_matrix(q: Tensor) -> Tensor:
     """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` in ``(w, x, y, z)`` order (any length ≠ 0).
 
@@ -57,7 +65,7 @@ def quaternion_to_matrix(q: Tensor) -> Tensor:
     """
     products = (q.unsqueeze(-1) * q.unsqueeze(-2)).reshape(*q.shape[:-1], 16)
     squared = (q * q).sum(-1, keepdim=True).clamp_min(1e-24)
-    matrix = (products @ _QUADRATIC_MAP.to(dtype=q.dtype, device=q.device)) / squared
+    matrix = (products @ _quadratic_map_as(q.dtype, q.device)) / squared
     return matrix.reshape(*q.shape[:-1], 3, 3)
 
 
