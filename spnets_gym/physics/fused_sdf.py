@@ -148,16 +148,16 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
-             step: float, eps: float, margin: float, collide: bool, gradients: bool, active: Tensor | None = None):
-    """:func:`_evaluate` with the surface computed in the same kernel call: the evaluation's results, then distance
-    ``(B, N, 1)``, normal ``(B, N, 3)`` and (with ``collide``; else the normal again) the pushed-out positions
-    ``(B, N, 3)``."""
+             step: float, eps: float, margin: float, collide: bool, active: Tensor | None = None):
+    """:func:`_evaluate` (with gradients, for a backward) with the surface computed in the same kernel call: the
+    evaluation's results, then distance ``(B, N, 1)``, normal ``(B, N, 3)`` and (with ``collide``; else the normal
+    again) the pushed-out positions ``(B, N, 3)``. Forward-only calls take :func:`_surface_forward`."""
     batch, count, _ = centres.shape
     dtype = centres.dtype
     distance = host_tensor((batch, count, 1), dtype)
     normal = host_tensor((batch, count, 3), dtype)
     positions = host_tensor((batch, count, 3), dtype) if collide else normal
-    evaluation = _evaluate(centres, translation, matrix, offsets, within, program, gradients, active,
+    evaluation = _evaluate(centres, translation, matrix, offsets, within, program, True, active,
                            (step, eps, margin, collide, distance.numpy(), normal.numpy(), positions.numpy()))
     return evaluation, distance, normal, positions
 
@@ -255,7 +255,7 @@ class _Surface(torch.autograd.Function):
     def forward(ctx, centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float,
                 program: _Program, step: float, eps: float, margin: float, collide: bool, active: Tensor | None):
         evaluation, distance, normal, positions = _surface(centres, translation, matrix, offsets, within, program, step,
-                                                           eps, margin, collide, True, active)
+                                                           eps, margin, collide, active)
         arrays, values, index, grad_world, grad_local = evaluation
         ctx.save_for_backward(arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local)
         ctx.constants = (within, translation.shape[1], step, eps, margin, collide)
@@ -295,7 +295,7 @@ class _Sweep(torch.autograd.Function):
         saved = []
         for k in range(translations.shape[0]):
             evaluation, _, _, current = _surface(current + step, translations[k], matrices[k], offsets, margin, program,
-                                                 normal_step, eps, margin, True, True, near)
+                                                 normal_step, eps, margin, True, near)
             arrays, values, index, grad_world, grad_local = evaluation
             saved += [arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local]  # as _Surface saves
         ctx.save_for_backward(*saved)
