@@ -11,7 +11,8 @@ between it and the kernel included) and summed over ``--steps`` steps:
 
 * ``solver pass``: :meth:`spnets_gym.physics.fused_pass._Plan.correction` (one a solver iteration);
 * ``viscosity``: ``_Plan.viscosity``;
-* ``scene SDF``: :func:`spnets_gym.physics.fused_sdf._evaluate` (walls' queries, collisions, ``may_touch``);
+* ``scene SDF``: :func:`spnets_gym.physics.fused_sdf._evaluate` and ``_surface_forward`` (walls' queries,
+  collisions, ``may_touch``; forward-only walls' queries and collisions take the second);
 * ``collision sweep``: ``FusedSceneSDF.sweep`` (the moving objects' sub-steps; its kernel call is not in
   ``scene SDF``);
 * ``neighbour search``: ``find_neighbors`` as the step calls it;
@@ -59,6 +60,7 @@ def _instrument(totals: collections.Counter, calls: collections.Counter) -> None
     timed(fused_pass._Plan, "correction", "solver pass")
     timed(fused_pass._Plan, "viscosity", "viscosity")
     timed(fused_sdf, "_evaluate", "scene SDF")
+    timed(fused_sdf, "_surface_forward", "scene SDF")
     timed(fused_sdf.FusedSceneSDF, "sweep", "collision sweep")
     timed(pbf, "find_neighbors", "neighbour search")
 
