@@ -97,8 +97,15 @@ def host_array(tensor: Tensor) -> np.ndarray:
 def host_tensor(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = False) -> Tensor:
     """A new CPU tensor for a kernel to write, allocated by NumPy (no ATen operation: per-call overhead
     matters at the paper scenes' sizes); zero-filled with ``zero``."""
+    return host_buffer(shape, dtype, zero=zero)[0]
+
+
+def host_buffer(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = False) -> tuple[Tensor, np.ndarray]:
+    """:func:`host_tensor` and its NumPy array (the same memory): for a kernel to write and autograd to keep, with
+    one conversion instead of two (~1 µs each; a differentiable scene step makes ~10 such buffers a kernel call)."""
     allocate = np.zeros if zero else np.empty
-    return torch.from_numpy(allocate(shape, dtype=_NUMPY_DTYPES[dtype]))
+    array = allocate(shape, dtype=_NUMPY_DTYPES[dtype])
+    return torch.from_numpy(array), array
 
 
 def set_threads(count: int) -> None:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor, needs_grad
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_buffer, needs_grad
 from spnets_gym.physics.neighbors import NeighborList
 
 __all__ = ["FusedSolverPass", "fused_viscosity"]
@@ -121,8 +121,8 @@ def _correction(points: Tensor, wall_distance: Tensor, wall_normal: Tensor, firs
                 constants: np.ndarray, flags: np.ndarray) -> tuple[Tensor, list[np.ndarray]]:
     """The pass's kernel call: the correction, and the arrays it read (points, wall distance and normal)."""
     arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
-    out = host_tensor(tuple(points.shape), points.dtype)
-    plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out.numpy())
+    out, out_array = host_buffer(tuple(points.shape), points.dtype)
+    plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out_array)
     return out, arrays
 
 
@@ -143,13 +143,13 @@ class _Pass(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         points, wall_distance, wall_normal, first, second = ctx.saved_tensors
-        grad_points = host_tensor(tuple(points.shape), points.dtype)
-        grad_wall_distance = host_tensor((points.shape[0],), points.dtype)
-        grad_wall_normal = host_tensor(tuple(points.shape), points.dtype)
+        grad_points, grad_points_array = host_buffer(tuple(points.shape), points.dtype)
+        grad_wall_distance, grad_wall_distance_array = host_buffer((points.shape[0],), points.dtype)
+        grad_wall_normal, grad_wall_normal_array = host_buffer(tuple(points.shape), points.dtype)
         grad_parameters = ctx.plan.correction_adjoint(
             (first.numpy(), second.numpy()), host_array(grad_out), points.numpy(), wall_distance.numpy(),
             wall_normal.numpy(), ctx.constants, ctx.flags,
-            (grad_points.numpy(), grad_wall_distance.numpy(), grad_wall_normal.numpy()))
+            (grad_points_array, grad_wall_distance_array, grad_wall_normal_array))
         has_wall = bool(ctx.flags[_kernels().WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
@@ -255,8 +255,8 @@ def _viscosity(points: Tensor, velocities: Tensor, first: Tensor, second: Tensor
                constants: tuple[float, float, float, float, bool, bool]) -> tuple[Tensor, list[np.ndarray]]:
     """The viscosity's kernel call: the new velocities, and the arrays it read (points, velocities)."""
     arrays = [host_array(t) for t in (points, velocities)]
-    out = host_tensor(tuple(velocities.shape), velocities.dtype)
-    plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out.numpy())
+    out, out_array = host_buffer(tuple(velocities.shape), velocities.dtype)
+    plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out_array)
     return out, arrays
 
 
@@ -276,11 +276,11 @@ class _Viscosity(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         points, velocities, first, second = ctx.saved_tensors
-        grad_points = host_tensor(tuple(points.shape), points.dtype)
-        grad_velocities = host_tensor(tuple(velocities.shape), velocities.dtype)
+        grad_points, grad_points_array = host_buffer(tuple(points.shape), points.dtype)
+        grad_velocities, grad_velocities_array = host_buffer(tuple(velocities.shape), velocities.dtype)
         grad_scale = ctx.plan.viscosity_adjoint((first.numpy(), second.numpy()), host_array(grad_out),
                                                 points.numpy(), velocities.numpy(), ctx.constants,
-                                                (grad_points.numpy(), grad_velocities.numpy()))
+                                                (grad_points_array, grad_velocities_array))
         grad_viscosity = torch.tensor(grad_scale * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
         return grad_points, grad_velocities, grad_viscosity, None, None, None, None, None
 

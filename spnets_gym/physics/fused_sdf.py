@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_tensor, needs_grad
+from spnets_gym.physics._compiled import compiled_kernels, host_array, host_buffer, host_tensor, needs_grad
 
 from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxShellSDF, BoxSDF, RevolvedSDF
 
@@ -130,15 +130,15 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     batch, count, _ = centres.shape
     samples = offsets.shape[0]
     dtype = centres.dtype
-    values = host_tensor((batch, count, samples), dtype)
-    index = host_tensor((batch, count, samples), torch.int64)
+    values, values_array = host_buffer((batch, count, samples), dtype)
+    index, index_array = host_buffer((batch, count, samples), torch.int64)
     shape = (batch, count, samples, 3) if gradients else (0, 0, 0, 3)
-    grad_world = host_tensor(shape, dtype)
-    grad_local = host_tensor(shape, dtype)
+    grad_world, grad_world_array = host_buffer(shape, dtype)
+    grad_local, grad_local_array = host_buffer(shape, dtype)
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
     kernels = _kernels()
-    common = (arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values.numpy(), index.numpy(),
-              grad_world.numpy(), grad_local.numpy(), gradients,
+    common = (arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values_array, index_array,
+              grad_world_array, grad_local_array, gradients,
               _EVERY_PARTICLE if active is None else host_array(active), kernels.chunks_for(batch, count))
     if surface is None:
         kernels.evaluate(*common)
@@ -154,11 +154,11 @@ def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tens
     again) the pushed-out positions ``(B, N, 3)``. Forward-only calls take :func:`_surface_forward`."""
     batch, count, _ = centres.shape
     dtype = centres.dtype
-    distance = host_tensor((batch, count, 1), dtype)
-    normal = host_tensor((batch, count, 3), dtype)
-    positions = host_tensor((batch, count, 3), dtype) if collide else normal
+    distance, distance_array = host_buffer((batch, count, 1), dtype)
+    normal, normal_array = host_buffer((batch, count, 3), dtype)
+    positions, positions_array = host_buffer((batch, count, 3), dtype) if collide else (normal, normal_array)
     evaluation = _evaluate(centres, translation, matrix, offsets, within, program, True, active,
-                           (step, eps, margin, collide, distance.numpy(), normal.numpy(), positions.numpy()))
+                           (step, eps, margin, collide, distance_array, normal_array, positions_array))
     return evaluation, distance, normal, positions
 
 
@@ -193,23 +193,25 @@ def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offse
     return torch.from_numpy(distance), torch.from_numpy(normal), nearest
 
 
-def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float, objects: int,
-             grad_centres: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients w.r.t. centres, translations and rotation matrices from ``grad_values (B, N, S)``.
+def _adjoint(grad_values: Tensor | np.ndarray, saved: Sequence[Tensor], within: float, objects: int,
+             grad_centres: tuple[Tensor, np.ndarray] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Gradients w.r.t. centres, translations and rotation matrices from ``grad_values (B, N, S)`` (a tensor, or
+    the array of one).
 
     ``saved`` are the tensors :func:`_evaluate` returned (centres, offsets, translation, values, index, world
-    and local gradients); ``grad_centres`` (added to, if given) carries any direct share of the caller.
+    and local gradients); ``grad_centres`` (a :func:`host_buffer`, added to, if given) carries any direct share of
+    the caller.
     """
     centres, offsets, translation, values, index, grad_world, grad_local = saved
     batch = centres.shape[0]
     if grad_centres is None:
-        grad_centres = host_tensor(tuple(centres.shape), centres.dtype, zero=True)
-    grad_translation = host_tensor((batch, objects, 3), centres.dtype, zero=True)
-    grad_matrix = host_tensor((batch, objects, 3, 3), centres.dtype, zero=True)
-    _kernels().backward(host_array(grad_values), centres.numpy(), offsets.numpy(), within,
-                        values.numpy(), translation.numpy(), index.numpy(), grad_world.numpy(),
-                        grad_local.numpy(), grad_centres.numpy(), grad_translation.numpy(), grad_matrix.numpy())
-    return grad_centres, grad_translation, grad_matrix
+        grad_centres = host_buffer(tuple(centres.shape), centres.dtype, zero=True)
+    grad_translation = host_buffer((batch, objects, 3), centres.dtype, zero=True)
+    grad_matrix = host_buffer((batch, objects, 3, 3), centres.dtype, zero=True)
+    _kernels().backward(grad_values if isinstance(grad_values, np.ndarray) else host_array(grad_values),
+                        centres.numpy(), offsets.numpy(), within, values.numpy(), translation.numpy(), index.numpy(),
+                        grad_world.numpy(), grad_local.numpy(), grad_centres[1], grad_translation[1], grad_matrix[1])
+    return grad_centres[0], grad_translation[0], grad_matrix[0]
 
 
 class _Evaluate(torch.autograd.Function):
@@ -239,12 +241,12 @@ def _surface_adjoint(saved: Sequence[Tensor], within: float, objects: int, step:
     """Adjoint of :func:`_surface`: gradients w.r.t. centres, translations and rotation matrices from those of the
     distance and normal, or with ``collide`` of the pushed-out positions (the others are then unread).
     ``saved`` as for :func:`_adjoint`."""
-    values = saved[3]
-    batch, count, samples = values.shape
-    grad_values = host_tensor((batch, count, samples), values.dtype)
-    grad_centres = host_tensor((batch, count, 3), values.dtype, zero=True)
-    _kernels().surface_backward(values.numpy(), step, eps, within, margin, collide, grad_distance.numpy(),
-                                grad_normal.numpy(), grad_positions.numpy(), grad_values.numpy(), grad_centres.numpy())
+    values = saved[3].numpy()
+    batch, count, _ = values.shape
+    grad_values = np.empty_like(values)
+    grad_centres = host_buffer((batch, count, 3), saved[3].dtype, zero=True)
+    _kernels().surface_backward(values, step, eps, within, margin, collide, grad_distance.numpy(),
+                                grad_normal.numpy(), grad_positions.numpy(), grad_values, grad_centres[1])
     return _adjoint(grad_values, saved, within, objects, grad_centres)
 
 
