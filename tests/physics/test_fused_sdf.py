@@ -372,23 +372,28 @@ def test_forward_only_calls_equal_the_differentiable_ones() -> None:
             assert torch.equal(a.detach(), b), name
 
 
+@pytest.mark.parametrize("batch, count", [(2, 300), (1, 4500)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("lone", range(5))
-def test_a_lone_object_forward_only_equals_the_differentiable_calls(lone: int, dtype: torch.dtype) -> None:
+def test_a_lone_object_forward_only_equals_the_differentiable_calls(lone: int, dtype: torch.dtype, batch: int,
+                                                                    count: int) -> None:
     """A scene of one box or box shell takes its own loop in a forward-only walls' query or collision (particle by
     particle, samples in registers): bit for bit the values of the differentiable call, which takes the general one,
-    for particles near and far, pushed or not, and not evaluated (``near`` false). The revolved profile (its own
-    kind's loop is not compiled) checks that the general loop still serves the other kinds."""
+    for particles near and far, pushed or not, and not evaluated (``near`` false); B = 1 with 4,500 particles runs
+    as two jobs of one element on two threads. The revolved profile (its own kind's loop is not compiled) checks
+    that the general loop still serves the other kinds."""
+    numba = pytest.importorskip("numba")
     gen = torch.Generator().manual_seed(31 + lone)
     sdf = [BoxSDF([0.12, 0.08, 0.1]), BoxSDF([0.12, 0.08, 0.1], inside_out=True),
            BoxShellSDF([0.06, 0.04, 0.05], 0.012, open_top=True), BoxShellSDF([0.06, 0.04, 0.05], 0.012),
            RevolvedSDF(cup_profile(inner_radius=0.04, height=0.08, wall=0.004, bottom=0.006))][lone]
     kernel = FusedSceneSDF([sdf])
-    x = (0.1 * torch.randn(2, 300, 3, generator=gen, dtype=DTYPE)).to(dtype).requires_grad_()
-    translation, rotation = poses(2, 1, gen)
+    x = (0.1 * torch.randn(batch, count, 3, generator=gen, dtype=DTYPE)).to(dtype).requires_grad_()
+    translation, rotation = poses(batch, 1, gen)
     translation, matrix = translation.to(dtype), rotation_matrix(rotation, 3).to(dtype)
-    near = torch.rand(2, 300, generator=gen) < 0.7
+    near = torch.rand(batch, count, generator=gen) < 0.7
     within, margin = 0.02, 0.01
+    set_threads(min(2, numba.config.NUMBA_NUM_THREADS))  # the autouse fixture restores the suite's one thread
     calls = {"surface": lambda: kernel.surface(x, translation, matrix, 1e-3, 1e-6, within=within),
              "collide": lambda: (kernel.collide(x, translation, matrix, 1e-3, 1e-6, margin),),
              "collide near": lambda: (kernel.collide(x, translation, matrix, 1e-3, 1e-6, margin, near=near),)}
