@@ -399,6 +399,17 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
 
 
 @numba.njit(cache=True)
+def _run_time(flag, offsets):
+    """``flag`` as a bool known only at run time (``offsets`` always has a row, the particle's own). A constant
+    ``True`` or ``False`` passed to :func:`_evaluate_one` is typed as a literal, and each combination of literals
+    compiles it apart, ~30 s a float type (three versions were compiled). Two are kept: ``gradients`` and
+    ``copy_probes`` both run-time bools (:func:`evaluate`, the differentiable calls of :func:`evaluate_surface`,
+    :func:`sweep_recorded`), and both the literal ``False`` (the forward-only calls of :func:`evaluate_surface` and
+    :func:`sweep`, the hot paths: the catching sweep ran 16 % slower with run-time flags)."""
+    return flag if offsets.shape[0] > 0 else not flag
+
+
+@numba.njit(cache=True)
 def _reach(offsets):
     """``|o_s|`` of every probe offset."""
     reach = np.empty(offsets.shape[0])
@@ -438,7 +449,7 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
         # unsigned particle ranges: a possibly negative index is checked for wraparound at every access (4–7 %)
         _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
                       within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
-                      index, grad_world, grad_local, gradients, active, True)
+                      index, grad_world, grad_local, gradients, active, _run_time(True, offsets))
 
 
 def chunks_for(batch: int, count: int) -> int:
@@ -617,8 +628,13 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
             _lone_rows(BOX_SHELL, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index,
                        active, step, eps, margin, collide, distance, normal, positions)
             continue
-        _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
-                      surface, ring, reach, values, index, grad_world, grad_local, gradients, active, False)
+        if gradients:
+            _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
+                          edges, surface, ring, reach, values, index, grad_world, grad_local, gradients, active,
+                          _run_time(False, offsets))
+        else:  # the forward-only version (see _run_time)
+            _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
+                          edges, surface, ring, reach, values, index, grad_world, grad_local, False, active, False)
         _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
 
 
@@ -815,3 +831,31 @@ def sweep(current, move, offsets, margin, translations, matrices, kinds, params,
                 for c in range(3):
                     current[b, n, c] = pushed[b, n, c]
         evaluations[job] = done
+
+
+@numba.njit(cache=True, parallel=True)
+def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds, params, spheres, starts, edges,
+                   surface, ring, step, eps, active, chunks, centres, values, index, grad_world, grad_local):
+    """The differentiable sweep's forward in one call: ``S`` sub-steps ``x ← push(x + move)`` of ``current (B, N, 3)``
+    [m] (moved in place), every ``active`` particle (as in :func:`evaluate`) evaluated at every sub-step with its
+    gradients, and kept for the backward: each sub-step's input positions ``centres (S, B, N, 3)``, samples
+    ``values`` and nearest objects ``index (S, B, N, 7)``, world and local gradients ``(S, B, N, 7, 3)``. Bit for bit
+    the arrays and positions of ``S`` :func:`evaluate_surface` calls in push mode (``within = margin``), one after
+    the other; each element's particles stay in one thread for all sub-steps."""
+    reach = _reach(offsets)
+    substeps = translations.shape[0]
+    batch, count = current.shape[0], current.shape[1]
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        for k in range(substeps):
+            for n in range(lo, hi):
+                for c in range(3):
+                    centres[k, b, n, c] = current[b, n, c] + move[b, n, c]  # the dtype's rounding, as the tensor add
+            _evaluate_one(b, lo, hi, centres[k], offsets, margin, translations[k], matrices[k], kinds, params, spheres,
+                          starts, edges, surface, ring, reach, values[k], index[k], grad_world[k], grad_local[k],
+                          _run_time(True, offsets), active, _run_time(False, offsets))
+            # push mode writes only the positions (distance and normal are scratch there: current stands in)
+            _surface_rows(values[k], centres[k], b, lo, hi, step, eps, margin, margin, True, current, current, current)

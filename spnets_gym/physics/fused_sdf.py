@@ -286,21 +286,34 @@ class _Surface(torch.autograd.Function):
 
 
 class _Sweep(torch.autograd.Function):
-    """``S`` collision sub-steps ``x ← collide(x + step, pose k)`` as one autograd node: each sub-step one kernel call
-    (:func:`_surface` in push mode), their adjoints in reverse order in the backward — the values and gradients of
-    ``S`` :meth:`FusedSceneSDF.collide` calls, bit for bit, without their ``S`` nodes' overhead."""
+    """``S`` collision sub-steps ``x ← collide(x + step, pose k)`` as one autograd node: the forward one kernel call
+    (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_recorded`, which keeps every sub-step's samples and
+    gradients), the sub-steps' adjoints in reverse order in the backward — the values and gradients of ``S``
+    :meth:`FusedSceneSDF.collide` calls, bit for bit, without their ``S`` nodes' and calls' overhead."""
 
     @staticmethod
     def forward(ctx, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, offsets: Tensor,
                 program: _Program, normal_step: float, eps: float, margin: float, near: Tensor | None) -> Tensor:
-        current = positions
-        saved = []
-        for k in range(translations.shape[0]):
-            evaluation, _, _, current = _surface(current + step, translations[k], matrices[k], offsets, margin, program,
-                                                 normal_step, eps, margin, True, near)
-            arrays, values, index, grad_world, grad_local = evaluation
-            saved += [arrays[0], arrays[1], arrays[2], values, index, grad_world, grad_local]  # as _Surface saves
-        ctx.save_for_backward(*saved)
+        substeps, batch, _, _ = translations.shape
+        count = positions.shape[1]
+        dtype = positions.dtype
+        samples = offsets.shape[0]
+        current, current_array = host_buffer((batch, count, 3), dtype)
+        current_array[...] = host_array(positions)
+        centres, centres_array = host_buffer((substeps, batch, count, 3), dtype)
+        values, values_array = host_buffer((substeps, batch, count, samples), dtype)
+        index, index_array = host_buffer((substeps, batch, count, samples), torch.int64)
+        grad_world, grad_world_array = host_buffer((substeps, batch, count, samples, 3), dtype)
+        grad_local, grad_local_array = host_buffer((substeps, batch, count, samples, 3), dtype)
+        translations_array = host_array(translations)
+        kernels = _kernels()
+        kernels.sweep_recorded(current_array, host_array(step), offsets.numpy(), float(margin), translations_array,
+                               host_array(matrices), *program.arrays, float(normal_step), float(eps),
+                               _EVERY_PARTICLE if near is None else host_array(near),
+                               kernels.chunks_for(batch, count), centres_array, values_array, index_array,
+                               grad_world_array, grad_local_array)
+        ctx.save_for_backward(centres, offsets, torch.from_numpy(translations_array), values, index, grad_world,
+                              grad_local)
         ctx.constants = (normal_step, eps, margin, translations.shape[2])
         return current
 
@@ -308,13 +321,14 @@ class _Sweep(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         normal_step, eps, margin, objects = ctx.constants
-        saved = ctx.saved_tensors
-        grad = _zeros_if_none(grad_out, tuple(saved[0].shape), saved[0].dtype)
+        centres, offsets, translations, values, index, grad_world, grad_local = ctx.saved_tensors
+        grad = _zeros_if_none(grad_out, tuple(centres.shape[1:]), centres.dtype)
         unused = host_tensor((1, 1, 3), grad.dtype)
         grad_step, grad_translations, grad_matrices = None, [], []
-        for k in reversed(range(len(saved) // 7)):  # the adjoint of sub-step k, as collide's
-            grad, grad_translation, grad_matrix = _surface_adjoint(saved[7 * k:7 * k + 7], margin, objects, normal_step,
-                                                                   eps, margin, True, unused, unused, grad)
+        for k in reversed(range(centres.shape[0])):  # the adjoint of sub-step k, as collide's
+            saved = (centres[k], offsets, translations[k], values[k], index[k], grad_world[k], grad_local[k])
+            grad, grad_translation, grad_matrix = _surface_adjoint(saved, margin, objects, normal_step, eps, margin,
+                                                                   True, unused, unused, grad)
             grad_translations.append(grad_translation)
             grad_matrices.append(grad_matrix)
             grad_step = grad if grad_step is None else grad_step + grad  # autograd's order: the last sub-step first
