@@ -757,7 +757,7 @@ def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, 
 def may_touch_after(distance, displacement, threshold, active):
     """``active[i] = distance[i] − |displacement[i]| <= threshold``: whether a particle at scene-SDF value
     ``distance (P,)`` [m] may come within ``threshold`` [m] of an object when it moves by ``displacement
-    (P, D)`` [m] (the SDF is 1-Lipschitz). The particles shared between the threads (9k particles: 24 → 14 µs)."""
+    (P, D)`` [m] (the SDF is 1-Lipschitz). The particles shared between the threads (9k particles: 24 → 11 µs)."""
     for i in numba.prange(distance.shape[0]):
         total = 0.0
         for c in range(displacement.shape[1]):
