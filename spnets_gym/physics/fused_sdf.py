@@ -458,9 +458,10 @@ class FusedSceneSDF:
                 at every sub-step.
 
         Without a gradient: one kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep`). Where autograd
-        wants one: one node (:class:`_Sweep`), a kernel call a sub-step, evaluating the ``near`` particles at every
-        one (``skip_beyond`` is not used). Either is bit for bit the values (and gradients) of ``S`` :meth:`collide`
-        calls, at a fraction of their cost (tested).
+        wants one: one node (:class:`_Sweep`), its forward one kernel call too
+        (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_recorded`), evaluating the ``near`` particles at every
+        sub-step (``skip_beyond`` is not used), its backward a kernel call pair a sub-step. Either is bit for bit
+        the values (and gradients) of ``S`` :meth:`collide` calls, at a fraction of their cost (tested).
         """
         dtype = positions.dtype
         program = self._program(dtype)
