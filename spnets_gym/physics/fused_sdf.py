@@ -136,15 +136,25 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     grad_world, grad_world_array = host_buffer(shape, dtype)
     grad_local, grad_local_array = host_buffer(shape, dtype)
     arrays = [host_array(t) for t in (centres, offsets, translation, matrix)]
+    _call_kernel(*arrays, within, program, (values_array, index_array, grad_world_array, grad_local_array), gradients,
+                 active, surface)
+    return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
+
+
+def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarray, matrix: np.ndarray, within: float,
+                 program: _Program, outputs: tuple[np.ndarray, ...], gradients: bool, active: Tensor | None,
+                 surface: tuple | None) -> None:
+    """The kernel call of :func:`_evaluate` and :func:`_surface_forward`: ``outputs`` are the values, nearest
+    objects, world and local gradients to write; with ``surface`` (as in :func:`_evaluate`)
+    :func:`~spnets_gym.physics._sdf_kernels_numba.evaluate_surface`, else ``evaluate``."""
     kernels = _kernels()
-    common = (arrays[0], arrays[1], within, arrays[2], arrays[3], *program.arrays, values_array, index_array,
-              grad_world_array, grad_local_array, gradients,
-              _EVERY_PARTICLE if active is None else host_array(active), kernels.chunks_for(batch, count))
+    common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients,
+              _EVERY_PARTICLE if active is None else host_array(active),
+              kernels.chunks_for(points.shape[0], points.shape[1]))
     if surface is None:
         kernels.evaluate(*common)
     else:
         kernels.evaluate_surface(*common, *surface)
-    return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
@@ -182,11 +192,9 @@ def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offse
     distance = np.empty((batch, count, 1), dtype=dtype)
     normal = np.empty((batch, count, 3), dtype=dtype)
     positions = np.empty((batch, count, 3), dtype=dtype) if collide else normal
-    kernels = _kernels()
-    kernels.evaluate_surface(points, offsets.numpy(), within, host_array(translation), host_array(matrix),
-                             *program.arrays, values, index, _NO_GRADIENTS[dtype], _NO_GRADIENTS[dtype], False,
-                             _EVERY_PARTICLE if active is None else host_array(active),
-                             kernels.chunks_for(batch, count), step, eps, margin, collide, distance, normal, positions)
+    _call_kernel(points, offsets.numpy(), host_array(translation), host_array(matrix), within, program,
+                 (values, index, _NO_GRADIENTS[dtype], _NO_GRADIENTS[dtype]), False, active,
+                 (step, eps, margin, collide, distance, normal, positions))
     nearest = torch.from_numpy(index[..., 0])
     if collide:
         return torch.from_numpy(positions), nearest
