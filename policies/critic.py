@@ -22,9 +22,9 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from spnets_gym.config import ConfigError, require_numbers
+from spnets_gym.config import ConfigError, require_integers, require_numbers
 from spnets_gym.envs.task import StateFeature
-from spnets_gym.policies.networks import RunningNormalizer, ValueNet
+from spnets_gym.policies.networks import RunningNormalizer, ValueNet, require_widths
 
 __all__ = ["CriticConfig", "RolloutRecord", "Critic", "lambda_returns"]
 
@@ -57,12 +57,8 @@ class CriticConfig:
     features: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("updates", "minibatches"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"CriticConfig.{name} must be an integer >= 1, got {value!r}")
-        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ValueError(f"CriticConfig.hidden must be integers >= 1, got {self.hidden!r}")
+        require_integers(self, ("updates", "minibatches"), minimum=1)
+        require_widths(self, "hidden")
         require_numbers(self, ("learning_rate", "target_tau"), minimum=0.0, strict=True)
         require_numbers(self, ("td_lambda",), minimum=0.0)
         for name in ("td_lambda", "target_tau"):

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.config import require_numbers
+from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import Scene, SceneState
 
@@ -66,10 +66,7 @@ class MPCConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "iterations", "restarts"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {value!r}")
+        require_integers(self, ("horizon", "iterations", "restarts"), minimum=1)
         require_numbers(self, ("step_size", "step_decay", "discount"), minimum=0.0, strict=True)
         require_numbers(self, ("restart_scale",), minimum=0.0)
         if self.restart_scale > 1.0:

@@ -20,11 +20,24 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from spnets_gym.config import require_integers
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["NetworkConfig", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
            "image_tensor", "NetworkPolicy"]
+
+
+def require_widths(config: Any, name: str) -> None:
+    """Check that field ``name`` of ``config`` lists hidden layer widths, each an integer (not a bool) ``>= 1``.
+
+    The elementwise twin of :func:`~spnets_gym.config.require_integers` for a ``tuple[int, ...]`` field
+    (:class:`NetworkConfig`'s ``mlp_hidden``, the critic's ``hidden``); raises
+    ``ValueError("<Class>.<field> must be integers >= 1, got ...")``.
+    """
+    widths = getattr(config, name)
+    if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in widths):
+        raise ValueError(f"{type(config).__name__}.{name} must be integers >= 1, got {widths!r}")
 
 
 @dataclass(frozen=True)
@@ -54,12 +67,8 @@ class NetworkConfig:
     normalize_observations: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("conv_channels", "conv_kernel", "conv_stride", "cnn_hidden"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"NetworkConfig.{name} must be an integer >= 1, got {value!r}")
-        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.mlp_hidden):
-            raise ValueError(f"NetworkConfig.mlp_hidden must be integers >= 1, got {self.mlp_hidden!r}")
+        require_integers(self, ("conv_channels", "conv_kernel", "conv_stride", "cnn_hidden"), minimum=1)
+        require_widths(self, "mlp_hidden")
         if not (isinstance(self.init_scale, (int, float)) and self.init_scale > 0):
             raise ValueError(f"NetworkConfig.init_scale must be a number > 0, got {self.init_scale!r}")
         if not isinstance(self.normalize_observations, bool):

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from spnets_gym import cache
 from spnets_gym.cache import UNREADABLE_CACHE_ERRORS, save_npz_atomic
-from spnets_gym.config import to_dict
+from spnets_gym.config import require_integers, to_dict
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet
 from spnets_gym.scenes.base import Scene
 
@@ -72,10 +72,8 @@ class TruthConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name, low in (("frames", 2), ("iterations", 1), ("substeps", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"TruthConfig.{name} must be an integer >= {low}, got {value!r}")
+        require_integers(self, ("frames",), minimum=2)
+        require_integers(self, ("iterations", "substeps"), minimum=1)
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"TruthConfig.dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.storage_dtype not in ("float16", "float32"):

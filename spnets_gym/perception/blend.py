@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from spnets_gym.config import require_integers
+
 __all__ = ["BlendNet"]
 
 
@@ -23,9 +25,10 @@ class BlendNet(nn.Module):
 
     def __init__(self, channels: int = 8, kernel_size: int = 3) -> None:
         super().__init__()
-        if isinstance(channels, bool) or not isinstance(channels, int) or channels < 1:
-            raise ValueError(f"BlendNet.channels must be an integer >= 1, got {channels!r}")
-        if isinstance(kernel_size, bool) or not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+        self.channels = channels
+        self.kernel_size = kernel_size
+        require_integers(self, ("channels", "kernel_size"), minimum=1)
+        if kernel_size % 2 == 0:
             raise ValueError(f"BlendNet.kernel_size must be an odd integer >= 1, got {kernel_size!r}")
         pad = kernel_size // 2
         sizes = [1, channels, channels, channels, 1]

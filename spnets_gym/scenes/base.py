@@ -37,11 +37,12 @@ import trimesh
 from torch import Tensor, nn
 
 from spnets_gym.camera import CameraConfig, PinholeCamera
-from spnets_gym.config import ConfigError, require_numbers
+from spnets_gym.config import ConfigError, require_integers, require_numbers
 from spnets_gym.physics.convsdf import scene_sdf
 from spnets_gym.physics.pbf import Constraint, FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import SDF
 from spnets_gym.physics.transforms import quaternion_to_matrix
+from spnets_gym.scenes.lattice import jittered
 from spnets_gym.scenes.variation import VariationSpec, parse_variation
 
 __all__ = ["WorldBounds", "FrictionConfig", "ObjectFriction", "SceneConfig", "SceneObject", "SceneState", "Scene"]
@@ -152,10 +153,7 @@ class SceneConfig:
         require_numbers(self, ("jitter",), minimum=0.0)
         if self.jitter >= 0.5:
             raise ValueError(f"{owner}.jitter must lie in [0, 0.5) (a fraction of the spacing), got {self.jitter}")
-        for name in ("episode_steps", "min_particles", "max_particles"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{owner}.{name} must be an integer >= 1, got {value!r}")
+        require_integers(self, ("episode_steps", "min_particles", "max_particles"), minimum=1)
         if self.min_particles > self.max_particles:
             raise ValueError(f"{owner}.min_particles ({self.min_particles}) must not exceed max_particles "
                              f"({self.max_particles})")
@@ -422,7 +420,6 @@ class Scene(nn.Module, abc.ABC):
         """
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"{self.name}: batch_size must be an integer >= 1, got {batch_size!r}")
-        from spnets_gym.scenes.parts import jittered  # noqa: PLC0415 (parts imports this module)
 
         checked = self.variation(batch_size, variation, generator=generator)
         amplitude = self.config.jitter * self.config.particle_spacing
