@@ -112,7 +112,7 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
         key = sorted_keys[a]
         e = sorted_elements[a]
         # the particle's coordinates in registers (a 2-D point has z = 0 here); an inner loop over the axes
-        # would run ~2× slower
+        # inside the candidate loop would keep them in memory
         x = sorted_points[a, 0]
         y = sorted_points[a, 1]
         z = 0.0 if planar else sorted_points[a, 2]
@@ -148,9 +148,8 @@ def _compact_table(table, counts, offsets, order, first, second, reach):
         reach[a] = table[a, counts[a] - 1] - a if counts[a] > 0 else 0
 
 
-# Serial twins for small systems (a parallel region costs more than the work there). Measured with both twins
-# compiled apart (2 threads, plate and pouring frames): the parallel table is faster from ~400 particles on
-# (400: 20 against 29 µs; 1,600: 56 against 122 µs).
+# Serial twins for small systems (a parallel region costs more than the work there); the parallel table pays from
+# a few hundred particles on (docs/performance.md, "Neighbour search").
 _dense_table_serial = compiled_twin(_dense_table, "_serial")
 _compact_table_serial = compiled_twin(_compact_table, "_serial")
 _PARALLEL_MIN_PARTICLES = 512
@@ -159,7 +158,8 @@ _PARALLEL_MIN_PARTICLES = 512
 _TABLE_WIDTH = 48
 #: The most entries (particles × row width) of the wider table that an overflowing search is repeated with, unless
 #: the pairs alone are more (then 4 entries a pair): beyond, the PyTorch path. A block of 100k particles hitting
-#: the floor overflows the first table for ~20 steps; the PyTorch search took 7× the step there.
+#: the floor overflows the first table for a few steps: the retry keeps those steps on the compiled search, which
+#: is several times faster than the PyTorch one.
 _RETRY_ENTRIES = 1 << 25
 
 
@@ -208,7 +208,7 @@ def dense_pairs(points: np.ndarray, batch_size: int, radius: float, half_shell: 
         return None
     keys, strides, base, starts, order = built
     row_first, row_last = _shell_rows(half_shell, strides)
-    sorted_points = np.take(points, order, axis=0)  # not points[order]: 14 against 82 µs at 9k particles
+    sorted_points = np.take(points, order, axis=0)  # not points[order]: NumPy's fancy indexing is the slower gather
     sorted_keys = keys[order]
     sorted_elements = order // (points.shape[0] // batch_size)
     radius2 = float(radius) * float(radius)

@@ -40,10 +40,9 @@ def retain_freed_memory() -> bool:
     once per process; returns whether it was set).
 
     Every step allocates its pair arrays afresh: 10–25 MB at 9k–30k particles. glibc returns such blocks to the
-    OS when they are freed, and the next step touches new pages: ~1,900 page faults a step at 9k particles and
-    ~5,700 at 30k, each several µs in a virtual machine (the 30k block: 79–101 ms a step against 57 ms with the
-    memory kept; measured on the 2-core development VM). The settings are the process's, so this is done once,
-    and not at all where ``SPNETS_GYM_RETAIN_MEMORY=0``, on other C libraries, or where ``mallopt`` refuses.
+    OS when they are freed, and the next step touches new pages, thousands of page faults a step, each costly in a
+    virtual machine (figures in ``docs/performance.md``, "Memory"). The settings are the process's, so this is done
+    once, and not at all where ``SPNETS_GYM_RETAIN_MEMORY=0``, on other C libraries, or where ``mallopt`` refuses.
     """
     import ctypes
     import ctypes.util
@@ -102,7 +101,8 @@ def host_tensor(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = Fals
 
 def host_buffer(shape: tuple[int, ...], dtype: torch.dtype, *, zero: bool = False) -> tuple[Tensor, np.ndarray]:
     """:func:`host_tensor` and its NumPy array (the same memory): for a kernel to write and autograd to keep, with
-    one conversion instead of two (~1 µs each; a differentiable scene step makes ~10 such buffers a kernel call)."""
+    one conversion instead of two (a differentiable scene step makes ~10 such buffers a kernel call, and each
+    conversion has a fixed cost)."""
     allocate = np.zeros if zero else np.empty
     array = allocate(shape, dtype=_NUMPY_DTYPES[dtype])
     return torch.from_numpy(array), array

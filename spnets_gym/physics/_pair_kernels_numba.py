@@ -107,7 +107,7 @@ def cross_dot(grad: np.ndarray, values: np.ndarray, first: np.ndarray, second: n
 
 
 # Serial twins of the parallel kernels: below a few thousand pairs a parallel region costs more
-# than the work (and under CPU contention a thread wake-up can cost milliseconds).
+# than the work (and under CPU contention a thread wake-up can take longer than the whole call).
 geometry_serial = compiled_twin(geometry, "_serial")
 gather_serial = compiled_twin(gather, "_serial")
 cross_dot_serial = compiled_twin(cross_dot, "_serial")

@@ -9,9 +9,8 @@ correction cap) and its exact adjoint. CPU only, no autograd here; the equations
 * the hard cap's ``clamp_min(|c|², L²)`` passes it at equality; the hard neighbour count has none.
 
 ``constants`` (float64, see :data:`CONSTANTS`) carries the scalars, ``flags`` (int64) the switches. Points are
-3-D (:data:`DIM`, a compile-time constant, so every loop over the axes is unrolled: 1.15–1.6× faster kernels
-than with the axis count read from the arrays); the caller pads 2-D points with z = 0, which gives the same
-sums.
+3-D (:data:`DIM`, a compile-time constant, so every loop over the axes is unrolled, which an axis count read
+from the arrays would prevent); the caller pads 2-D points with z = 0, which gives the same sums.
 
 **Threads: the pairs in chunks, scattered in two phases.** The pair list is cut into contiguous chunks such
 that every particle's pairs lie in at most two consecutive chunks (``bounds``: :attr:`~spnets_gym.physics.\
@@ -76,7 +75,7 @@ def _switches(flags):
 @numba.njit(cache=True, inline="always")
 def _scaled(r, h):
     """``r/h`` as ``r · (1/h)``: the reciprocal is hoisted out of the pair loops, which saves a division a pair and
-    kernel (the 9k block's pass: 5 % faster). It can differ from the reference's ``r/h`` in the last bit."""
+    kernel. It can differ from the reference's ``r/h`` in the last bit."""
     return r * (1.0 / h)
 
 
@@ -129,7 +128,7 @@ def _sigma(wall_distance, i, h):
 @numba.njit(cache=True, inline="always")
 def _phase(bounds, phase, c):
     """The pair range of chunk ``2c + phase``: the chunks of one phase share no particle. Unsigned: an index
-    that may be negative is checked for wraparound at every access (the pair loops ran 10–20 % slower)."""
+    that may be negative is checked for wraparound at every access, a cost in every pair loop."""
     k = 2 * c + phase
     return np.uint64(bounds[k]), np.uint64(bounds[k + 1])
 
@@ -187,9 +186,9 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
 
     Of the pairs only the distances are stored, and with ``keep`` (for :func:`backward`, which reads each of them
     2–3 times) their offsets, ``1/d`` and pressure-cohesion scales. Without ``keep`` the loops recompute a pair's
-    offset from the points (the same values): a forward-only pass writes 8 bytes a pair, not 48 (4–8 % faster at 9k
-    particles). The surface normals are summed in the density's loop and smoothed in the pressure's: two pair
-    loops."""
+    offset from the points (the same values): a forward-only pass writes 8 bytes a pair, not 48, and the
+    recomputation costs less than the memory traffic it saves. The surface normals are summed in the density's
+    loop and smoothed in the pressure's: two pair loops."""
     count = _count(points)
     pairs = first.shape[0]
     h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
@@ -212,8 +211,8 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
     omega = np.empty(count)
     raw = np.empty((count, DIM))
     smoothing = np.empty((count if surface else 0, DIM))
-    # Every sum zeroed in one parallel loop, not an np.zeros each: a parallel region and a pass over memory apiece
-    # (with the two last per-particle loops merged: 118 → 101 µs of the 9k block's pass that are not its pairs).
+    # Every sum zeroed in one parallel loop, not an np.zeros each: that would cost a parallel region and a pass over
+    # memory apiece (the same reason the last two per-particle loops are merged).
     for i in numba.prange(count):
         density_pairs[i] = 0.0
         hard_count[i] = 0.0
@@ -604,7 +603,7 @@ def viscosity_backward(grad_out, points, velocities, first, second, bounds, h, f
 def _largest_chunk_count(target, fewest):
     """The first chunk count to try: the largest power of two ``≤ target`` (0 below ``fewest``). The counts tried
     are powers of two, so that each phase has an even number of chunks: on 2 threads a phase of 3 or 5 chunks
-    leaves one thread idle for a chunk (the 9k block's pass: 1.25 ms in 10 chunks, 1.38 in 6, 1.07 in 8 or 4)."""
+    leaves one thread idle for a chunk."""
     chunks = 1
     while chunks * 2 <= target:
         chunks *= 2
@@ -684,8 +683,8 @@ def slot_chunks(slot_offsets, reach, target, fewest):
 
 @numba.njit(cache=True)
 def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
-    """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning them to Python
-    costs ~1 µs an array, a sizeable share of a small system's pass)."""
+    """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning each array to
+    Python has a fixed cost, a sizeable share of a small system's pass)."""
     intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, False, out)
 
 
@@ -797,7 +796,8 @@ def viscosity_backward_blocks(grad_out, points, velocities, first, second, h, fl
 
 #: Particles (batch × count) from which a batch of two or more runs its elements in parallel.
 PARALLEL_MIN_PARTICLES = 1024
-#: Pairs per chunk that the threaded kernels aim at (a parallel region costs ~10 µs; a pair ~20 ns).
+#: Pairs per chunk that the threaded kernels aim at (enough pairs that a chunk's work outweighs starting a parallel
+#: region).
 CHUNK_PAIRS = 2048
 #: Most chunks a list is cut into (more than the threads, so that uneven chunks still balance).
 MAX_CHUNKS = 16

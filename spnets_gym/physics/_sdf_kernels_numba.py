@@ -27,7 +27,7 @@ evaluated nearest sphere first and the rest are skipped once their sphere is far
 so far — the same minimum, object and gradient as evaluating all of them. A probe near its particle skips an
 object by a tighter bound where the object's SDF is exact (boxes, revolved profiles: 1-Lipschitz): its value at
 the particle less the probe's offset (:data:`LIPSCHITZ`, :data:`SLACK`). In the paper scenes' walls query that
-skips most objects at every probe (14–18 % faster calls).
+skips most objects at every probe.
 
 ``backward`` is the exact adjoint: gradients w.r.t. the particles, translations and rotation matrices.
 """
@@ -174,7 +174,7 @@ def _box_at(px, py, pz, params, m, first):
 def _shell(px, py, pz, params, m):
     """``(value, gx, gy, gz)`` of :class:`~spnets_gym.physics.sdf.BoxShellSDF`: ``max(outer, −cavity)``, and with an
     open top, the slabs' union where it is positive (outside the solid). A tie takes the first branch. Not inlined:
-    its seven boxes inlined into every kernel's loops doubled the kernels' cold compile."""
+    its seven boxes inlined into every kernel's loops made the kernels' cold compile far longer."""
     outer, ox, oy, oz = _box_at(px, py, pz, params, m, 1)
     cavity, cx, cy, cz = _box_at(px, py, pz, params, m, 7)
     if outer >= -cavity:
@@ -212,7 +212,7 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients
     row = int(params[m, 3])
     # The two bowls whose angles bracket the azimuth (those of BowlRingSDF's atan2 sector): the one
     # angularly nearest (largest dot product with its centre) and its neighbour on the point's side.
-    # Dot products, not atan2/%: a libm call anywhere in the kernel's loop slows every object's visit ~3×.
+    # Dot products, not atan2/%: a libm call anywhere in the kernel's loop slows every object's visit.
     nearest = 0
     best_dot = -np.inf
     for k in range(bowls):
@@ -274,7 +274,7 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
     probe) exceeds the best so far; ``bound`` is the object's sphere distance, or its value at the particle once
     ``probes = 0`` visited it (not for a bowl ring, whose two-bowl choice by azimuth is not proven 1-Lipschitz).
     Inlined with a constant ``kind``, so each loop holds one object kind's code (the compiler keeps a small loop's
-    values in registers; one loop over every kind ran ~3× slower per visit).
+    values in registers, which one loop over every kind defeats).
     """
     samples = offsets.shape[0]
     for i in range(count):
@@ -327,14 +327,14 @@ def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matri
 def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
                   surface, ring, reach, values, index, grad_world, grad_local, gradients, active, copy_probes):
     """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b`` (compiled once, called by
-    :func:`evaluate`, :func:`evaluate_surface` and :func:`sweep`: inlined into them, it doubled their compile time).
-    Without ``copy_probes`` a value-only call (``gradients`` false) leaves the probes of a particle at or beyond
-    ``within`` unwritten: for callers that read only ``v₀`` there (:func:`_surface_rows`)."""
+    :func:`evaluate`, :func:`evaluate_surface` and :func:`sweep`: inlined into each, it would be compiled once per
+    kernel). Without ``copy_probes`` a value-only call (``gradients`` false) leaves the probes of a particle at or
+    beyond ``within`` unwritten: for callers that read only ``v₀`` there (:func:`_surface_rows`)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
     # The phases visit lists of particles, not the whole range: first those evaluated (``active``), then those below
-    # ``within``. A collision pass evaluates ~25 % of them and probes ~10 %, the sweep's sub-steps a third: scanning
-    # the whole range in every phase and object was a quarter to a third of those calls (the same results).
+    # ``within``. A collision pass evaluates and probes a minority of the particles, and so does each sweep
+    # sub-step: scanning the whole range in every phase and object would cost more than the work (the same results).
     members = np.empty(np.int64(hi - lo), dtype=np.int64)
     count = 0
     for n in range(lo, hi):
@@ -342,8 +342,8 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
             members[count] = n
             count += 1
     bound = np.empty((np.int64(hi - lo), objects))
-    if objects == 1:  # never skipped (the best value so far is +inf): no sphere distances needed (the 9k block's
-        bound[:, 0] = np.inf  # box: collision calls 15 % faster)
+    if objects == 1:  # never skipped (the best value so far is +inf): no sphere distances needed
+        bound[:, 0] = np.inf
     for m in range(objects if objects > 1 else 0):
         # every particle's distance to the object's bounding sphere (or sphere ring), in the object's frame
         for i in range(count):
@@ -402,10 +402,10 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
 def _run_time(flag, offsets):
     """``flag`` as a bool known only at run time (``offsets`` always has a row, the particle's own). A constant
     ``True`` or ``False`` passed to :func:`_evaluate_one` is typed as a literal, and each combination of literals
-    compiles it apart, ~30 s a float type (three versions were compiled). Two are kept: ``gradients`` and
+    compiles it apart, each version a large share of the kernels' cold compile. Two are kept: ``gradients`` and
     ``copy_probes`` both run-time bools (:func:`evaluate`, the differentiable calls of :func:`evaluate_surface`,
     :func:`sweep_recorded`), and both the literal ``False`` (the forward-only calls of :func:`evaluate_surface` and
-    :func:`sweep`, the hot paths: the catching sweep ran 16 % slower with run-time flags)."""
+    :func:`sweep`, the hot paths, which the compiler then specialises: they are slower with run-time flags)."""
     return flag if offsets.shape[0] > 0 else not flag
 
 
@@ -436,17 +436,17 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
     ``grad_world`` and ``grad_local`` are not written (no backward will need them;
     they may be empty), nor are the probes ``s ≥ 1`` of the particles not evaluated (only ``v₀`` is read there).
 
-    The batch elements are shared between Numba's threads (``numba.set_num_threads``; measured: 2.0× at
-    B = 16 on 2 cores, no cost at B = 1); each element's particles are split into ``chunks`` parts, which share
-    them too where there are fewer elements than threads (:func:`chunks_for`; every particle's result is its own:
-    the same values). One compiled kernel, not a serial twin: it takes ~30 s to compile.
+    The batch elements are shared between Numba's threads (``numba.set_num_threads``); each element's particles
+    are split into ``chunks`` parts, which share them too where there are fewer elements than threads
+    (:func:`chunks_for`; every particle's result is its own: the same values). One compiled kernel, not a serial
+    twin: its compile is long, and a serial twin would double it.
     """
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
-        # unsigned particle ranges: a possibly negative index is checked for wraparound at every access (4–7 %)
+        # unsigned particle ranges: a possibly negative index is checked for wraparound at every access
         _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
                       within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
                       index, grad_world, grad_local, gradients, active, _run_time(True, offsets))
@@ -559,8 +559,8 @@ def _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide
 def _lone_sample(kind, b, x, y, z, offsets, s, translation, matrix, params, rounding):
     """The value of the lone object (a box or a box shell: ``kind``) at sample ``s`` of the point ``(x, y, z)``, as
     :func:`_visit` gives it, rounded to the samples' dtype (that of the array ``rounding``) as :func:`_evaluate_one`
-    stores it. Its own kinds only, and called, not inlined: :func:`_visit` inlined at the seven samples took the
-    kernel's compile from 28 to 160 s a float type, this inlined to 61 s, called to 36 s, all at the same speed."""
+    stores it. Its own kinds only, and called, not inlined: inlining it (or :func:`_visit`) at the seven samples
+    multiplied the kernel's compile time and ran no faster."""
     px, py, pz = _local(b, 0, x + offsets[s, 0], y + offsets[s, 1], z + offsets[s, 2], translation, matrix)
     if kind == BOX:
         value = _box(px, py, pz, params[0, 0], params[0, 1], params[0, 2], params[0, 3])[0]
@@ -576,8 +576,8 @@ def _lone_rows(kind, b, lo, hi, centres, offsets, within, translation, matrix, p
     constant): particle by particle, its value, its six probes where that is below ``within``, and its row, all in
     registers. Bit for bit :func:`_evaluate_one` and :func:`_surface_rows` (samples rounded to their dtype as those
     store them), which visit the objects one after the other and keep every sample in ``values`` for that: pure cost
-    for one object (the 9k block's walls' query: 0.27 → 0.17 ms, its collisions 0.047 → 0.029 ms). Of ``values``
-    and ``index`` it writes only what a value-only call's callers read: the nearest object (0)."""
+    for one object. Of ``values`` and ``index`` it writes only what a value-only call's callers read: the nearest
+    object (0)."""
     width = 2.0 * step
     for n in range(lo, hi):
         index[b, n, 0] = 0
@@ -757,7 +757,7 @@ def may_touch(values, start, end, translation0, matrix0, translation1, matrix1, 
 def may_touch_after(distance, displacement, threshold, active):
     """``active[i] = distance[i] − |displacement[i]| <= threshold``: whether a particle at scene-SDF value
     ``distance (P,)`` [m] may come within ``threshold`` [m] of an object when it moves by ``displacement
-    (P, D)`` [m] (the SDF is 1-Lipschitz). The particles shared between the threads (9k particles: 24 → 11 µs)."""
+    (P, D)`` [m] (the SDF is 1-Lipschitz). The particles are shared between the threads."""
     for i in numba.prange(distance.shape[0]):
         total = 0.0
         for c in range(displacement.shape[1]):

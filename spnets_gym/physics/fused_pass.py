@@ -240,7 +240,7 @@ class FusedSolverPass:
                      neighbors.second, _Plan(neighbors), constants, self._flags[wall is not None])
         if needs_grad(*arguments[:6]):
             correction = _Pass.apply(*arguments)
-        else:  # no autograd node (and nothing saved for one): ~10 µs less a pass
+        else:  # no autograd node (and nothing saved for one): less Python a pass
             correction = _correction(*arguments[:3], *arguments[6:])[0]
         return correction if points.shape[-1] == 3 else correction[:, :points.shape[-1]]
 

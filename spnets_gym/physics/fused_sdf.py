@@ -181,7 +181,7 @@ def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offse
                      program: _Program, step: float, eps: float, margin: float, collide: bool,
                      active: Tensor | None) -> tuple[Tensor, ...]:
     """:func:`_surface` without a gradient: the same kernel call, its samples and nearest objects in NumPy scratch (no
-    tensors made for them or for the inputs; ~15 µs of a walls' query or collision pass's ~30 µs of Python). Returns
+    tensors made for them or for the inputs, about half the Python of a walls' query or collision pass). Returns
     ``(positions, nearest)`` with ``collide``, else ``(distance, normal, nearest)``; ``nearest (B, N)``."""
     points = host_array(centres)
     batch, count, _ = points.shape

@@ -104,10 +104,6 @@ class NeighborList:
         return NeighborList(self.first[keep], self.second[keep], self.batch_size, self.particle_count, self.radius,
                             known_batch_offsets=offsets, known_layout=layout)
 
-    def directed(self) -> tuple[Tensor, Tensor]:
-        """Both directions of every pair: ``(rows, cols)`` each of shape ``(2P,)``."""
-        return torch.cat([self.first, self.second]), torch.cat([self.second, self.first])
-
 
 @lru_cache(maxsize=None)
 def _half_shell_offsets(dim: int) -> tuple[tuple[int, ...], ...]:
@@ -182,8 +178,8 @@ def _enumerate_pairs_torch(sorted_points: Tensor, cell_keys: Tensor, cell_starts
 
 def _all_finite(points: Tensor) -> bool:
     """Whether every coordinate is finite. One sum first (finite only where every term is; 1 operation, not the 5 of
-    ``isfinite(...).all()``: ~0.1 ms a step at 9k particles), the element-wise test only where the sum is not (a NaN
-    or inf, or finite coordinates whose sum overflows)."""
+    ``isfinite(...).all()``), the element-wise test only where the sum is not (a NaN or inf, or finite coordinates
+    whose sum overflows)."""
     return bool(torch.isfinite(points.sum())) or bool(torch.isfinite(points).all())
 
 

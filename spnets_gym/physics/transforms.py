@@ -54,7 +54,7 @@ _QUADRATIC_MAP = _quadratic_map()
 
 @functools.lru_cache(maxsize=None)
 def _quadratic_map_as(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """:data:`_QUADRATIC_MAP` in ``dtype`` on ``device``, converted once (a copy a call was ~10 % of a pose's)."""
+    """:data:`_QUADRATIC_MAP` in ``dtype`` on ``device``, converted once (not copied at every pose)."""
     return _QUADRATIC_MAP.to(dtype=dtype, device=device)
 
 
