@@ -27,12 +27,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, markdown_table, set_threads, write_results  # noqa: E402
 
 DEFAULT_CASES = ["settling_block", "dam_break", "scene:plate", "scene:pouring", "scene:catching", "scene:ladle"]
 
@@ -160,16 +161,16 @@ def markdown(records: list[dict], references: dict) -> str:
                          + (f", front error {ref['front_err']:.3f}" if "front_err" in ref else "")
                          + (f", metrics {json.dumps({k: round(v, 2) for k, v in ref['metrics'].items()})}"
                             if ref["metrics"] else "") + "  ")
-        extra = " front_err |" if case == "dam_break" else (" task_err [g] |" if case.startswith("scene") else "")
+        extra = ["front_err"] if case == "dam_break" else (["task_err [g]"] if case.startswith("scene") else [])
         lines.append("")
-        lines.append(f"| res | N | iters | Δt | ms/step | pos mean [mm] | pos max [mm] | IOU | IOU finest | "
-                     f"compr. avg | compr. max |{extra}")
-        lines.append("|" + "---|" * (11 + (1 if extra else 0)))
+        header = ["res", "N", "iters", "Δt", "ms/step", "pos mean [mm]", "pos max [mm]", "IOU", "IOU finest",
+                  "compr. avg", "compr. max"] + extra
         front = set()
         for res in dict.fromkeys(r["resolution"] for r in rows):
             sub = [r for r in rows if r["resolution"] == res and r["finite"]]
             idx = pareto([(r["ms_step"], r["pos_mean_mm"]) for r in sub])
             front |= {id(sub[i]) for i in idx}
+        cells_of_rows = []
         for r in rows:
             star = " *" if id(r) in front else ""
             cells = [f"{r['resolution']:g}", str(r["particles"]), str(r["iterations"]), f"1/{r['steps_per_s']}",
@@ -180,7 +181,8 @@ def markdown(records: list[dict], references: dict) -> str:
                 cells.append(f"{r.get('front_err', float('nan')):.3f}")
             elif case.startswith("scene"):
                 cells.append("–" if r["task_err"] is None else f"{r['task_err']:.1f}")
-            lines.append("| " + " | ".join(cells) + " |")
+            cells_of_rows.append(cells)
+        lines.append(markdown_table(header, cells_of_rows))
         lines.append("")
     lines.append("`*` = on the Pareto front of (ms/step, mean position error) at that resolution.")
     return "\n".join(lines)
@@ -201,14 +203,13 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     parser.add_argument("--quick", action="store_true",
                         help="box resolutions 1 2, scene resolution 1, settling 0.5 s, scenes 1 s")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.quick:
         args.scene_resolutions = [1.0]
         args.box_duration, args.scene_duration = 0.5, 1.0
 
     import torch
-    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
     set_threads(1)
@@ -247,15 +248,13 @@ def main() -> None:
             if "front_err" in run:
                 row["front_err"] = run["front_err"]
             records.append(row)
-        args.out.mkdir(parents=True, exist_ok=True)  # partial results survive a crash in a later case
-        (args.out / "accuracy.partial.json").write_text(json.dumps(records, indent=1, default=float))
-    args.out.mkdir(parents=True, exist_ok=True)
+        # partial results survive a crash in a later case
+        write_results(args.out / "accuracy.partial.json", records, indent=1, default=float)
     meta = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "wall_s": time.perf_counter() - started, "torch": torch.__version__}
-    (args.out / "accuracy.json").write_text(json.dumps({"meta": meta, "references": json_refs, "runs": records},
-                                                       indent=1, default=float))
     table = markdown(records, references)
-    (args.out / "accuracy.md").write_text(table + "\n")
+    write_results(args.out / "accuracy.json", {"meta": meta, "references": json_refs, "runs": records},
+                  markdown=table + "\n", indent=1, default=float)
     plot(records, args.out / "accuracy_pareto.png")
     print(table)
     print(f"wrote {args.out / 'accuracy.json'}, accuracy.md, accuracy_pareto.png ({meta['wall_s']:.0f} s)")

@@ -10,6 +10,9 @@ measurements every benchmark takes (density with the walls' share, containment, 
 * ``resting_liquid`` — a 8·r × 6·r × 8·r lattice at rest on the floor of a box that it fills in x and z.
 * ``scene:<name>`` — a scene (``configs/scenes/<name>.yaml``) under its scripted controller.
 
+:func:`mid_task_state` advances a scene to mid-task (:data:`MID_TASK_STEPS`); :func:`block_world` is the timing
+benchmarks' block scene (``step_time.py``, ``rollout_memory.py``, ``step_breakdown.py``), shared with the peer.
+
 Physics overrides (``iterations``, ``timestep``, any :class:`SPNetConfig` field) and fluid overrides
 (``pressure``, ``viscosity`` …) are keyword arguments of :func:`make_world`.
 """
@@ -35,14 +38,16 @@ from spnets_gym.physics.pbf import (
     water_particle_mass,
 )
 from spnets_gym.physics.sdf import BoxSDF
-from spnets_gym.scenes import load_scene_config
 
 __all__ = [
+    "BLOCK_RADIUS",
     "CASES",
     "IDENTITY",
+    "PHYSICS",
     "RunRecord",
     "World",
     "block_lattice",
+    "block_world",
     "box_world",
     "MID_TASK_STEPS",
     "make_world",
@@ -167,6 +172,8 @@ def box_world(case: str, *, resolution: int = 1, dtype: torch.dtype = torch.floa
 
 
 def _scene_mapping(name: str, resolution: float, physics: dict[str, Any]) -> dict[str, Any]:
+    from spnets_gym.scenes import load_scene_config  # here: the scenes import much that the box cases do not need
+
     # Every field of the resolved preset (the YAML files hold only what differs from the code's defaults).
     mapping = to_dict(load_scene_config(name))
     mapping["resolution"] = float(resolution)
@@ -263,3 +270,37 @@ def run_world(world: World, duration: float, *, sample_every: float | None = Non
         if every is not None and sample is not None and k % every == 0:
             samples.append({"time_s": k * world.timestep, **sample(world)})
     return RunRecord(steps, wall, samples)
+
+
+#: Smoothing radius [m] of the block scene (the lattice spacing is h/2).
+BLOCK_RADIUS = 0.1
+
+
+#: What our step computes for each ``--physics`` of the timing benchmarks (``step_time.py``'s docs): the fluid's
+#: parameters and the walls' boundary density.
+PHYSICS = {"full": ({"pressure": 4.0, "cohesion": 0.1, "surface_tension": 0.002, "viscosity": 60.0}, True),
+           "peer": ({"pressure": 4.0, "cohesion": 0.0, "surface_tension": 0.0, "viscosity": 0.0}, False)}
+
+
+def block_world(particles: int, *, iterations: int, device: str, dtype: str, physics: str = "full"):
+    """The block scene's network (computing ``physics``: a key of :data:`PHYSICS`), its state ``(1, N, 3)`` at rest
+    and the box's pose: ``(net, positions, velocities, translation, rotation)``.
+
+    The scene is the peer's (``benchmarks/peers/taichi_pbf.make_block_scene``): a cube-ish block on a lattice of
+    spacing h/2 (h = :data:`BLOCK_RADIUS`) resting on the floor of a box twice its size.
+    """
+    from benchmarks.peers.taichi_pbf import make_block_scene
+
+    torch_dtype = getattr(torch, dtype)
+    h = BLOCK_RADIUS
+    x0, box = make_block_scene(particles, h)
+    size = torch.tensor(box, dtype=torch_dtype, device=device)
+    parameters, boundary_density = PHYSICS[physics]
+    net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations,
+                            boundary_density=boundary_density),
+                FluidParams(**parameters, dtype=torch_dtype, device=device),
+                sdfs=[BoxSDF((size / 2).tolist(), inside_out=True).to(device=device, dtype=torch_dtype)])
+    translation = (size / 2).reshape(1, 1, 3)
+    rotation = torch.tensor([1.0, 0, 0, 0], dtype=torch_dtype, device=device).reshape(1, 1, 4)
+    positions = torch.as_tensor(x0, dtype=torch_dtype, device=device).unsqueeze(0)
+    return net, positions, torch.zeros_like(positions), translation, rotation

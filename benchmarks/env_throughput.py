@@ -16,13 +16,15 @@ fused scene SDF, solver passes and viscosity) and with the PyTorch reference
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, add_threads_argument, print_row, set_threads, write_results  # noqa: E402
+
+WIDTHS = (20, 7, 3, 9, 12, 19)
 
 
 def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: int, warmup: int,
@@ -52,7 +54,6 @@ def _env_steps_per_second(env_id: str, obs_mode: str, batch: int | None, steps: 
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
     from tqdm import tqdm
 
     import spnets_gym  # noqa: F401  (registers the ids)
@@ -64,12 +65,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--obs-mode", default="pixels", choices=["pixels", "state", "dict"])
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    add_threads_argument(parser, None, help="torch threads (default: torch's choice)")
     parser.add_argument("--paths", nargs="+", default=["fused"], choices=["fused", "reference"])
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "env_throughput.json")
+    parser.add_argument("--json", type=Path, default=RESULTS / "env_throughput.json")
     args = parser.parse_args()
-    if args.threads is not None:
-        set_threads(args.threads)
+    set_threads(args.threads)
     jobs = [(env_id, None) for env_id in args.ids] + [(env_id, b) for env_id in args.ids for b in args.batches]
     jobs = [(env_id, batch, path) for env_id, batch in jobs for path in args.paths]
     records = []
@@ -78,12 +78,12 @@ def main() -> None:
         records.append({"id": env_id, "kind": "single" if batch is None else "vector", "batch": batch or 1,
                         "path": path, "obs_mode": args.obs_mode, "env_steps_per_s": rate,
                         "threads": torch.get_num_threads()})
-    print(f"\n{'id':>20} {'kind':>7} {'B':>3} {'path':>9} {'env steps/s':>12} {'ms per vector step':>19}")
+    print()
+    print_row(("id", "kind", "B", "path", "env steps/s", "ms per vector step"), WIDTHS)
     for r in records:
-        print(f"{r['id']:>20} {r['kind']:>7} {r['batch']:>3} {r['path']:>9} {r['env_steps_per_s']:12.1f} "
-              f"{1000 * r['batch'] / r['env_steps_per_s']:19.1f}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+        print_row((r["id"], r["kind"], r["batch"], r["path"], f"{r['env_steps_per_s']:.1f}",
+                   f"{1000 * r['batch'] / r['env_steps_per_s']:.1f}"), WIDTHS)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

@@ -23,13 +23,13 @@ Writes ``results/gradients.json`` and ``results/gradients.md``.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, markdown_table, set_threads, write_results  # noqa: E402
 
 
 def make_case(name: str):
@@ -112,27 +112,22 @@ def main() -> None:
     parser.add_argument("--horizons", nargs="+", type=int, default=[1, 2, 5, 10, 20, 50])
     parser.add_argument("--cases", nargs="+", default=["free_blob", "jittered_block", "settling_block"])
     parser.add_argument("--eps", type=float, default=1e-6)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
 
-    import torch
-    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
     set_threads(1)
     grid = [(c, t) for c in args.cases for t in args.horizons]
     records = [measure(c, t, args.eps) for c, t in tqdm(grid, desc="horizons", unit="run")]
-    lines = ["| case | T | ‖∂L/∂λ‖ | ‖∂L/∂v₀‖ | ∇L·u | central FD | rel. diff | checkpoint vs plain | s (plain / ckpt) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in records:
-        lines.append(f"| {r['case']} | {r['T']} | {r['grad_norm_lambda']:.3g} | {r['grad_norm_velocity']:.3g} | "
-                     f"{r['directional']:.6g} | {r['finite_difference']:.6g} | {r['fd_rel_diff']:.2e} | "
-                     f"{r['checkpoint_rel_diff']:.1e} | {r['plain_s']:.1f} / {r['checkpoint_s']:.1f} |")
-    table = "\n".join(lines)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "gradients.json").write_text(json.dumps({"args": {"horizons": args.horizons, "eps": args.eps},
-                                                         "runs": records}, indent=1))
-    (args.out / "gradients.md").write_text(table + "\n")
+    header = ["case", "T", "‖∂L/∂λ‖", "‖∂L/∂v₀‖", "∇L·u", "central FD", "rel. diff", "checkpoint vs plain",
+              "s (plain / ckpt)"]
+    table = markdown_table(header, [
+        [r["case"], r["T"], f"{r['grad_norm_lambda']:.3g}", f"{r['grad_norm_velocity']:.3g}", f"{r['directional']:.6g}",
+         f"{r['finite_difference']:.6g}", f"{r['fd_rel_diff']:.2e}", f"{r['checkpoint_rel_diff']:.1e}",
+         f"{r['plain_s']:.1f} / {r['checkpoint_s']:.1f}"] for r in records])
+    write_results(args.out / "gradients.json", {"args": {"horizons": args.horizons, "eps": args.eps}, "runs": records},
+                  markdown=table + "\n", indent=1)
     print(table)
     print(f"wrote {args.out / 'gradients.json'}, gradients.md")
 

@@ -16,15 +16,17 @@ the physics (``SPNetConfig.smooth``): a smooth neighbour count and soft caps.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
 
-from spnets_gym.physics import set_threads
-from spnets_gym.scenes import make_scene
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from benchmarks.harness import add_threads_argument, markdown_table, set_threads, write_results  # noqa: E402
+from spnets_gym.scenes import make_scene  # noqa: E402
 
 SCENES = {"plate": {}, "pouring": {}, "catching": {}}
 #: Steps of the scripted controller before the probed state (mid-task: liquid moving).
@@ -91,7 +93,7 @@ def main() -> None:
     parser.add_argument("--directions", type=int, default=3)
     parser.add_argument("--epsilons", type=float, nargs="+", default=[1e-3, 1e-4, 1e-6])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
+    add_threads_argument(parser, 2)
     parser.add_argument("--out", type=Path, default=Path("results/mpc_gradients.json"))
     args = parser.parse_args()
     set_threads(args.threads)
@@ -103,13 +105,10 @@ def main() -> None:
                           directions=args.directions, epsilons=args.epsilons, seed=args.seed)
     table = summarise(rows, args.epsilons)
     header = ["scene", "physics", "probes"] + [f"{m}_{e:g}" for e in args.epsilons for m in ("sign_agree", "median_rel_err")]
-    print("| " + " | ".join(header) + " |")
-    print("|" + "---|" * len(header))
-    for entry in table:
-        print("| " + " | ".join(f"{entry[h]:.3g}" if isinstance(entry[h], float) else str(entry[h]) for h in header) + " |")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "table": table, "rows": rows,
-                                    "seconds": time.perf_counter() - start}, indent=2))
+    print(markdown_table(header, [[f"{entry[h]:.3g}" if isinstance(entry[h], float) else entry[h] for h in header]
+                                  for entry in table]))
+    write_results(args.out, {"args": vars(args) | {"out": str(args.out)}, "table": table, "rows": rows,
+                             "seconds": time.perf_counter() - start})
     print(f"wrote {args.out} ({time.perf_counter() - start:.0f} s)")
 
 

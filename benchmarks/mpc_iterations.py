@@ -14,24 +14,25 @@ the same state in the same process. The time of a whole evaluation scales with t
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
 
+from benchmarks.harness import RESULTS, add_threads_argument, print_row, set_threads, write_results  # noqa: E402
+
+WIDTHS = (9, 3, 10, 8, 10)
 
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
 
     from benchmarks.cases import mid_task_state
-    from spnets_gym.policies.evaluate import paper_variations, stack_variations
+    from spnets_gym.policies.evaluate import stack_variations
+    from spnets_gym.registry import variation_set
     from spnets_gym.policies.mpc import GradientMPC, MPCConfig
     from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -40,15 +41,15 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="+", default=paper_scenes, choices=paper_scenes)
     parser.add_argument("--iterations", nargs="+", type=int, default=[1, 2, 3])
     parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "mpc_iterations.json")
+    add_threads_argument(parser, 1)
+    parser.add_argument("--json", type=Path, default=RESULTS / "mpc_iterations.json")
     args = parser.parse_args()
     set_threads(args.threads)
     records = []
-    print(f"{'scene':>9} {'B':>3} {'iterations':>10} {'s/step':>8} {'ratio to 1':>10}")
+    print_row(("scene", "B", "iterations", "s/step", "ratio to 1"), WIDTHS)
     for name in args.scenes:
         scene = make_scene(name, load_scene_config(name))
-        variations = paper_variations(name)
+        variations = variation_set(name)
         state = mid_task_state(scene, len(variations), stack_variations(variations))
         base = None
         for iterations in args.iterations:
@@ -65,9 +66,8 @@ def main() -> None:
             base = base or seconds
             records.append({"scene": name, "batch": state.batch_size, "iterations": iterations,
                             "seconds_per_step": seconds, "horizon": planner.config.horizon, "threads": args.threads})
-            print(f"{name:>9} {state.batch_size:>3} {iterations:>10} {seconds:8.2f} {seconds / base:10.2f}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+            print_row((name, state.batch_size, iterations, f"{seconds:.2f}", f"{seconds / base:.2f}"), WIDTHS)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

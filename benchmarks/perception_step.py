@@ -13,14 +13,16 @@ the step; plus the parts of one perception pass (occlusion, correction).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, add_threads_argument, print_row, set_threads, write_results  # noqa: E402
+
+WIDTHS = (7, 9, 8, 8, 7, 10, 13, 8)
 
 
 def _median_ms(times: list[float]) -> float:
@@ -29,7 +31,6 @@ def _median_ms(times: list[float]) -> float:
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
 
     from spnets_gym.perception import SolvePerception
     from spnets_gym.perception.data import SequenceConfig, make_sequence, tracker_scene
@@ -38,14 +39,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--fill", type=float, default=0.6)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "perception_step.json")
+    add_threads_argument(parser, 1)
+    parser.add_argument("--json", type=Path, default=RESULTS / "perception_step.json")
     args = parser.parse_args()
     set_threads(args.threads)
     config = SequenceConfig(frames=args.frames)
     records = []
-    print(f"{'source':>7} {'particles':>9} {'off ms':>8} {'on ms':>8} {'on/off':>7} {'on+bwd ms':>10} "
-          f"{'occlusion ms':>13} {'pass ms':>8}")
+    print_row(("source", "particles", "off ms", "on ms", "on/off", "on+bwd ms", "occlusion ms", "pass ms"), WIDTHS)
     for source in ("cup", "bottle"):
         sequence = make_sequence(config, source, args.fill, rate=config.tilt_rates[0], seed=0)
         scene = tracker_scene(config, source, args.fill)
@@ -82,11 +82,10 @@ def main() -> None:
                   "threads": args.threads, **{f"{k}_ms": _median_ms(v) for k, v in times.items()}}
         record["on_over_off"] = record["on_ms"] / record["off_ms"]
         records.append(record)
-        print(f"{source:>7} {record['particles']:>9} {record['off_ms']:8.1f} {record['on_ms']:8.1f} "
-              f"{record['on_over_off']:7.2f} {record['on_backward_ms']:10.1f} {record['occlusion_ms']:13.1f} "
-              f"{record['pass_ms']:8.1f}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+        print_row((source, record["particles"], f"{record['off_ms']:.1f}", f"{record['on_ms']:.1f}",
+                   f"{record['on_over_off']:.2f}", f"{record['on_backward_ms']:.1f}", f"{record['occlusion_ms']:.1f}",
+                   f"{record['pass_ms']:.1f}"), WIDTHS)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

@@ -18,12 +18,12 @@ Writes ``physical_validation.json``, ``physical_validation.md`` and ``resting_sp
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, markdown_table, set_threads, write_results  # noqa: E402
 
 DAM_TIMES = (0.84, 1.98, 2.98)  # reference T of Martin & Moyce shown in the table
 REST_RUNS = ((3, 60), (16, 60), (3, 240), (16, 120), (16, 240))  # (passes, steps per second)
@@ -62,21 +62,23 @@ def resting(iterations: int, rate: int, dtype) -> dict:
 
 
 def markdown(dams: list[dict], rests: list[dict]) -> str:
-    lines = ["#### Dam break against Martin & Moyce (Δt = 1/60 s)", "",
-             "| resolution | particles | fluid | passes | mean rel. error | Z at T = "
-             + " / ".join(f"{t:.2f}" for t in DAM_TIMES) + " (reference) |", "|---|---|---|---|---|---|"]
+    dam_rows = []
     for d in dams:
         z = " / ".join(f"{v[0]:.2f}" if v[0] is not None else "—" for v in d["z_at"].values())
         ref = " / ".join(f"{v[1]:.2f}" if v[1] is not None else "—" for v in d["z_at"].values())
-        lines.append(f"| {d['resolution']} | {d['particles']} | {d['fluid']} | {d['iterations']} | "
-                     f"{d['mean_rel_error']:.3f} | {z} ({ref}) |")
-    lines += ["", "#### Liquid at rest in a box (0.8 s, float64; lattice mean height 0.150 m)", "",
-              "| passes | Δt | mean ρ/ρ₀ | mean speed [m/s] | mean height [m] | mean speed at 0.2 s |",
-              "|---|---|---|---|---|---|"]
+        dam_rows.append([d["resolution"], d["particles"], d["fluid"], d["iterations"], f"{d['mean_rel_error']:.3f}",
+                         f"{z} ({ref})"])
+    rest_rows = []
     for r in rests:
         at = dict(r["speed_over_time"]).get(0.2, float("nan"))
-        lines.append(f"| {r['iterations']} | {r['timestep']} | {r['mean_density_ratio']:.3f} | {r['mean_speed']:.3f} | "
-                     f"{r['mean_height']:.3f} | {at:.3f} |")
+        rest_rows.append([r["iterations"], r["timestep"], f"{r['mean_density_ratio']:.3f}", f"{r['mean_speed']:.3f}",
+                          f"{r['mean_height']:.3f}", f"{at:.3f}"])
+    lines = ["#### Dam break against Martin & Moyce (Δt = 1/60 s)", "",
+             markdown_table(["resolution", "particles", "fluid", "passes", "mean rel. error",
+                             "Z at T = " + " / ".join(f"{t:.2f}" for t in DAM_TIMES) + " (reference)"], dam_rows),
+             "", "#### Liquid at rest in a box (0.8 s, float64; lattice mean height 0.150 m)", "",
+             markdown_table(["passes", "Δt", "mean ρ/ρ₀", "mean speed [m/s]", "mean height [m]", "mean speed at 0.2 s"],
+                            rest_rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -86,11 +88,10 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import torch
-    from spnets_gym.physics import set_threads
     from tqdm import tqdm
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="of the dam break runs")
     args = parser.parse_args()
     set_threads(1)
@@ -102,10 +103,8 @@ def main() -> None:
             dams.append(dam_break(*spec, dtype))
         else:
             rests.append(resting(*spec, torch.float64))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "physical_validation.json").write_text(json.dumps({"dam_break": dams, "resting": rests}, indent=2))
     table = markdown(dams, rests)
-    (args.out / "physical_validation.md").write_text(table)
+    write_results(args.out / "physical_validation.json", {"dam_break": dams, "resting": rests}, markdown=table)
     figure, axis = plt.subplots(figsize=(6, 4))
     for r in rests:
         t, v = zip(*r["speed_over_time"])

@@ -13,26 +13,30 @@ process; ``peak MB`` is that worker's peak resident memory growth over the built
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import (RESULTS, emit_record, peak_rss_mb, print_row, rss_mb, run_worker,  # noqa: E402
+                                write_results)
+
+WIDTHS = (9, 5, 10, 8, 8, 6)
 
 
 def _worker(particles: int, steps: int, checkpoint: bool) -> dict:
     import torch
 
-    from benchmarks.step_time import _peak_rss_mb, _rss_mb, block_world
+    from benchmarks.cases import block_world
 
     net, positions, velocities, translation, rotation = block_world(particles, iterations=3, device="cpu",
                                                                     dtype="float32")
     with torch.no_grad():
         for _ in range(5):
             positions, velocities = net(positions, velocities, translation, rotation)
-    baseline = _rss_mb()
+    baseline = rss_mb()
     velocities = velocities.clone().requires_grad_()
     started = time.perf_counter()
     trajectory_p, trajectory_v = net.rollout(positions, velocities, steps, poses=lambda t: (translation, rotation),
@@ -42,24 +46,22 @@ def _worker(particles: int, steps: int, checkpoint: bool) -> dict:
     seconds = time.perf_counter() - started
     gradient = velocities.grad
     return {"particles": int(positions.shape[1]), "steps": steps, "checkpoint": checkpoint,
-            "peak_mb": _peak_rss_mb() - baseline, "seconds": seconds,
+            "peak_mb": peak_rss_mb() - baseline, "seconds": seconds,
             "gradient_finite": bool(torch.isfinite(gradient).all()), "gradient_norm": float(gradient.norm())}
 
 
 def main() -> None:
-    from benchmarks.step_time import emit_record, run_worker
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--particles", type=int, default=9000)
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "rollout_memory.json")
+    parser.add_argument("--json", type=Path, default=RESULTS / "rollout_memory.json")
     parser.add_argument("--worker", choices=["plain", "checkpoint"], default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
         emit_record(_worker(args.particles, args.steps, args.worker == "checkpoint"))
         return
     records = []
-    print(f"{'particles':>9} {'steps':>5} {'variant':>10} {'peak MB':>8} {'seconds':>8} {'finite':>6}")
+    print_row(("particles", "steps", "variant", "peak MB", "seconds", "finite"), WIDTHS)
     for variant in ("checkpoint", "plain"):
         command = [sys.executable, __file__, "--worker", variant, "--particles", str(args.particles),
                    "--steps", str(args.steps)]
@@ -67,10 +69,9 @@ def main() -> None:
         if record is None:
             continue
         records.append(record)
-        print(f"{record['particles']:>9} {record['steps']:>5} {variant:>10} {record['peak_mb']:8.0f} "
-              f"{record['seconds']:8.2f} {str(record['gradient_finite']):>6}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+        print_row((record["particles"], record["steps"], variant, f"{record['peak_mb']:.0f}",
+                   f"{record['seconds']:.2f}", str(record["gradient_finite"])), WIDTHS)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

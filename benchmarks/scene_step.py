@@ -11,21 +11,23 @@ instead of the scene's defaults.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, table_row, write_results  # noqa: E402
+
+WIDTHS = (10, 9, 7, 8, 8)
 
 
 def main() -> None:
     import torch
 
-    from spnets_gym.scene import FrictionConfig
+    from spnets_gym.scenes.base import FrictionConfig
     from spnets_gym.scenes import SCENES, load_scene_config, make_scene
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,11 +35,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--batch", type=int, default=1)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "scene_step.json")
+    parser.add_argument("--json", type=Path, default=RESULTS / "scene_step.json")
     parser.add_argument("--friction", type=float, nargs=2, default=None, metavar=("STATIC", "KINETIC"))
     args = parser.parse_args()
     records = []
-    print(f"{'scene':>10} {'particles':>9} {'objects':>7} {'ms/step':>8} {'steps/s':>8}  active terms")
+    print(table_row(("scene", "particles", "objects", "ms/step", "steps/s"), WIDTHS) + "  active terms")
     for name in args.scenes:
         config = load_scene_config(name)
         if args.friction is not None:
@@ -57,10 +59,9 @@ def main() -> None:
                   "objects": len(scene.objects), "ms_per_step": ms, "friction": scene.spnet.friction,
                   "active_terms": sorted(scene.spnet.active_terms)}
         records.append(record)
-        print(f"{name:>10} {record['particles']:>9} {record['objects']:>7} {ms:8.2f} {1000 / ms:8.1f}  "
-              f"{', '.join(record['active_terms'])}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+        print(table_row((name, record["particles"], record["objects"], f"{ms:.2f}", f"{1000 / ms:.1f}"), WIDTHS)
+              + "  " + ", ".join(record["active_terms"]), flush=True)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, ROOT, markdown_table, set_threads, write_results  # noqa: E402
 
 ALL_TERMS = frozenset({"pressure", "cohesion", "surface_tension", "viscosity", "collisions", "boundary_density"})
 PAIR_OPS = ("pair_scatter", "pair_scatter_scaled", "pair_convolve", "pair_sum")
@@ -124,11 +124,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--check-steps", type=int, default=5, help="float64 steps of the equality check")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
 
     import torch
-    from spnets_gym.physics import set_threads
 
     from spnets_gym.scenes import make_scene
 
@@ -168,20 +167,19 @@ def main() -> None:
     def calls(c):
         return f"{sum(c[k] for k in PAIR_OPS)} / {sum(c[k] for k in FUSED_PASSES)} / {c['scene_sdf']}"
 
-    lines = [("| scene | N | objects | active terms | off | projections/step | pair primitive / compiled pass / "
-              "scene-SDF calls per step "
-              "(lean → all on) | ms/step lean | ms/step all on | speed-up | max Δp all-on vs lean (float64) [m] |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    header = ["scene", "N", "objects", "active terms", "off", "projections/step",
+              "pair primitive / compiled pass / scene-SDF calls per step (lean → all on)", "ms/step lean",
+              "ms/step all on", "speed-up", "max Δp all-on vs lean (float64) [m]"]
+    rows = []
     for r in records:
         off = sorted(ALL_TERMS - set(r["active_terms"]))
-        lines.append(f"| {r['scene']} | {r['particles']} | {', '.join(r['objects'])} | {', '.join(r['active_terms'])} | "
-                     f"{', '.join(off) or '–'} | {r['projections_per_step']} ({r['collision_substeps']} sweep + "
-                     f"{r['iterations']} passes) | {calls(r['lean_calls'])} → {calls(r['full_calls'])} | "
-                     f"{r['lean_ms']:.1f} | {r['full_ms']:.1f} | ×{r['speedup']:.2f} | {r['max_position_difference_m']:.1e} |")
-    table = "\n".join(lines)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "scene_terms.json").write_text(json.dumps(records, indent=1))
-    (args.out / "scene_terms.md").write_text(table + "\n")
+        rows.append([r["scene"], r["particles"], ", ".join(r["objects"]), ", ".join(r["active_terms"]),
+                     ", ".join(off) or "–",
+                     f"{r['projections_per_step']} ({r['collision_substeps']} sweep + {r['iterations']} passes)",
+                     f"{calls(r['lean_calls'])} → {calls(r['full_calls'])}", f"{r['lean_ms']:.1f}",
+                     f"{r['full_ms']:.1f}", f"×{r['speedup']:.2f}", f"{r['max_position_difference_m']:.1e}"])
+    table = markdown_table(header, rows)
+    write_results(args.out / "scene_terms.json", records, markdown=table + "\n", indent=1)
     print(table)
     print(f"wrote {args.out / 'scene_terms.json'}, scene_terms.md")
 

@@ -28,15 +28,15 @@ Writes ``results/stability.json``, ``results/stability.md``, ``results/stability
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, markdown_table, set_threads, write_results  # noqa: E402
 
 LAMBDA_OMEGA = [1, 2, 4, 6, 7, 8, 10, 12, 16, 24, 32, 64]
 VISCOSITY = [0.001, 10.0, 120.0]
@@ -241,14 +241,14 @@ def markdown(records: list[dict]) -> str:
         out.append(f"#### {sweep}\n")
         head = cols + ["N", "steps", "result", "failed on", "max speed [m/s]", "final mean speed [m/s]",
                        "max ρ/ρ₀", "|grad| (10 steps)"]
-        out.append("| " + " | ".join(head) + " |")
-        out.append("|" + "---|" * len(head))
+        cells_of_rows = []
         for r in rows:
             cells = [f"1/{r[c]}" if c == "steps_per_s" else str(r[c]) for c in cols]
             cells += [str(r["particles"]), str(r["steps"]), _mark(r), _why(r) or (r.get("error") or ""),
                       f"{r['max_speed']:.3g}", f"{r['final_mean_speed']:.3g}", f"{r['max_density_ratio']:.3g}",
                       f"{r['gradient_norm']:.3g}"]
-            out.append("| " + " | ".join(cells) + " |")
+            cells_of_rows.append(cells)
+        out.append(markdown_table(head, cells_of_rows))
         out.append("")
     return "\n".join(out)
 
@@ -318,13 +318,11 @@ def main() -> None:
     parser.add_argument("--sweeps", nargs="+", default=["pressure", "viscosity_cohesion", "timestep_iterations",
                                                          "moving_container", "extreme"])
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.quick:
         args.duration, args.long_steps = 0.5, 200
 
-    import torch
-    from spnets_gym.physics import set_threads
     from tqdm.auto import tqdm
 
     set_threads(1)
@@ -333,12 +331,11 @@ def main() -> None:
     records = []
     for sweep, label, make in tqdm(cases, desc="stability", unit="case"):
         records.append(run_case(sweep, label, make()))
-    args.out.mkdir(parents=True, exist_ok=True)
     meta = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "wall_s": time.perf_counter() - started, "speed_bound": SPEED_BOUND, "settled_speed": SETTLED_SPEED}
-    (args.out / "stability.json").write_text(json.dumps({"meta": meta, "cases": records}, indent=1, default=float))
     table = markdown(records)
-    (args.out / "stability.md").write_text(table + "\n")
+    write_results(args.out / "stability.json", {"meta": meta, "cases": records}, markdown=table + "\n", indent=1,
+                  default=float)
     print(table)
     plot(records, args.out / "stability.png")
     print(f"wrote {args.out / 'stability.json'}, stability.md, stability.png ({meta['wall_s']:.0f} s)")

@@ -27,15 +27,16 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
 
-from benchmarks.step_time import PHYSICS  # noqa: E402  (after the path; step_time imports nothing heavy at the top)
+from benchmarks.cases import PHYSICS, block_world  # noqa: E402
+from benchmarks.harness import RESULTS, add_threads_argument, print_row, set_threads, write_results  # noqa: E402
+
+WIDTHS = ("<18", 8, 6, 10)
 
 
 def _instrument(totals: collections.Counter, calls: collections.Counter) -> None:
@@ -68,8 +69,6 @@ def _instrument(totals: collections.Counter, calls: collections.Counter) -> None
 def _block_stepper(particles: int, physics: str):
     import torch
 
-    from benchmarks.step_time import block_world
-
     net, positions, velocities, translation, rotation = block_world(particles, iterations=3, device="cpu",
                                                                     dtype="float32", physics=physics)
     state = [positions, velocities]
@@ -93,7 +92,6 @@ def _env_stepper(env_id: str, batch: int):
 
 
 def main() -> None:
-    from spnets_gym.physics import set_threads
     from spnets_gym.physics._compiled import retain_freed_memory
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -105,8 +103,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16, help="with --env: copies")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_breakdown.json")
+    add_threads_argument(parser, 2)
+    parser.add_argument("--json", type=Path, default=RESULTS / "step_breakdown.json")
     args = parser.parse_args()
     if args.env is None and args.block is None:
         args.block = 9000
@@ -125,15 +123,14 @@ def main() -> None:
     rows = [(label, seconds, calls[label]) for label, seconds in totals.most_common()] + [("the rest", rest, 0)]
     title = f"{args.env} B = {args.batch}" if args.env else f"block of ~{args.block} ({args.physics} physics)"
     print(f"{title}: {1000 * elapsed / args.steps:.2f} ms a step over {args.steps} steps, {args.threads} threads")
-    print(f"{'part':<18} {'ms/step':>8} {'share':>6} {'calls/step':>10}")
+    print_row(("part", "ms/step", "share", "calls/step"), WIDTHS)
     for label, seconds, count in rows:
-        print(f"{label:<18} {1000 * seconds / args.steps:8.3f} {100 * seconds / elapsed:5.1f}% "
-              f"{count / args.steps:10.1f}")
+        print_row((label, f"{1000 * seconds / args.steps:.3f}", f"{100 * seconds / elapsed:.1f}%",
+                   f"{count / args.steps:.1f}"), WIDTHS)
     record = {"what": title, "steps": args.steps, "threads": args.threads, "ms_per_step": 1000 * elapsed / args.steps,
               "parts": {label: {"ms_per_step": 1000 * seconds / args.steps, "calls_per_step": count / args.steps}
                         for label, seconds, count in rows}}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(record, indent=2))
+    write_results(args.json, record)
     print(f"wrote {args.json}")
 
 

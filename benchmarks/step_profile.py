@@ -22,16 +22,18 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import statistics
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
 
+from benchmarks.harness import (RESULTS, add_threads_argument, print_row, set_threads, table_row,  # noqa: E402
+                                write_results)
 
+WIDTHS = (9, 5, 9, 8, 8, 11)
 
 #: The two physics paths: the compiled kernels (the default) and the PyTorch reference they are tested against.
 PATHS = {"reference": {"fused_collisions": False, "fused_solver": False}, "fused": {}}
@@ -69,7 +71,6 @@ def _median_ms(function, repeats: int) -> float:
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
 
     from benchmarks.cases import MID_TASK_STEPS, mid_task_state
     from spnets_gym.scenes import make_scene
@@ -80,12 +81,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="timed forward steps per path")
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=5, help="timed MPC iterations per path")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_profile.json")
+    add_threads_argument(parser, 1)
+    parser.add_argument("--json", type=Path, default=RESULTS / "step_profile.json")
     args = parser.parse_args()
     set_threads(args.threads)
     records = []
-    print(f"{'scene':>9} {'N':>5} {'path':>9} {'ops/step':>8} {'ms/step':>8} {'MPC iter ms':>11}  top launchers")
+    print(table_row(("scene", "N", "path", "ops/step", "ms/step", "MPC iter ms"), WIDTHS) + "  top launchers")
     for name in args.scenes:
         ratios = {}
         for path, physics in PATHS.items():
@@ -113,14 +114,13 @@ def main() -> None:
             records.append(record)
             ratios[path] = record
             launchers = ", ".join(f"{k} {v}" for k, v in top)
-            print(f"{name:>9} {record['particles']:>5} {path:>9} {ops:>8} {ms:8.2f} {mpc_ms:11.1f}  {launchers}",
-                  flush=True)
+            print(table_row((name, record["particles"], path, ops, f"{ms:.2f}", f"{mpc_ms:.1f}"), WIDTHS)
+                  + "  " + launchers, flush=True)
         ref, fused = ratios["reference"], ratios["fused"]
-        print(f"{'':>9} {'':>5} {'ratio':>9} {ref['ops_per_step'] / fused['ops_per_step']:8.1f} "
-              f"{ref['ms_per_step'] / fused['ms_per_step']:8.2f} "
-              f"{ref['mpc_iteration_ms'] / fused['mpc_iteration_ms']:11.2f}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+        print_row(("", "", "ratio", f"{ref['ops_per_step'] / fused['ops_per_step']:.1f}",
+                   f"{ref['ms_per_step'] / fused['ms_per_step']:.2f}",
+                   f"{ref['mpc_iteration_ms'] / fused['mpc_iteration_ms']:.2f}"), WIDTHS)
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

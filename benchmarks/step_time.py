@@ -31,82 +31,18 @@ Each size runs in a fresh worker process (clean memory peaks). Prints a table an
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import resource
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
 
-
-def _rss_mb() -> float:
-    with open("/proc/self/status") as handle:
-        for line in handle:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")  # pragma: no cover
-
-
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-#: The prefix of the line a worker process prints its JSON record on.
-RECORD_PREFIX = "RECORD "
-
-
-def emit_record(record: dict) -> None:
-    """Print a worker's result for :func:`run_worker` to read."""
-    print(RECORD_PREFIX + json.dumps(record), flush=True)
-
-
-def run_worker(command: list[str], label: str) -> dict | None:
-    """Run ``command`` (a benchmark in its worker mode) in a fresh process and return the record it emitted;
-    ``None`` (with its stderr tail printed under ``label``) when it failed."""
-    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
-    lines = [line for line in result.stdout.splitlines() if line.startswith(RECORD_PREFIX)]
-    if result.returncode != 0 or not lines:
-        print(f"{label} failed:\n{result.stderr[-2000:]}", file=sys.stderr)
-        return None
-    return json.loads(lines[-1][len(RECORD_PREFIX):])
-
-
-#: Smoothing radius [m] of the block scene (the lattice spacing is h/2).
-BLOCK_RADIUS = 0.1
-
-
-#: What our step computes for each ``--physics`` (see the module docs): the fluid's parameters and the walls'
-#: boundary density.
-PHYSICS = {"full": ({"pressure": 4.0, "cohesion": 0.1, "surface_tension": 0.002, "viscosity": 60.0}, True),
-           "peer": ({"pressure": 4.0, "cohesion": 0.0, "surface_tension": 0.0, "viscosity": 0.0}, False)}
-
-
-def block_world(particles: int, *, iterations: int, device: str, dtype: str, physics: str = "full"):
-    """The block scene's network (computing ``physics``: a key of :data:`PHYSICS`), its state ``(1, N, 3)`` at rest
-    and the box's pose: ``(net, positions, velocities, translation, rotation)``."""
-    import torch
-
-    from benchmarks.peers.taichi_pbf import make_block_scene
-    from spnets_gym.physics import BoxSDF, FluidParams, SPNet, SPNetConfig
-
-    torch_dtype = getattr(torch, dtype)
-    h = BLOCK_RADIUS
-    x0, box = make_block_scene(particles, h)
-    size = torch.tensor(box, dtype=torch_dtype, device=device)
-    parameters, boundary_density = PHYSICS[physics]
-    net = SPNet(SPNetConfig(smoothing_radius=h, particle_spacing=h / 2, iterations=iterations,
-                            boundary_density=boundary_density),
-                FluidParams(**parameters, dtype=torch_dtype, device=device),
-                sdfs=[BoxSDF((size / 2).tolist(), inside_out=True).to(device=device, dtype=torch_dtype)])
-    translation = (size / 2).reshape(1, 1, 3)
-    rotation = torch.tensor([1.0, 0, 0, 0], dtype=torch_dtype, device=device).reshape(1, 1, 4)
-    positions = torch.as_tensor(x0, dtype=torch_dtype, device=device).unsqueeze(0)
-    return net, positions, torch.zeros_like(positions), translation, rotation
+from benchmarks.cases import BLOCK_RADIUS, PHYSICS, block_world  # noqa: E402
+from benchmarks.harness import (RESULTS, emit_record, peak_rss_mb, print_row, rss_mb, run_worker,  # noqa: E402
+                                write_results)
 
 
 def measure(particles: int, *, iterations: int, steps: int, warmup: int, device: str, dtype: str,
@@ -116,7 +52,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
 
     from spnets_gym.physics import find_neighbors
 
-    baseline = _rss_mb()
+    baseline = rss_mb()
     h = BLOCK_RADIUS
     net, positions, velocities, translation, rotation = block_world(particles, iterations=iterations, device=device,
                                                                     dtype=dtype, physics=physics)
@@ -152,7 +88,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     with torch.no_grad():
         rho = net.density(positions, translation, rotation) / net.rest_density
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda")
-            else _peak_rss_mb() - baseline)
+            else peak_rss_mb() - baseline)
     ms = lambda values: 1000.0 * statistics.median(values)  # noqa: E731
     return {
         "particles": int(positions.shape[1]),
@@ -238,7 +174,7 @@ def main() -> None:
                         help="with a peer, also time ours and the peer alternately in ROUNDS rounds of --steps steps")
     parser.add_argument("--physics", default="full", choices=sorted(PHYSICS),
                         help="what our step computes: every term (full) or the peer's (peer); see above")
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "step_time.json")
+    parser.add_argument("--json", type=Path, default=RESULTS / "step_time.json")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.peer == "auto":
@@ -251,9 +187,9 @@ def main() -> None:
 
     records = []
     print(f"our step computes: {args.physics} physics (--physics)")
-    header = (f"{'particles':>9} {'fwd ms':>8} {'bwd ms':>8} {'f+b/f':>6} {'nbr ms':>7} {'µs/ptcl':>8} "
-              f"{'mem MB':>7} {'ρmax':>5} {'peer ms':>8} {'peer/ours':>9}")
-    print(header)
+    widths = (9, 8, 8, 6, 7, 8, 7, 5, 8, 9)
+    print_row(("particles", "fwd ms", "bwd ms", "f+b/f", "nbr ms", "µs/ptcl", "mem MB", "ρmax", "peer ms", "peer/ours"),
+              widths)
     for particles in args.sizes:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
                    "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,
@@ -264,22 +200,22 @@ def main() -> None:
             continue
         records.append(record)
         peer = record.get("peer")
-        peer_ms = f"{peer['forward_ms']:8.2f}" if peer else f"{'-':>8}"
-        ratio = f"{peer['forward_ms'] / record['forward_ms']:9.2f}" if peer else f"{'-':>9}"
+        peer_ms = f"{peer['forward_ms']:.2f}" if peer else "-"
+        ratio = f"{peer['forward_ms'] / record['forward_ms']:.2f}" if peer else "-"
         total = (record["forward_ms"] + record["backward_ms"]) / record["forward_ms"]
-        print(f"{record['particles']:>9} {record['forward_ms']:8.2f} {record['backward_ms']:8.2f} {total:6.2f} "
-              f"{record['neighbor_ms']:7.2f} {1000 * record['forward_ms'] / record['particles']:8.3f} "
-              f"{record['peak_mem_mb']:7.0f} {record['max_density_ratio']:5.2f} {peer_ms} {ratio}", flush=True)
+        print_row((record["particles"], f"{record['forward_ms']:.2f}", f"{record['backward_ms']:.2f}", f"{total:.2f}",
+                   f"{record['neighbor_ms']:.2f}", f"{1000 * record['forward_ms'] / record['particles']:.3f}",
+                   f"{record['peak_mem_mb']:.0f}", f"{record['max_density_ratio']:.2f}", peer_ms, ratio), widths)
     alternated = [record for record in records if "interleaved" in record]
     if alternated:
         print(f"\nalternately, {args.interleave} rounds of {args.steps} steps each (medians over the rounds):")
-        print(f"{'particles':>9} {'fwd ms':>8} {'peer ms':>8} {'peer/ours':>9} {'round range':>15}")
+        print_row(("particles", "fwd ms", "peer ms", "peer/ours", "round range"), (9, 8, 8, 9, 15))
         for record in alternated:
             result = record["interleaved"]
-            print(f"{record['particles']:>9} {result['forward_ms']:8.2f} {result['peer_forward_ms']:8.2f} "
-                  f"{result['ratio_median']:9.2f} {result['ratio_min']:7.2f}–{result['ratio_max']:.2f}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=2))
+            print_row((record["particles"], f"{result['forward_ms']:.2f}", f"{result['peer_forward_ms']:.2f}",
+                       f"{result['ratio_median']:.2f}", f"{result['ratio_min']:7.2f}–{result['ratio_max']:.2f}"),
+                      (9, 8, 8, 9, ""))
+    write_results(args.json, records)
     print(f"wrote {args.json}")
 
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
-"""What the blending network contributes: closed-loop IOU with constant blends against a trained network.
+"""Report: what the blending network contributes, closed-loop IOU with constant blends against a trained network.
 
-    python benchmarks/perception_blend.py [--config configs/perception/pouring.yaml] [--run runs/perception_pouring]
-                                          [--json results/perception_blend.json]
+    python benchmarks/reports/perception_blend.py [--config configs/perception/pouring.yaml]
+                                                  [--run runs/perception_pouring] [--json results/perception_blend.json]
 
 Tracks the evaluation sequences of ``--config`` open loop and closed loop with the blend held at
 ``b = 0`` (only the disparity field: towards observed liquid the model does not cover), ``b = 0.5`` and
@@ -15,19 +15,20 @@ sequences) and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import sys
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: run the harness by its path; it puts the repository root on sys.path
+    import runpy
+
+    runpy.run_path(str(Path(__file__).resolve().parents[1] / "harness.py"))
+
+from benchmarks.harness import RESULTS, ROOT, add_threads_argument, set_threads, write_results  # noqa: E402
 
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
 
     from spnets_gym.config import from_dict, read_yaml
     from spnets_gym.perception import SolvePerception
@@ -38,8 +39,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=ROOT / "configs/perception/pouring.yaml")
     parser.add_argument("--run", type=Path, default=None)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "perception_blend.json")
+    add_threads_argument(parser, 1)
+    parser.add_argument("--json", type=Path, default=RESULTS / "perception_blend.json")
     args = parser.parse_args()
     set_threads(args.threads)
     config = from_dict(PerceptionConfig, read_yaml(args.config))
@@ -66,9 +67,7 @@ def main() -> None:
     for key in ("iou", "iou_particle"):
         print(f"\n{key} [%]\n" + iou_table(grouped_rows(rows, names), names, key))
     totals = {key: iou_totals(rows, names, key) for key in ("iou", "iou_particle")}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"config": str(args.config), "run": str(args.run), "totals": totals, "rows": rows},
-                                    indent=2))
+    write_results(args.json, {"config": str(args.config), "run": str(args.run), "totals": totals, "rows": rows})
     print(f"wrote {args.json}")
 
 

@@ -1,31 +1,31 @@
 #!/usr/bin/env python
-"""A scene's metrics under its scripted controller (batch means), with config overrides: e.g. friction on/off.
+"""Report: a scene's metrics under its scripted controller (batch means), with config overrides: e.g. friction on/off.
 
-    python benchmarks/scene_scripted.py pouring [--batch 5] [--steps N] [--seed 0] [--set key=value ...]
-                                        [--json results/scene_scripted_<scene>.json]
+    python benchmarks/reports/scene_scripted.py pouring [--batch 5] [--steps N] [--seed 0] [--set key=value ...]
+                                                [--json results/scene_scripted_<scene>.json]
 
 The variation is sampled from ``--seed`` except for pouring, whose targets are spread evenly over
 [target_grams_min, target_grams_max]. ``--steps`` defaults to the scene's ``episode_steps``. ``--set`` takes
 dotted keys and YAML values as in ``plate_scripted.py`` (``--set friction.static=0.5 friction.kinetic=0.4``).
+Prints each metric's batch mean and values and writes ``results/scene_scripted_<scene>.json``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: run the harness by its path; it puts the repository root on sys.path
+    import runpy
 
-from benchmarks.plate_scripted import _apply  # noqa: E402
+    runpy.run_path(str(Path(__file__).resolve().parents[1] / "harness.py"))
+
+from benchmarks.harness import RESULTS, add_threads_argument, apply_overrides, set_threads, write_results  # noqa: E402
 
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
 
     from spnets_gym.config import to_dict
     from spnets_gym.scenes import SCENES, load_scene_config, make_scene
@@ -37,15 +37,13 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=5)
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
+    add_threads_argument(parser, 2)
     parser.add_argument("--label", default="")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     set_threads(args.threads)
 
-    raw = to_dict(load_scene_config(args.scene, args.config))
-    for assignment in args.set:
-        _apply(raw, assignment)
+    raw = apply_overrides(to_dict(load_scene_config(args.scene, args.config)), args.set)
     scene = make_scene(args.scene, raw)
     generator = torch.Generator().manual_seed(args.seed)
     variation = None
@@ -64,11 +62,10 @@ def main() -> None:
           f"overrides {args.set or 'none'} ({seconds:.1f} s)")
     for name, values in metrics.items():
         print(f"  {name:>24} mean {sum(values) / len(values):9.3f}   " + " ".join(f"{v:8.3f}" for v in values))
-    path = args.json or ROOT / "results" / f"scene_scripted_{args.scene}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"scene": args.scene, "label": args.label, "overrides": args.set, "steps": steps,
-                                "batch": args.batch, "seed": args.seed, "friction": scene.spnet.friction,
-                                "metrics": metrics, "seconds": seconds}, indent=2))
+    path = args.json or RESULTS / f"scene_scripted_{args.scene}.json"
+    write_results(path, {"scene": args.scene, "label": args.label, "overrides": args.set, "steps": steps,
+                         "batch": args.batch, "seed": args.seed, "friction": scene.spnet.friction,
+                         "metrics": metrics, "seconds": seconds})
     print(f"wrote {path}")
 
 

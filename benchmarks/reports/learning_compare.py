@@ -1,9 +1,9 @@
 #!/usr/bin/env python
-"""Evaluation score of training runs against wall-clock seconds and env steps, in one plot and one table.
+"""Report: the evaluation score of training runs against wall-clock seconds and env steps, one plot and one table.
 
-    python benchmarks/learning_compare.py --runs runs/catching_apg runs/catching_ppo runs/catching_sac
-                                          [--metric eval/mean_percent_caught] [--threshold 90]
-                                          [--out results/learning_compare]
+    python benchmarks/reports/learning_compare.py --runs runs/catching_apg runs/catching_ppo runs/catching_sac
+                                                  [--metric eval/mean_percent_caught] [--threshold 90]
+                                                  [--out results/learning_compare]
 
 Reads each run folder's ``config.yaml`` (the trainer), ``metrics.jsonl`` and ``log.txt`` and puts every
 periodic evaluation (``eval/*`` rows: the quick variation set) on two axes:
@@ -23,11 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: run the harness by its path; it puts the repository root on sys.path
+    import runpy
+
+    runpy.run_path(str(Path(__file__).resolve().parents[1] / "harness.py"))
+
+from benchmarks.harness import RESULTS, markdown_table, write_results  # noqa: E402
 
 
 def _apg_points(path: Path, rows: list[dict], config: dict, metric: str) -> list[dict]:
@@ -80,7 +83,7 @@ def main() -> None:
     parser.add_argument("--runs", nargs="+", type=Path, required=True)
     parser.add_argument("--metric", default="eval/mean_percent_caught")
     parser.add_argument("--threshold", type=float, default=90.0)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "learning_compare")
+    parser.add_argument("--out", type=Path, default=RESULTS / "learning_compare")
     args = parser.parse_args()
     curves = {}
     for path in args.runs:
@@ -99,21 +102,20 @@ def main() -> None:
     figure.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(args.out.with_suffix(".png"), dpi=120)
-    args.out.with_suffix(".json").write_text(json.dumps(curves, indent=2))
-    lines = [f"| run | evaluations | best {args.metric} | first ≥ {args.threshold:g}: seconds | env steps | "
-             "env steps / the first run reaching it |", "|---|---|---|---|---|---|"]
+    rows = []
     reference = None
     for label, points in curves.items():
         hit = next((p for p in points if p["score"] >= args.threshold), None)
         best = max((p["score"] for p in points), default=float("nan"))
         if hit is None:
-            lines.append(f"| {label} | {len(points)} | {best:.1f} | not reached | — | — |")
+            rows.append([label, len(points), f"{best:.1f}", "not reached", "—", "—"])
             continue
         reference = reference or hit["env_steps"]
-        lines.append(f"| {label} | {len(points)} | {best:.1f} | {hit['seconds']:.0f} | {hit['env_steps']:,} | "
-                     f"{hit['env_steps'] / reference:.2f} |")
-    table = "\n".join(lines)
-    args.out.with_suffix(".md").write_text(table + "\n")
+        rows.append([label, len(points), f"{best:.1f}", f"{hit['seconds']:.0f}", f"{hit['env_steps']:,}",
+                     f"{hit['env_steps'] / reference:.2f}"])
+    table = markdown_table(["run", "evaluations", f"best {args.metric}", f"first ≥ {args.threshold:g}: seconds",
+                            "env steps", "env steps / the first run reaching it"], rows)
+    write_results(args.out.with_suffix(".json"), curves, markdown=table + "\n")
     print(table)
     print(f"wrote {args.out.with_suffix('.png')}, .json, .md")
 

@@ -1,11 +1,12 @@
 #!/usr/bin/env python
-"""The plate scene's scripted score: fraction of the liquid in the target bowl after T steps, per bowl 0–7.
+"""Report: the plate scene's scripted score, the fraction of the liquid in the target bowl after T steps, per bowl 0–7.
+
+    python benchmarks/reports/plate_scripted.py [--config configs/scenes/plate.yaml] [--set key=value ...]
+                                                [--steps 160] [--seeds 0 1 2] [--json results/plate_scripted.json]
 
 One batch of B = 8 (``target_bowl = arange(8)``) per seed, ``scene.scripted_control``, no grad, 2 threads;
-with several seeds the table shows the mean over the seeds and each seed's fraction.
-
-    python benchmarks/plate_scripted.py [--config configs/scenes/plate.yaml] [--set key=value ...]
-                                        [--steps 160] [--seeds 0 1 2] [--json results/plate_scripted.json]
+with several seeds the table shows the mean over the seeds and each seed's fraction. Prints the table and writes
+``results/plate_scripted.json``.
 
 ``--set`` overrides config keys (dotted for nested sections, YAML values), e.g.
 ``--set fluid.viscosity=40 physics.viscosity_limit=1.0 bowl_depth=0.05 friction.static=0.5``.
@@ -14,31 +15,20 @@ with several seeds the table shows the mean over the seeds and each seed's fract
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: run the harness by its path; it puts the repository root on sys.path
+    import runpy
 
+    runpy.run_path(str(Path(__file__).resolve().parents[1] / "harness.py"))
 
-def _apply(raw: dict, assignment: str) -> None:
-    import yaml
-
-    key, _, value = assignment.partition("=")
-    if not key or not _:
-        raise SystemExit(f"--set needs key=value, got {assignment!r}")
-    *parents, leaf = key.split(".")
-    node = raw
-    for part in parents:
-        node = node.setdefault(part, {})
-    node[leaf] = yaml.safe_load(value)
+from benchmarks.harness import (RESULTS, add_threads_argument, apply_overrides, print_row, set_threads,  # noqa: E402
+                                write_results)
 
 
 def main() -> None:
     import torch
-    from spnets_gym.physics import set_threads
     from spnets_gym.config import to_dict
     from spnets_gym.scenes import load_scene_config, make_scene
 
@@ -47,16 +37,14 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     parser.add_argument("--steps", type=int, default=160)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="one B = 8 batch per seed (jitter)")
-    parser.add_argument("--threads", type=int, default=2)
+    add_threads_argument(parser, 2)
     parser.add_argument("--label", default="")
-    parser.add_argument("--json", type=Path, default=ROOT / "results" / "plate_scripted.json")
+    parser.add_argument("--json", type=Path, default=RESULTS / "plate_scripted.json")
     args = parser.parse_args()
     set_threads(args.threads)
 
     # Start from the full config (code defaults or the YAML), so that a nested override keeps its siblings.
-    raw = to_dict(load_scene_config("plate", args.config))
-    for assignment in args.set:
-        _apply(raw, assignment)
+    raw = apply_overrides(to_dict(load_scene_config("plate", args.config)), args.set)
     scene = make_scene("plate", raw)
     runs = []
     for seed in args.seeds:
@@ -74,10 +62,11 @@ def main() -> None:
     seconds = sum(run["seconds"] for run in runs)
     print(f"plate scripted, {args.steps} steps, seeds {args.seeds}, {state.positions.shape[1]} particles, "
           f"friction {scene.spnet.friction}, overrides {args.set or 'none'}")
-    print(f"{'bowl':>4} {'in target':>9} {'on ground':>9} {'on plate':>8}" + "".join(f" {'seed ' + str(s):>7}" for s in args.seeds))
+    widths = (4, 9, 9, 8) + (7,) * len(runs)
+    print_row(("bowl", "in target", "on ground", "on plate", *(f"seed {s}" for s in args.seeds)), widths)
     for k in range(8):
-        print(f"{k:>4} {target[k]:9.3f} {mean('fraction_on_ground', k):9.3f} {mean('fraction_on_plate', k):8.3f}"
-              + "".join(f" {run['fraction_in_target'][k]:7.2f}" for run in runs))
+        print_row((k, f"{target[k]:.3f}", f"{mean('fraction_on_ground', k):.3f}", f"{mean('fraction_on_plate', k):.3f}",
+                   *(f"{run['fraction_in_target'][k]:.2f}" for run in runs)), widths)
     overall = sum(target) / len(target)
     per_seed = [sum(run["fraction_in_target"]) / 8 for run in runs]
     print(f"mean {overall:9.3f}   min {min(target):.3f}   per seed {' '.join(f'{m:.3f}' for m in per_seed)}   "
@@ -86,8 +75,7 @@ def main() -> None:
               "steps": args.steps, "seeds": args.seeds, "particles": state.positions.shape[1],
               "friction": scene.spnet.friction, "fraction_in_target": target, "mean": overall, "min": min(target),
               "per_seed_mean": per_seed, "runs": runs}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(record, indent=2))
+    write_results(args.json, record)
     print(f"wrote {args.json}")
 
 
