@@ -10,23 +10,16 @@ few config values the run changes (``overrides``, merged over the preset by the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
 
-from spnets_gym.config import ConfigError, merge
 from spnets_gym.envs.task import OBS_MODES, SceneTask, build_scene
-from spnets_gym.scenes import load_scene_config
+from spnets_gym.registry import ENV_SCENES, import_object, scene_entry
+from spnets_gym.scenes import resolve_scene_config
 from spnets_gym.scenes.base import SceneConfig
 
-__all__ = ["EnvSpec", "ENV_IDS", "TASKS"]
-
-#: Scene name -> registered env id.
-ENV_IDS = {"plate": "SPNets/Plate-v0", "pouring": "SPNets/Pouring-v0", "catching": "SPNets/Catching-v0"}
-#: Scene name -> "module:Task" of its SceneTask.
-TASKS = {"plate": "spnets_gym.envs.plate:PlateTask", "pouring": "spnets_gym.envs.pouring:PouringTask",
-         "catching": "spnets_gym.envs.catching:CatchingTask"}
+__all__ = ["EnvSpec"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +27,7 @@ class EnvSpec:
     """The environment of a run.
 
     Attributes:
-        scene: ``"plate"``, ``"pouring"`` or ``"catching"``.
+        scene: a scene with an env (:data:`spnets_gym.registry.ENV_SCENES`: plate, pouring, catching).
         preset: a YAML preset of the scene's config (``None``: the code defaults); a relative path is
             taken from the working directory.
         overrides: config values merged over the preset (``{"physics": {"iterations": 4}}``).
@@ -49,8 +42,8 @@ class EnvSpec:
     dtype: Literal["float32", "float64"] = "float32"
 
     def __post_init__(self) -> None:
-        if self.scene not in ENV_IDS:
-            raise ValueError(f"EnvSpec.scene must be one of {sorted(ENV_IDS)} (scenes with an env), got {self.scene!r}")
+        if self.scene not in ENV_SCENES:
+            raise ValueError(f"EnvSpec.scene must be one of {list(ENV_SCENES)} (scenes with an env), got {self.scene!r}")
         if not isinstance(self.overrides, dict):
             raise ValueError(f"EnvSpec.overrides must be a mapping of config keys, got {self.overrides!r}")
         if self.obs_mode not in OBS_MODES:  # from_dict checks the Literal; direct construction does not
@@ -59,28 +52,25 @@ class EnvSpec:
     @property
     def env_id(self) -> str:
         """The registered Gymnasium id."""
-        return ENV_IDS[self.scene]
+        return scene_entry(self.scene).env_id
 
     def scene_config(self) -> SceneConfig:
         """The resolved scene config: the preset (or the defaults) with the overrides merged in.
 
+        Resolved once per spec (the preset is read on the first call; a spec is immutable).
+
         Raises:
             ConfigError: a missing preset file, an unknown key or a bad value (named).
         """
-        preset = None
-        if self.preset is not None:
-            preset = Path(self.preset)
-            if not preset.is_file():
-                raise ConfigError(f"env.preset: no such file {self.preset!r} (relative paths start at {Path.cwd()})")
-        base = load_scene_config(self.scene, preset)
-        return merge(base, self.overrides, path="env.overrides") if self.overrides else base
+        resolved = self.__dict__.get("_resolved_scene_config")
+        if resolved is None:
+            resolved = resolve_scene_config(self.scene, self.preset, self.overrides, where="env.")
+            object.__setattr__(self, "_resolved_scene_config", resolved)  # frozen: a cache, not a field
+        return resolved
 
     def task(self, *, device: torch.device | str | None = None) -> SceneTask:
         """The batched scene task (scene, spaces, observations, rewards) of this spec."""
-        import importlib
-
-        module, name = TASKS[self.scene].split(":")
-        task_class = getattr(importlib.import_module(module), name)
+        task_class = import_object(scene_entry(self.scene).task)
         scene = build_scene(self.scene, config=self.scene_config(), device=device, dtype=self.dtype)
         return task_class(scene, obs_mode=self.obs_mode)
 

@@ -6,10 +6,12 @@ env's own observations, rewards, termination and time limit (:class:`~spnets_gym
 the code the Gymnasium envs run), and returns one :class:`EpisodeResult` per variation. All variations run
 in one batched simulation; finished episodes leave the batch, so late steps get cheaper.
 
-The paper's sets (appendix D.2, :func:`paper_variations`): plate — the 8 target bowls; pouring — 11
-targets from 75 to 275 g; catching — the 8 counter-clockwise sequences (initial direction ±1 × switch
-times 3.3 / 4.4 / 5.6 / 6.7 s) and the 8 clockwise ones (generalisation). :func:`write_report` writes the
-tables (markdown + JSON) in the paper's form (Figure 4), the matching plot and a video.
+The paper's sets (appendix D.2) are declared with each scene in :data:`spnets_gym.registry.SCENES` and read
+with :func:`~spnets_gym.registry.variation_set`: plate — ``paper``, the 8 target bowls; pouring — ``paper``,
+11 targets from 75 to 275 g; catching — ``paper``, the 8 counter-clockwise sequences (initial direction ±1 ×
+switch times 3.3 / 4.4 / 5.6 / 6.7 s), and ``clockwise``, the 8 clockwise ones (generalisation).
+:func:`write_report` writes the tables (markdown + JSON) in the paper's form (Figure 4), the matching plot and a
+video.
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ import torch
 
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.base import Policy
+from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["EpisodeResult", "Evaluation", "paper_variations", "stack_variations", "evaluate", "summarise", "write_report",
+__all__ = ["EpisodeResult", "Evaluation", "variation_set", "stack_variations", "evaluate", "summarise", "write_report",
            "POUR_TOLERANCE_GRAMS"]
 
 #: The paper's pouring band: every pour within 11 g of its target.
@@ -67,26 +70,6 @@ class Evaluation:
     seconds: float
     frames: list[np.ndarray] = field(default_factory=list)
     label: str = ""
-
-
-def paper_variations(scene: str, *, quick: bool = False, clockwise: bool = False) -> list[dict[str, float]]:
-    """The paper's evaluation set of ``scene`` (``quick``: a few of them, for tests and trying it out).
-
-    Args:
-        scene: ``"plate"``, ``"pouring"`` or ``"catching"``.
-        quick: plate bowls 0 and 3, pouring 100 and 200 g, catching the two 3.3 s sequences.
-        clockwise: catching only: the clockwise (generalisation) sequences instead of the CCW ones.
-    """
-    if scene == "plate":
-        return [{"target_bowl": k} for k in ((0, 3) if quick else range(8))]
-    if scene == "pouring":
-        targets = (100.0, 200.0) if quick else tuple(float(g) for g in np.linspace(75.0, 275.0, 11))
-        return [{"target_grams": g} for g in targets]
-    if scene == "catching":
-        times = (3.3,) if quick else (3.3, 4.4, 5.6, 6.7)
-        sense = -1 if clockwise else 1
-        return [{"initial_direction": d, "switch_time": t, "rotation_sense": sense} for d in (-1, 1) for t in times]
-    raise ValueError(f"no paper variation set for scene {scene!r}; expected plate, pouring or catching")
 
 
 def stack_variations(variations: Sequence[Mapping[str, Any]]) -> dict[str, list[Any]]:

@@ -7,19 +7,18 @@ String entry points keep the import light: torch and the scenes load when an env
 
 from __future__ import annotations
 
+from spnets_gym.registry import ENV_SCENES, SCENES
+
 __all__ = ["ENV_SPECS", "register_envs"]
 
-#: id -> (module:Class, vector module:Class).
+#: id -> (module:Class, vector module:Class), from the scene table (:data:`spnets_gym.registry.SCENES`).
 #:
 #: No ``max_episode_steps`` is registered: the envs truncate episodes themselves after their config's
 #: ``episode_steps`` (150, 360 and 480 by default), so ``config={"episode_steps": 200}`` gives 200-step
 #: episodes. A registered ``TimeLimit`` would silently cut a longer config at the default's value.
 #: ``gym.make(id, max_episode_steps=n)`` still adds a ``TimeLimit`` that can only end episodes earlier.
-ENV_SPECS: dict[str, tuple[str, str]] = {
-    "SPNets/Plate-v0": ("spnets_gym.envs.plate:PlateEnv", "spnets_gym.envs.plate:PlateVectorEnv"),
-    "SPNets/Pouring-v0": ("spnets_gym.envs.pouring:PouringEnv", "spnets_gym.envs.pouring:PouringVectorEnv"),
-    "SPNets/Catching-v0": ("spnets_gym.envs.catching:CatchingEnv", "spnets_gym.envs.catching:CatchingVectorEnv"),
-}
+ENV_SPECS: dict[str, tuple[str, str]] = {SCENES[name].env_id: (SCENES[name].env, SCENES[name].vector_env)
+                                         for name in ENV_SCENES}
 
 
 def register_envs() -> None:
