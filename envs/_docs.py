@@ -38,8 +38,8 @@ COMMON_SECTIONS = """
 
     ## Differentiable access
 
-    ``env.unwrapped.scene`` is the differentiable :class:`~spnets_gym.scene.Scene`,
-    ``env.unwrapped.state`` its current :class:`~spnets_gym.scene.SceneState`, and
+    ``env.unwrapped.scene`` is the differentiable :class:`~spnets_gym.scenes.base.Scene`,
+    ``env.unwrapped.state`` its current :class:`~spnets_gym.scenes.base.SceneState`, and
     ``env.unwrapped.differentiable_step(state, action)`` returns ``(next_state, reward)`` with autograd
     — the same physics and reward as ``step``. ``env.unwrapped.set_state(state)`` continues from a state.
 

@@ -1,6 +1,6 @@
 """What the single and the vector environments of one scene share: spaces, actions, observations, rewards.
 
-A :class:`SceneTask` wraps one :class:`~spnets_gym.scene.Scene` and turns batches of its states into
+A :class:`SceneTask` wraps one :class:`~spnets_gym.scenes.base.Scene` and turns batches of its states into
 Gymnasium data — observation arrays, rewards, info dictionaries — and Gymnasium actions into the
 scene's physical controls. It keeps no episode state (that lives in the envs), so one batched code path
 serves :class:`~spnets_gym.envs.base.SPNetsEnv` (``B = 1``) and

@@ -24,15 +24,21 @@ float64, so a gradient of 1e28 is clipped rather than overflowing to inf), per-s
 optional, and a non-finite loss or gradient skips the update (counted in ``train/skipped``; parameters
 and Adam's moments are left exactly as they were). The gradient norm is logged every iteration.
 
-Every iteration draws its randomness from a generator seeded with ``(seed, iteration)``, and a checkpoint
-holds the network, Adam and the counters, so a resumed run reproduces an uninterrupted one exactly
-(tested). ``KeyboardInterrupt`` checkpoints the last finished iteration before it propagates.
+:func:`train_apg` is a plain function of its inputs, as Brax's APG: it writes no files. It returns
+``(policy, state, rows)`` and hands its training state to ``on_checkpoint`` every ``checkpoint_every``
+iterations; the train job (:mod:`spnets_gym.jobs.train`) saves it, and passes it back as ``state=`` to go
+on. Every iteration draws its randomness from a generator seeded with ``(seed, iteration)``, and the state
+holds the network, Adam and the counters, so a resumed run reproduces an uninterrupted one exactly (tested).
+``should_stop`` ends training after the current iteration (the job's deferred Ctrl-C); a
+``KeyboardInterrupt`` between iterations hands the last finished iteration to ``on_checkpoint`` first.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Literal
 
@@ -40,19 +46,21 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from spnets_gym.config import ConfigError, require_numbers
+from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
 from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
-from spnets_gym.policies.resume import StopRequest, check_settings, ctrl_c_stops_at_update_end, run_settings
+from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["StartConfig", "APGConfig", "CriticConfig", "train_apg", "make_network", "sample_start_states",
-           "record_pool", "clip_gradients", "network_from_checkpoint", "check_resume", "RESUME_MAY_CHANGE"]
+           "record_pool", "clip_gradients", "network_from_state", "RESUME_MAY_CHANGE"]
+
+logger = logging.getLogger(__name__)
 
 #: APGConfig fields a resumed run may change: the budget and when checkpoints and evaluations happen. Any
-#: other changed setting (the learning rate, the horizon, the env …) is refused by name (``check_resume``).
+#: other changed setting (the learning rate, the horizon, the env …) is refused by name (the train job's check).
 RESUME_MAY_CHANGE = ("iterations", "checkpoint_every", "eval_every", "eval_steps")
 
 
@@ -88,7 +96,7 @@ class StartConfig:
             the plate's liquid anywhere terminates its episode —; episodes then run to the time limit, as
             the paper's fixed-horizon losses count every step.
         paper_set: the episodes are the scene's paper evaluation set
-            (:func:`~spnets_gym.policies.evaluate.paper_variations`; catching: the 8 CCW sequences, as the
+            (``paper`` of :func:`~spnets_gym.registry.variation_set`; catching: the 8 CCW sequences, as the
             paper trains on) instead of sampled variations: a pool records each of them once (``pool_episodes``
             is then the set's size), fresh starts draw one of them per copy. Excludes ``variation``.
     """
@@ -104,10 +112,8 @@ class StartConfig:
     stop_at_termination: bool = False
 
     def __post_init__(self) -> None:
-        for name, low in (("min_advance", 0), ("max_advance", 0), ("pool_episodes", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"StartConfig.{name} must be an integer >= {low}, got {value!r}")
+        require_integers(self, ("min_advance", "max_advance"), minimum=0)
+        require_integers(self, ("pool_episodes",), minimum=1)
         if self.min_advance > self.max_advance:
             raise ValueError(f"StartConfig.min_advance ({self.min_advance}) must not exceed max_advance "
                              f"({self.max_advance})")
@@ -176,16 +182,8 @@ class APGConfig:
     algorithm = "apg"
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "horizon", "checkpoint_every", "eval_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"APGConfig.{name} must be an integer >= 1, got {value!r}")
-        if self.truncate is not None and (isinstance(self.truncate, bool) or not isinstance(self.truncate, int)
-                                          or self.truncate < 1):
-            raise ValueError(f"APGConfig.truncate must be None or an integer >= 1, got {self.truncate!r}")
-        if self.eval_every is not None and (isinstance(self.eval_every, bool) or not isinstance(self.eval_every, int)
-                                            or self.eval_every < 1):
-            raise ValueError(f"APGConfig.eval_every must be None or an integer >= 1, got {self.eval_every!r}")
+        require_integers(self, ("iterations", "batch_size", "horizon", "checkpoint_every", "eval_steps"), minimum=1)
+        require_integers(self, ("truncate", "eval_every"), minimum=1, allow_none=True)
         require_numbers(self, ("learning_rate", "loss_scale"), minimum=0.0, strict=True)
         require_numbers(self, ("discount", "action_noise"), minimum=0.0)
         if self.max_grad_norm is not None:
@@ -233,9 +231,9 @@ def _start_variation(task: SceneTask, config: StartConfig, batch_size: int | Non
     """The batch size and the variation of the initial states (``batch_size=None``: a pool's episodes)."""
     if not config.paper_set:
         return (config.pool_episodes if batch_size is None else batch_size), dict(config.variation) or None
-    from spnets_gym.policies.evaluate import paper_variations, stack_variations
+    from spnets_gym.policies.evaluate import stack_variations
 
-    variations = paper_variations(task.scene.name)
+    variations = variation_set(task.scene.name)
     if batch_size is not None:  # fresh starts: one of the set per copy, at random
         picks = torch.randint(0, len(variations), (batch_size,), generator=generator).tolist()
         variations = [variations[k] for k in picks]
@@ -465,49 +463,39 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
     return _RolloutResult(total, reward_sum / horizon, action_sum / horizon, state, ~alive, observations)
 
 
-def _check_checkpoint(saved: dict[str, Any], settings: dict[str, Any], run: Any) -> None:
-    """Refuse another algorithm's checkpoint, or a resume whose settings differ from the checkpoint's (named).
-
-    Checkpoints written before the settings were recorded are accepted as they are (nothing to compare)."""
-    if saved.get("algorithm", "apg") != "apg":
-        raise ConfigError(f"--resume: the checkpoint of {run.path} is {saved.get('algorithm')!r}'s, not 'apg''s")
-    if "settings" in saved:
-        check_settings(saved["settings"], settings, RESUME_MAY_CHANGE, run.path)
-
-
-def check_resume(run: Any, env_spec: EnvSpec, config: APGConfig) -> None:
-    """Raise what :func:`train_apg` would raise for resuming ``run`` with these settings, before any work.
-
-    Raises:
-        ConfigError: a changed setting outside :data:`RESUME_MAY_CHANGE` (named), or another algorithm's
-            checkpoint.
-    """
-    if run.resumed and run.has_checkpoint():
-        _check_checkpoint(run.load_checkpoint(), run_settings(env_spec, config, RESUME_MAY_CHANGE), run)
-
-
-def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.device | str = "cpu",
-              progress: bool = True, on_iteration: Callable[[dict[str, Any]], None] | None = None,
-              ) -> tuple[NetworkPolicy, list[dict[str, Any]]]:
-    """Train a policy network by analytic policy gradients; log into ``run``; return ``(policy, metrics rows)``.
+def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] | None = None,
+              task: SceneTask | None = None, device: torch.device | str = "cpu", progress: bool = False,
+              on_metrics: Callable[[dict[str, Any]], None] | None = None,
+              on_checkpoint: Callable[[dict[str, Any]], None] | None = None,
+              should_stop: Callable[[], bool] | None = None,
+              ) -> tuple[NetworkPolicy, dict[str, Any], list[dict[str, Any]]]:
+    """Train a policy network by analytic policy gradients (a plain function: it writes no files).
 
     Args:
         env_spec: the environment (scene preset, overrides, observation mode ``"state"`` or ``"pixels"``).
         config: the trainer's settings.
-        run: the :class:`~spnets_gym.runs.RunDir` (metrics rows, checkpoints; resumes from
-            ``checkpoints/latest.pt`` when it was reopened with ``RunDir.open``).
+        state: a training state this function returned or passed to ``on_checkpoint`` (``None``: start
+            afresh); training goes on from it exactly as if it had not stopped (tested).
+        task: ``env_spec``'s task, if the caller built it already (``env_spec.task(device=device)``).
         device: torch device of the simulation and the network.
         progress: show a tqdm bar with the current loss.
-        on_iteration: called with each metrics row (a Brax-style ``progress_fn``).
+        on_metrics: called with each metrics row as it is made (a Brax-style ``progress_fn``).
+        on_checkpoint: called with the training state every ``checkpoint_every`` iterations (and, on a
+            ``KeyboardInterrupt`` between iterations, with the last whole iteration's state); the caller saves it.
+        should_stop: asked after every iteration; ``True`` ends training there (a deferred Ctrl-C).
+
+    Returns:
+        ``(policy, state, rows)``: the trained :class:`NetworkPolicy`, the training state after the last
+        iteration run (network, Adam, critic, carried episodes, counters; tensors and plain data, for
+        ``torch.save``) and the metrics rows of this call.
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
     ``train/skipped_total``, ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
-    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every`` iterations
-    an ``iteration`` +
-    ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
+    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
+    iterations an ``iteration`` + ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
-    task = env_spec.task(device=device)
+    task = env_spec.task(device=device) if task is None else task
     if task.obs_mode not in ("state", "pixels"):
         raise ValueError(f"train_apg needs env.obs_mode 'state' or 'pixels', got {task.obs_mode!r}")
     network = make_network(task, config)
@@ -523,126 +511,118 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, run: Any, *, device: torch.d
     carried: SceneState | None = None  # "continue": the episodes the last iteration left, and which ended
     ended: Tensor | None = None
     start, skipped_total = 0, 0
-    settings = run_settings(env_spec, config, RESUME_MAY_CHANGE)
-    if run.resumed and run.has_checkpoint():
-        saved = run.load_checkpoint(map_location=device)
-        _check_checkpoint(saved, settings, run)
-        network.load_state_dict(saved["policy"])
-        optimizer.load_state_dict(saved["optimizer"])
+    if state is not None:
+        network.load_state_dict(state["policy"])
+        optimizer.load_state_dict(state["optimizer"])
         if critic is not None:
-            critic.load_state_dict(saved["critic"])
-        if saved.get("carried") is not None:
-            carried = SceneState.from_dict(saved["carried"]["state"], task.scene.device)
-            ended = saved["carried"]["ended"].to(task.scene.device)
-        start, skipped_total = int(saved["iteration"]) + 1, int(saved["skipped_total"])
-        run.truncate_metrics(int(saved["metrics_rows"]))
-        run.logger.info("resuming apg from iteration %d", start)
-    run.logger.info("apg on %s: %d particles, %s observations, %d parameters, %d iterations of B=%d, T=%d",
-                    task.scene.name, task.scene.particle_count, task.obs_mode, sum(p.numel() for p in parameters),
-                    config.iterations, config.batch_size, config.horizon)
+            critic.load_state_dict(state["critic"])
+        if state.get("carried") is not None:
+            carried = SceneState.from_dict(state["carried"]["state"], task.scene.device)
+            ended = state["carried"]["ended"].to(task.scene.device)
+        start, skipped_total = int(state["iteration"]) + 1, int(state["skipped_total"])
+        logger.info("resuming apg from iteration %d", start)
+    logger.info("apg on %s: %d particles, %s observations, %d parameters, %d iterations of B=%d, T=%d",
+                task.scene.name, task.scene.particle_count, task.obs_mode, sum(p.numel() for p in parameters),
+                config.iterations, config.batch_size, config.horizon)
+    rows: list[dict[str, Any]] = []
 
-    def save(iteration: int) -> None:
-        checkpoint = {"iteration": iteration, "policy": network.state_dict(),
-                      "optimizer": optimizer.state_dict(), "skipped_total": skipped_total,
-                      "metrics_rows": run.row_count(), "algorithm": "apg", "settings": settings}
+    def emit(row: dict[str, Any]) -> None:
+        rows.append(row)
+        if on_metrics is not None:
+            on_metrics(row)
+
+    def snapshot(iteration: int) -> dict[str, Any]:
+        saved = {"iteration": iteration, "policy": network.state_dict(), "optimizer": optimizer.state_dict(),
+                 "skipped_total": skipped_total}
         if critic is not None:
-            checkpoint["critic"] = critic.state_dict()
+            saved["critic"] = critic.state_dict()
         if carried is not None:
-            checkpoint["carried"] = {"state": carried.to_dict(), "ended": ended.clone()}
-        run.save_checkpoint(checkpoint)
+            saved["carried"] = {"state": carried.to_dict(), "ended": ended.clone()}
+        return saved
 
     pool = None
     if config.start.source == "pool":
         began = time.perf_counter()
         pool = record_pool(task, config.start, torch.Generator().manual_seed(config.seed * 1_000_003 - 1),
                            progress=progress)
-        run.logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
-                        pool[0].batch_size, len(pool), config.start.behaviour, time.perf_counter() - began)
+        logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
+                    pool[0].batch_size, len(pool), config.start.behaviour, time.perf_counter() - began)
     done = start - 1
     whole = True  # the training state is that of the end of iteration `done`, not of a half-done update
     saved_at = start - 1
-    stop = StopRequest(run)
     bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
                total=config.iterations)
     try:
-        with ctrl_c_stops_at_update_end(stop):
-            for iteration in bar:
-                whole = False
-                began = time.perf_counter()
-                generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
-                if continuing:
-                    state = _continued_states(task, config, carried, ended, generator)
-                else:
-                    state = sample_start_states(task, config.start, config.batch_size, generator, pool)
+        for iteration in bar:
+            whole = False
+            began = time.perf_counter()
+            generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
+            if continuing:
+                starts = _continued_states(task, config, carried, ended, generator)
+            else:
+                starts = sample_start_states(task, config.start, config.batch_size, generator, pool)
+            optimizer.zero_grad(set_to_none=True)
+            record = RolloutRecord() if critic is not None else None
+            result = _rollout_loss(task, network, config, starts, critic, record, ends=continuing,
+                                   generator=generator)
+            loss, reward, action_abs = result.loss, result.reward, result.action_abs
+            norm, clipped = clip_gradients(parameters, config.max_grad_norm)
+            skip = not (math.isfinite(loss) and math.isfinite(norm))
+            if skip:
+                skipped_total += 1
                 optimizer.zero_grad(set_to_none=True)
-                record = RolloutRecord() if critic is not None else None
-                result = _rollout_loss(task, network, config, state, critic, record, ends=continuing,
-                                       generator=generator)
-                loss, reward, action_abs = result.loss, result.reward, result.action_abs
-                norm, clipped = clip_gradients(parameters, config.max_grad_norm)
-                skip = not (math.isfinite(loss) and math.isfinite(norm))
-                if skip:
-                    skipped_total += 1
-                    optimizer.zero_grad(set_to_none=True)
-                    run.logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
-                                       iteration, loss, norm)
-                else:
-                    optimizer.step()
-                if result.observations is not None:
-                    network.normalizer.update(result.observations)
-                if continuing:
-                    carried, ended = result.state, result.ended
-                row = {"iteration": iteration, "train/loss": loss, "train/reward": reward,
-                       "train/action_abs": action_abs,
-                       "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
-                       "train/skipped_total": skipped_total}
-                if continuing:
-                    row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
-                if critic is not None:
-                    complete = not skip and record.complete
-                    row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
-                                                else math.nan)
-                row["time/iteration_s"] = time.perf_counter() - began
-                run.log_metrics(row)
-                done, whole = iteration, True  # parameters and row of this iteration are complete
-                if on_iteration is not None:
-                    on_iteration(row)
-                bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
-                if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
-                    run.log_metrics({"iteration": iteration, **_evaluate_now(task, network, config)})
-                if ((iteration + 1) % config.checkpoint_every == 0 or iteration + 1 == config.iterations
-                        or stop.stop_requested):
-                    stop.saving = True
-                    save(iteration)
-                    saved_at, stop.saving = iteration, False
-                if stop.stop_requested:
-                    raise KeyboardInterrupt
+                logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
+                               iteration, loss, norm)
+            else:
+                optimizer.step()
+            if result.observations is not None:
+                network.normalizer.update(result.observations)
+            if continuing:
+                carried, ended = result.state, result.ended
+            row = {"iteration": iteration, "train/loss": loss, "train/reward": reward,
+                   "train/action_abs": action_abs,
+                   "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
+                   "train/skipped_total": skipped_total}
+            if continuing:
+                row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
+            if critic is not None:
+                complete = not skip and record.complete
+                row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
+                                            else math.nan)
+            row["time/iteration_s"] = time.perf_counter() - began
+            done, whole = iteration, True  # parameters and counters of this iteration are complete
+            emit(row)
+            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
+            if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
+                emit({"iteration": iteration, **_evaluate_now(task, network, config)})
+            last = iteration + 1 == config.iterations
+            stop = should_stop is not None and should_stop()
+            if on_checkpoint is not None and (iteration + 1) % config.checkpoint_every == 0 and not (last or stop):
+                on_checkpoint(snapshot(iteration))  # the last one is the returned state
+                saved_at = iteration
+            if stop:
+                logger.warning("stopping after iteration %d as asked", iteration)
+                break
     except KeyboardInterrupt:
-        if whole and done >= start and saved_at != done:
-            save(done)
-            saved_at = done
-        if whole:
-            run.logger.warning("interrupted after iteration %d; checkpoint and metrics kept", done)
-        else:  # a second Ctrl-C inside an update: its state is half-way, the last checkpoint stays
-            run.logger.warning("interrupted inside iteration %d; the checkpoint of iteration %s and its metric rows "
-                               "are kept", done + 1, saved_at if saved_at >= 0 else "(none written)")
+        if whole and done >= start and saved_at != done and on_checkpoint is not None:
+            on_checkpoint(snapshot(done))
         raise
     finally:
         bar.close()
-    return NetworkPolicy(network, name="apg"), run.read_metrics()
+    return NetworkPolicy(network, name="apg"), snapshot(done), rows
 
 
 def _evaluate_now(task: SceneTask, network: nn.Module, config: APGConfig) -> dict[str, Any]:
     """``eval/*`` headline numbers of the current network on the quick variation set (no video, no gradient)."""
-    from spnets_gym.policies.evaluate import evaluate, paper_variations, summarise
+    from spnets_gym.policies.evaluate import evaluate, summarise
 
-    result = evaluate(NetworkPolicy(network, name="apg"), task, paper_variations(task.scene.name, quick=True),
+    result = evaluate(NetworkPolicy(network, name="apg"), task, variation_set(task.scene.name, quick=True),
                       max_steps=config.eval_steps, video_index=None, progress=False)
     return {f"eval/{k}": v for k, v in summarise(result).items() if isinstance(v, (int, float))}
 
 
-def network_from_checkpoint(task: SceneTask, config: APGConfig, state: dict[str, Any]) -> NetworkPolicy:
-    """The trained :class:`NetworkPolicy` from an APG checkpoint (for ``train.py evaluate --run``)."""
+def network_from_state(task: SceneTask, config: APGConfig, state: Mapping[str, Any]) -> NetworkPolicy:
+    """The trained :class:`NetworkPolicy` of a training state of :func:`train_apg` (``train.py evaluate --run``)."""
     network = make_network(task, config)
     network.load_state_dict(state["policy"])
     network.eval()

@@ -3,47 +3,44 @@
 :func:`train_sb3` trains ``PPO`` or ``SAC`` (chosen by the config's type, :class:`PPOConfig` or
 :class:`SACConfig`) on :meth:`EnvSpec.make_vector_env`'s batched env wrapped in
 :class:`~spnets_gym.envs.sb3.SB3VecEnv` (and SB3's ``VecMonitor`` for episode returns): ``CnnPolicy`` on
-pixels, ``MlpPolicy`` on the state vector, ``MultiInputPolicy`` on ``"dict"`` (``policy: auto``). A callback
-(:class:`RunDirCallback`) writes one metrics row per update (PPO: per rollout) or every ``log_every`` steps
-(SAC) — ``timesteps``, ``rollout/ep_rew_mean``, ``rollout/ep_len_mean``, ``time/fps`` and the ``train/*`` values
-of that update — plus ``eval/*`` rows every ``eval_every`` steps (the one
-:func:`~spnets_gym.policies.evaluate.evaluate`, quick variation set), shows a tqdm bar with the mean episode
-return, and checkpoints every ``checkpoint_every`` steps and at the end. SB3's TensorBoard events go to
-``tensorboard/`` when the ``tensorboard`` package is installed (``pip install spnets-gym[tensorboard]``).
+pixels, ``MlpPolicy`` on the state vector, ``MultiInputPolicy`` on ``"dict"`` (``policy: auto``). Like the
+analytic-gradient trainer it is a plain function that writes no files: a callback hands one metrics row per
+update (PPO: per rollout) or every ``log_every`` steps (SAC) — ``timesteps``, ``rollout/ep_rew_mean``,
+``rollout/ep_len_mean``, ``time/fps`` and the ``train/*`` values of that update — plus ``eval/*`` rows every
+``eval_every`` steps (the one :func:`~spnets_gym.policies.evaluate.evaluate`, quick variation set) to
+``on_metrics``, and the training state every ``checkpoint_every`` steps to ``on_checkpoint``; the train job
+(:mod:`spnets_gym.jobs.train`) writes them into the run folder (``checkpoints/latest.pt``, and SB3's
+``checkpoints/model.zip`` for :meth:`SB3Policy.load`).
 
 :class:`SB3Policy` loads a saved model as a :class:`~spnets_gym.policies.base.Policy` (SB3 models take the
 env's observations as they are), so ``evaluate`` and ``train.py evaluate --run`` run it.
 
-Checkpoints and ``--resume``: a resumed run continues the interrupted one step for step, to the same
-parameters and metric rows as an uninterrupted run with the same seed (tested). A checkpoint is
-``checkpoints/model.zip`` (SB3's save: networks, optimisers, ``num_timesteps``, ``_episode_num``, ``_last_obs``,
-``_last_episode_starts``, the episode-info buffers), SAC's replay buffer ``checkpoints/replay_buffer.pkl``, and
-``checkpoints/latest.pt`` (the run folder's trainer state): the batched env mid-episode
+Exact resume: training from a state continues the run that made it step for step, to the same parameters
+and metric rows as an uninterrupted run with the same seed (tested). A state holds SB3's ``model.zip`` as
+bytes (networks, optimisers, ``num_timesteps``, ``_episode_num``, ``_last_obs``, ``_last_episode_starts``, the
+episode-info buffers), SAC's replay buffer as bytes, the batched env mid-episode
 (:func:`~spnets_gym.envs.sb3.vec_env_state_dict`: scene state, each copy's RNG, ``VecMonitor``'s running
 returns), the random streams SB3 draws from (torch — action sampling —, NumPy's global generator — minibatch
-and replay sampling —, Python's, the action space's — SAC's warm-up actions), the callback's counters, the
-metric row count and the config. Checkpoints are taken only where nothing is half done: at the end of an
-update, after SB3's ``train()`` — for PPO after the update on a rollout, for SAC after the gradient steps
-that follow each ``train_freq`` collection — and before the next collection starts (the callback's
-``on_rollout_start``, and ``on_training_end`` for the last update). Not from ``on_step``: there SB3 has not
-yet stored the transition nor moved ``_last_obs`` on (SAC), or is halfway through a rollout (PPO).
-
-Ctrl-C asks the run to stop at the next such point: it checkpoints there and raises ``KeyboardInterrupt``
-(for PPO up to one rollout and its update later). A second Ctrl-C stops at once, keeping the last
-checkpoint and its metric rows (the rows after it are dropped on resume). ``--resume`` reloads everything
-and learns the remaining steps with ``reset_num_timesteps=False`` and the saved ``_last_obs``, so SB3 does not
-reset the env. It may raise ``total_timesteps`` and change when rows, evaluations and checkpoints are
-written (:data:`RESUME_MAY_CHANGE`); any other changed setting is a :class:`~spnets_gym.config.ConfigError`
-naming it (SB3 would keep the saved hyperparameters and the env would not fit).
+and replay sampling —, Python's, the action space's — SAC's warm-up actions) and the callback's counters.
+States are taken only where nothing is half done: at the end of an update, after SB3's ``train()`` — for PPO
+after the update on a rollout, for SAC after the gradient steps that follow each ``train_freq`` collection —
+and before the next collection starts (the callback's ``on_rollout_start``, and ``on_training_end`` for the
+last update). Not from ``on_step``: there SB3 has not yet stored the transition nor moved ``_last_obs`` on
+(SAC), or is halfway through a rollout (PPO). ``should_stop`` is asked at the same points (the job's deferred
+Ctrl-C: for PPO up to one rollout and its update later). ``state=`` reloads everything and learns the
+remaining steps with ``reset_num_timesteps=False`` and the saved ``_last_obs``, so SB3 does not reset the env.
+A resumed run may raise ``total_timesteps`` and change when rows, evaluations and checkpoints are written
+(:data:`RESUME_MAY_CHANGE`); the train job refuses any other changed setting by name.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib.util
+import io
+import logging
 import random
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -56,32 +53,21 @@ try:
 except ImportError:  # pragma: no cover - without the sb3 extra the configs still load; train_sb3 says what is missing
     BaseCallback = object  # type: ignore[assignment,misc]
 
-from spnets_gym.cache import atomic_path
-from spnets_gym.config import ConfigError, require_numbers
+from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.base import Policy
-from spnets_gym.policies.resume import check_settings, ctrl_c_stops_at_update_end, run_settings
+from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["PPOConfig", "SACConfig", "SB3Policy", "RunDirCallback", "train_sb3", "MODEL_FILE", "REPLAY_BUFFER_FILE",
-           "RESUME_MAY_CHANGE", "check_resume", "policy_class_name", "random_state", "set_random_state"]
+__all__ = ["PPOConfig", "SACConfig", "SB3Policy", "train_sb3", "model_file_bytes", "RESUME_MAY_CHANGE",
+           "policy_class_name", "random_state", "set_random_state"]
 
-#: The saved model inside a run folder.
-MODEL_FILE = "checkpoints/model.zip"
-#: SAC's replay buffer, saved with the model.
-REPLAY_BUFFER_FILE = "checkpoints/replay_buffer.pkl"
+logger = logging.getLogger(__name__)
 #: Trainer config fields a resumed run may change: the budget and when rows, evaluations and checkpoints are
 #: written (none of them changes the training itself).
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_every", "eval_every", "eval_steps", "log_every")
 
 PolicyName = Literal["auto", "CnnPolicy", "MlpPolicy", "MultiInputPolicy"]
-
-
-def _positive_ints(config: Any, names: tuple[str, ...]) -> None:
-    for name in names:
-        value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{type(config).__name__}.{name} must be an integer >= 1, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -126,10 +112,9 @@ class PPOConfig:
     algorithm = "ppo"
 
     def __post_init__(self) -> None:
-        _positive_ints(self, ("total_timesteps", "num_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
-                              "eval_steps"))
-        if self.eval_every is not None:
-            _positive_ints(self, ("eval_every",))
+        require_integers(self, ("total_timesteps", "num_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+                                "eval_steps"), minimum=1)
+        require_integers(self, ("eval_every",), minimum=1, allow_none=True)
         require_numbers(self, ("learning_rate", "clip_range"), minimum=0.0, strict=True)
         require_numbers(self, ("gamma", "gae_lambda", "ent_coef"), minimum=0.0)
 
@@ -177,12 +162,10 @@ class SACConfig:
     algorithm = "sac"
 
     def __post_init__(self) -> None:
-        _positive_ints(self, ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_freq",
-                              "gradient_steps", "log_every", "checkpoint_every", "eval_steps"))
-        if isinstance(self.learning_starts, bool) or not isinstance(self.learning_starts, int) or self.learning_starts < 0:
-            raise ValueError(f"SACConfig.learning_starts must be an integer >= 0, got {self.learning_starts!r}")
-        if self.eval_every is not None:
-            _positive_ints(self, ("eval_every",))
+        require_integers(self, ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_freq",
+                                "gradient_steps", "log_every", "checkpoint_every", "eval_steps"), minimum=1)
+        require_integers(self, ("learning_starts",), minimum=0)
+        require_integers(self, ("eval_every",), minimum=1, allow_none=True)
         require_numbers(self, ("learning_rate", "tau"), minimum=0.0, strict=True)
         require_numbers(self, ("gamma",), minimum=0.0)
 
@@ -265,35 +248,57 @@ def _kept_random_state(device: torch.device | str = "cpu") -> Iterator[None]:
         set_random_state(saved, device)
 
 
-class RunDirCallback(BaseCallback):
-    """Writes SB3's progress into a :class:`~spnets_gym.runs.RunDir`: metric rows, checkpoints, evaluations, a bar.
+class _StopTraining(Exception):
+    """Raised by the callback at an update's end when ``should_stop`` says so; ends ``model.learn``."""
+
+
+class _Buffer(io.BytesIO):
+    """An in-memory file that SB3 may close after writing (its ``close`` keeps the bytes)."""
+
+    def close(self) -> None:  # SB3's save_to_pkl closes what it writes
+        pass
+
+
+def _to_bytes_tensor(data: bytes) -> torch.Tensor:
+    """``data`` as a uint8 tensor (what ``torch.load(weights_only=True)`` reads back)."""
+    return torch.frombuffer(bytearray(data), dtype=torch.uint8).clone()
+
+
+def model_file_bytes(state: Mapping[str, Any]) -> bytes:
+    """The SB3 ``model.zip`` held in a training state of :func:`train_sb3` (to write it as a file)."""
+    return state["model"].numpy().tobytes()
+
+
+class _TrainingCallback(BaseCallback):
+    """Reports SB3's progress through the trainer's hooks: metric rows, checkpoints, evaluations, a stop, a bar.
 
     Rows, evaluations and checkpoints happen at the end of an update (``on_rollout_start`` of the next
     collection, and ``on_training_end``): the points from which a resumed run is exact (module docstring).
 
     Args:
-        run: the run folder.
         config: the trainer config (its ``checkpoint_every``, ``eval_every``, ``eval_steps``; SAC's ``log_every``).
-        env_spec: the environment (for the periodic evaluations and the checkpoint's settings).
+        env_spec: the environment (for the periodic evaluations).
         device: torch device of the evaluation's simulation.
         progress: show a tqdm bar.
+        on_metrics, on_checkpoint, should_stop: :func:`train_sb3`'s hooks.
     """
 
-    def __init__(self, run: Any, config: PPOConfig | SACConfig, env_spec: EnvSpec, *, device: str = "cpu",
-                 progress: bool = True) -> None:
+    def __init__(self, config: PPOConfig | SACConfig, env_spec: EnvSpec, *, device: str = "cpu",
+                 progress: bool = False, on_metrics: Callable[[dict[str, Any]], None] | None = None,
+                 on_checkpoint: Callable[[dict[str, Any]], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> None:
         super().__init__(verbose=0)
-        self.run, self.config, self.env_spec, self.device, self.progress = run, config, env_spec, device, progress
+        self.config, self.env_spec, self.device, self.progress = config, env_spec, device, progress
+        self.on_metrics, self.on_checkpoint, self.should_stop = on_metrics, on_checkpoint, should_stop
+        self.rows: list[dict[str, Any]] = []
         self._bar: Any = None
         self._last_log = self._last_checkpoint = self._last_eval = 0
         self._restored = False
-        self._checkpointed: int | None = None  # steps of the last checkpoint written or resumed from
         self._start_time = time.perf_counter()
         self._start_steps = 0
         self._eval_task: Any = None
-        #: True while :meth:`save` writes the checkpoint (a second Ctrl-C waits for it).
-        self.saving = False
-        #: Set by Ctrl-C (:meth:`request_stop`): checkpoint and raise ``KeyboardInterrupt`` at the next update's end.
-        self.stop_requested = False
+        #: The state at the update's end where training stopped (``should_stop``).
+        self.stopped_state: dict[str, Any] | None = None
 
     def state_dict(self) -> dict[str, int]:
         """The step counts of the last row, evaluation and checkpoint (they decide when the next ones come)."""
@@ -303,16 +308,7 @@ class RunDirCallback(BaseCallback):
         """Go on from :meth:`state_dict`'s counters (a resumed run) instead of starting them at the current step."""
         self._last_log, self._last_eval = int(state["last_log"]), int(state["last_eval"])
         self._last_checkpoint = int(state["last_checkpoint"])
-        self._checkpointed = self._last_checkpoint
         self._restored = True
-
-    def request_stop(self) -> None:
-        """Stop at the next update's end, with a checkpoint there (the first Ctrl-C)."""
-        self.stop_requested = True
-        kept = "no checkpoint yet" if self._checkpointed is None else f"the checkpoint at {self._checkpointed} steps"
-        self.run.logger.warning("Ctrl-C: stopping after the current update with a checkpoint (at most one %s); "
-                                "Ctrl-C again stops at once and keeps %s",
-                                "rollout" if isinstance(self.config, PPOConfig) else "collection", kept)
 
     def _on_training_start(self) -> None:
         from tqdm import tqdm
@@ -340,6 +336,11 @@ class RunDirCallback(BaseCallback):
         if self._bar is not None:
             self._bar.close()
 
+    def _emit(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        if self.on_metrics is not None:
+            self.on_metrics(row)
+
     def _update_done(self, *, final: bool = False) -> None:
         """At the end of an update: the row, the evaluation and the checkpoint that are due, in this order."""
         steps = self.model.num_timesteps
@@ -348,10 +349,17 @@ class RunDirCallback(BaseCallback):
             self._log_row()
         if self.config.eval_every is not None and steps - self._last_eval >= self.config.eval_every:
             self.evaluate_now()
-        if final or self.stop_requested or steps - self._last_checkpoint >= self.config.checkpoint_every:
-            self.save()
-        if self.stop_requested:
-            raise KeyboardInterrupt
+        if final:
+            self._last_checkpoint = steps  # the returned state is this checkpoint
+            return
+        if self.should_stop is not None and self.should_stop():
+            self._last_checkpoint = steps
+            self.stopped_state = self.snapshot()
+            raise _StopTraining
+        if steps - self._last_checkpoint >= self.config.checkpoint_every:
+            self._last_checkpoint = steps
+            if self.on_checkpoint is not None:
+                self.on_checkpoint(self.snapshot())
 
     def _log_row(self) -> None:
         from stable_baselines3.common.utils import safe_mean
@@ -367,48 +375,40 @@ class RunDirCallback(BaseCallback):
         for key, value in self.model.logger.name_to_value.items():
             if key.startswith("train/") and isinstance(value, (int, float, np.floating, np.integer)):
                 row[key] = float(value)
-        self.run.log_metrics(row)
+        self._emit(row)
         if row["rollout/ep_rew_mean"] is not None:
             self._bar.set_postfix(ep_rew_mean=f"{row['rollout/ep_rew_mean']:.4g}")
 
-    def save(self) -> Path:
-        """Checkpoint: ``model.zip`` (+ SAC's replay buffer), then ``latest.pt`` (module docstring); returns model.zip.
+    def snapshot(self) -> dict[str, Any]:
+        """The training state now (exact only at the end of an update, where the callback takes it).
 
-        Each file is written atomically and ``latest.pt`` last, so a resume finds a consistent set (it checks).
-        Exact only at the end of an update, where the callback calls it.
+        ``model`` (SB3's ``model.zip`` as uint8 bytes: networks, optimisers, ``num_timesteps``, ``_last_obs``,
+        ...), SAC's ``replay_buffer`` (pickled, as bytes), the batched env mid-episode, the random streams, the
+        action space's generator and the callback's counters: plain data and tensors, for ``torch.save``.
         """
         from spnets_gym.envs.sb3 import vec_env_state_dict
 
-        self.saving = True
-        try:
-            model = self.model
-            self._last_checkpoint = model.num_timesteps
-            path = self.run.path / MODEL_FILE
-            with atomic_path(path, suffix=".zip") as tmp:
-                model.save(str(tmp))
-            state: dict[str, Any] = {"algorithm": self.config.algorithm, "timesteps": model.num_timesteps,
-                                     "metrics_rows": self.run.row_count(),
-                                     "settings": run_settings(self.env_spec, self.config, RESUME_MAY_CHANGE),
-                                     "env": vec_env_state_dict(model.get_env()),
-                                     "random": random_state(model.device),
-                                     "action_space": model.action_space.np_random.bit_generator.state,
-                                     "callback": self.state_dict()}
-            if isinstance(self.config, SACConfig):
-                with atomic_path(self.run.path / REPLAY_BUFFER_FILE, suffix=".pkl") as tmp:
-                    model.save_replay_buffer(str(tmp))
-                state["replay_buffer"] = {"pos": int(model.replay_buffer.pos), "full": bool(model.replay_buffer.full)}
-            self.run.save_checkpoint(state)
-            self._checkpointed = model.num_timesteps
-            return path
-        finally:
-            self.saving = False
+        model = self.model
+        archive = _Buffer()
+        model.save(archive)
+        state: dict[str, Any] = {"algorithm": self.config.algorithm, "timesteps": model.num_timesteps,
+                                 "model": _to_bytes_tensor(archive.getvalue()),
+                                 "env": vec_env_state_dict(model.get_env()),
+                                 "random": random_state(model.device),
+                                 "action_space": model.action_space.np_random.bit_generator.state,
+                                 "callback": self.state_dict()}
+        if isinstance(self.config, SACConfig):
+            buffer = _Buffer()
+            model.save_replay_buffer(buffer)
+            state["replay_buffer"] = _to_bytes_tensor(buffer.getvalue())
+        return state
 
     def evaluate_now(self) -> dict[str, Any]:
-        """Evaluate the current model on the quick variation set; log an ``eval/*`` row; return the summary.
+        """Evaluate the current model on the quick variation set; emit an ``eval/*`` row; return the summary.
 
         The global random streams are left as they were, so evaluating does not change the training.
         """
-        from spnets_gym.policies.evaluate import evaluate, paper_variations, summarise
+        from spnets_gym.policies.evaluate import evaluate, summarise
 
         self._last_eval = self.model.num_timesteps
         with _kept_random_state(self.model.device):
@@ -416,67 +416,23 @@ class RunDirCallback(BaseCallback):
                 self._eval_task = self.env_spec.task(device=self.device)
             task = self._eval_task
             result = evaluate(SB3Policy(self.model, name=self.config.algorithm), task,
-                              paper_variations(task.scene.name, quick=True), max_steps=self.config.eval_steps,
+                              variation_set(task.scene.name, quick=True), max_steps=self.config.eval_steps,
                               video_index=None, progress=False)
         summary = summarise(result)
-        self.run.log_metrics({"timesteps": self.model.num_timesteps,
-                              **{f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))}})
+        self._emit({"timesteps": self.model.num_timesteps,
+                    **{f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))}})
         return summary
 
 
-def _read_checkpoint(run: Any, env_spec: EnvSpec, config: PPOConfig | SACConfig) -> dict[str, Any] | None:
-    """The resumed run's ``latest.pt``, checked against the current settings; ``None`` for a new run or none saved.
-
-    Raises:
-        ConfigError: a setting that decides the training differs from the checkpoint's (named), or the
-            checkpoint is another algorithm's.
-        FileNotFoundError: ``model.zip`` without ``latest.pt`` (a run saved before exact resume) or the reverse.
-    """
-    if not run.resumed:
-        return None
-    model_path = run.path / MODEL_FILE
-    if not run.has_checkpoint():
-        if model_path.is_file():
-            raise FileNotFoundError(f"run {run.path} has {MODEL_FILE} but no checkpoints/latest.pt (saved by a "
-                                    "version without exact resume); start a new run")
-        return None
-    saved = run.load_checkpoint()
-    if saved.get("algorithm") != config.algorithm:
-        raise ConfigError(f"--resume: the checkpoint of {run.path} is {saved.get('algorithm')!r}'s, "
-                          f"not {config.algorithm!r}'s")
-    if not model_path.is_file():
-        raise FileNotFoundError(f"run {run.path} has checkpoints/latest.pt but no {MODEL_FILE}")
-    check_settings(saved["settings"], run_settings(env_spec, config, RESUME_MAY_CHANGE), RESUME_MAY_CHANGE, run.path)
-    return saved
-
-
-def check_resume(run: Any, env_spec: EnvSpec, config: PPOConfig | SACConfig) -> None:
-    """Raise what :func:`train_sb3` would raise for resuming ``run`` with these settings, before any work.
-
-    Raises:
-        ConfigError: a changed setting that decides the training (named), or another algorithm's checkpoint.
-        FileNotFoundError: an incomplete checkpoint (``model.zip`` without ``latest.pt`` or the reverse).
-    """
-    _read_checkpoint(run, env_spec, config)
-
-
-def _restore(model: Any, saved: Mapping[str, Any], run: Any) -> None:
-    """Put the rest of a checkpoint back into a loaded model: its env, random streams and (SAC) replay buffer."""
+def _restore(model: Any, saved: Mapping[str, Any]) -> None:
+    """Put the rest of a training state back into a loaded model: its env, random streams and (SAC) replay buffer."""
     from spnets_gym.envs.sb3 import load_vec_env_state_dict
 
-    if model.num_timesteps != saved["timesteps"]:
-        raise ValueError(f"run {run.path}: {MODEL_FILE} is at {model.num_timesteps} steps but checkpoints/latest.pt "
-                         f"at {saved['timesteps']} (an interrupted save); start a new run")
     if "replay_buffer" in saved:
-        model.load_replay_buffer(str(run.path / REPLAY_BUFFER_FILE))
-        buffer = {"pos": int(model.replay_buffer.pos), "full": bool(model.replay_buffer.full)}
-        if buffer != saved["replay_buffer"]:
-            raise ValueError(f"run {run.path}: {REPLAY_BUFFER_FILE} is at {buffer}, checkpoints/latest.pt expects "
-                             f"{saved['replay_buffer']} (an interrupted save); start a new run")
+        model.load_replay_buffer(io.BytesIO(saved["replay_buffer"].numpy().tobytes()))
     observations = load_vec_env_state_dict(model.get_env(), saved["env"])
     if not _same_observations(observations, model._last_obs):
-        raise ValueError(f"run {run.path}: the env's last observations in checkpoints/latest.pt are not the model's "
-                         f"_last_obs in {MODEL_FILE} (an interrupted save); start a new run")
+        raise ValueError("the env's last observations in the training state are not the saved model's _last_obs")
     # The env's own arrays rather than model.zip's unpickled copy: the same values in the memory layout that
     # the uninterrupted run computes on (a strided CNN input picks another kernel that rounds differently).
     model._last_obs = observations
@@ -493,23 +449,35 @@ def _same_observations(a: Any, b: Any) -> bool:
     return np.array_equal(a, b)
 
 
-def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, run: Any, *, device: str = "cpu",
-              progress: bool = True) -> tuple[SB3Policy, list[dict[str, Any]]]:
-    """Train PPO or SAC (by the type of ``config``) on ``env_spec``'s batched env; return ``(policy, metrics rows)``.
+def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, *, state: Mapping[str, Any] | None = None,
+              device: str = "cpu", progress: bool = False, tensorboard_log: str | Path | None = None,
+              on_metrics: Callable[[dict[str, Any]], None] | None = None,
+              on_checkpoint: Callable[[dict[str, Any]], None] | None = None,
+              should_stop: Callable[[], bool] | None = None,
+              ) -> tuple[SB3Policy, dict[str, Any], list[dict[str, Any]]]:
+    """Train PPO or SAC (by the type of ``config``) on ``env_spec``'s batched env (a plain function: no files).
 
     The global random streams (torch, NumPy, Python) are left as they were.
 
     Args:
         env_spec: the environment (scene preset, overrides, observation mode).
         config: :class:`PPOConfig` or :class:`SACConfig`.
-        run: the :class:`~spnets_gym.runs.RunDir`; a reopened run (``RunDir.open``) with a checkpoint resumes
-            it exactly (module docstring).
+        state: a training state this function returned or passed to ``on_checkpoint`` (``None``: start
+            afresh); training goes on from it step for step (module docstring).
         device: torch device of SB3's networks and of the simulation.
         progress: show a tqdm bar.
+        tensorboard_log: SB3's TensorBoard folder (``None``: no events).
+        on_metrics: called with each metrics row as it is made.
+        on_checkpoint: called with the training state every ``checkpoint_every`` steps (at an update's end).
+        should_stop: asked at every update's end; ``True`` ends training there (a deferred Ctrl-C).
+
+    Returns:
+        ``(policy, state, rows)``: the :class:`SB3Policy`, the training state at the end (see
+        :meth:`_TrainingCallback.snapshot`; :func:`model_file_bytes` gives its ``model.zip``) and the metrics
+        rows of this call.
 
     Raises:
-        ConfigError: resuming with a changed setting that decides the training (named).
-        KeyboardInterrupt: Ctrl-C, after the checkpoint (module docstring).
+        ValueError: ``state`` is another algorithm's.
     """
     from gymnasium.vector import AutoresetMode
 
@@ -521,28 +489,27 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, run: Any, *, dev
 
     if not isinstance(config, (PPOConfig, SACConfig)):
         raise ValueError(f"train_sb3 needs a PPOConfig or SACConfig, got {type(config).__name__}")
-    saved = _read_checkpoint(run, env_spec, config)  # before the env is built: a changed setting fails fast
+    if state is not None and state.get("algorithm") != config.algorithm:
+        raise ValueError(f"train_sb3: the state is {state.get('algorithm')!r}'s, not {config.algorithm!r}'s")
     venv = VecMonitor(SB3VecEnv(env_spec.make_vector_env(config.num_envs, autoreset_mode=AutoresetMode.DISABLED,
                                                          device=device)))
     venv.seed(config.seed)
     algorithm = _algorithm_class(config.algorithm)
-    tensorboard = str(run.subdir("tensorboard")) if importlib.util.find_spec("tensorboard") else None
     model: Any = None
-    callback: RunDirCallback | None = None
+    callback = _TrainingCallback(config, env_spec, device=device, progress=progress, on_metrics=on_metrics,
+                                 on_checkpoint=on_checkpoint, should_stop=should_stop)
     try:
         with _kept_random_state(device):
-            if saved is not None:
+            if state is not None:
                 # force_reset=False keeps the saved _last_obs, so learn() continues the episodes instead of resetting.
-                model = algorithm.load(str(run.path / MODEL_FILE), env=venv, device=device, force_reset=False)
-                _restore(model, saved, run)
-                run.truncate_metrics(int(saved["metrics_rows"]))
-                run.logger.info("resuming %s from %d steps", config.algorithm, model.num_timesteps)
+                model = algorithm.load(io.BytesIO(model_file_bytes(state)), env=venv, device=device, force_reset=False,
+                                       tensorboard_log=None if tensorboard_log is None else str(tensorboard_log))
+                _restore(model, state)
+                logger.info("resuming %s from %d steps", config.algorithm, model.num_timesteps)
             else:
-                if run.resumed:
-                    run.truncate_metrics(0)
-                    run.logger.info("no checkpoint to resume from: %s starts over", config.algorithm)
                 common = dict(learning_rate=config.learning_rate, gamma=config.gamma, batch_size=config.batch_size,
-                              seed=config.seed, device=device, verbose=0, tensorboard_log=tensorboard)
+                              seed=config.seed, device=device, verbose=0,
+                              tensorboard_log=None if tensorboard_log is None else str(tensorboard_log))
                 if isinstance(config, PPOConfig):
                     extra = dict(n_steps=config.n_steps, n_epochs=config.n_epochs, gae_lambda=config.gae_lambda,
                                  clip_range=config.clip_range, ent_coef=config.ent_coef)
@@ -550,24 +517,23 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, run: Any, *, dev
                     extra = dict(buffer_size=config.buffer_size, learning_starts=config.learning_starts,
                                  train_freq=config.train_freq, gradient_steps=config.gradient_steps, tau=config.tau)
                 model = algorithm(policy_class_name(config.policy, env_spec.obs_mode), venv, **common, **extra)
-            run.logger.info("%s on %s (%s observations, %d copies): %d steps", config.algorithm, env_spec.scene,
-                            env_spec.obs_mode, config.num_envs, config.total_timesteps)
-            callback = RunDirCallback(run, config, env_spec, device=device, progress=progress)
+            logger.info("%s on %s (%s observations, %d copies): %d steps", config.algorithm, env_spec.scene,
+                        env_spec.obs_mode, config.num_envs, config.total_timesteps)
             callback.init_callback(model)
-            if saved is not None:
-                callback.load_state_dict(saved["callback"])
+            if state is not None:
+                callback.load_state_dict(state["callback"])
             remaining = config.total_timesteps - model.num_timesteps
+            final: dict[str, Any] | None = None
             if remaining > 0:
-                with ctrl_c_stops_at_update_end(callback):
-                    model.learn(remaining, callback=callback, reset_num_timesteps=saved is None,
+                try:
+                    model.learn(remaining, callback=callback, reset_num_timesteps=state is None,
                                 tb_log_name=config.algorithm)
-    except KeyboardInterrupt:
-        kept = run.load_checkpoint()["timesteps"] if run.has_checkpoint() else None
-        run.logger.warning("interrupted at %s steps; the checkpoint (%s steps) and its metric rows are kept",
-                           getattr(model, "num_timesteps", None), kept)
-        raise
+                except _StopTraining:
+                    final = callback.stopped_state
+                    logger.warning("stopping at %d steps as asked", model.num_timesteps)
+            if final is None:
+                final = callback.snapshot()
     finally:
-        if callback is not None:
-            callback.close()
+        callback.close()
         venv.close()
-    return SB3Policy(model, name=config.algorithm), run.read_metrics()
+    return SB3Policy(model, name=config.algorithm), final, callback.rows

@@ -69,6 +69,8 @@ def _convert(value: Any, annotation: Any, path: str, base: Any = dataclasses.MIS
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if annotation is Any:  # free-form (EnvSpec.overrides, StartConfig.variation): mappings merge key by key too
+        if dataclasses.is_dataclass(base) and not isinstance(base, type) and isinstance(value, Mapping):
+            return from_dict(type(base), value, path=path, base=base)  # a section typed by another field (a trainer's)
         return _merged_mapping(base, value) if isinstance(base, Mapping) and isinstance(value, Mapping) else value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
@@ -250,13 +252,17 @@ def require_numbers(config: Any, names: Sequence[str], *, minimum: float | None 
             raise ValueError(f"{owner}.{name} must be a finite number{bound}, got {value!r}")
 
 
-def require_integers(config: Any, names: Sequence[str], *, minimum: int = 0) -> None:
+def require_integers(config: Any, names: Sequence[str], *, minimum: int = 0, allow_none: bool = False) -> None:
     """Check that each field ``names`` of ``config`` is an integer (not a bool) ``>= minimum``.
 
     For ``__post_init__`` range checks; raises ``ValueError("<Class>.<field> must be an integer >= ...")``.
+    ``allow_none`` also accepts ``None`` (an optional setting left unset).
     """
     owner = type(config).__name__
     for name in names:
         value = getattr(config, name)
+        if value is None and allow_none:
+            continue
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
+            either = "None or " if allow_none else ""
+            raise ValueError(f"{owner}.{name} must be {either}an integer >= {minimum}, got {value!r}")

@@ -50,16 +50,16 @@ def test_bad_config_key_is_a_clear_error(tmp_path) -> None:
 
 
 def test_scene_preview_writes_video_and_metrics(tmp_path) -> None:
-    """`python -m spnets_gym.preview pouring --out X.gif` writes that video with X.json beside it and prints the
+    """`python -m spnets_gym preview pouring --out X.gif` writes that video with X.json beside it and prints the
     scene's metrics; a missing scene config is a usage error."""
     out = tmp_path / "pouring.gif"
-    result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out), "--steps", "6",
+    result = subprocess.run([sys.executable, "-m", "spnets_gym", "preview", "pouring", "--out", str(out), "--steps", "6",
                              "--every", "3", "--no-progress"], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["steps"] == 6 and summary["metrics"]["grams_in_cup"] > 0
     assert out.stat().st_size > 0 and out.with_suffix(".json").exists()
-    bad = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "pouring", "--out", str(out),
+    bad = subprocess.run([sys.executable, "-m", "spnets_gym", "preview", "pouring", "--out", str(out),
                           "--config", str(tmp_path / "missing.yaml")], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "not found" in bad.stderr
 
@@ -69,7 +69,7 @@ def test_bad_arguments_exit_with_status_2(tmp_path) -> None:
     result = subprocess.run([sys.executable, str(ROOT / "train.py"), "simulate", "--steps", "0",
                              "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "steps" in result.stderr and "Traceback" not in result.stderr
-    result = subprocess.run([sys.executable, "-m", "spnets_gym.preview", "plate", "--out", str(tmp_path / "x.avi")],
+    result = subprocess.run([sys.executable, "-m", "spnets_gym", "preview", "plate", "--out", str(tmp_path / "x.avi")],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and ".mp4 or .gif" in result.stderr
 
@@ -146,27 +146,27 @@ def test_usage_errors_exit_2_naming_the_problem(tmp_path, capsys) -> None:
 def test_unexpected_errors_are_not_usage_errors(tmp_path, monkeypatch, capsys) -> None:
     """A RuntimeError (or a ValueError) raised by the job itself propagates instead of becoming exit 2, while a
     ConfigError raised by the job is still a usage error."""
-    import spnets_gym.simulate
+    import spnets_gym.jobs.simulate
 
     argv = ["simulate", "--steps", "2", "--out", str(tmp_path / "run"), "--no-progress"]
     for error in (RuntimeError("boom: a real bug"), ValueError("a bug deep inside")):
         def broken(*args, error=error, **kwargs):
             raise error
 
-        monkeypatch.setattr(spnets_gym.simulate, "run_falling_block", broken)
+        monkeypatch.setattr(spnets_gym.jobs.simulate, "run_falling_block", broken)
         with pytest.raises(type(error), match=str(error)):
             cli.main(argv)
 
     def late(*args, **kwargs):
         raise cli.ConfigError("physics.gravity: expected a list")
 
-    monkeypatch.setattr(spnets_gym.simulate, "run_falling_block", late)
+    monkeypatch.setattr(spnets_gym.jobs.simulate, "run_falling_block", late)
     assert cli.main(argv) == 2 and "physics.gravity" in capsys.readouterr().err
 
 
 def test_a_crash_exits_1_with_its_traceback(tmp_path) -> None:
     """Run as a program, a RuntimeError inside a command exits with status 1 and prints its traceback."""
-    script = ("import sys, spnets_gym.simulate as s\n"
+    script = ("import sys, spnets_gym.jobs.simulate as s\n"
               "def boom(*a, **k):\n    raise RuntimeError('boom: a real bug')\n"
               "s.run_falling_block = boom\n"
               "from spnets_gym.cli import main\n"
@@ -264,7 +264,7 @@ def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
     cases = [(["dqn", *out], "dqn"), (["apg", *out, "--set", "algorithm.iteratons=3"], "iteratons"),
              (["ppo", *out, "--set", "env.overrides={resolutoin: 2}"], "resolutoin"),
              (["sac", *out, "--set", "algorithm"], "KEY=VALUE"), (["apg", "--resume"], "--out"),
-             (["apg", "--resume", *out], "no training run"), (["apg", *out, "--config", str(tmp_path / "no.yaml")], "not found")]
+             (["apg", "--resume", *out], "no run at"), (["apg", *out, "--config", str(tmp_path / "no.yaml")], "not found")]
     for extra, needle in cases:
         assert cli.main(["train", *extra]) == 2, extra
         assert needle in capsys.readouterr().err, extra
@@ -279,20 +279,21 @@ def test_train_usage_errors_exit_2(tmp_path: Path, capsys) -> None:
 def test_train_presets_resolve_and_ctrl_c_exits_130(tmp_path: Path, monkeypatch, capsys) -> None:
     """Every configs/train preset resolves (env preset found, keys known); Ctrl-C during training exits with 130."""
     from spnets_gym.config import read_yaml
-    from spnets_gym.policies import training
+    from spnets_gym.jobs import train
+    from spnets_gym.jobs.base import resolve_config
 
     monkeypatch.chdir(ROOT)
     presets = sorted((ROOT / "configs/train").glob("*.yaml"))
     assert {p.stem for p in presets} >= {"catching_apg", "catching_apg_quick", "catching_ppo", "catching_sac"}
     for path in presets:  # <scene>_<algorithm>[_variant].yaml
         scene, algorithm = path.stem.split("_")[:2]
-        config = training.resolve_train_config(algorithm, read_yaml(path))
-        assert config.env.scene == scene
+        config = resolve_config(train.TrainConfig, read_yaml(path))
+        assert config.env.scene == scene and config.trainer == algorithm
         assert config.env.obs_mode == ("pixels" if scene == "catching" else "state")
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(training, "run_training", interrupted)
+    monkeypatch.setattr(train, "train_in_run", interrupted)
     assert cli.main(["train", "apg", "--out", str(tmp_path / "run"), "--no-progress"]) == 130
     assert "checkpoint" in capsys.readouterr().err

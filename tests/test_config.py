@@ -6,7 +6,7 @@ import pytest
 
 from spnets_gym.config import ConfigError, from_dict, load_yaml, to_dict
 from spnets_gym.physics.pbf import FluidConfig, SPNetConfig
-from spnets_gym.simulate import FallingBlockConfig
+from spnets_gym.jobs.simulate import FallingBlockConfig
 
 
 def test_nested_values_and_defaults() -> None:
@@ -63,7 +63,7 @@ def test_shipped_configs_load() -> None:
 
 def test_yaml_reads_exponent_floats_without_a_dot(tmp_path) -> None:
     """YAML 1.2 floats: ``1e-3`` is a number in files and in ``--set`` (PyYAML's 1.1 rules made it a string)."""
-    from spnets_gym.cli import parse_set_options
+    from spnets_gym.jobs.base import parse_set_options
     from spnets_gym.config import load_yaml_text, read_yaml
 
     assert load_yaml_text("a: 1e-3\nb: 2.5e-5\nc: 1E5\nd: -3e+2\ne: 7\nf: 1e3x\ng: .5") == {

@@ -119,19 +119,16 @@ def test_non_config_inputs_are_config_errors() -> None:
 def test_presets_hold_only_values_that_differ_from_the_code() -> None:
     """Every key of every YAML preset under configs/ changes its config: presets are not copies of defaults."""
     from spnets_gym.identify import IdentifyConfig
-    from spnets_gym.simulate import FallingBlockConfig
-
-    schemas = {f"scenes/{name}.yaml": scene_class(name).config_class for name in SCENES}
-    from spnets_gym.policies.control import ControlConfig
-
-    from spnets_gym.policies.training import APGTrainConfig, PPOTrainConfig, SACTrainConfig
+    from spnets_gym.jobs.evaluate import EvaluateConfig
+    from spnets_gym.jobs.simulate import FallingBlockConfig
+    from spnets_gym.jobs.train import TrainConfig
     from spnets_gym.perception.train import PerceptionConfig
 
+    schemas = {f"scenes/{name}.yaml": scene_class(name).config_class for name in SCENES}
     schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig,
-                    "control/*.yaml": ControlConfig, "train/*_apg*.yaml": APGTrainConfig,
-                    "train/*_ppo*.yaml": PPOTrainConfig, "train/*_sac*.yaml": SACTrainConfig,
+                    "control/*.yaml": EvaluateConfig, "train/*.yaml": TrainConfig,
                     "perception/*.yaml": PerceptionConfig})
-    naming = {("env", "scene")}  # names what the file is about, even where it is the default
+    naming = {("env", "scene"), ("trainer",)}  # name what the file is about, even where it is the default
     checked = 0
     for pattern, cls in schemas.items():
         for path in sorted(CONFIGS.glob(pattern)):
@@ -167,13 +164,13 @@ def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
 def test_free_form_mappings_merge_key_by_key() -> None:
     """An env's ``overrides`` (and a start ``variation``) merge over the base's mapping, nested keys too:
     ``--set env.overrides.physics.smooth=true`` keeps the trainer config's other overrides."""
-    from spnets_gym.cli import parse_set_options
     from spnets_gym.config import from_dict, merge
-    from spnets_gym.policies.training import APGTrainConfig
+    from spnets_gym.jobs.base import parse_set_options
+    from spnets_gym.jobs.train import TrainConfig
 
-    base = from_dict(APGTrainConfig, {"env": {"scene": "pouring", "obs_mode": "state",
-                                              "overrides": {"switch_grams": 2.0, "physics": {"iterations": 4}}},
-                                      "algorithm": {"start": {"variation": {"target_grams": 100.0}}}})
+    base = from_dict(TrainConfig, {"env": {"scene": "pouring", "obs_mode": "state",
+                                           "overrides": {"switch_grams": 2.0, "physics": {"iterations": 4}}},
+                                   "algorithm": {"start": {"variation": {"target_grams": 100.0}}}})
     for option in ("env.overrides.physics.smooth=true", "env.overrides={physics: {smooth: true}}"):
         merged = merge(base, parse_set_options([option]))
         assert merged.env.overrides == {"switch_grams": 2.0, "physics": {"iterations": 4, "smooth": True}}

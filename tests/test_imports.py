@@ -6,7 +6,8 @@ import subprocess
 import sys
 
 
-CORE_MODULES = ("physics", "scenes", "scene.py", "camera.py", "geometry.py", "config.py", "render.py", "simulate.py")
+CORE_MODULES = ("physics", "scenes", "camera.py", "geometry.py", "config.py", "render.py", "registry.py",
+                "jobs/base.py", "jobs/rundir.py", "jobs/simulate.py")
 RL_LIBRARIES = ("gymnasium", "gym", "stable_baselines3")
 
 

@@ -37,3 +37,12 @@ def test_readme_env_example_runs() -> None:
     exec(compile(blocks[2], str(README), "exec"), namespace)
     assert torch.isfinite(namespace["action"].grad).all()
     assert namespace["frames"].shape == (8, 120, 160, 1)
+
+
+def test_readme_trainer_example_runs() -> None:
+    """The README's trainer example (fourth ```python block) trains, goes on from the returned state, evaluates."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 4
+    namespace: dict = {}
+    exec(compile(blocks[3], str(README), "exec"), namespace)
+    assert len(namespace["rows"]) == 2 and len(namespace["more"]) == 2 and namespace["state"]["iteration"] == 3

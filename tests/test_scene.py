@@ -12,7 +12,7 @@ from spnets_gym import geometry
 from spnets_gym.physics.pbf import SPNetConfig
 from spnets_gym.physics.sdf import BoxSDF
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState
-from spnets_gym.simulate import block_positions
+from spnets_gym.jobs.simulate import block_positions
 
 DTYPE = torch.float64
 

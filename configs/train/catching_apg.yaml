@@ -5,7 +5,8 @@
 # the 8 CCW sequences and the 8 CW ones (generalisation).
 # python train.py train apg --config configs/train/catching_apg.yaml --out runs/catching_apg
 # Cost on 2 CPU cores (shared): ~15 min to record the 8 MPC episodes, then ~1-1.5 s per iteration.
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

@@ -5,7 +5,8 @@
 # iterations barely moves the policy: docs/learning.md); evaluated every 50 iterations on the two 3.3 s
 # sequences and at the end on the 8 CCW ones.
 # python train.py train apg --config configs/train/catching_apg_demo.yaml --out runs/catching_apg_demo
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

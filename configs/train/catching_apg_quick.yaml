@@ -3,7 +3,8 @@
 # iterations of B = 4 start states are drawn while the liquid is falling (steps 100-200), horizon 5;
 # a quick evaluation (the two 3.3 s CCW sequences, 30 steps). For trying the pipeline, not for results.
 # python train.py train apg --config configs/train/catching_apg_quick.yaml --out runs/catching_apg_quick
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

@@ -5,7 +5,8 @@
 # no sampled mid-episode starts. Evaluated on the 8 CCW and the 8 CW sequences.
 # python train.py train apg --config configs/train/catching_apg_shac.yaml --out runs/catching_shac
 # Status: two runs (lr 1e-3, 2e-4), the CNN saturated by iteration 29 / 34 and stopped learning (docs/learning.md).
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

@@ -1,7 +1,8 @@
 # Stable-Baselines3 PPO on the catching scene from the 160 × 120 camera labels (SB3's CnnPolicy), 8 copies
 # in one batched simulation. A model-free baseline for the APG policy; evaluated as APG is.
 # python train.py train ppo --config configs/train/catching_ppo.yaml --out runs/catching_ppo
-# Schema: spnets_gym.policies.training.PPOTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: ppo
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

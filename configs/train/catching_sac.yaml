@@ -1,7 +1,8 @@
 # Stable-Baselines3 SAC on the catching scene from the 160 × 120 camera labels (SB3's CnnPolicy), 4 copies
 # in one batched simulation, a 20,000-transition replay buffer (images are 19 kB each).
 # python train.py train sac --config configs/train/catching_sac.yaml --out runs/catching_sac
-# Schema: spnets_gym.policies.training.SACTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: sac
 env:
   scene: catching
   preset: configs/scenes/catching.yaml

@@ -4,7 +4,8 @@
 # 0.05 rad), 300 iterations of B = 8, T = 10; evaluated on the 8 bowls.
 # python train.py train apg --config configs/train/plate_apg.yaml --out runs/plate_apg
 # Status: one run, the policy does not learn the task (docs/learning.md); kept as the experiment's record.
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: plate
   preset: configs/scenes/plate.yaml

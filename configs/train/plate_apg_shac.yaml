@@ -4,7 +4,8 @@
 # exploration, the target bowl sampled; evaluated on the 8 bowls.
 # python train.py train apg --config configs/train/plate_apg_shac.yaml --out runs/plate_shac
 # Status: one run, not learned: 7.4 % in the target bowl (docs/learning.md).
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: plate
   preset: configs/scenes/plate.yaml

@@ -4,7 +4,8 @@
 # cup's angle perturbed by 0.05 rad), 300 iterations of B = 8, T = 10; evaluated on the 11 targets.
 # python train.py train apg --config configs/train/pouring_apg.yaml --out runs/pouring_apg
 # Status: one run, the policy does not learn the task (docs/learning.md); kept as the experiment's record.
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: pouring
   preset: configs/scenes/pouring.yaml

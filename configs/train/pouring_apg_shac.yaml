@@ -9,7 +9,8 @@
 # overshoot). Targets sampled in [75, 275] g; evaluated on the 11 paper targets.
 # python train.py train apg --config configs/train/pouring_apg_shac.yaml --out runs/pouring_shac
 # Status: one run, not learned: it pours more for larger targets, far too little (docs/learning.md).
-# Schema: spnets_gym.policies.training.APGTrainConfig; only values that differ from the code.
+# Schema: spnets_gym.jobs.train.TrainConfig; only values that differ from the code.
+trainer: apg
 env:
   scene: pouring
   preset: configs/scenes/pouring.yaml

@@ -1,28 +1,122 @@
-"""What a resumed training run may change: the settings a checkpoint records, and the check against them.
+"""What every job shares: the command-line options, the one config resolver, resume checks and Ctrl-C deferral.
 
-A checkpoint stores :func:`run_settings` — the env spec, its resolved scene config and the trainer config
-without the fields the trainer lets a resume change (its budget and its logging, evaluation and checkpoint
-cadence). :func:`check_settings` compares them with the settings of the resumed run and raises a
-:class:`~spnets_gym.config.ConfigError` naming the first field that differs: a resumed run that silently kept
-the saved learning rate, or silently took a new one, would not continue the interrupted run.
+A job (:mod:`spnets_gym.jobs`) is a config dataclass and ``run(config, run_dir, options) -> exit status``.
+:func:`resolve_config` turns ``--config`` (a YAML file of that dataclass), ``--set key=value`` overrides
+and, for a resumed run, the run's own ``config.yaml`` into the config, by the one merge rule of
+:mod:`spnets_gym.config`. :func:`check_device` checks ``--device``.
+
+Resuming a training run: a checkpoint records :func:`run_settings` — the env spec, its resolved scene config
+and the trainer config without the fields the trainer lets a resume change (its budget and its logging,
+evaluation and checkpoint cadence). :func:`check_settings` compares them with the resumed run's settings and
+raises a :class:`~spnets_gym.config.ConfigError` naming the first field that differs: a resumed run that
+silently kept the saved learning rate, or silently took a new one, would not continue the interrupted run.
+
+Ctrl-C: :func:`ctrl_c_stops_at_update_end` makes the first Ctrl-C a request (:class:`StopRequest`) that a
+trainer reads at the end of its current update (``should_stop``), so the checkpoint written there is of a
+whole update; a second Ctrl-C stops at once (``KeyboardInterrupt``), except while a checkpoint is written.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import signal
 import threading
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, TypeVar
 
-from spnets_gym.config import ConfigError, to_dict
-from spnets_gym.envs.spec import EnvSpec
+from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, read_yaml, to_dict
 
-__all__ = ["check_settings", "run_settings", "StopTarget", "StopRequest", "ctrl_c_stops_at_update_end"]
+__all__ = ["RunOptions", "check_device", "parse_set_options", "resolve_config", "read_run_yaml", "check_settings",
+           "run_settings", "StopRequest", "ctrl_c_stops_at_update_end"]
+
+T = TypeVar("T")
+logger = logging.getLogger(__name__)
 
 
-def run_settings(env_spec: EnvSpec, config: Any, may_change: Sequence[str]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class RunOptions:
+    """How a job runs, as opposed to what it computes (its config): never part of a run's ``config.yaml``.
+
+    Attributes:
+        device: torch device of the simulation and the networks (checked by :func:`check_device`).
+        progress: show progress bars.
+        resume: go on with the run in the output folder from its checkpoint (training).
+    """
+
+    device: str = "cpu"
+    progress: bool = True
+    resume: bool = False
+
+
+def check_device(device: str) -> str:
+    """``device`` if torch knows it and it is available here; else a :class:`ConfigError` naming it."""
+    import torch
+
+    try:
+        kind = torch.device(device).type
+    except RuntimeError as error:
+        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda, cuda:1): {error}") from None
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device!r}: CUDA is not available in this torch build or on this machine")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"--device {device!r}: MPS is not available on this machine")
+    return device
+
+
+def parse_set_options(pairs: Sequence[str]) -> dict[str, Any]:
+    """``["a.b=3", "c=[1, 2]"]`` → ``{"a": {"b": 3}, "c": [1, 2]}`` (values in YAML syntax); ``ValueError`` if malformed."""
+    result: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise ValueError(f"--set expects KEY=VALUE with a dotted key, got {pair!r}")
+        node = result
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {pair!r}: {part!r} is set both as a value and as a section")
+        if isinstance(node.get(leaf), dict):
+            raise ValueError(f"--set {pair!r}: {leaf!r} is set both as a value and as a section")
+        node[leaf] = load_yaml_text(text)
+    return result
+
+
+def resolve_config(cls: type[T], data: Mapping[str, Any] | None = None,
+                   overrides: Mapping[str, Any] | None = None, *, source: str | Path | None = None) -> T:
+    """The job config ``cls``: its code defaults, then ``data`` (a ``--config`` file's mapping, a resumed run's
+    ``config.yaml``, or what a job derived), then ``overrides`` (``--set``), each merged over the last.
+
+    Args:
+        source: where ``data`` came from, for error messages.
+
+    Raises:
+        ConfigError: an unknown key or a bad value, named by its key path.
+    """
+    try:
+        config = from_dict(cls, dict(data or {}))
+    except ConfigError as error:
+        raise ConfigError(f"{source}: {error}" if source is not None else str(error)) from error
+    return merge(config, overrides) if overrides else config
+
+
+def read_run_yaml(path: str | Path) -> dict[str, Any]:
+    """The ``config.yaml`` of the run folder ``path`` as a mapping.
+
+    Raises:
+        FileNotFoundError: no run folder or no ``config.yaml``.
+        ConfigError: the file is not a YAML mapping.
+    """
+    file = Path(path) / "config.yaml"
+    if not file.is_file():
+        raise FileNotFoundError(f"no run at {path} (no config.yaml)")
+    return read_yaml(file)
+
+
+def run_settings(env_spec: Any, config: Any, may_change: Sequence[str]) -> dict[str, Any]:
     """What decides a run's training, as plain data: the env spec, its resolved scene config and the trainer
     config ``config`` (a dataclass) without its fields ``may_change``."""
     algorithm = {k: v for k, v in to_dict(config).items() if k not in may_change}
@@ -52,38 +146,42 @@ def check_settings(saved: Mapping[str, Any], current: Mapping[str, Any], may_cha
                           f"change only algorithm.{{{', '.join(may_change)}}})")
 
 
-class StopTarget(Protocol):
-    """What :func:`ctrl_c_stops_at_update_end` needs of a training loop."""
-
-    #: Set by the first Ctrl-C: the loop checkpoints at the end of the current update and stops.
-    stop_requested: bool
-    #: True while the loop writes its checkpoint (a second Ctrl-C then waits for it).
-    saving: bool
-    #: The run folder (its logger).
-    run: Any
-
-    def request_stop(self) -> None:
-        """Ask the loop to stop at the end of its current update."""
-
-
 class StopRequest:
-    """A plain :class:`StopTarget` for a loop of iterations (the analytic-gradient trainer)."""
+    """The first Ctrl-C of a training loop: read by the trainer at its update's end (``should_stop``).
 
-    def __init__(self, run: Any, what: str = "iteration") -> None:
-        self.run, self.what = run, what
+    Attributes:
+        stop_requested: set by the first Ctrl-C.
+        saving: true while the job writes a checkpoint (a second Ctrl-C then waits for it).
+    """
+
+    def __init__(self, what: str = "update") -> None:
+        self.what = what
         self.stop_requested = False
         self.saving = False
 
+    def __call__(self) -> bool:
+        """Whether a stop was asked for (what a trainer's ``should_stop`` calls)."""
+        return self.stop_requested
+
     def request_stop(self) -> None:
         self.stop_requested = True
-        self.run.logger.warning("Ctrl-C: stopping after the current %s with a checkpoint; Ctrl-C again stops at "
-                                "once and keeps the previous checkpoint", self.what)
+        logger.warning("Ctrl-C: stopping after the current %s with a checkpoint; Ctrl-C again stops at once and "
+                       "keeps the previous checkpoint", self.what)
+
+    @contextlib.contextmanager
+    def saving_checkpoint(self) -> Iterator[None]:
+        """While a checkpoint is written: a Ctrl-C waits for it."""
+        self.saving = True
+        try:
+            yield
+        finally:
+            self.saving = False
 
 
 @contextlib.contextmanager
-def ctrl_c_stops_at_update_end(target: StopTarget) -> Iterator[None]:
+def ctrl_c_stops_at_update_end(target: StopRequest) -> Iterator[None]:
     """While training: the first Ctrl-C asks ``target`` to stop at the end of the current update (so the
-    checkpoint it writes there is of a whole update), a second one stops at once (``KeyboardInterrupt``; not
+    checkpoint written there is of a whole update), a second one stops at once (``KeyboardInterrupt``; not
     while a checkpoint is being written). Only in the main thread, where Python delivers signals, and not
     where SIGINT is ignored."""
     previous = signal.getsignal(signal.SIGINT)
@@ -95,7 +193,7 @@ def ctrl_c_stops_at_update_end(target: StopTarget) -> Iterator[None]:
         if not target.stop_requested:
             target.request_stop()
         elif target.saving:
-            target.run.logger.warning("Ctrl-C: writing the checkpoint, stopping right after it")
+            logger.warning("Ctrl-C: writing the checkpoint, stopping right after it")
         else:
             raise KeyboardInterrupt
 

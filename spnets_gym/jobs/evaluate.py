@@ -1,32 +1,35 @@
-"""The control job: a policy (gradient MPC, scripted, zero) evaluated on a scene's paper variation set.
+"""The evaluation job (``train.py evaluate``), and the one evaluation loop that ``train`` ends with too.
 
 ``python train.py evaluate --policy mpc --config configs/control/pouring.yaml --out runs/control/pouring``
-reads a :class:`ControlConfig` (an env spec — scene preset plus overrides —, the MPC settings and the
-evaluation settings), runs :func:`~spnets_gym.policies.evaluate.evaluate` and writes the run folder: the
-resolved config, one metrics row per episode, ``summary.json``, and for each variation set the paper-form
-table (``<label>.md`` / ``.json``), its plot (``<label>.png``) and a video of one episode
-(``<label>.mp4``). ``quick`` evaluates a few variations for a few seconds of simulated time (tests and
-trying it out).
+reads an :class:`EvaluateConfig` (an env spec — scene preset plus overrides —, the policy, the MPC settings
+and the evaluation settings), runs :func:`evaluate_sets` and writes the run folder: the resolved config, one
+metrics row per episode, ``summary.json``, and for each variation set the paper-form table (``<label>.md`` /
+``.json``), its plot (``<label>.png``) and a video of one episode (``<label>.mp4``). ``--run D`` evaluates
+the trained policy of the training run ``D`` on its own env and evaluation settings (into ``D/evaluate``).
+``quick`` evaluates a few variations for a few seconds of simulated time (tests and trying it out).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any
 
-import torch
-
-from spnets_gym.config import to_dict
+from spnets_gym.config import ConfigError, require_integers, to_dict
 from spnets_gym.envs.spec import EnvSpec
-from spnets_gym.physics import set_threads
+from spnets_gym.envs.task import SceneTask
+from spnets_gym.jobs.base import RunOptions
+from spnets_gym.jobs.rundir import RunDir, as_run_dir
 from spnets_gym.policies.base import Policy, ScriptedPolicy, ZeroPolicy
-from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
+from spnets_gym.policies.evaluate import evaluate, write_report
 from spnets_gym.policies.mpc import MPCConfig, MPCPolicy
+from spnets_gym.registry import variation_set, variation_set_names
 
-__all__ = ["EvaluationConfig", "ControlConfig", "make_policy", "run_control", "POLICIES"]
+__all__ = ["EvaluationConfig", "EvaluateConfig", "POLICIES", "make_policy", "check_evaluation", "evaluate_sets",
+           "headline", "trained_run_data", "default_out", "base_data", "check", "run"]
 
-#: Policies the control job can build from a config.
+#: Policies the evaluation job builds from its config (a trained run's policy comes with ``trained_run``).
 POLICIES = ("mpc", "scripted", "zero")
 
 
@@ -35,8 +38,9 @@ class EvaluationConfig:
     """How a policy is evaluated.
 
     Attributes:
-        sets: the variation sets: ``"paper"`` (plate: 8 bowls; pouring: 11 targets; catching: the 8 CCW
-            sequences) and, for catching, ``"clockwise"`` (the 8 CW sequences, generalisation).
+        sets: the variation sets (:func:`~spnets_gym.registry.variation_set`): ``"paper"`` (plate: 8 bowls;
+            pouring: 11 targets; catching: the 8 CCW sequences) and, for catching, ``"clockwise"`` (the 8 CW
+            sequences, generalisation).
         quick: a few variations only (plate bowls 0 and 3, pouring 100 and 200 g, catching the 3.3 s
             sequences) and at most ``quick_steps`` steps.
         quick_steps: the step limit of ``quick``.
@@ -46,7 +50,7 @@ class EvaluationConfig:
         threads: torch threads (``None``: torch's default).
     """
 
-    sets: tuple[Literal["paper", "clockwise"], ...] = ("paper",)
+    sets: tuple[str, ...] = ("paper",)
     quick: bool = False
     quick_steps: int = 30
     max_steps: int | None = None
@@ -57,23 +61,54 @@ class EvaluationConfig:
     def __post_init__(self) -> None:
         if not self.sets:
             raise ValueError("EvaluationConfig.sets must name at least one set")
-        for name in ("quick_steps", "max_steps", "threads"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"EvaluationConfig.{name} must be an integer >= 1, got {value!r}")
+        require_integers(self, ("quick_steps",), minimum=1)
+        require_integers(self, ("max_steps", "threads"), minimum=1, allow_none=True)
+
+    def steps(self) -> int | None:
+        """The step limit of an episode (``None``: the scene's own)."""
+        if self.quick:
+            return min(self.max_steps or self.quick_steps, self.quick_steps)
+        return self.max_steps
 
 
 @dataclass(frozen=True)
-class ControlConfig:
-    """A control run: the environment, the planner and the evaluation (configs/control/*.yaml)."""
+class EvaluateConfig:
+    """``train.py evaluate``: the environment, the policy and the evaluation (configs/control/*.yaml).
+
+    Attributes:
+        env: the environment.
+        policy: ``"mpc"`` (gradient MPC), ``"scripted"`` or ``"zero"``; with ``trained_run``, the run's
+            trainer (``"apg"``, ``"ppo"``, ``"sac"``).
+        mpc: the planner's settings (``policy: mpc``).
+        evaluation: the variation sets and step limits.
+        trained_run: a training run folder whose trained policy is evaluated (``--run``).
+    """
 
     env: EnvSpec = field(default_factory=lambda: EnvSpec(obs_mode="state"))
+    policy: str = "mpc"
     mpc: MPCConfig = field(default_factory=MPCConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    trained_run: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.trained_run is None and self.policy not in POLICIES:
+            raise ValueError(f"EvaluateConfig.policy must be one of {list(POLICIES)} (or a trained run's), "
+                             f"got {self.policy!r}")
 
 
-def make_policy(name: str, scene: Any, config: ControlConfig) -> Policy:
-    """The policy ``name`` (one of :data:`POLICIES`) for ``scene``."""
+def check_evaluation(evaluation: EvaluationConfig, env: EnvSpec) -> None:
+    """Raise a :class:`ConfigError` before any work if ``env``'s scene lacks a set of ``evaluation``, or its
+    preset or overrides are bad."""
+    env.scene_config()
+    known = variation_set_names(env.scene)
+    unknown = [name for name in evaluation.sets if name not in known]
+    if unknown:
+        raise ConfigError(f"evaluation.sets: {unknown} not among scene {env.scene!r}'s sets {list(known)}")
+
+
+def make_policy(name: str, task: SceneTask, config: EvaluateConfig) -> Policy:
+    """The policy ``name`` (one of :data:`POLICIES`) for ``task``'s scene."""
+    scene = task.scene
     if name == "mpc":
         return MPCPolicy(scene, config.mpc)
     if name == "scripted":
@@ -83,46 +118,121 @@ def make_policy(name: str, scene: Any, config: ControlConfig) -> Policy:
     raise ValueError(f"unknown policy {name!r}; expected one of {list(POLICIES)}")
 
 
-def run_control(config: ControlConfig, policy_name: str, out: str | Path, *, device: str = "cpu",
-                progress: bool = True, make: Callable[[Any], Policy] | None = None) -> dict[str, Any]:
-    """Evaluate ``policy_name`` as ``config`` says and write the run folder ``out``; returns the summary.
+def evaluate_sets(make: Callable[[], Policy], task: SceneTask, evaluation: EvaluationConfig, run: RunDir, *,
+                  stream: str = RunDir.METRICS, progress: bool = True) -> dict[str, Any]:
+    """Evaluate a policy on each set of ``evaluation`` and write the reports into ``run``; the one loop of the
+    ``evaluate`` and ``train`` jobs.
 
-    ``make``: builds the policy from the env task instead of :func:`make_policy` (a trained policy read from
-    a training run: ``train.py evaluate --run``).
+    Args:
+        make: builds a fresh policy (one per set: a planner's warm start must not leak between sets).
+        task: the env task the policy acts in.
+        evaluation: the sets, step limits, seed and video.
+        run: the run folder (tables, plots and videos of :func:`~spnets_gym.policies.evaluate.write_report`;
+            one metrics row per episode in ``stream``).
+        stream: the metric stream of the episode rows.
+        progress: show progress bars.
+
+    Returns:
+        The summary of each set, by set name (gradient MPC adds its guarded actions and updates).
     """
-    from spnets_gym.runs import as_run_dir
+    from spnets_gym.physics import set_threads
 
-    evaluation = config.evaluation
     if evaluation.threads is not None:
         set_threads(evaluation.threads)
-    task = config.env.task(device=device)
     scene = task.scene
-    if "clockwise" in evaluation.sets and scene.name != "catching":
-        raise ValueError(f"evaluation set 'clockwise' exists for catching only, not {scene.name!r}")
-    steps = evaluation.max_steps
-    if evaluation.quick:
-        steps = min(steps or evaluation.quick_steps, evaluation.quick_steps)
-    summary: dict[str, Any] = {"policy": policy_name, "scene": scene.name, "sets": {}}
-    with as_run_dir(out, config={"policy": policy_name, **to_dict(config)}) as run:
-        for name in evaluation.sets:
-            policy = make(task) if make is not None else make_policy(policy_name, scene, config)
-            variations = paper_variations(scene.name, quick=evaluation.quick, clockwise=name == "clockwise")
-            label = f"{scene.name}_{name}"
-            run.logger.info("evaluating %s on %s (%d variations, %s steps)", policy_name, label, len(variations),
-                            steps or scene.config.episode_steps)
-            result = evaluate(policy, task, variations, max_steps=steps, seed=evaluation.seed,
-                              video_index=0 if evaluation.video else None, progress=progress, label=label)
-            for episode in result.episodes:
-                run.log_metrics({"set": name, **{f"variation/{k}": v for k, v in episode.variation.items()},
-                                 **{f"eval/{k}": v for k, v in episode.metrics.items()},
-                                 "eval/return": episode.episode_return, "eval/length": episode.length,
-                                 "eval/unstable": episode.unstable})
-            set_summary = write_report(result, run.path, fps=min(30, int(round(1.0 / scene.timestep))))
-            if hasattr(policy, "planner"):
-                set_summary["mpc_guarded_actions"] = policy.planner.stats.guarded
-                set_summary["mpc_updates"] = policy.planner.stats.updates
-            summary["sets"][name] = set_summary
-            run.logger.info("%s: %s", label, {k: v for k, v in set_summary.items() if not isinstance(v, dict)})
-        run.write_summary(summary)
-    return summary
+    steps = evaluation.steps()
+    summaries: dict[str, Any] = {}
+    for name in evaluation.sets:
+        policy = make()
+        variations = variation_set(scene.name, name, quick=evaluation.quick)
+        label = f"{scene.name}_{name}"
+        run.logger.info("evaluating %s on %s (%d variations, %s steps)", policy.name, label, len(variations),
+                        steps or scene.config.episode_steps)
+        result = evaluate(policy, task, variations, max_steps=steps, seed=evaluation.seed,
+                          video_index=0 if evaluation.video else None, progress=progress, label=label)
+        for episode in result.episodes:
+            run.log_metrics({"set": name, **{f"variation/{k}": v for k, v in episode.variation.items()},
+                             **{f"eval/{k}": v for k, v in episode.metrics.items()},
+                             "eval/return": episode.episode_return, "eval/length": episode.length,
+                             "eval/unstable": episode.unstable}, stream=stream)
+        summary = write_report(result, run.path, fps=min(30, int(round(1.0 / scene.timestep))))
+        planner = getattr(policy, "planner", None)
+        if planner is not None:
+            summary["mpc_guarded_actions"] = planner.stats.guarded
+            summary["mpc_updates"] = planner.stats.updates
+        summaries[name] = summary
+        run.logger.info("%s: %s", label, {k: v for k, v in summary.items() if not isinstance(v, dict)})
+    return summaries
 
+
+def headline(summaries: dict[str, Any]) -> dict[str, Any]:
+    """The scalar numbers of each set's summary (what the command line prints)."""
+    return {name: {k: v for k, v in s.items() if not isinstance(v, dict)} for name, s in summaries.items()}
+
+
+def default_out(config: EvaluateConfig) -> Path:
+    """``runs/evaluate/<scene>_<policy>``, or ``<trained run>/evaluate``."""
+    if config.trained_run is not None:
+        return Path(config.trained_run) / "evaluate"
+    return Path("runs/evaluate") / f"{config.env.scene}_{config.policy}"
+
+
+def trained_run_data(path: str | Path) -> dict[str, Any]:
+    """The evaluation config of a training run folder: its env and evaluation settings and its trainer.
+
+    Raises:
+        FileNotFoundError: no run, or no trained policy in it yet.
+        ConfigError: the folder is not a training run's.
+    """
+    from spnets_gym.jobs.train import policy_file, read_train_config
+
+    trained = read_train_config(path)
+    policy_file(path, trained.trainer)  # a run without a checkpoint is a usage error, found now
+    return {"env": to_dict(trained.env), "evaluation": to_dict(trained.evaluation), "policy": trained.trainer,
+            "trained_run": str(path)}
+
+
+def base_data(overrides: dict[str, Any]) -> dict[str, Any] | None:
+    """With ``trained_run`` among the overrides (``--run D``): the config of that run's policy, else ``None``.
+
+    Raises:
+        ValueError: a ``policy`` given with ``trained_run`` (the run's trained policy is what is evaluated).
+        FileNotFoundError, ConfigError: no training run with a trained policy at ``D``.
+    """
+    path = overrides.get("trained_run")
+    if path is None:
+        return None
+    if "policy" in overrides:
+        raise ValueError(f"--run evaluates the trained policy of {path}; --policy {overrides['policy']!r} "
+                         "cannot be given with it")
+    return trained_run_data(path)
+
+
+def check(config: EvaluateConfig, out: str | Path) -> None:
+    """Raise, before any work, a bad preset or override or a set the scene lacks."""
+    check_evaluation(config.evaluation, config.env)
+
+
+def run(config: EvaluateConfig, out: str | Path, options: RunOptions) -> int:
+    """Evaluate ``config.policy`` as ``config`` says and write the run folder ``out``; prints the headline."""
+    import json
+
+    check_evaluation(config.evaluation, config.env)
+    task = config.env.task(device=options.device)
+    if config.trained_run is not None:
+        from spnets_gym.jobs.train import load_run_policy
+
+        def make() -> Policy:
+            return load_run_policy(config.trained_run, task, device=options.device)
+    else:
+        def make() -> Policy:
+            return make_policy(config.policy, task, config)
+
+    with as_run_dir(out, config=config) as run_dir:
+        sets = evaluate_sets(make, task, config.evaluation, run_dir, progress=options.progress)
+        summary = {"policy": config.policy, "scene": config.env.scene, "sets": sets}
+        run_dir.write_summary(summary)
+    print(json.dumps(headline(sets), indent=2))
+    print(f"wrote {out}/: " + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in sets)
+          + ", metrics.csv, summary.json")
+    return 0

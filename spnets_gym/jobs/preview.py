@@ -1,30 +1,35 @@
-"""Preview a scene: its scripted controller run once, written as a video, with the scene's metrics.
+"""The preview job: a scene's scripted controller run once, written as a video, with the scene's metrics.
 
-    python train.py preview pouring --out runs/preview/pouring [--steps 300] [--config YAML]
-    python -m spnets_gym.preview pouring --out runs/preview/pouring.mp4      (the same command)
+    python train.py preview pouring --out runs/preview/pouring [--steps 300] [--preset configs/scenes/pouring.yaml]
+    python train.py preview pouring --out runs/preview/pouring.mp4      (the video named; the folder is its folder)
 
-``--out`` is a run folder (:class:`spnets_gym.runs.RunDir`; default ``runs/preview/<scene>``) that gets
+``--out`` is a run folder (:class:`spnets_gym.jobs.rundir.RunDir`; default ``runs/preview/<scene>``) that gets
 ``<scene>.mp4``, ``metrics.csv`` / ``metrics.jsonl`` (the scene's metrics at every video frame),
 ``config.yaml``, ``summary.json`` and ``log.txt``. An ``--out`` ending in ``.mp4`` or ``.gif`` names the
 video itself: the run folder is then the video's folder, and the summary is also written beside the
-video as ``<video>.json``.
+video as ``<video>.json``. The job's config is a :class:`PreviewConfig` (``--config`` a YAML file of it,
+``--set`` its keys); ``--preset`` is the scene's own YAML.
 """
 
 from __future__ import annotations
 
-import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
 import torch
 from tqdm.auto import tqdm
 
+from spnets_gym.config import require_integers, require_numbers
+from spnets_gym.jobs.base import RunOptions
+from spnets_gym.jobs.rundir import RunDir, as_run_dir
+from spnets_gym.registry import scene_entry
 from spnets_gym.render import write_video
-from spnets_gym.runs import RunDir, as_run_dir
+from spnets_gym.scenes import make_scene, resolve_scene_config
 from spnets_gym.scenes.base import SceneConfig
-from spnets_gym.scenes import load_scene_config, make_scene
 
-__all__ = ["VIDEO_SUFFIXES", "main", "preview_paths", "run_preview"]
+__all__ = ["VIDEO_SUFFIXES", "PreviewConfig", "preview_paths", "run_preview", "default_out", "check", "run"]
 
 #: Video formats a preview can write.
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -51,49 +56,88 @@ def preview_paths(name: str, out: str | Path | RunDir, *, video_format: str = "m
     return out, out / f"{name}.{video_format}", False
 
 
-def run_preview(name: str, out: str | Path | RunDir, *, steps: int | None = None,
-                config: str | Path | SceneConfig | None = None, frame_every: int = 2, fps: float = 30.0,
-                seed: int = 0, progress: bool = True, width: int = 480, height: int = 360,
-                video_format: str = "mp4") -> dict:
-    """Run scene ``name`` under its scripted controller until it terminates or ``steps`` have passed.
+@dataclass(frozen=True)
+class PreviewConfig:
+    """``train.py preview``: which scene, for how long, and the video.
 
-    Args:
-        name: a scene of :data:`spnets_gym.scenes.SCENES`.
-        out: the run folder, an open :class:`RunDir`, or a video path (see the module docstring).
-        steps: the most steps to run (default: the scene's ``episode_steps``).
-        config: the scene's config: a YAML path or a config object (default: code defaults).
+    Attributes:
+        scene: a scene of :data:`spnets_gym.registry.SCENES` (the ladle too).
+        preset: the scene's YAML config (``None``: its code defaults).
+        overrides: scene config values merged over the preset.
+        steps: the most steps to run (``None``: the scene's ``episode_steps``; it stops earlier when the scene
+            says it terminated).
         frame_every: a video frame and a metrics row every this many steps.
         fps: [1/s] video frame rate.
         seed: seeds the scene's initial state.
         width, height: [px] video size.
-        video_format: ``"mp4"`` or ``"gif"`` when ``out`` is a folder.
+        video_format: ``"mp4"`` or ``"gif"`` when the run folder names no video.
+    """
+
+    scene: str = "pouring"
+    preset: str | None = None
+    overrides: Any = field(default_factory=dict)
+    steps: int | None = None
+    frame_every: int = 2
+    fps: float = 30.0
+    seed: int = 0
+    width: int = 480
+    height: int = 360
+    video_format: Literal["mp4", "gif"] = "mp4"
+
+    def __post_init__(self) -> None:
+        scene_entry(self.scene)
+        require_integers(self, ("frame_every", "width", "height"), minimum=1)
+        require_integers(self, ("steps",), minimum=0, allow_none=True)
+        require_integers(self, ("seed",), minimum=0)
+        require_numbers(self, ("fps",), minimum=0.0, strict=True)
+        if not isinstance(self.overrides, dict):
+            raise ValueError(f"PreviewConfig.overrides must be a mapping of scene config keys, got {self.overrides!r}")
+
+    def scene_config(self) -> SceneConfig:
+        """The scene's resolved config (preset, then overrides)."""
+        return resolve_scene_config(self.scene, self.preset, self.overrides)
+
+
+def default_out(config: PreviewConfig) -> Path:
+    """``runs/preview/<scene>``."""
+    return Path("runs/preview") / config.scene
+
+
+def check(config: PreviewConfig, out: str | Path) -> None:
+    """Raise, before any work, a bad ``out`` or scene config."""
+    preview_paths(config.scene, out, video_format=config.video_format)
+    config.scene_config()
+
+
+def run_preview(config: PreviewConfig, out: str | Path | RunDir, *, progress: bool = True) -> dict:
+    """Run the scene under its scripted controller until it terminates or ``config.steps`` have passed.
+
+    Args:
+        config: the scene and the video settings.
+        out: the run folder, an open :class:`RunDir`, or a video path (see the module docstring).
+        progress: show a progress bar.
 
     Returns:
         The summary (also ``summary.json``): scene, steps run, particle count, wall time [s], video path,
         the final metrics.
 
     Raises:
-        ValueError: a bad ``out``, ``frame_every < 1`` or ``steps < 0``.
+        ValueError: a bad ``out``.
         spnets_gym.config.ConfigError: a bad scene config.
     """
-    folder, video_path, named_video = preview_paths(name, out, video_format=video_format)
-    if frame_every < 1:
-        raise ValueError(f"frame_every must be >= 1, got {frame_every}")
-    if steps is not None and steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}")
-    scene_config = load_scene_config(name, config)
-    scene = make_scene(name, scene_config)
-    steps = scene.config.episode_steps if steps is None else steps
-    settings = {"scene": name, "steps": steps, "frame_every": frame_every, "fps": fps, "seed": seed,
-                "width": width, "height": height, "scene_config": scene_config}
-    with as_run_dir(out if isinstance(out, RunDir) else folder, config=settings) as run:
-        generator = torch.Generator().manual_seed(seed)
+    name = config.scene
+    folder, video_path, named_video = preview_paths(name, out, video_format=config.video_format)
+    scene = make_scene(name, config.scene_config())
+    steps = scene.config.episode_steps if config.steps is None else config.steps
+    with as_run_dir(out if isinstance(out, RunDir) else folder, config=config) as run:
+        generator = torch.Generator().manual_seed(config.seed)
         state = scene.initial_state(1, generator=generator)
         frames: list = []
 
         def record() -> None:
             time_s = state.step * scene.timestep
-            frames.append(scene.render(state, width=width, height=height, text=f"{name}  t = {time_s:4.2f} s"))
+            frames.append(scene.render(state, width=config.width, height=config.height,
+                                       text=f"{name}  t = {time_s:4.2f} s"))
             run.log_metrics({"step": state.step, "time_s": time_s,
                              **{key: float(value[0]) for key, value in scene.metrics(state).items()}})
 
@@ -102,13 +146,13 @@ def run_preview(name: str, out: str | Path | RunDir, *, steps: int | None = None
             record()
             for _ in tqdm(range(steps), desc=f"preview {name}", disable=not progress, unit="step"):
                 state = scene.step(state, scene.scripted_control(state))
-                if state.step % frame_every == 0:
+                if state.step % config.frame_every == 0:
                     record()
                 if bool(scene.terminated(state).all()):
                     break
             metrics = {key: float(value[0]) for key, value in scene.metrics(state).items()}
         wall = time.perf_counter() - started
-        video = write_video(frames, video_path, fps=fps)
+        video = write_video(frames, video_path, fps=config.fps)
         summary = {"scene": name, "steps": state.step, "particles": state.positions.shape[1],
                    "wall_seconds": wall, "video": str(video), "metrics": metrics,
                    "files": {"video": Path(video).name, "metrics": "metrics.csv"}}
@@ -120,12 +164,9 @@ def run_preview(name: str, out: str | Path | RunDir, *, steps: int | None = None
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m spnets_gym.preview ...``: the same as ``python train.py preview ...``."""
-    from spnets_gym.cli import command_main
+def run(config: PreviewConfig, out: str | Path, options: RunOptions) -> int:
+    """Preview into ``out`` (a run folder or a video path) and print the summary."""
+    import json
 
-    return command_main("preview", argv, prog="python -m spnets_gym.preview")
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    print(json.dumps(run_preview(config, out, progress=options.progress), indent=2))
+    return 0

@@ -1,7 +1,7 @@
 """Run folders: one object owns a job's output folder (config, metrics, summary, log, plots, videos, checkpoints).
 
-Every job (``simulate``, ``identify``, ``preview``, and the trainers and ``evaluate`` to come) writes
-through a :class:`RunDir`, so every run folder has the same layout::
+Every job (:mod:`spnets_gym.jobs`: simulate, identify, preview, evaluate, train, perceive) writes through a
+:class:`RunDir`, so every run folder has the same layout::
 
     runs/{name}/                 (or whatever --out names)
         config.yaml              the resolved config: every field, defaults included (spnets_gym.config.to_dict)
@@ -23,28 +23,18 @@ JSON, YAML, text and checkpoint files are written atomically (temporary file + :
 metric rows are appended and flushed one at a time, and a torn last line (a crash mid-write) is
 skipped when the rows are read back.
 
-A trainer is a function ``train(env_spec, config, run) -> (policy, metrics)`` that logs a row per
-iteration and checkpoints now and then; it resumes from the run's latest checkpoint::
+Trainers write no files: a job passes the trainer's rows to :meth:`RunDir.log_metrics` and saves the states it
+hands over with :meth:`RunDir.save_checkpoint`, recording :meth:`RunDir.row_count` beside them, so that a resume
+can :meth:`RunDir.truncate_metrics` back to the checkpoint (the train job, :mod:`spnets_gym.jobs.train`)::
 
-    def train(env_spec, config: MyTrainerConfig, run: RunDir) -> tuple[Policy, list[dict]]:
-        policy, optimizer, start = make_policy(env_spec, config), ..., 0
-        if run.resumed and run.has_checkpoint():              # --resume: RunDir.open(path)
-            state = run.load_checkpoint()
-            policy.load_state_dict(state["policy"]); optimizer.load_state_dict(state["optimizer"])
-            start = state["iteration"] + 1
-            run.truncate_metrics(state["metrics_rows"])      # drop rows logged after that checkpoint
-        for iteration in range(start, config.iterations):
-            loss = ...
-            run.log_metrics({"iteration": iteration, "train/loss": loss})
-            if (iteration + 1) % config.checkpoint_every == 0:
-                run.save_checkpoint({"iteration": iteration, "policy": policy.state_dict(),
-                                     "optimizer": optimizer.state_dict(), "metrics_rows": run.row_count()})
-        return policy, run.read_metrics()
-
-    with RunDir.create(out, config={"env": env_config, "trainer": config}) as run:   # a fresh run
-        train("SPNets/Pouring-v0", config, run)
+    with RunDir.create(out, config=config) as run:                                   # a fresh run
+        policy, state, _ = train_apg(spec, config.algorithm, on_metrics=run.log_metrics,
+                                     on_checkpoint=lambda s: run.save_checkpoint(
+                                         {"trainer_state": s, "metrics_rows": run.row_count()}))
     with RunDir.open(out) as run:                                                      # --resume / evaluate
-        config = run.read_config(MyTrainerConfig, section="trainer")
+        saved = run.load_checkpoint()
+        run.truncate_metrics(saved["metrics_rows"])                                   # rows after it go
+        train_apg(spec, config.algorithm, state=saved["trainer_state"], on_metrics=run.log_metrics)
 """
 
 from __future__ import annotations
@@ -64,7 +54,7 @@ from typing import Any, TypeVar, overload
 import yaml
 
 from spnets_gym.cache import atomic_path
-from spnets_gym.config import ConfigError, from_dict, load_yaml_text, to_dict
+from spnets_gym.config import ConfigError, from_dict, load_yaml_text, require_integers, to_dict
 
 __all__ = ["RunConfig", "RunDir", "as_run_dir", "run_name"]
 
@@ -120,7 +110,6 @@ def _csv_cell(value: Any) -> Any:
     return "" if value is None else value
 
 
-
 @dataclass(frozen=True)
 class RunConfig:
     """The ``run`` section of a job's config (trainers, perception).
@@ -134,9 +123,8 @@ class RunConfig:
     threads: int | None = None
 
     def __post_init__(self) -> None:
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
-                                         or self.threads < 1):
-            raise ValueError(f"RunConfig.threads must be None or an integer >= 1, got {self.threads!r}")
+        require_integers(self, ("threads",), minimum=1, allow_none=True)
+
 
 class RunDir:
     """The output folder of one run (layout in the module docstring).
@@ -297,6 +285,12 @@ class RunDir:
         """Write a text file in the run folder atomically; returns its path."""
         with atomic_path(self.file(name)) as tmp:
             tmp.write_text(text, encoding="utf-8")
+        return self.path / name
+
+    def write_bytes(self, name: str | Path, data: bytes) -> Path:
+        """Write a binary file in the run folder atomically; returns its path."""
+        with atomic_path(self.file(name)) as tmp:
+            tmp.write_bytes(data)
         return self.path / name
 
     def write_json(self, name: str | Path, data: Any) -> Path:

@@ -1,7 +1,8 @@
-"""The quick-start job: a block of liquid falls into a box; writes a picture, a video and metrics.
+"""The simulate job: a block of liquid falls into a box; writes a picture, a video and metrics.
 
 ``python train.py simulate --config configs/simulate/falling_block.yaml --out runs/falling_block`` runs
-:func:`run_falling_block`, which writes a run folder (:class:`spnets_gym.runs.RunDir`): ``config.yaml``,
+:func:`run` (or, from Python, :func:`run_falling_block`), which writes a run folder
+(:class:`spnets_gym.jobs.rundir.RunDir`): ``config.yaml``,
 ``metrics.csv`` / ``metrics.jsonl`` (one row per video frame), ``first.png``, ``final.png``,
 ``falling_block.mp4`` (or ``.gif``), ``summary.json`` and ``log.txt``.
 """
@@ -17,12 +18,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from spnets_gym.config import require_integers
+from spnets_gym.jobs.base import RunOptions
 from spnets_gym.physics.pbf import FluidConfig, FluidParams, SPNet, SPNetConfig, water_particle_mass
 from spnets_gym.physics.sdf import BoxSDF
 from spnets_gym.render import View, render_frame, write_video
-from spnets_gym.runs import RunDir, as_run_dir
+from spnets_gym.jobs.rundir import RunDir, as_run_dir
 
-__all__ = ["FallingBlockConfig", "block_positions", "run_falling_block"]
+__all__ = ["FallingBlockConfig", "block_positions", "run_falling_block", "default_out", "run"]
 
 
 @dataclass(frozen=True)
@@ -66,8 +69,7 @@ class FallingBlockConfig:
             if self.block_origin[axis] < 0 or top > self.box_size[axis]:
                 raise ValueError(f"the block does not fit in the box along axis {'xyz'[axis]}: "
                                  f"[{self.block_origin[axis]}, {top}] vs [0, {self.box_size[axis]}]")
-        if self.steps < 1 or self.frame_every < 1:
-            raise ValueError("steps and frame_every must be >= 1")
+        require_integers(self, ("steps", "frame_every"), minimum=1)
         if self.video_format not in ("mp4", "gif"):
             raise ValueError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
         if self.dtype not in ("float32", "float64"):
@@ -169,3 +171,20 @@ def _run_falling_block(config: FallingBlockConfig, run: RunDir, *, device: str, 
     run.logger.info("%d particles, %d steps in %.1f s (%.1f ms/step); finite %s, inside the box %s",
                     count, config.steps, wall, summary["ms_per_step"] or float("nan"), finite, inside)
     return summary
+
+
+def default_out(config: FallingBlockConfig) -> Path:
+    """``runs/falling_block``."""
+    return Path("runs/falling_block")
+
+
+def run(config: FallingBlockConfig, out: str | Path, options: RunOptions) -> int:
+    """Simulate into the run folder ``out`` and print the headline; 1 if the liquid went non-finite or left the box."""
+    import json
+
+    summary = run_falling_block(config, out, device=options.device, progress=options.progress)
+    print(json.dumps({k: summary[k] for k in ("particles", "liquid_grams", "steps", "ms_per_step", "finite",
+                                               "inside_box")}, indent=2))
+    out = Path(out)
+    print(f"wrote {out / summary['files']['video']}, {out / 'final.png'}, {out / 'metrics.csv'}")
+    return 0 if summary["finite"] and summary["inside_box"] else 1

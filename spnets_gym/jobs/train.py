@@ -1,42 +1,121 @@
-"""The training job: one config per algorithm, one run folder, one final evaluation (``train.py train``).
+"""The training job (``train.py train``): one config type, one run folder, checkpoints, resume, one final evaluation.
 
-``python train.py train {apg,ppo,sac} --config configs/train/<scene>_<algo>.yaml`` reads a trainer config
-— :class:`APGTrainConfig`, :class:`PPOTrainConfig` or :class:`SACTrainConfig`, each with the sections
-``env`` (an :class:`~spnets_gym.envs.spec.EnvSpec`: scene preset plus overrides), ``algorithm`` (the
-trainer's settings), ``run`` and ``evaluation`` (:class:`~spnets_gym.policies.control.EvaluationConfig`) —
-and :func:`run_training` writes the run folder::
+``python train.py train {apg,ppo,sac} --config configs/train/<scene>_<algo>.yaml`` reads a :class:`TrainConfig`
+— ``trainer`` (the algorithm, as data), ``env`` (an :class:`~spnets_gym.envs.spec.EnvSpec`: scene preset plus
+overrides), ``algorithm`` (that trainer's settings: :class:`~spnets_gym.policies.apg.APGConfig`,
+:class:`~spnets_gym.policies.sb3.PPOConfig` or :class:`~spnets_gym.policies.sb3.SACConfig`), ``run`` and
+``evaluation`` (:class:`~spnets_gym.jobs.evaluate.EvaluationConfig`) — and :func:`run` writes the run folder::
 
-    config.yaml          the resolved config (with ``trainer: <algo>`` at the top)
+    config.yaml          the resolved config (``trainer: <algo>`` first)
     metrics.jsonl/.csv   one row per iteration (apg) or rollout (ppo, sac), plus eval/* rows
-    checkpoints/         latest.pt (apg: everything; ppo, sac: the env, random streams and counters beside
-                         SB3's model.zip and SAC's replay_buffer.pkl), for an exact --resume
+    eval.jsonl/.csv      one row per episode of the final evaluation
+    checkpoints/         latest.pt: the trainer's state (apg: network, Adam, counters; ppo, sac: SB3's model,
+                         the env mid-episode, random streams, SAC's replay buffer), the settings that decide
+                         the training and the metric row count, for an exact --resume; ppo, sac also
+                         model.zip (SB3's file, for SB3Policy.load)
     learning_curve.png   the training metric (and eval/mean_return) against iterations or steps
-    <scene>_<set>.md/.json/.png/.mp4   the final evaluation (policies.evaluate: tables, plot, video)
+    <scene>_<set>.md/.json/.png/.mp4   the final evaluation (tables, plot, video)
     summary.json, log.txt
 
+The trainers are plain functions (:data:`TRAINERS`: ``train(env_spec, config, *, state=None, ...) ->
+(policy, state, rows)``) that write no files; this job owns everything around them: it logs their rows,
+saves the states they hand over, defers Ctrl-C to the end of an update, refuses a resume that changes a
+setting which decides the training, and evaluates the result (:func:`~spnets_gym.jobs.evaluate.evaluate_sets`).
 :func:`load_run_policy` rebuilds a run's trained policy (``train.py evaluate --run``).
 """
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, to_dict
+import torch
+
+from spnets_gym.config import ConfigError, from_dict
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
-from spnets_gym.policies.apg import APGConfig, network_from_checkpoint, train_apg
-from spnets_gym.policies.apg import check_resume as check_apg_resume
+from spnets_gym.jobs.base import (RunOptions, StopRequest, check_settings, ctrl_c_stops_at_update_end, read_run_yaml,
+                                  resolve_config, run_settings)
+from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, evaluate_sets, headline
+from spnets_gym.jobs.rundir import RunConfig, RunDir, run_name
+from spnets_gym.policies import apg, sb3
 from spnets_gym.policies.base import Policy
-from spnets_gym.policies.control import EvaluationConfig
-from spnets_gym.policies.sb3 import MODEL_FILE, PPOConfig, SACConfig, SB3Policy, check_resume, train_sb3
-from spnets_gym.runs import RunConfig
 
-__all__ = ["RunConfig", "APGTrainConfig", "PPOTrainConfig", "SACTrainConfig", "ALGORITHMS", "train_config_class",
-           "resolve_train_config", "read_run_config", "run_training", "policy_file", "load_run_policy", "evaluate_policy",
-           "plot_learning_curve"]
+__all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_file", "load_run_policy",
+           "saved_state", "train_in_run", "plot_learning_curve", "default_out", "check", "run", "MODEL_FILE"]
+
+#: SB3's saved model inside a run folder (written beside ``checkpoints/latest.pt``).
+MODEL_FILE = "checkpoints/model.zip"
+
+
+def _load_apg_policy(file: Path, task: SceneTask, config: Any, device: str) -> Policy:
+    saved = torch.load(file, map_location=device, weights_only=True)
+    return apg.network_from_state(task, config, saved["trainer_state"])
+
+
+def _load_sb3_policy(file: Path, task: SceneTask, config: Any, device: str) -> Policy:
+    return sb3.SB3Policy.load(file, config.algorithm, device=device)
+
+
+def _apg_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
+    return {"task": task}  # the job's task: the scene is built once for training and evaluation
+
+
+def _sb3_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
+    import importlib.util
+
+    return {"tensorboard_log": run.subdir("tensorboard")} if importlib.util.find_spec("tensorboard") else {}
+
+
+def _no_files(run: RunDir, state: Mapping[str, Any]) -> None:
+    pass
+
+
+def _write_sb3_model(run: RunDir, state: Mapping[str, Any]) -> None:
+    run.write_bytes(MODEL_FILE, sb3.model_file_bytes(state))
+
+
+@dataclass(frozen=True)
+class Trainer:
+    """One algorithm of ``train.py train``: its config, its function, and what the job does around it.
+
+    Attributes:
+        config_class: its ``algorithm`` section.
+        train: the trainer function ``train(env_spec, config, *, state, device, progress, on_metrics,
+            on_checkpoint, should_stop, **arguments) -> (policy, state, rows)``.
+        resume_may_change: ``algorithm`` fields a resumed run may change (budget and cadence).
+        update: what one update is called (for the Ctrl-C messages).
+        policy_file: the run's file that holds the trained policy.
+        load_policy: ``(file, task, algorithm config, device) -> Policy`` from that file.
+        arguments: ``(run, task) -> extra keyword arguments`` of ``train``.
+        write_files: ``(run, state)``: files the job writes beside ``checkpoints/latest.pt`` (before it).
+        obs_modes: the observation modes it trains on.
+    """
+
+    config_class: type
+    train: Callable[..., tuple[Policy, dict[str, Any], list[dict[str, Any]]]]
+    resume_may_change: tuple[str, ...]
+    update: str
+    policy_file: str
+    load_policy: Callable[[Path, SceneTask, Any, str], Policy]
+    arguments: Callable[[RunDir, SceneTask | None], dict[str, Any]]
+    write_files: Callable[[RunDir, Mapping[str, Any]], None] = _no_files
+    obs_modes: tuple[str, ...] = ("pixels", "state", "dict")
+
+
+#: Algorithm name -> its trainer.
+TRAINERS: dict[str, Trainer] = {
+    "apg": Trainer(apg.APGConfig, apg.train_apg, apg.RESUME_MAY_CHANGE, "iteration", "checkpoints/latest.pt",
+                   _load_apg_policy, _apg_arguments, obs_modes=("state", "pixels")),
+    "ppo": Trainer(sb3.PPOConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "rollout and its update", MODEL_FILE,
+                   _load_sb3_policy, _sb3_arguments, _write_sb3_model),
+    "sac": Trainer(sb3.SACConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "collection and its update", MODEL_FILE,
+                   _load_sb3_policy, _sb3_arguments, _write_sb3_model),
+}
 
 
 def _pixels() -> EnvSpec:
@@ -44,86 +123,162 @@ def _pixels() -> EnvSpec:
 
 
 @dataclass(frozen=True)
-class APGTrainConfig:
-    """``train.py train apg``: analytic policy gradients (:func:`~spnets_gym.policies.apg.train_apg`)."""
+class TrainConfig:
+    """``train.py train``: the trainer, its environment, its settings, the run and the final evaluation.
 
-    env: EnvSpec = field(default_factory=_pixels)
-    algorithm: APGConfig = field(default_factory=APGConfig)
-    run: RunConfig = field(default_factory=RunConfig)
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-
-
-@dataclass(frozen=True)
-class PPOTrainConfig:
-    """``train.py train ppo``: Stable-Baselines3 PPO (:func:`~spnets_gym.policies.sb3.train_sb3`)."""
-
-    env: EnvSpec = field(default_factory=_pixels)
-    algorithm: PPOConfig = field(default_factory=PPOConfig)
-    run: RunConfig = field(default_factory=RunConfig)
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-
-
-@dataclass(frozen=True)
-class SACTrainConfig:
-    """``train.py train sac``: Stable-Baselines3 SAC (:func:`~spnets_gym.policies.sb3.train_sb3`)."""
-
-    env: EnvSpec = field(default_factory=_pixels)
-    algorithm: SACConfig = field(default_factory=SACConfig)
-    run: RunConfig = field(default_factory=RunConfig)
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-
-
-#: Algorithm name -> its trainer config class.
-ALGORITHMS: dict[str, type] = {"apg": APGTrainConfig, "ppo": PPOTrainConfig, "sac": SACTrainConfig}
-
-TrainConfig = APGTrainConfig | PPOTrainConfig | SACTrainConfig
-
-
-def train_config_class(algorithm: str) -> type:
-    """The trainer config class of ``algorithm``; ``ValueError`` naming the known ones."""
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algorithm!r}; expected one of {list(ALGORITHMS)}")
-    return ALGORITHMS[algorithm]
-
-
-def resolve_train_config(algorithm: str, data: dict[str, Any] | None = None,
-                         overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """The trainer config: the class defaults, ``data`` (a YAML file's mapping) and ``overrides`` merged in.
-
-    Raises:
-        ConfigError: an unknown key or bad value (named by its path), or a bad env preset / override.
+    Attributes:
+        trainer: ``"apg"`` (analytic policy gradients), ``"ppo"`` or ``"sac"`` (Stable-Baselines3).
+        env: the environment (scene preset plus overrides, observation mode).
+        algorithm: the trainer's settings (a mapping is read as the trainer's config class; default: its
+            defaults).
+        run: the run's name and threads.
+        evaluation: the evaluation at the end of training.
     """
-    data = dict(data or {})
-    trainer = data.pop("trainer", algorithm)
-    if trainer != algorithm:
-        raise ConfigError(f"the config is for trainer {trainer!r}, not {algorithm!r}")
-    config = from_dict(train_config_class(algorithm), data)
-    if overrides:
-        config = merge(config, overrides)
-    config.env.scene_config()  # a bad preset or scene override is a usage error, before the job starts
-    if "clockwise" in config.evaluation.sets and config.env.scene != "catching":
-        raise ConfigError("evaluation.sets: 'clockwise' exists for catching only")
-    if algorithm == "apg" and config.env.obs_mode == "dict":
-        raise ConfigError("env.obs_mode: apg trains on 'state' or 'pixels', not 'dict'")
-    return config
+
+    trainer: str = "apg"
+    env: EnvSpec = field(default_factory=_pixels)
+    algorithm: Any = None
+    run: RunConfig = field(default_factory=RunConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def __post_init__(self) -> None:
+        if self.trainer not in TRAINERS:
+            raise ValueError(f"TrainConfig.trainer must be one of {list(TRAINERS)}, got {self.trainer!r}")
+        cls = TRAINERS[self.trainer].config_class
+        if self.algorithm is None:
+            object.__setattr__(self, "algorithm", cls())
+        elif isinstance(self.algorithm, Mapping):
+            object.__setattr__(self, "algorithm", from_dict(cls, self.algorithm, path="algorithm"))
+        elif not isinstance(self.algorithm, cls):
+            raise ValueError(f"TrainConfig.algorithm of trainer {self.trainer!r} must be a {cls.__name__}, "
+                             f"got {type(self.algorithm).__name__}")
+        modes = TRAINERS[self.trainer].obs_modes
+        if self.env.obs_mode not in modes:
+            raise ValueError(f"env.obs_mode: {self.trainer} trains on {' or '.join(map(repr, modes))}, "
+                             f"not {self.env.obs_mode!r}")
+
+    @property
+    def seed(self) -> int:
+        """The trainer's seed."""
+        return self.algorithm.seed
 
 
-def read_run_config(path: str | Path) -> tuple[str, TrainConfig]:
-    """``(algorithm, config)`` of a training run folder.
+def check(config: TrainConfig, out: str | Path | None = None) -> None:
+    """Raise, before any work, what the run would raise late: a bad preset or override, an unknown set."""
+    check_evaluation(config.evaluation, config.env)
+
+
+def read_train_config(path: str | Path) -> TrainConfig:
+    """The :class:`TrainConfig` of a training run folder.
 
     Raises:
         FileNotFoundError: no run folder or no ``config.yaml``.
-        ConfigError: the config is not a training run's.
+        ConfigError: the config is not a training run's, or does not parse.
     """
+    data = read_run_yaml(path)
+    if data.get("trainer") not in TRAINERS:
+        raise ConfigError(f"{Path(path) / 'config.yaml'}: not a training run (trainer: {data.get('trainer')!r}; "
+                          f"expected one of {list(TRAINERS)})")
+    return resolve_config(TrainConfig, data, source=Path(path) / "config.yaml")
 
-    file = Path(path) / "config.yaml"
+
+def policy_file(path: str | Path, trainer: str) -> Path:
+    """The trained policy's file of a run (``checkpoints/latest.pt``, or SB3's ``checkpoints/model.zip``).
+
+    Raises:
+        FileNotFoundError: the run has not saved its policy yet.
+    """
+    file = Path(path) / TRAINERS[trainer].policy_file
     if not file.is_file():
-        raise FileNotFoundError(f"no training run at {path} (no config.yaml)")
-    data = load_yaml_text(file.read_text()) or {}
-    algorithm = data.get("trainer") if isinstance(data, dict) else None
-    if algorithm not in ALGORITHMS:
-        raise ConfigError(f"{file}: not a training run (trainer: {algorithm!r}; expected one of {list(ALGORITHMS)})")
-    return algorithm, resolve_train_config(algorithm, data)
+        raise FileNotFoundError(f"run {path} has no trained policy yet (no {file.relative_to(path)})")
+    return file
+
+
+def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
+    """The trained policy of the run folder ``path`` for ``task`` (a ``NetworkPolicy`` or an ``SB3Policy``).
+
+    Raises:
+        FileNotFoundError: the run has no checkpoint yet.
+    """
+    config = read_train_config(path)
+    return TRAINERS[config.trainer].load_policy(policy_file(path, config.trainer), task, config.algorithm, device)
+
+
+def saved_state(run: RunDir, config: TrainConfig) -> dict[str, Any] | None:
+    """The resumed run's trainer state, checked against ``config``; ``None`` for a new run or none saved.
+
+    Raises:
+        ConfigError: another algorithm's checkpoint, or a changed setting that decides the training (named).
+    """
+    if not run.resumed or not run.has_checkpoint():
+        return None
+    saved = run.load_checkpoint()
+    if saved.get("algorithm") != config.trainer:
+        raise ConfigError(f"--resume: the checkpoint of {run.path} is {saved.get('algorithm')!r}'s, "
+                          f"not {config.trainer!r}'s")
+    if "trainer_state" not in saved or "settings" not in saved:
+        raise ConfigError(f"--resume: the checkpoint of {run.path} was written by an older spnets-gym (no trainer "
+                          f"state); start a new run")
+    may_change = TRAINERS[config.trainer].resume_may_change
+    check_settings(saved["settings"], run_settings(config.env, config.algorithm, may_change), may_change, run.path)
+    return saved
+
+
+def _save_state(run: RunDir, config: TrainConfig, state: Mapping[str, Any], settings: dict[str, Any]) -> None:
+    """``checkpoints/latest.pt`` (and the trainer's own files, e.g. SB3's ``model.zip``, written first): the
+    trainer state, the settings and the metric row count, each file atomic."""
+    TRAINERS[config.trainer].write_files(run, state)
+    run.save_checkpoint({"algorithm": config.trainer, "trainer_state": dict(state), "settings": settings,
+                         "metrics_rows": run.row_count()})
+
+
+def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = None, device: str = "cpu",
+                 progress: bool = True) -> tuple[Policy, list[dict[str, Any]]]:
+    """Train as ``config`` says inside ``run`` (reopened with ``RunDir.open``: go on from its checkpoint).
+
+    Logs the trainer's rows into the run, saves every state the trainer hands over and the last one, and makes
+    the first Ctrl-C stop at the end of the current update (with a checkpoint there; ``KeyboardInterrupt`` is
+    raised after it) and a second one stop at once (the previous checkpoint is kept).
+
+    Returns:
+        ``(policy, rows)``: the trained policy and all the run's metric rows (those before a resume too).
+
+    Raises:
+        ConfigError: a resume that changes a setting which decides the training (named), before any work.
+        KeyboardInterrupt: Ctrl-C, after the checkpoint.
+    """
+    trainer = TRAINERS[config.trainer]
+    saved = saved_state(run, config)
+    run.write_config(config)  # trainer: first, as the dataclass's first field
+    if saved is not None:
+        run.truncate_metrics(int(saved["metrics_rows"]))
+    elif run.resumed:
+        run.truncate_metrics(0)
+        run.logger.info("no checkpoint to resume from: %s starts over", config.trainer)
+    settings = run_settings(config.env, config.algorithm, trainer.resume_may_change)
+    stop = StopRequest(trainer.update)
+
+    def save(state: Mapping[str, Any]) -> None:
+        with stop.saving_checkpoint():
+            _save_state(run, config, state, settings)
+
+    extra = trainer.arguments(run, task)
+    with ctrl_c_stops_at_update_end(stop):
+        try:
+            policy, state, _ = trainer.train(config.env, config.algorithm,
+                                             state=None if saved is None else saved["trainer_state"], device=device,
+                                             progress=progress, on_metrics=run.log_metrics, on_checkpoint=save,
+                                             should_stop=stop, **extra)
+        except KeyboardInterrupt:
+            run.logger.warning("interrupted inside an %s; the last checkpoint and its metric rows are kept",
+                               trainer.update)
+            raise
+        save(state)
+    if stop.stop_requested:
+        run.logger.warning("interrupted: stopped after an %s with a checkpoint; --resume goes on from it",
+                           trainer.update)
+        raise KeyboardInterrupt
+    return policy, run.read_metrics()
 
 
 def plot_learning_curve(rows: list[dict[str, Any]], path: Path, *, title: str = "") -> Path:
@@ -155,98 +310,37 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, *, title: str = 
     return path
 
 
-def evaluate_policy(policy: Policy, task: SceneTask, evaluation: EvaluationConfig, run: Any, *,
-                    progress: bool = True) -> dict[str, Any]:
-    """Evaluate ``policy`` on each set of ``evaluation`` and write the reports into ``run``; returns the summaries.
+def default_out(config: TrainConfig) -> Path:
+    """``runs/<run.name>``, or ``runs/<scene>__<trainer>__<seed>__<time>``."""
+    return Path("runs") / (config.run.name or run_name(config.env.scene, config.trainer, config.seed))
 
-    The one evaluation of :mod:`spnets_gym.policies.evaluate` (tables, plot, video per set); one row per
-    episode goes to the run's ``eval`` metric stream.
-    """
-    from spnets_gym.policies.evaluate import evaluate, paper_variations, write_report
 
-    import torch
+def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
+    """Train, evaluate and report into the run folder ``out`` (``options.resume``: go on with it); prints the
+    headline. Returns 0, or 130 after a Ctrl-C (the checkpoint and the metric rows are kept)."""
+    import sys
+
     from spnets_gym.physics import set_threads
 
-    if evaluation.threads is not None:
-        set_threads(evaluation.threads)
-    scene = task.scene
-    steps = evaluation.max_steps
-    if evaluation.quick:
-        steps = min(steps or evaluation.quick_steps, evaluation.quick_steps)
-    summaries: dict[str, Any] = {}
-    for name in evaluation.sets:
-        variations = paper_variations(scene.name, quick=evaluation.quick, clockwise=name == "clockwise")
-        label = f"{scene.name}_{name}"
-        run.logger.info("evaluating %s on %s (%d variations)", policy.name, label, len(variations))
-        result = evaluate(policy, task, variations, max_steps=steps, seed=evaluation.seed,
-                          video_index=0 if evaluation.video else None, progress=progress, label=label)
-        for episode in result.episodes:
-            run.log_metrics({"set": name, **{f"variation/{k}": v for k, v in episode.variation.items()},
-                             **{f"eval/{k}": v for k, v in episode.metrics.items()},
-                             "eval/return": episode.episode_return, "eval/length": episode.length}, stream="eval")
-        summaries[name] = write_report(result, run.path, fps=min(30, int(round(1.0 / scene.timestep))))
-    return summaries
-
-
-def policy_file(path: str | Path, algorithm: str) -> Path:
-    """The trained policy's checkpoint of a run (``checkpoints/latest.pt`` or ``checkpoints/model.zip``).
-
-    Raises:
-        FileNotFoundError: the run has not saved its policy yet.
-    """
-    file = Path(path) / ("checkpoints/latest.pt" if algorithm == "apg" else MODEL_FILE)
-    if not file.is_file():
-        raise FileNotFoundError(f"run {path} has no trained policy yet (no {file.relative_to(path)})")
-    return file
-
-
-def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
-    """The trained policy of the run folder ``path`` for ``task`` (a :class:`NetworkPolicy` or :class:`SB3Policy`).
-
-    Raises:
-        FileNotFoundError: the run has no checkpoint yet.
-    """
-    from spnets_gym.runs import RunDir
-
-    algorithm, config = read_run_config(path)
-    policy_file(path, algorithm)
-    if algorithm == "apg":
-        with RunDir.open(path, console=False) as run:
-            state = run.load_checkpoint(map_location=device)
-        return network_from_checkpoint(task, config.algorithm, state)
-    return SB3Policy.load(Path(path) / MODEL_FILE, algorithm, device=device)
-
-
-def run_training(algorithm: str, config: TrainConfig, out: str | Path, *, resume: bool = False, device: str = "cpu",
-                 progress: bool = True) -> dict[str, Any]:
-    """Train ``algorithm`` as ``config`` says in the run folder ``out`` (``resume``: go on from its checkpoint).
-
-    Writes the folder described in the module docstring; returns the summary. ``KeyboardInterrupt``
-    propagates after the trainer has saved its checkpoint (the command line exits with 130).
-    """
-    import torch
-    from spnets_gym.physics import set_threads
-
-    from spnets_gym.runs import RunDir
-
+    check(config)
     if config.run.threads is not None:
         set_threads(config.run.threads)
-    written = {"trainer": algorithm, **to_dict(config)}
-    run = RunDir.open(out) if resume else RunDir.create(out)
-    with run:
-        if resume:  # a refused setting must not overwrite the run's config.yaml first
-            (check_apg_resume if algorithm == "apg" else check_resume)(run, config.env, config.algorithm)
-        run.write_config(written)
-        if algorithm == "apg":
-            policy, rows = train_apg(config.env, config.algorithm, run, device=device, progress=progress)
-        else:
-            policy, rows = train_sb3(config.env, config.algorithm, run, device=device, progress=progress)
-        plot_learning_curve(rows, run.plot_path("learning_curve.png"), title=f"{algorithm} on {config.env.scene}")
-        task = config.env.task(device=device)
-        sets = evaluate_policy(policy, task, config.evaluation, run, progress=progress)
-        last = rows[-1] if rows else {}
-        summary = {"trainer": algorithm, "scene": config.env.scene, "obs_mode": config.env.obs_mode,
-                   "metrics_rows": len(rows), "last": last,
-                   "sets": sets}
-        run.write_summary(summary)
-    return summary
+    task = config.env.task(device=options.device)  # built once: the trainer (apg) and the evaluation share it
+    opened = RunDir.open(out) if options.resume else RunDir.create(out)
+    with opened as run_dir:
+        try:
+            policy, rows = train_in_run(config, run_dir, task=task, device=options.device, progress=options.progress)
+        except KeyboardInterrupt:
+            print(f"interrupted: the last checkpoint and the metrics are kept in {out}", file=sys.stderr)
+            return 130
+        plot_learning_curve(rows, run_dir.plot_path("learning_curve.png"),
+                            title=f"{config.trainer} on {config.env.scene}")
+        sets = evaluate_sets(lambda: policy, task, config.evaluation, run_dir, stream="eval",
+                             progress=options.progress)
+        summary = {"trainer": config.trainer, "scene": config.env.scene, "obs_mode": config.env.obs_mode,
+                   "metrics_rows": len(rows), "last": rows[-1] if rows else {}, "sets": sets}
+        run_dir.write_summary(summary)
+    print(json.dumps({"trainer": config.trainer, "last": summary["last"], "evaluation": headline(sets)}, indent=2))
+    print(f"wrote {out}/: config.yaml, metrics.csv, learning_curve.png, checkpoints/, "
+          + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in sets))
+    return 0

@@ -1,6 +1,5 @@
-"""Training and evaluating SOLVEPERCEPTION: the ``train.py perceive`` job (paper appendix E.1–E.2).
-
-:func:`run_perception` does, in a :class:`~spnets_gym.runs.RunDir`:
+"""Training and evaluating SOLVEPERCEPTION (paper appendix E.1–E.2); the ``train.py perceive`` job
+(:mod:`spnets_gym.jobs.perceive`) runs these steps and writes their reports:
 
 1. **data** — the training sequences and the 12 evaluation sequences (:mod:`~spnets_gym.perception.data`);
 2. **pre-training** — ``pretrain_iterations`` Adam steps on batches of random frames of the training
@@ -25,11 +24,10 @@ blending network), ``summary.json``, ``log.txt``. There is no ``--resume``: the 
 
 from __future__ import annotations
 
-import copy
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,16 +36,14 @@ from tqdm.auto import tqdm
 
 from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.perception.constraint import SolvePerception, SolvePerceptionConfig
-from spnets_gym.perception.data import (Sequence, SequenceConfig, evaluation_sequences, tracker_scene,
-                                        training_sequences)
+from spnets_gym.perception.data import Sequence, SequenceConfig, tracker_scene
 from spnets_gym.perception.track import chamfer_loss, iou_counts, model_labels, overlay, track
-from spnets_gym.physics import set_threads
-from spnets_gym.runs import RunConfig, RunDir, as_run_dir
+from spnets_gym.jobs.rundir import RunConfig
 from spnets_gym.scenes.base import Scene, SceneState
 
 __all__ = ["PerceptionTrainingConfig", "PerceptionEvaluationConfig", "PerceptionConfig",
            "TrackerScenes", "pretrain", "train_end_to_end", "evaluate_tracking", "iou_totals", "grouped_rows", "iou_table",
-           "iou_report", "run_perception"]
+           "iou_report"]
 
 
 @dataclass(frozen=True)
@@ -155,7 +151,8 @@ def _step(optimizer: torch.optim.Optimizer, perception: SolvePerception, loss: t
 
 # ----------------------------------------------------------------------------------------------- training
 def pretrain(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
-             tracker: TrackerScenes, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+             tracker: TrackerScenes, *, on_metrics: Callable[[dict[str, Any]], None] | None = None,
+             progress: bool = False) -> list[float]:
     """Pre-train the blending network on random frames with randomly placed particles; the losses per step."""
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(perception.parameters(), lr=config.learning_rate)
@@ -190,13 +187,14 @@ def pretrain(perception: SolvePerception, sequences: list[Sequence], config: Per
         loss = chamfer_loss(uv, visible, true_t).mean()
         norm = _step(optimizer, perception, loss, config.grad_clip)
         losses.append(float(loss.detach()))
-        if run is not None:
-            run.log_metrics({"phase": "pretrain", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
+        if on_metrics is not None:
+            on_metrics({"phase": "pretrain", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
     return losses
 
 
 def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], config: PerceptionTrainingConfig,
-                     tracker: TrackerScenes, *, run: RunDir | None = None, progress: bool = False) -> list[float]:
+                     tracker: TrackerScenes, *, on_metrics: Callable[[dict[str, Any]], None] | None = None,
+                     progress: bool = False) -> list[float]:
     """Train through SPNets: unroll the closed-loop tracker over windows of frames; the losses per step."""
     if config.e2e_iterations == 0:
         return []
@@ -224,8 +222,8 @@ def train_end_to_end(perception: SolvePerception, sequences: list[Sequence], con
         loss = loss / window
         norm = _step(optimizer, perception, loss, config.grad_clip)
         losses.append(float(loss.detach()))
-        if run is not None:
-            run.log_metrics({"phase": "e2e", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
+        if on_metrics is not None:
+            on_metrics({"phase": "e2e", "iteration": iteration, "loss": losses[-1], "grad_norm": norm})
     return losses
 
 
@@ -299,87 +297,3 @@ def iou_report(rows: list[dict[str, Any]], names: list[str], evaluation: Percept
                      f"\n## per sequence\n\n{iou_table(rows, names, key)}\n")
     parts.append("# ms per tracker step (mean over sequences)\n\n" + "".join(f"- {n}: {ms:.1f}\n" for n, ms in cost.items()))
     return "".join(parts)
-
-
-def _plot(rows: list[dict[str, Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3), dpi=110)
-    for ax, phase, title in zip(axes, ("pretrain", "e2e"), ("pre-training (random frames)", "end to end (windows)")):
-        points = [(r["iteration"], r["loss"]) for r in rows if r.get("phase") == phase]
-        if points:
-            xs, ys = zip(*points)
-            ax.plot(xs, ys, alpha=0.4)
-            width = max(1, len(ys) // 20)
-            if len(ys) > width:
-                smooth = np.convolve(ys, np.ones(width) / width, mode="valid")
-                ax.plot(xs[width - 1:], smooth)
-        ax.set(title=title, xlabel="iteration", ylabel="two-sided loss [px²]")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
-
-
-def run_perception(config: PerceptionConfig, out: str | Path | RunDir, *, progress: bool = True) -> dict[str, Any]:
-    """The whole job (module docs); returns the summary written to ``summary.json``."""
-    from spnets_gym.config import to_dict
-    from spnets_gym.render import write_video
-
-    if config.run.threads is not None:
-        set_threads(config.run.threads)
-    began = time.perf_counter()
-    with as_run_dir(out, config=to_dict(config)) as run:
-        torch.manual_seed(config.training.seed)
-        tracker = TrackerScenes(config.sequences)
-        sequences = config.sequences
-        run.logger.info("simulating the real liquid: %d training and %d evaluation sequences",
-                        len(sequences.sources) * len(sequences.training_fills),
-                        len(sequences.sources) * len(sequences.fills) * len(sequences.tilt_rates))
-        training = training_sequences(config.sequences, progress=progress)
-        evaluation = evaluation_sequences(config.sequences, progress=progress)
-        data_seconds = time.perf_counter() - began
-        probe = tracker.scene(training[0] if training else evaluation[0])
-        perception = SolvePerception(probe.camera, config.constraint)
-        untrained = copy.deepcopy(perception)
-        pre = pretrain(perception, training, config.training, tracker, run=run, progress=progress) if training else []
-        e2e = train_end_to_end(perception, training, config.training, tracker, run=run,
-                               progress=progress) if training else []
-        run.save_checkpoint({"blend": perception.blend.state_dict(), "constraint": to_dict(config.constraint)},
-                            "perception")
-        train_seconds = time.perf_counter() - began - data_seconds
-        trackers: dict[str, SolvePerception | None] = {"open_loop": None}
-        if config.evaluation.untrained:
-            trackers["closed_untrained"] = untrained
-        trackers["closed_loop"] = perception
-        rows, frames = evaluate_tracking(trackers, evaluation, tracker, config.evaluation, progress=progress)
-        names = list(trackers)
-        for row in rows:
-            run.log_metrics({"phase": "eval", **row}, stream="eval")
-        cost = {name: float(np.mean([r[f"{name}/ms_per_step"] for r in rows])) for name in names}
-        run.write_text("iou.md", iou_report(rows, names, config.evaluation, cost))
-        totals = {key: iou_totals(rows, names, key) for key in ("iou", "iou_particle")}
-        run.write_json("iou.json", {"rows": rows, "totals": totals, "ms_per_step": cost})
-        _plot(run.read_metrics(), run.plot_path("learning_curve.png"))
-        files = ["config.yaml", "metrics.csv", "learning_curve.png", "iou.md", "iou.json", "checkpoints/perception.pt"]
-        if frames["open_loop"]:
-            scale = config.evaluation.video_scale
-            gap = np.full((frames["open_loop"][0].shape[0], 2, 3), 255, dtype=np.uint8)
-            video = []
-            for t in range(len(frames["open_loop"])):  # the trackers side by side, white gaps between
-                parts = [part for name in names for part in (frames[name][t], gap)][:-1]
-                video.append(np.concatenate(parts, axis=1).repeat(scale, axis=0).repeat(scale, axis=1))
-            write_video(video, run.video_path("overlay.mp4"), fps=10.0)
-            files.append("overlay.mp4")
-        summary = {"iou": totals["iou"], "iou_particle": totals["iou_particle"], "ms_per_step": cost,
-                   "pretrain_loss_first_last": [pre[0], pre[-1]] if pre else None,
-                   "e2e_loss_first_last": [e2e[0], e2e[-1]] if e2e else None,
-                   "sequences": len(evaluation), "data_seconds": data_seconds, "train_seconds": train_seconds,
-                   "wall_seconds": time.perf_counter() - began, "columns": names, "files": files}
-        run.write_summary(summary)
-        run.logger.info("IOU over all frames: %s", ", ".join(f"{n} {100 * v:.1f} %" for n, v in totals["iou"].items()))
-        return summary

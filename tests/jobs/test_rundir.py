@@ -1,4 +1,4 @@
-"""spnets_gym.runs.RunDir: the one helper that owns a run's output folder."""
+"""spnets_gym.jobs.rundir.RunDir: the one helper that owns a run's output folder."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 import yaml
 
 from spnets_gym.config import ConfigError
-from spnets_gym.runs import RunDir, as_run_dir, run_name
+from spnets_gym.jobs.rundir import RunDir, as_run_dir, run_name
 
 
 @dataclass(frozen=True)

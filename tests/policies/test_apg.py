@@ -11,34 +11,36 @@ import torch
 from spnets_gym.envs.pouring import PouringTask
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.config import ConfigError
-from spnets_gym.policies.apg import APGConfig, StartConfig, check_resume, clip_gradients, make_network, train_apg
+from spnets_gym.jobs.rundir import RunDir
+from spnets_gym.jobs.train import TrainConfig, saved_state, train_in_run
+from spnets_gym.policies.apg import APGConfig, StartConfig, clip_gradients, make_network, train_apg
 from spnets_gym.policies.networks import NetworkConfig
-from spnets_gym.runs import RunDir
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0}
 SPEC = EnvSpec(scene="pouring", overrides=TINY, obs_mode="state")
 FIXED_START = StartConfig(max_advance=0, variation={"target_grams": 150.0})
 
 
-def _train(path, config: APGConfig, *, resume: bool = False, spec: EnvSpec = SPEC, **kwargs):
+def _train(path, config: APGConfig, *, resume: bool = False, spec: EnvSpec = SPEC):
+    """Train in a run folder through the train job (checkpoints, resume, Ctrl-C); ``(policy, all rows)``."""
     run = RunDir.open(path, console=False) if resume else RunDir.create(path, console=False)
     with run:
-        return train_apg(spec, config, run, progress=False, **kwargs)
+        return train_in_run(TrainConfig(trainer="apg", env=spec, algorithm=config), run, progress=False)
 
 
-def test_loss_goes_down(tmp_path) -> None:
+def test_loss_goes_down() -> None:
     """A few Adam steps through the differentiable rollout lower the loss from the same start state."""
     config = APGConfig(iterations=4, batch_size=2, horizon=6, learning_rate=5e-2, start=FIXED_START)
-    _, rows = _train(tmp_path / "run", config)
+    _, _, rows = train_apg(SPEC, config)
     losses = [r["train/loss"] for r in rows]
     assert len(rows) == 4 and all(r["train/grad_norm"] > 0 for r in rows[:2]) and not any(r["train/skipped"] for r in rows)
     assert min(losses[1:]) < losses[0] - 1e-4, losses
 
 
-def test_clipping_keeps_an_exploding_gradient_finite(tmp_path) -> None:
+def test_clipping_keeps_an_exploding_gradient_finite() -> None:
     """A loss scaled by 1e30 gives a gradient norm far beyond float32's squares; clipping brings it to max_grad_norm."""
     config = APGConfig(iterations=1, batch_size=1, horizon=3, loss_scale=1e30, max_grad_norm=1.0, start=FIXED_START)
-    policy, rows = _train(tmp_path / "run", config)
+    policy, _, rows = train_apg(SPEC, config)
     row = rows[0]
     assert not row["train/skipped"] and 1e20 < row["train/grad_norm"] < float("inf")
     assert row["train/grad_norm_clipped"] == pytest.approx(1.0, rel=1e-4)
@@ -50,18 +52,17 @@ def test_clipping_keeps_an_exploding_gradient_finite(tmp_path) -> None:
     assert before == pytest.approx(3**0.5 * 1e25) and after == pytest.approx(2.0) and bool(torch.isfinite(p.grad).all())
 
 
-def test_non_finite_gradient_skips_the_update(tmp_path, monkeypatch) -> None:
+def test_non_finite_gradient_skips_the_update(monkeypatch) -> None:
     """A NaN reward skips every update: counted in the metrics, parameters and Adam state untouched."""
     original = PouringTask.rewards
     monkeypatch.setattr(PouringTask, "rewards", lambda self, state, control: original(self, state, control) * float("nan"))
     config = APGConfig(iterations=2, batch_size=1, horizon=2, start=FIXED_START)
-    policy, rows = _train(tmp_path / "run", config)
+    policy, state, rows = train_apg(SPEC, config)
     assert [r["train/skipped"] for r in rows] == [True, True] and rows[-1]["train/skipped_total"] == 2
     initial = make_network(SPEC.task(), config)
     for a, b in zip(initial.state_dict().values(), policy.network.state_dict().values()):
         assert torch.equal(a, b)
-    saved = RunDir.open(tmp_path / "run", console=False).load_checkpoint()
-    assert saved["optimizer"]["state"] == {}
+    assert state["optimizer"]["state"] == {} and state["skipped_total"] == 2
 
 
 def test_resume_equals_uninterrupted(tmp_path) -> None:
@@ -81,28 +82,33 @@ def test_resume_equals_uninterrupted(tmp_path) -> None:
 
 def test_resume_refuses_a_changed_setting(tmp_path) -> None:
     """A resumed run may raise its budget; a changed learning rate (which the optimizer reload would silently
-    override) is a ConfigError naming it, raised by check_resume before any work."""
+    override) is a ConfigError naming it, raised by the train job's check before any work."""
     config = APGConfig(iterations=1, batch_size=1, horizon=2, checkpoint_every=1, start=FIXED_START)
     _train(tmp_path / "run", config)
     run = RunDir.open(tmp_path / "run", console=False)
-    check_resume(run, SPEC, replace(config, iterations=3))  # a bigger budget is allowed
+    saved_state(run, TrainConfig(env=SPEC, algorithm=replace(config, iterations=3)))  # a bigger budget is allowed
     with pytest.raises(ConfigError, match="algorithm.learning_rate is 0.5"):
-        check_resume(run, SPEC, replace(config, learning_rate=0.5))
+        saved_state(run, TrainConfig(env=SPEC, algorithm=replace(config, learning_rate=0.5)))
     with pytest.raises(ConfigError, match="algorithm.horizon"):
         _train(tmp_path / "run", replace(config, horizon=3), resume=True)
 
 
-def test_ctrl_c_keeps_the_last_checkpoint(tmp_path) -> None:
-    """KeyboardInterrupt during training checkpoints the last finished iteration and keeps its metric rows."""
+def test_keyboard_interrupt_hands_over_the_last_iteration() -> None:
+    """A KeyboardInterrupt between iterations hands the last finished iteration's state to on_checkpoint first;
+    should_stop ends training after the current iteration and returns its state."""
+    saved, rows = [], []
+
     def interrupt(row):
+        rows.append(row)
         if row["iteration"] == 1:
             raise KeyboardInterrupt
 
     config = APGConfig(iterations=5, batch_size=1, horizon=2, checkpoint_every=10, start=FIXED_START)
     with pytest.raises(KeyboardInterrupt):
-        _train(tmp_path / "run", config, on_iteration=interrupt)
-    run = RunDir.open(tmp_path / "run", console=False)
-    assert run.load_checkpoint()["iteration"] == 1 and len(run.read_metrics()) == 2
+        train_apg(SPEC, config, on_metrics=interrupt, on_checkpoint=saved.append)
+    assert [s["iteration"] for s in saved] == [1] and len(rows) == 2
+    _, state, rows = train_apg(SPEC, config, should_stop=lambda: True)
+    assert state["iteration"] == 0 and len(rows) == 1
 
 
 @pytest.mark.parametrize("signals", [1, 2])
@@ -131,17 +137,17 @@ def test_ctrl_c_inside_an_iteration_resumes_exactly(tmp_path, monkeypatch, signa
     monkeypatch.setattr(PouringTask, "differentiable_step", original)
     run = RunDir.open(tmp_path / "cut", console=False)
     kept = 2 if signals == 1 else 1  # finished and checkpointed, or the periodic checkpoint before it
-    assert run.load_checkpoint()["iteration"] == kept and len(run.read_metrics()) >= kept + 1
+    assert run.load_checkpoint()["trainer_state"]["iteration"] == kept and len(run.read_metrics()) >= kept + 1
     _, resumed = _train(tmp_path / "cut", config, resume=True)
     assert [r["train/loss"] for r in resumed] == pytest.approx([r["train/loss"] for r in full], rel=1e-6)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_soft_image_gradient_reaches_the_cnn(tmp_path) -> None:
+def test_soft_image_gradient_reaches_the_cnn() -> None:
     """With pixels and soft_image the CNN policy trains through the differentiable projection (finite, non-zero gradient)."""
     spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="pixels")
     config = APGConfig(iterations=1, batch_size=1, horizon=2, soft_image=True, start=FIXED_START)
-    _, rows = _train(tmp_path / "run", config, spec=spec)
+    _, _, rows = train_apg(spec, config)
     assert not rows[0]["train/skipped"] and 0 < rows[0]["train/grad_norm"] < float("inf")
 
 
@@ -165,23 +171,23 @@ def test_pool_start_states_come_from_the_recorded_steps() -> None:
     assert torch.allclose(translation, state.translation)
 
 
-def test_non_finite_state_aborts_the_rollout_and_skips(tmp_path, monkeypatch) -> None:
+def test_non_finite_state_aborts_the_rollout_and_skips(monkeypatch) -> None:
     """A non-finite observation (a blown-up state) ends the rollout early and skips the update instead of crashing."""
     original = PouringTask.state_vector
     monkeypatch.setattr(PouringTask, "state_vector",
                         lambda self, *args: original(self, *args) + float("inf"))
-    policy, rows = _train(tmp_path / "run", APGConfig(iterations=1, batch_size=1, horizon=3, start=FIXED_START))
+    policy, _, rows = train_apg(SPEC, APGConfig(iterations=1, batch_size=1, horizon=3, start=FIXED_START))
     assert rows[0]["train/skipped"] and all(bool(torch.isfinite(p).all()) for p in policy.network.parameters())
 
 
-def test_checkpointed_steps_give_the_same_gradient_and_truncation_cuts_it(tmp_path) -> None:
+def test_checkpointed_steps_give_the_same_gradient_and_truncation_cuts_it() -> None:
     """checkpoint_steps recomputes the physics in the backward pass without changing the gradient; truncate=1
     (detach every step) changes it but keeps it finite."""
     base = APGConfig(iterations=1, batch_size=1, horizon=3, start=FIXED_START, max_grad_norm=None)
     norms = {}
     for name, config in {"plain": base, "checkpointed": replace(base, checkpoint_steps=True),
                          "truncated": replace(base, truncate=1)}.items():
-        _, rows = _train(tmp_path / name, config)
+        _, _, rows = train_apg(SPEC, config)
         norms[name] = rows[0]["train/grad_norm"]
     assert norms["checkpointed"] == pytest.approx(norms["plain"], rel=1e-5)
     assert 0 < norms["truncated"] < float("inf") and norms["truncated"] != pytest.approx(norms["plain"], rel=1e-6)
@@ -200,10 +206,10 @@ def test_pool_recorded_under_gradient_mpc() -> None:
 def test_paper_set_pool_records_each_paper_variation_once() -> None:
     """paper_set: the pool's episodes are the scene's paper set (pouring: the 11 targets), fresh starts draw from it."""
     from spnets_gym.policies.apg import record_pool, sample_start_states
-    from spnets_gym.policies.evaluate import paper_variations
+    from spnets_gym.registry import variation_set
 
     task = EnvSpec(scene="pouring", obs_mode="state").task()  # the default cup holds the 275 g target
-    targets = [v["target_grams"] for v in paper_variations("pouring")]
+    targets = [v["target_grams"] for v in variation_set("pouring")]
     config = StartConfig(source="pool", max_advance=1, paper_set=True)
     pool = record_pool(task, config, torch.Generator().manual_seed(0))
     assert pool[0].batch_size == len(targets) == 11

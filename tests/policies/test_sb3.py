@@ -12,9 +12,9 @@ import torch
 
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.policies.evaluate import evaluate
-from spnets_gym.policies.sb3 import (MODEL_FILE, REPLAY_BUFFER_FILE, PPOConfig, SACConfig, SB3Policy, policy_class_name,
-                                    train_sb3)
-from spnets_gym.runs import RunDir
+from spnets_gym.jobs.rundir import RunDir
+from spnets_gym.jobs.train import MODEL_FILE, TrainConfig, train_in_run
+from spnets_gym.policies.sb3 import PPOConfig, SACConfig, SB3Policy, policy_class_name, train_sb3
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0, "episode_steps": 8}
 
@@ -24,8 +24,7 @@ def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path) -> None:
     SB3Policy loads and evaluate runs; --resume with a larger budget goes on from the saved step count."""
     spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="pixels")
     config = PPOConfig(total_timesteps=16, num_envs=2, n_steps=4, batch_size=8, n_epochs=1, eval_every=8, eval_steps=2)
-    with RunDir.create(tmp_path / "run", console=False) as run:
-        policy, rows = train_sb3(spec, config, run, progress=False)
+    policy, rows = _train(tmp_path / "run", spec, config)
     assert policy_class_name("auto", "pixels") == "CnnPolicy" and type(policy.model.policy).__name__ == "ActorCriticCnnPolicy"
     rollouts = [r for r in rows if "rollout/ep_len_mean" in r]
     assert [r["timesteps"] for r in rollouts] == [8, 16] and any("eval/mean_return" in r for r in rows)
@@ -34,22 +33,20 @@ def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path) -> None:
     task = spec.task()
     result = evaluate(loaded, task, [{"target_grams": 100.0}], max_steps=3, video_index=None, progress=False)
     assert result.episodes[0].length == 3 and np.isfinite(result.episodes[0].episode_return)
-    with RunDir.open(tmp_path / "run", console=False) as run:
-        policy, rows = train_sb3(spec, replace(config, total_timesteps=24), run, progress=False)
+    policy, rows = _train(tmp_path / "run", spec, replace(config, total_timesteps=24), resume=True)
     assert policy.model.num_timesteps == 24 and [r["timesteps"] for r in rows if "rollout/ep_len_mean" in r] == [8, 16, 24]
 
 
 def test_sac_saves_its_replay_buffer_and_a_resumed_run_reloads_it(tmp_path) -> None:
-    """SAC on state vectors: the buffer is saved beside the model; --resume starts with it full, not empty."""
+    """SAC on state vectors: the buffer is in the training state (and so the checkpoint); --resume starts with it
+    full, not empty. train_sb3 itself writes no file."""
     spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="state")
     config = SACConfig(total_timesteps=12, num_envs=2, learning_starts=4, batch_size=4, buffer_size=100,
                        log_every=4, checkpoint_every=100)
-    with RunDir.create(tmp_path / "run", console=False) as run:
-        policy, _ = train_sb3(spec, config, run, progress=False)
+    policy, state, _ = train_sb3(spec, config)
     saved = policy.model.replay_buffer.size()
-    assert saved > 0 and (tmp_path / "run" / REPLAY_BUFFER_FILE).is_file()
-    with RunDir.open(tmp_path / "run", console=False) as run:
-        policy, _ = train_sb3(spec, replace(config, total_timesteps=16), run, progress=False)
+    assert saved > 0 and state["replay_buffer"].numel() > 0 and state["timesteps"] == 12
+    policy, _, rows = train_sb3(spec, replace(config, total_timesteps=16), state=state)
     assert policy.model.num_timesteps == 16
     assert policy.model.replay_buffer.size() == saved + 4 // config.num_envs  # kept the old transitions
 
@@ -58,9 +55,10 @@ STATE = EnvSpec(scene="pouring", overrides=TINY, obs_mode="state")
 
 
 def _train(path, spec: EnvSpec, config, *, resume: bool = False):
+    """Train in a run folder through the train job (checkpoints, resume, Ctrl-C); ``(policy, all rows)``."""
     run = RunDir.open(path, console=False) if resume else RunDir.create(path, console=False)
     with run:
-        return train_sb3(spec, config, run, progress=False)
+        return train_in_run(TrainConfig(trainer=config.algorithm, env=spec, algorithm=config), run, progress=False)
 
 
 def _without_wall_times(rows: list[dict]) -> list[dict]:
@@ -106,7 +104,7 @@ def test_ppo_ctrl_c_and_resume_equal_an_uninterrupted_run(tmp_path, monkeypatch,
             _train(tmp_path / "split", spec, config)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     with RunDir.open(tmp_path / "split", console=False) as run:
-        assert run.load_checkpoint()["timesteps"] == 8 and [r["timesteps"] for r in run.read_metrics()] == [4, 8]
+        assert run.load_checkpoint()["trainer_state"]["timesteps"] == 8 and [r["timesteps"] for r in run.read_metrics()] == [4, 8]
     resumed, resumed_rows = _train(tmp_path / "split", spec, config, resume=True)
     _assert_same_run(straight, rows, resumed, resumed_rows, resumed_at=8)
 
@@ -132,7 +130,7 @@ def test_sac_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch) -> None:
         with pytest.raises(KeyboardInterrupt):
             _train(tmp_path / "ctrl_c", STATE, config)
     with RunDir.open(tmp_path / "ctrl_c", console=False) as run:
-        assert run.load_checkpoint()["timesteps"] == 6 and run.read_metrics()[-1]["timesteps"] == 8
+        assert run.load_checkpoint()["trainer_state"]["timesteps"] == 6 and run.read_metrics()[-1]["timesteps"] == 8
     resumed, resumed_rows = _train(tmp_path / "ctrl_c", STATE, config, resume=True)
     _assert_same_run(straight, rows, resumed, resumed_rows, resumed_at=6)
     buffers = straight.model.replay_buffer, resumed.model.replay_buffer
