@@ -17,7 +17,19 @@ import numpy as np
 
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["Policy", "ZeroPolicy", "ScriptedPolicy"]
+__all__ = ["Policy", "ZeroPolicy", "ScriptedPolicy", "TrainingDiverged"]
+
+
+class TrainingDiverged(RuntimeError):
+    """A trainer's update made its parameters or losses non-finite; training stopped before it could spread.
+
+    Attributes:
+        steps: the trainer's progress (env steps or iterations) when it was found.
+    """
+
+    def __init__(self, message: str, *, steps: int) -> None:
+        super().__init__(message)
+        self.steps = steps
 
 
 class Policy(abc.ABC):

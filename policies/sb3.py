@@ -55,7 +55,7 @@ except ImportError:  # pragma: no cover - without the sb3 extra the configs stil
 
 from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.envs.spec import EnvSpec
-from spnets_gym.policies.base import Policy
+from spnets_gym.policies.base import Policy, TrainingDiverged
 from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
@@ -341,8 +341,16 @@ class _TrainingCallback(BaseCallback):
         if self.on_metrics is not None:
             self.on_metrics(row)
 
+    def _check_finite(self) -> None:
+        """Raise :class:`TrainingDiverged` if the last update left a non-finite parameter or loss (before it is
+        logged, evaluated or saved: the last checkpoint stays the last finite one)."""
+        bad = _non_finite(self.model)
+        if bad:
+            raise _diverged(self.model, self.config, bad)
+
     def _update_done(self, *, final: bool = False) -> None:
         """At the end of an update: the row, the evaluation and the checkpoint that are due, in this order."""
+        self._check_finite()
         steps = self.model.num_timesteps
         if steps > self._last_log and (isinstance(self.config, PPOConfig)
                                        or steps - self._last_log >= self.config.log_every):
@@ -424,6 +432,22 @@ class _TrainingCallback(BaseCallback):
         return summary
 
 
+def _non_finite(model: Any) -> list[str]:
+    """The names of the model's non-finite parameters and last ``train/*`` losses."""
+    bad = [name for name, p in model.policy.named_parameters() if not bool(torch.isfinite(p).all())]
+    for key, value in model.logger.name_to_value.items():
+        if key.startswith("train/") and isinstance(value, (int, float, np.floating, np.integer)) and not np.isfinite(value):
+            bad.append(key)
+    return bad
+
+
+def _diverged(model: Any, config: PPOConfig | SACConfig, bad: list[str]) -> TrainingDiverged:
+    steps = model.num_timesteps
+    return TrainingDiverged(f"{config.algorithm} diverged at {steps} steps: non-finite {', '.join(bad[:4])}"
+                            f"{' ...' if len(bad) > 4 else ''} after an update (a lower algorithm.learning_rate "
+                            f"usually helps)", steps=steps)
+
+
 def _restore(model: Any, saved: Mapping[str, Any]) -> None:
     """Put the rest of a training state back into a loaded model: its env, random streams and (SAC) replay buffer."""
     from spnets_gym.envs.sb3 import load_vec_env_state_dict
@@ -478,6 +502,8 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, *, state: Mappin
 
     Raises:
         ValueError: ``state`` is another algorithm's.
+        TrainingDiverged: an update made the networks or losses non-finite (the states handed to
+            ``on_checkpoint`` before it are finite).
     """
     from gymnasium.vector import AutoresetMode
 
@@ -531,6 +557,11 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, *, state: Mappin
                 except _StopTraining:
                     final = callback.stopped_state
                     logger.warning("stopping at %d steps as asked", model.num_timesteps)
+                except (ValueError, RuntimeError) as error:  # e.g. torch's Normal(loc=nan) inside SB3's train()
+                    bad = _non_finite(model)
+                    if not bad:
+                        raise
+                    raise _diverged(model, config, bad) from error
             if final is None:
                 final = callback.snapshot()
     finally:

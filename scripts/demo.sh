@@ -5,4 +5,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh test
-.venv/bin/python train.py train apg --config configs/train/catching_apg_demo.yaml --out runs/catching_apg_demo "$@"
+# --force: a rerun replaces the previous demo run (a plain run refuses a folder that holds files).
+.venv/bin/python train.py train apg --config configs/train/catching_apg_demo.yaml --out runs/catching_apg_demo --force "$@"

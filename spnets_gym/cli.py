@@ -3,8 +3,10 @@
 The commands are the jobs of :data:`spnets_gym.jobs.JOBS` (simulate, identify, preview, evaluate, train,
 perceive); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
 ``--config FILE`` (a YAML file of its config), ``--set KEY=VALUE`` (repeatable, YAML value syntax), ``--out``,
-``--device`` and ``--no-progress``; its other flags are shortcuts for ``--set`` (``simulate --steps 10`` is
-``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``.
+``--device``, ``--force`` and ``--no-progress``; its other flags are shortcuts for ``--set`` (``simulate --steps
+10`` is ``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``. A new run never starts in a
+folder that holds files (an earlier run's would be mixed with it) unless ``--force`` clears it, nor in one
+another process is using (``run.lock``).
 
 Exit status:
     0  the job ran (and passed its own check);
@@ -14,12 +16,16 @@ Exit status:
        config key or an out-of-range value (a one-line message on stderr, no traceback). A
        :class:`~spnets_gym.config.ConfigError` raised later is a usage error too;
     130 a training run stopped by Ctrl-C (its last checkpoint and metric rows are kept).
+
+A full disk while a job writes is said in words (exit 1), not a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -57,6 +63,9 @@ def _add_arguments(parser: argparse.ArgumentParser, job: JobSpec) -> None:
     if job.resumable:
         parser.add_argument("--resume", action="store_true",
                             help="go on with the run at --out from its last checkpoint (its config.yaml, plus --set)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an earlier run at --out (its files are removed first); without it a non-empty "
+                             "--out is refused")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
@@ -80,6 +89,7 @@ def _set(tree: dict[str, Any], key: str, value: Any) -> None:
 def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable[[], int]]:
     """``(module, config, job)`` of the parsed arguments; raises :data:`USAGE_ERRORS` for usage errors."""
     from spnets_gym.jobs.base import RunOptions, check_device, parse_set_options, read_run_yaml, resolve_config
+    from spnets_gym.jobs.rundir import check_new_run_folder, check_not_in_use
     from spnets_gym.registry import import_object
 
     module = importlib.import_module(job.module)
@@ -94,6 +104,8 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         else:
             _set(overrides, flag.key, list(value) if isinstance(value, list) else value)
     resume = bool(getattr(args, "resume", False))
+    if resume and args.force:
+        raise ValueError("--resume goes on with the run at --out; --force would replace it: give one of them")
     source: Any = args.config
     if resume:
         if args.out is None:
@@ -113,11 +125,17 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
             raise ConfigError(f"{source or 'the config'} is for {flag.key} {data[flag.key]!r}, not {value!r}")
         data = {flag.key: value, **data}
     config = resolve_config(import_object(job.config_class), data, overrides, source=source)
-    options = RunOptions(device=check_device(args.device), progress=not args.no_progress, resume=resume)
+    options = RunOptions(device=check_device(args.device), progress=not args.no_progress, resume=resume,
+                         force=args.force, command=getattr(args, "command_line", None))
     out = args.out if args.out is not None else module.default_out(config)
     check = getattr(module, "check", None)
     if check is not None:
         check(config, out)
+    if resume:
+        check_not_in_use(out)
+    else:  # a new run: never into another run's files, a file, or a folder another process uses
+        folder = getattr(module, "run_folder", lambda config, out: out)(config, out)
+        check_new_run_folder(folder, force=args.force)
 
     def run() -> int:
         return module.run(config, out, options)
@@ -136,11 +154,20 @@ def _execute(command: str, args: argparse.Namespace, prog: str) -> int:
     except ConfigError as error:  # a config problem found late is still the user's to fix, not a bug
         print(f"{prog}: error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        if error.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        where = f" writing {error.filename}" if error.filename else ""
+        print(f"{prog}: error: the disk is full{where}; free space and go on with --resume (training keeps its last "
+              f"complete checkpoint: every file is written whole or not at all)", file=sys.stderr)
+        return 1
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python train.py <command> ...``; returns the exit status (see the module docstring)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.command_line = "python train.py " + shlex.join(argv)
     return _execute(args.command, args, f"train.py {args.command}")
 
 

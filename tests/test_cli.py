@@ -148,7 +148,7 @@ def test_unexpected_errors_are_not_usage_errors(tmp_path, monkeypatch, capsys) -
     ConfigError raised by the job is still a usage error."""
     import spnets_gym.jobs.simulate
 
-    argv = ["simulate", "--steps", "2", "--out", str(tmp_path / "run"), "--no-progress"]
+    argv = ["simulate", "--steps", "2", "--out", str(tmp_path / "run"), "--force", "--no-progress"]
     for error in (RuntimeError("boom: a real bug"), ValueError("a bug deep inside")):
         def broken(*args, error=error, **kwargs):
             raise error

@@ -27,10 +27,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import yaml
+
 from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, read_yaml, to_dict
 
-__all__ = ["RunOptions", "check_device", "parse_set_options", "resolve_config", "read_run_yaml", "check_settings",
-           "run_settings", "StopRequest", "ctrl_c_stops_at_update_end"]
+__all__ = ["RunOptions", "check_device", "parse_set_options", "resolve_config", "read_run_yaml", "first_difference",
+           "check_settings", "run_settings", "StopRequest", "ctrl_c_stops_at_update_end"]
 
 T = TypeVar("T")
 logger = logging.getLogger(__name__)
@@ -44,11 +46,15 @@ class RunOptions:
         device: torch device of the simulation and the networks (checked by :func:`check_device`).
         progress: show progress bars.
         resume: go on with the run in the output folder from its checkpoint (training).
+        force: replace an earlier run in the output folder (its files are cleared first).
+        command: the command line that ran the job (for its results file; ``None`` from Python).
     """
 
     device: str = "cpu"
     progress: bool = True
     resume: bool = False
+    force: bool = False
+    command: str | None = None
 
 
 def check_device(device: str) -> str:
@@ -59,6 +65,8 @@ def check_device(device: str) -> str:
         kind = torch.device(device).type
     except RuntimeError as error:
         raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda, cuda:1): {error}") from None
+    if kind not in ("cpu", "cuda", "mps"):
+        raise ConfigError(f"--device {device!r}: the simulation runs on cpu, cuda or mps, not {kind!r}")
     if kind == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {device!r}: CUDA is not available in this torch build or on this machine")
     if kind == "mps" and not torch.backends.mps.is_available():
@@ -81,7 +89,11 @@ def parse_set_options(pairs: Sequence[str]) -> dict[str, Any]:
                 raise ValueError(f"--set {pair!r}: {part!r} is set both as a value and as a section")
         if isinstance(node.get(leaf), dict):
             raise ValueError(f"--set {pair!r}: {leaf!r} is set both as a value and as a section")
-        node[leaf] = load_yaml_text(text)
+        try:
+            node[leaf] = load_yaml_text(text)
+        except yaml.YAMLError as error:
+            problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+            raise ValueError(f"--set {pair!r}: {text!r} is not a YAML value ({problem})") from None
     return result
 
 
@@ -123,11 +135,11 @@ def run_settings(env_spec: Any, config: Any, may_change: Sequence[str]) -> dict[
     return {"env": to_dict(env_spec), "env.scene_config": to_dict(env_spec.scene_config()), "algorithm": algorithm}
 
 
-def _first_difference(saved: Any, current: Any, path: str) -> tuple[str, Any, Any] | None:
+def first_difference(saved: Any, current: Any, path: str = "") -> tuple[str, Any, Any] | None:
     """``(dotted path, saved value, current value)`` of the first difference of two plain configs, else ``None``."""
     if isinstance(saved, Mapping) and isinstance(current, Mapping):
         for key in list(saved) + [k for k in current if k not in saved]:
-            found = _first_difference(saved.get(key), current.get(key), f"{path}.{key}")
+            found = first_difference(saved.get(key), current.get(key), f"{path}.{key}".lstrip("."))
             if found is not None:
                 return found
         return None
@@ -138,10 +150,10 @@ def check_settings(saved: Mapping[str, Any], current: Mapping[str, Any], may_cha
                    run_path: str | Path) -> None:
     """Raise a ConfigError naming the first setting of ``current`` that differs from the checkpoint's ``saved``
     (both from :func:`run_settings`); ``may_change`` is listed in the message as what a resume may change."""
-    found = _first_difference(saved, current, "")
+    found = first_difference(saved, current)
     if found is not None:
         name, old, new = found
-        raise ConfigError(f"--resume: {name.lstrip('.')} is {new!r}, but the run was trained with {old!r} "
+        raise ConfigError(f"--resume: {name} is {new!r}, but the run was trained with {old!r} "
                           f"({run_path}); a resumed run keeps every setting that decides its training (it may "
                           f"change only algorithm.{{{', '.join(may_change)}}})")
 

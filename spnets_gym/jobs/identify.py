@@ -102,7 +102,8 @@ def default_out(config: IdentifyConfig) -> Path:
 
 def run(config: IdentifyConfig, out: str | Path, options: RunOptions) -> int:
     """Identify into the run folder ``out`` and print each run's final estimates."""
-    summary = run_identify(config, out, device=options.device, progress=options.progress)
+    with RunDir.create(out, force=options.force) as run_dir:
+        summary = run_identify(config, run_dir, device=options.device, progress=options.progress)
     print(json.dumps({"runs": [{k: run[k] for k in ("sequence", "loss", "truth", "final", "rel_error")}
                                for run in summary["runs"]], "wall_seconds": summary["wall_seconds"]}, indent=2))
     out = Path(out)

@@ -122,7 +122,8 @@ def default_out(config: PerceptionConfig) -> Path:
 
 def run(config: PerceptionConfig, out: str | Path, options: RunOptions) -> int:
     """Train and evaluate SOLVEPERCEPTION into ``out``; print the IOU headline."""
-    summary = run_perception(config, out, progress=options.progress)
+    with RunDir.create(out, force=options.force) as run_dir:
+        summary = run_perception(config, run_dir, progress=options.progress)
     print(json.dumps({k: summary[k] for k in ("iou", "iou_particle", "ms_per_step", "wall_seconds")}, indent=2))
     print(f"wrote {out}/: " + ", ".join(summary["files"]))
     return 0

@@ -109,13 +109,15 @@ def check(config: PreviewConfig, out: str | Path) -> None:
     config.scene_config()
 
 
-def run_preview(config: PreviewConfig, out: str | Path | RunDir, *, progress: bool = True) -> dict:
+def run_preview(config: PreviewConfig, out: str | Path | RunDir, *, progress: bool = True,
+                video: str | Path | None = None) -> dict:
     """Run the scene under its scripted controller until it terminates or ``config.steps`` have passed.
 
     Args:
         config: the scene and the video settings.
         out: the run folder, an open :class:`RunDir`, or a video path (see the module docstring).
         progress: show a progress bar.
+        video: with an open :class:`RunDir`, the video path it names (``None``: ``<scene>.<format>`` inside).
 
     Returns:
         The summary (also ``summary.json``): scene, steps run, particle count, wall time [s], video path,
@@ -127,6 +129,8 @@ def run_preview(config: PreviewConfig, out: str | Path | RunDir, *, progress: bo
     """
     name = config.scene
     folder, video_path, named_video = preview_paths(name, out, video_format=config.video_format)
+    if video is not None:
+        video_path, named_video = Path(video), True
     scene = make_scene(name, config.scene_config())
     steps = scene.config.episode_steps if config.steps is None else config.steps
     with as_run_dir(out if isinstance(out, RunDir) else folder, config=config) as run:
@@ -168,5 +172,13 @@ def run(config: PreviewConfig, out: str | Path, options: RunOptions) -> int:
     """Preview into ``out`` (a run folder or a video path) and print the summary."""
     import json
 
-    print(json.dumps(run_preview(config, out, progress=options.progress), indent=2))
+    folder, video, named = preview_paths(config.scene, out, video_format=config.video_format)
+    with RunDir.create(folder, force=options.force) as run_dir:
+        summary = run_preview(config, run_dir, progress=options.progress, video=video if named else None)
+    print(json.dumps(summary, indent=2))
     return 0
+
+
+def run_folder(config: PreviewConfig, out: str | Path) -> Path:
+    """The run folder of ``out``: itself, or the folder of the video it names."""
+    return preview_paths(config.scene, out, video_format=config.video_format)[0]

@@ -12,6 +12,12 @@ Every job (:mod:`spnets_gym.jobs`: simulate, identify, preview, evaluate, train,
         summary.json             end-of-run summary
         *.png *.mp4 *.gif *.md   plots, videos, tables: flat, at the top level, so the results are one ``ls`` away
         checkpoints/<name>.pt    trainer state (``latest.pt`` for --resume)
+        tensorboard/             the metric rows as TensorBoard events (``tensorboard --logdir runs/``)
+        run.lock                 while a process uses the folder: its pid, host and start time
+
+A new run starts only in an empty folder, or with ``force`` in an earlier run's folder, whose files it clears
+first; a folder another live process holds (``run.lock``) is refused, a lock whose process is gone is taken over.
+Temporary files that a killed write left behind are removed when a run folder is opened.
 
 Metric rows are flat mappings of scalars (numbers, strings, bools, ``None``; NumPy scalars and
 one-element tensors are converted). The CSV header is the keys in the order they first appear; a row
@@ -42,9 +48,14 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import errno
 import io
 import json
 import logging
+import os
+import re
+import shutil
+import socket
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -56,7 +67,8 @@ import yaml
 from spnets_gym.cache import atomic_path
 from spnets_gym.config import ConfigError, from_dict, load_yaml_text, require_integers, to_dict
 
-__all__ = ["RunConfig", "RunDir", "as_run_dir", "run_name"]
+__all__ = ["RunConfig", "RunDir", "RunFolderError", "as_run_dir", "check_new_run_folder", "check_not_in_use",
+           "load_checkpoint_file", "run_name"]
 
 T = TypeVar("T")
 
@@ -64,6 +76,79 @@ T = TypeVar("T")
 LOGGER_NAME = "spnets_gym"
 
 _FILE_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+class RunFolderError(ConfigError):
+    """A run folder cannot be used as asked: it holds another run, another process is using it, it is a file,
+    or its files are damaged. The command line reports it as a usage error (exit 2)."""
+
+
+#: The lock file of a run folder in use: the owner's pid, host and start time (JSON).
+LOCK = "run.lock"
+#: Files that mark a folder as a run folder (what ``--force`` may clear).
+_RUN_FILES = ("config.yaml", "log.txt", "metrics.jsonl", "summary.json", "checkpoints")
+#: A temporary file of :func:`spnets_gym.cache.atomic_path`: ``.<name>.<pid>.<12 hex><suffix>``.
+_TEMPORARY = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{12}(\.[A-Za-z0-9]+)?$")
+#: Lock files this process holds: resolved folder -> how many open RunDirs use it.
+_HELD: dict[Path, int] = {}
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _lock_owner(folder: Path) -> dict[str, Any] | None:
+    """The other live process that holds ``folder``'s lock, else ``None`` (no lock, ours, or a stale one)."""
+    try:
+        owner = json.loads((folder / LOCK).read_text(encoding="utf-8"))
+        pid, host = int(owner["pid"]), str(owner["host"])
+    except FileNotFoundError:
+        return None
+    except (ValueError, KeyError, TypeError, OSError):
+        return None  # a torn or foreign lock file: stale
+    if pid == os.getpid() or host != socket.gethostname() or not _pid_alive(pid):
+        return None  # ours, another machine's (cannot be checked: taken over with a warning), or its process died
+    return owner
+
+
+def _check_folder_path(folder: Path) -> None:
+    for part in (folder, *folder.parents):
+        if part.exists() and not part.is_dir():
+            raise RunFolderError(f"--out {folder}: {part} is a file, not a folder")
+
+
+def check_not_in_use(folder: str | Path) -> None:
+    """Raise a :class:`RunFolderError` if another live process holds ``folder``'s ``run.lock``."""
+    owner = _lock_owner(Path(folder)) if Path(folder).is_dir() else None
+    if owner is not None:
+        raise RunFolderError(f"{folder} is in use by process {owner['pid']} (since {owner.get('started', '?')}); "
+                             f"wait for it to end, or remove {Path(folder) / LOCK} if that process is not a run")
+
+
+def check_new_run_folder(folder: str | Path, *, force: bool = False) -> None:
+    """Raise a :class:`RunFolderError` if a new run cannot start in ``folder``: it (or a parent) is a file, another
+    process uses it, or it is not empty (without ``force``; with it, only a run folder may be cleared)."""
+    folder = Path(folder)
+    _check_folder_path(folder)
+    if not folder.is_dir():
+        return
+    check_not_in_use(folder)
+    entries = [entry for entry in folder.iterdir() if entry.name != LOCK]
+    if not entries:
+        return
+    if not force:
+        raise RunFolderError(f"{folder} is not empty (it holds {', '.join(sorted(e.name for e in entries)[:4])}"
+                             f"{', ...' if len(entries) > 4 else ''}): --resume goes on with the run there, --force "
+                             f"replaces it, or choose another --out")
+    if not any((folder / name).exists() for name in _RUN_FILES):
+        raise RunFolderError(f"{folder} is not empty and holds no run; --force clears only run folders "
+                             f"(with a config.yaml or log.txt): choose another --out")
 
 
 def run_name(*parts: object, timestamp: bool = True) -> str:
@@ -147,12 +232,16 @@ class RunDir:
                  log_level: int = logging.INFO) -> None:
         """Prefer :meth:`create` and :meth:`open`. ``resume=False`` starts every metric stream and the log afresh."""
         self.path = Path(path)
+        _check_folder_path(self.path)
         self.path.mkdir(parents=True, exist_ok=True)
+        self._lock()
+        self._remove_stale_temporaries()
         self._resume = resume
         self._headers: dict[str, list[str]] = {}  # stream -> CSV header, once the stream is in use
         self._rows: dict[str, int] = {}           # stream -> rows written
         self._handlers: list[logging.Handler] = []
         self._closed = False
+        self._tensorboard: Any = None  # the SummaryWriter once a row is logged; False: the package is missing
         package = logging.getLogger(LOGGER_NAME)
         self._previous_level = package.level
         if package.getEffectiveLevel() > log_level:
@@ -172,14 +261,68 @@ class RunDir:
             package.addHandler(handler)
         self.logger = logging.getLogger(f"{LOGGER_NAME}.run")
 
+    def _lock(self) -> None:
+        """Take the folder's lock file, or raise :class:`RunFolderError` if another live process holds it."""
+        key = self.path.resolve()
+        self._lock_key = key
+        if key in _HELD:
+            _HELD[key] += 1
+            return
+        record = json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                             "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+        stale = False
+        for _ in range(3):
+            try:  # O_EXCL: of two processes starting at once, one gets the lock
+                handle = os.open(self.path / LOCK, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                owner = _lock_owner(self.path)
+                if owner is not None:
+                    raise RunFolderError(f"{self.path} is in use by process {owner['pid']} (since "
+                                         f"{owner.get('started', '?')}); wait for it to end, or remove "
+                                         f"{self.path / LOCK} if that process is not a run") from None
+                (self.path / LOCK).unlink(missing_ok=True)  # stale: its process is gone
+                stale = True
+                continue
+            with os.fdopen(handle, "w", encoding="utf-8") as lock:
+                lock.write(record)
+            break
+        else:
+            raise RunFolderError(f"{self.path}: could not take {LOCK}")
+        _HELD[key] = 1
+        if stale:
+            logging.getLogger(LOGGER_NAME).warning("%s: took over a stale lock (its process is gone)", self.path)
+
+    def _unlock(self) -> None:
+        key = getattr(self, "_lock_key", None)
+        if key is None or key not in _HELD:
+            return
+        _HELD[key] -= 1
+        if _HELD[key] == 0:
+            del _HELD[key]
+            with contextlib.suppress(OSError):
+                (self.path / LOCK).unlink()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Remove the temporary files of writes that a killed process left (their pid is gone)."""
+        for folder in (self.path, self.path / self.CHECKPOINTS):
+            if not folder.is_dir():
+                continue
+            for entry in folder.iterdir():
+                match = _TEMPORARY.match(entry.name)
+                if match and entry.is_file() and not _pid_alive(int(match.group(1))):
+                    with contextlib.suppress(OSError):
+                        entry.unlink()
+
     # ------------------------------------------------------------------------------------------ creating
     @classmethod
     def create(cls, out: str | Path | None = None, *, name: str | None = None, root: str | Path = "runs",
-               config: Any = None, console: bool = True, log_level: int = logging.INFO) -> RunDir:
+               config: Any = None, console: bool = True, log_level: int = logging.INFO,
+               force: bool = False) -> RunDir:
         """Start a new run in ``out``, or in ``root/name`` when ``out`` is not given.
 
-        The folder may exist: the new run's metric streams and ``log.txt`` start empty, and its other
-        files replace those of an earlier run as they are written (files it does not write are left).
+        The folder may exist if it is empty; a folder that holds files is refused (an earlier run's files would
+        be left beside the new run's), unless ``force``, which first removes every file of the earlier run. A
+        folder another live process uses (its ``run.lock``) is refused either way.
 
         Args:
             out: the run folder (the command line's ``--out``).
@@ -188,19 +331,27 @@ class RunDir:
             config: written to ``config.yaml`` at once (see :meth:`write_config`).
             console: also show the log on stderr.
             log_level: the lowest level that is logged.
+            force: clear an earlier run's folder instead of refusing it.
 
         Raises:
             ValueError: neither ``out`` nor ``name`` is given, or ``name`` is not a plain folder name.
+            RunFolderError: ``out`` is not empty (without ``force``), is a file, or another process uses it.
         """
         if out is None:
             if not name or "/" in name or "\\" in name or name in (".", ".."):
                 raise ValueError(f"RunDir.create needs out= or a plain folder name=, got out=None, name={name!r}")
             out = Path(root) / name
-        earlier = (Path(out) / cls.CONFIG).is_file()
+        check_new_run_folder(out, force=force)
+        folder = Path(out)
+        cleared = folder.is_dir() and any(entry.name != LOCK for entry in folder.iterdir())
+        if cleared:  # force: the earlier run's files go first, so none of them is left beside the new run's
+            for entry in folder.iterdir():
+                if entry.name != LOCK:
+                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
         run = cls(out, resume=False, console=console, log_level=log_level)
         try:
-            if earlier:
-                run.logger.info("new run in %s, which holds an earlier run: its files are replaced", run.path)
+            if cleared:
+                run.logger.info("--force: cleared the earlier run in %s", run.path)
             if config is not None:
                 run.write_config(config)
         except BaseException:
@@ -230,6 +381,9 @@ class RunDir:
             package.removeHandler(handler)
             handler.close()
         package.setLevel(self._previous_level)
+        if self._tensorboard:
+            self._tensorboard.close()
+        self._unlock()
         self._closed = True
 
     def __enter__(self) -> RunDir:
@@ -401,6 +555,7 @@ class RunDir:
         self._start_stream(stream)
         with self.jsonl_path(stream).open("a", encoding="utf-8") as handle:
             handle.write(json.dumps(clean) + "\n")
+        self._tensorboard_row(stream, clean)
         self._rows[stream] += 1
         header = self._headers[stream]
         new = [key for key in clean if key not in header]
@@ -411,6 +566,39 @@ class RunDir:
         with self.csv_path(stream).open("a", encoding="utf-8", newline="") as handle:
             csv.DictWriter(handle, fieldnames=header, restval="", lineterminator="\n").writerow(
                 {k: _csv_cell(v) for k, v in clean.items()})
+
+    def _tensorboard_row(self, stream: str, row: Mapping[str, Any]) -> None:
+        """The row's numbers as TensorBoard scalars in ``tensorboard/`` (if the package is installed), at the row's
+        ``timesteps``, ``iteration`` or ``step`` (else its index in the stream); other streams' tags start with
+        the stream's name."""
+        writer = self._tensorboard_writer()
+        if writer is None:
+            return
+        step = next((row[key] for key in ("timesteps", "iteration", "step") if isinstance(row.get(key), int)),
+                    self._rows[stream])  # this row's index: the count is raised after the row is written
+        prefix = "" if stream == self.METRICS else f"{stream}/"
+        for key, value in row.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and key not in ("timesteps", "iteration",
+                                                                                              "step"):
+                writer.add_scalar(prefix + key, value, step)
+        writer.flush()
+
+    def _tensorboard_writer(self) -> Any:
+        if self._tensorboard is False:
+            return None
+        if self._tensorboard is None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # the tensorboard package is missing: no events, everything else as usual
+                self._tensorboard = False
+                return None
+            # A new run replaces the folder's events (a resumed one appends: TensorBoard shows the steps it redid
+            # after the resumed checkpoint twice, as it does for any restarted run).
+            folder = self.path / "tensorboard"
+            if not self._resume and folder.is_dir():
+                shutil.rmtree(folder)
+            self._tensorboard = SummaryWriter(log_dir=str(folder))
+        return self._tensorboard
 
     def read_metrics(self, stream: str = METRICS) -> list[dict[str, Any]]:
         """The rows of a metric stream, in order (``[]`` if it was never written). A torn last line is skipped.
@@ -432,7 +620,8 @@ class RunDir:
                 if number == len(lines):
                     self.logger.warning("%s: skipped a torn last line (%s)", path, error)
                     break
-                raise ValueError(f"{path}:{number}: not a JSON row: {error}") from None
+                raise RunFolderError(f"{path}:{number}: not a JSON row ({error}); the file was edited or damaged: "
+                                     f"fix or delete that line, or start a new run") from None
         return rows
 
     def row_count(self, stream: str = METRICS) -> int:
@@ -502,26 +691,47 @@ class RunDir:
 
         Raises:
             FileNotFoundError: no such checkpoint.
+            RunFolderError: the file is truncated, empty or not a checkpoint.
         """
-        import torch
-
         path = self.path / self.CHECKPOINTS / f"{name}.pt"
         if not path.is_file():
             raise FileNotFoundError(f"run {self.path} has no checkpoint {name!r} ({path})")
-        return torch.load(path, map_location=map_location, weights_only=weights_only)
+        return load_checkpoint_file(path, map_location=map_location, weights_only=weights_only)
+
+
+def load_checkpoint_file(path: str | Path, *, map_location: Any = "cpu", weights_only: bool = True) -> dict[str, Any]:
+    """:func:`torch.load` of a checkpoint file; a truncated, empty or foreign file is a :class:`RunFolderError`."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    try:
+        saved = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except OSError as error:
+        if error.errno != errno.EINVAL:  # torch's zip reader on a torn archive; other OSErrors are the machine's
+            raise
+        raise RunFolderError(f"{path} is not a readable checkpoint (truncated: {error})") from None
+    except (EOFError, RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as error:
+        raise RunFolderError(f"{path} is not a readable checkpoint (truncated, empty or not a torch file: "
+                             f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from None
+    if not isinstance(saved, dict):
+        raise RunFolderError(f"{path} is not a checkpoint of spnets-gym (it holds a {type(saved).__name__})")
+    return saved
 
 
 @contextlib.contextmanager
-def as_run_dir(out: str | Path | RunDir, *, config: Any = None, console: bool = True) -> Iterator[RunDir]:
+def as_run_dir(out: str | Path | RunDir, *, config: Any = None, console: bool = True,
+               force: bool = False) -> Iterator[RunDir]:
     """``out`` itself if it is a :class:`RunDir` (the caller closes it), else a new run there, closed on exit.
 
     Lets a job take either a folder or an open run: ``def run_job(config, out: str | Path | RunDir)``.
-    ``config`` is written in either case.
+    ``config`` is written in either case; ``force`` clears an earlier run's folder (:meth:`RunDir.create`).
     """
     if isinstance(out, RunDir):
         if config is not None:
             out.write_config(config)
         yield out
         return
-    with RunDir.create(out, config=config, console=console) as run:
+    with RunDir.create(out, config=config, console=console, force=force) as run:
         yield run

@@ -182,7 +182,8 @@ def run(config: FallingBlockConfig, out: str | Path, options: RunOptions) -> int
     """Simulate into the run folder ``out`` and print the headline; 1 if the liquid went non-finite or left the box."""
     import json
 
-    summary = run_falling_block(config, out, device=options.device, progress=options.progress)
+    with RunDir.create(out, force=options.force) as run_dir:
+        summary = run_falling_block(config, run_dir, device=options.device, progress=options.progress)
     print(json.dumps({k: summary[k] for k in ("particles", "liquid_grams", "steps", "ms_per_step", "finite",
                                                "inside_box")}, indent=2))
     out = Path(out)

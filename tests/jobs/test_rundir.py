@@ -64,7 +64,7 @@ def test_metrics_rows_go_to_jsonl_and_csv(tmp_path: Path) -> None:
 
 def test_resume_appends_truncates_and_skips_a_torn_line(tmp_path: Path) -> None:
     """open() appends to the existing streams, truncate_metrics rewinds them to a checkpoint's row count,
-    a torn last JSONL line is skipped, and create() on the same folder starts the streams afresh."""
+    a torn last JSONL line is skipped, and create(force=True) on the same folder starts it afresh."""
     with RunDir.create(tmp_path, console=False) as run:
         for it in range(3):
             run.log_metrics({"it": it}, stream="history")
@@ -79,7 +79,7 @@ def test_resume_appends_truncates_and_skips_a_torn_line(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=r"\[0, 3\]"):
             run.truncate_metrics(4, stream="history")
     assert (tmp_path / "history.csv").read_text().splitlines() == ["it", "0", "1", "2"]
-    with RunDir.create(tmp_path, console=False) as run:
+    with RunDir.create(tmp_path, console=False, force=True) as run:
         assert not run.resumed
         run.log_metrics({"it": 0}, stream="history")
         assert run.read_metrics("history") == [{"it": 0}]
@@ -139,3 +139,103 @@ def test_as_run_dir_accepts_a_path_or_an_open_run(tmp_path: Path) -> None:
         outer.logger.info("still open")
         assert outer.read_config(Inner) == Inner(rate=2.0)
     assert "still open" in (tmp_path / "y" / "log.txt").read_text()
+
+
+def test_a_new_run_never_mixes_with_an_earlier_one(tmp_path: Path) -> None:
+    """A folder holding files is refused without force; force clears every earlier file first; a folder of
+    someone else's files is never cleared; a file (or a path under one) as the folder is refused."""
+    from spnets_gym.jobs.rundir import RunFolderError
+
+    with RunDir.create(tmp_path / "run", config={"a": 1}, console=False) as run:
+        run.write_summary({"old": True})
+        run.write_text("old_report.md", "old")
+    with pytest.raises(RunFolderError, match="not empty.*--resume.*--force"):
+        RunDir.create(tmp_path / "run", console=False)
+    with RunDir.create(tmp_path / "run", config={"a": 2}, console=False, force=True):
+        pass
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["config.yaml", "log.txt"]
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("precious")
+    with pytest.raises(RunFolderError, match="holds no run"):
+        RunDir.create(tmp_path / "mine", console=False, force=True)
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "file", tmp_path / "file" / "below"):
+        with pytest.raises(RunFolderError, match="is a file"):
+            RunDir.create(out, console=False)
+
+
+def test_two_processes_never_share_a_run_folder(tmp_path: Path) -> None:
+    """A live process's run.lock refuses another process (naming its pid); a lock whose process is gone is taken
+    over; the lock goes when the run closes; one process may open its own run twice."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from spnets_gym.jobs.rundir import LOCK, RunFolderError
+
+    folder = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\n"
+        "from spnets_gym.jobs.rundir import RunDir\n"
+        f"run = RunDir.create({str(folder)!r}, console=False)\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        with pytest.raises(RunFolderError, match=f"in use by process {holder.pid}"):
+            RunDir.open(folder, console=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert json.loads((folder / LOCK).read_text())["pid"] == holder.pid  # killed: its lock stayed behind, stale
+    with RunDir.open(folder, console=False) as run:
+        assert json.loads((folder / LOCK).read_text())["pid"] == os.getpid()
+        with RunDir.open(folder, console=False):  # the same process: allowed
+            pass
+        assert (folder / LOCK).exists()  # still held by the outer run
+        run.log_metrics({"x": 1})
+    assert not (folder / LOCK).exists()
+
+
+def test_damaged_files_are_clear_errors_and_stale_temporaries_go(tmp_path: Path) -> None:
+    """A truncated checkpoint and a corrupt metrics line are RunFolderErrors naming the file; the temporary
+    file of a killed write (its pid gone) is removed when the folder is opened, one of a live process is not."""
+    import os
+
+    from spnets_gym.jobs.rundir import RunFolderError
+
+    with RunDir.create(tmp_path, console=False) as run:
+        run.save_checkpoint({"iteration": 3})
+        for it in range(3):
+            run.log_metrics({"it": it})
+    (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"PK\x03\x04 truncated")
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    (tmp_path / "metrics.jsonl").write_text("\n".join([lines[0], "{not json", lines[2]]) + "\n")
+    dead = tmp_path / "checkpoints" / ".latest.pt.999999.0123456789ab.tmp"
+    alive = tmp_path / f".summary.json.{os.getpid()}.0123456789ab.tmp"
+    dead.write_text("torn")
+    alive.write_text("being written")
+    with RunDir.open(tmp_path, console=False) as run:
+        assert not dead.exists() and alive.exists()
+        with pytest.raises(RunFolderError, match="latest.pt is not a readable checkpoint"):
+            run.load_checkpoint()
+        with pytest.raises(RunFolderError, match="metrics.jsonl:2: not a JSON row"):
+            run.read_metrics()
+
+
+def test_metric_rows_are_tensorboard_events(tmp_path: Path) -> None:
+    """Every numeric metric becomes a TensorBoard scalar at the row's iteration (other streams prefixed by name)."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    with RunDir.create(tmp_path, console=False) as run:
+        for it in range(3):
+            run.log_metrics({"iteration": it, "train/loss": 1.0 / (it + 1), "note": "text", "ok": True})
+        run.log_metrics({"eval/return": -2.0}, stream="eval")
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert sorted(events.Tags()["scalars"]) == ["eval/eval/return", "train/loss"]
+    assert [(e.step, round(e.value, 4)) for e in events.Scalars("train/loss")] == [(0, 1.0), (1, 0.5), (2, 0.3333)]
+    assert [e.step for e in events.Scalars("eval/eval/return")] == [0]
