@@ -24,12 +24,16 @@ class PouringTask(SceneTask):
 
     def task_features(self) -> list[StateFeature]:
         return [StateFeature("target_fraction", 1, 0.0, 1.0, "target grams / total grams of liquid"),
-                StateFeature("liquid_fractions", 3, 0.0, 1.0, "fraction of the liquid poured, in the cup, spilled")]
+                StateFeature("liquid_fractions", 3, 0.0, 1.0,
+                             "fraction of the liquid poured, in the cup, outside both (spilled or in flight)")]
 
     def task_values(self, state: SceneState, metrics: Mapping[str, Tensor]) -> list[Tensor]:
         total = state.positions.shape[1] * self.grams_per_particle
         target = state.variation["target_grams"].to(state.positions.dtype)[:, None] / total
-        fractions = torch.stack([metrics["grams_poured"], metrics["grams_in_cup"], metrics["grams_spilled"]], dim=-1)
+        # The third block is all the liquid outside cup and bowl, as before the scene split it into spilled and
+        # in flight (so the observation keeps its meaning).
+        outside = metrics["grams_spilled"] + metrics["grams_in_flight"]
+        fractions = torch.stack([metrics["grams_poured"], metrics["grams_in_cup"], outside], dim=-1)
         return [target, fractions.to(state.positions.dtype) / total]
 
 
@@ -50,7 +54,7 @@ class PouringEnv(SPNetsEnv):
     ## Task blocks of the state vector
 
     ``target_fraction`` (1: target grams / total) and ``liquid_fractions`` (3: poured into the bowl,
-    in the cup, spilled), all in ``[0, 1]``. Moving objects: the cup.
+    in the cup, outside both: spilled or still in flight), all in ``[0, 1]``. Moving objects: the cup.
 
     ## Rewards
 
@@ -59,7 +63,8 @@ class PouringEnv(SPNetsEnv):
     the (detached) switch from "bring the liquid to the lip" to "turn upright" once the target mass
     ``m*`` has left the cup; with the scene's ``overshoot_weight`` ``λ_o`` > 0 (not the paper's) also
     ``−λ_o · max(0, m_out − m*) / m_total`` (a hard count: no gradient). ``info["grams_poured"]``,
-    ``info["grams_spilled"]`` and ``info["pour_error_grams"]`` are the task metrics.
+    ``info["grams_spilled"]`` (landed outside the bowl or lost), ``info["grams_in_flight"]`` (left the cup, not
+    yet in the bowl nor spilled) and ``info["pour_error_grams"]`` are the task metrics.
 
     ## Starting State
 

@@ -15,7 +15,7 @@ from typing import Any, Literal
 import torch
 
 from spnets_gym.envs.task import OBS_MODES, SceneTask, build_scene
-from spnets_gym.registry import ENV_SCENES, import_object, scene_entry
+from spnets_gym.registry import import_object, scene_entry
 from spnets_gym.scenes import resolve_scene_config
 from spnets_gym.scenes.base import SceneConfig
 
@@ -27,7 +27,7 @@ class EnvSpec:
     """The environment of a run.
 
     Attributes:
-        scene: a scene with an env (:data:`spnets_gym.registry.ENV_SCENES`: plate, pouring, catching).
+        scene: a scene with an env (:func:`spnets_gym.registry.env_scenes`: plate, pouring, catching).
         preset: a YAML preset of the scene's config (``None``: the code defaults); a relative path is
             taken from the working directory.
         overrides: config values merged over the preset (``{"physics": {"iterations": 4}}``).
@@ -42,8 +42,7 @@ class EnvSpec:
     dtype: Literal["float32", "float64"] = "float32"
 
     def __post_init__(self) -> None:
-        if self.scene not in ENV_SCENES:
-            raise ValueError(f"EnvSpec.scene must be one of {list(ENV_SCENES)} (scenes with an env), got {self.scene!r}")
+        scene_entry(self.scene, env=True)  # an unknown scene, or one without an env, names the scenes with one
         if not isinstance(self.overrides, dict):
             raise ValueError(f"EnvSpec.overrides must be a mapping of config keys, got {self.overrides!r}")
         if self.obs_mode not in OBS_MODES:  # from_dict checks the Literal; direct construction does not

@@ -10,8 +10,9 @@ The paper's sets (appendix D.2) are declared with each scene in :data:`spnets_gy
 with :func:`~spnets_gym.registry.variation_set`: plate — ``paper``, the 8 target bowls; pouring — ``paper``,
 11 targets from 75 to 275 g; catching — ``paper``, the 8 counter-clockwise sequences (initial direction ±1 ×
 switch times 3.3 / 4.4 / 5.6 / 6.7 s), and ``clockwise``, the 8 clockwise ones (generalisation).
-:func:`write_report` writes the tables (markdown + JSON) in the paper's form (Figure 4), the matching plot and a
-video.
+:func:`write_report` writes the tables (markdown + JSON) in the paper's form (Figure 4), each with a legend
+that defines its columns, the matching plot and a real-time video; a ``quick`` evaluation is labelled a smoke
+test in both.
 """
 
 from __future__ import annotations
@@ -31,10 +32,13 @@ from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["EpisodeResult", "Evaluation", "variation_set", "stack_variations", "evaluate", "summarise", "write_report",
-           "POUR_TOLERANCE_GRAMS"]
+           "POUR_TOLERANCE_GRAMS", "QUICK_NOTE"]
 
 #: The paper's pouring band: every pour within 11 g of its target.
 POUR_TOLERANCE_GRAMS = 11.0
+
+#: What a ``quick`` evaluation is (the report's heading and the JSON summary's ``note``).
+QUICK_NOTE = "smoke test: a few variations for a few steps, not a result"
 
 
 @dataclass
@@ -62,7 +66,14 @@ class EpisodeResult:
 
 @dataclass
 class Evaluation:
-    """The results of :func:`evaluate` and what ran them."""
+    """The results of :func:`evaluate` and what ran them.
+
+    Attributes:
+        frames: the video of one episode (RGB ``(H, W, 3)`` uint8), one frame every ``frame_seconds`` of
+            simulated time.
+        frame_seconds: simulated time between two frames [s] (0: no video); played at ``1 / frame_seconds``
+            frames per second the video is real time.
+    """
 
     scene: str
     policy: str
@@ -70,6 +81,7 @@ class Evaluation:
     seconds: float
     frames: list[np.ndarray] = field(default_factory=list)
     label: str = ""
+    frame_seconds: float = 0.0
 
 
 def stack_variations(variations: Sequence[Mapping[str, Any]]) -> dict[str, list[Any]]:
@@ -83,7 +95,7 @@ def stack_variations(variations: Sequence[Mapping[str, Any]]) -> dict[str, list[
 def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, Any]], *, max_steps: int | None = None,
              seed: int = 0, video_index: int | None = 0, render_size: tuple[int, int] = (320, 240),
              progress: bool = True, on_step: Callable[[int, SceneState], None] | None = None,
-             label: str = "") -> Evaluation:
+             label: str = "", video_fps: float = 30.0) -> Evaluation:
     """Run ``policy`` once on each variation, all in one batch; finished episodes leave the batch.
 
     Args:
@@ -97,6 +109,9 @@ def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, 
         progress: show a progress bar (tqdm).
         on_step: called with ``(step, state)`` after every step (logging, custom metrics).
         label: a name for the report.
+        video_fps: the video's playback rate it aims at [frames/s]: a frame is recorded every
+            ``k = max(1, round(1 / (timestep · video_fps)))`` steps (every 2nd at 60 Hz and 30 fps), so that
+            the video is real time at ``1 / (k · timestep)`` fps (``Evaluation.frame_seconds = k · timestep``).
     """
     import time
 
@@ -108,6 +123,9 @@ def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, 
     limit = scene.config.episode_steps if max_steps is None else int(max_steps)
     if limit < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
+    if not (isinstance(video_fps, (int, float)) and math.isfinite(video_fps) and video_fps > 0):
+        raise ValueError(f"video_fps must be a positive number, got {video_fps!r}")
+    stride = max(1, int(round(1.0 / (scene.timestep * video_fps))))  # steps per video frame
     batch = len(variations)
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -125,7 +143,7 @@ def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, 
         with torch.no_grad():
             metrics = task.metrics(state)
             observation = task.observations(state, metrics, actions_t)
-            if video_index is not None and video_index in alive:
+            if video_index is not None and video_index in alive and (step - 1) % stride == 0:
                 row = int(np.flatnonzero(alive == video_index)[0])
                 frames.append(scene.render(state, row, width=width, height=height,
                                            text=f"{policy.name}  t = {float(scene.time(state.index([row]))):.2f} s"))
@@ -171,7 +189,7 @@ def evaluate(policy: Policy, task: SceneTask, variations: Sequence[Mapping[str, 
     for episode in episodes:
         episode.seconds = seconds
     return Evaluation(scene=scene.name, policy=policy.name, episodes=episodes, seconds=seconds, frames=frames,
-                      label=label)
+                      label=label, frame_seconds=stride * scene.timestep if frames else 0.0)
 
 
 def _plain(value: Any) -> Any:
@@ -212,6 +230,8 @@ def summarise(evaluation: Evaluation) -> dict[str, Any]:
                     "max_abs_error_grams": float(np.max(np.abs(errors))),
                     "within_tolerance": int(sum(abs(x) <= POUR_TOLERANCE_GRAMS for x in errors)),
                     "max_spilled_grams": float(max(e.metrics["grams_spilled"] for e in episodes))})
+        if all("grams_in_flight" in e.metrics for e in episodes):
+            out["max_in_flight_grams"] = float(max(e.metrics["grams_in_flight"] for e in episodes))
     elif evaluation.scene == "catching":
         caught = [e.metrics["fraction_caught"] for e in episodes]
         out.update({"per_sequence_percent": {_sequence_name(e.variation): 100.0 * e.metrics["fraction_caught"]
@@ -226,41 +246,111 @@ def _sequence_name(variation: Mapping[str, Any]) -> str:
     return f"{sense} {direction} {variation['switch_time']:.1f}s"
 
 
-def _markdown(summary: Mapping[str, Any], evaluation: Evaluation) -> str:
-    lines = [f"## {evaluation.label or evaluation.scene}: {evaluation.policy}", "",
-             f"{summary['episodes']} episodes in one batch, {summary['seconds']:.1f} s wall time, "
-             f"{summary['unstable']} unstable.", ""]
+def _percent(metrics: Mapping[str, float], key: str) -> str:
+    """``metrics[key]`` as a percentage with one decimal, or ``–`` where the scene did not report it."""
+    value = metrics.get(key)
+    return "–" if value is None else f"{100 * value:.1f}"
+
+
+def _grams(metrics: Mapping[str, float], key: str) -> str:
+    value = metrics.get(key)
+    return "–" if value is None else f"{value:.0f}"
+
+
+def _other_bowls(metrics: Mapping[str, float]) -> float | None:
+    """Plate: the fraction in the bowls other than the target (``None`` without the per-bowl metrics)."""
+    bowls = [v for k, v in metrics.items() if k.startswith("fraction_in_bowl_")]
+    return sum(bowls) - metrics["fraction_in_target"] if bowls else None
+
+
+#: The legend under each scene's table: what every column counts, and whether the columns add up.
+_LEGENDS = {
+    "plate": (
+        "Columns, in % of the liquid's particles at the episode's end: **in target** — inside the target "
+        "bowl's cavity (inside its inner sphere, below its rim plane); **other bowls** — inside any other "
+        "bowl's cavity; **on plate** — within the plate's radius and at most its rim height plus 2 spacings "
+        "above its top face (plate frame); **on ground** — in no bowl, within 2.5 spacings of the ground and "
+        "inside the world bounds; **in flight** — none of these and not lost (in the air, or on an object's "
+        "outside); **lost** — left the world bounds and stopped being simulated (wherever it stopped, below "
+        "the ground included). Each particle is in exactly one column (the plate's region lies above the "
+        "bowls' rims), so a row adds up to 100 % (± rounding). **steps** — the episode's length."),
+    "pouring": (
+        "Columns, in grams of liquid at the episode's end: **poured** — in the bowl's cavity (up to one "
+        "spacing above its rim plane); **error** — poured − target; **spilled** — outside the cup and the "
+        "bowl and no higher than one spacing above the bowl's rim plane (on the ground, on the bowl's outside "
+        "or rim), or lost beyond the world bounds: it can no longer get into the bowl; **in flight** — "
+        "outside the cup and the bowl, higher up and not lost (falling from the cup, or still on the cup's "
+        "outside): it may still land in the bowl; **left in cup** — in the cup's cavity (up to two spacings "
+        "above its rim plane). poured + spilled + in flight + left in cup = the liquid's mass. **steps** — the "
+        "episode's length."),
+    "catching": (
+        "Columns, in % of the liquid's particles at the episode's end: **caught** — inside the target cup's "
+        "cavity (radius below its inner radius, between its floor and its rim, cup frame); **in source** — "
+        "inside the source cup's cavity (not poured yet); **on ground** — in neither cup, below the scene's "
+        "`ground_layer` (3 cm by default) and inside the world bounds; **in the air** — in neither cup, above "
+        "that layer and inside the world bounds (falling, or on a cup's outside or rim); **lost** — left the "
+        "world bounds and stopped being simulated (wherever it stopped). Each particle is in exactly one "
+        "column, so a row adds up to 100 % (± rounding). **steps** — the episode's length."),
+}
+
+
+def _heading(evaluation: Evaluation, quick: bool) -> str:
+    heading = f"## {evaluation.label or evaluation.scene}: {evaluation.policy}"
+    return f"{heading} — smoke test (--quick), not a result" if quick else heading
+
+
+def _markdown(summary: Mapping[str, Any], evaluation: Evaluation, *, quick: bool = False,
+              video: str | None = None) -> str:
+    lines = [_heading(evaluation, quick), ""]
+    if quick:
+        longest = max((e.length for e in evaluation.episodes), default=0)
+        lines += [f"> **Smoke test** (`--quick`): {summary['episodes']} variation(s) of the set, at most {longest} "
+                  "steps each — this checks that the evaluation runs; its numbers are not a result. Run without "
+                  "`--quick` for the full set and episode length.", ""]
+    lines += [f"{summary['episodes']} episodes in one batch, {summary['seconds']:.1f} s wall time, "
+              f"{summary['unstable']} unstable.", ""]
     scene = evaluation.scene
     if scene == "plate":
-        lines += ["| target bowl | % in target | % on ground | % lost | steps |", "|---|---|---|---|---|"]
+        lines += ["| target bowl | % in target | % other bowls | % on plate | % on ground | % in flight | % lost "
+                  "| steps |", "|---|---|---|---|---|---|---|---|"]
         for e in sorted(evaluation.episodes, key=lambda e: e.variation["target_bowl"]):
             m = e.metrics
+            other = _other_bowls(m)
             lines.append(f"| {int(e.variation['target_bowl'])} | {100 * m['fraction_in_target']:.1f} | "
-                         f"{100 * m['fraction_on_ground']:.1f} | {100 * m.get('fraction_lost', 0.0):.1f} | {e.length} |")
+                         f"{'–' if other is None else f'{100 * other:.1f}'} | {_percent(m, 'fraction_on_plate')} | "
+                         f"{_percent(m, 'fraction_on_ground_not_lost')} | {_percent(m, 'fraction_in_flight')} | "
+                         f"{_percent(m, 'fraction_lost')} | {e.length} |")
         lines += ["", f"Mean {summary['mean_percent_in_target']:.1f} % in the target bowl; "
                       f"{summary['bowls_at_least_95_percent']} of {summary['episodes']} bowls at ≥ 95 %."]
     elif scene == "pouring":
-        lines += ["| target [g] | poured [g] | error [g] | spilled [g] | left in cup [g] | steps |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["| target [g] | poured [g] | error [g] | spilled [g] | in flight [g] | left in cup [g] | steps |",
+                  "|---|---|---|---|---|---|---|"]
         for e in sorted(evaluation.episodes, key=lambda e: e.variation["target_grams"]):
             m = e.metrics
             lines.append(f"| {m['target_grams']:.0f} | {m['grams_poured']:.0f} | "
                          f"{m['grams_poured'] - m['target_grams']:+.0f} | {m['grams_spilled']:.0f} | "
-                         f"{m['grams_in_cup']:.0f} | {e.length} |")
+                         f"{_grams(m, 'grams_in_flight')} | {m['grams_in_cup']:.0f} | {e.length} |")
         lines += ["", f"Mean |error| {summary['mean_abs_error_grams']:.1f} g, max {summary['max_abs_error_grams']:.1f} g; "
                       f"{summary['within_tolerance']} of {summary['episodes']} within ±{POUR_TOLERANCE_GRAMS:g} g; "
                       f"at most {summary['max_spilled_grams']:.0f} g spilled."]
     elif scene == "catching":
-        lines += ["| sequence | % caught | % on ground | % lost | steps |", "|---|---|---|---|---|"]
+        lines += ["| sequence | % caught | % in source | % on ground | % in the air | % lost | steps |",
+                  "|---|---|---|---|---|---|---|"]
         for e in evaluation.episodes:
             m = e.metrics
             lines.append(f"| {_sequence_name(e.variation)} | {100 * m['fraction_caught']:.1f} | "
-                         f"{100 * m['fraction_on_ground']:.1f} | {100 * m.get('fraction_lost', 0.0):.1f} | {e.length} |")
+                         f"{_percent(m, 'fraction_in_source')} | {_percent(m, 'fraction_on_ground_not_lost')} | "
+                         f"{_percent(m, 'fraction_in_air_not_lost')} | {_percent(m, 'fraction_lost')} | "
+                         f"{e.length} |")
         lines += ["", f"Mean {summary['mean_percent_caught']:.1f} % caught."]
+    if scene in _LEGENDS:
+        lines += ["", _LEGENDS[scene]]
+    if video is not None:
+        lines += ["", video]
     return "\n".join(lines) + "\n"
 
 
-def _plot(evaluation: Evaluation, path: Path) -> None:
+def _plot(evaluation: Evaluation, path: Path, *, quick: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -287,29 +377,70 @@ def _plot(evaluation: Evaluation, path: Path) -> None:
         names = [_sequence_name(e.variation) for e in episodes]
         ax.barh(names, [100 * e.metrics["fraction_caught"] for e in episodes], color="tab:blue")
         ax.set(xlabel="% of the liquid caught", xlim=(0, 100))
-    ax.set_title(f"{evaluation.label or evaluation.scene}: {evaluation.policy}")
+    ax.set_title(f"{evaluation.label or evaluation.scene}: {evaluation.policy}"
+                 + (" — smoke test, not a result" if quick else ""))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 
 
-def write_report(evaluation: Evaluation, out_dir: str | Path, *, fps: int = 30) -> dict[str, Any]:
+def _video_info(evaluation: Evaluation, name: str, fps: float | None) -> dict[str, Any]:
+    """The video's file, frame count, rate and playback speed (``speed`` 1: real time) for the summary."""
+    step = evaluation.frame_seconds
+    rate = (1.0 / step if step > 0 else 30.0) if fps is None else float(fps)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"fps must be a positive number, got {fps!r}")
+    count = len(evaluation.frames)
+    info: dict[str, Any] = {"file": f"{name}.mp4", "frames": count, "fps": rate, "seconds": count / rate}
+    if step > 0:
+        speed = rate * step
+        info["simulated_seconds"] = count * step
+        info["speed"] = speed
+        info["playback"] = (f"real time, {rate:.3g} fps" if abs(speed - 1.0) < 1e-6
+                            else f"{speed:.3g}× real time, {rate:.3g} fps")
+    else:
+        info["playback"] = f"{rate:.3g} fps (simulated time per frame unknown)"
+    return info
+
+
+def write_report(evaluation: Evaluation, out_dir: str | Path, *, fps: float | None = None,
+                 quick: bool = False) -> dict[str, Any]:
     """Write ``<label>.md``, ``<label>.json`` (summary and every episode), ``<label>.png`` and ``<label>.mp4``.
 
-    Returns the summary (:func:`summarise`).
+    Args:
+        evaluation: what :func:`evaluate` returned.
+        out_dir: the folder of the files.
+        fps: the video's frame rate; ``None`` (default): real time, ``1 / evaluation.frame_seconds`` (30 fps
+            for a 60 Hz scene at :func:`evaluate`'s default ``video_fps``). Another rate plays faster or
+            slower, and the report says by how much.
+        quick: the evaluation was a ``--quick`` one (a few variations, a few steps): the markdown's heading
+            and the JSON summary (``"quick": true`` and ``"note"``) say it is a smoke test, not a result.
+
+    Returns:
+        The summary (:func:`summarise`) plus ``quick``, with ``quick`` its ``note``, and with a video its
+        ``video`` (file, frames, fps, playback speed).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     name = evaluation.label or evaluation.scene
     summary = summarise(evaluation)
-    (out / f"{name}.md").write_text(_markdown(summary, evaluation))
+    summary["quick"] = bool(quick)
+    if quick:
+        summary["note"] = QUICK_NOTE
+    video_line = None
+    if evaluation.frames:
+        video = _video_info(evaluation, name, fps)
+        summary["video"] = video
+        video_line = (f"Video `{video['file']}` (one episode): {video['frames']} frames, {video['seconds']:.1f} s, "
+                      f"{video['playback']}.")
+    (out / f"{name}.md").write_text(_markdown(summary, evaluation, quick=quick, video=video_line))
     payload = {"summary": summary, "episodes": [asdict(e) for e in evaluation.episodes]}
     (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=_json_default))
-    _plot(evaluation, out / f"{name}.png")
+    _plot(evaluation, out / f"{name}.png", quick=quick)
     if evaluation.frames:
         from spnets_gym.render import write_video
 
-        write_video(evaluation.frames, out / f"{name}.mp4", fps=fps)
+        write_video(evaluation.frames, out / f"{name}.mp4", fps=summary["video"]["fps"])
     return summary
 
 

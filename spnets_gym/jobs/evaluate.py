@@ -11,6 +11,7 @@ the trained policy of the training run ``D`` on its own env and evaluation setti
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from spnets_gym.config import ConfigError, require_integers, to_dict
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.jobs.base import RunOptions
+from spnets_gym.jobs.results import results_record, write_results
 from spnets_gym.jobs.rundir import RunDir, as_run_dir
 from spnets_gym.policies.base import Policy, ScriptedPolicy, ZeroPolicy
 from spnets_gym.policies.evaluate import evaluate, write_report
@@ -155,7 +157,7 @@ def evaluate_sets(make: Callable[[], Policy], task: SceneTask, evaluation: Evalu
                              **{f"eval/{k}": v for k, v in episode.metrics.items()},
                              "eval/return": episode.episode_return, "eval/length": episode.length,
                              "eval/unstable": episode.unstable}, stream=stream)
-        summary = write_report(result, run.path, fps=min(30, int(round(1.0 / scene.timestep))))
+        summary = write_report(result, run.path, quick=evaluation.quick)  # the video plays in real time
         planner = getattr(policy, "planner", None)
         if planner is not None:
             summary["mpc_guarded_actions"] = planner.stats.guarded
@@ -163,6 +165,14 @@ def evaluate_sets(make: Callable[[], Policy], task: SceneTask, evaluation: Evalu
         summaries[name] = summary
         run.logger.info("%s: %s", label, {k: v for k, v in summary.items() if not isinstance(v, dict)})
     return summaries
+
+
+def covers(evaluation: EvaluationConfig, *, training: str = "") -> str:
+    """What an evaluation's figures cover, for its results file: one run, its seeds, and whether it is a smoke test."""
+    text = f"one run{training}, evaluation seed {evaluation.seed}"
+    if evaluation.quick:
+        text += "; quick: a smoke test, not a result"
+    return text
 
 
 def headline(summaries: dict[str, Any]) -> dict[str, Any]:
@@ -184,10 +194,9 @@ def trained_run_data(path: str | Path) -> dict[str, Any]:
         FileNotFoundError: no run, or no trained policy in it yet.
         ConfigError: the folder is not a training run's.
     """
-    from spnets_gym.jobs.train import policy_file, read_train_config
+    from spnets_gym.jobs.train import check_trained_run
 
-    trained = read_train_config(path)
-    policy_file(path, trained.trainer)  # a run without a checkpoint is a usage error, found now
+    trained = check_trained_run(path)  # a run without its own checkpoint is a usage error, found now
     return {"env": to_dict(trained.env), "evaluation": to_dict(trained.evaluation), "policy": trained.trainer,
             "trained_run": str(path)}
 
@@ -196,7 +205,8 @@ def base_data(overrides: dict[str, Any]) -> dict[str, Any] | None:
     """With ``trained_run`` among the overrides (``--run D``): the config of that run's policy, else ``None``.
 
     Raises:
-        ValueError: a ``policy`` given with ``trained_run`` (the run's trained policy is what is evaluated).
+        ValueError: a ``policy`` given with ``trained_run`` (the run's trained policy is what is evaluated), or an
+            override of the env's scene, observation mode or dtype (the network is made for them).
         FileNotFoundError, ConfigError: no training run with a trained policy at ``D``.
     """
     path = overrides.get("trained_run")
@@ -205,6 +215,10 @@ def base_data(overrides: dict[str, Any]) -> dict[str, Any] | None:
     if "policy" in overrides:
         raise ValueError(f"--run evaluates the trained policy of {path}; --policy {overrides['policy']!r} "
                          "cannot be given with it")
+    fixed = [f"env.{key}" for key in ("scene", "obs_mode", "dtype") if key in overrides.get("env", {})]
+    if fixed:
+        raise ValueError(f"--run: the trained policy of {path} acts in the env it was trained in; {fixed} cannot "
+                         "change (its network's input and output are made for them)")
     return trained_run_data(path)
 
 
@@ -228,10 +242,15 @@ def run(config: EvaluateConfig, out: str | Path, options: RunOptions) -> int:
         def make() -> Policy:
             return make_policy(config.policy, task, config)
 
-    with as_run_dir(out, config=config) as run_dir:
+    began = time.perf_counter()
+    with as_run_dir(out, config=config, force=options.force) as run_dir:
         sets = evaluate_sets(make, task, config.evaluation, run_dir, progress=options.progress)
         summary = {"policy": config.policy, "scene": config.env.scene, "sets": sets}
         run_dir.write_summary(summary)
+        what = {"mpc": "gradient MPC"}.get(config.policy, config.policy)
+        write_results(run_dir, results_record(command=options.command, scene=config.env.scene, what=what, sets=sets,
+                                              covers=covers(config.evaluation), wall_seconds=time.perf_counter() - began,
+                                              device=options.device))
     print(json.dumps(headline(sets), indent=2))
     print(f"wrote {out}/: " + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in sets)
           + ", metrics.csv, summary.json")

@@ -13,7 +13,7 @@ overrides), ``algorithm`` (that trainer's settings: :class:`~spnets_gym.policies
                          the env mid-episode, random streams, SAC's replay buffer), the settings that decide
                          the training and the metric row count, for an exact --resume; ppo, sac also
                          model.zip (SB3's file, for SB3Policy.load)
-    learning_curve.png   the training metric (and eval/mean_return) against iterations or steps
+    learning_curve.png   the training metrics (and eval/mean_return) against env steps and seconds
     <scene>_<set>.md/.json/.png/.mp4   the final evaluation (tables, plot, video)
     summary.json, log.txt
 
@@ -27,7 +27,7 @@ setting which decides the training, and evaluates the result (:func:`~spnets_gym
 from __future__ import annotations
 
 import json
-import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,15 +38,17 @@ import torch
 from spnets_gym.config import ConfigError, from_dict
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
-from spnets_gym.jobs.base import (RunOptions, StopRequest, check_settings, ctrl_c_stops_at_update_end, read_run_yaml,
-                                  resolve_config, run_settings)
-from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, evaluate_sets, headline
-from spnets_gym.jobs.rundir import RunConfig, RunDir, run_name
+from spnets_gym.jobs.base import (RunOptions, StopRequest, check_settings, ctrl_c_stops_at_update_end,
+                                  first_difference, read_run_yaml, resolve_config, run_settings)
+from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, covers, evaluate_sets, headline
+from spnets_gym.jobs.results import results_record, write_results
+from spnets_gym.jobs.plots import plot_learning_curve
+from spnets_gym.jobs.rundir import RunConfig, RunDir, load_checkpoint_file, run_name
 from spnets_gym.policies import apg, sb3
-from spnets_gym.policies.base import Policy
+from spnets_gym.policies.base import Policy, TrainingDiverged
 
 __all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_file", "load_run_policy",
-           "saved_state", "train_in_run", "plot_learning_curve", "default_out", "check", "run", "MODEL_FILE"]
+           "saved_state", "check_trained_run", "train_in_run", "default_out", "check", "run", "MODEL_FILE"]
 
 #: SB3's saved model inside a run folder (written beside ``checkpoints/latest.pt``).
 MODEL_FILE = "checkpoints/model.zip"
@@ -66,9 +68,7 @@ def _apg_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
 
 
 def _sb3_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
-    import importlib.util
-
-    return {"tensorboard_log": run.subdir("tensorboard")} if importlib.util.find_spec("tensorboard") else {}
+    return {}  # SB3's own TensorBoard events are not needed: the run folder writes every row's (train/* too)
 
 
 def _no_files(run: RunDir, state: Mapping[str, Any]) -> None:
@@ -94,6 +94,8 @@ class Trainer:
         arguments: ``(run, task) -> extra keyword arguments`` of ``train``.
         write_files: ``(run, state)``: files the job writes beside ``checkpoints/latest.pt`` (before it).
         obs_modes: the observation modes it trains on.
+        env_steps_per_iteration: ``(algorithm config) -> env steps one row's iteration takes`` (``None``: the rows
+            count env steps themselves), for the learning curve's x-axis.
     """
 
     config_class: type
@@ -105,12 +107,14 @@ class Trainer:
     arguments: Callable[[RunDir, SceneTask | None], dict[str, Any]]
     write_files: Callable[[RunDir, Mapping[str, Any]], None] = _no_files
     obs_modes: tuple[str, ...] = ("pixels", "state", "dict")
+    env_steps_per_iteration: Callable[[Any], int | None] = lambda config: None
 
 
 #: Algorithm name -> its trainer.
 TRAINERS: dict[str, Trainer] = {
     "apg": Trainer(apg.APGConfig, apg.train_apg, apg.RESUME_MAY_CHANGE, "iteration", "checkpoints/latest.pt",
-                   _load_apg_policy, _apg_arguments, obs_modes=("state", "pixels")),
+                   _load_apg_policy, _apg_arguments, obs_modes=("state", "pixels"),
+                   env_steps_per_iteration=lambda config: config.batch_size * config.horizon),
     "ppo": Trainer(sb3.PPOConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "rollout and its update", MODEL_FILE,
                    _load_sb3_policy, _sb3_arguments, _write_sb3_model),
     "sac": Trainer(sb3.SACConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "collection and its update", MODEL_FILE,
@@ -194,14 +198,45 @@ def policy_file(path: str | Path, trainer: str) -> Path:
     return file
 
 
+def check_trained_run(path: str | Path) -> TrainConfig:
+    """The config of a training run whose checkpoint belongs to it: ``config.yaml`` and ``checkpoints/latest.pt``
+    record the same settings (a checkpoint left by an earlier run in the folder is refused).
+
+    Raises:
+        FileNotFoundError: no run, or no trained policy in it yet.
+        ConfigError: not a training run, a damaged file, or a checkpoint of other settings (named).
+    """
+    config = read_train_config(path)
+    policy_file(path, config.trainer)
+    saved = load_checkpoint_file(Path(path) / "checkpoints/latest.pt")
+    may_change = TRAINERS[config.trainer].resume_may_change
+    if saved.get("algorithm") != config.trainer or "settings" not in saved:
+        raise ConfigError(f"{path}: checkpoints/latest.pt is not this run's ({saved.get('algorithm')!r} checkpoint, "
+                          f"config.yaml says trainer {config.trainer!r}); train it again")
+    found = first_difference(saved["settings"], run_settings(config.env, config.algorithm, may_change))
+    if found is not None:
+        name, old, new = found
+        raise ConfigError(f"{path}: checkpoints/latest.pt was trained with {name} = {old!r}, but config.yaml says "
+                          f"{new!r}: the checkpoint is an earlier run's; train it again or restore its config.yaml")
+    return config
+
+
 def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
     """The trained policy of the run folder ``path`` for ``task`` (a ``NetworkPolicy`` or an ``SB3Policy``).
 
     Raises:
         FileNotFoundError: the run has no checkpoint yet.
+        ConfigError: the policy does not fit ``task`` (another observation mode, camera or control size).
     """
     config = read_train_config(path)
-    return TRAINERS[config.trainer].load_policy(policy_file(path, config.trainer), task, config.algorithm, device)
+    try:
+        return TRAINERS[config.trainer].load_policy(policy_file(path, config.trainer), task, config.algorithm,
+                                                    device)
+    except (RuntimeError, ValueError) as error:  # load_state_dict's size mismatch, SB3's space check
+        if isinstance(error, ConfigError):
+            raise
+        raise ConfigError(f"the trained policy of {path} does not fit this env (obs_mode {task.obs_mode!r}, scene "
+                          f"{task.scene.name!r}): {str(error).splitlines()[0]}") from None
 
 
 def saved_state(run: RunDir, config: TrainConfig) -> dict[str, Any] | None:
@@ -281,35 +316,6 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     return policy, run.read_metrics()
 
 
-def plot_learning_curve(rows: list[dict[str, Any]], path: Path, *, title: str = "") -> Path:
-    """``learning_curve.png``: the training metric (apg loss, or mean episode return) and ``eval/mean_return``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x_key = "iteration" if any("iteration" in r for r in rows) else "timesteps"
-    curves = [("train/loss", "loss (−reward per step)"), ("rollout/ep_rew_mean", "mean episode return"),
-              ("eval/mean_return", "evaluation return")]
-    present = [(key, label) for key, label in curves
-               if any(isinstance(r.get(key), (int, float)) and math.isfinite(r[key]) for r in rows)]
-    fig, axes = plt.subplots(max(1, len(present)), 1, figsize=(6, 2.6 * max(1, len(present))), dpi=110, squeeze=False)
-    for ax, (key, label) in zip(axes[:, 0], present):
-        points = [(r[x_key], r[key]) for r in rows if x_key in r and isinstance(r.get(key), (int, float))
-                  and math.isfinite(r[key])]
-        xs, ys = zip(*points)
-        ax.plot(xs, ys, marker="." if len(xs) < 50 else None)
-        ax.set(xlabel=x_key, ylabel=label)
-        ax.grid(alpha=0.3)
-    if not present:
-        axes[0, 0].text(0.5, 0.5, "no metrics yet", ha="center", va="center")
-    axes[0, 0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
-
-
 def default_out(config: TrainConfig) -> Path:
     """``runs/<run.name>``, or ``runs/<scene>__<trainer>__<seed>__<time>``."""
     return Path("runs") / (config.run.name or run_name(config.env.scene, config.trainer, config.seed))
@@ -317,7 +323,8 @@ def default_out(config: TrainConfig) -> Path:
 
 def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
     """Train, evaluate and report into the run folder ``out`` (``options.resume``: go on with it); prints the
-    headline. Returns 0, or 130 after a Ctrl-C (the checkpoint and the metric rows are kept)."""
+    headline. Returns 0; 130 after a Ctrl-C (the checkpoint and the metric rows are kept); 1 if training diverged
+    (the last finite checkpoint is kept) or every update was skipped (the summary says so)."""
     import sys
 
     from spnets_gym.physics import set_threads
@@ -325,22 +332,48 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
     check(config)
     if config.run.threads is not None:
         set_threads(config.run.threads)
+    began = time.perf_counter()
     task = config.env.task(device=options.device)  # built once: the trainer (apg) and the evaluation share it
-    opened = RunDir.open(out) if options.resume else RunDir.create(out)
+    opened = RunDir.open(out) if options.resume else RunDir.create(out, force=options.force)
     with opened as run_dir:
         try:
             policy, rows = train_in_run(config, run_dir, task=task, device=options.device, progress=options.progress)
         except KeyboardInterrupt:
             print(f"interrupted: the last checkpoint and the metrics are kept in {out}", file=sys.stderr)
             return 130
-        plot_learning_curve(rows, run_dir.plot_path("learning_curve.png"),
-                            title=f"{config.trainer} on {config.env.scene}")
+        except TrainingDiverged as error:
+            kept = "no checkpoint" if not run_dir.has_checkpoint() else "its last finite checkpoint"
+            run_dir.logger.error("%s; the run keeps %s", error, kept)
+            run_dir.write_summary({"trainer": config.trainer, "scene": config.env.scene, "diverged": str(error),
+                                   "diverged_at": error.steps})
+            print(f"train.py train: error: {error}; {kept} is kept in {out}", file=sys.stderr)
+            return 1
+        plot_learning_curve(rows, run_dir.plot_path("learning_curve.png"), title=f"{config.trainer} on {config.env.scene}",
+                            trainer=config.trainer,
+                            env_steps_per_iteration=TRAINERS[config.trainer].env_steps_per_iteration(config.algorithm))
         sets = evaluate_sets(lambda: policy, task, config.evaluation, run_dir, stream="eval",
                              progress=options.progress)
+        updates = [row for row in rows if "train/skipped" in row]
+        skipped = sum(bool(row["train/skipped"]) for row in updates)
         summary = {"trainer": config.trainer, "scene": config.env.scene, "obs_mode": config.env.obs_mode,
                    "metrics_rows": len(rows), "last": rows[-1] if rows else {}, "sets": sets}
+        if updates:
+            summary["updates"], summary["updates_skipped"] = len(updates), skipped
+        if updates and skipped == len(updates):
+            summary["warning"] = ("every update was skipped (non-finite loss or gradient): the evaluated policy is "
+                                  "the untrained network")
+            run_dir.logger.error("%s", summary["warning"])
         run_dir.write_summary(summary)
+        budget = (f"{config.algorithm.iterations} iterations" if config.trainer == "apg"
+                  else f"{config.algorithm.total_timesteps} steps")
+        write_results(run_dir, results_record(
+            command=options.command, scene=config.env.scene, what=f"{config.trainer}, {budget}", sets=sets,
+            covers=covers(config.evaluation, training=f" (training seed {config.seed})"),
+            wall_seconds=time.perf_counter() - began, device=options.device))
     print(json.dumps({"trainer": config.trainer, "last": summary["last"], "evaluation": headline(sets)}, indent=2))
     print(f"wrote {out}/: config.yaml, metrics.csv, learning_curve.png, checkpoints/, "
           + ", ".join(f"{config.env.scene}_{name}.{{md,json,png,mp4}}" for name in sets))
+    if "warning" in summary:
+        print(f"train.py train: error: {summary['warning']}", file=sys.stderr)
+        return 1
     return 0

@@ -177,7 +177,10 @@ class CatchingScene(Scene):
     floor ≤ y ≤ rim, in the cup's frame), ``fraction_in_source`` (inside the source cavity),
     ``fraction_on_ground`` (in neither and below ``ground_layer`` = 3 cm), ``fraction_in_air``
     (the rest), ``fraction_lost`` (beyond the world bounds; also counted on the ground or in the air), and
-    ``caught_grams``, ``on_ground_grams``.
+    ``caught_grams``, ``on_ground_grams``. The first four partition the liquid; so do ``fraction_caught``,
+    ``fraction_in_source``, ``fraction_on_ground_not_lost``, ``fraction_in_air_not_lost`` (on the ground,
+    in the air, and within the world bounds) and ``fraction_lost`` (a lost particle is frozen outside the
+    bounds, so it is in no cup unless a cup is driven out of the bounds itself).
 
     **Termination**: the source cup holds no particle and every particle is either on the ground, lost
     (beyond the world bounds ``|x| ≤ 1.2 m``, ``|z| ≤ 0.5 m``, ``−0.1 ≤ y ≤ 1 m``, where it stops being
@@ -353,9 +356,11 @@ class CatchingScene(Scene):
         return caught, in_source, on_ground
 
     def metrics(self, state: SceneState) -> dict[str, Tensor]:
-        """``fraction_caught``, ``fraction_in_source``, ``fraction_on_ground``, ``fraction_in_air``, grams."""
+        """``fraction_caught``, ``fraction_in_source``, ``fraction_on_ground``, ``fraction_in_air`` (with lost
+        particles), ``fraction_on_ground_not_lost``, ``fraction_in_air_not_lost``, ``fraction_lost``, grams."""
         with torch.no_grad():
             caught, in_source, on_ground = self._classify(state)
+            lost = self.lost(state)
             count = max(state.positions.shape[1], 1)
             grams = self.particle_mass * 1000.0
             f = lambda mask: mask.to(self.dtype).sum(-1) / count  # noqa: E731
@@ -365,9 +370,11 @@ class CatchingScene(Scene):
                 "fraction_in_source": f(in_source),
                 "fraction_on_ground": f(on_ground),
                 "fraction_in_air": f(in_air),
+                "fraction_on_ground_not_lost": f(on_ground & ~lost),
+                "fraction_in_air_not_lost": f(in_air & ~lost),
                 "caught_grams": caught.to(self.dtype).sum(-1) * grams,
                 "on_ground_grams": on_ground.to(self.dtype).sum(-1) * grams,
-                "fraction_lost": self.fraction_lost(state),
+                "fraction_lost": f(lost),
             }
 
     def terminated(self, state: SceneState) -> Tensor:

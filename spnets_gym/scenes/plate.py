@@ -185,7 +185,11 @@ class PlateScene(Scene):
     inside its inner sphere and below its rim plane), ``fraction_in_target``
     (the target bowl's), ``fraction_on_plate`` (within the plate's radius and at most the rim height
     plus 2 spacings above its top face, in the plate's frame), ``fraction_on_ground`` (in no bowl and
-    below 2.5 spacings), ``fraction_lost`` (beyond the world bounds) and ``grams_in_target`` (grams).
+    below 2.5 spacings; lost particles below it too), ``fraction_lost`` (beyond the world bounds) and
+    ``grams_in_target`` (grams); and, to partition the liquid with the bowls, the plate and
+    ``fraction_lost``, ``fraction_on_ground_not_lost`` (on the ground and within the bounds) and
+    ``fraction_in_flight`` (in no bowl, not on the plate, not on the ground, not lost: in the air, or on an
+    object's outside).
 
     **Termination**: every particle is in a bowl, on the ground or lost, or every particle is slower than
     ``settle_speed`` (0.05 m/s) and below the lowest point the plate can reach (``c_y − plate_radius``).
@@ -355,15 +359,20 @@ class PlateScene(Scene):
         per_bowl = in_bowl.to(dtype).sum(1) / count  # (B, 8)
         target = state.variation["target_bowl"]
         in_target = per_bowl.gather(1, target[:, None])[:, 0]
+        on_ground = self.on_ground(positions, in_bowl)
+        on_plate = self.on_plate(state)
+        lost = self.lost(state)
         result = {
             "fraction_in_target": in_target,
             "grams_in_target": in_target * count * self.particle_mass * 1000.0,
-            "fraction_on_ground": self.on_ground(positions, in_bowl).to(dtype).mean(1),
-            "fraction_on_plate": self.on_plate(state).to(dtype).mean(1),
+            "fraction_on_ground": on_ground.to(dtype).mean(1),
+            "fraction_on_plate": on_plate.to(dtype).mean(1),
         }
         for k in range(NUM_BOWLS):
             result[f"fraction_in_bowl_{k}"] = per_bowl[:, k]
-        result["fraction_lost"] = self.fraction_lost(state)
+        result["fraction_lost"] = lost.to(dtype).mean(1)
+        result["fraction_on_ground_not_lost"] = (on_ground & ~lost).to(dtype).mean(1)
+        result["fraction_in_flight"] = (~(in_bowl.any(-1) | on_plate | on_ground | lost)).to(dtype).mean(1)
         return result
 
     def terminated(self, state: SceneState) -> Tensor:

@@ -253,8 +253,11 @@ class PouringScene(Scene):
     after, it is the rotation regulariser that turns the cup upright.
 
     **Metrics** [g]: ``grams_poured`` (in the bowl's cavity, up to one spacing above the rim plane),
-    ``grams_in_cup`` (in the cup's cavity, up to two spacings above its rim plane), ``grams_spilled`` (everything else: on the ground, on the
-    objects' outsides, lost beyond the world bounds — and, until it lands, liquid in flight),
+    ``grams_in_cup`` (in the cup's cavity, up to two spacings above its rim plane), and the rest, outside
+    both cavities, in two parts: ``grams_spilled`` (lost beyond the world bounds, or below one spacing
+    above the bowl's rim plane: on the ground, on the bowl's outside or rim — it can no longer fall into
+    the bowl) and ``grams_in_flight`` (higher up and not lost: falling from the cup towards the bowl, or
+    still on the cup's outside; it may yet land in the bowl). The four add up to the liquid's mass.
     ``target_grams``, ``pour_error_grams = |grams_poured − target_grams|``, and ``fraction_lost``.
 
     **Termination**: some liquid has left the cup, every particle outside the cup is slower than
@@ -409,11 +412,20 @@ class PouringScene(Scene):
         in_cup, in_bowl = self._regions(state)
         poured = self._grams(in_bowl)
         in_cup_grams = self._grams(in_cup)
-        spilled = self._grams(~(in_cup | in_bowl))
+        outside = ~(in_cup | in_bowl)
+        spilled = outside & self._landed_outside(state)
         target = state.variation["target_grams"].to(self.dtype)
-        return {"grams_poured": poured, "grams_spilled": spilled, "grams_in_cup": in_cup_grams,
+        return {"grams_poured": poured, "grams_spilled": self._grams(spilled),
+                "grams_in_flight": self._grams(outside & ~spilled), "grams_in_cup": in_cup_grams,
                 "target_grams": target, "pour_error_grams": (poured - target).abs(),
                 "fraction_lost": self.fraction_lost(state)}
+
+    def _landed_outside(self, state: SceneState) -> Tensor:
+        """``(B, N)`` bool: lost, or lower than one spacing above the bowl's rim plane (bowl frame) — liquid there
+        that is not in the bowl's cavity can no longer fall into it (the test of ``grams_spilled``)."""
+        local = world_to_local(state.positions.detach(), state.translation[:, 1:2], state.rotation[:, 1:2])[:, 0]
+        low = local[..., 1] < self._bowl_top + self.config.particle_spacing
+        return low | self.lost(state)
 
     @torch.no_grad()
     def scripted_control(self, state: SceneState) -> Tensor:

@@ -41,7 +41,7 @@ def test_scripted_pour_conserves_particles_and_never_enters_walls() -> None:
                     assert float(distance.min()) >= -tolerance, f"step {t}: a particle is inside {scene.objects[m].name}"
         metrics = scene.metrics(state)
     assert float(metrics["grams_poured"]) > 0.0, "the scripted pour put nothing in the bowl"
-    total = metrics["grams_poured"] + metrics["grams_spilled"] + metrics["grams_in_cup"]
+    total = metrics["grams_poured"] + metrics["grams_spilled"] + metrics["grams_in_flight"] + metrics["grams_in_cup"]
     assert float(total) == pytest.approx(count * scene.particle_mass * 1000.0)
 
 
@@ -182,3 +182,52 @@ def test_overshoot_weight_adds_the_excess_fraction_without_gradient() -> None:
     assert torch.equal(grad_base, grad_weighted)
     with pytest.raises(Exception, match="overshoot_weight"):
         make_scene("pouring", {"overshoot_weight": -1.0})
+
+
+def test_liquid_in_mid_air_is_in_flight_not_spilled() -> None:
+    """Liquid between the cup and the bowl, above the bowl's rim, counts in flight; landed or lost liquid spills.
+
+    The four masses (in cup, poured, spilled, in flight) add up to the liquid, and the env's third
+    ``liquid_fractions`` entry is still all the liquid outside cup and bowl (spilled + in flight).
+    """
+    from spnets_gym.envs.pouring import PouringTask
+
+    scene = make_scene("pouring", dtype=torch.float64)
+    cfg = scene.config
+    gram = scene.particle_mass * 1000.0
+    rim = cfg.bowl_wall + cfg.bowl_depth  # the bowl's rim plane (world y: the bowl stands on the ground)
+    angle = torch.tensor([[0.7]], dtype=scene.dtype)  # tilted towards the bowl, pouring
+    translation, rotation = scene.object_poses(angle, 0.0, {})
+    in_cup = local_to_world(torch.tensor([[[[0.0, 0.03, 0.0]]]], dtype=scene.dtype), translation[:, :1],
+                            rotation[:, :1])[:, 0]
+    points = torch.tensor([[
+        [cfg.bowl_x + 0.03, cfg.bowl_wall + 0.01, 0.0],    # in the bowl
+        [-0.01, 0.16, 0.0],                                 # just left the lip, falling towards the bowl
+        [cfg.bowl_x, rim + 0.05, 0.0],                      # over the bowl, about to land in it
+        [cfg.bowl_x + cfg.bowl_inner_radius + 0.05, rim + 0.05, 0.0],  # falling past the bowl: not landed yet
+        [cfg.bowl_x + cfg.bowl_inner_radius + 0.05, 0.005, 0.0],       # landed on the ground beside the bowl
+        [cfg.bowl_x - cfg.bowl_inner_radius - cfg.bowl_wall / 2, rim + 0.005, 0.0],  # on the bowl's rim
+        [0.0, 0.3, 0.5],                                    # beyond the world bounds (z > 0.4 m): lost
+    ]], dtype=scene.dtype)
+    positions = torch.cat([in_cup, points], dim=1)
+    state = scene.make_state(positions, angle, variation={"target_grams": torch.tensor([100.0], dtype=torch.float64)})
+    metrics = scene.metrics(state)
+    assert float(metrics["grams_in_cup"][0]) == 1 * gram
+    assert float(metrics["grams_poured"][0]) == 1 * gram
+    assert float(metrics["grams_in_flight"][0]) == 3 * gram
+    assert float(metrics["grams_spilled"][0]) == 3 * gram
+    total = sum(float(metrics[k][0]) for k in ("grams_in_cup", "grams_poured", "grams_in_flight", "grams_spilled"))
+    assert total == pytest.approx(positions.shape[1] * gram)
+    # The same mid-air liquid dropped below the bowl's rim, beside the bowl, has spilled.
+    landed = positions.clone()
+    landed[0, 2:5] = torch.tensor([[cfg.bowl_x + cfg.bowl_inner_radius + 0.05, 0.005, z] for z in (-0.1, 0.0, 0.1)],
+                                  dtype=scene.dtype)
+    landed_metrics = scene.metrics(scene.make_state(landed, angle, variation=state.variation))
+    assert float(landed_metrics["grams_in_flight"][0]) == 0.0
+    assert float(landed_metrics["grams_spilled"][0]) == 6 * gram
+    # The observation keeps its meaning: poured, in the cup, and everything else (spilled or in flight).
+    task = PouringTask(scene, obs_mode="state")
+    fractions = task.task_values(state, metrics)[1]
+    total_grams = positions.shape[1] * gram
+    assert fractions[0].tolist() == pytest.approx([1 * gram / total_grams, 1 * gram / total_grams,
+                                                   6 * gram / total_grams])
