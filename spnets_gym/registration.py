@@ -7,9 +7,11 @@ String entry points keep the import light: torch and the scenes load when an env
 
 from __future__ import annotations
 
-from spnets_gym.registry import ENV_SCENES, SCENES
+from typing import Any
 
-__all__ = ["ENV_SPECS", "register_envs"]
+from spnets_gym.registry import SCENES, env_scenes
+
+__all__ = ["ENV_SPECS", "register_env", "register_envs"]
 
 #: id -> (module:Class, vector module:Class), from the scene table (:data:`spnets_gym.registry.SCENES`).
 #:
@@ -18,7 +20,7 @@ __all__ = ["ENV_SPECS", "register_envs"]
 #: episodes. A registered ``TimeLimit`` would silently cut a longer config at the default's value.
 #: ``gym.make(id, max_episode_steps=n)`` still adds a ``TimeLimit`` that can only end episodes earlier.
 ENV_SPECS: dict[str, tuple[str, str]] = {SCENES[name].env_id: (SCENES[name].env, SCENES[name].vector_env)
-                                         for name in ENV_SCENES}
+                                         for name in env_scenes()}
 
 
 def register_envs() -> None:
@@ -28,3 +30,18 @@ def register_envs() -> None:
     for env_id, (entry_point, vector_entry_point) in ENV_SPECS.items():
         if env_id not in registry:
             register(id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point)
+
+
+def register_env(entry: Any, *, replace: bool = False) -> None:
+    """Register one scene entry's Gymnasium id (:func:`spnets_gym.registry.register_scene` calls it); nothing where
+    Gymnasium is not installed."""
+    from importlib.util import find_spec
+
+    if find_spec("gymnasium") is None:
+        return
+    from gymnasium.envs.registration import register, registry
+
+    if entry.env_id in registry and replace:
+        del registry[entry.env_id]
+    if entry.env_id not in registry:
+        register(id=entry.env_id, entry_point=entry.env, vector_entry_point=entry.vector_env)

@@ -20,8 +20,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["SceneEntry", "VariationSet", "SCENES", "ENV_SCENES", "scene_entry", "import_object", "variation_set",
-           "variation_set_names"]
+__all__ = ["SceneEntry", "VariationSet", "SCENES", "env_scenes", "register_scene", "scene_entry", "import_object",
+           "variation_set", "variation_set_names"]
 
 
 @dataclass(frozen=True)
@@ -101,8 +101,32 @@ SCENES: dict[str, SceneEntry] = {entry.name: entry for entry in (
     SceneEntry(name="ladle", scene="spnets_gym.scenes.ladle:LadleScene"),
 )}
 
-#: The scenes with a Gymnasium env, in registration order.
-ENV_SCENES: tuple[str, ...] = tuple(name for name, entry in SCENES.items() if entry.has_env)
+
+def env_scenes() -> tuple[str, ...]:
+    """The scenes with a Gymnasium env, in registration order (those of :func:`register_scene` too)."""
+    return tuple(name for name, entry in SCENES.items() if entry.has_env)
+
+
+def register_scene(entry: SceneEntry, *, replace: bool = False) -> None:
+    """Add a scene of your own package to the table (and its Gymnasium id, if it has one and Gymnasium is there).
+
+    After this, ``make_scene(entry.name)``, ``train.py preview``'s scene names, ``EnvSpec(scene=entry.name)``,
+    ``gym.make(entry.env_id)`` and the evaluation's sets know it, as they know the built-in scenes.
+
+    Raises:
+        ValueError: the name is taken (unless ``replace``), or an env entry lacks its task, env or vector env.
+    """
+    if not isinstance(entry, SceneEntry):
+        raise ValueError(f"register_scene takes a SceneEntry, got {type(entry).__name__}")
+    if entry.name in SCENES and not replace:
+        raise ValueError(f"scene {entry.name!r} is registered already (replace=True to replace it)")
+    if entry.has_env and not (entry.task and entry.env and entry.vector_env):
+        raise ValueError(f"scene {entry.name!r}: an entry with an env_id needs task, env and vector_env")
+    SCENES[entry.name] = entry
+    if entry.has_env:
+        from spnets_gym.registration import register_env
+
+        register_env(entry, replace=replace)
 
 
 def scene_entry(name: str, *, env: bool = False) -> SceneEntry:
@@ -115,7 +139,7 @@ def scene_entry(name: str, *, env: bool = False) -> SceneEntry:
     if entry is None:
         raise ValueError(f"unknown scene {name!r}; expected one of {sorted(SCENES)}")
     if env and not entry.has_env:
-        raise ValueError(f"scene {name!r} has no environment; scenes with one: {list(ENV_SCENES)}")
+        raise ValueError(f"scene {name!r} has no environment; scenes with one: {list(env_scenes())}")
     return entry
 
 

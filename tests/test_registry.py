@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from spnets_gym.registry import ENV_SCENES, SCENES, import_object, scene_entry, variation_set, variation_set_names
+from spnets_gym.registry import SCENES, env_scenes, import_object, scene_entry, variation_set, variation_set_names
+
+ENV_SCENES = env_scenes()
 
 
 def test_every_place_that_names_scenes_derives_from_the_table() -> None:
@@ -21,7 +23,7 @@ def test_every_place_that_names_scenes_derives_from_the_table() -> None:
             assert EnvSpec(scene=name).env_id == entry.env_id
             assert import_object(entry.task).scene_name == name
             assert import_object(entry.env).task_class is import_object(entry.task)
-    with pytest.raises(ValueError, match="scenes with an env"):
+    with pytest.raises(ValueError, match="has no environment; scenes with one"):
         EnvSpec(scene="ladle")
 
 
