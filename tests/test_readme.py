@@ -46,3 +46,24 @@ def test_readme_trainer_example_runs() -> None:
     namespace: dict = {}
     exec(compile(blocks[3], str(README), "exec"), namespace)
     assert len(namespace["rows"]) == 2 and len(namespace["more"]) == 2 and namespace["state"]["iteration"] == 3
+
+
+def test_readme_results_table_is_made_from_the_results_files() -> None:
+    """The README's results table is exactly what docs/results/*.json give (python -m spnets_gym.jobs.results)."""
+    from spnets_gym.jobs.results import update_readme
+
+    assert update_readme(check=True), "README.md's results table is stale: run python -m spnets_gym.jobs.results"
+
+
+def test_results_table_rows_name_their_command_and_what_they_cover(tmp_path) -> None:
+    """A results record renders as a row with its figures, what it covers, its machine and its command."""
+    from spnets_gym.jobs.results import render_table, results_record
+
+    record = results_record(command="python train.py evaluate --policy mpc --config configs/control/pouring.yaml",
+                            scene="pouring", what="gradient MPC", covers="one run, evaluation seed 0",
+                            wall_seconds=84.7, sets={"paper": {"episodes": 11, "mean_abs_error_grams": 3.3,
+                                                               "within_tolerance": 11, "max_spilled_grams": 0.0}})
+    table = render_table([("pouring_mpc.json", record)])
+    row = table.splitlines()[2]
+    assert "mean \\|error\\| 3.3 g" in row and "11 of 11" in row and "one run, evaluation seed 0" in row
+    assert "`python train.py evaluate --policy mpc" in row and "85 s" in row and "CPU cores" in row
