@@ -4,9 +4,10 @@ The commands are the jobs of :data:`spnets_gym.jobs.JOBS` (simulate, identify, p
 perceive); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
 ``--config FILE`` (a YAML file of its config), ``--set KEY=VALUE`` (repeatable, YAML value syntax), ``--out``,
 ``--device``, ``--force`` and ``--no-progress``; its other flags are shortcuts for ``--set`` (``simulate --steps
-10`` is ``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``. A new run never starts in a
-folder that holds files (an earlier run's would be mixed with it) unless ``--force`` clears it, nor in one
-another process is using (``run.lock``).
+10`` is ``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``; ``train --seeds 0-4`` (or
+``0,2,5``) trains once per seed into ``--out/seed_<k>/`` and writes the distribution over seeds into ``--out``
+(:mod:`spnets_gym.jobs.seeds`). A new run never starts in a folder that holds files (an earlier run's would be
+mixed with it) unless ``--force`` clears it, nor in one another process is using (``run.lock``).
 
 Exit status:
     0  the job ran (and passed its own check);
@@ -16,6 +17,9 @@ Exit status:
        config key or an out-of-range value (a one-line message on stderr, no traceback). A
        :class:`~spnets_gym.config.ConfigError` raised later is a usage error too;
     130 a training run stopped by Ctrl-C (its last checkpoint and metric rows are kept).
+
+``train --seeds`` exits with 1 when a seed's run failed (after the other seeds ran) and with 130 after a Ctrl-C
+(after the current seed's checkpoint).
 
 A full disk while a job writes is said in words (exit 1), not a traceback.
 """
@@ -70,12 +74,23 @@ def _add_arguments(parser: argparse.ArgumentParser, job: JobSpec) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
+def _add_seeds(parser: argparse.ArgumentParser) -> None:
+    """``train --seeds``: a job-level option (it runs the job once per seed), not a config key."""
+    parser.add_argument("--seeds", default=None, metavar="SEEDS",
+                        help="train once per seed (algorithm.seed), each into --out/seed_<k>/, and write the "
+                             "distribution over seeds (seeds.json/.md/.png, results.json) into --out: a range "
+                             "0-4 or a list 0,2,5 (spnets_gym.jobs.seeds)")
+
+
 def build_parser(prog: str = "train.py") -> argparse.ArgumentParser:
     """The parser of all commands."""
     parser = argparse.ArgumentParser(prog=prog, description="spnets-gym: differentiable liquids for robot learning")
     commands = parser.add_subparsers(dest="command", required=True)
     for name, job in JOBS.items():
-        _add_arguments(commands.add_parser(name, help=job.help, description=job.help), job)
+        command = commands.add_parser(name, help=job.help, description=job.help)
+        _add_arguments(command, job)
+        if name == "train":
+            _add_seeds(command)
     return parser
 
 
@@ -106,6 +121,16 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
     resume = bool(getattr(args, "resume", False))
     if resume and args.force:
         raise ValueError("--resume goes on with the run at --out; --force would replace it: give one of them")
+    seeds: list[int] | None = None
+    if getattr(args, "seeds", None) is not None:
+        from spnets_gym.jobs.seeds import parse_seeds
+
+        if resume:
+            raise ValueError("--seeds starts a new run per seed; --resume goes on with one run: give one of them "
+                             "(a seed's run goes on with --resume --out DIR/seed_<k>)")
+        if "seed" in overrides.get("algorithm", {}):
+            raise ValueError("--seeds sets algorithm.seed of each run; drop --set algorithm.seed")
+        seeds = parse_seeds(args.seeds)
     source: Any = args.config
     if resume:
         if args.out is None:
@@ -113,6 +138,9 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         if args.config is not None:
             raise ValueError("--resume reads the run's config.yaml; change it with --set, not --config")
         data, source = read_run_yaml(args.out), args.out / "config.yaml"
+        if "seeds" in data and job.module == "spnets_gym.jobs.train":
+            raise ValueError(f"{args.out} is a multi-seed run (train --seeds): --resume goes on with one seed's run, "
+                             f"--out {args.out / 'seed_<k>'}")
     else:
         derived = getattr(module, "base_data", lambda overrides: None)(overrides)
         if derived is not None and args.config is not None:
@@ -127,7 +155,12 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
     config = resolve_config(import_object(job.config_class), data, overrides, source=source)
     options = RunOptions(device=check_device(args.device), progress=not args.no_progress, resume=resume,
                          force=args.force, command=getattr(args, "command_line", None))
-    out = args.out if args.out is not None else module.default_out(config)
+    if seeds is None:
+        out = args.out if args.out is not None else module.default_out(config)
+    else:
+        from spnets_gym.jobs import seeds as seeds_job
+
+        out = args.out if args.out is not None else seeds_job.default_out(config, seeds)
     check = getattr(module, "check", None)
     if check is not None:
         check(config, out)
@@ -138,6 +171,10 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         check_new_run_folder(folder, force=args.force)
 
     def run() -> int:
+        if seeds is not None:
+            from spnets_gym.jobs.seeds import run_seeds
+
+            return run_seeds(config, out, options, seeds)
         return module.run(config, out, options)
 
     return module, config, run

@@ -16,7 +16,9 @@ and prints its headline), ``default_out(config)`` and optionally ``check(config,
 raised before any work) and ``base_data(overrides)`` (a config mapping derived from the overrides, e.g.
 ``evaluate --run``'s trained run). :data:`JOBS` lists them with the command-line flags that are shortcuts for
 ``--set key=value``; :mod:`spnets_gym.cli` builds the parser from it, and :func:`spnets_gym.jobs.base.resolve_config`
-turns ``--config`` + ``--set`` (+ ``--resume``) into the config for every job alike.
+turns ``--config`` + ``--set`` (+ ``--resume``) into the config for every job alike. ``train --seeds 0-4`` (a
+job-level option, not a config key) runs the train job once per seed and reports the distribution
+(:mod:`spnets_gym.jobs.seeds`).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ import numpy as np
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["plot_learning_curve", "learning_curve_figure", "trainer_of_rows", "CURVES"]
+__all__ = ["plot_learning_curve", "learning_curve_figure", "trainer_of_rows", "row_axes", "CURVES"]
 
 #: trainer -> the curves it plots, ``(metric key, axis label)``, the score first.
 CURVES: dict[str, tuple[tuple[str, str], ...]] = {
@@ -98,6 +98,20 @@ def _axes_values(rows: Sequence[dict[str, Any]], trainer: str,
     known_steps, known_seconds = (np.asarray(v) for v in zip(*sorted(timed)))
     seconds = [None if s is None else float(np.interp(s, known_steps, known_seconds)) for s in steps]
     return steps, seconds, "env steps (timesteps)", _SB3_SECONDS
+
+
+def row_axes(rows: Sequence[dict[str, Any]], trainer: str,
+             env_steps_per_iteration: int | None = None) -> tuple[list[float | None], list[float | None]]:
+    """Per row of ``rows``: its env steps and its seconds (``None`` where unknown), as the learning curve's two
+    x-axes count them (the module docstring); ``eval/*`` rows sit at the step and second of their training row.
+
+    Args:
+        rows: a run's metric rows.
+        trainer: ``"apg"``, ``"ppo"`` or ``"sac"``.
+        env_steps_per_iteration: apg: ``batch_size × horizon`` (``None``: the iteration is the step).
+    """
+    steps, seconds, _, _ = _axes_values(rows, trainer, env_steps_per_iteration)
+    return steps, seconds
 
 
 def learning_curve_figure(rows: Sequence[dict[str, Any]], *, title: str = "", trainer: str | None = None,

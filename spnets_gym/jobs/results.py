@@ -8,6 +8,10 @@ made from those files and nothing else::
 
     python -m spnets_gym.jobs.results            # rewrite the README's table from docs/results/*.json
     python -m spnets_gym.jobs.results --check    # exit 1 if the README and the files disagree (a test runs it)
+
+A multi-seed training run (``train.py train ... --seeds 0-4``, :mod:`spnets_gym.jobs.seeds`) writes one such file
+for all its seeds: its ``sets`` hold the medians over seeds, its ``over_seeds`` the estimators (median, IQM with its
+95 % bootstrap interval, the worst seed), and its table row shows those.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["results_record", "write_results", "render_table", "update_readme", "main", "BEGIN", "END"]
+__all__ = ["results_record", "write_results", "render_table", "update_readme", "main", "figure_label",
+           "format_figure", "BEGIN", "END"]
 
 ROOT = Path(__file__).resolve().parents[2]
 #: The markers around the README's generated table.
@@ -39,6 +44,44 @@ _FIGURES: dict[str, tuple[tuple[str, str, str], ...]] = {
                 ("max_spilled_grams", "most spilled", "{:.0f} g")),
     "catching": (("mean_percent_caught", "% caught (mean)", "{:.1f} %"),),
 }
+
+
+def _form(scene: str, key: str) -> tuple[str, str]:
+    for name, label, form in _FIGURES.get(scene, ()):
+        if name == key:
+            return label, form
+    raise KeyError(f"no headline figure {key!r} for scene {scene!r}; known: "
+                   f"{[name for name, _, _ in _FIGURES.get(scene, ())]}")
+
+
+def figure_label(scene: str, key: str) -> str:
+    """The label of the headline figure ``key`` of ``scene`` (Markdown: ``|`` is escaped), e.g. ``"% caught (mean)"``.
+
+    Raises:
+        KeyError: not one of the scene's headline figures.
+    """
+    return _form(scene, key)[0]
+
+
+def format_figure(scene: str, key: str, value: float, *, episodes: int | str = "?", unit: bool = True,
+                  fractional: bool = False) -> str:
+    """``value`` of the headline figure ``key`` as the results table writes it (``"45.2 %"``, ``"3 of 8"``).
+
+    Args:
+        episodes: the set's episode count (for counts: ``"3 of 8"``).
+        unit: with the unit (``" %"``, ``" g"``, ``" of 8"``); without it only the number.
+        fractional: a statistic of counts over seeds (a median may be 2.5): counts get one decimal.
+
+    Raises:
+        KeyError: not one of the scene's headline figures.
+    """
+    form = _form(scene, key)[1]
+    number, _, suffix = form.partition("}")
+    number += "}"
+    if fractional and number == "{:d}":
+        number = "{:.1f}"
+    value = int(value) if number == "{:d}" else float(value)
+    return number.format(value) + (suffix.format(episodes=episodes) if unit else "")
 
 
 def _commit() -> str | None:
@@ -60,7 +103,7 @@ def _machine(device: str) -> str:
 
 def results_record(*, command: str | None, scene: str, what: str, sets: Mapping[str, Mapping[str, Any]],
                    covers: str, wall_seconds: float, device: str = "cpu", extra: Mapping[str, Any] | None = None,
-                   ) -> dict[str, Any]:
+                   over_seeds: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A results file's content (see the module docstring).
 
     Args:
@@ -72,12 +115,16 @@ def results_record(*, command: str | None, scene: str, what: str, sets: Mapping[
         wall_seconds: the run's wall time [s].
         device: where it ran.
         extra: further figures (e.g. a trainer's last metrics).
+        over_seeds: a multi-seed run's estimators (:func:`spnets_gym.jobs.seeds.over_seeds`: ``set``,
+            ``episodes``, ``seeds``, ``failed`` and per headline figure its ``median``, ``iqm``, ``iqm_ci95``,
+            ``worst``, ...); ``sets`` then holds the medians.
     """
     figures = {name: {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
                for name, summary in sets.items()}
     return {"command": command, "scene": scene, "what": what, "covers": covers, "machine": _machine(device),
             "commit": _commit(), "date": datetime.date.today().isoformat(), "wall_seconds": round(wall_seconds, 1),
-            "sets": figures, **({"extra": dict(extra)} if extra else {})}
+            "sets": figures, **({"extra": dict(extra)} if extra else {}),
+            **({"over_seeds": dict(over_seeds)} if over_seeds else {})}
 
 
 def write_results(run_dir: Any, record: Mapping[str, Any]) -> Path:
@@ -93,13 +140,38 @@ def _figure(scene: str, summary: Mapping[str, Any]) -> str:
     return "; ".join(parts) or "—"
 
 
+def _seeds_figure(scene: str, over_seeds: Mapping[str, Any]) -> str:
+    """A multi-seed record's figures: per headline figure its median, IQM [95 % CI] and worst seed."""
+    parts = []
+    episodes = over_seeds.get("episodes", "?")
+    for key, stats in over_seeds.get("scores", {}).items():
+        if stats.get("median") is None:
+            continue
+        label = figure_label(scene, key)
+        counted = "{episodes}" in _form(scene, key)[1]  # "3 of 8": the count's "of 8" goes once, into the label
+
+        def show(value: float, fractional: bool = True) -> str:  # a statistic of counts may be 2.5; a seed's is not
+            return format_figure(scene, key, value, episodes=episodes, unit=not counted, fractional=fractional)
+
+        low, high = stats["iqm_ci95"]
+        worst = stats["worst"]
+        parts.append(f"{label}{f' (of {episodes})' if counted else ''}: median {show(stats['median'])}, "
+                     f"IQM {show(stats['iqm'])} [{show(low)}, {show(high)}], "
+                     f"worst {show(worst['value'], fractional=False)} (seed {worst['seed']})")
+    return "; ".join(parts) or "—"
+
+
 def render_table(records: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
-    """The README's results table: one row per evaluation set of each ``(file name, record)``."""
-    lines = ["| result | figures | covers | wall time | machine | command |", "|---|---|---|---|---|---|"]
+    """The README's results table: one row per evaluation set of each ``(file name, record)`` (a multi-seed
+    record: one row, its estimators over seeds)."""
+    lines = ["| result | figures | covers | the command's wall time | machine | command |", "|---|---|---|---|---|---|"]
     for name, record in records:
         for set_name, summary in record["sets"].items():
             command = f"`{record['command']}`" if record.get("command") else "(from Python)"
-            lines.append(f"| {record['scene']} `{set_name}`: {record['what']} | {_figure(record['scene'], summary)} | "
+            over_seeds = record.get("over_seeds")
+            figures = (_seeds_figure(record["scene"], over_seeds) if over_seeds is not None
+                       else _figure(record["scene"], summary))
+            lines.append(f"| {record['scene']} `{set_name}`: {record['what']} | {figures} | "
                          f"{record['covers']} | {record['wall_seconds']:.0f} s | {record['machine']} | {command} |")
     files = ", ".join(f"`docs/results/{name}`" for name, _ in records)
     lines.append("")

@@ -43,7 +43,7 @@ from spnets_gym.jobs.base import (RunOptions, StopRequest, check_settings, ctrl_
 from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, covers, evaluate_sets, headline
 from spnets_gym.jobs.results import results_record, write_results
 from spnets_gym.jobs.plots import plot_learning_curve
-from spnets_gym.jobs.rundir import RunConfig, RunDir, load_checkpoint_file, run_name
+from spnets_gym.jobs.rundir import RunConfig, RunDir, RunFolderError, load_checkpoint_file, run_name
 from spnets_gym.policies import apg, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
 
@@ -60,6 +60,10 @@ def _load_apg_policy(file: Path, task: SceneTask, config: Any, device: str) -> P
 
 
 def _load_sb3_policy(file: Path, task: SceneTask, config: Any, device: str) -> Policy:
+    import zipfile
+
+    if not zipfile.is_zipfile(file):  # SB3 would say so as a ValueError, indistinguishable from a misfit
+        raise RunFolderError(f"{file} is not a readable SB3 model (truncated, empty or not a zip archive)")
     return sb3.SB3Policy.load(file, config.algorithm, device=device)
 
 
@@ -180,6 +184,9 @@ def read_train_config(path: str | Path) -> TrainConfig:
         ConfigError: the config is not a training run's, or does not parse.
     """
     data = read_run_yaml(path)
+    if "seeds" in data:  # spnets_gym.jobs.seeds: the folder of several runs, one per seed
+        raise ConfigError(f"{path} is a multi-seed run (train --seeds), not one training run: name one seed's run, "
+                          f"{Path(path) / 'seed_<k>'}")
     if data.get("trainer") not in TRAINERS:
         raise ConfigError(f"{Path(path) / 'config.yaml'}: not a training run (trainer: {data.get('trainer')!r}; "
                           f"expected one of {list(TRAINERS)})")

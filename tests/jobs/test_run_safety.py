@@ -157,3 +157,16 @@ def test_a_full_disk_is_said_in_words(tmp_path: Path, monkeypatch, capsys) -> No
     monkeypatch.setattr(RunDir, "write_text", full)
     code, err = _main(["simulate", "--out", str(tmp_path / "x"), *TINY_BLOCK], capsys)
     assert code == 1 and "disk is full" in err and "Traceback" not in err
+
+
+def test_a_truncated_sb3_model_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    """evaluate --run on a PPO run whose model.zip was cut short exits 2 naming the file."""
+    out = tmp_path / "ppo"
+    assert cli.main(["train", "ppo", "--out", str(out), *TINY_POURING, "--no-progress",
+                     "--set", "algorithm.total_timesteps=8", "--set", "algorithm.num_envs=2",
+                     "--set", "algorithm.n_steps=4", "--set", "algorithm.batch_size=8",
+                     "--set", "algorithm.n_epochs=1"]) == 0
+    model = out / "checkpoints" / "model.zip"
+    model.write_bytes(model.read_bytes()[:100])
+    code, err = _main(["evaluate", "--run", str(out), "--out", str(tmp_path / "eval"), "--no-progress"], capsys)
+    assert code == 2 and "model.zip is not a readable SB3 model" in err and "Traceback" not in err
