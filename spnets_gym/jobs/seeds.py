@@ -19,8 +19,8 @@ A learning result is a distribution over training seeds, not one run. :func:`run
                            for the README's results table
 
 The estimators are plain functions (:func:`median`, :func:`interquartile_mean`, :func:`bootstrap_interval`,
-:func:`estimators`). The IQM is the mean of the middle 50 % of the scores with fractional weights at the 25 % and
-75 % cut points (:func:`iqm_weights`); the intervals are percentile bootstraps over seeds (with one task, rliable's
+:func:`estimators`). The IQM is rliable's: the mean of the scores left when ``⌊n/4⌋`` are dropped at each end
+(:func:`iqm_weights`); the intervals are percentile bootstraps over seeds (with one task, rliable's
 stratified bootstrap is this) with :data:`BOOTSTRAP_RESAMPLES` resamples from a fixed RNG seed, so the files are
 reproducible.
 
@@ -140,30 +140,26 @@ def median(values: Sequence[float] | np.ndarray) -> float:
 
 
 def iqm_weights(n: int) -> np.ndarray:
-    """The interquartile mean's weights of ``n`` sorted scores (they sum to 1).
+    """The interquartile mean's weights of ``n`` sorted scores (they sum to 1), as rliable computes it.
 
-    Score ``i`` (1-based, ascending) stands for the quantile interval ``[(i − 1)/n, i/n]``; its weight is the part
-    of that interval inside ``[0.25, 0.75]``, divided by 0.5. For ``n`` a multiple of 4 this drops the lowest and
-    the highest quarter and averages the rest; otherwise the scores at the cut points count in part (``n = 5``:
-    ``0, 0.3, 0.4, 0.3, 0``). rliable's ``aggregate_iqm`` (``scipy.stats.trim_mean(scores, 0.25)``) instead drops
-    ``⌊n/4⌋`` whole scores at each end: the same for ``n`` a multiple of 4, not otherwise (``n = 5``: ``0, 1/3,
-    1/3, 1/3, 0``).
+    rliable's ``aggregate_iqm`` is ``scipy.stats.trim_mean(scores, 0.25)``: it drops ``⌊n/4⌋`` whole scores at
+    each end and averages the rest equally (``n = 4``: ``0, ½, ½, 0``; ``n = 5``: ``0, ⅓, ⅓, ⅓, 0``; ``n ≤ 3``:
+    every score), so the figures here compare with the papers that report rliable's IQM.
 
     Raises:
         ValueError: ``n < 1``.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
-    upper = np.arange(1, n + 1) / n
-    lower = np.arange(0, n) / n
-    inside = np.clip(np.minimum(upper, 0.75) - np.maximum(lower, 0.25), 0.0, None)
-    return inside / inside.sum()
+    cut = int(n) // 4
+    weights = np.zeros(int(n))
+    weights[cut:int(n) - cut] = 1.0
+    return weights / weights.sum()
 
 
 def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:
-    """The interquartile mean (IQM) of the scores: the mean of their middle 50 %, with fractional weights at the
-    25 % and 75 % cut points (:func:`iqm_weights`). ``[1, 2, 3, 4]`` → 2.5; ``[1, 2, 4, 8, 16]`` → 0.3·2 + 0.4·4 +
-    0.3·8 = 4.6.
+    """The interquartile mean (IQM) of the scores: the mean of the middle 50 %, rliable's way (:func:`iqm_weights`).
+    ``[1, 2, 3, 4]`` → 2.5; ``[1, 2, 4, 8, 16]`` → (2 + 4 + 8)/3 = 4.67.
 
     Raises:
         ValueError: no scores, or a non-finite one.
@@ -285,8 +281,8 @@ def over_seeds(runs: Sequence[SeedRun], scene: str, set_name: str, episodes: int
             "interrupted": [run.seed for run in runs if run.status == "interrupted"],
             "not_run": [run.seed for run in runs if run.status == "not run"],
             "scores": scores,
-            "estimators": {"iqm": "mean of the middle 50 % of the seeds' scores, fractional weights at the 25 % and "
-                                  "75 % cut points",
+            "estimators": {"iqm": "mean of the seeds' scores without the lowest and highest floor(n/4) "
+                                  "(rliable's trim_mean(0.25))",
                            "ci95": f"percentile bootstrap over seeds, {BOOTSTRAP_RESAMPLES} resamples, "
                                    f"RNG seed {BOOTSTRAP_SEED}",
                            "worst": "the lowest score (the highest where lower is better)"}}

@@ -36,19 +36,13 @@ def test_the_iqm_of_four_scores_is_the_mean_of_the_middle_two() -> None:
     assert interquartile_mean([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx((3 + 4 + 5 + 6) / 4)
 
 
-def test_the_iqm_of_five_scores_weighs_the_cut_points_in_part() -> None:
-    """Five scores sorted, [1, 2, 4, 8, 16]: each stands for 1/5 = 0.2 of the quantile range, 1 → [0, 0.2],
-    2 → [0.2, 0.4], 4 → [0.4, 0.6], 8 → [0.6, 0.8], 16 → [0.8, 1]. The middle 50 % is [0.25, 0.75]: 1 has none
-    of it, 2 has 0.4 − 0.25 = 0.15, 4 all its 0.2, 8 has 0.75 − 0.6 = 0.15, 16 none; together 0.5. So
-
-        IQM = (0.15·2 + 0.2·4 + 0.15·8) / 0.5 = (0.3 + 0.8 + 1.2) / 0.5 = 2.3 / 0.5 = 4.6,
-
-    the weights being 0.15/0.5 = 0.3, 0.2/0.5 = 0.4, 0.3 (rliable's trim_mean, which drops whole scores, would give
-    (2 + 4 + 8) / 3 = 4.67). Three scores: 1/12, 1/3, 1/12 of the range inside → weights 1/6, 2/3, 1/6; one: 1; two:
-    1/2 each."""
-    assert iqm_weights(5).tolist() == pytest.approx([0.0, 0.3, 0.4, 0.3, 0.0])
-    assert interquartile_mean([16, 1, 8, 2, 4]) == pytest.approx(4.6)
-    assert iqm_weights(3).tolist() == pytest.approx([1 / 6, 2 / 3, 1 / 6])
+def test_the_iqm_of_five_scores_is_rliables_trimmed_mean() -> None:
+    """Five scores sorted, [1, 2, 4, 8, 16]: rliable's IQM (scipy.stats.trim_mean(scores, 0.25)) drops
+    floor(5/4) = 1 score at each end, 1 and 16, and averages the rest: (2 + 4 + 8) / 3 = 14/3 = 4.667, the weights
+    0, 1/3, 1/3, 1/3, 0. Three scores: floor(3/4) = 0 dropped, weights 1/3 each; one: 1; two: 1/2 each."""
+    assert iqm_weights(5).tolist() == pytest.approx([0.0, 1 / 3, 1 / 3, 1 / 3, 0.0])
+    assert interquartile_mean([16, 1, 8, 2, 4]) == pytest.approx(14 / 3)
+    assert iqm_weights(3).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3])
     assert iqm_weights(1).tolist() == [1.0] and iqm_weights(2).tolist() == pytest.approx([0.5, 0.5])
     assert interquartile_mean([7.0]) == 7.0
     for n in range(1, 12):
@@ -59,7 +53,19 @@ def test_the_iqm_of_five_scores_weighs_the_cut_points_in_part() -> None:
         interquartile_mean([1.0, float("nan")])
 
 
+def test_the_iqm_equals_scipys_trimmed_mean_as_rliable_computes_it() -> None:
+    """For every seed count from 1 to 12, the IQM is scipy.stats.trim_mean(scores, 0.25) (rliable's aggregate_iqm)."""
+    import numpy as np
+    from scipy.stats import trim_mean
+
+    rng = np.random.default_rng(0)
+    for n in range(1, 13):
+        scores = rng.normal(size=n) * 10
+        assert interquartile_mean(scores) == pytest.approx(float(trim_mean(scores, 0.25)), rel=1e-12), n
+
+
 def test_the_median() -> None:
+    """The median of odd and even counts of scores."""
     assert median([3, 1, 2]) == 2.0
     assert median([4, 1, 3, 2]) == 2.5
     assert median([5]) == 5.0
