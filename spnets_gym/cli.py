@@ -94,16 +94,10 @@ def build_parser(prog: str = "train.py") -> argparse.ArgumentParser:
     return parser
 
 
-def _set(tree: dict[str, Any], key: str, value: Any) -> None:
-    *parents, leaf = key.split(".")
-    for part in parents:
-        tree = tree.setdefault(part, {})
-    tree[leaf] = value
-
-
 def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable[[], int]]:
     """``(module, config, job)`` of the parsed arguments; raises :data:`USAGE_ERRORS` for usage errors."""
-    from spnets_gym.jobs.base import RunOptions, check_device, parse_set_options, read_run_yaml, resolve_config
+    from spnets_gym.jobs.base import (RunOptions, check_device, parse_set_options, read_run_yaml, resolve_config,
+                                      set_dotted)
     from spnets_gym.jobs.rundir import check_new_run_folder, check_not_in_use
     from spnets_gym.registry import import_object
 
@@ -117,7 +111,7 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         if not flag.name.startswith("-"):
             positional = (flag, value)
         else:
-            _set(overrides, flag.key, list(value) if isinstance(value, list) else value)
+            set_dotted(overrides, flag.key, list(value) if isinstance(value, list) else value, what=flag.name)
     resume = bool(getattr(args, "resume", False))
     if resume and args.force:
         raise ValueError("--resume goes on with the run at --out; --force would replace it: give one of them")

@@ -31,7 +31,7 @@ import yaml
 
 from spnets_gym.config import ConfigError, from_dict, load_yaml_text, merge, read_yaml, to_dict
 
-__all__ = ["RunOptions", "check_device", "parse_set_options", "resolve_config", "read_run_yaml", "first_difference",
+__all__ = ["RunOptions", "check_device", "set_dotted", "parse_set_options", "resolve_config", "read_run_yaml", "first_difference",
            "check_settings", "run_settings", "StopRequest", "ctrl_c_stops_at_update_end"]
 
 T = TypeVar("T")
@@ -74,6 +74,24 @@ def check_device(device: str) -> str:
     return device
 
 
+def set_dotted(tree: dict[str, Any], key: str, value: Any, *, what: str) -> None:
+    """Put ``value`` at the dotted ``key`` of the nested mapping ``tree`` (``"a.b"`` → ``tree["a"]["b"]``).
+
+    Raises:
+        ValueError: a part of ``key`` is already a value where a section is needed, or ``key`` is already a
+            section (``what`` names the option in the message).
+    """
+    node = tree
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"{what}: {part!r} is set both as a value and as a section")
+    if isinstance(node.get(leaf), dict):
+        raise ValueError(f"{what}: {leaf!r} is set both as a value and as a section")
+    node[leaf] = value
+
+
 def parse_set_options(pairs: Sequence[str]) -> dict[str, Any]:
     """``["a.b=3", "c=[1, 2]"]`` → ``{"a": {"b": 3}, "c": [1, 2]}`` (values in YAML syntax); ``ValueError`` if malformed."""
     result: dict[str, Any] = {}
@@ -81,19 +99,12 @@ def parse_set_options(pairs: Sequence[str]) -> dict[str, Any]:
         key, sep, text = pair.partition("=")
         if not sep or not key or any(not part for part in key.split(".")):
             raise ValueError(f"--set expects KEY=VALUE with a dotted key, got {pair!r}")
-        node = result
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"--set {pair!r}: {part!r} is set both as a value and as a section")
-        if isinstance(node.get(leaf), dict):
-            raise ValueError(f"--set {pair!r}: {leaf!r} is set both as a value and as a section")
         try:
-            node[leaf] = load_yaml_text(text)
+            value = load_yaml_text(text)
         except yaml.YAMLError as error:
             problem = getattr(error, "problem", None) or str(error).splitlines()[0]
             raise ValueError(f"--set {pair!r}: {text!r} is not a YAML value ({problem})") from None
+        set_dotted(result, key, value, what=f"--set {pair!r}")
     return result
 
 
