@@ -236,8 +236,10 @@ def run(config: EvaluateConfig, out: str | Path, options: RunOptions) -> int:
     if config.trained_run is not None:
         from spnets_gym.jobs.train import load_run_policy
 
+        trained = load_run_policy(config.trained_run, task, device=options.device)  # read once: it keeps no state
+
         def make() -> Policy:
-            return load_run_policy(config.trained_run, task, device=options.device)
+            return trained
     else:
         def make() -> Policy:
             return make_policy(config.policy, task, config)

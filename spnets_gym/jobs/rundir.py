@@ -275,11 +275,7 @@ class RunDir:
             try:  # O_EXCL: of two processes starting at once, one gets the lock
                 handle = os.open(self.path / LOCK, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                owner = _lock_owner(self.path)
-                if owner is not None:
-                    raise RunFolderError(f"{self.path} is in use by process {owner['pid']} (since "
-                                         f"{owner.get('started', '?')}); wait for it to end, or remove "
-                                         f"{self.path / LOCK} if that process is not a run") from None
+                check_not_in_use(self.path)
                 (self.path / LOCK).unlink(missing_ok=True)  # stale: its process is gone
                 stale = True
                 continue
@@ -699,15 +695,17 @@ class RunDir:
         return load_checkpoint_file(path, map_location=map_location, weights_only=weights_only)
 
 
-def load_checkpoint_file(path: str | Path, *, map_location: Any = "cpu", weights_only: bool = True) -> dict[str, Any]:
-    """:func:`torch.load` of a checkpoint file; a truncated, empty or foreign file is a :class:`RunFolderError`."""
+def load_checkpoint_file(path: str | Path, *, map_location: Any = "cpu", weights_only: bool = True,
+                         mmap: bool = False) -> dict[str, Any]:
+    """:func:`torch.load` of a checkpoint file; a truncated, empty or foreign file is a :class:`RunFolderError`.
+    ``mmap``: map the tensors' storage instead of reading it (for a look at the file's small entries)."""
     import pickle
     import zipfile
 
     import torch
 
     try:
-        saved = torch.load(path, map_location=map_location, weights_only=weights_only)
+        saved = torch.load(path, map_location=map_location, weights_only=weights_only, mmap=mmap)
     except OSError as error:
         if error.errno != errno.EINVAL:  # torch's zip reader on a torn archive; other OSErrors are the machine's
             raise

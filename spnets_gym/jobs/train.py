@@ -215,7 +215,8 @@ def check_trained_run(path: str | Path) -> TrainConfig:
     """
     config = read_train_config(path)
     policy_file(path, config.trainer)
-    saved = load_checkpoint_file(Path(path) / "checkpoints/latest.pt")
+    # Memory-mapped: only the recorded settings are read, not the weights (or an SB3 replay buffer's bytes).
+    saved = load_checkpoint_file(Path(path) / "checkpoints/latest.pt", mmap=True)
     may_change = TRAINERS[config.trainer].resume_may_change
     if saved.get("algorithm") != config.trainer or "settings" not in saved:
         raise ConfigError(f"{path}: checkpoints/latest.pt is not this run's ({saved.get('algorithm')!r} checkpoint, "
