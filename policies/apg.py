@@ -99,6 +99,10 @@ class StartConfig:
             (``paper`` of :func:`~spnets_gym.registry.variation_set`; catching: the 8 CCW sequences, as the
             paper trains on) instead of sampled variations: a pool records each of them once (``pool_episodes``
             is then the set's size), fresh starts draw one of them per copy. Excludes ``variation``.
+        variation_set: the episodes are the scene's variation set of this name instead
+            (:func:`~spnets_gym.registry.variation_set`; e.g. catching's ``both_senses``: 16 sequences of both
+            rotation senses at switch times that are not the paper's), as ``paper_set`` takes ``paper``.
+            Excludes ``paper_set`` and ``variation``; an unknown set is an error naming the scene's sets.
     """
 
     source: Literal["fresh", "pool", "continue"] = "fresh"
@@ -109,6 +113,7 @@ class StartConfig:
     noise: float = 0.0
     variation: Any = field(default_factory=dict)
     paper_set: bool = False
+    variation_set: str | None = None
     stop_at_termination: bool = False
 
     def __post_init__(self) -> None:
@@ -126,6 +131,16 @@ class StartConfig:
             raise ValueError(f"StartConfig.stop_at_termination must be true or false, got {self.stop_at_termination!r}")
         if self.paper_set and self.variation:
             raise ValueError("StartConfig: give either paper_set or variation, not both")
+        if self.variation_set is not None:
+            if not isinstance(self.variation_set, str):
+                raise ValueError(f"StartConfig.variation_set must be a set's name, got {self.variation_set!r}")
+            if self.paper_set or self.variation:
+                raise ValueError("StartConfig: give one of variation_set, paper_set and variation")
+
+    @property
+    def episodes_set(self) -> str | None:
+        """The variation set the episodes come from (``paper`` for ``paper_set``), or ``None`` (sampled)."""
+        return "paper" if self.paper_set else self.variation_set
 
 
 @dataclass(frozen=True)
@@ -229,11 +244,11 @@ class _Behaviour:
 def _start_variation(task: SceneTask, config: StartConfig, batch_size: int | None,
                      generator: torch.Generator) -> tuple[int, dict[str, Any] | None]:
     """The batch size and the variation of the initial states (``batch_size=None``: a pool's episodes)."""
-    if not config.paper_set:
+    if config.episodes_set is None:
         return (config.pool_episodes if batch_size is None else batch_size), dict(config.variation) or None
     from spnets_gym.policies.evaluate import stack_variations
 
-    variations = variation_set(task.scene.name)
+    variations = variation_set(task.scene.name, config.episodes_set)
     if batch_size is not None:  # fresh starts: one of the set per copy, at random
         picks = torch.randint(0, len(variations), (batch_size,), generator=generator).tolist()
         variations = [variations[k] for k in picks]
@@ -320,7 +335,8 @@ def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator
                 progress: bool = False) -> list[SceneState]:
     """The start-state pool: the episodes under the behaviour, states at steps ``min_advance…max_advance``.
 
-    ``pool_episodes`` episodes of sampled variations, or the scene's paper set (``paper_set``).
+    ``pool_episodes`` episodes of sampled variations, or a variation set of the scene (``paper_set``,
+    ``variation_set``).
     """
     pool: list[SceneState] = []
 
@@ -381,6 +397,7 @@ class _RolloutResult:
         state: the last state, detached (``None`` if given up).
         ended: ``(B,)`` bool, the episode ended inside the rollout (only with ``ends``).
         observations: the MLP's inputs of every step ``(T·B, D)`` for its standardisation (``None`` if it has none).
+        first_observation: the network's input at the first step ``(B, ...)``, detached (its health metrics).
     """
 
     loss: float
@@ -389,6 +406,7 @@ class _RolloutResult:
     state: SceneState | None = None
     ended: Tensor | None = None
     observations: Tensor | None = None
+    first_observation: Tensor | None = None
 
 
 def _episode_ends(task: SceneTask, state: SceneState, stop_at_termination: bool) -> Tensor:
@@ -418,6 +436,7 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
     window_loss: Tensor | None = None
     normalizer = getattr(network, "normalizer", None)
     observed: list[Tensor] = []
+    first_observation: Tensor | None = None
     # The state vector of the current state, computed once per step for whoever reads it: the MLP's input,
     # the critic's data and the window's tail.
     wants_vector = task.obs_mode == "state" or critic is not None or record is not None
@@ -426,6 +445,8 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
         record.inputs.append(vector.detach())
     for t in range(horizon):
         observation = _observation(task, config, state, vector)
+        if t == 0:
+            first_observation = observation.detach()
         if normalizer is not None:
             observed.append(observation.detach()[alive])
         actions = network(observation)
@@ -460,7 +481,8 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
             state, actions = state.detach(), actions.detach()
             vector = vector.detach() if vector is not None else None
     observations = torch.cat(observed) if observed else None
-    return _RolloutResult(total, reward_sum / horizon, action_sum / horizon, state, ~alive, observations)
+    return _RolloutResult(total, reward_sum / horizon, action_sum / horizon, state, ~alive, observations,
+                          first_observation)
 
 
 def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] | None = None,
@@ -491,7 +513,9 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
-    ``train/skipped_total``, ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
+    ``train/skipped_total``, ``train/dead_units`` and ``train/saturated_actions`` (the network's health on the
+    rollout's start observations: a policy whose hidden units all died or whose actions all saturated passes
+    no gradient, and a warning says so), ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
     error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
     iterations an ``iteration`` + ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
@@ -548,6 +572,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
         logger.info("recorded the start-state pool: %d episodes × %d steps under %s (%.1f s)",
                     pool[0].batch_size, len(pool), config.start.behaviour, time.perf_counter() - began)
     done = start - 1
+    warned = ""  # the health warning last logged (logged again only when it changes)
     whole = True  # the training state is that of the end of iteration `done`, not of a half-done update
     saved_at = start - 1
     bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
@@ -575,6 +600,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
                                iteration, loss, norm)
             else:
                 optimizer.step()
+            health = _health(network, result.first_observation)
             if result.observations is not None:
                 network.normalizer.update(result.observations)
             if continuing:
@@ -582,7 +608,13 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
             row = {"iteration": iteration, "train/loss": loss, "train/reward": reward,
                    "train/action_abs": action_abs,
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
-                   "train/skipped_total": skipped_total}
+                   "train/skipped_total": skipped_total, **health}
+            unhealthy = _unhealthy(health)
+            if unhealthy != warned:
+                if unhealthy:
+                    logger.warning("iteration %d: %s: the policy's gradient is (nearly) zero and it will not "
+                                   "learn from here", iteration, unhealthy)
+                warned = unhealthy
             if continuing:
                 row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
             if critic is not None:
@@ -610,6 +642,28 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
     finally:
         bar.close()
     return NetworkPolicy(network, name="apg"), snapshot(done), rows
+
+
+def _health(network: nn.Module, observation: Tensor | None) -> dict[str, float]:
+    """``train/dead_units`` and ``train/saturated_actions`` of the network on the rollout's first observations.
+
+    The fraction of hidden units that pass no gradient on any of the ``B`` start observations, and of action
+    entries whose tanh is saturated (:meth:`~spnets_gym.policies.networks.CNNPolicyNet.activity`); empty for a
+    network without ``activity`` or a rollout given up before its first step.
+    """
+    activity = getattr(network, "activity", None)
+    if activity is None or observation is None:
+        return {}
+    return {f"train/{key}": value for key, value in activity(observation).items()}
+
+
+def _unhealthy(health: Mapping[str, float]) -> str:
+    """Why the policy cannot learn (every hidden unit dead, every action saturated), or ``""``."""
+    if health.get("train/dead_units", 0.0) >= 1.0:
+        return "every hidden unit is dead (inactive on every start observation)"
+    if health.get("train/saturated_actions", 0.0) >= 1.0:
+        return "every action is saturated (|tanh| > 0.995)"
+    return ""
 
 
 def _evaluate_now(task: SceneTask, network: nn.Module, config: APGConfig) -> dict[str, Any]:

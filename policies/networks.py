@@ -3,7 +3,8 @@
 Two networks map an observation batch to actions ``(B, C)`` in ``(-1, 1)`` (a final ``tanh``):
 
 - :class:`CNNPolicyNet`, the paper's policy on the ``160 × 120`` camera image: one convolution (10 kernels
-  3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear ``C`` → tanh. It takes the env's ``uint8``
+  3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear ``C`` → tanh (options: ELU for ReLU, LayerNorm on the
+  hidden layer). It takes the env's ``uint8``
   labels ``(B, H, W, 1)`` (0 / 255) or a float image ``(B, H, W)`` in ``[0, 1]`` (the differentiable soft
   image :meth:`~spnets_gym.scenes.base.Scene.soft_observe` that the analytic-gradient trainer feeds).
 - :class:`MLPPolicyNet` on the ``obs_mode="state"`` vector ``(B, D)``.
@@ -40,6 +41,13 @@ def require_widths(config: Any, name: str) -> None:
         raise ValueError(f"{type(config).__name__}.{name} must be integers >= 1, got {widths!r}")
 
 
+#: The CNN's nonlinearities by name (``NetworkConfig.activation``).
+ACTIVATIONS = {"relu": torch.relu, "elu": nn.functional.elu}
+
+#: ``|pre-tanh output|`` above which an action counts as saturated (``|tanh| > 0.995``: its gradient is < 1 %).
+SATURATION_THRESHOLD = 3.0
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     """The policy network.
@@ -53,6 +61,13 @@ class NetworkConfig:
         cnn_hidden: units of the hidden linear layer of the CNN (paper: 100).
         mlp_hidden: hidden layer widths of the MLP.
         init_scale: gain of the last layer's initial weights (small: the policy starts near zero action).
+        activation: CNN only: the nonlinearity after the convolution and the hidden layer: ``"relu"`` (the
+            paper) or ``"elu"`` (no dead units: its gradient is never exactly zero).
+        layer_norm: CNN only: normalise the hidden layer's 100 pre-activations per image (LayerNorm, as SAPO's
+            networks) before the nonlinearity. With the paper's ReLU and Adam at 1e-3, the 47,110-input hidden
+            layer loses its units (a step that makes a unit negative on every image kills it for good; one seed
+            of the main job lost all 100, ``docs/learning.md``); after the normalisation each image has zero
+            mean pre-activation over the units, so some are always active.
         normalize_observations: MLP only: standardise the state vector with running statistics
             (:class:`RunningNormalizer`; the trainer updates them, a saved network keeps them).
     """
@@ -64,6 +79,8 @@ class NetworkConfig:
     cnn_hidden: int = 100
     mlp_hidden: tuple[int, ...] = (64, 64)
     init_scale: float = 0.01
+    activation: Literal["relu", "elu"] = "relu"
+    layer_norm: bool = False
     normalize_observations: bool = False
 
     def __post_init__(self) -> None:
@@ -71,6 +88,10 @@ class NetworkConfig:
         require_widths(self, "mlp_hidden")
         if not (isinstance(self.init_scale, (int, float)) and self.init_scale > 0):
             raise ValueError(f"NetworkConfig.init_scale must be a number > 0, got {self.init_scale!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"NetworkConfig.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
+        if not isinstance(self.layer_norm, bool):
+            raise ValueError(f"NetworkConfig.layer_norm must be true or false, got {self.layer_norm!r}")
         if not isinstance(self.normalize_observations, bool):
             raise ValueError(f"NetworkConfig.normalize_observations must be true or false, got "
                              f"{self.normalize_observations!r}")
@@ -167,17 +188,38 @@ class CNNPolicyNet(nn.Module):
         self.feature_shape = (config.conv_channels, (height - k) // s + 1, (width - k) // s + 1)
         features = int(np.prod(self.feature_shape))
         self.hidden = nn.Linear(features, config.cnn_hidden)
+        # No affine part: the next layer's weights and bias can do what LayerNorm's gain and shift would.
+        self.norm = nn.LayerNorm(config.cnn_hidden, elementwise_affine=False) if config.layer_norm else None
+        self.activation = ACTIVATIONS[config.activation]
         self.out = nn.Linear(config.cnn_hidden, self.action_dim)
         _small_last_layer(self.out, config.init_scale)
 
-    def forward(self, image: Tensor) -> Tensor:
-        """Actions ``(B, C)`` in ``(-1, 1)`` from an image batch (see the class docstring for the shapes)."""
+    def _hidden_and_output(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """The hidden layer's pre-activations ``(B, hidden)`` and the pre-tanh outputs ``(B, C)``."""
         x = image_tensor(image, dtype=self.conv.weight.dtype, device=self.conv.weight.device)
         if tuple(x.shape[1:]) != (self.height, self.width):
             raise ValueError(f"CNNPolicyNet expects images (B, {self.height}, {self.width}), got {tuple(x.shape)}")
-        x = torch.relu(self.conv(x[:, None]))
-        x = torch.relu(self.hidden(x.flatten(1)))
-        return torch.tanh(self.out(x))
+        x = self.activation(self.conv(x[:, None]))
+        hidden = self.hidden(x.flatten(1))
+        if self.norm is not None:
+            hidden = self.norm(hidden)
+        return hidden, self.out(self.activation(hidden))
+
+    def forward(self, image: Tensor) -> Tensor:
+        """Actions ``(B, C)`` in ``(-1, 1)`` from an image batch (see the class docstring for the shapes)."""
+        return torch.tanh(self._hidden_and_output(image)[1])
+
+    @torch.no_grad()
+    def activity(self, image: Tensor) -> dict[str, float]:
+        """How much of the network still passes a gradient on an image batch (the trainers' health metrics).
+
+        Returns ``dead_units``: the fraction of hidden units whose pre-activation is ≤ 0 on every image of the
+        batch (a ReLU unit then passes no gradient; all of them dead: the policy is a constant and stays one),
+        and ``saturated_actions``: the fraction of action entries with ``|pre-tanh| >`` :data:`SATURATION_THRESHOLD`.
+        """
+        hidden, output = self._hidden_and_output(image)
+        return {"dead_units": float((hidden <= 0).all(dim=0).to(torch.float64).mean()),
+                "saturated_actions": _saturated(output)}
 
 
 class MLPPolicyNet(nn.Module):
@@ -212,6 +254,26 @@ class MLPPolicyNet(nn.Module):
             x = self.normalizer(x)
         return torch.tanh(self.out(self.body(x)))
 
+    @torch.no_grad()
+    def activity(self, observation: Tensor) -> dict[str, float]:
+        """The trainers' health metrics on a batch ``(B, D)`` (see :meth:`CNNPolicyNet.activity`).
+
+        ``dead_units`` here is the fraction of hidden tanh units saturated (``|pre-activation| >``
+        :data:`SATURATION_THRESHOLD`) on every observation of the batch; ``saturated_actions`` as for the CNN.
+        """
+        x = torch.as_tensor(observation, dtype=self.out.weight.dtype, device=self.out.weight.device)
+        if self.normalizer is not None:
+            x = self.normalizer(x)
+        stuck: list[Tensor] = []
+        for layer in self.body:
+            if isinstance(layer, nn.Linear):
+                x = layer(x)
+                stuck.append((x.abs() > SATURATION_THRESHOLD).all(dim=0))
+            else:
+                x = layer(x)
+        dead = float(torch.cat(stuck).to(torch.float64).mean()) if stuck else 0.0
+        return {"dead_units": dead, "saturated_actions": _saturated(self.out(x))}
+
 
 class ValueNet(nn.Module):
     """A state-value critic: ``(B, D)`` state vectors → [linear → tanh] × len(hidden) → linear 1 → ``(B,)``.
@@ -239,6 +301,11 @@ class ValueNet(nn.Module):
         if observation.dim() != 2 or observation.shape[1] != self.observation_dim:
             raise ValueError(f"ValueNet expects (B, {self.observation_dim}), got {tuple(observation.shape)}")
         return self.out(self.body(observation))[:, 0]
+
+
+def _saturated(pre_tanh: Tensor) -> float:
+    """The fraction of entries of ``pre_tanh`` beyond :data:`SATURATION_THRESHOLD` in magnitude."""
+    return float((pre_tanh.abs() > SATURATION_THRESHOLD).to(torch.float64).mean())
 
 
 def _small_last_layer(layer: nn.Linear, scale: float) -> None:
@@ -273,6 +340,9 @@ def build_network(config: NetworkConfig, obs_mode: str, *, action_dim: int, obse
         return CNNPolicyNet(action_dim, height=height, width=width, config=config)
     if obs_mode != "state":
         raise ValueError(f"an MLP policy needs obs_mode 'state', got {obs_mode!r}")
+    if config.activation != "relu" or config.layer_norm:
+        raise ValueError("NetworkConfig.activation and layer_norm shape the CNN (obs_mode 'pixels'); the MLP's "
+                         "hidden layers are tanh")
     if observation_dim is None:
         raise ValueError("an MLP policy needs observation_dim")
     return MLPPolicyNet(observation_dim, action_dim, config=config)

@@ -74,6 +74,7 @@ def _catching(sense: int, times: Sequence[float]) -> tuple[dict[str, float], ...
 
 _POUR_TARGETS = tuple(75.0 + 20.0 * k for k in range(11))  # 75, 95, ..., 275 g (the paper's 11 targets)
 _SWITCH_TIMES = (3.3, 4.4, 5.6, 6.7)
+_OTHER_SWITCH_TIMES = (2.8, 3.9, 5.0, 6.1)  # none of the paper's: training sequences that leave the CW set unseen
 
 #: Scene name -> its entry. The paper's scenes (appendix D); the ladle has no env (identification only).
 SCENES: dict[str, SceneEntry] = {entry.name: entry for entry in (
@@ -97,7 +98,11 @@ SCENES: dict[str, SceneEntry] = {entry.name: entry for entry in (
             "paper": VariationSet(_catching(1, _SWITCH_TIMES), _catching(1, (3.3,)),
                                   "the 8 counter-clockwise sequences (direction ±1 × switch at 3.3/4.4/5.6/6.7 s)"),
             "clockwise": VariationSet(_catching(-1, _SWITCH_TIMES), _catching(-1, (3.3,)),
-                                      "the 8 clockwise sequences (generalisation: never trained on)")}),
+                                      "the 8 clockwise sequences (generalisation: never trained on)"),
+            "both_senses": VariationSet(_catching(1, _OTHER_SWITCH_TIMES) + _catching(-1, _OTHER_SWITCH_TIMES),
+                                        _catching(1, (3.9,)) + _catching(-1, (3.9,)),
+                                        "16 training sequences: CCW and CW × direction ±1 × switch at 2.8/3.9/5.0/"
+                                        "6.1 s (none of the paper's)")}),
     SceneEntry(name="ladle", scene="spnets_gym.scenes.ladle:LadleScene"),
 )}
 

@@ -34,6 +34,10 @@ def test_variation_sets_are_the_papers() -> None:
     ccw, cw = variation_set("catching"), variation_set("catching", "clockwise")
     assert len(ccw) == len(cw) == 8 and {v["rotation_sense"] for v in ccw} == {1} and {v["rotation_sense"] for v in cw} == {-1}
     assert {v["switch_time"] for v in ccw} == {3.3, 4.4, 5.6, 6.7}
+    # The generalisation config trains on both senses without ever seeing an evaluation sequence.
+    training = variation_set("catching", "both_senses")
+    assert len(training) == 16 and {v["rotation_sense"] for v in training} == {1, -1}
+    assert not {tuple(sorted(v.items())) for v in training} & {tuple(sorted(v.items())) for v in ccw + cw}
     for name in ENV_SCENES:
         for set_name in variation_set_names(name):
             quick = variation_set(name, set_name, quick=True)

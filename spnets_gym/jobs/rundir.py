@@ -65,7 +65,7 @@ from typing import Any, TypeVar, overload
 import yaml
 
 from spnets_gym.cache import atomic_path
-from spnets_gym.config import ConfigError, from_dict, load_yaml_text, require_integers, to_dict
+from spnets_gym.config import ConfigError, from_dict, load_yaml_text, require_integers, require_numbers, to_dict
 
 __all__ = ["RunConfig", "RunDir", "RunFolderError", "as_run_dir", "check_new_run_folder", "check_not_in_use",
            "load_checkpoint_file", "run_name"]
@@ -202,13 +202,22 @@ class RunConfig:
     Attributes:
         name: folder name under ``runs/`` when ``--out`` is not given (``None``: the job's own default name).
         threads: torch threads (``None``: torch's default).
+        time_limit_s: trainers only: a wall-clock budget [s] for training. Training ends at the end of the first
+            update (an APG iteration, an SB3 rollout or gradient step) that finishes past it — with a checkpoint,
+            as at the end of the iteration budget — and the final evaluation runs as usual (it is not counted).
+            The clock starts when the trainer is called, so a start-state pool and periodic evaluations count; a
+            resumed run gets the budget again. ``None``: the trainer's own budget only. Comparisons at equal
+            wall-clock set this and a budget the clock always reaches first.
     """
 
     name: str | None = None
     threads: int | None = None
+    time_limit_s: float | None = None
 
     def __post_init__(self) -> None:
         require_integers(self, ("threads",), minimum=1, allow_none=True)
+        if self.time_limit_s is not None:
+            require_numbers(self, ("time_limit_s",), minimum=0.0, strict=True)
 
 
 class RunDir:

@@ -306,12 +306,17 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
             _save_state(run, config, state, settings)
 
     extra = trainer.arguments(run, task)
+    out_of_time = _time_limit(config.run.time_limit_s)
+
+    def should_stop() -> bool:
+        return stop() or out_of_time()
+
     with ctrl_c_stops_at_update_end(stop):
         try:
             policy, state, _ = trainer.train(config.env, config.algorithm,
                                              state=None if saved is None else saved["trainer_state"], device=device,
                                              progress=progress, on_metrics=run.log_metrics, on_checkpoint=save,
-                                             should_stop=stop, **extra)
+                                             should_stop=should_stop, **extra)
         except KeyboardInterrupt:
             run.logger.warning("interrupted inside an %s; the last checkpoint and its metric rows are kept",
                                trainer.update)
@@ -321,7 +326,18 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
         run.logger.warning("interrupted: stopped after an %s with a checkpoint; --resume goes on from it",
                            trainer.update)
         raise KeyboardInterrupt
+    if out_of_time():
+        run.logger.info("run.time_limit_s (%g s) reached: training stopped after an %s, with a checkpoint",
+                        config.run.time_limit_s, trainer.update)
     return policy, run.read_metrics()
+
+
+def _time_limit(seconds: float | None) -> Callable[[], bool]:
+    """A clock started now: ``True`` once ``seconds`` have passed (never, for ``None``)."""
+    if seconds is None:
+        return lambda: False
+    deadline = time.perf_counter() + seconds
+    return lambda: time.perf_counter() >= deadline
 
 
 def default_out(config: TrainConfig) -> Path:

@@ -218,6 +218,15 @@ def test_paper_set_pool_records_each_paper_variation_once() -> None:
     assert all(any(abs(g - t) < 1e-9 for t in targets) for g in fresh.variation["target_grams"].tolist())
     with pytest.raises(ValueError, match="paper_set or variation"):
         StartConfig(paper_set=True, variation={"target_grams": 100.0})
+    # variation_set names any of the scene's sets (paper_set is variation_set: paper); an unknown one is named.
+    named = record_pool(task, StartConfig(source="pool", max_advance=1, variation_set="paper"),
+                        torch.Generator().manual_seed(0))
+    assert torch.equal(named[1].positions, pool[1].positions)
+    with pytest.raises(ValueError, match="no evaluation set 'both_senses'; its sets: \\['paper'\\]"):
+        record_pool(task, StartConfig(source="pool", max_advance=1, variation_set="both_senses"),
+                    torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="one of variation_set, paper_set and variation"):
+        StartConfig(paper_set=True, variation_set="paper")
 
 
 def test_critic_fits_the_returns_and_shapes_the_actor_gradient(tmp_path) -> None:
@@ -331,3 +340,37 @@ def test_termination_ends_a_continued_episode_only_when_asked(monkeypatch) -> No
         assert result.ended.tolist() == [stop, False]
         assert [d.tolist() for d in record.done] == ([[True, False], [False, False]] if stop else [[False, False]] * 2)
         assert record.alive[1].tolist() == [not stop, True]
+
+
+def test_a_dead_policy_is_reported_not_trained_silently(caplog) -> None:
+    """Every row carries the network's health; a policy whose hidden units all died (zero gradient) is reported
+    in the metrics (train/dead_units = 1) and by a warning, once, rather than trained on zero gradients in silence."""
+    config = APGConfig(iterations=1, batch_size=2, horizon=2, start=FIXED_START)
+    _, state, rows = train_apg(SPEC, config)
+    assert rows[0]["train/dead_units"] == 0.0 and rows[0]["train/saturated_actions"] == 0.0
+    for name, value in state["policy"].items():
+        if name == "out.bias":
+            value.fill_(6.0)  # every action saturated: tanh'(6) = 2.5e-5
+    with caplog.at_level("WARNING", logger="spnets_gym.policies.apg"):
+        _, _, rows = train_apg(SPEC, replace(config, iterations=3), state=state)
+    assert [r["train/saturated_actions"] for r in rows] == [1.0, 1.0]
+    assert rows[0]["train/grad_norm"] < 1e-3
+    warnings = [r.message for r in caplog.records if "saturated" in r.message]
+    assert len(warnings) == 1 and "iteration 1" in warnings[0]
+
+
+def test_time_limit_ends_training_with_a_checkpoint(tmp_path) -> None:
+    """run.time_limit_s stops training at the end of the update that passes it, with a checkpoint there and no
+    Ctrl-C exit (the budget of equal-wall-clock comparisons); a bad value is a named error."""
+    from spnets_gym.jobs.rundir import RunConfig
+
+    config = APGConfig(iterations=10_000, batch_size=1, horizon=2, checkpoint_every=10_000, start=FIXED_START)
+    with RunDir.create(tmp_path / "run", console=False) as run:
+        _, rows = train_in_run(TrainConfig(trainer="apg", env=SPEC, algorithm=config,
+                                           run=RunConfig(time_limit_s=1.0)), run, progress=False)
+    assert 1 <= len(rows) < 10_000
+    saved = RunDir.open(tmp_path / "run", console=False).load_checkpoint()
+    assert saved["trainer_state"]["iteration"] == rows[-1]["iteration"] == len(rows) - 1
+    assert "time_limit_s (1 s) reached" in (tmp_path / "run" / "log.txt").read_text()
+    with pytest.raises(ValueError, match="time_limit_s"):
+        RunConfig(time_limit_s=0)

@@ -41,3 +41,50 @@ def test_mlp_and_network_policy_take_env_observations() -> None:
         build_network(NetworkConfig(normalize_observations=True), "pixels", action_dim=1, image_size=(160, 120))
     with pytest.raises(ValueError, match="normalize_observations"):
         NetworkConfig(normalize_observations=1)
+
+
+def test_cnn_options_and_their_checks() -> None:
+    """ELU and LayerNorm change the CNN's hidden layer (the same parameters: LayerNorm has no affine part); bad
+    values and MLP use are named errors."""
+    images = torch.zeros(6, 24, 32)
+    images[:3, 5:9, 10:14] = 1.0
+    paper = CNNPolicyNet(1, height=24, width=32, config=NetworkConfig(kind="cnn"))
+    normed = CNNPolicyNet(1, height=24, width=32, config=NetworkConfig(kind="cnn", activation="elu", layer_norm=True))
+    assert [p.shape for p in paper.parameters()] == [p.shape for p in normed.parameters()]
+    normed.load_state_dict(paper.state_dict())
+    hidden, _ = normed._hidden_and_output(images)
+    assert hidden.mean(dim=1).abs().max() < 1e-5 and torch.allclose(hidden.var(dim=1, unbiased=False),
+                                                                      torch.ones(6), atol=1e-3)
+    assert not torch.allclose(paper(images), normed(images))
+    with pytest.raises(ValueError, match="activation must be one of"):
+        NetworkConfig(activation="gelu")
+    with pytest.raises(ValueError, match="layer_norm must be true or false"):
+        NetworkConfig(layer_norm="yes")
+    with pytest.raises(ValueError, match="shape the CNN"):
+        build_network(NetworkConfig(layer_norm=True), "state", action_dim=1, observation_dim=3)
+
+
+def test_activity_reports_dead_units_and_saturated_actions() -> None:
+    """activity() counts hidden units inactive on every image and saturated actions: a healthy fresh network has
+    neither; a hidden bias of -1e3 kills every unit (the output is then a constant with zero gradient); an
+    output bias of 5 saturates every action."""
+    images = torch.rand(4, 24, 32)
+    net = CNNPolicyNet(2, height=24, width=32)
+    fresh = net.activity(images)
+    assert fresh["dead_units"] < 0.5 and fresh["saturated_actions"] == 0.0
+    with torch.no_grad():
+        net.hidden.bias.fill_(-1e3)
+    assert net.activity(images)["dead_units"] == 1.0
+    net(images).sum().backward()
+    assert net.hidden.weight.grad.abs().max() == 0.0  # what "dead" means: no gradient reaches the layer
+    with torch.no_grad():
+        net.hidden.bias.zero_()
+        net.out.bias.fill_(5.0)
+    assert net.activity(images)["saturated_actions"] == 1.0
+    mlp = MLPPolicyNet(3, 1, config=NetworkConfig(kind="mlp", mlp_hidden=(4,)))
+    states = torch.randn(5, 3)
+    assert mlp.activity(states) == {"dead_units": 0.0, "saturated_actions": 0.0}
+    with torch.no_grad():
+        mlp.body[0].bias.fill_(10.0)
+        mlp.out.bias.fill_(-4.0)
+    assert mlp.activity(states) == {"dead_units": 1.0, "saturated_actions": 1.0}
