@@ -68,6 +68,12 @@ class NetworkConfig:
             layer loses its units (a step that makes a unit negative on every image kills it for good; one seed
             of the main job lost all 100, ``docs/learning.md``); after the normalisation each image has zero
             mean pre-activation over the units, so some are always active.
+        mirror_signs: CNN only: make the policy equivariant to the scene's left–right mirror: action ``k`` is
+            multiplied by ``mirror_signs[k]`` (±1) when the image is flipped left–right, by construction,
+            ``π(I) = tanh(½ (f(I) + s ⊙ f(flip I)))``. Catching: ``[-1]`` — mirroring the scene about the
+            camera's axis (which follows the target cup) swaps the CCW and CW sequences and negates the cup's x
+            velocity, so a policy trained on CCW acts as its mirror image on CW. ``None``: no constraint (the
+            paper). Costs a second pass of the network over the flipped images.
         normalize_observations: MLP only: standardise the state vector with running statistics
             (:class:`RunningNormalizer`; the trainer updates them, a saved network keeps them).
     """
@@ -81,6 +87,7 @@ class NetworkConfig:
     init_scale: float = 0.01
     activation: Literal["relu", "elu"] = "relu"
     layer_norm: bool = False
+    mirror_signs: tuple[int, ...] | None = None
     normalize_observations: bool = False
 
     def __post_init__(self) -> None:
@@ -92,6 +99,9 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
         if not isinstance(self.layer_norm, bool):
             raise ValueError(f"NetworkConfig.layer_norm must be true or false, got {self.layer_norm!r}")
+        if self.mirror_signs is not None and (
+                not self.mirror_signs or any(s not in (-1, 1) or isinstance(s, bool) for s in self.mirror_signs)):
+            raise ValueError(f"NetworkConfig.mirror_signs must list +1 or -1 per action, got {self.mirror_signs!r}")
         if not isinstance(self.normalize_observations, bool):
             raise ValueError(f"NetworkConfig.normalize_observations must be true or false, got "
                              f"{self.normalize_observations!r}")
@@ -193,17 +203,27 @@ class CNNPolicyNet(nn.Module):
         self.activation = ACTIVATIONS[config.activation]
         self.out = nn.Linear(config.cnn_hidden, self.action_dim)
         _small_last_layer(self.out, config.init_scale)
+        if config.mirror_signs is not None and len(config.mirror_signs) != self.action_dim:
+            raise ValueError(f"NetworkConfig.mirror_signs has {len(config.mirror_signs)} signs for "
+                             f"{self.action_dim} actions")
+        signs = None if config.mirror_signs is None else torch.tensor(config.mirror_signs, dtype=torch.float32)
+        self.register_buffer("mirror_signs", signs, persistent=False)
 
     def _hidden_and_output(self, image: Tensor) -> tuple[Tensor, Tensor]:
         """The hidden layer's pre-activations ``(B, hidden)`` and the pre-tanh outputs ``(B, C)``."""
         x = image_tensor(image, dtype=self.conv.weight.dtype, device=self.conv.weight.device)
         if tuple(x.shape[1:]) != (self.height, self.width):
             raise ValueError(f"CNNPolicyNet expects images (B, {self.height}, {self.width}), got {tuple(x.shape)}")
-        x = self.activation(self.conv(x[:, None]))
-        hidden = self.hidden(x.flatten(1))
+        if self.mirror_signs is not None:  # the image and its left-right flip in one batch
+            x = torch.cat([x, x.flip(-1)])
+        hidden = self.hidden(self.activation(self.conv(x[:, None])).flatten(1))
         if self.norm is not None:
             hidden = self.norm(hidden)
-        return hidden, self.out(self.activation(hidden))
+        output = self.out(self.activation(hidden))
+        if self.mirror_signs is not None:
+            direct, flipped = output.chunk(2)
+            output = 0.5 * (direct + self.mirror_signs.to(output) * flipped)
+        return hidden, output
 
     def forward(self, image: Tensor) -> Tensor:
         """Actions ``(B, C)`` in ``(-1, 1)`` from an image batch (see the class docstring for the shapes)."""
@@ -340,9 +360,9 @@ def build_network(config: NetworkConfig, obs_mode: str, *, action_dim: int, obse
         return CNNPolicyNet(action_dim, height=height, width=width, config=config)
     if obs_mode != "state":
         raise ValueError(f"an MLP policy needs obs_mode 'state', got {obs_mode!r}")
-    if config.activation != "relu" or config.layer_norm:
-        raise ValueError("NetworkConfig.activation and layer_norm shape the CNN (obs_mode 'pixels'); the MLP's "
-                         "hidden layers are tanh")
+    if config.activation != "relu" or config.layer_norm or config.mirror_signs is not None:
+        raise ValueError("NetworkConfig.activation, layer_norm and mirror_signs shape the CNN (obs_mode 'pixels'); "
+                         "the MLP's hidden layers are tanh")
     if observation_dim is None:
         raise ValueError("an MLP policy needs observation_dim")
     return MLPPolicyNet(observation_dim, action_dim, config=config)

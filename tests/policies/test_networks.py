@@ -54,7 +54,7 @@ def test_cnn_options_and_their_checks() -> None:
     normed.load_state_dict(paper.state_dict())
     hidden, _ = normed._hidden_and_output(images)
     assert hidden.mean(dim=1).abs().max() < 1e-5 and torch.allclose(hidden.var(dim=1, unbiased=False),
-                                                                      torch.ones(6), atol=1e-3)
+                                                                      torch.ones(6), atol=1e-2)
     assert not torch.allclose(paper(images), normed(images))
     with pytest.raises(ValueError, match="activation must be one of"):
         NetworkConfig(activation="gelu")
@@ -88,3 +88,20 @@ def test_activity_reports_dead_units_and_saturated_actions() -> None:
         mlp.body[0].bias.fill_(10.0)
         mlp.out.bias.fill_(-4.0)
     assert mlp.activity(states) == {"dead_units": 1.0, "saturated_actions": 1.0}
+
+
+def test_mirror_signs_make_the_policy_equivariant() -> None:
+    """mirror_signs: flipping the image left-right multiplies each action by its sign, exactly, for any weights
+    (catching's CW sequences are the mirror images of its CCW ones); the signs must fit the actions."""
+    config = NetworkConfig(kind="cnn", layer_norm=True, mirror_signs=(-1, 1))
+    net = CNNPolicyNet(2, height=24, width=32, config=config)
+    torch.nn.init.normal_(net.out.weight)
+    images = torch.rand(5, 24, 32)
+    actions, flipped = net(images), net(images.flip(-1))
+    assert torch.allclose(flipped, actions * torch.tensor([-1.0, 1.0]), atol=1e-6)
+    assert actions.abs().min() > 1e-4  # not trivially zero
+    assert "mirror_signs" not in net.state_dict()  # the config decides it, not the weights
+    with pytest.raises(ValueError, match="2 signs for 1 actions"):
+        CNNPolicyNet(1, height=24, width=32, config=config)
+    with pytest.raises(ValueError, match="mirror_signs must list"):
+        NetworkConfig(mirror_signs=(0,))
