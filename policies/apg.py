@@ -50,7 +50,9 @@ from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
-from spnets_gym.policies.networks import CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network
+from spnets_gym.policies.evaluate import quick_evaluation
+from spnets_gym.policies.networks import (CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network, health_metrics,
+                                          unhealthy_reason)
 from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
@@ -600,7 +602,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
                                iteration, loss, norm)
             else:
                 optimizer.step()
-            health = _health(network, result.first_observation)
+            health = health_metrics(network, result.first_observation)
             if result.observations is not None:
                 network.normalizer.update(result.observations)
             if continuing:
@@ -609,7 +611,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
                    "train/action_abs": action_abs,
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
                    "train/skipped_total": skipped_total, **health}
-            unhealthy = _unhealthy(health)
+            unhealthy = unhealthy_reason(health)
             if unhealthy != warned:
                 if unhealthy:
                     logger.warning("iteration %d: %s: the policy's gradient is (nearly) zero and it will not "
@@ -626,7 +628,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
             emit(row)
             bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
             if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
-                emit({"iteration": iteration, **_evaluate_now(task, network, config)})
+                emit({"iteration": iteration, **quick_evaluation(NetworkPolicy(network, name="apg"), task,
+                                                                  config.eval_steps)})
             last = iteration + 1 == config.iterations
             stop = should_stop is not None and should_stop()
             if on_checkpoint is not None and (iteration + 1) % config.checkpoint_every == 0 and not (last or stop):
@@ -644,40 +647,10 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
     return NetworkPolicy(network, name="apg"), snapshot(done), rows
 
 
-def _health(network: nn.Module, observation: Tensor | None) -> dict[str, float]:
-    """``train/dead_units`` and ``train/saturated_actions`` of the network on the rollout's first observations.
-
-    The fraction of hidden units that pass no gradient on any of the ``B`` start observations, and of action
-    entries whose tanh is saturated (:meth:`~spnets_gym.policies.networks.CNNPolicyNet.activity`); empty for a
-    network without ``activity`` or a rollout given up before its first step.
-    """
-    activity = getattr(network, "activity", None)
-    if activity is None or observation is None:
-        return {}
-    return {f"train/{key}": value for key, value in activity(observation).items()}
-
-
-def _unhealthy(health: Mapping[str, float]) -> str:
-    """Why the policy cannot learn (every hidden unit dead, every action saturated), or ``""``."""
-    if health.get("train/dead_units", 0.0) >= 1.0:
-        return "every hidden unit is dead (inactive on every start observation)"
-    if health.get("train/saturated_actions", 0.0) >= 1.0:
-        return "every action is saturated (|tanh| > 0.995)"
-    return ""
-
-
-def _evaluate_now(task: SceneTask, network: nn.Module, config: APGConfig) -> dict[str, Any]:
-    """``eval/*`` headline numbers of the current network on the quick variation set (no video, no gradient)."""
-    from spnets_gym.policies.evaluate import evaluate, summarise
-
-    result = evaluate(NetworkPolicy(network, name="apg"), task, variation_set(task.scene.name, quick=True),
-                      max_steps=config.eval_steps, video_index=None, progress=False)
-    return {f"eval/{k}": v for k, v in summarise(result).items() if isinstance(v, (int, float))}
-
-
 def network_from_state(task: SceneTask, config: APGConfig, state: Mapping[str, Any]) -> NetworkPolicy:
-    """The trained :class:`NetworkPolicy` of a training state of :func:`train_apg` (``train.py evaluate --run``)."""
+    """The trained :class:`NetworkPolicy` of a training state of :func:`train_apg` (``train.py evaluate --run``),
+    or of any trainer whose config has ``network`` and ``seed`` and whose state has ``policy`` (distill's)."""
     network = make_network(task, config)
     network.load_state_dict(state["policy"])
     network.eval()
-    return NetworkPolicy(network, name="apg")
+    return NetworkPolicy(network, name=getattr(config, "algorithm", "apg"))

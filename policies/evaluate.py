@@ -31,7 +31,8 @@ from spnets_gym.policies.base import Policy
 from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["EpisodeResult", "Evaluation", "variation_set", "stack_variations", "evaluate", "summarise", "write_report",
+__all__ = ["EpisodeResult", "Evaluation", "variation_set", "stack_variations", "evaluate", "summarise", "quick_evaluation",
+           "write_report",
            "POUR_TOLERANCE_GRAMS", "QUICK_NOTE"]
 
 #: The paper's pouring band: every pour within 11 g of its target.
@@ -238,6 +239,14 @@ def summarise(evaluation: Evaluation) -> dict[str, Any]:
                                              for e in episodes},
                     "mean_percent_caught": 100.0 * float(np.mean(caught))})
     return out
+
+
+def quick_evaluation(policy: Policy, task: SceneTask, max_steps: int | None) -> dict[str, Any]:
+    """``eval/*`` headline numbers of ``policy`` on the scene's quick variation set (no video; the trainers'
+    periodic evaluation rows): ``eval/mean_return`` and the scene's numbers of :func:`summarise`."""
+    result = evaluate(policy, task, variation_set(task.scene.name, quick=True), max_steps=max_steps,
+                      video_index=None, progress=False)
+    return {f"eval/{k}": v for k, v in summarise(result).items() if isinstance(v, (int, float))}
 
 
 def _sequence_name(variation: Mapping[str, Any]) -> str:

@@ -15,6 +15,7 @@ Two networks map an observation batch to actions ``(B, C)`` in ``(-1, 1)`` (a fi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -26,7 +27,7 @@ from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["NetworkConfig", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
-           "image_tensor", "NetworkPolicy"]
+           "image_tensor", "NetworkPolicy", "health_metrics", "unhealthy_reason", "SATURATION_THRESHOLD"]
 
 
 def require_widths(config: Any, name: str) -> None:
@@ -321,6 +322,29 @@ class ValueNet(nn.Module):
         if observation.dim() != 2 or observation.shape[1] != self.observation_dim:
             raise ValueError(f"ValueNet expects (B, {self.observation_dim}), got {tuple(observation.shape)}")
         return self.out(self.body(observation))[:, 0]
+
+
+def health_metrics(network: nn.Module, observation: Tensor | None) -> dict[str, float]:
+    """``train/dead_units`` and ``train/saturated_actions`` of ``network`` on an observation batch (``activity``).
+
+    The trainers log them every update: the fraction of hidden units that pass no gradient on any of the
+    observations, and of action entries whose tanh is saturated (:meth:`CNNPolicyNet.activity`). Empty for a
+    network without ``activity`` or no observation.
+    """
+    activity = getattr(network, "activity", None)
+    if activity is None or observation is None:
+        return {}
+    return {f"train/{key}": value for key, value in activity(observation).items()}
+
+
+def unhealthy_reason(health: Mapping[str, float]) -> str:
+    """Why a policy with these :func:`health_metrics` cannot learn (every hidden unit dead, every action
+    saturated), or ``""``."""
+    if health.get("train/dead_units", 0.0) >= 1.0:
+        return "every hidden unit is dead (inactive on every observation of the batch)"
+    if health.get("train/saturated_actions", 0.0) >= 1.0:
+        return "every action is saturated (|tanh| > 0.995)"
+    return ""
 
 
 def _saturated(pre_tanh: Tensor) -> float:

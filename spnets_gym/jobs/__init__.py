@@ -103,10 +103,12 @@ JOBS: dict[str, JobSpec] = {
          Flag("--scene", "env.scene", "the scene (overrides the config's env.scene)"),
          Flag("--quick", "evaluation.quick", "a few variations and steps: a smoke test, not a result", const=True))),
     "train": JobSpec(
-        "train a policy: apg (analytic policy gradients, paper 5.3), ppo or sac (Stable-Baselines3)",
+        "train a policy: apg (analytic policy gradients, paper 5.3), distill (gradient MPC distilled into a "
+        "network by DAgger), ppo or sac (Stable-Baselines3)",
         "spnets_gym.jobs.train", "spnets_gym.jobs.train:TrainConfig",
         "TrainConfig sections (trainer, env, algorithm, run, evaluation), e.g. configs/train/catching_apg.yaml",
-        (Flag("algorithm", "trainer", "apg (analytic policy gradients), ppo or sac (Stable-Baselines3)"),),
+        (Flag("algorithm", "trainer", "apg (analytic policy gradients), distill (DAgger from gradient MPC), ppo or "
+                                      "sac (Stable-Baselines3)"),),
         resumable=True),
     "perceive": JobSpec(
         "train SOLVEPERCEPTION and track liquid with perception in the loop (paper 5.4, appendix E)",

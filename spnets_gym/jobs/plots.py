@@ -10,6 +10,9 @@ axis labelled with what the curve is for that trainer:
   env_steps_per_iteration`` (batch size × horizon: not in the rows, the caller passes it; without it the
   x-axis is the iteration); seconds are the running sum of ``time/iteration_s`` (training only: the
   evaluations and checkpoints between iterations are not counted).
+* **distill** rows (:func:`~spnets_gym.policies.distill.train_distill`): as apg's, one per DAgger round, with
+  ``train/loss`` the mean squared action error of the fit and ``train/env_steps`` the steps simulated so far
+  (the env-step axis).
 * **ppo** / **sac** rows (:mod:`~spnets_gym.policies.sb3`): ``timesteps``, ``rollout/ep_rew_mean`` (the
   mean return of SB3's last 100 training episodes), PPO's ``train/loss`` (its surrogate: clipped policy
   loss + value loss + entropy term) or SAC's ``train/actor_loss`` and ``train/critic_loss``, ``time/fps``.
@@ -39,6 +42,9 @@ CURVES: dict[str, tuple[tuple[str, str], ...]] = {
     "apg": (("train/reward", "mean reward per step\n(training rollouts)"),
             ("train/loss", "APG objective (train/loss):\n−mean reward per step"),
             ("eval/mean_return", "evaluation: mean\nepisode return")),
+    "distill": (("train/reward", "mean reward per step\n(the round's episodes, expert/student mix)"),
+                ("train/loss", "distillation loss (train/loss):\nmean squared action error"),
+                ("eval/mean_return", "evaluation: mean\nepisode return")),
     "ppo": (("rollout/ep_rew_mean", "mean episode return\n(SB3 training episodes)"),
             ("train/loss", "PPO loss (SB3 train/loss):\npolicy + value + entropy"),
             ("eval/mean_return", "evaluation: mean\nepisode return")),
@@ -53,8 +59,10 @@ _SB3_SECONDS = "wall-clock seconds\n(timesteps ÷ time/fps)"
 
 
 def trainer_of_rows(rows: Sequence[dict[str, Any]]) -> str:
-    """``"apg"`` (rows with ``iteration``), ``"sac"`` (``timesteps`` and SAC's ``train/actor_loss``) or ``"ppo"``
-    (other ``timesteps`` rows, and rows of neither kind)."""
+    """``"distill"`` (rows with ``train/expert_share``), ``"apg"`` (other rows with ``iteration``), ``"sac"``
+    (``timesteps`` and SAC's ``train/actor_loss``) or ``"ppo"`` (other ``timesteps`` rows, and rows of neither kind)."""
+    if any("train/expert_share" in r for r in rows):
+        return "distill"
     if any("iteration" in r for r in rows):
         return "apg"
     if any("train/actor_loss" in r or "train/ent_coef" in r for r in rows):
@@ -70,13 +78,16 @@ def _axes_values(rows: Sequence[dict[str, Any]], trainer: str,
                  env_steps_per_iteration: int | None) -> tuple[list[float | None], list[float | None], str, str | None]:
     """Per row: its env-step x and its seconds x (``None`` where unknown), and the two axes' labels (the seconds
     label ``None`` when no row has a time)."""
-    if trainer == "apg":
+    if trainer in ("apg", "distill"):
         elapsed: dict[int, float] = {}
+        counted: dict[int, float] = {}  # rows that count their env steps (distill's train/env_steps)
         total = 0.0
         for row in rows:
             if _number(row.get("time/iteration_s")) and _number(row.get("iteration")):
                 total += float(row["time/iteration_s"])
                 elapsed[int(row["iteration"])] = total
+            if _number(row.get("train/env_steps")) and _number(row.get("iteration")):
+                counted[int(row["iteration"])] = float(row["train/env_steps"])
         steps: list[float | None] = []
         seconds: list[float | None] = []
         for row in rows:
@@ -85,10 +96,14 @@ def _axes_values(rows: Sequence[dict[str, Any]], trainer: str,
                 steps.append(None)
                 seconds.append(None)
                 continue
-            steps.append(float(iteration) if env_steps_per_iteration is None
-                         else float((int(iteration) + 1) * env_steps_per_iteration))
+            if counted:
+                steps.append(counted.get(int(iteration)))
+            else:
+                steps.append(float(iteration) if env_steps_per_iteration is None
+                             else float((int(iteration) + 1) * env_steps_per_iteration))
             seconds.append(elapsed.get(int(iteration)))
-        step_label = "iteration" if env_steps_per_iteration is None else "env steps (iterations × batch × horizon)"
+        step_label = ("env steps (train/env_steps)" if counted else "iteration" if env_steps_per_iteration is None
+                      else "env steps (iterations × batch × horizon)")
         return steps, seconds, step_label, _APG_SECONDS if elapsed else None
     steps = [float(r["timesteps"]) if _number(r.get("timesteps")) else None for r in rows]
     timed = [(float(r["timesteps"]), float(r["timesteps"]) / float(r["time/fps"])) for r in rows

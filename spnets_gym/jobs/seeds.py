@@ -515,8 +515,9 @@ def default_out(config: TrainConfig, seeds: Sequence[int]) -> Path:
 
 
 def _budget(config: TrainConfig) -> str:
-    return (f"{config.algorithm.iterations} iterations" if config.trainer == "apg"
-            else f"{config.algorithm.total_timesteps} steps")
+    from spnets_gym.jobs.train import TRAINERS
+
+    return TRAINERS[config.trainer].budget(config.algorithm)
 
 
 def _covers(config: TrainConfig, summary: Mapping[str, Any]) -> str:

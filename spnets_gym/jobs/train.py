@@ -1,15 +1,17 @@
 """The training job (``train.py train``): one config type, one run folder, checkpoints, resume, one final evaluation.
 
-``python train.py train {apg,ppo,sac} --config configs/train/<scene>_<algo>.yaml`` reads a :class:`TrainConfig`
+``python train.py train {apg,distill,ppo,sac} --config configs/train/<scene>_<algo>.yaml`` reads a :class:`TrainConfig`
 — ``trainer`` (the algorithm, as data), ``env`` (an :class:`~spnets_gym.envs.spec.EnvSpec`: scene preset plus
 overrides), ``algorithm`` (that trainer's settings: :class:`~spnets_gym.policies.apg.APGConfig`,
-:class:`~spnets_gym.policies.sb3.PPOConfig` or :class:`~spnets_gym.policies.sb3.SACConfig`), ``run`` and
+:class:`~spnets_gym.policies.distill.DistillConfig`, :class:`~spnets_gym.policies.sb3.PPOConfig` or
+:class:`~spnets_gym.policies.sb3.SACConfig`), ``run`` and
 ``evaluation`` (:class:`~spnets_gym.jobs.evaluate.EvaluationConfig`) — and :func:`run` writes the run folder::
 
     config.yaml          the resolved config (``trainer: <algo>`` first)
-    metrics.jsonl/.csv   one row per iteration (apg) or rollout (ppo, sac), plus eval/* rows
+    metrics.jsonl/.csv   one row per iteration (apg), round (distill) or rollout (ppo, sac), plus eval/* rows
     eval.jsonl/.csv      one row per episode of the final evaluation
-    checkpoints/         latest.pt: the trainer's state (apg: network, Adam, counters; ppo, sac: SB3's model,
+    checkpoints/         latest.pt: the trainer's state (apg: network, Adam, counters; distill: those and the
+                         aggregated data set; ppo, sac: SB3's model,
                          the env mid-episode, random streams, SAC's replay buffer), the settings that decide
                          the training and the metric row count, for an exact --resume; ppo, sac also
                          model.zip (SB3's file, for SB3Policy.load)
@@ -44,7 +46,7 @@ from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, covers,
 from spnets_gym.jobs.results import results_record, write_results
 from spnets_gym.jobs.plots import plot_learning_curve
 from spnets_gym.jobs.rundir import RunConfig, RunDir, RunFolderError, load_checkpoint_file, run_name
-from spnets_gym.policies import apg, sb3
+from spnets_gym.policies import apg, distill, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
 
 __all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_file", "load_run_policy",
@@ -54,7 +56,7 @@ __all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_fi
 MODEL_FILE = "checkpoints/model.zip"
 
 
-def _load_apg_policy(file: Path, task: SceneTask, config: Any, device: str) -> Policy:
+def _load_network_policy(file: Path, task: SceneTask, config: Any, device: str) -> Policy:
     saved = torch.load(file, map_location=device, weights_only=True)
     return apg.network_from_state(task, config, saved["trainer_state"])
 
@@ -67,8 +69,8 @@ def _load_sb3_policy(file: Path, task: SceneTask, config: Any, device: str) -> P
     return sb3.SB3Policy.load(file, config.algorithm, device=device)
 
 
-def _apg_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
-    return {"task": task}  # the job's task: the scene is built once for training and evaluation
+def _task_argument(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
+    return {"task": task}  # the job's task (apg, distill): the scene is built once for training and evaluation
 
 
 def _sb3_arguments(run: RunDir, task: SceneTask | None) -> dict[str, Any]:
@@ -100,6 +102,7 @@ class Trainer:
         obs_modes: the observation modes it trains on.
         env_steps_per_iteration: ``(algorithm config) -> env steps one row's iteration takes`` (``None``: the rows
             count env steps themselves), for the learning curve's x-axis.
+        budget: ``(algorithm config) -> the training budget in words`` ("150 iterations"), for reports.
     """
 
     config_class: type
@@ -112,13 +115,18 @@ class Trainer:
     write_files: Callable[[RunDir, Mapping[str, Any]], None] = _no_files
     obs_modes: tuple[str, ...] = ("pixels", "state", "dict")
     env_steps_per_iteration: Callable[[Any], int | None] = lambda config: None
+    budget: Callable[[Any], str] = lambda config: f"{config.total_timesteps} steps"
 
 
 #: Algorithm name -> its trainer.
 TRAINERS: dict[str, Trainer] = {
     "apg": Trainer(apg.APGConfig, apg.train_apg, apg.RESUME_MAY_CHANGE, "iteration", "checkpoints/latest.pt",
-                   _load_apg_policy, _apg_arguments, obs_modes=("state", "pixels"),
-                   env_steps_per_iteration=lambda config: config.batch_size * config.horizon),
+                   _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
+                   env_steps_per_iteration=lambda config: config.batch_size * config.horizon,
+                   budget=lambda config: f"{config.iterations} iterations"),
+    "distill": Trainer(distill.DistillConfig, distill.train_distill, distill.RESUME_MAY_CHANGE, "round",
+                       "checkpoints/latest.pt", _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
+                       budget=lambda config: f"{config.rounds} rounds"),
     "ppo": Trainer(sb3.PPOConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "rollout and its update", MODEL_FILE,
                    _load_sb3_policy, _sb3_arguments, _write_sb3_model),
     "sac": Trainer(sb3.SACConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "collection and its update", MODEL_FILE,
@@ -135,7 +143,8 @@ class TrainConfig:
     """``train.py train``: the trainer, its environment, its settings, the run and the final evaluation.
 
     Attributes:
-        trainer: ``"apg"`` (analytic policy gradients), ``"ppo"`` or ``"sac"`` (Stable-Baselines3).
+        trainer: ``"apg"`` (analytic policy gradients), ``"distill"`` (gradient MPC distilled by DAgger),
+            ``"ppo"`` or ``"sac"`` (Stable-Baselines3).
         env: the environment (scene preset plus overrides, observation mode).
         algorithm: the trainer's settings (a mapping is read as the trainer's config class; default: its
             defaults).
@@ -388,8 +397,7 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
                                   "the untrained network")
             run_dir.logger.error("%s", summary["warning"])
         run_dir.write_summary(summary)
-        budget = (f"{config.algorithm.iterations} iterations" if config.trainer == "apg"
-                  else f"{config.algorithm.total_timesteps} steps")
+        budget = TRAINERS[config.trainer].budget(config.algorithm)
         write_results(run_dir, results_record(
             command=options.command, scene=config.env.scene, what=f"{config.trainer}, {budget}", sets=sets,
             covers=covers(config.evaluation, training=f" (training seed {config.seed})"),
