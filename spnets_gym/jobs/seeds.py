@@ -514,12 +514,6 @@ def default_out(config: TrainConfig, seeds: Sequence[int]) -> Path:
     return Path("runs") / (config.run.name or run_name(config.env.scene, config.trainer, f"{len(seeds)}seeds"))
 
 
-def _budget(config: TrainConfig) -> str:
-    from spnets_gym.jobs.train import TRAINERS
-
-    return TRAINERS[config.trainer].budget(config.algorithm)
-
-
 def _covers(config: TrainConfig, summary: Mapping[str, Any]) -> str:
     from spnets_gym.jobs.evaluate import covers
 
@@ -607,7 +601,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
             episodes = summary["sets"][set_name].get("episodes")
         stats = over_seeds(runs, scene, set_name, episodes)
         wall_seconds = time.perf_counter() - began
-        what = f"{config.trainer}, {_budget(config)}, {len(seeds)} seeds"
+        what = f"{config.trainer}, {train_job.training_budget(config)}, {len(seeds)} seeds"
         record = {"command": options.command, "trainer": config.trainer, "scene": scene, "what": what,
                   "covers": _covers(config, stats), **stats, "runs": [dataclasses.asdict(run) for run in runs],
                   "wall_seconds": round(wall_seconds, 1)}

@@ -50,7 +50,8 @@ from spnets_gym.policies import apg, distill, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
 
 __all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_file", "load_run_policy",
-           "saved_state", "check_trained_run", "train_in_run", "default_out", "check", "run", "MODEL_FILE"]
+           "saved_state", "check_trained_run", "train_in_run", "training_budget", "default_out", "check", "run",
+           "MODEL_FILE"]
 
 #: SB3's saved model inside a run folder (written beside ``checkpoints/latest.pt``).
 MODEL_FILE = "checkpoints/model.zip"
@@ -341,6 +342,13 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     return policy, run.read_metrics()
 
 
+def training_budget(config: TrainConfig) -> str:
+    """The run's training budget in words for reports: "200 iterations", "200 iterations or 150 s"."""
+    budget = TRAINERS[config.trainer].budget(config.algorithm)
+    limit = config.run.time_limit_s
+    return budget if limit is None else f"{budget} or {limit:g} s"
+
+
 def _time_limit(seconds: float | None) -> Callable[[], bool]:
     """A clock started now: ``True`` once ``seconds`` have passed (never, for ``None``)."""
     if seconds is None:
@@ -397,7 +405,7 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
                                   "the untrained network")
             run_dir.logger.error("%s", summary["warning"])
         run_dir.write_summary(summary)
-        budget = TRAINERS[config.trainer].budget(config.algorithm)
+        budget = training_budget(config)
         write_results(run_dir, results_record(
             command=options.command, scene=config.env.scene, what=f"{config.trainer}, {budget}", sets=sets,
             covers=covers(config.evaluation, training=f" (training seed {config.seed})"),

@@ -372,5 +372,9 @@ def test_time_limit_ends_training_with_a_checkpoint(tmp_path) -> None:
     saved = RunDir.open(tmp_path / "run", console=False).load_checkpoint()
     assert saved["trainer_state"]["iteration"] == rows[-1]["iteration"] == len(rows) - 1
     assert "time_limit_s (1 s) reached" in (tmp_path / "run" / "log.txt").read_text()
+    from spnets_gym.jobs.train import training_budget
+
+    assert training_budget(TrainConfig(env=SPEC, algorithm=config, run=RunConfig(time_limit_s=1.0))) == \
+        "10000 iterations or 1 s"  # what the results record says was run
     with pytest.raises(ValueError, match="time_limit_s"):
         RunConfig(time_limit_s=0)
