@@ -12,8 +12,6 @@ env:
   preset: configs/scenes/plate.yaml
   obs_mode: state
 algorithm:
-  rounds: 4
-  episodes: 16
   network:
     mlp_hidden: [128, 128]
     normalize_observations: true
