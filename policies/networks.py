@@ -3,8 +3,8 @@
 Two networks map an observation batch to actions ``(B, C)`` in ``(-1, 1)`` (a final ``tanh``):
 
 - :class:`CNNPolicyNet`, the paper's policy on the ``160 × 120`` camera image: one convolution (10 kernels
-  3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear ``C`` → tanh (options: ELU for ReLU, LayerNorm on the
-  hidden layer). It takes the env's ``uint8``
+  3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear ``C`` → tanh (options: LayerNorm on the hidden layer, ELU
+  for ReLU, equivariance to a left–right mirror). It takes the env's ``uint8``
   labels ``(B, H, W, 1)`` (0 / 255) or a float image ``(B, H, W)`` in ``[0, 1]`` (the differentiable soft
   image :meth:`~spnets_gym.scenes.base.Scene.soft_observe` that the analytic-gradient trainer feeds).
 - :class:`MLPPolicyNet` on the ``obs_mode="state"`` vector ``(B, D)``.
@@ -14,8 +14,8 @@ Two networks map an observation batch to actions ``(B, C)`` in ``(-1, 1)`` (a fi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -63,7 +63,8 @@ class NetworkConfig:
         mlp_hidden: hidden layer widths of the MLP.
         init_scale: gain of the last layer's initial weights (small: the policy starts near zero action).
         activation: CNN only: the nonlinearity after the convolution and the hidden layer: ``"relu"`` (the
-            paper) or ``"elu"`` (no dead units: its gradient is never exactly zero).
+            paper) or ``"elu"`` (its gradient is never exactly zero; on the main job it trained worse than ReLU
+            with LayerNorm, ``docs/learning.md``).
         layer_norm: CNN only: normalise the hidden layer's 100 pre-activations per image (LayerNorm, as SAPO's
             networks) before the nonlinearity. With the paper's ReLU and Adam at 1e-3, the 47,110-input hidden
             layer loses its units (a step that makes a unit negative on every image kills it for good; one seed

@@ -9,7 +9,7 @@ env:
   scene: catching
   preset: configs/scenes/catching.yaml
 algorithm:
-  iterations: 200
+  iterations: 150
   checkpoint_every: 50
   eval_every: 50
   eval_steps: 340

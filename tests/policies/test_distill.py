@@ -10,7 +10,7 @@ import torch
 
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.jobs.rundir import RunDir
-from spnets_gym.jobs.train import TrainConfig, train_in_run
+from spnets_gym.jobs.train import TrainConfig, load_run_policy, train_in_run
 from spnets_gym.policies.distill import DistillConfig, _Mixture, train_distill
 from spnets_gym.policies.mpc import MPCConfig, MPCPolicy
 from spnets_gym.policies.networks import NetworkConfig, NetworkPolicy
@@ -67,6 +67,10 @@ def test_resume_equals_uninterrupted(tmp_path) -> None:
     for a, b in zip(straight.network.state_dict().values(), resumed.network.state_dict().values()):
         assert torch.equal(a, b)
     assert [r["train/loss"] for r in rows] == [r["train/loss"] for r in resumed_rows]
+    loaded = load_run_policy(tmp_path / "straight", SPEC.task())  # what train.py evaluate --run evaluates
+    assert loaded.name == "distill"
+    for a, b in zip(straight.network.state_dict().values(), loaded.network.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_bad_settings_are_named() -> None:
