@@ -288,11 +288,9 @@ class MLPPolicyNet(nn.Module):
             x = self.normalizer(x)
         stuck: list[Tensor] = []
         for layer in self.body:
-            if isinstance(layer, nn.Linear):
-                x = layer(x)
+            x = layer(x)
+            if isinstance(layer, nn.Linear):  # the pre-activations of the tanh that follows
                 stuck.append((x.abs() > SATURATION_THRESHOLD).all(dim=0))
-            else:
-                x = layer(x)
         dead = float(torch.cat(stuck).to(torch.float64).mean()) if stuck else 0.0
         return {"dead_units": dead, "saturated_actions": _saturated(self.out(x))}
 
