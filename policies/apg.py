@@ -53,6 +53,7 @@ from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
 from spnets_gym.policies.evaluate import quick_evaluation
 from spnets_gym.policies.networks import (CNNPolicyNet, NetworkConfig, NetworkPolicy, build_network, health_metrics,
                                           unhealthy_reason)
+from spnets_gym.policies.parallel import DataParallel, current, shard_range
 from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
@@ -173,6 +174,11 @@ class APGConfig:
         network: the policy network.
         start: the start states.
         critic: ``None`` (plain APG, the paper) or a learned value for the windows' tails (:class:`CriticConfig`).
+        batch_shards: the ``B`` start states (and their action noise) are drawn in this many equal shards, shard
+            ``s`` of iteration ``i`` from its own random stream ``(seed, s, i)`` (shard 0's is that of a single
+            process, so ``1`` reproduces it); data-parallel ranks (``torchrun``) each simulate
+            ``batch_shards / world_size`` consecutive shards, so a run gives the same policy on any world size
+            that divides it (to float32 round-off). ``None``: one shard per rank (1 in one process).
     """
 
     iterations: int = 100
@@ -194,13 +200,17 @@ class APGConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     start: StartConfig = field(default_factory=StartConfig)
     critic: CriticConfig | None = None
+    batch_shards: int | None = None
 
     #: The algorithm's name on the command line.
     algorithm = "apg"
 
     def __post_init__(self) -> None:
         require_integers(self, ("iterations", "batch_size", "horizon", "checkpoint_every", "eval_steps"), minimum=1)
-        require_integers(self, ("truncate", "eval_every"), minimum=1, allow_none=True)
+        require_integers(self, ("truncate", "eval_every", "batch_shards"), minimum=1, allow_none=True)
+        if self.batch_shards is not None and self.batch_size % self.batch_shards:
+            raise ValueError(f"APGConfig.batch_size ({self.batch_size}) must be a multiple of batch_shards "
+                             f"({self.batch_shards})")
         require_numbers(self, ("learning_rate", "loss_scale"), minimum=0.0, strict=True)
         require_numbers(self, ("discount", "action_noise"), minimum=0.0)
         if self.max_grad_norm is not None:
@@ -316,16 +326,34 @@ def sample_start_states(task: SceneTask, config: StartConfig, batch_size: int, g
         return _perturb(task, SceneState.concatenate(rows), config.noise, generator)
 
 
+def _stream_seed(seed: int, iteration: int, shard: int) -> int:
+    """The seed of shard ``shard``'s random stream in iteration ``iteration`` (shard 0: a single process's)."""
+    return seed * 1_000_003 + iteration + shard * 1_000_000_007_000
+
+
+def _shard_starts(task: SceneTask, config: APGConfig, generators: list[torch.Generator], shard_size: int,
+                  pool: list[SceneState] | None) -> SceneState:
+    """The start states of this rank's shards, ``shard_size`` from each shard's generator, in shard order."""
+    parts = [sample_start_states(task, config.start, shard_size, g, pool) for g in generators]
+    return parts[0] if len(parts) == 1 else SceneState.concatenate(parts)
+
+
 def _continued_states(task: SceneTask, config: APGConfig, carried: SceneState | None, ended: Tensor | None,
-                      generator: torch.Generator) -> SceneState:
-    """``source: continue``: the carried episodes, those that ended replaced by fresh starts (all at first)."""
+                      generators: list[torch.Generator], shard_size: int) -> SceneState:
+    """``source: continue``: the carried episodes, those that ended replaced by fresh starts (all at first), each
+    shard's replacements drawn from its own generator."""
     if carried is None:
-        return sample_start_states(task, config.start, config.batch_size, generator)
-    rows = ended.nonzero().flatten().tolist()
-    if not rows:
-        return carried
-    fresh = sample_start_states(task, config.start, len(rows), generator)
-    return carried.with_rows({row: fresh.index([k]) for k, row in enumerate(rows)})
+        return _shard_starts(task, config, generators, shard_size, None)
+    parts = []
+    for k, generator in enumerate(generators):
+        rows = slice(k * shard_size, (k + 1) * shard_size)
+        part = carried if len(generators) == 1 else carried.index(rows)
+        replaced = ended[rows].nonzero().flatten().tolist()
+        if replaced:
+            fresh = sample_start_states(task, config.start, len(replaced), generator)
+            part = part.with_rows({row: fresh.index([j]) for j, row in enumerate(replaced)})
+        parts.append(part)
+    return parts[0] if len(parts) == 1 else SceneState.concatenate(parts)
 
 
 def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
@@ -420,15 +448,16 @@ def _episode_ends(task: SceneTask, state: SceneState, stop_at_termination: bool)
 
 def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state: SceneState,
                   critic: Critic | None = None, record: RolloutRecord | None = None, *,
-                  ends: bool = False, generator: torch.Generator | None = None) -> _RolloutResult:
+                  ends: bool = False, generators: list[torch.Generator | None] | None = None) -> _RolloutResult:
     """Roll out, backpropagate window by window (gradients in ``.grad``); see :class:`_RolloutResult`.
 
     With a ``critic`` every window's loss gets the tail ``γ^k V'(x_k)`` at its last state (SHAC), and ``record``
     collects the critic's training data. With ``ends`` an element whose episode ends (at the time limit, or
     terminated with ``start.stop_at_termination``) stops counting: its later losses are masked out and it gets
-    no tail. ``generator`` draws the action noise.
+    no tail. ``generators`` draw the action noise, one per shard of the batch (equal consecutive shards).
     """
     scene = task.scene
+    generators = generators or [None]
     horizon, window = config.horizon, config.truncate or config.horizon
     scale = config.loss_scale / horizon
     batch = state.batch_size
@@ -453,7 +482,9 @@ def _rollout_loss(task: SceneTask, network: nn.Module, config: APGConfig, state:
             observed.append(observation.detach()[alive])
         actions = network(observation)
         if config.action_noise > 0.0:
-            noise = torch.randn(tuple(actions.shape), generator=generator, dtype=torch.float64)
+            rows = actions.shape[0] // len(generators)
+            noise = torch.cat([torch.randn((rows, *actions.shape[1:]), generator=g, dtype=torch.float64)
+                               for g in generators])
             noise = config.action_noise * noise.to(dtype=actions.dtype, device=actions.device)
             actions = (actions + noise).clamp(-1.0, 1.0)
         if not bool(torch.isfinite(actions).all()):  # a non-finite state reached the network: give up this rollout
@@ -491,7 +522,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
               task: SceneTask | None = None, device: torch.device | str = "cpu", progress: bool = False,
               on_metrics: Callable[[dict[str, Any]], None] | None = None,
               on_checkpoint: Callable[[dict[str, Any]], None] | None = None,
-              should_stop: Callable[[], bool] | None = None,
+              should_stop: Callable[[], bool] | None = None, parallel: DataParallel | None = None,
               ) -> tuple[NetworkPolicy, dict[str, Any], list[dict[str, Any]]]:
     """Train a policy network by analytic policy gradients (a plain function: it writes no files).
 
@@ -507,6 +538,15 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
         on_checkpoint: called with the training state every ``checkpoint_every`` iterations (and, on a
             ``KeyboardInterrupt`` between iterations, with the last whole iteration's state); the caller saves it.
         should_stop: asked after every iteration; ``True`` ends training there (a deferred Ctrl-C).
+        parallel: this process's rank of a data-parallel group (default: the initialised ``torch.distributed``
+            process group, e.g. under ``torchrun``, else a single process). Every rank calls this function with
+            the same arguments; each simulates its :attr:`APGConfig.batch_shards` share of the batch, and one
+            all-reduce per iteration averages the gradient (and the loss: a non-finite loss on any rank skips the
+            update on every rank), so the ranks' parameters stay equal. The observation statistics and the
+            critic are fitted on every rank's data (the critic on rank 0, then sent to the others); rank 0 makes
+            the rows, the evaluations and the ``on_metrics``/``on_checkpoint`` calls (the other ranks return no
+            rows); ``should_stop`` on any rank stops every rank after the iteration. The start-state pool
+            (``source: pool``) is recorded by every rank alike.
 
     Returns:
         ``(policy, state, rows)``: the trained :class:`NetworkPolicy`, the training state after the last
@@ -514,16 +554,25 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
         ``torch.save``) and the metrics rows of this call.
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
-    ``train/grad_norm`` (before clipping), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
+    ``train/grad_norm`` (before clipping; under data parallel of the averaged gradient), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
     ``train/skipped_total``, ``train/dead_units`` and ``train/saturated_actions`` (the network's health on the
     rollout's start observations: a policy whose hidden units all died or whose actions all saturated passes
-    no gradient, and a warning says so), ``time/iteration_s``, with a critic ``train/critic_loss`` (its TD(λ) regression
+    no gradient, and a warning says so), ``time/iteration_s``, under data parallel ``time/all_reduce_s`` (the
+    gradient's all-reduce, with the wait for the slowest rank), with a critic ``train/critic_loss`` (its TD(λ) regression
     error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
     iterations an ``iteration`` + ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
     task = env_spec.task(device=device) if task is None else task
     if task.obs_mode not in ("state", "pixels"):
         raise ValueError(f"train_apg needs env.obs_mode 'state' or 'pixels', got {task.obs_mode!r}")
+    parallel = current() if parallel is None else parallel
+    shards = config.batch_shards or parallel.world_size
+    if config.batch_size % shards:
+        raise ValueError(f"APGConfig.batch_size ({config.batch_size}) must be a multiple of the {shards} ranks "
+                         f"(or set batch_shards)")
+    mine = shard_range(shards, parallel.rank, parallel.world_size)
+    shard_size = config.batch_size // shards
+    own_rows = slice(mine.start * shard_size, mine.stop * shard_size)
     network = make_network(task, config)
     if config.soft_image and not isinstance(network, CNNPolicyNet):
         raise ValueError("APGConfig.soft_image needs the CNN policy (env.obs_mode 'pixels')")
@@ -542,30 +591,48 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
         optimizer.load_state_dict(state["optimizer"])
         if critic is not None:
             critic.load_state_dict(state["critic"])
-        if state.get("carried") is not None:
-            carried = SceneState.from_dict(state["carried"]["state"], task.scene.device)
-            ended = state["carried"]["ended"].to(task.scene.device)
+        if state.get("carried") is not None:  # every rank's episodes: this rank goes on with its own
+            carried = SceneState.from_dict(state["carried"]["state"], task.scene.device).index(own_rows)
+            ended = state["carried"]["ended"].to(task.scene.device)[own_rows]
         start, skipped_total = int(state["iteration"]) + 1, int(state["skipped_total"])
         logger.info("resuming apg from iteration %d", start)
+    if parallel.distributed:  # every rank starts from rank 0's parameters (as DistributedDataParallel does)
+        network.load_state_dict(parallel.broadcast_object(network.state_dict()))
     logger.info("apg on %s: %d particles, %s observations, %d parameters, %d iterations of B=%d, T=%d",
                 task.scene.name, task.scene.particle_count, task.obs_mode, sum(p.numel() for p in parameters),
                 config.iterations, config.batch_size, config.horizon)
+    if parallel.distributed:
+        logger.info("data parallel: rank %d of %d simulates shards %d-%d of %d (%d start states)", parallel.rank,
+                    parallel.world_size, mine.start, mine.stop - 1, shards, len(mine) * shard_size)
     rows: list[dict[str, Any]] = []
 
     def emit(row: dict[str, Any]) -> None:
+        if not parallel.is_main:
+            return
         rows.append(row)
         if on_metrics is not None:
             on_metrics(row)
 
     def snapshot(iteration: int) -> dict[str, Any]:
+        """The training state (a collective under data parallel: the carried episodes of every rank)."""
         saved = {"iteration": iteration, "policy": network.state_dict(), "optimizer": optimizer.state_dict(),
                  "skipped_total": skipped_total}
         if critic is not None:
             saved["critic"] = critic.state_dict()
         if carried is not None:
-            saved["carried"] = {"state": carried.to_dict(), "ended": ended.clone()}
+            union = carried
+            if parallel.distributed:
+                union = SceneState.concatenate([SceneState.from_dict(part, task.scene.device)
+                                                for part in parallel.gather_objects(carried.to_dict())])
+            saved["carried"] = {"state": union.to_dict(), "ended": parallel.gather_rows(ended).clone()}
         return saved
 
+    def checkpoint(iteration: int) -> None:
+        saved = snapshot(iteration)  # on every rank: it may gather
+        if on_checkpoint is not None and parallel.is_main:
+            on_checkpoint(saved)
+
+    network_normalizer = getattr(network, "normalizer", None)
     pool = None
     if config.start.source == "pool":
         began = time.perf_counter()
@@ -577,74 +644,105 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
     warned = ""  # the health warning last logged (logged again only when it changes)
     whole = True  # the training state is that of the end of iteration `done`, not of a half-done update
     saved_at = start - 1
-    bar = tqdm(range(start, config.iterations), desc="apg", disable=not progress, initial=start,
-               total=config.iterations)
+    bar = tqdm(range(start, config.iterations), desc="apg", disable=not (progress and parallel.is_main),
+               initial=start, total=config.iterations)
     try:
         for iteration in bar:
             whole = False
             began = time.perf_counter()
-            generator = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
+            generators = [torch.Generator().manual_seed(_stream_seed(config.seed, iteration, shard)) for shard in mine]
             if continuing:
-                starts = _continued_states(task, config, carried, ended, generator)
+                starts = _continued_states(task, config, carried, ended, generators, shard_size)
             else:
-                starts = sample_start_states(task, config.start, config.batch_size, generator, pool)
+                starts = _shard_starts(task, config, generators, shard_size, pool)
             optimizer.zero_grad(set_to_none=True)
             record = RolloutRecord() if critic is not None else None
             result = _rollout_loss(task, network, config, starts, critic, record, ends=continuing,
-                                   generator=generator)
-            loss, reward, action_abs = result.loss, result.reward, result.action_abs
+                                   generators=generators)
+            # One all-reduce: the mean gradient, loss and numbers over the ranks, and whether any gave up.
+            reduce_began = time.perf_counter()
+            loss, reward, action_abs, gave_up = parallel.all_reduce_gradients(
+                parameters, [result.loss, result.reward, result.action_abs, float(result.state is None)])
+            reduce_s = time.perf_counter() - reduce_began
+            gave_up = gave_up > 0.0
             norm, clipped = clip_gradients(parameters, config.max_grad_norm)
             skip = not (math.isfinite(loss) and math.isfinite(norm))
             if skip:
                 skipped_total += 1
                 optimizer.zero_grad(set_to_none=True)
-                logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
-                               iteration, loss, norm)
+                if parallel.is_main:
+                    logger.warning("iteration %d: non-finite loss %s or gradient norm %s; update skipped",
+                                   iteration, loss, norm)
             else:
                 optimizer.step()
-            health = health_metrics(network, result.first_observation)
-            if result.observations is not None:
-                network.normalizer.update(result.observations)
+            # Under data parallel: on rank 0's share of the start observations (no collective for a diagnostic).
+            health = health_metrics(network, result.first_observation) if parallel.is_main else {}
+            if network_normalizer is not None and not gave_up:
+                network_normalizer.update(parallel.gather_rows(result.observations))
             if continuing:
-                carried, ended = result.state, result.ended
+                carried, ended = (None, None) if gave_up else (result.state, result.ended)
             row = {"iteration": iteration, "train/loss": loss, "train/reward": reward,
                    "train/action_abs": action_abs,
                    "train/grad_norm": norm, "train/grad_norm_clipped": clipped, "train/skipped": skip,
                    "train/skipped_total": skipped_total, **health}
             unhealthy = unhealthy_reason(health)
-            if unhealthy != warned:
+            if unhealthy != warned and parallel.is_main:
                 if unhealthy:
                     logger.warning("iteration %d: %s: the policy's gradient is (nearly) zero and it will not "
                                    "learn from here", iteration, unhealthy)
                 warned = unhealthy
             if continuing:
-                row["train/episodes_ended"] = int(ended.sum()) if ended is not None else config.batch_size
+                row["train/episodes_ended"] = (int(parallel.gather_rows(ended).sum()) if ended is not None
+                                               else config.batch_size)
             if critic is not None:
-                complete = not skip and record.complete
-                row["train/critic_loss"] = (critic.fit(record, config.discount, generator) if complete
-                                            else math.nan)
+                row["train/critic_loss"] = _fit_critic(critic, record, config, generators[0], parallel) \
+                    if not skip else math.nan
             row["time/iteration_s"] = time.perf_counter() - began
+            if parallel.distributed:  # the wait for the slowest rank included
+                row["time/all_reduce_s"] = reduce_s
             done, whole = iteration, True  # parameters and counters of this iteration are complete
             emit(row)
             bar.set_postfix(loss=f"{loss:.4g}", grad=f"{norm:.3g}")
-            if config.eval_every is not None and (iteration + 1) % config.eval_every == 0:
+            if (config.eval_every is not None and (iteration + 1) % config.eval_every == 0
+                    and parallel.is_main):
                 emit({"iteration": iteration, **quick_evaluation(NetworkPolicy(network, name="apg"), task,
                                                                   config.eval_steps)})
             last = iteration + 1 == config.iterations
-            stop = should_stop is not None and should_stop()
-            if on_checkpoint is not None and (iteration + 1) % config.checkpoint_every == 0 and not (last or stop):
-                on_checkpoint(snapshot(iteration))  # the last one is the returned state
+            stop = parallel.any(should_stop is not None and should_stop())
+            if ((iteration + 1) % config.checkpoint_every == 0 and not (last or stop)
+                    and (on_checkpoint is not None or parallel.distributed)):
+                checkpoint(iteration)  # the last one is the returned state
                 saved_at = iteration
             if stop:
-                logger.warning("stopping after iteration %d as asked", iteration)
+                if parallel.is_main:
+                    logger.warning("stopping after iteration %d as asked", iteration)
                 break
     except KeyboardInterrupt:
-        if whole and done >= start and saved_at != done and on_checkpoint is not None:
+        # Under data parallel the ranks may be interrupted at different points: no collective here, the
+        # previous checkpoint is kept.
+        if (whole and done >= start and saved_at != done and on_checkpoint is not None
+                and not parallel.distributed):
             on_checkpoint(snapshot(done))
         raise
     finally:
         bar.close()
     return NetworkPolicy(network, name="apg"), snapshot(done), rows
+
+
+def _fit_critic(critic: Critic, record: RolloutRecord, config: APGConfig, generator: torch.Generator,
+                parallel: DataParallel) -> float:
+    """Fit the critic to every rank's rollout data (on rank 0, with shard 0's generator; the fitted critic is
+    then sent to the other ranks); returns its loss (NaN when a rank's rollout was given up)."""
+    if not parallel.distributed:
+        return critic.fit(record, config.discount, generator) if record.complete else math.nan
+    parts = parallel.gather_objects(record)
+    fitted = math.nan
+    if parallel.is_main and all(part.complete for part in parts):
+        union = RolloutRecord(*([torch.cat(step) for step in zip(*(getattr(part, name) for part in parts))]
+                                for name in ("inputs", "losses", "alive", "done")))
+        fitted = critic.fit(union, config.discount, generator)
+    critic.load_state_dict(parallel.broadcast_object(critic.state_dict()))
+    return fitted
 
 
 def network_from_state(task: SceneTask, config: APGConfig, state: Mapping[str, Any]) -> NetworkPolicy:

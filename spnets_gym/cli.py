@@ -113,6 +113,14 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         else:
             set_dotted(overrides, flag.key, list(value) if isinstance(value, list) else value, what=flag.name)
     resume = bool(getattr(args, "resume", False))
+    from spnets_gym.policies.parallel import launched_by_torchrun, rank_from_environment
+
+    under_torchrun = launched_by_torchrun()
+    if under_torchrun and job.module != "spnets_gym.jobs.train":
+        raise ValueError("torchrun runs `train` data-parallel; run the other commands as one process")
+    if under_torchrun and getattr(args, "seeds", None) is not None:
+        raise ValueError("--seeds runs the seeds one after another in one process (or, with --engine ray, as Ray "
+                         "tasks); under torchrun, train one seed data-parallel")
     if resume and args.force:
         raise ValueError("--resume goes on with the run at --out; --force would replace it: give one of them")
     seeds: list[int] | None = None
@@ -158,7 +166,9 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
     check = getattr(module, "check", None)
     if check is not None:
         check(config, out)
-    if resume:
+    if under_torchrun and rank_from_environment() != 0:
+        pass  # rank 0 owns the run folder (and checks it); the others only train beside it
+    elif resume:
         check_not_in_use(out)
     else:  # a new run: never into another run's files, a file, or a folder another process uses
         folder = getattr(module, "run_folder", lambda config, out: out)(config, out)

@@ -29,9 +29,11 @@ setting which decides the training, and evaluates the result (:func:`~spnets_gym
 from __future__ import annotations
 
 import json
+import logging
+import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +50,11 @@ from spnets_gym.jobs.plots import plot_learning_curve
 from spnets_gym.jobs.rundir import RunConfig, RunDir, RunFolderError, load_checkpoint_file, run_name
 from spnets_gym.policies import apg, distill, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
+from spnets_gym.policies.parallel import DataParallel, init_from_environment, launched_by_torchrun
 
 __all__ = ["Trainer", "TRAINERS", "TrainConfig", "read_train_config", "policy_file", "load_run_policy",
-           "saved_state", "check_trained_run", "train_in_run", "training_budget", "default_out", "check", "run",
-           "MODEL_FILE"]
+           "saved_state", "check_trained_run", "train_in_run", "train_on_rank", "data_parallel_config",
+           "training_budget", "default_out", "check", "run", "MODEL_FILE"]
 
 #: SB3's saved model inside a run folder (written beside ``checkpoints/latest.pt``).
 MODEL_FILE = "checkpoints/model.zip"
@@ -104,6 +107,8 @@ class Trainer:
         env_steps_per_iteration: ``(algorithm config) -> env steps one row's iteration takes`` (``None``: the rows
             count env steps themselves), for the learning curve's x-axis.
         budget: ``(algorithm config) -> the training budget in words`` ("150 iterations"), for reports.
+        data_parallel: ``train`` takes ``parallel=`` (a :class:`~spnets_gym.policies.parallel.DataParallel`) and
+            runs under ``torchrun``.
     """
 
     config_class: type
@@ -117,6 +122,7 @@ class Trainer:
     obs_modes: tuple[str, ...] = ("pixels", "state", "dict")
     env_steps_per_iteration: Callable[[Any], int | None] = lambda config: None
     budget: Callable[[Any], str] = lambda config: f"{config.total_timesteps} steps"
+    data_parallel: bool = False
 
 
 #: Algorithm name -> its trainer.
@@ -124,7 +130,7 @@ TRAINERS: dict[str, Trainer] = {
     "apg": Trainer(apg.APGConfig, apg.train_apg, apg.RESUME_MAY_CHANGE, "iteration", "checkpoints/latest.pt",
                    _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
                    env_steps_per_iteration=lambda config: config.batch_size * config.horizon,
-                   budget=lambda config: f"{config.iterations} iterations"),
+                   budget=lambda config: f"{config.iterations} iterations", data_parallel=True),
     "distill": Trainer(distill.DistillConfig, distill.train_distill, distill.RESUME_MAY_CHANGE, "round",
                        "checkpoints/latest.pt", _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
                        budget=lambda config: f"{config.rounds} rounds"),
@@ -286,8 +292,11 @@ def _save_state(run: RunDir, config: TrainConfig, state: Mapping[str, Any], sett
 
 
 def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = None, device: str = "cpu",
-                 progress: bool = True) -> tuple[Policy, list[dict[str, Any]]]:
+                 progress: bool = True, parallel: DataParallel | None = None) -> tuple[Policy, list[dict[str, Any]]]:
     """Train as ``config`` says inside ``run`` (reopened with ``RunDir.open``: go on from its checkpoint).
+
+    With a data-parallel ``parallel`` this is rank 0's part (the other ranks run :func:`train_on_rank`): the
+    resumed trainer state is sent to the other ranks.
 
     Logs the trainer's rows into the run, saves every state the trainer hands over and the last one, and makes
     the first Ctrl-C stop at the end of the current update (with a checkpoint there; ``KeyboardInterrupt`` is
@@ -302,6 +311,8 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     """
     trainer = TRAINERS[config.trainer]
     saved = saved_state(run, config)
+    if parallel is not None and parallel.distributed:
+        parallel.broadcast_object(None if saved is None else saved["trainer_state"])
     run.write_config(config)  # trainer: first, as the dataclass's first field
     if saved is not None:
         run.truncate_metrics(int(saved["metrics_rows"]))
@@ -316,6 +327,8 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
             _save_state(run, config, state, settings)
 
     extra = trainer.arguments(run, task)
+    if parallel is not None:
+        extra["parallel"] = parallel
     out_of_time = _time_limit(config.run.time_limit_s)
 
     def should_stop() -> bool:
@@ -340,6 +353,39 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
         run.logger.info("run.time_limit_s (%g s) reached: training stopped after an %s, with a checkpoint",
                         config.run.time_limit_s, trainer.update)
     return policy, run.read_metrics()
+
+
+def train_on_rank(config: TrainConfig, parallel: DataParallel, *, task: SceneTask, device: str) -> None:
+    """A data-parallel rank other than 0: receive rank 0's resumed state (:func:`train_in_run`), train alongside
+    it and write nothing (a first Ctrl-C stops every rank at the end of the iteration, with rank 0's checkpoint)."""
+    state = parallel.broadcast_object(None)
+    stop = StopRequest(TRAINERS[config.trainer].update)
+    out_of_time = _time_limit(config.run.time_limit_s)
+    with ctrl_c_stops_at_update_end(stop):
+        TRAINERS[config.trainer].train(config.env, config.algorithm, state=state, device=device, progress=False,
+                                       should_stop=lambda: stop() or out_of_time(), task=task, parallel=parallel)
+
+
+def data_parallel_config(config: TrainConfig, parallel: DataParallel) -> TrainConfig:
+    """``config`` for a run over ``parallel``'s ranks: ``algorithm.batch_shards`` fixed to the world size where it
+    was left to it (so the run folder's ``config.yaml`` says how its random streams were split, and a resume on
+    another world size that divides it gives the same policy).
+
+    Raises:
+        ConfigError: the trainer does not train data-parallel, or the batch does not split over the ranks.
+    """
+    if not parallel.distributed:
+        return config
+    if not TRAINERS[config.trainer].data_parallel:
+        parallel_ones = [name for name, trainer in TRAINERS.items() if trainer.data_parallel]
+        raise ConfigError(f"torchrun: trainer {config.trainer!r} trains in one process; data-parallel training "
+                          f"(WORLD_SIZE {parallel.world_size}) is for {', '.join(parallel_ones)}")
+    algorithm = config.algorithm
+    shards = algorithm.batch_shards or parallel.world_size
+    if algorithm.batch_size % parallel.world_size or shards % parallel.world_size:
+        raise ConfigError(f"torchrun: algorithm.batch_size {algorithm.batch_size} in {shards} shards "
+                          f"(algorithm.batch_shards) cannot be split evenly over {parallel.world_size} ranks")
+    return replace(config, algorithm=replace(algorithm, batch_shards=shards))
 
 
 def training_budget(config: TrainConfig) -> str:
@@ -371,14 +417,28 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
     from spnets_gym.physics import set_threads
 
     check(config)
+    parallel = DataParallel()
+    if launched_by_torchrun():  # one of several ranks: rank 0 runs this job, the others only train beside it
+        parallel = init_from_environment(options.device)
+        config = data_parallel_config(config, parallel)
+        if options.device == "cuda":  # one GPU per rank
+            options = replace(options, device=f"cuda:{os.environ.get('LOCAL_RANK', '0')}")
     if config.run.threads is not None:
         set_threads(config.run.threads)
     began = time.perf_counter()
     task = config.env.task(device=options.device)  # built once: the trainer (apg) and the evaluation share it
+    if not parallel.is_main:
+        logging.getLogger("spnets_gym").setLevel(logging.WARNING)  # rank 0 logs the run
+        try:
+            train_on_rank(config, parallel, task=task, device=options.device)
+        except KeyboardInterrupt:
+            return 130
+        return 0
     opened = RunDir.open(out) if options.resume else RunDir.create(out, force=options.force)
     with opened as run_dir:
         try:
-            policy, rows = train_in_run(config, run_dir, task=task, device=options.device, progress=options.progress)
+            policy, rows = train_in_run(config, run_dir, task=task, device=options.device, progress=options.progress,
+                                        parallel=parallel if parallel.distributed else None)
         except KeyboardInterrupt:
             print(f"interrupted: the last checkpoint and the metrics are kept in {out}", file=sys.stderr)
             return 130

@@ -277,13 +277,13 @@ def test_continue_source_carries_episodes_and_replaces_the_ended(tmp_path) -> No
                        network=NetworkConfig(normalize_observations=True))
     task = spec.task()
     network = make_network(task, config)
-    state = _continued_states(task, config, None, None, torch.Generator().manual_seed(0))
+    state = _continued_states(task, config, None, None, [torch.Generator().manual_seed(0)], 2)
     assert state.steps().tolist() == [0, 0]
     record = RolloutRecord()
     first = _rollout_loss(task, network, config, state, None, record, ends=True)
     assert first.state.steps().tolist() == [3, 3] and first.ended.tolist() == [False, False]
     assert first.observations.shape == (3 * 2, network.observation_dim) and record.complete
-    carried = _continued_states(task, config, first.state, first.ended, torch.Generator().manual_seed(1))
+    carried = _continued_states(task, config, first.state, first.ended, [torch.Generator().manual_seed(1)], 2)
     assert carried.steps().tolist() == [3, 3]
     record = RolloutRecord()
     second = _rollout_loss(task, network, config, carried, None, record, ends=True)
@@ -292,7 +292,7 @@ def test_continue_source_carries_episodes_and_replaces_the_ended(tmp_path) -> No
     assert [d.tolist() for d in record.done] == [[False, False], [True, True], [False, False]]
     assert second.ended.tolist() == [True, True] and second.observations.shape[0] == 2 * 2
     replaced = _continued_states(task, config, second.state, torch.tensor([True, False]),
-                                 torch.Generator().manual_seed(2))
+                                 [torch.Generator().manual_seed(2)], 2)
     assert replaced.steps().tolist() == [0, 6]
 
     _, rows = _train(tmp_path / "full", config, spec=spec)
@@ -314,7 +314,7 @@ def test_action_noise_explores_reproducibly_and_keeps_the_gradient() -> None:
     losses = []
     for seed in (1, 1, 2):
         network.zero_grad()
-        losses.append(_rollout_loss(task, network, config, state, generator=torch.Generator().manual_seed(seed)).loss)
+        losses.append(_rollout_loss(task, network, config, state, generators=[torch.Generator().manual_seed(seed)]).loss)
         assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in network.parameters())
     assert losses[0] == losses[1] != losses[2]
     with pytest.raises(ValueError, match="action_noise"):
@@ -334,7 +334,7 @@ def test_termination_ends_a_continued_episode_only_when_asked(monkeypatch) -> No
                             stop_at_termination=stop)
         config = APGConfig(batch_size=2, horizon=2, start=start)
         task = SPEC.task()
-        state = _continued_states(task, config, None, None, torch.Generator().manual_seed(0))
+        state = _continued_states(task, config, None, None, [torch.Generator().manual_seed(0)], 2)
         record = RolloutRecord()
         result = _rollout_loss(task, make_network(task, config), config, state, None, record, ends=True)
         assert result.ended.tolist() == [stop, False]
