@@ -80,6 +80,13 @@ def _add_seeds(parser: argparse.ArgumentParser) -> None:
                         help="train once per seed (algorithm.seed), each into --out/seed_<k>/, and write the "
                              "distribution over seeds (seeds.json/.md/.png, results.json) into --out: a range "
                              "0-4 or a list 0,2,5 (spnets_gym.jobs.seeds)")
+    parser.add_argument("--engine", default="local", choices=("local", "ray"),
+                        help="with --seeds: run the seeds one after another (local) or as Ray tasks (ray, the "
+                             "optional extra spnets-gym[ray]; same per-seed results)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help="--engine ray: a Ray cluster's address (default: RAY_ADDRESS, else a local Ray)")
+    parser.add_argument("--cpus-per-seed", type=int, default=1, metavar="N",
+                        help="--engine ray: CPUs (and threads) of each seed's task (default 1)")
 
 
 def build_parser(prog: str = "train.py") -> argparse.ArgumentParser:
@@ -133,6 +140,11 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         if "seed" in overrides.get("algorithm", {}):
             raise ValueError("--seeds sets algorithm.seed of each run; drop --set algorithm.seed")
         seeds = parse_seeds(args.seeds)
+    if getattr(args, "engine", "local") != "local" and seeds is None:
+        raise ValueError("--engine ray runs the seeds of --seeds as Ray tasks; give --seeds (train.py sweep searches "
+                         "settings on Ray)")
+    if getattr(args, "cpus_per_seed", 1) < 1:
+        raise ValueError(f"--cpus-per-seed must be at least 1, got {args.cpus_per_seed}")
     source: Any = args.config
     if resume:
         if args.out is None:
@@ -178,7 +190,8 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         if seeds is not None:
             from spnets_gym.jobs.seeds import run_seeds
 
-            return run_seeds(config, out, options, seeds)
+            return run_seeds(config, out, options, seeds, engine=args.engine, address=args.ray_address,
+                             cpus_per_seed=args.cpus_per_seed)
         return module.run(config, out, options)
 
     return module, config, run

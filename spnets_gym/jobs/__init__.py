@@ -9,6 +9,7 @@ preview  :mod:`spnets_gym.jobs.preview`    :class:`~spnets_gym.jobs.preview.Prev
 evaluate :mod:`spnets_gym.jobs.evaluate`   :class:`~spnets_gym.jobs.evaluate.EvaluateConfig`
 train    :mod:`spnets_gym.jobs.train`      :class:`~spnets_gym.jobs.train.TrainConfig`
 perceive :mod:`spnets_gym.jobs.perceive`   :class:`~spnets_gym.perception.train.PerceptionConfig`
+sweep    :mod:`spnets_gym.jobs.sweep`      :class:`~spnets_gym.jobs.sweep.SweepConfig`
 ======== ================================= ==========================================================
 
 A job's module defines ``run(config, out, options)`` (it owns its run folder, :class:`~spnets_gym.jobs.rundir.RunDir`,
@@ -110,6 +111,11 @@ JOBS: dict[str, JobSpec] = {
         (Flag("algorithm", "trainer", "apg (analytic policy gradients), distill (DAgger from gradient MPC), ppo or "
                                       "sac (Stable-Baselines3)"),),
         resumable=True),
+    "sweep": JobSpec(
+        "search a train or evaluate config's settings with Ray Tune (optional extra: spnets-gym[ray])",
+        "spnets_gym.jobs.sweep", "spnets_gym.jobs.sweep:SweepConfig",
+        "SweepConfig fields (base, parameters, metric, scheduler, ...), e.g. configs/sweeps/catching_apg_lr.yaml",
+        (Flag("--address", "address", "a Ray cluster's address (default: RAY_ADDRESS, else a local Ray)"),)),
     "perceive": JobSpec(
         "train SOLVEPERCEPTION and track liquid with perception in the loop (paper 5.4, appendix E)",
         "spnets_gym.jobs.perceive", "spnets_gym.perception.train:PerceptionConfig",

@@ -60,7 +60,7 @@ if TYPE_CHECKING:
 __all__ = ["SCORES", "LOWER_IS_BETTER", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "CONFIDENCE", "SeedRun",
            "parse_seeds", "describe_seeds", "median", "iqm_weights", "interquartile_mean", "bootstrap_interval",
            "estimators", "over_seeds", "final_scores", "seed_command", "seeds_markdown", "seeds_figure",
-           "default_out", "run_seeds"]
+           "default_out", "ENGINES", "run_seeds"]
 
 #: Per scene: the final evaluation's headline score(s), keys of its first set's summary (the first decides the
 #: worst seed named in ``covers``). Their labels and formats are the results table's
@@ -531,12 +531,75 @@ def _covers(config: TrainConfig, summary: Mapping[str, Any]) -> str:
     return text + covers(config.evaluation).removeprefix("one run")
 
 
-def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: Sequence[int]) -> int:
+#: How the seeds run: ``local`` (one after another in this process) or ``ray`` (as Ray tasks, the optional extra).
+ENGINES = ("local", "ray")
+
+
+def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, threads: int | None = None,
+                logger: Any = None) -> tuple[int | None, str | None]:
+    """One seed's train job: ``(exit code, error)`` (``(None, "Type: message")`` after an unexpected error, logged
+    with its traceback in the seed's log). A :class:`ConfigError` and a full disk are raised (every seed would
+    meet them)."""
+    import logging
+
+    from spnets_gym.jobs import train as train_job
+
+    if threads is not None:  # a Ray task: the CPUs it was given
+        from spnets_gym.physics import set_threads
+
+        set_threads(threads)
+    try:
+        return train_job.run(config, folder, options), None
+    except KeyboardInterrupt:
+        return 130, None
+    except ConfigError:
+        raise
+    except Exception as error:
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        (logger or logging.getLogger(__name__)).exception("seed %d failed: %s: %s", config.algorithm.seed,
+                                                          type(error).__name__, error)
+        return None, f"{type(error).__name__}: {error}"
+
+
+def _seeds_on_ray(jobs: Sequence[tuple[TrainConfig, Path, RunOptions]], address: str | None,
+                  cpus_per_seed: int) -> list[tuple[int | None, str | None, float]]:
+    """Every seed's :func:`_train_seed` as a Ray task (``cpus_per_seed`` CPUs and threads each, in the driver's
+    working directory); ``(exit code, error, seconds)`` in the seeds' order."""
+    import os
+
+    import ray
+
+    from spnets_gym.jobs.ray_engine import ray_session
+
+    cwd = os.getcwd()
+
+    @ray.remote(num_cpus=cpus_per_seed, max_retries=0)
+    def seed_task(config: TrainConfig, folder: Path, options: RunOptions) -> tuple[int | None, str | None, float]:
+        os.chdir(cwd)
+        started = time.perf_counter()
+        code, error = _train_seed(config, folder, options, threads=cpus_per_seed)
+        return code, error, time.perf_counter() - started
+
+    with ray_session(address):
+        pending = [seed_task.remote(*job) for job in jobs]
+        try:
+            return ray.get(pending)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+
+
+def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: Sequence[int], *,
+              engine: str = "local", address: str | None = None, cpus_per_seed: int = 1) -> int:
     """Train ``config`` once per seed into ``out/seed_<k>/`` (:func:`spnets_gym.jobs.train.run`, with
     ``algorithm.seed = k``), then write the distribution into ``out`` (the module docstring); prints its headline.
 
     ``out`` is a new run folder (empty, or cleared with ``options.force``); each seed's folder is created fresh
-    inside it.
+    inside it. ``engine="ray"`` runs the seeds as Ray tasks (``cpus_per_seed`` CPUs each; on the cluster at
+    ``address`` or ``RAY_ADDRESS``, else a local Ray): the same per-seed runs as one after another (each seed's run
+    is deterministic), at the same time; with ``run.threads`` unset each task uses ``cpus_per_seed`` threads.
 
     Returns:
         0; 1 if a seed's run failed (the others still ran); 130 after a Ctrl-C (it stops after the current seed's
@@ -557,30 +620,41 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
     if options.resume:
         raise ValueError("--seeds starts a new multi-seed run; go on with one seed's run with --resume --out "
                          f"{Path(out) / 'seed_<k>'}")
+    if engine not in ENGINES:
+        raise ValueError(f"--engine must be one of {list(ENGINES)}, got {engine!r}")
+    if engine == "ray":
+        from spnets_gym.jobs import ray_engine
+
+        if not ray_engine.ray_available():
+            raise ConfigError(ray_engine.ray_missing("train --seeds --engine ray"))
     train_job.check(config)
     scene, set_name = config.env.scene, config.evaluation.sets[0]
     began = time.perf_counter()
     runs = [SeedRun(seed=seed, folder=f"seed_{seed}") for seed in seeds]
     with RunDir.create(out, force=options.force) as run_dir:
         run_dir.write_config({"seeds": seeds, **to_dict(config)})
-        for number, entry in enumerate(runs, start=1):
+        jobs = []
+        for entry in runs:
             folder = run_dir.path / entry.folder
             seed_config = dataclasses.replace(config, algorithm=dataclasses.replace(config.algorithm, seed=entry.seed))
-            seed_options = dataclasses.replace(options, resume=False, force=False,
-                                               command=seed_command(options.command, entry.seed, folder))
-            started = time.perf_counter()
+            jobs.append((seed_config, folder, dataclasses.replace(
+                options, resume=False, force=False, progress=options.progress and engine == "local",
+                command=seed_command(options.command, entry.seed, folder))))
+        ray_outcomes = None
+        if engine == "ray":
+            run_dir.logger.info("seeds %s: training as Ray tasks, %d CPU each", describe_seeds(seeds), cpus_per_seed)
             try:
-                run_dir.logger.info("seed %d (%d of %d): training into %s", entry.seed, number, len(runs), folder)
-                entry.exit_code = train_job.run(seed_config, folder, seed_options)
+                ray_outcomes = _seeds_on_ray(jobs, address, cpus_per_seed)
             except KeyboardInterrupt:
-                entry.exit_code = 130
-            except ConfigError:
-                raise  # a usage error (exit 2): every seed would meet it
-            except Exception as error:
-                if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
-                    raise  # a full disk: said in words by the command line
-                run_dir.logger.exception("seed %d failed: %s: %s", entry.seed, type(error).__name__, error)
-                entry.error = f"{type(error).__name__}: {error}"
+                ray_outcomes = [(130, None, math.nan)] * len(jobs)
+        for number, (entry, (seed_config, folder, seed_options)) in enumerate(zip(runs, jobs), start=1):
+            started = time.perf_counter()
+            if ray_outcomes is None:
+                run_dir.logger.info("seed %d (%d of %d): training into %s", entry.seed, number, len(runs), folder)
+                entry.exit_code, entry.error = _train_seed(seed_config, folder, seed_options, logger=run_dir.logger)
+            else:
+                entry.exit_code, entry.error, seconds = ray_outcomes[number - 1]
+                started -= seconds if math.isfinite(seconds) else 0.0
             entry.status = ("ok" if entry.exit_code == 0 else "interrupted" if entry.exit_code == 130
                             else "failed")
             entry.scores = final_scores(folder, scene, set_name)

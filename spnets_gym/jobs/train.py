@@ -292,8 +292,11 @@ def _save_state(run: RunDir, config: TrainConfig, state: Mapping[str, Any], sett
 
 
 def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = None, device: str = "cpu",
-                 progress: bool = True, parallel: DataParallel | None = None) -> tuple[Policy, list[dict[str, Any]]]:
+                 progress: bool = True, parallel: DataParallel | None = None,
+                 on_metrics: Callable[[dict[str, Any]], None] | None = None) -> tuple[Policy, list[dict[str, Any]]]:
     """Train as ``config`` says inside ``run`` (reopened with ``RunDir.open``: go on from its checkpoint).
+
+    ``on_metrics`` sees every metrics row after the run has logged it (``train.py sweep`` reports them to Tune).
 
     With a data-parallel ``parallel`` this is rank 0's part (the other ranks run :func:`train_on_rank`): the
     resumed trainer state is sent to the other ranks.
@@ -322,6 +325,11 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     settings = run_settings(config.env, config.algorithm, trainer.resume_may_change)
     stop = StopRequest(trainer.update)
 
+    def log(row: dict[str, Any]) -> None:
+        run.log_metrics(row)
+        if on_metrics is not None:
+            on_metrics(row)
+
     def save(state: Mapping[str, Any]) -> None:
         with stop.saving_checkpoint():
             _save_state(run, config, state, settings)
@@ -338,7 +346,7 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
         try:
             policy, state, _ = trainer.train(config.env, config.algorithm,
                                              state=None if saved is None else saved["trainer_state"], device=device,
-                                             progress=progress, on_metrics=run.log_metrics, on_checkpoint=save,
+                                             progress=progress, on_metrics=log, on_checkpoint=save,
                                              should_stop=should_stop, **extra)
         except KeyboardInterrupt:
             run.logger.warning("interrupted inside an %s; the last checkpoint and its metric rows are kept",
@@ -408,9 +416,10 @@ def default_out(config: TrainConfig) -> Path:
     return Path("runs") / (config.run.name or run_name(config.env.scene, config.trainer, config.seed))
 
 
-def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
+def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
+        on_metrics: Callable[[dict[str, Any]], None] | None = None) -> int:
     """Train, evaluate and report into the run folder ``out`` (``options.resume``: go on with it); prints the
-    headline. Returns 0; 130 after a Ctrl-C (the checkpoint and the metric rows are kept); 1 if training diverged
+    headline; ``on_metrics`` sees each metrics row as it is logged. Returns 0; 130 after a Ctrl-C (the checkpoint and the metric rows are kept); 1 if training diverged
     (the last finite checkpoint is kept) or every update was skipped (the summary says so)."""
     import sys
 
@@ -438,7 +447,7 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions) -> int:
     with opened as run_dir:
         try:
             policy, rows = train_in_run(config, run_dir, task=task, device=options.device, progress=options.progress,
-                                        parallel=parallel if parallel.distributed else None)
+                                        parallel=parallel if parallel.distributed else None, on_metrics=on_metrics)
         except KeyboardInterrupt:
             print(f"interrupted: the last checkpoint and the metrics are kept in {out}", file=sys.stderr)
             return 130

@@ -1,0 +1,97 @@
+"""``train.py sweep`` (Ray Tune) and ``train --seeds --engine ray`` on a local Ray, with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from spnets_gym.cli import main
+
+BASE = {"trainer": "apg",
+        "env": {"scene": "pouring", "obs_mode": "state", "overrides": {"spacing": 0.02, "target_grams_max": 200.0}},
+        "algorithm": {"iterations": 3, "batch_size": 1, "horizon": 2, "eval_every": 1, "eval_steps": 3,
+                      "start": {"max_advance": 2}},
+        "evaluation": {"quick": True, "quick_steps": 3, "video": False},
+        "run": {"threads": 1}}
+
+
+def _write(path: Path, data: dict) -> Path:
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _sweep(tmp_path: Path, **changes) -> Path:
+    base = _write(tmp_path / "base.yaml", BASE)
+    return _write(tmp_path / "sweep.yaml", {
+        "base": str(base), "parameters": {"algorithm.learning_rate": {"grid": [1.0e-3, 1.0e-2]}},
+        "metric": "mean_return", "scheduler": "asha", "grace_period": 1, **changes})
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the module's tests (the commands use a running Ray as it is and leave it running)."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.tune")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.mark.ray
+def test_a_two_trial_sweep_writes_its_table_and_a_run_folder_per_trial(tmp_path, local_ray) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--config", str(_sweep(tmp_path)), "--out", str(out), "--no-progress"]) == 0
+    record = json.loads((out / "sweep.json").read_text())
+    trials = record["trials"]
+    assert len(trials) == 2 and {t["values"]["algorithm.learning_rate"] for t in trials} == {1.0e-3, 1.0e-2}
+    assert trials[0]["status"] == "ok" and all(t["status"] in ("ok", "stopped early (asha)") for t in trials)
+    for trial in trials:  # each trial is a normal train run folder with its own values
+        config = yaml.safe_load((out / trial["folder"] / "config.yaml").read_text())
+        assert config["algorithm"]["learning_rate"] == trial["values"]["algorithm.learning_rate"]
+        assert trial["history"], "the eval rows were reported to Tune as the trial trained"
+    best = trials[0]
+    summary = json.loads((out / best["folder"] / "summary.json").read_text())
+    assert best["metric"] == pytest.approx(summary["sets"]["paper"]["mean_return"])
+    assert "| rank | trial | algorithm.learning_rate | mean_return |" in (out / "sweep.md").read_text()
+    assert (out / "sweep.png").stat().st_size > 0
+
+
+@pytest.mark.ray
+def test_seeds_on_ray_equal_seeds_one_after_another(tmp_path, local_ray) -> None:
+    base = _write(tmp_path / "base.yaml", {**BASE, "algorithm": {**BASE["algorithm"], "eval_every": None}})
+    scores = {}
+    for engine in ("local", "ray"):
+        out = tmp_path / engine
+        assert main(["train", "apg", "--config", str(base), "--seeds", "0-1", "--engine", engine, "--out", str(out),
+                     "--no-progress"]) == 0
+        record = json.loads((out / "seeds.json").read_text())
+        assert [run["status"] for run in record["runs"]] == ["ok", "ok"]
+        scores[engine] = [run["scores"] for run in record["runs"]]
+    assert scores["ray"] == scores["local"]
+
+
+def test_without_ray_sweep_says_how_to_install_it(tmp_path, monkeypatch, capsys) -> None:
+    from spnets_gym.jobs import ray_engine
+
+    monkeypatch.setattr(ray_engine, "ray_available", lambda: False)
+    assert main(["sweep", "--config", str(_sweep(tmp_path)), "--out", str(tmp_path / "s")]) == 2
+    assert 'pip install "spnets-gym[ray]"' in capsys.readouterr().err
+    base = _write(tmp_path / "base.yaml", BASE)
+    assert main(["train", "apg", "--config", str(base), "--seeds", "0-1", "--engine", "ray",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "--engine ray runs on Ray, which is not installed" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists() and not (tmp_path / "r").exists()
+
+
+def test_a_sweep_key_the_base_config_lacks_is_refused_before_ray(tmp_path, capsys) -> None:
+    config = _sweep(tmp_path, parameters={"algorithm.learnin_rate": {"grid": [1.0e-3]}})
+    assert main(["sweep", "--config", str(config), "--out", str(tmp_path / "s")]) == 2
+    assert "learnin_rate" in capsys.readouterr().err
+    bad_space = _sweep(tmp_path, parameters={"algorithm.learning_rate": {"loguniform": [0.0, 1.0]}})
+    assert main(["sweep", "--config", str(bad_space), "--out", str(tmp_path / "s")]) == 2
+    assert "bounds must be positive" in capsys.readouterr().err
+    assert main(["train", "apg", "--engine", "ray"]) == 2
+    assert "give --seeds" in capsys.readouterr().err
