@@ -1,12 +1,14 @@
 """Command-line entry point (``python train.py …``, ``python -m spnets_gym …`` or ``spnets-gym …``).
 
 The commands are the jobs of :data:`spnets_gym.jobs.JOBS` (simulate, identify, preview, evaluate, train,
-perceive); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
+perceive, sweep); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
 ``--config FILE`` (a YAML file of its config), ``--set KEY=VALUE`` (repeatable, YAML value syntax), ``--out``,
 ``--device``, ``--force`` and ``--no-progress``; its other flags are shortcuts for ``--set`` (``simulate --steps
 10`` is ``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``; ``train --seeds 0-4`` (or
 ``0,2,5``) trains once per seed into ``--out/seed_<k>/`` and writes the distribution over seeds into ``--out``
-(:mod:`spnets_gym.jobs.seeds`). A new run never starts in a folder that holds files (an earlier run's would be
+(:mod:`spnets_gym.jobs.seeds`), ``evaluate --seeds 0-2`` evaluates once per seed of the liquid's start jitter and
+merges them (:mod:`spnets_gym.jobs.evaluate_seeds`), and ``--engine ray`` runs those seeds as Ray tasks. Under
+``torchrun`` only ``train apg`` runs (data-parallel; :mod:`spnets_gym.policies.parallel`). A new run never starts in a folder that holds files (an earlier run's would be
 mixed with it) unless ``--force`` clears it, nor in one another process is using (``run.lock``).
 
 Exit status:
@@ -74,12 +76,20 @@ def _add_arguments(parser: argparse.ArgumentParser, job: JobSpec) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-def _add_seeds(parser: argparse.ArgumentParser) -> None:
-    """``train --seeds``: a job-level option (it runs the job once per seed), not a config key."""
+#: Commands that take ``--seeds`` -> the config key each seed sets and what it is.
+SEEDED = {"train": ("algorithm.seed", "train once per seed (algorithm.seed), each into --out/seed_<k>/, and write "
+                                      "the distribution over seeds (seeds.json/.md/.png, results.json) into --out "
+                                      "(spnets_gym.jobs.seeds)"),
+          "evaluate": ("evaluation.seed", "evaluate once per seed of the liquid's start jitter (evaluation.seed), "
+                                          "each into --out/seed_<k>/, and merge them (seeds.json/.md, results.json) "
+                                          "into --out (spnets_gym.jobs.evaluate_seeds)")}
+
+
+def _add_seeds(parser: argparse.ArgumentParser, command: str) -> None:
+    """``--seeds`` of ``train`` and ``evaluate``: a job-level option (it runs the job once per seed), not a config
+    key."""
     parser.add_argument("--seeds", default=None, metavar="SEEDS",
-                        help="train once per seed (algorithm.seed), each into --out/seed_<k>/, and write the "
-                             "distribution over seeds (seeds.json/.md/.png, results.json) into --out: a range "
-                             "0-4 or a list 0,2,5 (spnets_gym.jobs.seeds)")
+                        help=SEEDED[command][1] + ": a range 0-4 or a list 0,2,5")
     parser.add_argument("--engine", default="local", choices=("local", "ray"),
                         help="with --seeds: run the seeds one after another (local) or as Ray tasks (ray, the "
                              "optional extra spnets-gym[ray]; same per-seed results)")
@@ -96,8 +106,8 @@ def build_parser(prog: str = "train.py") -> argparse.ArgumentParser:
     for name, job in JOBS.items():
         command = commands.add_parser(name, help=job.help, description=job.help)
         _add_arguments(command, job)
-        if name == "train":
-            _add_seeds(command)
+        if name in SEEDED:
+            _add_seeds(command, name)
     return parser
 
 
@@ -137,8 +147,9 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         if resume:
             raise ValueError("--seeds starts a new run per seed; --resume goes on with one run: give one of them "
                              "(a seed's run goes on with --resume --out DIR/seed_<k>)")
-        if "seed" in overrides.get("algorithm", {}):
-            raise ValueError("--seeds sets algorithm.seed of each run; drop --set algorithm.seed")
+        section, field = SEEDED[args.command][0].split(".")
+        if field in overrides.get(section, {}):
+            raise ValueError(f"--seeds sets {section}.{field} of each run; drop --set {section}.{field}")
         seeds = parse_seeds(args.seeds)
     if getattr(args, "engine", "local") != "local" and seeds is None:
         raise ValueError("--engine ray runs the seeds of --seeds as Ray tasks; give --seeds (train.py sweep searches "
@@ -169,12 +180,14 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
     config = resolve_config(import_object(job.config_class), data, overrides, source=source)
     options = RunOptions(device=check_device(args.device), progress=not args.no_progress, resume=resume,
                          force=args.force, command=getattr(args, "command_line", None))
-    if seeds is None:
+    if seeds is None or args.out is not None:
         out = args.out if args.out is not None else module.default_out(config)
-    else:
+    elif args.command == "train":
         from spnets_gym.jobs import seeds as seeds_job
 
-        out = args.out if args.out is not None else seeds_job.default_out(config, seeds)
+        out = seeds_job.default_out(config, seeds)
+    else:
+        out = Path(f"{module.default_out(config)}_seeds")
     check = getattr(module, "check", None)
     if check is not None:
         check(config, out)
@@ -188,10 +201,14 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
 
     def run() -> int:
         if seeds is not None:
+            engine = {"engine": args.engine, "address": args.ray_address, "cpus_per_seed": args.cpus_per_seed}
+            if args.command == "evaluate":
+                from spnets_gym.jobs.evaluate_seeds import run_evaluate_seeds
+
+                return run_evaluate_seeds(config, out, options, seeds, **engine)
             from spnets_gym.jobs.seeds import run_seeds
 
-            return run_seeds(config, out, options, seeds, engine=args.engine, address=args.ray_address,
-                             cpus_per_seed=args.cpus_per_seed)
+            return run_seeds(config, out, options, seeds, **engine)
         return module.run(config, out, options)
 
     return module, config, run

@@ -1,5 +1,5 @@
-"""Ray, the optional engine of ``train.py sweep`` and ``train --seeds --engine ray``: whether it is installed and
-one way to connect to it.
+"""Ray, the optional engine of ``train.py sweep`` and ``--seeds --engine ray``: whether it is installed, one way to
+connect to it, and one way to fan jobs out as Ray tasks (:func:`run_tasks`).
 
 Ray is never a dependency of the core: ``pip install "spnets-gym[ray]"`` (or ``scripts/setup.sh ray``) installs
 it. :func:`ray_session` joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts a local Ray on this
@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
+from typing import Any
 
-__all__ = ["RAY_MISSING", "ray_available", "ray_missing", "ray_session"]
+__all__ = ["ENGINES", "RAY_MISSING", "ray_available", "ray_missing", "require_engine", "ray_session", "run_tasks"]
+
+#: Where fanned-out jobs run: ``local`` (one after another in this process) or ``ray`` (as Ray tasks).
+ENGINES = ("local", "ray")
 
 #: What a command that needs Ray says without it (``{what}``: the command).
 RAY_MISSING = '{what} runs on Ray, which is not installed: pip install "spnets-gym[ray]" (or scripts/setup.sh ray)'
@@ -50,3 +55,44 @@ def ray_session(address: str | None = None) -> Iterator[None]:
     finally:
         if started:
             ray.shutdown()
+
+
+def require_engine(engine: str, what: str) -> None:
+    """Raise before any work when ``engine`` is unknown (``ValueError``) or is ``ray`` without Ray installed
+    (:class:`~spnets_gym.config.ConfigError` saying how to install it)."""
+    from spnets_gym.config import ConfigError
+
+    if engine not in ENGINES:
+        raise ValueError(f"--engine must be one of {list(ENGINES)}, got {engine!r}")
+    if engine == "ray" and not ray_available():
+        raise ConfigError(ray_missing(what))
+
+
+def _in_directory(cwd: str, threads: int, function: Callable[..., Any], arguments: tuple) -> Any:
+    """A Ray task's body: ``function(*arguments)`` in the driver's working directory with ``threads`` threads."""
+    from spnets_gym.physics import set_threads
+
+    os.chdir(cwd)
+    set_threads(threads)
+    return function(*arguments)
+
+
+def run_tasks(function: Callable[..., Any], arguments: Sequence[tuple], *, engine: str = "local",
+              address: str | None = None, cpus_per_task: int = 1) -> list[Any]:
+    """``[function(*a) for a in arguments]``, one after another (``local``) or as Ray tasks at once (``ray``:
+    ``cpus_per_task`` CPUs and torch/Numba threads each, in this process's working directory, no retries);
+    results in the order of ``arguments``. ``function`` must be importable by name (a module-level function).
+    A Ctrl-C while Ray runs them cancels the tasks and is raised."""
+    if engine == "local":
+        return [function(*a) for a in arguments]
+    import ray
+
+    with ray_session(address):
+        task = ray.remote(num_cpus=cpus_per_task, max_retries=0)(_in_directory)
+        pending = [task.remote(os.getcwd(), cpus_per_task, function, tuple(a)) for a in arguments]
+        try:
+            return ray.get(pending)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise

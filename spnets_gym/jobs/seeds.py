@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from spnets_gym.config import ConfigError, to_dict
+from spnets_gym.jobs import ray_engine
 from spnets_gym.jobs.base import RunOptions
 from spnets_gym.jobs.results import figure_label, format_figure, results_record, write_results
 from spnets_gym.jobs.rundir import RunDir, run_name
@@ -60,7 +61,7 @@ if TYPE_CHECKING:
 __all__ = ["SCORES", "LOWER_IS_BETTER", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "CONFIDENCE", "SeedRun",
            "parse_seeds", "describe_seeds", "median", "iqm_weights", "interquartile_mean", "bootstrap_interval",
            "estimators", "over_seeds", "final_scores", "seed_command", "seeds_markdown", "seeds_figure",
-           "default_out", "ENGINES", "run_seeds"]
+           "default_out", "run_seeds"]
 
 #: Per scene: the final evaluation's headline score(s), keys of its first set's summary (the first decides the
 #: worst seed named in ``covers``). Their labels and formats are the results table's
@@ -288,23 +289,25 @@ def over_seeds(runs: Sequence[SeedRun], scene: str, set_name: str, episodes: int
                            "worst": "the lowest score (the highest where lower is better)"}}
 
 
-def seed_command(command: str | None, seed: int, folder: str | Path) -> str | None:
-    """The command line that reruns one seed of a multi-seed command alone: without ``--seeds``, with ``--out`` the
-    seed's folder and ``--set algorithm.seed=<seed>`` (``None`` for ``None``: run from Python)."""
+def seed_command(command: str | None, seed: int, folder: str | Path, *, key: str = "algorithm.seed") -> str | None:
+    """The command line that reruns one seed of a multi-seed command alone: without ``--seeds`` (and its
+    ``--engine``, ``--ray-address``, ``--cpus-per-seed``), with ``--out`` the seed's folder and ``--set
+    <key>=<seed>`` (``None`` for ``None``: run from Python)."""
     if command is None:
         return None
+    dropped = ("--seeds", "--out", "--engine", "--ray-address", "--cpus-per-seed")
     words = shlex.split(command)
     kept: list[str] = []
     index = 0
     while index < len(words):
         word = words[index]
-        if word in ("--seeds", "--out"):
+        if word in dropped:
             index += 2
             continue
-        if not word.startswith(("--seeds=", "--out=")):
+        if not word.startswith(tuple(f"{flag}=" for flag in dropped)):
             kept.append(word)
         index += 1
-    return shlex.join([*kept, "--out", str(folder), "--set", f"algorithm.seed={seed}"])
+    return shlex.join([*kept, "--out", str(folder), "--set", f"{key}={seed}"])
 
 
 # --------------------------------------------------------------------------------------------------- reports
@@ -531,23 +534,14 @@ def _covers(config: TrainConfig, summary: Mapping[str, Any]) -> str:
     return text + covers(config.evaluation).removeprefix("one run")
 
 
-#: How the seeds run: ``local`` (one after another in this process) or ``ray`` (as Ray tasks, the optional extra).
-ENGINES = ("local", "ray")
-
-
-def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, threads: int | None = None,
-                logger: Any = None) -> tuple[int | None, str | None]:
+def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, logger: Any = None
+                ) -> tuple[int | None, str | None]:
     """One seed's train job: ``(exit code, error)`` (``(None, "Type: message")`` after an unexpected error, logged
-    with its traceback in the seed's log). A :class:`ConfigError` and a full disk are raised (every seed would
-    meet them)."""
+    with its traceback). A :class:`ConfigError` and a full disk are raised (every seed would meet them)."""
     import logging
 
     from spnets_gym.jobs import train as train_job
 
-    if threads is not None:  # a Ray task: the CPUs it was given
-        from spnets_gym.physics import set_threads
-
-        set_threads(threads)
     try:
         return train_job.run(config, folder, options), None
     except KeyboardInterrupt:
@@ -560,35 +554,6 @@ def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, threads:
         (logger or logging.getLogger(__name__)).exception("seed %d failed: %s: %s", config.algorithm.seed,
                                                           type(error).__name__, error)
         return None, f"{type(error).__name__}: {error}"
-
-
-def _seeds_on_ray(jobs: Sequence[tuple[TrainConfig, Path, RunOptions]], address: str | None,
-                  cpus_per_seed: int) -> list[tuple[int | None, str | None, float]]:
-    """Every seed's :func:`_train_seed` as a Ray task (``cpus_per_seed`` CPUs and threads each, in the driver's
-    working directory); ``(exit code, error, seconds)`` in the seeds' order."""
-    import os
-
-    import ray
-
-    from spnets_gym.jobs.ray_engine import ray_session
-
-    cwd = os.getcwd()
-
-    @ray.remote(num_cpus=cpus_per_seed, max_retries=0)
-    def seed_task(config: TrainConfig, folder: Path, options: RunOptions) -> tuple[int | None, str | None, float]:
-        os.chdir(cwd)
-        started = time.perf_counter()
-        code, error = _train_seed(config, folder, options, threads=cpus_per_seed)
-        return code, error, time.perf_counter() - started
-
-    with ray_session(address):
-        pending = [seed_task.remote(*job) for job in jobs]
-        try:
-            return ray.get(pending)
-        except KeyboardInterrupt:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            raise
 
 
 def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: Sequence[int], *,
@@ -620,13 +585,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
     if options.resume:
         raise ValueError("--seeds starts a new multi-seed run; go on with one seed's run with --resume --out "
                          f"{Path(out) / 'seed_<k>'}")
-    if engine not in ENGINES:
-        raise ValueError(f"--engine must be one of {list(ENGINES)}, got {engine!r}")
-    if engine == "ray":
-        from spnets_gym.jobs import ray_engine
-
-        if not ray_engine.ray_available():
-            raise ConfigError(ray_engine.ray_missing("train --seeds --engine ray"))
+    ray_engine.require_engine(engine, "train --seeds --engine ray")
     train_job.check(config)
     scene, set_name = config.env.scene, config.evaluation.sets[0]
     began = time.perf_counter()
@@ -644,17 +603,17 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         if engine == "ray":
             run_dir.logger.info("seeds %s: training as Ray tasks, %d CPU each", describe_seeds(seeds), cpus_per_seed)
             try:
-                ray_outcomes = _seeds_on_ray(jobs, address, cpus_per_seed)
+                ray_outcomes = ray_engine.run_tasks(_train_seed, jobs, engine="ray", address=address,
+                                                    cpus_per_task=cpus_per_seed)
             except KeyboardInterrupt:
-                ray_outcomes = [(130, None, math.nan)] * len(jobs)
+                ray_outcomes = [(130, None)] * len(jobs)
         for number, (entry, (seed_config, folder, seed_options)) in enumerate(zip(runs, jobs), start=1):
             started = time.perf_counter()
             if ray_outcomes is None:
                 run_dir.logger.info("seed %d (%d of %d): training into %s", entry.seed, number, len(runs), folder)
                 entry.exit_code, entry.error = _train_seed(seed_config, folder, seed_options, logger=run_dir.logger)
             else:
-                entry.exit_code, entry.error, seconds = ray_outcomes[number - 1]
-                started -= seconds if math.isfinite(seconds) else 0.0
+                entry.exit_code, entry.error = ray_outcomes[number - 1]
             entry.status = ("ok" if entry.exit_code == 0 else "interrupted" if entry.exit_code == 130
                             else "failed")
             entry.scores = final_scores(folder, scene, set_name)

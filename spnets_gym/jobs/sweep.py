@@ -62,6 +62,8 @@ class SweepConfig:
         overrides: fixed dotted keys -> values for every trial (a smaller budget, ``evaluation.video: false``).
         metric: the reported number compared (a key of the final evaluation's first set, e.g. ``mean_return``,
             ``caught``, ``mean_abs_error_grams``).
+            A config file's ``parameters`` and ``overrides`` replace these mappings as a whole would: they have no
+            defaults to merge with (at least one parameter is required, checked by :func:`check`).
         mode: ``"max"`` or ``"min"`` of ``metric``.
         samples: Tune's ``num_samples`` (grids are repeated this many times; random spaces drawn this often).
         scheduler: ``"fifo"`` (every trial runs to its end) or ``"asha"`` (training trials that lag at a rung of
@@ -74,7 +76,7 @@ class SweepConfig:
         address: a Ray cluster to run on (``None``: ``RAY_ADDRESS`` if set, else a local Ray on this machine).
     """
 
-    base: str = ""
+    base: str = "configs/train/catching_apg_quick.yaml"
     command: str = "train"
     parameters: Any = field(default_factory=dict)
     overrides: Any = field(default_factory=dict)
@@ -94,9 +96,8 @@ class SweepConfig:
             raise ValueError("SweepConfig.base: name the train or evaluate config every trial starts from")
         if self.command not in COMMANDS:
             raise ValueError(f"SweepConfig.command must be one of {list(COMMANDS)}, got {self.command!r}")
-        if not isinstance(self.parameters, dict) or not self.parameters:
-            raise ValueError("SweepConfig.parameters: give at least one dotted key with a search space, e.g. "
-                             "algorithm.learning_rate: {loguniform: [1.0e-4, 1.0e-2]}")
+        if not isinstance(self.parameters, dict):
+            raise ValueError(f"SweepConfig.parameters must map dotted keys to search spaces, got {self.parameters!r}")
         for key, space in self.parameters.items():
             _check_space(key, space)
         if not isinstance(self.overrides, dict):
@@ -157,13 +158,16 @@ def _resolve_trial(config: SweepConfig, values: Mapping[str, Any]) -> Any:
 
     check = getattr(importlib.import_module(module_name), "check", None)
     if check is not None:
-        check(resolved)
+        check(resolved, None)
     return resolved
 
 
 def check(config: SweepConfig, out: str | Path | None = None) -> None:
     """Raise, before Ray starts, what every trial would raise: a missing base config, a key the base config does
     not have or a value out of its range (at each list value and bound of every parameter), or no Ray."""
+    if not config.parameters:
+        raise ConfigError("sweep: parameters: give at least one dotted key with a search space, e.g. "
+                          "algorithm.learning_rate: {loguniform: [1.0e-4, 1.0e-2]}")
     if not Path(config.base).is_file():
         raise FileNotFoundError(f"SweepConfig.base: no config file {config.base}")
     for values in _corners(config) or [{}]:

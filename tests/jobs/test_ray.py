@@ -95,3 +95,40 @@ def test_a_sweep_key_the_base_config_lacks_is_refused_before_ray(tmp_path, capsy
     assert "bounds must be positive" in capsys.readouterr().err
     assert main(["train", "apg", "--engine", "ray"]) == 2
     assert "give --seeds" in capsys.readouterr().err
+
+
+@pytest.mark.ray
+def test_an_evaluation_over_jitter_seeds_merges_the_same_on_ray_as_one_after_another(tmp_path, local_ray) -> None:
+    """``evaluate --seeds 0-1``: a run folder per seed, merged per figure; Ray gives the same files' numbers."""
+    config = _write(tmp_path / "eval.yaml", {"env": BASE["env"], "policy": "scripted",
+                                             "evaluation": {"quick": True, "quick_steps": 4, "video": False}})
+    merged = {}
+    for engine in ("local", "ray"):
+        out = tmp_path / engine
+        assert main(["evaluate", "--config", str(config), "--seeds", "0,1", "--engine", engine, "--out", str(out),
+                     "--no-progress"]) == 0
+        record = json.loads((out / "seeds.json").read_text())
+        assert [run["status"] for run in record["runs"]] == ["ok", "ok"] and record["failed"] == []
+        for seed in (0, 1):
+            assert yaml.safe_load((out / f"seed_{seed}" / "config.yaml").read_text())["evaluation"]["seed"] == seed
+            single = json.loads((out / f"seed_{seed}" / "summary.json").read_text())["sets"]["paper"]
+            assert record["sets"]["paper"]["mean_return"]["seeds"][str(seed)] == single["mean_return"]
+        stats = record["sets"]["paper"]["mean_return"]
+        assert stats["median"] == pytest.approx(sum(stats["seeds"].values()) / 2)
+        assert "| mean_return |" in (out / "seeds.md").read_text() and (out / "results.json").is_file()
+        merged[engine] = {key: stats for key, stats in record["sets"]["paper"].items() if key != "seconds"}
+    assert merged["ray"] == merged["local"]  # every figure but the wall-clock seconds
+
+
+def test_the_shipped_sweep_configs_resolve_against_their_base_configs(monkeypatch) -> None:
+    """Every configs/sweeps/*.yaml: each parameter's values and bounds resolve in its base config (no Ray run)."""
+    from spnets_gym.jobs import ray_engine, sweep
+    from spnets_gym.jobs.base import resolve_config
+    from spnets_gym.config import read_yaml
+
+    monkeypatch.setattr(ray_engine, "ray_available", lambda: True)
+    monkeypatch.chdir(Path(__file__).resolve().parents[2])
+    paths = sorted(Path("configs/sweeps").glob("*.yaml"))
+    assert paths
+    for path in paths:
+        sweep.check(resolve_config(sweep.SweepConfig, read_yaml(path), source=path))
