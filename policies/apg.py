@@ -554,12 +554,12 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
         ``torch.save``) and the metrics rows of this call.
 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
-    ``train/grad_norm`` (before clipping; under data parallel of the averaged gradient), ``train/grad_norm_clipped``, ``train/skipped`` (this update),
-    ``train/skipped_total``, ``train/dead_units`` and ``train/saturated_actions`` (the network's health on the
-    rollout's start observations: a policy whose hidden units all died or whose actions all saturated passes
+    ``train/grad_norm`` (before clipping; under data parallel of the averaged gradient), ``train/grad_norm_clipped``,
+    ``train/skipped`` (this update), ``train/skipped_total``, ``train/dead_units`` and ``train/saturated_actions``
+    (the network's health on the rollout's start observations: a policy whose hidden units all died or whose actions all saturated passes
     no gradient, and a warning says so), ``time/iteration_s``, under data parallel ``time/all_reduce_s`` (the
-    gradient's all-reduce, with the wait for the slowest rank), with a critic ``train/critic_loss`` (its TD(λ) regression
-    error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
+    gradient's all-reduce, with the wait for the slowest rank), with a critic ``train/critic_loss`` (its TD(λ)
+    regression error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
     iterations an ``iteration`` + ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).
     """
     task = env_spec.task(device=device) if task is None else task
@@ -661,8 +661,9 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
                                    generators=generators)
             # One all-reduce: the mean gradient, loss and numbers over the ranks, and whether any gave up.
             reduce_began = time.perf_counter()
-            loss, reward, action_abs, gave_up = parallel.all_reduce_gradients(
-                parameters, [result.loss, result.reward, result.action_abs, float(result.state is None)])
+            ended_here = float(result.ended.sum()) if result.ended is not None else 0.0
+            loss, reward, action_abs, gave_up, ended_here = parallel.all_reduce_gradients(
+                parameters, [result.loss, result.reward, result.action_abs, float(result.state is None), ended_here])
             reduce_s = time.perf_counter() - reduce_began
             gave_up = gave_up > 0.0
             norm, clipped = clip_gradients(parameters, config.max_grad_norm)
@@ -692,7 +693,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
                                    "learn from here", iteration, unhealthy)
                 warned = unhealthy
             if continuing:
-                row["train/episodes_ended"] = (int(parallel.gather_rows(ended).sum()) if ended is not None
+                row["train/episodes_ended"] = (round(ended_here * parallel.world_size) if ended is not None
                                                else config.batch_size)
             if critic is not None:
                 row["train/critic_loss"] = _fit_critic(critic, record, config, generators[0], parallel) \

@@ -1,15 +1,16 @@
 """Command-line entry point (``python train.py …``, ``python -m spnets_gym …`` or ``spnets-gym …``).
 
-The commands are the jobs of :data:`spnets_gym.jobs.JOBS` (simulate, identify, preview, evaluate, train,
-perceive, sweep); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
+The commands are the jobs of :data:`spnets_gym.jobs.JOBS` (simulate, identify, preview, evaluate, train, perceive,
+sweep); each writes a run folder (:class:`spnets_gym.jobs.rundir.RunDir`) at ``--out``. Every command takes
 ``--config FILE`` (a YAML file of its config), ``--set KEY=VALUE`` (repeatable, YAML value syntax), ``--out``,
 ``--device``, ``--force`` and ``--no-progress``; its other flags are shortcuts for ``--set`` (``simulate --steps
 10`` is ``--set steps=10``), and ``train --resume`` goes on with the run at ``--out``; ``train --seeds 0-4`` (or
 ``0,2,5``) trains once per seed into ``--out/seed_<k>/`` and writes the distribution over seeds into ``--out``
 (:mod:`spnets_gym.jobs.seeds`), ``evaluate --seeds 0-2`` evaluates once per seed of the liquid's start jitter and
 merges them (:mod:`spnets_gym.jobs.evaluate_seeds`), and ``--engine ray`` runs those seeds as Ray tasks. Under
-``torchrun`` only ``train apg`` runs (data-parallel; :mod:`spnets_gym.policies.parallel`). A new run never starts in a folder that holds files (an earlier run's would be
-mixed with it) unless ``--force`` clears it, nor in one another process is using (``run.lock``).
+``torchrun`` only ``train apg`` runs (data-parallel; :mod:`spnets_gym.policies.parallel`). A new run never starts in
+a folder that holds files (an earlier run's would be mixed with it) unless ``--force`` clears it, nor in one another
+process is using (``run.lock``).
 
 Exit status:
     0  the job ran (and passed its own check);

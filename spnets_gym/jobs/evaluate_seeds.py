@@ -125,7 +125,8 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
             jobs.append((seed_config, folder, dataclasses.replace(
                 options, force=False, progress=options.progress and engine == "local",
                 command=seed_command(options.command, seed, folder, key="evaluation.seed"))))
-        run_dir.logger.info("evaluating %s on %s over seeds %s (%s)", config.policy, scene, describe_seeds(seeds), engine)
+        run_dir.logger.info("evaluating %s on %s over seeds %s (%s)", config.policy, scene, describe_seeds(seeds),
+                            engine)
         outcomes = ray_engine.run_tasks(_evaluate_seed, jobs, engine=engine, address=address,
                                         cpus_per_task=cpus_per_seed)
         runs, per_seed, failed = [], {}, []
