@@ -228,7 +228,8 @@ def _trial(values: dict[str, Any], *, sweep: SweepConfig, out: str, cwd: str, de
     if sweep.metric not in final:
         raise RuntimeError(f"sweep.metric {sweep.metric!r} is not among the final evaluation's numbers: "
                            f"{sorted(final)}")
-    tune.report({**final, "iteration": summary.get("metrics_rows", 0), "final": True})
+    last = summary.get("last", {}).get("iteration")  # a training trial's last iteration (evaluations have none)
+    tune.report({**final, **({"iteration": last} if isinstance(last, int) else {}), "final": True})
 
 
 def _trial_command(sweep: SweepConfig, values: Mapping[str, Any], folder: Path) -> str:
@@ -251,13 +252,17 @@ def _rows(sweep: SweepConfig, results: Any, out: Path) -> list[dict[str, Any]]:
                   else "ok" if metrics.get("final") else "stopped early (asha)")
         rows.append({"trial": trial, "values": values, "metric": metrics.get(sweep.metric), "status": status,
                      "reports": metrics.get("training_iteration"), "folder": folder,
-                     "history": [(float(r.get("iteration", k)), float(r[sweep.metric]))
-                                 for k, r in result.metrics_dataframe.iterrows()
-                                 if sweep.metric in r and r[sweep.metric] == r[sweep.metric]]
-                     if result.metrics_dataframe is not None else []})
+                     "history": _history(result.metrics_dataframe, sweep.metric)})
     sign = -1.0 if sweep.mode == "max" else 1.0
     rows.sort(key=lambda r: (r["status"] != "ok", sign * r["metric"] if r["metric"] is not None else math.inf))
     return rows
+
+
+def _history(frame: Any, metric: str) -> list[tuple[float, float]]:
+    """``(iteration, metric)`` of a trial's reports that have both (a training trial's; an evaluation has none)."""
+    if frame is None or "iteration" not in frame or metric not in frame:
+        return []
+    return [(float(i), float(m)) for i, m in zip(frame["iteration"], frame[metric]) if i == i and m == m]
 
 
 def _markdown(sweep: SweepConfig, rows: list[dict[str, Any]]) -> str:
@@ -281,7 +286,9 @@ def _figure(sweep: SweepConfig, rows: list[dict[str, Any]]) -> Any:
     import matplotlib.pyplot as plt
 
     keys = list(sweep.parameters)
-    fig, axes = plt.subplots(1, len(keys) + 1, figsize=(4.2 * (len(keys) + 1), 3.6), squeeze=False)
+    curves = any(row["history"] for row in rows)
+    panels = len(keys) + (1 if curves else 0)
+    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     for ax, key in zip(axes[0], keys):
         points = [(row["values"][key], row["metric"]) for row in rows if row["metric"] is not None]
         numeric = all(isinstance(x, (int, float)) for x, _ in points)
@@ -292,14 +299,18 @@ def _figure(sweep: SweepConfig, rows: list[dict[str, Any]]) -> Any:
             ax.set_xscale("log")
         ax.set_xlabel(key)
         ax.set_ylabel(sweep.metric)
+        ax.set_title("red: stopped early or failed", fontsize=9)
         ax.grid(alpha=0.3)
+    if not curves:
+        fig.tight_layout()
+        return fig
     ax = axes[0][-1]
     for row in rows:
         if row["history"]:
             ax.plot(*zip(*row["history"]), marker="o", ms=3, label=str(row["trial"]))
-    ax.set_xlabel("iteration (reports)")
+    ax.set_xlabel("training iteration")
     ax.set_ylabel(sweep.metric)
-    ax.set_title("reports (red points: no final evaluation)", fontsize=9)
+    ax.set_title("each trial's reports (periodic evaluations, then the final one)", fontsize=9)
     ax.grid(alpha=0.3)
     if len(rows) <= 8:
         ax.legend(fontsize=7)

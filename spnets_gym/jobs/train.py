@@ -469,6 +469,9 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
                    "metrics_rows": len(rows), "last": rows[-1] if rows else {}, "sets": sets}
         if updates:
             summary["updates"], summary["updates_skipped"] = len(updates), skipped
+        if parallel.distributed:  # how the batch's random streams were split (APGConfig.batch_shards)
+            summary["data_parallel"] = {"world_size": parallel.world_size,
+                                        "batch_shards": config.algorithm.batch_shards}
         if updates and skipped == len(updates):
             summary["warning"] = ("every update was skipped (non-finite loss or gradient): the evaluated policy is "
                                   "the untrained network")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -81,6 +82,8 @@ def test_two_ranks_equal_one_process_with_the_union_batch(two_ranks) -> None:
     policy, state, rows = train_apg(SPEC, CONFIG)  # one process, both shards
     _assert_close(ranks[0]["policy"], policy.network.state_dict(), rtol=1e-4, atol=1e-6)
     _assert_close(ranks[0]["state"]["critic"]["net"], state["critic"]["net"], rtol=1e-4, atol=1e-6)
+    _assert_close(ranks[0]["state"]["critic"]["target"], ranks[1]["state"]["critic"]["target"], rtol=0, atol=0)
+    _assert_close(ranks[0]["state"]["policy"], ranks[1]["state"]["policy"], rtol=0, atol=0)  # normaliser too
     carried, union = ranks[0]["state"]["carried"], state["carried"]
     assert carried["ended"].tolist() == union["ended"].tolist()
     torch.testing.assert_close(carried["state"]["positions"], union["state"]["positions"], rtol=1e-4, atol=1e-6)
@@ -129,7 +132,9 @@ def test_torchrun_trains_into_one_run_folder_and_resumes_in_one_process(tmp_path
     done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert read_train_config(out).algorithm.batch_shards == 2
-    assert (out / "summary.json").is_file() and len((out / "metrics.csv").read_text().splitlines()) >= 3
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["data_parallel"] == {"world_size": 2, "batch_shards": 2}
+    assert len((out / "metrics.csv").read_text().splitlines()) >= 3
     assert not list(tmp_path.glob("seed_*")) and sorted(p.name for p in tmp_path.iterdir()) == ["config.yaml", "run"]
 
     resumed = read_train_config(out)
