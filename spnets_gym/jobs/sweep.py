@@ -28,6 +28,7 @@ same path (each trial runs in the driver's working directory).
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import os
@@ -154,8 +155,6 @@ def _resolve_trial(config: SweepConfig, values: Mapping[str, Any]) -> Any:
     module_name, config_class = COMMANDS[config.command]
     data = read_yaml(config.base)
     resolved = resolve_config(import_object(config_class), data, trial_overrides(config, values), source=config.base)
-    import importlib
-
     check = getattr(importlib.import_module(module_name), "check", None)
     if check is not None:
         check(resolved, None)
@@ -198,10 +197,8 @@ def _numbers(values: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _trial(values: dict[str, Any], *, sweep: SweepConfig, out: str, cwd: str, device: str) -> None:
-    """One trial, inside a Ray worker: the command's job in the run folder ``out/trials/<trial name>``, reporting
+    """One trial, inside a Ray worker: the command's job in the run folder ``out/trials/<trial id>``, reporting
     the ``eval/*`` rows as they come and the final evaluation's numbers at the end."""
-    import importlib
-
     from ray import tune
 
     from spnets_gym.physics import set_threads
