@@ -543,6 +543,10 @@ def train_sb3(env_spec: EnvSpec, config: PPOConfig | SACConfig, *, state: Mappin
                     extra = dict(buffer_size=config.buffer_size, learning_starts=config.learning_starts,
                                  train_freq=config.train_freq, gradient_steps=config.gradient_steps, tau=config.tau)
                 model = algorithm(policy_class_name(config.policy, env_spec.obs_mode), venv, **common, **extra)
+            if tensorboard_log is None:  # else SB3 makes an empty SB3-<time> folder in the temp dir at every learn()
+                from stable_baselines3.common.logger import Logger
+
+                model.set_logger(Logger(folder=None, output_formats=[]))
             logger.info("%s on %s (%s observations, %d copies): %d steps", config.algorithm, env_spec.scene,
                         env_spec.obs_mode, config.num_envs, config.total_timesteps)
             callback.init_callback(model)

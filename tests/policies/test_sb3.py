@@ -19,9 +19,15 @@ from spnets_gym.policies.sb3 import PPOConfig, SACConfig, SB3Policy, policy_clas
 TINY = {"spacing": 0.02, "target_grams_max": 200.0, "episode_steps": 8}
 
 
-def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path) -> None:
+def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path, monkeypatch) -> None:
     """PPO with SB3's CnnPolicy on the 160 × 120 labels: a row per rollout, an eval row, a saved model that
-    SB3Policy loads and evaluate runs; --resume with a larger budget goes on from the saved step count."""
+    SB3Policy loads and evaluate runs; --resume with a larger budget goes on from the saved step count; no
+    SB3-<time> folder is left in the temp dir."""
+    import tempfile
+
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     spec = EnvSpec(scene="pouring", overrides=TINY, obs_mode="pixels")
     config = PPOConfig(total_timesteps=16, num_envs=2, n_steps=4, batch_size=8, n_epochs=1, eval_every=8, eval_steps=2)
     policy, rows = _train(tmp_path / "run", spec, config)
@@ -35,6 +41,7 @@ def test_ppo_on_pixels_logs_saves_and_evaluates(tmp_path) -> None:
     assert result.episodes[0].length == 3 and np.isfinite(result.episodes[0].episode_return)
     policy, rows = _train(tmp_path / "run", spec, replace(config, total_timesteps=24), resume=True)
     assert policy.model.num_timesteps == 24 and [r["timesteps"] for r in rows if "rollout/ep_len_mean" in r] == [8, 16, 24]
+    assert any("train/value_loss" in r for r in rows) and not list(temp.glob("SB3-*"))
 
 
 def test_sac_saves_its_replay_buffer_and_a_resumed_run_reloads_it(tmp_path) -> None:
