@@ -31,9 +31,9 @@ from typing import TYPE_CHECKING, Any
 from spnets_gym.config import ConfigError, to_dict
 from spnets_gym.jobs import ray_engine
 from spnets_gym.jobs.base import RunOptions
-from spnets_gym.jobs.results import results_record, write_results
+from spnets_gym.jobs.results import headline_keys, results_record, write_results
 from spnets_gym.jobs.rundir import RunDir
-from spnets_gym.jobs.seeds import LOWER_IS_BETTER, SCORES, describe_seeds, estimators, seed_command
+from spnets_gym.jobs.seeds import LOWER_IS_BETTER, describe_seeds, estimators, seed_command
 
 if TYPE_CHECKING:
     from spnets_gym.jobs.evaluate import EvaluateConfig
@@ -65,8 +65,8 @@ def _figures(folder: Path) -> dict[str, dict[str, float]] | None:
 
 
 def merge_seeds(per_seed: Mapping[int, Mapping[str, Mapping[str, float]]]) -> dict[str, dict[str, Any]]:
-    """Per set and figure: ``{"seeds": {seed: value}, **estimators}`` over the seeds that have it (higher is
-    better unless the figure is in :data:`~spnets_gym.jobs.seeds.LOWER_IS_BETTER` or is an error)."""
+    """Per set and figure: ``{"seeds": {seed: value}, **estimators}`` over the seeds that have it, with a finite
+    value (higher is better unless the figure is in :data:`~spnets_gym.jobs.seeds.LOWER_IS_BETTER`)."""
     merged: dict[str, dict[str, Any]] = {}
     for seed, sets in per_seed.items():
         for name, figures in sets.items():
@@ -76,7 +76,7 @@ def merge_seeds(per_seed: Mapping[int, Mapping[str, Mapping[str, float]]]) -> di
     for name, figures in merged.items():
         out[name] = {}
         for key, values in figures.items():
-            higher = key not in LOWER_IS_BETTER and "error" not in key
+            higher = key not in LOWER_IS_BETTER
             finite = {s: v for s, v in values.items() if v == v and abs(v) != float("inf")}
             out[name][key] = {"seeds": values, **(estimators(finite, higher_is_better=higher) if finite else {})}
     return out
@@ -148,15 +148,17 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
         run_dir.write_text("seeds.md", _markdown(scene, config.policy, seeds, merged, failed))
         if per_seed and not failed:
             first = next(iter(merged))
-            headline = {key: merged[first][key] for key in SCORES.get(scene, ()) if key in merged[first]}
+            headline = {key: merged[first][key] for key in headline_keys(scene)
+                        if "median" in merged[first].get(key, {})}
+            episodes = merged[first].get("episodes", {}).get("median")
             write_results(run_dir, results_record(
                 command=options.command, scene=scene, what={"mpc": "gradient MPC"}.get(config.policy, config.policy),
                 sets={name: {key: stats.get("median") for key, stats in figures.items()}
                       | {"statistic": f"median over {len(per_seed)} evaluation seeds"}
                       for name, figures in merged.items()},
                 covers=covers, wall_seconds=wall, device=options.device,
-                over_seeds={"set": first, "seeds": seeds, "completed": sorted(per_seed), "failed": failed,
-                            "scores": headline}))
+                over_seeds={"set": first, "episodes": None if episodes is None else int(episodes), "seeds": seeds,
+                            "completed": sorted(per_seed), "failed": failed, "scores": headline}))
     print(json.dumps({"scene": scene, "policy": config.policy, "seeds": seeds, "failed": failed,
                       "median": {name: {k: s.get("median") for k, s in figures.items()}
                                  for name, figures in merged.items()}}, indent=2))

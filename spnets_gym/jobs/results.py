@@ -54,6 +54,11 @@ def _form(scene: str, key: str) -> tuple[str, str]:
                    f"{[name for name, _, _ in _FIGURES.get(scene, ())]}")
 
 
+def headline_keys(scene: str) -> tuple[str, ...]:
+    """The keys of ``scene``'s headline figures, in the results table's order (``()`` for a scene without)."""
+    return tuple(name for name, _, _ in _FIGURES.get(scene, ()))
+
+
 def figure_label(scene: str, key: str) -> str:
     """The label of the headline figure ``key`` of ``scene`` (Markdown: ``|`` is escaped), e.g. ``"% caught (mean)"``.
 

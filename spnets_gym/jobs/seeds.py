@@ -72,7 +72,8 @@ SCORES: dict[str, tuple[str, ...]] = {
     "pouring": ("within_tolerance", "mean_abs_error_grams"),
 }
 #: Scores for which a lower value is better (their worst seed is the highest).
-LOWER_IS_BETTER: frozenset[str] = frozenset({"mean_abs_error_grams"})
+LOWER_IS_BETTER: frozenset[str] = frozenset({"mean_abs_error_grams", "max_abs_error_grams", "max_spilled_grams",
+                                             "max_in_flight_grams"})
 
 #: Bootstrap resamples of the seeds for each interval.
 BOOTSTRAP_RESAMPLES = 2000
