@@ -28,8 +28,11 @@ from spnets_gym.policies.evaluate import evaluate, write_report
 from spnets_gym.policies.mpc import MPCConfig, MPCPolicy
 from spnets_gym.registry import variation_set, variation_set_names
 
-__all__ = ["EvaluationConfig", "EvaluateConfig", "POLICIES", "make_policy", "check_evaluation", "evaluate_sets",
+__all__ = ["EvaluationConfig", "EvaluateConfig", "POLICIES", "POLICY_NAMES", "make_policy", "check_evaluation", "evaluate_sets",
            "headline", "trained_run_data", "default_out", "base_data", "check", "run"]
+
+#: A policy's name in results files, where it is not the ``policy`` key itself.
+POLICY_NAMES = {"mpc": "gradient MPC"}
 
 #: Policies the evaluation job builds from its config (a trained run's policy comes with ``trained_run``).
 POLICIES = ("mpc", "scripted", "zero")
@@ -249,7 +252,7 @@ def run(config: EvaluateConfig, out: str | Path, options: RunOptions) -> int:
         sets = evaluate_sets(make, task, config.evaluation, run_dir, progress=options.progress)
         summary = {"policy": config.policy, "scene": config.env.scene, "sets": sets}
         run_dir.write_summary(summary)
-        what = {"mpc": "gradient MPC"}.get(config.policy, config.policy)
+        what = POLICY_NAMES.get(config.policy, config.policy)
         write_results(run_dir, results_record(command=options.command, scene=config.env.scene, what=what, sets=sets,
                                               covers=covers(config.evaluation), wall_seconds=time.perf_counter() - began,
                                               device=options.device))

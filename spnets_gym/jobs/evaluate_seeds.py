@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 from spnets_gym.config import ConfigError, to_dict
 from spnets_gym.jobs import ray_engine
 from spnets_gym.jobs.base import RunOptions
+from spnets_gym.jobs.evaluate import POLICY_NAMES
 from spnets_gym.jobs.results import headline_keys, results_record, write_results
 from spnets_gym.jobs.rundir import RunDir
 from spnets_gym.jobs.seeds import LOWER_IS_BETTER, describe_seeds, estimators, seed_command
@@ -152,7 +153,8 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
                         if "median" in merged[first].get(key, {})}
             episodes = merged[first].get("episodes", {}).get("median")
             write_results(run_dir, results_record(
-                command=options.command, scene=scene, what={"mpc": "gradient MPC"}.get(config.policy, config.policy),
+                command=options.command, scene=scene, what=f"{POLICY_NAMES.get(config.policy, config.policy)}, "
+                                                           f"{len(seeds)} evaluation seeds",
                 sets={name: {key: stats.get("median") for key, stats in figures.items()}
                       | {"statistic": f"median over {len(per_seed)} evaluation seeds"}
                       for name, figures in merged.items()},
