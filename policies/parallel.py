@@ -97,10 +97,12 @@ class DataParallel:
         return self.world_size > 1
 
     def all_reduce_gradients(self, parameters: Sequence[nn.Parameter], values: Sequence[float]) -> list[float]:
-        """Average the parameters' ``.grad`` over the ranks in place (a missing gradient counts as zero) and the
-        ``values`` (the loss, flags) with them, in **one** all-reduce; returns the averaged ``values``.
+        """Average the parameters' ``.grad`` over the ranks in place and the ``values`` (the loss, flags) with them,
+        in **one** all-reduce; returns the averaged ``values`` (in the parameters' dtype: float32 round-off).
 
-        A non-finite gradient or value on any rank makes the average non-finite on every rank.
+        A gradient missing on a rank counts as zero there; a parameter without a gradient on every rank keeps
+        none (as in one process: the optimiser leaves it alone). A non-finite gradient or value on any rank makes
+        the average non-finite on every rank.
         """
         if not self.distributed:
             return [float(v) for v in values]
@@ -108,8 +110,9 @@ class DataParallel:
 
         device, dtype = parameters[0].device, parameters[0].dtype
         grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in parameters]
+        present = [1.0 if p.grad is not None else 0.0 for p in parameters]
         flat = torch.cat([g.reshape(-1) for g in grads]
-                         + [torch.tensor([float(v) for v in values], dtype=dtype, device=device)])
+                         + [torch.tensor([float(v) for v in values] + present, dtype=dtype, device=device)])
         dist.all_reduce(flat, op=dist.ReduceOp.SUM)
         flat /= self.world_size
         offset = 0
@@ -117,7 +120,11 @@ class DataParallel:
             n = p.numel()
             p.grad = flat[offset:offset + n].view_as(p).clone()
             offset += n
-        return flat[offset:].tolist()
+        reduced = flat[offset:].tolist()
+        for p, anywhere in zip(parameters, reduced[len(values):]):
+            if anywhere == 0.0:
+                p.grad = None
+        return reduced[:len(values)]
 
     def any(self, flag: bool) -> bool:
         """Whether ``flag`` is true on any rank (every rank gets the same answer)."""

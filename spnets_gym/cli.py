@@ -96,7 +96,7 @@ def _add_seeds(parser: argparse.ArgumentParser, command: str) -> None:
                              "optional extra spnets-gym[ray]; same per-seed results)")
     parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
                         help="--engine ray: a Ray cluster's address (default: RAY_ADDRESS, else a local Ray)")
-    parser.add_argument("--cpus-per-seed", type=int, default=1, metavar="N",
+    parser.add_argument("--cpus-per-seed", type=int, default=None, metavar="N",
                         help="--engine ray: CPUs (and threads) of each seed's task (default 1)")
 
 
@@ -155,7 +155,12 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
     if getattr(args, "engine", "local") != "local" and seeds is None:
         raise ValueError("--engine ray runs the seeds of --seeds as Ray tasks; give --seeds (train.py sweep searches "
                          "settings on Ray)")
-    if getattr(args, "cpus_per_seed", 1) < 1:
+    if getattr(args, "engine", "local") != "ray":
+        given = [flag for flag, value in (("--ray-address", getattr(args, "ray_address", None)),
+                                          ("--cpus-per-seed", getattr(args, "cpus_per_seed", None))) if value is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)} set how Ray runs the seeds: add --engine ray")
+    if getattr(args, "cpus_per_seed", None) is not None and args.cpus_per_seed < 1:
         raise ValueError(f"--cpus-per-seed must be at least 1, got {args.cpus_per_seed}")
     source: Any = args.config
     if resume:
@@ -202,7 +207,7 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
 
     def run() -> int:
         if seeds is not None:
-            engine = {"engine": args.engine, "address": args.ray_address, "cpus_per_seed": args.cpus_per_seed}
+            engine = {"engine": args.engine, "address": args.ray_address, "cpus_per_seed": args.cpus_per_seed or 1}
             if args.command == "evaluate":
                 from spnets_gym.jobs.evaluate_seeds import run_evaluate_seeds
 

@@ -16,13 +16,17 @@ tasks (``--engine ray``, the optional extra), and merges what they found::
 
 Each seed's run is deterministic, so the merged figures are the same whichever engine ran the seeds (tested), but
 for the wall-clock ``seconds``.
-A seed that fails is recorded as such; the job then exits 1 after the others ran.
+A seed that fails is recorded as such; the job then exits 1 after the others ran. A Ctrl-C stops the seeds not yet
+finished (one after another: the current one and those after it; on Ray: the unfinished tasks), writes the merged
+files of the others (no results.json) and exits 130.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -51,6 +55,7 @@ def _evaluate_seed(config: EvaluateConfig, folder: Path, options: RunOptions) ->
     except ConfigError:
         raise
     except Exception as error:  # recorded; the other seeds still run
+        logging.getLogger(__name__).exception("evaluation seed %d failed", config.evaluation.seed)
         return None, f"{type(error).__name__}: {error}"
 
 
@@ -128,26 +133,34 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
                 command=seed_command(options.command, seed, folder, key="evaluation.seed"))))
         run_dir.logger.info("evaluating %s on %s over seeds %s (%s)", config.policy, scene, describe_seeds(seeds),
                             engine)
-        outcomes = ray_engine.run_tasks(_evaluate_seed, jobs, engine=engine, address=address,
-                                        cpus_per_task=cpus_per_seed)
-        runs, per_seed, failed = [], {}, []
-        for seed, (_, folder, _), (code, error) in zip(seeds, jobs, outcomes):
+        tasks = jobs if engine == "local" else [
+            (c, f, dataclasses.replace(o, device=ray_engine.task_device(o.device))) for c, f, o in jobs]
+        outcomes = ray_engine.run_tasks(_evaluate_seed, tasks, engine=engine, address=address,
+                                        cpus_per_task=cpus_per_seed,
+                                        gpus_per_task=1.0 if engine == "ray" and options.device.startswith("cuda")
+                                        else 0.0)
+        runs, per_seed, failed, interrupted = [], {}, [], []
+        for seed, (_, folder, _), entry in zip(seeds, jobs, outcomes):
+            code, error = ray_engine.job_outcome(entry)
             figures = _figures(folder) if code == 0 else None
-            status = "ok" if figures is not None else "failed"
-            if figures is None:
+            status = "ok" if figures is not None else "interrupted" if code == 130 else "failed"
+            if figures is not None:
+                per_seed[seed] = figures
+            elif status == "interrupted":
+                interrupted.append(seed)
+            else:
                 failed.append(seed)
                 run_dir.logger.error("seed %d failed: exit %s %s", seed, code, error or "")
-            else:
-                per_seed[seed] = figures
             runs.append({"seed": seed, "folder": folder.name, "status": status, "exit_code": code, "error": error})
         merged = merge_seeds(per_seed)
         wall = time.perf_counter() - began
         covers = f"evaluation seeds {describe_seeds(seeds)} (the liquid's start jitter)"
         record = {"command": options.command, "scene": scene, "policy": config.policy, "seeds": seeds,
-                  "failed": failed, "covers": covers, "sets": merged, "runs": runs, "wall_seconds": round(wall, 1)}
+                  "failed": failed, "interrupted": interrupted, "covers": covers, "sets": merged, "runs": runs, "wall_seconds": round(wall, 1)}
         run_dir.write_json("seeds.json", record)
         run_dir.write_text("seeds.md", _markdown(scene, config.policy, seeds, merged, failed))
-        if per_seed and not failed:
+        complete = per_seed and not failed and not interrupted
+        if complete:
             first = next(iter(merged))
             headline = {key: merged[first][key] for key in headline_keys(scene)
                         if "median" in merged[first].get(key, {})}
@@ -164,6 +177,9 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
     print(json.dumps({"scene": scene, "policy": config.policy, "seeds": seeds, "failed": failed,
                       "median": {name: {k: s.get("median") for k, s in figures.items()}
                                  for name, figures in merged.items()}}, indent=2))
-    print(f"wrote {out}/: seeds.json, seeds.md" + (", results.json" if per_seed and not failed else "")
+    print(f"wrote {out}/: seeds.json, seeds.md" + (", results.json" if complete else "")
           + ", " + ", ".join(f"seed_{s}/" for s in seeds))
+    if interrupted:
+        print(f"interrupted: seeds {interrupted} did not finish; the merged files cover the others", file=sys.stderr)
+        return 130
     return 1 if failed else 0

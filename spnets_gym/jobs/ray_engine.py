@@ -14,7 +14,8 @@ from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["ENGINES", "RAY_MISSING", "ray_available", "ray_missing", "require_engine", "ray_session", "run_tasks"]
+__all__ = ["ENGINES", "RAY_MISSING", "ray_available", "ray_missing", "require_engine", "ray_session", "run_tasks",
+           "job_outcome", "task_device"]
 
 #: Where fanned-out jobs run: ``local`` (one after another in this process) or ``ray`` (as Ray tasks).
 ENGINES = ("local", "ray")
@@ -78,21 +79,75 @@ def _in_directory(cwd: str, threads: int, function: Callable[..., Any], argument
 
 
 def run_tasks(function: Callable[..., Any], arguments: Sequence[tuple], *, engine: str = "local",
-              address: str | None = None, cpus_per_task: int = 1) -> list[Any]:
-    """``[function(*a) for a in arguments]``, one after another (``local``) or as Ray tasks at once (``ray``:
-    ``cpus_per_task`` CPUs and torch/Numba threads each, in this process's working directory, no retries);
-    results in the order of ``arguments``. ``function`` must be importable by name (a module-level function).
-    A Ctrl-C while Ray runs them cancels the tasks and is raised."""
+              address: str | None = None, cpus_per_task: int = 1, gpus_per_task: float = 0.0) -> list[Any]:
+    """``function(*a)`` for every ``a`` of ``arguments``, one after another (``local``) or as Ray tasks at once
+    (``ray``: ``cpus_per_task`` CPUs and torch/Numba threads and ``gpus_per_task`` GPUs each, in this process's
+    working directory, no retries). ``function`` must be importable by name (a module-level function).
+
+    Returns one entry per task, in the order of ``arguments``: its return value, or the exception it raised (an
+    error in one task never loses the others' results; under Ray a killed worker is a
+    ``ray.exceptions.RayError``), or ``KeyboardInterrupt()`` for a task a Ctrl-C stopped or kept from running
+    (locally the tasks after it do not run; under Ray the unfinished tasks are cancelled and the finished ones
+    kept).
+    """
     if engine == "local":
-        return [function(*a) for a in arguments]
+        results: list[Any] = []
+        for a in arguments:
+            try:
+                results.append(function(*a))
+            except KeyboardInterrupt:
+                return results + [KeyboardInterrupt()] * (len(arguments) - len(results))
+            except Exception as error:  # noqa: BLE001 - the caller records it; the other tasks still run
+                results.append(error)
+        return results
     import ray
 
     with ray_session(address):
-        task = ray.remote(num_cpus=cpus_per_task, max_retries=0)(_in_directory)
-        pending = [task.remote(os.getcwd(), cpus_per_task, function, tuple(a)) for a in arguments]
+        task = ray.remote(num_cpus=cpus_per_task, num_gpus=gpus_per_task, max_retries=0)(_in_directory)
+        pending = {task.remote(os.getcwd(), cpus_per_task, function, tuple(a)): k for k, a in enumerate(arguments)}
+        done: dict[int, Any] = {}
+
+        def collect(refs: Sequence[Any]) -> None:
+            for ref in refs:
+                try:
+                    done[pending.pop(ref)] = ray.get(ref)
+                except Exception as error:  # noqa: BLE001 - RayTaskError subclasses the task's own error
+                    done[pending.pop(ref)] = error
+
         try:
-            return ray.get(pending)
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                collect(ready)
         except KeyboardInterrupt:
-            for ref in pending:
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0)
+            collect(ready)
+            for ref, k in pending.items():
                 ray.cancel(ref, force=True)
-            raise
+                done[k] = KeyboardInterrupt()
+        return [done[k] for k in range(len(arguments))]
+
+
+def job_outcome(entry: Any) -> tuple[int | None, str | None]:
+    """``(exit code, error)`` of a :func:`run_tasks` entry of a job function that returns ``(exit code, error)``:
+    the entry itself; ``(130, None)`` for a Ctrl-C; ``(None, "Type: message")`` for an exception (a Ray error's
+    cause where it has one).
+
+    Raises:
+        ConfigError: the task's own (a usage error: every task would meet it).
+    """
+    from spnets_gym.config import ConfigError
+
+    if isinstance(entry, KeyboardInterrupt):
+        return 130, None
+    if isinstance(entry, BaseException):
+        cause = getattr(entry, "cause", None) or entry
+        if isinstance(cause, ConfigError):
+            raise ConfigError(str(cause)) from None
+        return None, f"{type(cause).__name__}: {cause}"
+    return entry
+
+
+def task_device(device: str) -> str:
+    """The torch device a Ray task uses for the job's ``device``: ``cuda`` (the GPU Ray gave the task, the only one
+    it sees) for any CUDA device, else ``device``."""
+    return "cuda" if device.startswith("cuda") else device

@@ -603,11 +603,10 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         ray_outcomes = None
         if engine == "ray":
             run_dir.logger.info("seeds %s: training as Ray tasks, %d CPU each", describe_seeds(seeds), cpus_per_seed)
-            try:
-                ray_outcomes = ray_engine.run_tasks(_train_seed, jobs, engine="ray", address=address,
-                                                    cpus_per_task=cpus_per_seed)
-            except KeyboardInterrupt:
-                ray_outcomes = [(130, None)] * len(jobs)
+            gpus = 1.0 if options.device.startswith("cuda") else 0.0
+            ray_outcomes = [ray_engine.job_outcome(entry) for entry in ray_engine.run_tasks(
+                _train_seed, [(c, f, dataclasses.replace(o, device=ray_engine.task_device(o.device))) for c, f, o in jobs], engine="ray", address=address,
+                cpus_per_task=cpus_per_seed, gpus_per_task=gpus)]
         for number, (entry, (seed_config, folder, seed_options)) in enumerate(zip(runs, jobs), start=1):
             started = time.perf_counter()
             if ray_outcomes is None:
@@ -624,10 +623,13 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
             wall = recorded.get("wall_seconds") if isinstance(recorded, dict) else None
             entry.wall_seconds = float(wall) if _number(wall) else round(time.perf_counter() - started, 1)
             run_dir.logger.info("seed %d: %s %s", entry.seed, entry.status, entry.scores)
-            if entry.status == "interrupted":
+            if entry.status == "interrupted" and ray_outcomes is None:
                 run_dir.logger.warning("interrupted: seed %d keeps its last checkpoint; seeds %s are not run",
                                        entry.seed, [r.seed for r in runs[number:]] or "none")
                 break
+            if entry.status == "interrupted":  # a Ray task cancelled by Ctrl-C (the others' results are kept)
+                run_dir.logger.warning("interrupted: seed %d's task was cancelled; its run folder keeps what it "
+                                       "wrote", entry.seed)
         completed = [run for run in runs if run.status == "ok"]
         episodes = None
         if completed:

@@ -14,16 +14,18 @@ with the trial's values as ``--set`` overrides)::
     log.txt
 
 A training trial reports the ``eval/*`` rows it logs every ``algorithm.eval_every`` iterations (keys without
-``eval/``, e.g. ``mean_return``) as it trains, so ASHA (``scheduler: asha``) stops the trials that lag; every
-trial reports the scalar numbers of its final evaluation's first set at its end (``final: true``), which is the
-metric of the table. A trial ASHA stopped has no final evaluation (its status says so; its run folder keeps
-its last checkpoint).
+``eval/``, e.g. ``mean_return``: the quick variation set) as it trains, so ASHA (``scheduler: asha``, training
+sweeps only) stops the trials that lag at its rungs (counted in reports, up to the trial's last); every trial
+reports the scalar numbers of its final evaluation's first set at its end (``final: true``), which is the metric
+of the table for the trials that finished. A trial ASHA stopped has no final evaluation: its row shows its last
+periodic evaluation, with the status ``stopped early (asha)``, and its run folder keeps its last checkpoint.
 
 Ray is an optional extra (``pip install "spnets-gym[ray]"``): without it the command says how to install it and
-exits with 2. It runs locally (``ray.init()`` on this machine, ``resources.cpu`` CPUs a trial: with 2 cores and
-1 CPU a trial, 2 trials at a time) or on a running cluster (``--address ray://host:10001``, ``address: auto``,
-or ``RAY_ADDRESS``); on a cluster the repository and ``--out`` must be on a filesystem every node sees at the
-same path (each trial runs in the driver's working directory).
+exits with 2. It runs locally (``ray.init()`` on this machine, ``cpus_per_trial`` CPUs and threads a trial: with
+2 cores and 1 CPU a trial, 2 trials at a time; with ``--device cuda`` also one GPU a trial) or on a running
+cluster (``--address ray://host:10001``, ``address: auto``, or ``RAY_ADDRESS``); on a cluster the repository and
+``--out`` must be on a filesystem every node sees at the same path (each trial runs in the driver's working
+directory). The metric's name is checked when the first trial reports it (an unknown one fails the trials).
 """
 
 from __future__ import annotations
@@ -107,6 +109,9 @@ class SweepConfig:
             raise ValueError(f"SweepConfig.mode must be 'max' or 'min', got {self.mode!r}")
         if self.scheduler not in ("fifo", "asha"):
             raise ValueError(f"SweepConfig.scheduler must be 'fifo' or 'asha', got {self.scheduler!r}")
+        if self.scheduler == "asha" and self.command != "train":
+            raise ValueError("SweepConfig.scheduler: asha compares trials as they report while training; an "
+                             "evaluate trial reports once, at its end: use fifo")
         require_integers(self, ("samples", "grace_period", "cpus_per_trial"), minimum=1)
         require_integers(self, ("max_concurrent",), minimum=1, allow_none=True)
         require_integers(self, ("seed",), minimum=0)
@@ -174,6 +179,11 @@ def check(config: SweepConfig, out: str | Path | None = None) -> None:
             _resolve_trial(config, values)
         except (ConfigError, ValueError) as error:
             raise ConfigError(f"sweep: the trial with {values} does not resolve: {error}") from None
+    if config.scheduler == "asha":
+        algorithm = _resolve_trial(config, {}).algorithm
+        if getattr(algorithm, "eval_every", None) is None:
+            raise ConfigError("sweep: scheduler asha needs the training trials to report as they train: set "
+                              "algorithm.eval_every (in the base config or the sweep's overrides)")
     if not ray_engine.ray_available():
         raise ConfigError(ray_engine.ray_missing("train.py sweep"))
 
@@ -181,6 +191,13 @@ def check(config: SweepConfig, out: str | Path | None = None) -> None:
 def default_out(config: SweepConfig) -> Path:
     """``runs/sweeps/<base config's name>__<time>``."""
     return Path("runs/sweeps") / run_name(Path(config.base).stem, "sweep", config.seed)
+
+
+def _reports(algorithm: Any) -> int:
+    """The reports a training trial makes: one every ``eval_every`` of its iterations (or timesteps), and the final."""
+    budget = getattr(algorithm, "iterations", None) or getattr(algorithm, "total_timesteps", None) \
+        or getattr(algorithm, "rounds", 1)
+    return max(1, int(budget) // int(algorithm.eval_every)) + 1
 
 
 def _search_space(config: SweepConfig) -> dict[str, Any]:
@@ -243,8 +260,8 @@ def _rows(sweep: SweepConfig, results: Any, out: Path) -> list[dict[str, Any]]:
     rows = []
     for result in results:
         metrics, values = result.metrics or {}, {k: result.config[k] for k in sweep.parameters}
-        trial = metrics.get("trial_id") or (Path(result.path).name if result.path else "?")
-        folder = f"trials/{trial}" if (out / "trials" / str(trial)).is_dir() else None
+        trial = metrics.get("trial_id") or _trial_id_of(result.path, out / "trials")
+        folder = f"trials/{trial}" if trial and (out / "trials" / str(trial)).is_dir() else None
         status = ("error: " + str(result.error).splitlines()[0] if result.error is not None
                   else "ok" if metrics.get("final") else "stopped early (asha)")
         rows.append({"trial": trial, "values": values, "metric": metrics.get(sweep.metric), "status": status,
@@ -253,6 +270,13 @@ def _rows(sweep: SweepConfig, results: Any, out: Path) -> list[dict[str, Any]]:
     sign = -1.0 if sweep.mode == "max" else 1.0
     rows.sort(key=lambda r: (r["status"] != "ok", sign * r["metric"] if r["metric"] is not None else math.inf))
     return rows
+
+
+def _trial_id_of(path: str | None, trials: Path) -> str | None:
+    """The id of a trial that reported nothing, from Tune's folder name (it contains the id)."""
+    if not path or not trials.is_dir():
+        return None
+    return next((folder.name for folder in trials.iterdir() if folder.name in Path(path).name), None)
 
 
 def _history(frame: Any, metric: str) -> list[tuple[float, float]]:
@@ -326,12 +350,15 @@ def run(config: SweepConfig, out: str | Path, options: RunOptions) -> int:
     with RunDir.create(out, force=options.force) as run_dir:
         run_dir.write_config(config)
         with ray_engine.ray_session(config.address):
-            scheduler = (ASHAScheduler(time_attr="training_iteration", grace_period=config.grace_period,
-                                       reduction_factor=config.reduction_factor)
-                         if config.scheduler == "asha" else FIFOScheduler())
+            scheduler = FIFOScheduler()
+            if config.scheduler == "asha":  # rungs in reports; a trial's last is its final evaluation
+                scheduler = ASHAScheduler(time_attr="training_iteration", grace_period=config.grace_period,
+                                          reduction_factor=config.reduction_factor,
+                                          max_t=_reports(_resolve_trial(config, {}).algorithm))
             trainable = tune.with_parameters(_trial, sweep=config, out=str(out), cwd=os.getcwd(),
-                                             device=options.device)
-            trainable = tune.with_resources(trainable, {"cpu": config.cpus_per_trial})
+                                             device=ray_engine.task_device(options.device))
+            gpus = 1 if options.device.startswith("cuda") else 0  # Ray hides the GPUs of tasks that ask for none
+            trainable = tune.with_resources(trainable, {"cpu": config.cpus_per_trial, "gpu": gpus})
             search = None
             if any(next(iter(s)) != "grid" for s in config.parameters.values()):
                 from ray.tune.search.basic_variant import BasicVariantGenerator

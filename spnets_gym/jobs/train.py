@@ -363,27 +363,32 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     return policy, run.read_metrics()
 
 
-def train_on_rank(config: TrainConfig, parallel: DataParallel, *, task: SceneTask, device: str) -> None:
+def train_on_rank(config: TrainConfig, parallel: DataParallel, *, task: SceneTask, device: str) -> bool:
     """A data-parallel rank other than 0: receive rank 0's resumed state (:func:`train_in_run`), train alongside
-    it and write nothing (a first Ctrl-C stops every rank at the end of the iteration, with rank 0's checkpoint)."""
+    it and write nothing (a first Ctrl-C stops every rank at the end of the iteration, with rank 0's checkpoint).
+    Returns whether this rank's Ctrl-C stopped it."""
     state = parallel.broadcast_object(None)
     stop = StopRequest(TRAINERS[config.trainer].update)
     out_of_time = _time_limit(config.run.time_limit_s)
     with ctrl_c_stops_at_update_end(stop):
         TRAINERS[config.trainer].train(config.env, config.algorithm, state=state, device=device, progress=False,
                                        should_stop=lambda: stop() or out_of_time(), task=task, parallel=parallel)
+    return stop.stop_requested
 
 
-def data_parallel_config(config: TrainConfig, parallel: DataParallel) -> TrainConfig:
+def data_parallel_config(config: TrainConfig, parallel: DataParallel, device: str | None = None) -> TrainConfig:
     """``config`` for a run over ``parallel``'s ranks: ``algorithm.batch_shards`` fixed to the world size where it
     was left to it (so the run folder's ``config.yaml`` says how its random streams were split, and a resume on
     another world size that divides it gives the same policy).
 
     Raises:
-        ConfigError: the trainer does not train data-parallel, or the batch does not split over the ranks.
+        ConfigError: the trainer does not train data-parallel, the device is neither cpu nor cuda, or the batch
+            does not split over the ranks.
     """
     if not parallel.distributed:
         return config
+    if device is not None and not (device == "cpu" or device.startswith("cuda")):
+        raise ConfigError(f"torchrun: data-parallel training runs on cpu (gloo) or cuda (NCCL), not --device {device}")
     if not TRAINERS[config.trainer].data_parallel:
         parallel_ones = [name for name, trainer in TRAINERS.items() if trainer.data_parallel]
         raise ConfigError(f"torchrun: trainer {config.trainer!r} trains in one process; data-parallel training "
@@ -428,9 +433,10 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
     check(config)
     parallel = DataParallel()
     if launched_by_torchrun():  # one of several ranks: rank 0 runs this job, the others only train beside it
+        config = data_parallel_config(config, DataParallel(world_size=int(os.environ["WORLD_SIZE"])),
+                                      options.device)  # checked before joining the group
         parallel = init_from_environment(options.device)
-        config = data_parallel_config(config, parallel)
-        if options.device == "cuda":  # one GPU per rank
+        if options.device.startswith("cuda"):  # one GPU per rank, whichever --device cuda[:k] said
             options = replace(options, device=f"cuda:{os.environ.get('LOCAL_RANK', '0')}")
     if config.run.threads is not None:
         set_threads(config.run.threads)
@@ -439,10 +445,10 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
     if not parallel.is_main:
         logging.getLogger("spnets_gym").setLevel(logging.WARNING)  # rank 0 logs the run
         try:
-            train_on_rank(config, parallel, task=task, device=options.device)
+            stopped = train_on_rank(config, parallel, task=task, device=options.device)
         except KeyboardInterrupt:
             return 130
-        return 0
+        return 130 if stopped else 0
     opened = RunDir.open(out) if options.resume else RunDir.create(out, force=options.force)
     with opened as run_dir:
         try:
