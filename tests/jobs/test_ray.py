@@ -132,3 +132,40 @@ def test_the_shipped_sweep_configs_resolve_against_their_base_configs(monkeypatc
     assert paths
     for path in paths:
         sweep.check(resolve_config(sweep.SweepConfig, read_yaml(path), source=path))
+
+
+def _task(value: int) -> tuple[int, None]:
+    if value == 1:
+        raise RuntimeError("task one broke")
+    if value == 2:
+        raise KeyboardInterrupt
+    return value * 10, None
+
+
+def test_tasks_keep_the_others_results_when_one_fails_or_is_interrupted() -> None:
+    """One engine contract: a task's error is its entry (the others still run), a Ctrl-C stops the rest; the job
+    outcome of each entry; a usage error is raised."""
+    from spnets_gym.config import ConfigError
+    from spnets_gym.jobs.ray_engine import job_outcome, run_tasks
+
+    entries = run_tasks(_task, [(0,), (1,), (3,), (2,), (4,)])
+    assert entries[0] == (0, None) and entries[2] == (30, None)
+    assert isinstance(entries[1], RuntimeError) and all(isinstance(e, KeyboardInterrupt) for e in entries[3:])
+    assert [job_outcome(e) for e in entries] == [(0, None), (None, "RuntimeError: task one broke"), (30, None),
+                                                 (130, None), (130, None)]
+    with pytest.raises(ConfigError, match="bad key"):
+        job_outcome(ConfigError("bad key"))
+
+
+def test_sweep_and_engine_settings_that_cannot_work_are_refused(tmp_path, capsys) -> None:
+    from spnets_gym.jobs.sweep import SweepConfig
+
+    with pytest.raises(ValueError, match="asha compares trials as they report while training"):
+        SweepConfig(base="x.yaml", command="evaluate", scheduler="asha")
+    no_eval = _write(tmp_path / "quiet.yaml", {**BASE, "algorithm": {**BASE["algorithm"], "eval_every": None}})
+    config = _write(tmp_path / "sweep.yaml", {"base": str(no_eval), "scheduler": "asha",
+                                              "parameters": {"algorithm.learning_rate": {"grid": [1.0e-3]}}})
+    assert main(["sweep", "--config", str(config), "--out", str(tmp_path / "s")]) == 2
+    assert "asha needs the training trials to report as they train" in capsys.readouterr().err
+    assert main(["train", "apg", "--seeds", "0-1", "--cpus-per-seed", "2", "--out", str(tmp_path / "t")]) == 2
+    assert "--cpus-per-seed set how Ray runs the seeds: add --engine ray" in capsys.readouterr().err

@@ -54,8 +54,13 @@ def _worker(rank: int, world_size: int, init_file: str, out: str) -> None:
         policy, state, rows = train_apg(SPEC, CONFIG, parallel=parallel, on_checkpoint=checkpoints.append)
         _nan_on_rank_one_at_iteration_one(rank)
         skipped, _, skipped_rows = train_apg(SPEC, replace(CONFIG, critic=None), parallel=parallel)
+        # A gradient on one rank only is averaged with zeros; a parameter without one anywhere keeps none.
+        used, unused = torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(2))
+        used.grad = torch.full((2,), 4.0) if rank == 0 else None
+        values = parallel.all_reduce_gradients([used, unused], [float(rank)])
+        reduced = {"used": used.grad.tolist(), "unused": unused.grad, "values": values}
         torch.save({"policy": policy.network.state_dict(), "state": state, "rows": rows, "checkpoints": checkpoints,
-                    "skipped": skipped.network.state_dict(), "skipped_rows": skipped_rows},
+                    "skipped": skipped.network.state_dict(), "skipped_rows": skipped_rows, "reduced": reduced},
                    Path(out) / f"rank{rank}.pt")
     finally:
         torch.distributed.destroy_process_group()
@@ -103,6 +108,11 @@ def test_a_non_finite_loss_on_one_rank_skips_the_update_on_every_rank(two_ranks)
         assert [r["train/skipped"] for r in rank["skipped_rows"]] == ([False, True, False] if rank is two_ranks[0]
                                                                        else [])
     _assert_close(two_ranks[0]["skipped"], two_ranks[1]["skipped"], rtol=0, atol=0)
+
+
+def test_missing_gradients_average_as_zero_and_stay_missing_where_no_rank_has_one(two_ranks) -> None:
+    for rank in two_ranks:
+        assert rank["reduced"] == {"used": [2.0, 2.0], "unused": None, "values": [0.5]}
 
 
 def test_a_batch_that_does_not_split_is_refused_before_any_work() -> None:
@@ -157,6 +167,8 @@ def test_only_apg_trains_data_parallel_and_seeds_are_refused_under_torchrun(monk
     odd = TrainConfig(trainer="apg", env=SPEC, algorithm=APGConfig(batch_size=3))
     with pytest.raises(ConfigError, match="batch_size 3 in 2 shards .* cannot be split evenly over 2 ranks"):
         data_parallel_config(odd, two)
+    with pytest.raises(ConfigError, match="runs on cpu .gloo. or cuda .NCCL., not --device mps"):
+        data_parallel_config(TrainConfig(trainer="apg", env=SPEC), two, "mps")
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["train", "apg", "--seeds", "0-1"]) == 2
     assert "under torchrun, train one seed" in capsys.readouterr().err
