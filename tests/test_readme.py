@@ -67,3 +67,22 @@ def test_results_table_rows_name_their_command_and_what_they_cover(tmp_path) -> 
     row = table.splitlines()[2]
     assert "mean \\|error\\| 3.3 g" in row and "11 of 11" in row and "one run, evaluation seed 0" in row
     assert "`python train.py evaluate --policy mpc" in row and "85 s" in row and "CPU cores" in row
+
+
+def test_a_results_file_names_a_dirty_tree_as_such(tmp_path, monkeypatch) -> None:
+    """The commit of a results file says ``-dirty`` when tracked files differ from it (the figures are then not
+    that commit's)."""
+    import subprocess
+
+    from spnets_gym.jobs import results
+
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@example.com"]
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    (tmp_path / "a.txt").write_text("one")
+    subprocess.run(git + ["-C", str(tmp_path), "add", "a.txt"], check=True)
+    subprocess.run(git + ["-C", str(tmp_path), "commit", "-qm", "one"], check=True)
+    monkeypatch.setattr(results, "ROOT", tmp_path)
+    clean = results._commit()
+    assert clean and not clean.endswith("-dirty")
+    (tmp_path / "a.txt").write_text("two")
+    assert results._commit() == f"{clean}-dirty"

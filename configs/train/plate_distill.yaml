@@ -1,5 +1,5 @@
-# The plate by a policy network: gradient MPC (the default MPCConfig, as `train.py evaluate --policy mpc --config
-# configs/control/plate.yaml`) distilled by DAgger into an MLP on the state vector. 4 rounds of 16 episodes with
+# The plate by a policy network: gradient MPC (as `train.py evaluate --policy mpc --config
+# configs/control/plate.yaml`: step size 0.5) distilled by DAgger into an MLP on the state vector. 4 rounds of 16 episodes with
 # target bowls sampled by the scene (the plate has only its 8 bowls; the liquid's start jitter differs from the
 # evaluation's); round 0 the expert drives, round r executes its action with probability 0.5^r, the student's
 # otherwise; after each round the MLP is refitted to every (state vector, MPC action) pair so far. Evaluated on
@@ -15,3 +15,5 @@ algorithm:
   network:
     mlp_hidden: [128, 128]
     normalize_observations: true
+  expert:
+    step_size: 0.5

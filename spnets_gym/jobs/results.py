@@ -90,9 +90,11 @@ def format_figure(scene: str, key: str, value: float, *, episodes: int | str = "
 
 
 def _commit() -> str | None:
+    """The short commit of the tree that ran, with ``-dirty`` when tracked files differ from it (``None`` outside a
+    git checkout)."""
     try:
-        result = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
-                                timeout=10)
+        result = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7", "--exclude=*"],
+                                capture_output=True, text=True, cwd=ROOT, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
     return result.stdout.strip() or None if result.returncode == 0 else None
