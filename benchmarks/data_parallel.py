@@ -111,9 +111,9 @@ def main() -> None:
     print_row(header, WIDTHS)
     rows = []
     try:
-        for mode, ranks, threads in ((f"one process, 1 thread", 1, 1), (f"one process, {args.ranks} threads", 1,
-                                                                          args.ranks),
-                                     (f"torchrun, {args.ranks} ranks × 1 thread", args.ranks, 1)):
+        modes = (("one process, 1 thread", 1, 1), (f"one process, {args.ranks} threads", 1, args.ranks),
+                 (f"torchrun, {args.ranks} ranks × 1 thread", args.ranks, 1))
+        for mode, ranks, threads in modes:
             row = _train(mode, ranks, threads, args, folder)
             rows.append(row)
             print_row((mode, ranks, threads, f"{row['iteration_s']:.3f}", f"{row['env_steps_per_s']:.0f}",

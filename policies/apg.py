@@ -334,7 +334,11 @@ def _stream_seed(seed: int, iteration: int, shard: int) -> int:
 def _shard_starts(task: SceneTask, config: APGConfig, generators: list[torch.Generator], shard_size: int,
                   pool: list[SceneState] | None) -> SceneState:
     """The start states of this rank's shards, ``shard_size`` from each shard's generator, in shard order."""
-    parts = [sample_start_states(task, config.start, shard_size, g, pool) for g in generators]
+    return _joined([sample_start_states(task, config.start, shard_size, g, pool) for g in generators])
+
+
+def _joined(parts: list[SceneState]) -> SceneState:
+    """The shards' states as one batch, in shard order (one shard: itself, not a copy)."""
     return parts[0] if len(parts) == 1 else SceneState.concatenate(parts)
 
 
@@ -353,7 +357,7 @@ def _continued_states(task: SceneTask, config: APGConfig, carried: SceneState | 
             fresh = sample_start_states(task, config.start, len(replaced), generator)
             part = part.with_rows({row: fresh.index([j]) for j, row in enumerate(replaced)})
         parts.append(part)
-    return parts[0] if len(parts) == 1 else SceneState.concatenate(parts)
+    return _joined(parts)
 
 
 def _up_to(config: StartConfig, max_advance: int) -> StartConfig:
@@ -556,8 +560,8 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
     Metrics rows (one per iteration): ``iteration``, ``train/loss``, ``train/reward``, ``train/action_abs``,
     ``train/grad_norm`` (before clipping; under data parallel of the averaged gradient), ``train/grad_norm_clipped``,
     ``train/skipped`` (this update), ``train/skipped_total``, ``train/dead_units`` and ``train/saturated_actions``
-    (the network's health on the rollout's start observations: a policy whose hidden units all died or whose actions all saturated passes
-    no gradient, and a warning says so), ``time/iteration_s``, under data parallel ``time/all_reduce_s`` (the
+    (the network's health on the rollout's start observations: a policy whose hidden units all died or whose
+    actions all saturated passes no gradient, and a warning says so), ``time/iteration_s``, under data parallel ``time/all_reduce_s`` (the
     gradient's all-reduce, with the wait for the slowest rank), with a critic ``train/critic_loss`` (its TD(λ)
     regression error), with ``source: continue`` ``train/episodes_ended`` (in this rollout); every ``eval_every``
     iterations an ``iteration`` + ``eval/*`` row (``eval/mean_return`` and the scene's headline numbers).

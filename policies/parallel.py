@@ -162,13 +162,6 @@ class DataParallel:
         dist.broadcast_object_list(box, src=0)
         return box[0]
 
-    def barrier(self) -> None:
-        """Wait for every rank."""
-        if self.distributed:
-            import torch.distributed as dist
-
-            dist.barrier()
-
     def _device(self) -> torch.device:
         import torch.distributed as dist
 

@@ -156,8 +156,9 @@ def _resolve(job: JobSpec, args: argparse.Namespace) -> tuple[Any, Any, Callable
         raise ValueError("--engine ray runs the seeds of --seeds as Ray tasks; give --seeds (train.py sweep searches "
                          "settings on Ray)")
     if getattr(args, "engine", "local") != "ray":
-        given = [flag for flag, value in (("--ray-address", getattr(args, "ray_address", None)),
-                                          ("--cpus-per-seed", getattr(args, "cpus_per_seed", None))) if value is not None]
+        ray_flags = (("--ray-address", getattr(args, "ray_address", None)),
+                     ("--cpus-per-seed", getattr(args, "cpus_per_seed", None)))
+        given = [flag for flag, value in ray_flags if value is not None]
         if given:
             raise ValueError(f"{' and '.join(given)} set how Ray runs the seeds: add --engine ray")
     if getattr(args, "cpus_per_seed", None) is not None and args.cpus_per_seed < 1:

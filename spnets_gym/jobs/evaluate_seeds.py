@@ -38,7 +38,7 @@ from spnets_gym.jobs.base import RunOptions
 from spnets_gym.jobs.evaluate import POLICY_NAMES
 from spnets_gym.jobs.results import headline_keys, results_record, write_results
 from spnets_gym.jobs.rundir import RunDir
-from spnets_gym.jobs.seeds import LOWER_IS_BETTER, describe_seeds, estimators, seed_command
+from spnets_gym.jobs.seeds import LOWER_IS_BETTER, check_seeds, describe_seeds, estimators, seed_command
 
 if TYPE_CHECKING:
     from spnets_gym.jobs.evaluate import EvaluateConfig
@@ -47,7 +47,8 @@ __all__ = ["merge_seeds", "run_evaluate_seeds"]
 
 
 def _evaluate_seed(config: EvaluateConfig, folder: Path, options: RunOptions) -> tuple[int | None, str | None]:
-    """One seed's evaluate job: ``(exit code, error)``; a :class:`ConfigError` is raised (every seed would meet it)."""
+    """One seed's evaluate job: ``(exit code, error)``; a :class:`ConfigError` is raised (every seed would meet
+    it)."""
     from spnets_gym.jobs import evaluate
 
     try:
@@ -107,7 +108,7 @@ def _markdown(scene: str, policy: str, seeds: Sequence[int], merged: Mapping[str
 def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOptions, seeds: Sequence[int], *,
                        engine: str = "local", address: str | None = None, cpus_per_seed: int = 1) -> int:
     """Evaluate ``config`` once per jitter seed into ``out/seed_<k>/`` and merge them into ``out`` (the module
-    docstring); prints the merged headline. Returns 0, or 1 if a seed failed.
+    docstring); prints the merged headline. Returns 0; 1 if a seed failed; 130 after a Ctrl-C.
 
     Raises:
         ValueError: no seeds, a seed named twice or negative, or an unknown engine.
@@ -116,8 +117,7 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
     from spnets_gym.jobs import evaluate
 
     seeds = list(seeds)
-    if not seeds or len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):
-        raise ValueError(f"--seeds: give distinct non-negative seeds, got {seeds}")
+    check_seeds(seeds)
     ray_engine.require_engine(engine, "evaluate --seeds --engine ray")
     evaluate.check_evaluation(config.evaluation, config.env)
     began = time.perf_counter()
@@ -133,15 +133,10 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
                 command=seed_command(options.command, seed, folder, key="evaluation.seed"))))
         run_dir.logger.info("evaluating %s on %s over seeds %s (%s)", config.policy, scene, describe_seeds(seeds),
                             engine)
-        tasks = jobs if engine == "local" else [
-            (c, f, dataclasses.replace(o, device=ray_engine.task_device(o.device))) for c, f, o in jobs]
-        outcomes = ray_engine.run_tasks(_evaluate_seed, tasks, engine=engine, address=address,
-                                        cpus_per_task=cpus_per_seed,
-                                        gpus_per_task=1.0 if engine == "ray" and options.device.startswith("cuda")
-                                        else 0.0)
+        outcomes = ray_engine.run_jobs(_evaluate_seed, jobs, engine=engine, address=address,
+                                       cpus_per_task=cpus_per_seed)
         runs, per_seed, failed, interrupted = [], {}, [], []
-        for seed, (_, folder, _), entry in zip(seeds, jobs, outcomes):
-            code, error = ray_engine.job_outcome(entry)
+        for seed, (_, folder, _), (code, error) in zip(seeds, jobs, outcomes):
             figures = _figures(folder) if code == 0 else None
             status = "ok" if figures is not None else "interrupted" if code == 130 else "failed"
             if figures is not None:
@@ -156,7 +151,8 @@ def run_evaluate_seeds(config: EvaluateConfig, out: str | Path, options: RunOpti
         wall = time.perf_counter() - began
         covers = f"evaluation seeds {describe_seeds(seeds)} (the liquid's start jitter)"
         record = {"command": options.command, "scene": scene, "policy": config.policy, "seeds": seeds,
-                  "failed": failed, "interrupted": interrupted, "covers": covers, "sets": merged, "runs": runs, "wall_seconds": round(wall, 1)}
+                  "failed": failed, "interrupted": interrupted, "covers": covers, "sets": merged, "runs": runs,
+                  "wall_seconds": round(wall, 1)}
         run_dir.write_json("seeds.json", record)
         run_dir.write_text("seeds.md", _markdown(scene, config.policy, seeds, merged, failed))
         complete = per_seed and not failed and not interrupted

@@ -9,13 +9,13 @@ machine; a Ray the caller already started (``ray.init()`` in a script) is used a
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from collections.abc import Callable, Sequence
+import dataclasses
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["ENGINES", "RAY_MISSING", "ray_available", "ray_missing", "require_engine", "ray_session", "run_tasks",
-           "job_outcome", "task_device"]
+__all__ = ["ENGINES", "RAY_MISSING", "ray_available", "ray_missing", "require_engine", "ray_session", "enter_task",
+           "run_tasks", "job_outcome", "task_device", "task_gpus", "run_jobs"]
 
 #: Where fanned-out jobs run: ``local`` (one after another in this process) or ``ray`` (as Ray tasks).
 ENGINES = ("local", "ray")
@@ -69,12 +69,18 @@ def require_engine(engine: str, what: str) -> None:
         raise ConfigError(ray_missing(what))
 
 
-def _in_directory(cwd: str, threads: int, function: Callable[..., Any], arguments: tuple) -> Any:
-    """A Ray task's body: ``function(*arguments)`` in the driver's working directory with ``threads`` threads."""
+def enter_task(cwd: str, threads: int) -> None:
+    """What a Ray task or trial does first: work in the driver's working directory ``cwd`` (relative config paths
+    resolve as they did there) with ``threads`` torch/Numba threads (the CPUs Ray gave it)."""
     from spnets_gym.physics import set_threads
 
     os.chdir(cwd)
     set_threads(threads)
+
+
+def _in_directory(cwd: str, threads: int, function: Callable[..., Any], arguments: tuple) -> Any:
+    """A Ray task's body: :func:`enter_task`, then ``function(*arguments)``."""
+    enter_task(cwd, threads)
     return function(*arguments)
 
 
@@ -151,3 +157,29 @@ def task_device(device: str) -> str:
     """The torch device a Ray task uses for the job's ``device``: ``cuda`` (the GPU Ray gave the task, the only one
     it sees) for any CUDA device, else ``device``."""
     return "cuda" if device.startswith("cuda") else device
+
+
+def task_gpus(device: str) -> float:
+    """The GPUs a Ray task asks for to run on ``device``: one for CUDA (Ray hides the GPUs of tasks that ask for
+    none), else none."""
+    return 1.0 if device.startswith("cuda") else 0.0
+
+
+def run_jobs(function: Callable[..., tuple[int | None, str | None]], jobs: Sequence[tuple[Any, Any, Any]], *,
+             engine: str = "local", address: str | None = None, cpus_per_task: int = 1
+             ) -> list[tuple[int | None, str | None]]:
+    """:func:`run_tasks` of a job function ``function(config, folder, options) -> (exit code, error)`` over
+    ``jobs``, each entry read by :func:`job_outcome`. Under Ray each job's ``options.device`` becomes
+    :func:`task_device`'s and each task asks for :func:`task_gpus` GPUs.
+
+    Raises:
+        ConfigError: a job's usage error (every job would meet it).
+    """
+    gpus = 0.0
+    if engine == "ray":
+        gpus = max((task_gpus(options.device) for _, _, options in jobs), default=0.0)
+        jobs = [(config, folder, dataclasses.replace(options, device=task_device(options.device)))
+                for config, folder, options in jobs]
+    entries = run_tasks(function, jobs, engine=engine, address=address, cpus_per_task=cpus_per_task,
+                        gpus_per_task=gpus)
+    return [job_outcome(entry) for entry in entries]

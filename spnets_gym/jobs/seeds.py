@@ -59,9 +59,9 @@ if TYPE_CHECKING:
     from spnets_gym.jobs.train import TrainConfig
 
 __all__ = ["SCORES", "LOWER_IS_BETTER", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "CONFIDENCE", "SeedRun",
-           "parse_seeds", "describe_seeds", "median", "iqm_weights", "interquartile_mean", "bootstrap_interval",
-           "estimators", "over_seeds", "final_scores", "seed_command", "seeds_markdown", "seeds_figure",
-           "default_out", "run_seeds"]
+           "parse_seeds", "check_seeds", "describe_seeds", "median", "iqm_weights", "interquartile_mean",
+           "bootstrap_interval", "estimators", "over_seeds", "final_scores", "seed_command", "seeds_markdown",
+           "seeds_figure", "default_out", "run_seeds"]
 
 #: Per scene: the final evaluation's headline score(s), keys of its first set's summary (the first decides the
 #: worst seed named in ``covers``). Their labels and formats are the results table's
@@ -112,6 +112,15 @@ def parse_seeds(spec: str) -> list[int]:
         raise ValueError(f"--seeds {spec!r}: seed{'s' if len(repeated) > 1 else ''} "
                          f"{', '.join(map(str, repeated))} named twice")
     return seeds
+
+
+def check_seeds(seeds: Sequence[int]) -> None:
+    """Raise ``ValueError`` unless ``seeds`` is a non-empty list of distinct non-negative integers (what a
+    multi-seed job is given from Python; the command line's :func:`parse_seeds` makes only such lists)."""
+    if not seeds:
+        raise ValueError("--seeds: no seeds")
+    if len(set(seeds)) != len(seeds) or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"--seeds: seeds must be distinct non-negative integers, got {list(seeds)}")
 
 
 def describe_seeds(seeds: Sequence[int]) -> str:
@@ -579,10 +588,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
     from spnets_gym.jobs import train as train_job
 
     seeds = list(seeds)
-    if not seeds:
-        raise ValueError("--seeds: no seeds")
-    if len(set(seeds)) != len(seeds) or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
-        raise ValueError(f"--seeds: seeds must be distinct non-negative integers, got {seeds}")
+    check_seeds(seeds)
     if options.resume:
         raise ValueError("--seeds starts a new multi-seed run; go on with one seed's run with --resume --out "
                          f"{Path(out) / 'seed_<k>'}")
@@ -603,10 +609,8 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         ray_outcomes = None
         if engine == "ray":
             run_dir.logger.info("seeds %s: training as Ray tasks, %d CPU each", describe_seeds(seeds), cpus_per_seed)
-            gpus = 1.0 if options.device.startswith("cuda") else 0.0
-            ray_outcomes = [ray_engine.job_outcome(entry) for entry in ray_engine.run_tasks(
-                _train_seed, [(c, f, dataclasses.replace(o, device=ray_engine.task_device(o.device))) for c, f, o in jobs], engine="ray", address=address,
-                cpus_per_task=cpus_per_seed, gpus_per_task=gpus)]
+            ray_outcomes = ray_engine.run_jobs(_train_seed, jobs, engine="ray", address=address,
+                                               cpus_per_task=cpus_per_seed)
         for number, (entry, (seed_config, folder, seed_options)) in enumerate(zip(runs, jobs), start=1):
             started = time.perf_counter()
             if ray_outcomes is None:

@@ -218,10 +218,7 @@ def _trial(values: dict[str, Any], *, sweep: SweepConfig, out: str, cwd: str, de
     the ``eval/*`` rows as they come and the final evaluation's numbers at the end."""
     from ray import tune
 
-    from spnets_gym.physics import set_threads
-
-    os.chdir(cwd)
-    set_threads(sweep.cpus_per_trial)
+    ray_engine.enter_task(cwd, sweep.cpus_per_trial)
     folder = Path(out) / "trials" / tune.get_context().get_trial_id()
     config = _resolve_trial(sweep, values)
     module = importlib.import_module(COMMANDS[sweep.command][0])
@@ -357,8 +354,8 @@ def run(config: SweepConfig, out: str | Path, options: RunOptions) -> int:
                                           max_t=_reports(_resolve_trial(config, {}).algorithm))
             trainable = tune.with_parameters(_trial, sweep=config, out=str(out), cwd=os.getcwd(),
                                              device=ray_engine.task_device(options.device))
-            gpus = 1 if options.device.startswith("cuda") else 0  # Ray hides the GPUs of tasks that ask for none
-            trainable = tune.with_resources(trainable, {"cpu": config.cpus_per_trial, "gpu": gpus})
+            trainable = tune.with_resources(trainable, {"cpu": config.cpus_per_trial,
+                                                        "gpu": ray_engine.task_gpus(options.device)})
             search = None
             if any(next(iter(s)) != "grid" for s in config.parameters.values()):
                 from ray.tune.search.basic_variant import BasicVariantGenerator

@@ -424,8 +424,9 @@ def default_out(config: TrainConfig) -> Path:
 def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
         on_metrics: Callable[[dict[str, Any]], None] | None = None) -> int:
     """Train, evaluate and report into the run folder ``out`` (``options.resume``: go on with it); prints the
-    headline; ``on_metrics`` sees each metrics row as it is logged. Returns 0; 130 after a Ctrl-C (the checkpoint and the metric rows are kept); 1 if training diverged
-    (the last finite checkpoint is kept) or every update was skipped (the summary says so)."""
+    headline; ``on_metrics`` sees each metrics row as it is logged. Returns 0; 130 after a Ctrl-C (the checkpoint
+    and the metric rows are kept); 1 if training diverged (the last finite checkpoint is kept) or every update was
+    skipped (the summary says so)."""
     import sys
 
     from spnets_gym.physics import set_threads

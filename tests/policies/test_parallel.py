@@ -128,7 +128,7 @@ def test_torchrun_trains_into_one_run_folder_and_resumes_in_one_process(tmp_path
     """``torchrun --nproc-per-node 2 train.py train apg``: rank 0 writes the run (batch_shards fixed to 2 in its
     config.yaml); resumed by one process it reaches the same policy as one process with the union batch."""
     from spnets_gym.jobs.rundir import RunDir
-    from spnets_gym.jobs.train import TrainConfig, read_train_config, train_in_run
+    from spnets_gym.jobs.train import read_train_config, train_in_run
 
     out = tmp_path / "run"
     config = ("trainer: apg\nenv: {scene: pouring, obs_mode: state, overrides: {spacing: 0.02, target_grams_max: "
