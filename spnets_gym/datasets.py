@@ -92,6 +92,9 @@ class FluidSequence:
         fluid: the fluid parameters the sequence was generated with (the truth).
         timestep: ``Δt`` [s] between frames.
         key: the cache key (hash of the generating configuration).
+        solver: JSON describing the solver that made the sequence when it is not this project's
+            (:mod:`spnets_gym.splishsplash`; ``fluid`` is then the model scene's, not the truth's); ``""``
+            for :func:`generate_sequence`.
     """
 
     positions: np.ndarray
@@ -101,6 +104,7 @@ class FluidSequence:
     fluid: FluidConfig
     timestep: float
     key: str = ""
+    solver: str = ""
 
     @property
     def frame_count(self) -> int:
@@ -123,7 +127,7 @@ class FluidSequence:
         """Write the sequence as an uncompressed ``.npz`` (atomic: a reader sees the old file or the whole new one)."""
         save_npz_atomic(path, positions=self.positions, velocities=self.velocities, translation=self.translation,
                         rotation=self.rotation, fluid=json.dumps(to_dict(self.fluid)), timestep=self.timestep,
-                        key=self.key)
+                        key=self.key, solver=self.solver)
 
     @classmethod
     def load(cls, path: str | Path) -> FluidSequence:
@@ -131,7 +135,8 @@ class FluidSequence:
         with np.load(Path(path)) as data:
             return cls(positions=data["positions"], velocities=data["velocities"], translation=data["translation"],
                        rotation=data["rotation"], fluid=FluidConfig(**json.loads(str(data["fluid"]))),
-                       timestep=float(data["timestep"]), key=str(data["key"]))
+                       timestep=float(data["timestep"]), key=str(data["key"]),
+                       solver=str(data["solver"]) if "solver" in data.files else "")
 
 
 def sequence_key(scene: Scene, fluid: FluidConfig, truth: TruthConfig) -> str:

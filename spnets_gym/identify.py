@@ -290,10 +290,12 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
                       batch_size: int = 8, horizon: int = 2, learning_rate: float = 1e-2,
                       velocity_weight: float = 1.0, sigma_px: float = 1.0, noise: ObservationNoise = ObservationNoise(),
                       seed: int = 0, progress: bool = False, sequence_index: int = 0,
-                      progress_fn: ProgressFn | None = None) -> IdentifyHistory:
+                      progress_fn: ProgressFn | None = None,
+                      start_frames: Sequence[int] | None = None) -> IdentifyHistory:
     """Fit ``parameters`` of ``scene.spnet.params`` to ``sequence`` with Adam on ``log λ`` (paper D.1).
 
-    Each iteration draws ``batch_size`` frames uniformly from those with ``horizon`` frames after them,
+    Each iteration draws ``batch_size`` frames uniformly from those with ``horizon`` frames after them (or from
+    ``start_frames``),
     evaluates :func:`batch_loss`, and steps. The gradient of ``log λ`` is ``λ · ∂L/∂λ`` (chain rule), so
     the physics core keeps its plain ``nn.Parameter``\\ s. The scene's parameters are left at the final
     estimate.
@@ -309,6 +311,7 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         seed: seeds the frame sampling and the observation noise.
         progress: show a progress bar.
         sequence_index: the sequence's index in the study (recorded in the history and the rows).
+        start_frames: the frames a batch may start from (default: every frame with ``horizon`` after it).
         progress_fn: called with a row per iteration, ``{"sequence", "loss", "iteration", "batch_loss",
             <parameter>..., "abs_error_<parameter>"...}``: the estimate before that iteration's step and the
             batch loss there; a last row (``iteration == iterations``, ``batch_loss`` NaN) has the final estimate.
@@ -334,6 +337,13 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
     if sequence.frame_count <= horizon:
         raise ValueError(f"the sequence has {sequence.frame_count} frames, too few for horizon {horizon}")
     truth = tuple(float(getattr(sequence.fluid, n)) for n in names) if truth is None else tuple(map(float, truth))
+    if start_frames is None:
+        candidates = np.arange(sequence.frame_count - horizon)
+    else:
+        candidates = np.asarray(start_frames, dtype=np.int64)
+        if candidates.size == 0 or candidates.min() < 0 or candidates.max() >= sequence.frame_count - horizon:
+            raise ValueError(f"start_frames must be a non-empty list of frames in [0, "
+                             f"{sequence.frame_count - horizon}), got {candidates.tolist()[:10]}")
     log_values = nn.Parameter(torch.log(torch.tensor([float(v) for v in initial], dtype=torch.float64)))
     optimizer = torch.optim.Adam([log_values], lr=learning_rate)
     rng = np.random.default_rng(seed)
@@ -346,7 +356,7 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
             for name, value in zip(names, log_values.exp()):
                 getattr(params, name).copy_(value)
         params.zero_grad(set_to_none=True)
-        index = rng.integers(0, sequence.frame_count - horizon, size=batch_size)
+        index = candidates[rng.integers(0, len(candidates), size=batch_size)]
         value = batch_loss(scene, sequence, index, loss=loss, horizon=horizon, velocity_weight=velocity_weight,
                            sigma_px=sigma_px, noise=noise, generator=rng)
         value.backward()

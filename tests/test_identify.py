@@ -165,6 +165,25 @@ def test_inactive_or_bad_parameters_are_errors(tiny, sequence) -> None:
         identify_sequence(scene, sequence, ["viscosity"], [-1.0], iterations=1)
     with pytest.raises(ValueError, match="unknown parameter"):
         identify_sequence(scene, sequence, ["stickiness"], [1.0], iterations=1)
+    with pytest.raises(ValueError, match="start_frames"):
+        identify_sequence(scene, sequence, ["viscosity"], [40.0], iterations=1, start_frames=[sequence.frame_count])
+
+
+def test_start_frames_restrict_the_sampled_batches(tiny, sequence, monkeypatch) -> None:
+    """With ``start_frames`` every batch starts at one of them."""
+    import spnets_gym.identify as identify_module
+
+    seen: list[int] = []
+    original = identify_module.batch_loss
+
+    def recording(scene, sequence, index, **kwargs):
+        seen.extend(int(i) for i in index)
+        return original(scene, sequence, index, **kwargs)
+
+    monkeypatch.setattr(identify_module, "batch_loss", recording)
+    identify_sequence(LadleScene(tiny.scene), sequence, ["viscosity"], [40.0], iterations=3, batch_size=4,
+                      start_frames=[3, 7])
+    assert len(seen) == 12 and set(seen) <= {3, 7}
 
 
 def test_config_validation() -> None:

@@ -469,6 +469,12 @@ class Scene(nn.Module, abc.ABC):
         """``(B,)`` fraction of the liquid outside the world bounds."""
         return self.lost(state).to(self.dtype).mean(dim=1)
 
+    def inside_bounds(self, positions: Tensor) -> Tensor:
+        """``(B, N)`` bool: positions ``(B, N, 3)`` [m] inside the world bounds (all of them without bounds)."""
+        if self.config.bounds is None:
+            return torch.ones(positions.shape[:-1], dtype=torch.bool, device=positions.device)
+        return self._inside(positions)
+
     def _inside(self, positions: Tensor) -> Tensor:
         bounds = self.config.bounds
         lower = torch.tensor(bounds.lower, dtype=positions.dtype, device=positions.device)

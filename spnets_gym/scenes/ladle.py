@@ -66,6 +66,8 @@ class LadleConfig(SceneConfig):
         tank_inner_size: ``(sx, sy, sz)`` [m] cavity of the open tank (width x, depth y, length z).
         tank_wall: [m] wall and floor thickness of the tank.
         fill_depth: [m] initial liquid depth above the tank floor.
+        fill_length: [m] how far along x, from the tank's −x wall, the initial liquid reaches (``None``: the
+            whole floor). Shorter, it is a column that collapses across the tank: a dam break.
         bowl_radius: [m] inner radius of the ladle's hemispherical bowl.
         ladle_wall: [m] bowl shell thickness.
         handle_radius: [m] half the side of the handle's square section (also half the collar height).
@@ -84,6 +86,7 @@ class LadleConfig(SceneConfig):
     tank_inner_size: tuple[float, float, float] = (0.20, 0.10, 0.12)
     tank_wall: float = 0.01
     fill_depth: float = 0.08
+    fill_length: float | None = None
     bowl_radius: float = 0.03
     ladle_wall: float = 0.01
     handle_radius: float = 0.005
@@ -100,6 +103,10 @@ class LadleConfig(SceneConfig):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if self.fill_length is not None and not (math.isfinite(self.fill_length)
+                                                 and 0 < self.fill_length <= self.tank_inner_size[0]):
+            raise ValueError(f"fill_length must be None or in (0, tank_inner_size[0] = {self.tank_inner_size[0]}], "
+                             f"got {self.fill_length}")
         if self.fill_depth > self.tank_inner_size[1]:
             raise ValueError(f"fill_depth ({self.fill_depth}) must not exceed the tank depth "
                              f"tank_inner_size[1] ({self.tank_inner_size[1]})")
@@ -298,13 +305,15 @@ class LadleScene(Scene):
 
     # ---------------------------------------------------------------- state
     def liquid_points(self) -> Tensor:
-        """The tank filled ``fill_depth`` deep, ``(N, 3)`` float64 [m]: a lattice centred in the box
-        (centres half a spacing or more inside its faces), clipped half a spacing outside the ladle at t = 0."""
+        """The tank filled ``fill_depth`` deep (over ``fill_length`` from the −x wall), ``(N, 3)`` float64 [m]: a
+        lattice centred in that box (centres half a spacing or more inside its faces), clipped half a spacing
+        outside the ladle at t = 0."""
         cfg = self.config
         sx, _, sz = cfg.tank_inner_size
         spacing = cfg.particle_spacing
+        length = sx if cfg.fill_length is None else cfg.fill_length
         lower = (-sx / 2, self.floor_y, -sz / 2)
-        upper = (sx / 2, self.floor_y + cfg.fill_depth, sz / 2)
+        upper = (-sx / 2 + length, self.floor_y + cfg.fill_depth, sz / 2)
         counts = [lattice_count(hi - lo, spacing) for lo, hi in zip(lower, upper)]
         starts = [0.5 * (lo + hi) - 0.5 * (n - 1) * spacing for lo, hi, n in zip(lower, upper, counts)]
         controlled = torch.zeros(1, 0, dtype=torch.float64)

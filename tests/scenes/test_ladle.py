@@ -178,4 +178,15 @@ def test_config_yaml_loads_and_bad_values_are_rejected() -> None:
         LadleConfig(fill_depth=0.2)
     with pytest.raises(ValueError, match="script"):
         LadleConfig(script=((5.0, 0.0, 0.1, 0.0),))
+    with pytest.raises(ValueError, match="fill_length"):
+        LadleConfig(fill_length=0.3)
     assert math.isclose(LadleScene(config).particle_mass, 1e-3)
+
+
+def test_fill_length_makes_a_dam_break_column_against_the_minus_x_wall() -> None:
+    """``fill_length`` keeps the liquid to the first metres of x from the −x wall; ``None`` fills the floor."""
+    full = LadleScene(LadleConfig()).rest_liquid
+    column = LadleScene(LadleConfig(fill_length=0.08, fill_depth=0.09)).rest_liquid
+    assert column.shape[0] == 8 * 9 * 12 and full.shape[0] == 20 * 8 * 12
+    assert math.isclose(float(column[:, 0].min()), float(full[:, 0].min()), abs_tol=1e-12)
+    assert float(column[:, 0].max()) < -0.1 + 0.08
