@@ -1,16 +1,17 @@
 """The jobs: one module per command, each a config dataclass and ``run(config, out, options) -> exit status``.
 
-======== ================================= ==========================================================
-command  module                            config
-======== ================================= ==========================================================
-simulate :mod:`spnets_gym.jobs.simulate`   :class:`~spnets_gym.jobs.simulate.FallingBlockConfig`
-identify :mod:`spnets_gym.jobs.identify`   :class:`~spnets_gym.identify.IdentifyConfig`
-preview  :mod:`spnets_gym.jobs.preview`    :class:`~spnets_gym.jobs.preview.PreviewConfig`
-evaluate :mod:`spnets_gym.jobs.evaluate`   :class:`~spnets_gym.jobs.evaluate.EvaluateConfig`
-train    :mod:`spnets_gym.jobs.train`      :class:`~spnets_gym.jobs.train.TrainConfig`
-perceive :mod:`spnets_gym.jobs.perceive`   :class:`~spnets_gym.perception.train.PerceptionConfig`
-sweep    :mod:`spnets_gym.jobs.sweep`      :class:`~spnets_gym.jobs.sweep.SweepConfig`
-======== ================================= ==========================================================
+================= ======================================== =============================================================
+command           module                                   config
+================= ======================================== =============================================================
+simulate          :mod:`spnets_gym.jobs.simulate`          :class:`~spnets_gym.jobs.simulate.FallingBlockConfig`
+identify          :mod:`spnets_gym.jobs.identify`          :class:`~spnets_gym.identify.IdentifyConfig`
+identify-external :mod:`spnets_gym.jobs.identify_external` :class:`~spnets_gym.identify_external.ExternalIdentifyConfig`
+preview           :mod:`spnets_gym.jobs.preview`           :class:`~spnets_gym.jobs.preview.PreviewConfig`
+evaluate          :mod:`spnets_gym.jobs.evaluate`          :class:`~spnets_gym.jobs.evaluate.EvaluateConfig`
+train             :mod:`spnets_gym.jobs.train`             :class:`~spnets_gym.jobs.train.TrainConfig`
+perceive          :mod:`spnets_gym.jobs.perceive`          :class:`~spnets_gym.perception.train.PerceptionConfig`
+sweep             :mod:`spnets_gym.jobs.sweep`             :class:`~spnets_gym.jobs.sweep.SweepConfig`
+================= ======================================== =============================================================
 
 A job's module defines ``run(config, out, options)`` (it owns its run folder, :class:`~spnets_gym.jobs.rundir.RunDir`,
 and prints its headline), ``default_out(config)`` and optionally ``check(config, out)`` (what would fail late,
@@ -86,6 +87,13 @@ JOBS: dict[str, JobSpec] = {
         (Flag("--iterations", "iterations", "the number of Adam iterations", int),
          Flag("--sequences", "sequences", "which sequences (indices into truths) are run", int, nargs="+"),
          Flag("--losses", "losses", "which losses are run", nargs="+", choices=("l1", "projection")))),
+    "identify-external": JobSpec(
+        "learn fluid parameters from another solver's liquid (SPlisHSPlasH; optional extra: spnets-gym[identify]) "
+        "and test them on held-out sequences", "spnets_gym.jobs.identify_external",
+        "spnets_gym.identify_external:ExternalIdentifyConfig",
+        "ExternalIdentifyConfig fields, e.g. configs/identify/splishsplash.yaml",
+        (Flag("--iterations", "iterations", "the number of Adam iterations", int),
+         Flag("--viscosities", "viscosities", "the truths' kinematic viscosities [m^2/s]", float, nargs="+"))),
     "preview": JobSpec(
         "run a scene's scripted controller; write a video and its metrics", "spnets_gym.jobs.preview",
         "spnets_gym.jobs.preview:PreviewConfig", "PreviewConfig fields (scene, preset, overrides, steps, ...)",
