@@ -101,7 +101,7 @@ class HeldOutConfig:
 
 @dataclass(frozen=True)
 class ExternalIdentifyConfig:
-    """One study: fit λ to SPlisHSPlasH's ladle at each viscosity ν, then predict held-out sequences.
+    """One study: fit λ to SPlisHSPlasH's liquid in the ladle scene at each viscosity ν, then predict held-out liquid.
 
     Attributes:
         scene: the model's ladle scene of the fitted sequences (default: a dam break in the tank, the ladle

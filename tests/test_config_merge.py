@@ -119,13 +119,15 @@ def test_non_config_inputs_are_config_errors() -> None:
 def test_presets_hold_only_values_that_differ_from_the_code() -> None:
     """Every key of every YAML preset under configs/ changes its config: presets are not copies of defaults."""
     from spnets_gym.identify import IdentifyConfig
+    from spnets_gym.identify_external import ExternalIdentifyConfig
     from spnets_gym.jobs.evaluate import EvaluateConfig
     from spnets_gym.jobs.simulate import FallingBlockConfig
     from spnets_gym.jobs.train import TrainConfig
     from spnets_gym.perception.train import PerceptionConfig
 
     schemas = {f"scenes/{name}.yaml": scene_class(name).config_class for name in SCENES}
-    schemas.update({"identify/*.yaml": IdentifyConfig, "simulate/*.yaml": FallingBlockConfig,
+    schemas.update({"identify/[!s]*.yaml": IdentifyConfig, "identify/splishsplash*.yaml": ExternalIdentifyConfig,
+                    "simulate/*.yaml": FallingBlockConfig,
                     "control/*.yaml": EvaluateConfig, "train/*.yaml": TrainConfig,
                     "perception/*.yaml": PerceptionConfig})
     naming = {("env", "scene"), ("trainer",)}  # name what the file is about, even where it is the default
@@ -144,7 +146,7 @@ def test_presets_hold_only_values_that_differ_from_the_code() -> None:
                 assert without != preset, \
                     f"{path.relative_to(CONFIGS)}: {'.'.join(key)} repeats the code default (remove it)"
             checked += 1
-    assert checked >= 16
+    assert checked >= 19
 
 
 def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:

@@ -13,4 +13,3 @@
 #   viscosities: [0.002, 0.02, 0.2]           # [m²/s]
 #   solver: {surface_tension: 0.5}
 #   held_out_overrides: {fill_length: 0.2, fill_depth: 0.04}
-viscosities: [0.001, 0.003, 0.01, 0.03, 0.1]

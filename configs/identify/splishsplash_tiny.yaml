@@ -29,5 +29,4 @@ iterations: 5
 batch_size: 4
 held_out:
   horizon: 5
-  stride: 10
   iterations: [3]
