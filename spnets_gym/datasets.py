@@ -18,7 +18,7 @@ import copy
 import hashlib
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -37,6 +37,7 @@ from spnets_gym.scenes.base import Scene
 __all__ = [
     "FluidSequence",
     "TruthConfig",
+    "cached_sequence",
     "default_cache_dir",
     "generate_sequence",
     "load_or_generate",
@@ -237,11 +238,17 @@ def load_or_generate(scene: Scene, fluid: FluidConfig | Mapping[str, float], tru
         return generate_sequence(scene, fluid, truth, progress=progress)
     folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     path = folder / f"{scene.name}-{sequence_key(scene, fluid, truth)}.npz"
+    return cached_sequence(path, lambda: generate_sequence(scene, fluid, truth, progress=progress))
+
+
+def cached_sequence(path: str | Path, make: Callable[[], FluidSequence]) -> FluidSequence:
+    """The sequence cached at ``path``, else ``make()``'s, saved there (an unreadable file is made again)."""
+    path = Path(path)
     if path.is_file():
         try:
             return FluidSequence.load(path)
         except UNREADABLE_CACHE_ERRORS:  # truncated or foreign: regenerate (the atomic save replaces it)
             pass
-    sequence = generate_sequence(scene, fluid, truth, progress=progress)
+    sequence = make()
     sequence.save(path)
     return sequence

@@ -48,6 +48,7 @@ __all__ = [
     "LossName",
     "ObservationNoise",
     "batch_loss",
+    "check_parameter_names",
     "identify",
     "identify_sequence",
     "image_l1",
@@ -98,6 +99,13 @@ class ObservationNoise:
                                                           "pixel_noise"))
 
 
+def check_parameter_names(parameters: Sequence[str]) -> None:
+    """Raise ``ValueError`` unless ``parameters`` are distinct :class:`FluidParams` names (at least one)."""
+    known = FluidParams.names
+    if not parameters or len(set(parameters)) != len(parameters) or any(p not in known for p in parameters):
+        raise ValueError(f"parameters must be distinct names from {list(known)}, got {list(parameters)}")
+
+
 @dataclass(frozen=True)
 class IdentifyConfig:
     """One identification study: a model scene, ground-truth sequences, and the optimiser.
@@ -144,10 +152,7 @@ class IdentifyConfig:
     cache_dir: str | None = None
 
     def __post_init__(self) -> None:
-        known = FluidParams.names
-        if not self.parameters or len(set(self.parameters)) != len(self.parameters) or \
-                any(p not in known for p in self.parameters):
-            raise ValueError(f"parameters must be distinct names from {list(known)}, got {list(self.parameters)}")
+        check_parameter_names(self.parameters)
         width = len(self.parameters)
         if not self.truths or any(len(row) != width for row in self.truths):
             raise ValueError(f"truths must be a non-empty list of rows of {width} values ({list(self.parameters)})")

@@ -24,7 +24,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -32,8 +32,7 @@ from torch import Tensor
 
 from spnets_gym.config import merge, require_integers
 from spnets_gym.datasets import FluidSequence
-from spnets_gym.identify import IdentifyHistory, LossName, identify_sequence, rollout_frames
-from spnets_gym.physics.pbf import FluidParams
+from spnets_gym.identify import IdentifyHistory, LossName, check_parameter_names, identify_sequence, rollout_frames
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 from spnets_gym.splishsplash import SplishConfig, load_or_simulate
 
@@ -140,7 +139,7 @@ class ExternalIdentifyConfig:
     seed: int = 0
     fit_min_speed: float = 0.02
     held_out: HeldOutConfig = field(default_factory=HeldOutConfig)
-    dtype: str = "float32"
+    dtype: Literal["float32", "float64"] = "float32"
     cache_dir: str | None = None
 
     def __post_init__(self) -> None:
@@ -150,10 +149,7 @@ class ExternalIdentifyConfig:
                              f"got {list(self.viscosities)}")
         if self.solver.viscosity_method == "none":
             raise ValueError("solver.viscosity_method is 'none': the truths' viscosities would have no effect")
-        known = FluidParams.names
-        if not self.parameters or len(set(self.parameters)) != len(self.parameters) or \
-                any(p not in known for p in self.parameters):
-            raise ValueError(f"parameters must be distinct names from {list(known)}, got {list(self.parameters)}")
+        check_parameter_names(self.parameters)
         if any(getattr(self.scene.fluid, p) <= 0 for p in self.parameters):
             raise ValueError("every identified parameter must be > 0 in scene.fluid (the fit starts there, on log λ)")
         if self.loss not in ("l1", "projection"):

@@ -6,8 +6,9 @@ ladle's scripted scoop and pour, a dam break in its tank) is rebuilt there — i
 volume-map boundaries (Bender 2019), the scripted ones animated along the scene's own poses, the liquid started as
 SPlisHSPlasH's own lattice filling the box of the scene's initial liquid — and simulated with SPlisHSPlasH's
 pressure solver (DFSPH by default), its physical viscosity (Weiler 2018, a kinematic viscosity ν in m²/s) and its
-surface tension (Akinci 2013), at a fixed time step of ``Δt / substeps``. The result is a :class:`~spnets_gym.datasets.FluidSequence` like those of
-:func:`spnets_gym.datasets.generate_sequence`, cached on disk the same way (:func:`load_or_simulate`).
+surface tension (Akinci 2013), at a fixed time step of ``Δt / substeps``. The result is a
+:class:`~spnets_gym.datasets.FluidSequence` like those of :func:`spnets_gym.datasets.generate_sequence`, cached
+on disk the same way (:func:`load_or_simulate`, through :func:`spnets_gym.datasets.cached_sequence`).
 
 SPlisHSPlasH runs in a child process (:mod:`spnets_gym.splishsplash._worker`): ``pysplishsplash`` 2.19's wheel
 bundles a ``libGLdispatch`` that clashes with the system's OpenGL libraries and crashes the interpreter on
@@ -36,9 +37,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from spnets_gym.cache import UNREADABLE_CACHE_ERRORS
 from spnets_gym.config import require_integers, require_numbers, to_dict
-from spnets_gym.datasets import FluidSequence, default_cache_dir
+from spnets_gym.datasets import FluidSequence, cached_sequence, default_cache_dir
 from spnets_gym.scenes.base import Scene
 
 __all__ = [
@@ -180,7 +180,7 @@ def worker_environment() -> dict[str, str]:
     preload = _system_gl_dispatch() if preload is None else preload
     if preload:
         env["LD_PRELOAD"] = ":".join(p for p in (preload, env.get("LD_PRELOAD", "")) if p)
-    env.setdefault("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", str(torch.get_num_threads())))
+    env.setdefault("OMP_NUM_THREADS", str(torch.get_num_threads()))
     return env
 
 
@@ -325,8 +325,10 @@ def simulate_scene(scene: Scene, config: SplishConfig = SplishConfig(), *, progr
     state = scene.initial_state(1)
     schedule = pose_schedule(scene, config, state.controlled, state.variation)
     settle_steps = config.settle_frames * config.substeps
-    held = {name: np.repeat(value[:1] * (name in ("translation", "rotation")), settle_steps, axis=0)
-            for name, value in schedule.items()}
+    # While the liquid settles the objects hold their first pose, at rest.
+    held = {name: np.repeat(value[:1], settle_steps, axis=0) for name, value in schedule.items()}
+    for name in ("velocity", "angular_velocity"):
+        held[name][:] = 0.0
     schedule = {name: np.concatenate([held[name], value]) for name, value in schedule.items()}
     with tempfile.TemporaryDirectory(prefix="spnets_splish_") as tmp:
         folder = Path(tmp)
@@ -351,11 +353,8 @@ def simulate_scene(scene: Scene, config: SplishConfig = SplishConfig(), *, progr
             frames = {k: data[k] for k in data.files}
     if not (np.isfinite(frames["positions"]).all() and np.isfinite(frames["velocities"]).all()):
         raise ValueError("simulate_scene: SPlisHSPlasH produced non-finite particle states")
-    bounds = scene.config.bounds
-    outside = 0
-    if bounds is not None:
-        p = frames["positions"]
-        outside = int(((p < np.asarray(bounds.lower)) | (p > np.asarray(bounds.upper))).any(axis=-1).any(axis=0).sum())
+    inside = scene.inside_bounds(torch.as_tensor(frames["positions"], dtype=torch.float64))  # (F, N)
+    outside = int((~inside).any(dim=0).sum())
     solver = {"name": "SPlisHSPlasH", "version": _version(), "config": to_dict(config),
               "particles_left_bounds": outside,
               "seconds": float(frames["seconds"]), "mean_pressure_iterations": float(frames["mean_iterations"]),
@@ -433,11 +432,4 @@ def load_or_simulate(scene: Scene, config: SplishConfig = SplishConfig(), *, cac
         return simulate_scene(scene, config, progress=progress)
     folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     path = folder / f"{scene.name}-splish-{splishsplash_sequence_key(scene, config)}.npz"
-    if path.is_file():
-        try:
-            return FluidSequence.load(path)
-        except UNREADABLE_CACHE_ERRORS:
-            pass
-    sequence = simulate_scene(scene, config, progress=progress)
-    sequence.save(path)
-    return sequence
+    return cached_sequence(path, lambda: simulate_scene(scene, config, progress=progress))
