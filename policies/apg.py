@@ -153,8 +153,11 @@ class APGConfig:
     Attributes:
         iterations: parameter updates (paper: 1,200).
         batch_size: start states per iteration ``B`` (paper: 8).
-        horizon: steps ``T`` of each differentiable rollout.
-        truncate: detach the state every this many steps (``None``: backpropagate through the whole horizon).
+        horizon: steps ``T`` of each differentiable rollout. The default 10 is backpropagated whole: in float32,
+            the scenes' gradients equal their float64 ones (within 20 %) up to 5–15 steps, beyond which round-off
+            puts the rollout on other branches (``docs/stability.md``, "Why long-horizon gradients explode").
+        truncate: detach the state every this many steps (``None``: backpropagate through the whole horizon);
+            keep it at 10 or less for longer horizons (same measurement).
         learning_rate: Adam's step size (paper: 2.5e-5).
         max_grad_norm: clip the gradient's global norm to this (``None``: no clipping).
         action_noise: standard deviation of Gaussian noise added to the policy's actions in the training
