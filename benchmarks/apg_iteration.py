@@ -1,0 +1,158 @@
+#!/usr/bin/env python
+"""Where an APG iteration's time goes: the main job's configuration by default.
+
+Times, in one process and in turn (``--rounds`` rounds, medians):
+
+* ``iteration``: whole iterations of :func:`policies.apg.train_apg` (its ``time/iteration_s``;
+  ``--iterations`` of them, evaluation and checkpoints off, the start-state pool recorded before);
+* ``starts``: drawing the batch's start states from the pool;
+* ``rollout forward``: the rollout with the policy, without autograd (simulation, camera, network);
+* ``rollout forward + backward``: the same rollout with its graph, and the backward through it;
+* ``physics forward`` and ``physics forward + backward``: the same number of scene steps under the actions the
+  policy took, without the policy and the camera (the backward to the actions);
+* ``camera``: the observations of the rollout's states;
+* ``network forward + backward``: the policy on those observations, and its backward;
+* ``update``: the gradient clipping and the optimizer's step.
+
+The last column is each part's share of the median iteration. The parts overlap (the rollout holds the physics,
+the camera and the network), so they do not add up; ``rest`` is the iteration minus the starts, the rollout
+and the update.
+
+    python benchmarks/apg_iteration.py                                   # the main job (catching, B = 8, T = 10)
+    python benchmarks/apg_iteration.py --config configs/train/catching_apg.yaml --set algorithm.batch_size=4
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+import torch  # noqa: E402
+
+from benchmarks.harness import (RESULTS, add_threads_argument, markdown_table, set_threads,  # noqa: E402
+                                write_results)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _timed(function: Callable[[], object]) -> float:
+    started = time.perf_counter()
+    function()
+    return time.perf_counter() - started
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs/train/catching_apg_demo.yaml")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config override, as train.py's --set")
+    parser.add_argument("--iterations", type=int, default=10, help="whole training iterations timed")
+    parser.add_argument("--rounds", type=int, default=10, help="rounds of the parts")
+    add_threads_argument(parser, 2)
+    parser.add_argument("--out", type=Path, default=RESULTS / "apg_iteration.json")
+    args = parser.parse_args()
+    set_threads(args.threads)
+
+    from benchmarks.harness import apply_overrides
+    from policies import apg
+    from spnets_gym.config import read_yaml
+    from spnets_gym.jobs.base import resolve_config
+    from spnets_gym.jobs.train import TrainConfig
+
+    config = resolve_config(TrainConfig, apply_overrides(read_yaml(args.config), args.overrides), source=args.config)
+    algorithm = replace(config.algorithm, iterations=args.iterations, eval_every=None,
+                        checkpoint_every=args.iterations + 1)
+    task = config.env.task()
+    scene = task.scene
+
+    began = time.perf_counter()
+    _, _, rows = apg.train_apg(config.env, algorithm, task=task)
+    whole_s = time.perf_counter() - began
+    iteration = [row["time/iteration_s"] for row in rows if "time/iteration_s" in row][1:]  # the first warms up
+
+    network = apg.make_network(task, algorithm)
+    parameters = [p for p in network.parameters() if p.requires_grad]
+    optimizer = apg.fused_adam(parameters, algorithm.learning_rate)
+    pool = None
+    if algorithm.start.source == "pool":
+        pool = apg.record_pool(task, algorithm.start, torch.Generator().manual_seed(0))
+    times: dict[str, list[float]] = {}
+
+    def record(name: str, seconds: float) -> None:
+        times.setdefault(name, []).append(seconds)
+
+    for round_ in range(args.rounds + 1):  # round 0 warms up
+        generator = torch.Generator().manual_seed(round_)
+        starts = apg._shard_starts(task, algorithm, [generator], algorithm.batch_size, pool)
+        parts: dict[str, float] = {}
+        parts["starts"] = _timed(lambda: apg._shard_starts(task, algorithm, [torch.Generator().manual_seed(round_)],
+                                                           algorithm.batch_size, pool))
+        with torch.no_grad():
+            parts["rollout forward"] = _timed(lambda: apg._rollout_loss(task, network, algorithm, starts))
+        optimizer.zero_grad(set_to_none=True)
+        parts["rollout forward + backward"] = _timed(lambda: apg._rollout_loss(task, network, algorithm, starts))
+        parts["update"] = _timed(lambda: (apg.clip_gradients(parameters, algorithm.max_grad_norm), optimizer.step()))
+        # The same steps under the policy's actions, without the policy: physics, then camera, then network.
+        with torch.no_grad():
+            states, actions, state = [], [], starts
+            for _ in range(algorithm.horizon):
+                observation = apg._observation(task, algorithm, state, None)
+                action = network(observation)
+                states.append(state)
+                actions.append(action)
+                state, _ = task.differentiable_step(state, action)
+
+        def physics(grad: bool) -> None:
+            state, total = starts, 0.0
+            for action in actions:
+                action = action.clone().requires_grad_(grad)
+                state, rewards = task.differentiable_step(state, action)
+                total = total + rewards.sum()
+            if grad:
+                total.backward()
+
+        with torch.no_grad():
+            parts["physics forward"] = _timed(lambda: physics(False))
+        parts["physics forward + backward"] = _timed(lambda: physics(True))
+        with torch.no_grad():
+            parts["camera"] = _timed(lambda: [apg._observation(task, algorithm, s, None) for s in states])
+            observations = [apg._observation(task, algorithm, s, None) for s in states]
+
+        def network_pass() -> None:
+            total = sum(network(o).sum() for o in observations)
+            total.backward()
+
+        optimizer.zero_grad(set_to_none=True)
+        parts["network forward + backward"] = _timed(network_pass)
+        if round_:
+            for name, seconds in parts.items():
+                record(name, seconds)
+
+    medians = {name: statistics.median(values) for name, values in times.items()}
+    medians["iteration"] = statistics.median(iteration)
+    medians["rest"] = medians["iteration"] - medians["starts"] - medians["rollout forward + backward"] - medians["update"]
+    order = ["iteration", "starts", "rollout forward", "rollout forward + backward", "physics forward",
+             "physics forward + backward", "camera", "network forward + backward", "update", "rest"]
+    table = markdown_table(["part", "ms (median)", "share of the iteration"],
+                           [[name, f"{1000 * medians[name]:.1f}", f"{medians[name] / medians['iteration']:.0%}"]
+                            for name in order])
+    print(f"{scene.name}: {scene.particle_count} particles, {task.obs_mode} observations, B = {algorithm.batch_size}, "
+          f"T = {algorithm.horizon}; {len(iteration)} iterations timed, {args.rounds} rounds of the parts")
+    print(table)
+    write_results(args.out, {"args": {"config": str(args.config), "overrides": args.overrides,
+                                      "iterations": args.iterations, "rounds": args.rounds, "threads": args.threads},
+                             "scene": scene.name, "particles": scene.particle_count, "batch_size": algorithm.batch_size,
+                             "horizon": algorithm.horizon, "medians_s": medians, "samples_s": times | {
+                                 "iteration": iteration}, "train_apg_s": whole_s}, markdown=table + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
