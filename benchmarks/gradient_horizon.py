@@ -25,7 +25,7 @@ scenes ``plate``, ``pouring``, ``catching`` at their mid-task state (``cases.MID
 start later. ``--ablate`` reruns the given cases (not the block) with one physics setting changed at a time
 (:data:`ABLATIONS`), float64 only.
 
-    python benchmarks/gradient_horizon.py                                   # every case, 3 starts, ~3 min
+    python benchmarks/gradient_horizon.py                                   # every case, 3 starts, ~2 min
     python benchmarks/gradient_horizon.py --cases box plate pouring catching --ablate --offsets 0   # ~2 min
 """
 

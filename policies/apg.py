@@ -58,7 +58,7 @@ from spnets_gym.registry import variation_set
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["StartConfig", "APGConfig", "CriticConfig", "train_apg", "make_network", "sample_start_states",
-           "record_pool", "clip_gradients", "network_from_state", "RESUME_MAY_CHANGE"]
+           "record_pool", "clip_gradients", "fused_adam", "network_from_state", "RESUME_MAY_CHANGE"]
 
 logger = logging.getLogger(__name__)
 

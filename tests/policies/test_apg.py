@@ -13,7 +13,7 @@ from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.config import ConfigError
 from spnets_gym.jobs.rundir import RunDir
 from spnets_gym.jobs.train import TrainConfig, saved_state, train_in_run
-from spnets_gym.policies.apg import APGConfig, StartConfig, clip_gradients, make_network, train_apg
+from spnets_gym.policies.apg import APGConfig, StartConfig, clip_gradients, fused_adam, make_network, train_apg
 from spnets_gym.policies.networks import NetworkConfig
 
 TINY = {"spacing": 0.02, "target_grams_max": 200.0}
@@ -378,3 +378,22 @@ def test_time_limit_ends_training_with_a_checkpoint(tmp_path) -> None:
         "10000 iterations or 1 s"  # what the results record says was run
     with pytest.raises(ValueError, match="time_limit_s"):
         RunConfig(time_limit_s=0)
+
+
+def test_fused_adam_steps_like_adam() -> None:
+    """The trainer's Adam (fused where torch has it) takes the same steps as torch's default Adam, up to rounding,
+    and ``clip_gradients`` reports the clipped norm as ``norm × scale``."""
+    generator = torch.Generator().manual_seed(0)
+    start = torch.randn(1000, generator=generator)
+    fused, plain = torch.nn.Parameter(start.clone()), torch.nn.Parameter(start.clone())
+    optimizers = fused_adam([fused], 1e-2), torch.optim.Adam([plain], lr=1e-2)
+    for _ in range(5):
+        gradient = 1e3 * torch.randn(1000, generator=generator)
+        for parameter, optimizer in zip((fused, plain), optimizers):
+            parameter.grad = gradient.clone()
+            before, after = clip_gradients([parameter], 1.0)
+            assert before == pytest.approx(float(gradient.double().norm()), rel=1e-12)
+            assert after == pytest.approx(float(parameter.grad.double().norm()), rel=1e-6)
+            optimizer.step()
+    assert not torch.equal(fused, start)
+    torch.testing.assert_close(fused, plain, rtol=1e-5, atol=1e-6)
