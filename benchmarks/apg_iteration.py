@@ -14,7 +14,9 @@ Times, in one process and in turn (``--rounds`` rounds, medians):
 * ``network forward + backward``: the policy on those observations, and its backward;
 * ``update``: the gradient clipping and the optimizer's step.
 
-The last column is each part's share of the median iteration. The parts overlap (the rollout holds the physics,
+Each part calls the trainer's own steps (``policies.apg``'s private ``_shard_starts``, ``_rollout_loss`` and
+``_observation``), so that it times the code a training run runs. The last column is each part's share of the
+median iteration. The parts overlap (the rollout holds the physics,
 the camera and the network), so they do not add up; ``rest`` is the iteration minus the starts, the rollout
 and the update.
 
