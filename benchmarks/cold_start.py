@@ -1,0 +1,114 @@
+#!/usr/bin/env python
+"""Cold start from an empty kernel cache: each scene's first env step, and compiling everything ahead of time.
+
+Each measurement runs in a fresh worker process whose Numba cache (``NUMBA_CACHE_DIR``) is a new empty folder,
+so nothing compiled before is reused (the machine code of every ``cache=True`` kernel is written there instead of
+next to the kernel modules):
+
+* ``first step`` per scene: ``gym.make("SPNets/<Scene>-v0")``, ``reset`` and the first ``step`` (float32, pixels,
+  the env's defaults), and a second ``step`` for comparison (the same process, warm);
+* ``warm-up``: ``python -m spnets_gym.warmup`` (every kernel the scenes, gradient MPC and the trainers use in
+  float32, :mod:`spnets_gym.warmup`), its total and each of its parts as it prints them.
+
+Writes ``results/cold_start.json``. One run is a few minutes of compiling per process on 2 cores.
+
+    python benchmarks/cold_start.py                              # every scene's first step, then the warm-up
+    python benchmarks/cold_start.py --scenes catching --no-warmup
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import RESULTS, markdown_table, write_results  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ("plate", "pouring", "catching")  # the scenes with a registered env
+ENV_IDS = {"plate": "SPNets/Plate-v0", "pouring": "SPNets/Pouring-v0", "catching": "SPNets/Catching-v0"}
+
+_FIRST_STEP = """
+import json, sys, time
+began = time.perf_counter()
+import gymnasium as gym
+import spnets_gym  # noqa: F401  (registers the envs)
+imported = time.perf_counter()
+env = gym.make(sys.argv[1])
+env.reset(seed=0)
+made = time.perf_counter()
+env.step(env.action_space.sample() * 0)
+first = time.perf_counter()
+env.step(env.action_space.sample() * 0)
+second = time.perf_counter()
+print(json.dumps({"import_s": imported - began, "make_reset_s": made - imported, "first_step_s": first - made,
+                  "second_step_s": second - first, "total_s": first - began}))
+"""
+
+
+def _environment(cache: str, threads: int) -> dict[str, str]:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache, SPNETS_GYM_QUIET_COMPILE="1", OMP_NUM_THREADS=str(threads),
+               NUMBA_NUM_THREADS=str(threads))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH", "")]))
+    return env
+
+
+def first_step(scene: str, threads: int) -> dict:
+    """A fresh process's import, ``make`` + ``reset``, first and second step [s] from an empty kernel cache."""
+    with tempfile.TemporaryDirectory(prefix="spnets-cold-") as cache:
+        done = subprocess.run([sys.executable, "-c", _FIRST_STEP, ENV_IDS[scene]], cwd=ROOT, capture_output=True,
+                              text=True, env=_environment(cache, threads))
+    if done.returncode:
+        raise RuntimeError(f"{scene}: the first-step worker failed:\n{done.stderr[-3000:]}")
+    return {"scene": scene, **json.loads(done.stdout.strip().splitlines()[-1])}
+
+
+def warmup(threads: int) -> dict:
+    """``python -m spnets_gym.warmup`` from an empty kernel cache: its wall time and its printed lines."""
+    with tempfile.TemporaryDirectory(prefix="spnets-cold-") as cache:
+        began = time.perf_counter()
+        done = subprocess.run([sys.executable, "-m", "spnets_gym.warmup"], cwd=ROOT, capture_output=True, text=True,
+                              env=_environment(cache, threads))
+        seconds = time.perf_counter() - began
+    if done.returncode:
+        raise RuntimeError(f"the warm-up failed:\n{done.stderr[-3000:]}")
+    return {"total_s": seconds, "output": done.stdout.strip().splitlines()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
+    parser.add_argument("--no-warmup", dest="warmup", action="store_false", help="skip the ahead-of-time warm-up")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=RESULTS / "cold_start.json")
+    args = parser.parse_args()
+    rows: list[dict] = []
+    result = {"args": {"scenes": args.scenes, "threads": args.threads}, "first_step": rows}
+    for scene in args.scenes:
+        rows.append(first_step(scene, args.threads))
+        row = rows[-1]
+        print(f"{scene}: first step {row['first_step_s']:.1f} s (import {row['import_s']:.1f} s, make + reset "
+              f"{row['make_reset_s']:.1f} s), second step {1000 * row['second_step_s']:.1f} ms", flush=True)
+        write_results(args.out, result)  # after every part: a stopped run keeps what it measured
+    table = markdown_table(["scene", "import s", "make + reset s", "first step s", "second step ms", "to the first step s"],
+                           [[r["scene"], f"{r['import_s']:.1f}", f"{r['make_reset_s']:.1f}", f"{r['first_step_s']:.1f}",
+                             f"{1000 * r['second_step_s']:.1f}", f"{r['total_s']:.1f}"] for r in rows])
+    if args.warmup:
+        result["warmup"] = warmup(args.threads)
+        table += f"\n\nwarm-up (`python -m spnets_gym.warmup`) from an empty cache: {result['warmup']['total_s']:.0f} s\n"
+        table += "\n".join(f"    {line}" for line in result["warmup"]["output"])
+    write_results(args.out, result, markdown=table + "\n")
+    print(table)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
