@@ -123,9 +123,10 @@ def main() -> None:
         with torch.no_grad():
             parts["physics forward"] = _timed(lambda: physics(False))
         parts["physics forward + backward"] = _timed(lambda: physics(True))
-        with torch.no_grad():
-            parts["camera"] = _timed(lambda: [apg._observation(task, algorithm, s, None) for s in states])
-            observations = [apg._observation(task, algorithm, s, None) for s in states]
+        observations: list[torch.Tensor] = []
+        with torch.no_grad():  # timed once, and kept for the network's pass
+            parts["camera"] = _timed(lambda: observations.extend(apg._observation(task, algorithm, s, None)
+                                                                 for s in states))
 
         def network_pass() -> None:
             total = sum(network(o).sum() for o in observations)

@@ -61,26 +61,32 @@ def _environment(cache: str, threads: int) -> dict[str, str]:
     return env
 
 
+def _run_from_empty_cache(command: list[str], threads: int, what: str) -> tuple[str, float]:
+    """Run ``command`` in a fresh process whose kernel cache is a new empty folder: ``(stdout, wall seconds)``.
+
+    Raises:
+        RuntimeError: the process failed (with its stderr's tail).
+    """
+    with tempfile.TemporaryDirectory(prefix="spnets-cold-") as cache:
+        began = time.perf_counter()
+        done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=_environment(cache, threads))
+        seconds = time.perf_counter() - began
+    if done.returncode:
+        raise RuntimeError(f"{what} failed:\n{done.stderr[-3000:]}")
+    return done.stdout, seconds
+
+
 def first_step(scene: str, threads: int) -> dict:
     """A fresh process's import, ``make`` + ``reset``, first and second step [s] from an empty kernel cache."""
-    with tempfile.TemporaryDirectory(prefix="spnets-cold-") as cache:
-        done = subprocess.run([sys.executable, "-c", _FIRST_STEP, ENV_IDS[scene]], cwd=ROOT, capture_output=True,
-                              text=True, env=_environment(cache, threads))
-    if done.returncode:
-        raise RuntimeError(f"{scene}: the first-step worker failed:\n{done.stderr[-3000:]}")
-    return {"scene": scene, **json.loads(done.stdout.strip().splitlines()[-1])}
+    out, _ = _run_from_empty_cache([sys.executable, "-c", _FIRST_STEP, ENV_IDS[scene]], threads,
+                                   f"{scene}: the first-step worker")
+    return {"scene": scene, **json.loads(out.strip().splitlines()[-1])}
 
 
 def warmup(threads: int) -> dict:
     """``python -m spnets_gym.warmup`` from an empty kernel cache: its wall time and its printed lines."""
-    with tempfile.TemporaryDirectory(prefix="spnets-cold-") as cache:
-        began = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "spnets_gym.warmup"], cwd=ROOT, capture_output=True, text=True,
-                              env=_environment(cache, threads))
-        seconds = time.perf_counter() - began
-    if done.returncode:
-        raise RuntimeError(f"the warm-up failed:\n{done.stderr[-3000:]}")
-    return {"total_s": seconds, "output": done.stdout.strip().splitlines()}
+    out, seconds = _run_from_empty_cache([sys.executable, "-m", "spnets_gym.warmup"], threads, "the warm-up")
+    return {"total_s": seconds, "output": out.strip().splitlines()}
 
 
 def main() -> None:

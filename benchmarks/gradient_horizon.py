@@ -90,6 +90,18 @@ def _net_rollout(net: Any, positions: torch.Tensor, translation: torch.Tensor, r
     return rollout
 
 
+def _settled_case(net: Any, p: torch.Tensor, v: torch.Tensor, translation: torch.Tensor, rotation: torch.Tensor,
+                  steps: int, start: Any, dtype: torch.dtype) -> tuple[Rollout, torch.Tensor, Any]:
+    """A box case's ``(rollout, v₀, start)``: ``(p, v)`` advanced ``steps`` steps, or ``start`` when given."""
+    if start is None:
+        with torch.no_grad():
+            for _ in range(steps):
+                p, v = net(p, v, translation, rotation)
+        start = (p, v)
+    p, v = _cast(start[0], dtype), _cast(start[1], dtype)
+    return _net_rollout(net, p, translation, rotation), v, start
+
+
 def _block_case(particles: int, dtype: torch.dtype, physics: dict, fluid: dict, start: Any, offset: int):
     from benchmarks.cases import block_world
 
@@ -97,13 +109,7 @@ def _block_case(particles: int, dtype: torch.dtype, physics: dict, fluid: dict, 
         raise ValueError("the block case runs the timing benchmarks' physics only: ablate the box or a scene")
     net, p, v, translation, rotation = block_world(particles, iterations=3, device="cpu",
                                                    dtype=str(dtype).removeprefix("torch."))
-    if start is None:
-        with torch.no_grad():
-            for _ in range(5 + offset):
-                p, v = net(p, v, translation, rotation)
-        start = (p, v)
-    p, v = _cast(start[0], dtype), _cast(start[1], dtype)
-    return _net_rollout(net, p, translation, rotation), v, start
+    return _settled_case(net, p, v, translation, rotation, 5 + offset, start, dtype)
 
 
 def _box_case(dtype: torch.dtype, physics: dict, fluid: dict, start: Any, offset: int):
@@ -112,16 +118,10 @@ def _box_case(dtype: torch.dtype, physics: dict, fluid: dict, start: Any, offset
     base_fluid = {"pressure": 4.0, "cohesion": 0.1, "viscosity": 60.0}
     world = make_world("settling_block", dtype=dtype, fluid=base_fluid | _scaled(base_fluid, fluid), **physics)
     translation, rotation = world.poses_of(world.state)
-    if start is None:
-        generator = torch.Generator().manual_seed(0)
-        p, v = world.state
-        p = p + 0.05 * world.spacing * (2.0 * torch.rand(p.shape, generator=generator, dtype=dtype) - 1.0)
-        with torch.no_grad():
-            for _ in range(10 + offset):
-                p, v = world.net(p, v, translation, rotation)
-        start = (p, v)
-    p, v = _cast(start[0], dtype), _cast(start[1], dtype)
-    return _net_rollout(world.net, p, translation, rotation), v, start
+    generator = torch.Generator().manual_seed(0)
+    p, v = world.state
+    p = p + 0.05 * world.spacing * (2.0 * torch.rand(p.shape, generator=generator, dtype=dtype) - 1.0)
+    return _settled_case(world.net, p, v, translation, rotation, 10 + offset, start, dtype)
 
 
 def _scaled(base: dict[str, float], fluid: dict[str, float]) -> dict[str, float]:
