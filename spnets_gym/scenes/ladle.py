@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 import torch
@@ -16,7 +16,7 @@ from torch import Tensor
 from spnets_gym import geometry
 from spnets_gym.camera import CameraConfig
 from spnets_gym.physics.pbf import FluidConfig, SPNetConfig
-from spnets_gym.physics.sdf import BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
+from spnets_gym.physics.sdf import SDF, BoxSDF, CulledSDF, RevolvedSDF, UnionSDF
 from spnets_gym.physics.transforms import axis_angle_to_quaternion, world_to_local
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneObject, SceneState, WorldBounds
 from spnets_gym.scenes.parts import lattice_count, liquid_lattice
