@@ -110,7 +110,8 @@ def _machine(device: str) -> str:
 
 def results_record(*, command: str | None, scene: str, what: str, sets: Mapping[str, Mapping[str, Any]],
                    covers: str, wall_seconds: float, device: str = "cpu", extra: Mapping[str, Any] | None = None,
-                   over_seeds: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                   over_seeds: Mapping[str, Any] | None = None,
+                   over_seeds_other_sets: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """A results file's content (see the module docstring).
 
     Args:
@@ -124,14 +125,17 @@ def results_record(*, command: str | None, scene: str, what: str, sets: Mapping[
         extra: further figures (e.g. a trainer's last metrics).
         over_seeds: a multi-seed run's estimators (:func:`spnets_gym.jobs.seeds.over_seeds`: ``set``,
             ``episodes``, ``seeds``, ``failed`` and per headline figure its ``median``, ``iqm``, ``iqm_ci95``,
-            ``worst``, ...); ``sets`` then holds the medians.
+            ``worst``, ...) on its first evaluation set; ``sets`` then holds the medians.
+        over_seeds_other_sets: the same estimators on each further evaluation set, by set name.
     """
     figures = {name: {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
                for name, summary in sets.items()}
     return {"command": command, "scene": scene, "what": what, "covers": covers, "machine": _machine(device),
             "commit": _commit(), "date": datetime.date.today().isoformat(), "wall_seconds": round(wall_seconds, 1),
             "sets": figures, **({"extra": dict(extra)} if extra else {}),
-            **({"over_seeds": dict(over_seeds)} if over_seeds else {})}
+            **({"over_seeds": dict(over_seeds)} if over_seeds else {}),
+            **({"over_seeds_other_sets": {k: dict(v) for k, v in over_seeds_other_sets.items()}}
+               if over_seeds_other_sets else {})}
 
 
 def write_results(run_dir: Any, record: Mapping[str, Any]) -> Path:
@@ -168,14 +172,22 @@ def _seeds_figure(scene: str, over_seeds: Mapping[str, Any]) -> str:
     return "; ".join(parts) or "—"
 
 
+def _set_estimators(record: Mapping[str, Any], set_name: str) -> Mapping[str, Any] | None:
+    """A multi-seed record's estimators on ``set_name`` (``None``: one run, or no estimators of that set)."""
+    over_seeds = record.get("over_seeds")
+    if over_seeds is not None and over_seeds.get("set", set_name) == set_name:
+        return over_seeds
+    return record.get("over_seeds_other_sets", {}).get(set_name)
+
+
 def render_table(records: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
     """The README's results table: one row per evaluation set of each ``(file name, record)`` (a multi-seed
-    record: one row, its estimators over seeds)."""
+    record: per set its estimators over seeds)."""
     lines = ["| result | figures | covers | the command's wall time | machine | command |", "|---|---|---|---|---|---|"]
     for name, record in records:
         for set_name, summary in record["sets"].items():
             command = f"`{record['command']}`" if record.get("command") else "(from Python)"
-            over_seeds = record.get("over_seeds")
+            over_seeds = _set_estimators(record, set_name)
             figures = (_seeds_figure(record["scene"], over_seeds) if over_seeds is not None
                        else _figure(record["scene"], summary))
             lines.append(f"| {record['scene']} `{set_name}`: {record['what']} | {figures} | "

@@ -12,7 +12,8 @@ A learning result is a distribution over training seeds, not one run. :func:`run
         seeds.json/.md     per seed its final evaluation score (:data:`SCORES`: the headline of the first evaluation
                            set, from the seed's summary.json), and over the seeds that completed: median,
                            interquartile mean (IQM), mean, min, max, the worst seed, and 95 % bootstrap intervals
-                           of the IQM and the mean; the command and the seeds
+                           of the IQM and the mean; the same for every further evaluation set (``other_sets``,
+                           e.g. catching's ``clockwise`` beside ``paper``); the command and the seeds
         seeds.png          the evaluation score against env steps and seconds for every seed, with the seeds' median
                            and spread (:func:`seeds_figure`)
         results.json       the results record (:func:`spnets_gym.jobs.results.results_record` with ``over_seeds``),
@@ -243,8 +244,9 @@ class SeedRun:
         status: ``"ok"``, ``"failed"`` (a non-zero exit or an error), ``"interrupted"`` (Ctrl-C) or ``"not run"``.
         exit_code: the train job's exit status (``None``: not run, or it raised).
         wall_seconds: the run's wall time (its results.json's, else as measured here).
-        scores: its final evaluation's :data:`SCORES` (where its summary.json has them; a failed run's are not
-            counted in the estimators).
+        scores: its final evaluation's :data:`SCORES` on the first evaluation set (where its summary.json has them;
+            a failed run's are not counted in the estimators).
+        other_sets: the same on each further evaluation set, by set name.
         error: the error a failed run raised.
     """
 
@@ -254,7 +256,12 @@ class SeedRun:
     exit_code: int | None = None
     wall_seconds: float | None = None
     scores: dict[str, float] = field(default_factory=dict)
+    other_sets: dict[str, dict[str, float]] = field(default_factory=dict)
     error: str | None = None
+
+    def scores_on(self, set_name: str) -> dict[str, float]:
+        """The scores on ``set_name``: one of :attr:`other_sets`, else the first set's :attr:`scores`."""
+        return self.other_sets.get(set_name, self.scores)
 
 
 def _number(value: Any) -> bool:
@@ -277,13 +284,14 @@ def final_scores(folder: str | Path, scene: str, set_name: str) -> dict[str, flo
 
 
 def over_seeds(runs: Sequence[SeedRun], scene: str, set_name: str, episodes: int | None) -> dict[str, Any]:
-    """What ``seeds.json`` and ``results.json`` (``over_seeds``) say over the seeds: the set, its episode count, the
-    seeds (all, completed, failed, not run), each score's :func:`estimators` over the completed seeds (``None`` if
-    none completed) and how the intervals were made."""
+    """What ``seeds.json`` and ``results.json`` (``over_seeds``) say over the seeds on the evaluation set ``set_name``
+    (:meth:`SeedRun.scores_on`): the set, its episode count, the seeds (all, completed, failed, not run), each
+    score's :func:`estimators` over the completed seeds (``None`` if none completed) and how the intervals were
+    made."""
     completed = [run for run in runs if run.status == "ok"]
     scores: dict[str, Any] = {}
     for key in SCORES.get(scene, ()):
-        values = {run.seed: run.scores[key] for run in completed if key in run.scores}
+        values = {run.seed: run.scores_on(set_name)[key] for run in completed if key in run.scores_on(set_name)}
         scores[key] = (estimators(values, higher_is_better=key not in LOWER_IS_BETTER) if values
                        else {"n": 0, "higher_is_better": key not in LOWER_IS_BETTER, "median": None})
     return {"set": set_name, "episodes": episodes, "seeds": [run.seed for run in runs],
@@ -331,8 +339,40 @@ def _show(scene: str, key: str, value: float | None, episodes: int | None, *, fr
     return format_figure(scene, key, value, episodes=episodes if episodes is not None else "?", fractional=fractional)
 
 
+def _estimator_table(scene: str, keys: Sequence[str], labels: Sequence[str], stats: Mapping[str, Any],
+                     episodes: int | None, completed: int) -> list[str]:
+    """The lines of a set's table of estimators over the ``completed`` seeds (``stats``: key -> estimators)."""
+    plural = "s" if completed != 1 else ""
+    lines = [f"| over the {completed} completed seed{plural} | " + " | ".join(labels) + " |",
+             "|---|" + "---|" * len(keys)]
+    columns = [stats[key] for key in keys]
+
+    def row(name: str, cell: Callable[[str, Mapping[str, Any]], str]) -> str:
+        return f"| {name} | " + " | ".join(cell(key, s) if s.get("median") is not None else "–"
+                                           for key, s in zip(keys, columns)) + " |"
+
+    def interval(which: str) -> Callable[[str, Mapping[str, Any]], str]:
+        def cell(key: str, s: Mapping[str, Any]) -> str:
+            low, high = (format_figure(scene, key, v, unit=False, fractional=True) for v in s[f"{which}_ci95"])
+            return f"{_show(scene, key, s[which], episodes)} [{low}, {high}]"
+
+        return cell
+
+    def worst(key: str, s: Mapping[str, Any]) -> str:  # one seed's score: a count stays a whole number
+        return f"{s['worst']['seed']}: {_show(scene, key, s['worst']['value'], episodes, fractional=False)}"
+
+    lines.append(row("median", lambda key, s: _show(scene, key, s["median"], episodes)))
+    lines.append(row("IQM [95 % CI]", interval("iqm")))
+    lines.append(row("mean [95 % CI]", interval("mean")))
+    lines.append(row("min", lambda key, s: _show(scene, key, s["min"], episodes)))
+    lines.append(row("max", lambda key, s: _show(scene, key, s["max"], episodes)))
+    lines.append(row("worst seed", worst))
+    return lines
+
+
 def seeds_markdown(record: Mapping[str, Any]) -> str:
-    """``seeds.md``: the per-seed scores and the estimators over seeds of a ``seeds.json`` record."""
+    """``seeds.md``: the per-seed scores and the estimators over seeds of a ``seeds.json`` record, on its first
+    evaluation set and then on each of its ``other_sets``."""
     scene, episodes = record["scene"], record["episodes"]
     keys = list(SCORES.get(scene, ()))
     labels = [figure_label(scene, key) + (" (lower is better)" if key in LOWER_IS_BETTER else "") for key in keys]
@@ -350,31 +390,16 @@ def seeds_markdown(record: Mapping[str, Any]) -> str:
         wall = "–" if run["wall_seconds"] is None else f"{run['wall_seconds']:.0f} s"
         lines.append(f"| {run['seed']} | {status} | " + " | ".join(cells) + f" | {wall} |")
     completed = len(record["completed"])
-    plural = "s" if completed != 1 else ""
-    lines += ["", f"| over the {completed} completed seed{plural} | " + " | ".join(labels) + " |",
-              "|---|" + "---|" * len(keys)]
-    stats = [record["scores"][key] for key in keys]
-
-    def row(name: str, cell: Callable[[str, Mapping[str, Any]], str]) -> str:
-        return f"| {name} | " + " | ".join(cell(key, s) if s.get("median") is not None else "–"
-                                           for key, s in zip(keys, stats)) + " |"
-
-    def interval(which: str) -> Callable[[str, Mapping[str, Any]], str]:
-        def cell(key: str, s: Mapping[str, Any]) -> str:
-            low, high = (format_figure(scene, key, v, unit=False, fractional=True) for v in s[f"{which}_ci95"])
-            return f"{_show(scene, key, s[which], episodes)} [{low}, {high}]"
-
-        return cell
-
-    lines.append(row("median", lambda key, s: _show(scene, key, s["median"], episodes)))
-    lines.append(row("IQM [95 % CI]", interval("iqm")))
-    lines.append(row("mean [95 % CI]", interval("mean")))
-    lines.append(row("min", lambda key, s: _show(scene, key, s["min"], episodes)))
-    lines.append(row("max", lambda key, s: _show(scene, key, s["max"], episodes)))
-    def worst(key: str, s: Mapping[str, Any]) -> str:  # one seed's score: a count stays a whole number
-        return f"{s['worst']['seed']}: {_show(scene, key, s['worst']['value'], episodes, fractional=False)}"
-
-    lines.append(row("worst seed", worst))
+    lines += [""] + _estimator_table(scene, keys, labels, record["scores"], episodes, completed)
+    for set_name, other in record.get("other_sets", {}).items():
+        count = other["episodes"]
+        lines += ["", f"On the set `{set_name}` ({count} episodes), the same seeds:", "",
+                  "| seed | " + " | ".join(labels) + " |", "|---|" + "---|" * len(keys)]
+        for run in record["runs"]:
+            scores = run.get("other_sets", {}).get(set_name, {})
+            lines.append(f"| {run['seed']} | " + " | ".join(_show(scene, key, scores.get(key), count, fractional=False)
+                                                          for key in keys) + " |")
+        lines += [""] + _estimator_table(scene, keys, labels, other["scores"], count, completed)
     lines += ["", f"IQM: {record['estimators']['iqm']}. 95 % CI: {record['estimators']['ci95']}. "
               f"Worst seed: {record['estimators']['worst']}."]
     for name in ("failed", "interrupted", "not_run"):
@@ -566,6 +591,11 @@ def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, logger: 
         return None, f"{type(error).__name__}: {error}"
 
 
+def _headline(stats: Mapping[str, Any]) -> dict[str, Any]:
+    """A set's estimators as the job prints them: per score its median, IQM, interval and worst seed."""
+    return {key: {k: v.get(k) for k in ("median", "iqm", "iqm_ci95", "worst")} for key, v in stats["scores"].items()}
+
+
 def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: Sequence[int], *,
               engine: str = "local", address: str | None = None, cpus_per_seed: int = 1) -> int:
     """Train ``config`` once per seed into ``out/seed_<k>/`` (:func:`spnets_gym.jobs.train.run`, with
@@ -594,7 +624,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
                          f"{Path(out) / 'seed_<k>'}")
     ray_engine.require_engine(engine, "train --seeds --engine ray")
     train_job.check(config)
-    scene, set_name = config.env.scene, config.evaluation.sets[0]
+    scene, set_name, other_names = config.env.scene, config.evaluation.sets[0], config.evaluation.sets[1:]
     began = time.perf_counter()
     runs = [SeedRun(seed=seed, folder=f"seed_{seed}") for seed in seeds]
     with RunDir.create(out, force=options.force) as run_dir:
@@ -621,6 +651,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
             entry.status = ("ok" if entry.exit_code == 0 else "interrupted" if entry.exit_code == 130
                             else "failed")
             entry.scores = final_scores(folder, scene, set_name)
+            entry.other_sets = {name: final_scores(folder, scene, name) for name in other_names}
             if entry.status == "ok" and set(entry.scores) != set(SCORES.get(scene, ())):
                 entry.status, entry.error = "failed", f"its summary.json has no final scores of set {set_name!r}"
             recorded = _read_json(folder / "results.json")
@@ -635,16 +666,18 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
                 run_dir.logger.warning("interrupted: seed %d's task was cancelled; its run folder keeps what it "
                                        "wrote", entry.seed)
         completed = [run for run in runs if run.status == "ok"]
-        episodes = None
+        counts: dict[str, int | None] = dict.fromkeys(config.evaluation.sets)
         if completed:
             summary = _read_json(run_dir.path / completed[0].folder / RunDir.SUMMARY)
-            episodes = summary["sets"][set_name].get("episodes")
+            counts = {name: summary["sets"].get(name, {}).get("episodes") for name in counts}
+        episodes = counts[set_name]
         stats = over_seeds(runs, scene, set_name, episodes)
+        other_stats = {name: over_seeds(runs, scene, name, counts[name]) for name in other_names}
         wall_seconds = time.perf_counter() - began
         what = f"{config.trainer}, {train_job.training_budget(config)}, {len(seeds)} seeds"
         record = {"command": options.command, "trainer": config.trainer, "scene": scene, "what": what,
                   "covers": _covers(config, stats), **stats, "runs": [dataclasses.asdict(run) for run in runs],
-                  "wall_seconds": round(wall_seconds, 1)}
+                  **({"other_sets": other_stats} if other_stats else {}), "wall_seconds": round(wall_seconds, 1)}
         run_dir.write_json("seeds.json", record)
         run_dir.write_text("seeds.md", seeds_markdown(record))
         curves = {run.seed: _seed_curve(run_dir.path / run.folder, config, run, scene) for run in completed}
@@ -654,16 +687,20 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         interrupted = any(run.status == "interrupted" for run in runs)
         written = "seeds.json, seeds.md, seeds.png"
         if completed and not interrupted:
-            medians = {key: s["median"] for key, s in stats["scores"].items() if s["median"] is not None}
+            every_set = {set_name: stats, **other_stats}
+            sets = {name: {"episodes": s["episodes"], **{key: v["median"] for key, v in s["scores"].items()
+                                                         if v["median"] is not None},
+                           "statistic": f"median over {len(completed)} seeds"} for name, s in every_set.items()}
             write_results(run_dir, results_record(
-                command=options.command, scene=scene, what=what,
-                sets={set_name: {"episodes": episodes, **medians, "statistic": f"median over {len(completed)} seeds"}},
-                covers=record["covers"], wall_seconds=wall_seconds, device=options.device, over_seeds=stats))
+                command=options.command, scene=scene, what=what, sets=sets, covers=record["covers"],
+                wall_seconds=wall_seconds, device=options.device, over_seeds=stats,
+                over_seeds_other_sets=other_stats or None))
             written += ", results.json"
     print(json.dumps({"trainer": config.trainer, "scene": scene, "set": set_name,
                       "seeds": {run.seed: {"status": run.status, **run.scores} for run in runs},
-                      "over_seeds": {key: {k: s.get(k) for k in ("median", "iqm", "iqm_ci95", "worst")}
-                                     for key, s in stats["scores"].items()}}, indent=2))
+                      "over_seeds": _headline(stats),
+                      **({"other_sets": {name: _headline(s) for name, s in other_stats.items()}} if other_stats
+                         else {})}, indent=2))
     print(f"wrote {out}/: {written}, " + ", ".join(f"{run.folder}/" for run in runs if run.status != "not run"))
     if interrupted:
         print(f"interrupted: the last checkpoint of the current seed is kept; seeds not run: {stats['not_run']}",

@@ -4,6 +4,7 @@ failing and an interrupted seed."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -287,3 +288,31 @@ def test_ctrl_c_stops_after_the_current_seed(tmp_path: Path, monkeypatch, capsys
     assert cli.main([*argv, "--force"]) == 130  # a Ctrl-C outside training (e.g. in the evaluation) too
     record = json.loads((out / "seeds.json").read_text())
     assert [row["status"] for row in record["runs"]] == ["ok", "interrupted", "not run"]
+
+
+def test_every_evaluation_set_gets_its_own_estimators_and_table_row() -> None:
+    """Catching evaluated on ``paper`` and ``clockwise``: each set's estimators come from its own scores, seeds.md
+    has a table per set, and the results table a row per set with that set's median and worst seed."""
+    from spnets_gym.jobs.results import results_record
+
+    ccw, cw = {0: 90.0, 1: 80.0, 2: 70.0}, {0: 10.0, 1: 60.0, 2: 50.0}
+    runs = [seeds_job.SeedRun(seed=k, folder=f"seed_{k}", status="ok", exit_code=0, wall_seconds=1.0,
+                              scores={"mean_percent_caught": ccw[k]},
+                              other_sets={"clockwise": {"mean_percent_caught": cw[k]}}) for k in (0, 1, 2)]
+    first = seeds_job.over_seeds(runs, "catching", "paper", 8)
+    other = seeds_job.over_seeds(runs, "catching", "clockwise", 8)
+    assert first["scores"]["mean_percent_caught"] == estimators(ccw)
+    assert other["scores"]["mean_percent_caught"] == estimators(cw)
+    assert other["set"] == "clockwise" and other["scores"]["mean_percent_caught"]["worst"]["seed"] == 0
+    record = {"command": "train.py train apg --seeds 0-2", "trainer": "apg", "scene": "catching", "covers": "seeds 0–2",
+              **first, "runs": [dataclasses.asdict(run) for run in runs], "other_sets": {"clockwise": other}}
+    markdown = seeds_job.seeds_markdown(record)
+    assert "On the set `clockwise` (8 episodes)" in markdown
+    assert "| 0 | 10.0 % |" in markdown and "| median | 50.0 % |" in markdown and "| median | 80.0 % |" in markdown
+    sets = {"paper": {"episodes": 8, "mean_percent_caught": 80.0}, "clockwise": {"episodes": 8, "mean_percent_caught": 50.0}}
+    results = results_record(command=record["command"], scene="catching", what="apg, 3 seeds", sets=sets,
+                             covers="seeds 0–2", wall_seconds=3.0, over_seeds=first,
+                             over_seeds_other_sets={"clockwise": other})
+    rows = render_table([("catching_seeds.json", results)]).splitlines()[2:4]
+    assert "`paper`" in rows[0] and "median 80.0 %" in rows[0] and "worst 70.0 % (seed 2)" in rows[0]
+    assert "`clockwise`" in rows[1] and "median 50.0 %" in rows[1] and "worst 10.0 % (seed 0)" in rows[1]
