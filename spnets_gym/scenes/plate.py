@@ -65,6 +65,9 @@ class PlateConfig(SceneConfig):
             (times ``resolution`` per axis).
         loss_height: height [m] of the loss's target point above the target bowl's centre; ``None`` = the
             bowls' rim plane (``bowl_wall + bowl_depth``), i.e. the centre of the target bowl's opening.
+        loss_reach: horizontal distance [m] of the loss's target point from the plate's centre, along the
+            direction of the target bowl (the paper's "a point in the direction of the target bowl"); ``None`` =
+            ``bowl_ring_radius`` (above the bowl's centre). Larger puts the point beyond the bowl.
         loss: ``"paper"`` (default): every particle's distance to the target point; ``"landing"``: liquid in
             flight is scored by where it will land (its ballistic path's horizontal distance from the target
             point when it falls to the target height), liquid already in a bowl, on the ground or lost is
@@ -88,6 +91,7 @@ class PlateConfig(SceneConfig):
     bowl_segments: int = 24
     block: tuple[int, int, int] = (5, 4, 5)
     loss_height: float | None = None
+    loss_reach: float | None = None
     loss: Literal["paper", "landing"] = "paper"
     settle_speed: float = 0.05
     script_dip_angle: float = 0.6
@@ -117,6 +121,8 @@ class PlateConfig(SceneConfig):
             raise ValueError(f"PlateConfig.loss must be 'paper' or 'landing', got {self.loss!r}")
         if self.loss_height is not None and not math.isfinite(self.loss_height):
             raise ValueError(f"PlateConfig.loss_height must be None or finite, got {self.loss_height!r}")
+        if self.loss_reach is not None and not (math.isfinite(self.loss_reach) and self.loss_reach >= 0.0):
+            raise ValueError(f"PlateConfig.loss_reach must be None or a finite distance >= 0, got {self.loss_reach!r}")
         if self.plate_height - self.plate_thickness <= self.bowl_wall + self.bowl_depth:
             raise ValueError("PlateConfig.plate_height must put the plate above the bowls' rims")
         # Neighbouring bowls must not overlap: outer rim radius < half the distance between centres.
@@ -290,10 +296,13 @@ class PlateScene(Scene):
 
     # ---------------------------------------------------------------- task
     def target_point(self, state: SceneState) -> Tensor:
-        """The loss's target point ``(B, 3)`` [m]: above the target bowl's centre at ``target_height``."""
+        """The loss's target point ``(B, 3)`` [m]: towards the target bowl at ``loss_reach`` from the plate's centre
+        (default: above the bowl's centre), at ``target_height``."""
         centre = self.bowl_centres.to(state.positions.dtype)[state.variation["target_bowl"]]
-        height = torch.full_like(centre[:, 1], self.config.target_height)
-        return torch.stack([centre[:, 0], height, centre[:, 2]], dim=-1)
+        cfg = self.config
+        scale = 1.0 if cfg.loss_reach is None else cfg.loss_reach / cfg.bowl_ring_radius
+        height = torch.full_like(centre[:, 1], cfg.target_height)
+        return torch.stack([scale * centre[:, 0], height, scale * centre[:, 2]], dim=-1)
 
     def loss(self, state: SceneState, control: Tensor) -> Tensor:
         """``(B,)`` [m]: ``(1/N) Σ_i |p_i − g|`` with ``g`` the target point, or the landing loss (class docs)."""

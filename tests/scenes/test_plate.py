@@ -200,3 +200,19 @@ def test_landing_loss_scores_flight_by_its_landing_point_and_leaves_landed_liqui
     assert float(paper[0]) != pytest.approx(float(loss.detach()[0]))
     with pytest.raises(ValueError, match="loss"):
         PlateConfig(loss="landed")
+
+
+def test_loss_reach_moves_the_target_point_along_the_bowls_direction():
+    """``loss_reach`` puts the target point at that distance from the plate's centre, towards the target bowl."""
+    near, far = _scene(block=(2, 2, 2)), _scene(block=(2, 2, 2), loss_reach=0.3)
+    variation = {"target_bowl": torch.tensor([0, 2, 5])}
+    default = near.target_point(near.initial_state(3, variation=variation))
+    beyond = far.target_point(far.initial_state(3, variation=variation))
+    ring = near.config.bowl_ring_radius
+    assert torch.allclose(default[:, 0::2].norm(dim=-1), torch.full((3,), ring, dtype=default.dtype))
+    assert torch.allclose(beyond[:, 0::2].norm(dim=-1), torch.full((3,), 0.3, dtype=beyond.dtype))
+    assert torch.allclose(beyond[:, 0::2] * ring, default[:, 0::2] * 0.3)  # same direction
+    assert torch.equal(beyond[:, 1], default[:, 1])
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="loss_reach"):
+            _scene(block=(2, 2, 2), loss_reach=bad)
