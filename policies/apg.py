@@ -46,7 +46,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from spnets_gym.config import require_integers, require_numbers
+from spnets_gym.config import ConfigError, require_integers, require_numbers
 from spnets_gym.envs.spec import EnvSpec
 from spnets_gym.envs.task import SceneTask
 from spnets_gym.policies.critic import Critic, CriticConfig, RolloutRecord
@@ -547,6 +547,7 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
               on_metrics: Callable[[dict[str, Any]], None] | None = None,
               on_checkpoint: Callable[[dict[str, Any]], None] | None = None,
               should_stop: Callable[[], bool] | None = None, parallel: DataParallel | None = None,
+              initial_policy: Mapping[str, Tensor] | None = None,
               ) -> tuple[NetworkPolicy, dict[str, Any], list[dict[str, Any]]]:
     """Train a policy network by analytic policy gradients (a plain function: it writes no files).
 
@@ -571,6 +572,9 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
             the rows, the evaluations and the ``on_metrics``/``on_checkpoint`` calls (the other ranks return no
             rows); ``should_stop`` on any rank stops every rank after the iteration. The start-state pool
             (``source: pool``) is recorded by every rank alike.
+        initial_policy: a ``state_dict`` of the policy network to start from instead of a fresh one (e.g. a
+            distilled policy's, to fine-tune it); it must fit ``config.network`` (else :class:`ConfigError`, a
+            ``ValueError``). Ignored with ``state``.
 
     Returns:
         ``(policy, state, rows)``: the trained :class:`NetworkPolicy`, the training state after the last
@@ -600,6 +604,13 @@ def train_apg(env_spec: EnvSpec, config: APGConfig, *, state: Mapping[str, Any] 
     network = make_network(task, config)
     if config.soft_image and not isinstance(network, CNNPolicyNet):
         raise ValueError("APGConfig.soft_image needs the CNN policy (env.obs_mode 'pixels')")
+    if initial_policy is not None and state is None:
+        try:
+            network.load_state_dict(initial_policy)
+        except RuntimeError as error:  # missing, unexpected or differently shaped entries
+            detail = "; ".join(line.strip() for line in str(error).splitlines()[1:]) or str(error)
+            raise ConfigError(f"initial_policy does not fit the network of algorithm.network ({type(network).__name__}; "
+                              f"give it the network settings of the policy's own run): {detail[:400]}") from None
     parameters = list(network.parameters())
     optimizer = fused_adam(parameters, config.learning_rate)
     critic = None

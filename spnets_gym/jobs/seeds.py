@@ -591,6 +591,11 @@ def _train_seed(config: TrainConfig, folder: Path, options: RunOptions, logger: 
         return None, f"{type(error).__name__}: {error}"
 
 
+def _seed_config(config: TrainConfig, seed: int) -> TrainConfig:
+    """``config`` with ``algorithm.seed = seed``."""
+    return dataclasses.replace(config, algorithm=dataclasses.replace(config.algorithm, seed=seed))
+
+
 def _headline(stats: Mapping[str, Any]) -> dict[str, Any]:
     """A set's estimators as the job prints them: per score its median, IQM, interval and worst seed."""
     return {key: {k: v.get(k) for k in ("median", "iqm", "iqm_ci95", "worst")} for key, v in stats["scores"].items()}
@@ -623,7 +628,8 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         raise ValueError("--seeds starts a new multi-seed run; go on with one seed's run with --resume --out "
                          f"{Path(out) / 'seed_<k>'}")
     ray_engine.require_engine(engine, "train --seeds --engine ray")
-    train_job.check(config)
+    for seed in seeds:  # each seed's config (an init_from with {seed} names each seed's own run), before any work
+        train_job.check(_seed_config(config, seed))
     scene, set_name, other_names = config.env.scene, config.evaluation.sets[0], config.evaluation.sets[1:]
     began = time.perf_counter()
     runs = [SeedRun(seed=seed, folder=f"seed_{seed}") for seed in seeds]
@@ -632,7 +638,7 @@ def run_seeds(config: TrainConfig, out: str | Path, options: RunOptions, seeds: 
         jobs = []
         for entry in runs:
             folder = run_dir.path / entry.folder
-            seed_config = dataclasses.replace(config, algorithm=dataclasses.replace(config.algorithm, seed=entry.seed))
+            seed_config = _seed_config(config, entry.seed)
             jobs.append((seed_config, folder, dataclasses.replace(
                 options, resume=False, force=False, progress=options.progress and engine == "local",
                 command=seed_command(options.command, entry.seed, folder))))

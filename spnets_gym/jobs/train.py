@@ -109,6 +109,7 @@ class Trainer:
         budget: ``(algorithm config) -> the training budget in words`` ("150 iterations"), for reports.
         data_parallel: ``train`` takes ``parallel=`` (a :class:`~spnets_gym.policies.parallel.DataParallel`) and
             runs under ``torchrun``.
+        starts_from_policy: ``train`` takes ``initial_policy=`` (a network's ``state_dict``): ``init_from``.
     """
 
     config_class: type
@@ -123,6 +124,7 @@ class Trainer:
     env_steps_per_iteration: Callable[[Any], int | None] = lambda config: None
     budget: Callable[[Any], str] = lambda config: f"{config.total_timesteps} steps"
     data_parallel: bool = False
+    starts_from_policy: bool = False
 
 
 #: Algorithm name -> its trainer.
@@ -130,7 +132,8 @@ TRAINERS: dict[str, Trainer] = {
     "apg": Trainer(apg.APGConfig, apg.train_apg, apg.RESUME_MAY_CHANGE, "iteration", "checkpoints/latest.pt",
                    _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
                    env_steps_per_iteration=lambda config: config.batch_size * config.horizon,
-                   budget=lambda config: f"{config.iterations} iterations", data_parallel=True),
+                   budget=lambda config: f"{config.iterations} iterations", data_parallel=True,
+                   starts_from_policy=True),
     "distill": Trainer(distill.DistillConfig, distill.train_distill, distill.RESUME_MAY_CHANGE, "round",
                        "checkpoints/latest.pt", _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
                        budget=lambda config: f"{config.rounds} rounds"),
@@ -157,6 +160,11 @@ class TrainConfig:
             defaults).
         run: the run's name and threads.
         evaluation: the evaluation at the end of training.
+        init_from: a trained run folder (``train.py train apg`` or ``distill``) whose policy network the training
+            starts from instead of a fresh one, e.g. to fine-tune a distilled policy with analytic gradients
+            (apg only; the network settings must describe the same network). ``{seed}`` in it is replaced by the
+            trainer's seed, so that ``--seeds`` fine-tunes each seed's own run. A resumed run goes on from its own
+            checkpoint.
     """
 
     trainer: str = "apg"
@@ -164,6 +172,7 @@ class TrainConfig:
     algorithm: Any = None
     run: RunConfig = field(default_factory=RunConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.trainer not in TRAINERS:
@@ -180,16 +189,31 @@ class TrainConfig:
         if self.env.obs_mode not in modes:
             raise ValueError(f"env.obs_mode: {self.trainer} trains on {' or '.join(map(repr, modes))}, "
                              f"not {self.env.obs_mode!r}")
+        if self.init_from is not None:
+            if not isinstance(self.init_from, str) or not self.init_from:
+                raise ValueError(f"TrainConfig.init_from must be a run folder's path, got {self.init_from!r}")
+            if not TRAINERS[self.trainer].starts_from_policy:
+                starters = [name for name, trainer in TRAINERS.items() if trainer.starts_from_policy]
+                raise ValueError(f"TrainConfig.init_from: {self.trainer} cannot start from a trained policy "
+                                 f"(only {', '.join(starters)})")
 
     @property
     def seed(self) -> int:
         """The trainer's seed."""
         return self.algorithm.seed
 
+    @property
+    def init_run(self) -> Path | None:
+        """``init_from`` with ``{seed}`` replaced by the trainer's seed (``None``: a fresh network)."""
+        return None if self.init_from is None else Path(self.init_from.replace("{seed}", str(self.seed)))
+
 
 def check(config: TrainConfig, out: str | Path | None = None) -> None:
-    """Raise, before any work, what the run would raise late: a bad preset or override, an unknown set."""
+    """Raise, before any work, what the run would raise late: a bad preset or override, an unknown set, an
+    ``init_from`` that is not a trained apg or distill run."""
     check_evaluation(config.evaluation, config.env)
+    if config.init_run is not None:
+        initial_policy(config)
 
 
 def read_train_config(path: str | Path) -> TrainConfig:
@@ -243,6 +267,31 @@ def check_trained_run(path: str | Path) -> TrainConfig:
         raise ConfigError(f"{path}: checkpoints/latest.pt was trained with {name} = {old!r}, but config.yaml says "
                           f"{new!r}: the checkpoint is an earlier run's; train it again or restore its config.yaml")
     return config
+
+
+def initial_policy(config: TrainConfig) -> dict[str, torch.Tensor] | None:
+    """The ``state_dict`` of the policy network ``config.init_from`` names (``None`` without it).
+
+    Raises:
+        ConfigError: the folder is not a trained run of a network policy (apg or distill), or it was trained on
+            another scene or observation mode.
+    """
+    path = config.init_run
+    if path is None:
+        return None
+    try:
+        source = check_trained_run(path)
+    except (FileNotFoundError, ConfigError) as error:
+        raise ConfigError(f"init_from: {error}") from None
+    if TRAINERS[source.trainer].load_policy is not _load_network_policy:
+        raise ConfigError(f"init_from: {path} is a {source.trainer} run; its policy is not a network this trainer "
+                          f"can start from (apg or distill runs)")
+    for name, mine, theirs in (("env.scene", config.env.scene, source.env.scene),
+                               ("env.obs_mode", config.env.obs_mode, source.env.obs_mode)):
+        if mine != theirs:
+            raise ConfigError(f"init_from: {path} was trained with {name} = {theirs!r}, this run has {mine!r}")
+    saved = load_checkpoint_file(policy_file(path, source.trainer))
+    return saved["trainer_state"]["policy"]
 
 
 def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
@@ -337,6 +386,9 @@ def train_in_run(config: TrainConfig, run: RunDir, *, task: SceneTask | None = N
     extra = trainer.arguments(run, task)
     if parallel is not None:
         extra["parallel"] = parallel
+    if config.init_run is not None and saved is None:
+        extra["initial_policy"] = initial_policy(config)
+        run.logger.info("starting from the policy network of %s", config.init_run)
     out_of_time = _time_limit(config.run.time_limit_s)
 
     def should_stop() -> bool:
