@@ -10,7 +10,8 @@ then executes ``a_t`` and shifts the plan (warm start). The paper runs one updat
 controls initialised to 0 and ``T = 10``.
 
 Beyond the paper (configuration, :class:`MPCConfig`): several gradient iterations per step with a
-step-size schedule, several restarts per copy (the best horizon loss wins), per-step checkpointing of the
+step-size schedule, updates smoothed through a few knots of the horizon (``knots``: a longer horizon with few
+degrees of freedom per update), several restarts per copy (the best horizon loss wins), per-step checkpointing of the
 rollout, and a **guard**: where ``∇_{a_i} L`` is zero or not finite the action is left as it is (catching's
 loss is exactly 0 until liquid leaves the source, and the normalised step would be 0/0 there). Every copy
 of the batch is normalised on its own, so a batch of ``B`` variations plans exactly like ``B`` separate
@@ -33,7 +34,7 @@ from spnets_gym.config import require_integers, require_numbers
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import Scene, SceneState
 
-__all__ = ["MPCConfig", "MPCStats", "GradientMPC", "MPCPolicy"]
+__all__ = ["MPCConfig", "MPCStats", "GradientMPC", "MPCPolicy", "hat_basis"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,11 @@ class MPCConfig:
         restart_scale: amplitude of the restarts' initial plans.
         discount: ``γ`` of the horizon loss ``Σ_t γ^t l_t`` (1 = the paper's plain sum).
         checkpoint: recompute each step of the rollout in the backward pass (memory flat in ``T``).
+        knots: ``K`` (2 ≤ K ≤ T) smooths each update through K knots spread evenly over the horizon: the
+            gradient is gathered onto the knots through the hat functions ``φ_k(t)`` of linear interpolation
+            (``g_k = Σ_t φ_k(t) ∇_{a_t} L``), each knot's ``g_k`` is normalised, and the plan moves by
+            ``s · Σ_k φ_k(t) ĝ_k`` (at most ``s`` a step, a piecewise-linear change). ``None``: every planned
+            action on its own (the paper); ``K = T`` is the same.
         seed: seed of the restarts' noise.
     """
 
@@ -63,10 +69,14 @@ class MPCConfig:
     restart_scale: float = 0.5
     discount: float = 1.0
     checkpoint: bool = False
+    knots: int | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
         require_integers(self, ("horizon", "iterations", "restarts"), minimum=1)
+        require_integers(self, ("knots",), minimum=2, allow_none=True)
+        if self.knots is not None and self.knots > self.horizon:
+            raise ValueError(f"MPCConfig.knots ({self.knots}) must not exceed the horizon ({self.horizon})")
         require_numbers(self, ("step_size", "step_decay", "discount"), minimum=0.0, strict=True)
         require_numbers(self, ("restart_scale",), minimum=0.0)
         if self.restart_scale > 1.0:
@@ -105,6 +115,8 @@ class GradientMPC:
         self.plan_actions: Tensor | None = None  # (T, B, C) in [-1, 1]
         self.stats = MPCStats()
         self._generator = torch.Generator().manual_seed(self.config.seed)
+        self._basis = None if self.config.knots is None else hat_basis(self.config.horizon, self.config.knots).to(
+            dtype=scene.dtype, device=scene.device)
 
     def reset(self) -> None:
         """Forget the plan (a new episode)."""
@@ -150,10 +162,14 @@ class GradientMPC:
                 loss, _ = self.scene.horizon_loss(state, actions * self.limits, checkpoint=cfg.checkpoint,
                                                   discount=cfg.discount)
                 (gradient,) = torch.autograd.grad(loss.sum(), actions)
-            norm = gradient.norm(dim=-1, keepdim=True)  # (T, B, 1): each planned action on its own
+            if self._basis is not None:  # (K, B, C): the gradient gathered onto the knots
+                gradient = torch.einsum("tk,tbc->kbc", self._basis, gradient)
+            norm = gradient.norm(dim=-1, keepdim=True)  # (T or K, B, 1): each planned action (knot) on its own
             usable = torch.isfinite(norm) & (norm > 1e-30)
             direction = torch.where(usable, gradient / torch.where(usable, norm, torch.ones_like(norm)),
                                     torch.zeros_like(gradient))
+            if self._basis is not None:
+                direction = torch.einsum("tk,kbc->tbc", self._basis, direction)
             self.stats.guarded += int((~usable).sum())
             self.stats.updates += 1
             step = cfg.step_size * cfg.step_decay**k
@@ -180,6 +196,15 @@ class GradientMPC:
         self.stats.steps += 1
         self.stats.last_loss = loss.cpu().numpy()
         return actions[0]
+
+
+def hat_basis(horizon: int, knots: int) -> Tensor:
+    """``(T, K)`` float64: ``φ_k(t)``, the hat functions of linear interpolation between ``K`` knots at the evenly
+    spaced steps ``t_k = k (T − 1)/(K − 1)`` (each row sums to 1; ``K = T`` is the identity)."""
+    steps = torch.arange(horizon, dtype=torch.float64)
+    spacing = (horizon - 1) / (knots - 1)
+    knot_steps = torch.arange(knots, dtype=torch.float64) * spacing
+    return (1.0 - (steps[:, None] - knot_steps[None, :]).abs() / spacing).clamp_min(0.0)
 
 
 class MPCPolicy(Policy):

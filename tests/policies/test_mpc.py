@@ -25,7 +25,7 @@ def test_mpc_lowers_the_horizon_loss() -> None:
     before, _ = scene.horizon_loss(state, zeros * planner.limits)
     plan, _ = planner.optimise(state, zeros)
     after, _ = scene.horizon_loss(state, plan * planner.limits)
-    assert float(after.detach()) < float(before)
+    assert float(after.detach()) < float(before.detach())
     assert bool((plan.abs() <= 1.0).all()) and float(plan.abs().max()) > 0.0
 
 
@@ -87,3 +87,27 @@ def test_bad_mpc_configs_raise() -> None:
                       ({"restart_scale": 2.0}, "restart_scale")):
         with pytest.raises(ValueError, match=name):
             MPCConfig(**bad)
+
+
+def test_knots_smooth_the_update_and_as_many_knots_as_steps_change_nothing() -> None:
+    """The hat functions interpolate linearly (rows sum to 1, K = T is the identity); with K = T the planner
+    plans exactly as without knots, and with K = 2 each update is a straight line over the horizon."""
+    from spnets_gym.policies.mpc import hat_basis
+
+    basis = hat_basis(7, 3)
+    assert torch.allclose(basis.sum(1), torch.ones(7, dtype=torch.float64))
+    assert basis[:, 1].tolist() == pytest.approx([0, 1 / 3, 2 / 3, 1, 2 / 3, 1 / 3, 0])
+    assert torch.equal(hat_basis(5, 5), torch.eye(5, dtype=torch.float64))
+    scene = _pouring()
+    state = scene.initial_state(1, variation={"target_grams": 150.0}, generator=torch.Generator().manual_seed(0))
+    zeros = torch.zeros(5, 1, 1, dtype=torch.float64)
+    plain, _ = GradientMPC(scene, MPCConfig(horizon=5, step_size=0.3)).optimise(state, zeros)
+    same, _ = GradientMPC(scene, MPCConfig(horizon=5, step_size=0.3, knots=5)).optimise(state, zeros)
+    assert torch.allclose(plain, same, rtol=0, atol=1e-12)
+    line, _ = GradientMPC(scene, MPCConfig(horizon=5, step_size=0.3, knots=2)).optimise(state, zeros)
+    steps = line[:, 0, 0]
+    assert float(steps.abs().max()) > 0 and torch.allclose(steps[1:] - steps[:-1], (steps[1] - steps[0]).expand(4))
+    with pytest.raises(ValueError, match="knots"):
+        MPCConfig(horizon=4, knots=5)
+    with pytest.raises(ValueError, match="knots"):
+        MPCConfig(knots=1)
