@@ -12,5 +12,6 @@ parameters:
 overrides:
   policy: mpc
   evaluation.video: false
+  env.overrides.loss_reach: null  # the scene's default target point, as docs/control.md's step-size table had it
 metric: mean_percent_in_target
 mode: max
