@@ -393,7 +393,8 @@ def seeds_markdown(record: Mapping[str, Any]) -> str:
     lines += [""] + _estimator_table(scene, keys, labels, record["scores"], episodes, completed)
     for set_name, other in record.get("other_sets", {}).items():
         count = other["episodes"]
-        lines += ["", f"On the set `{set_name}` ({count} episodes), the same seeds:", "",
+        episodes_text = f" ({count} episodes)" if count is not None else ""
+        lines += ["", f"On the set `{set_name}`{episodes_text}, the same seeds:", "",
                   "| seed | " + " | ".join(labels) + " |", "|---|" + "---|" * len(keys)]
         for run in record["runs"]:
             scores = run.get("other_sets", {}).get(set_name, {})

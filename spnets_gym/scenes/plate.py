@@ -178,8 +178,9 @@ class PlateScene(Scene):
     **Variation**: ``target_bowl`` ∈ {0, …, 7}, a ``(B,)`` long tensor (uniform when sampled).
 
     **Loss** (per step, paper D.2): the mean L2 distance of the particles to the target point
-    ``g = (R cos φ_k, y_g, R sin φ_k)`` above the target bowl's centre, with ``y_g`` the bowls' rim
-    plane (0.08 m; ``loss_height``): ``l = (1/N) Σ_i |p_i − g|`` [m]. It does not depend on the control.
+    ``g = (R cos φ_k, y_g, R sin φ_k)`` above the target bowl's centre (``R`` the bowls' ring radius; ``loss_reach``
+    moves it along the bowl's direction), with ``y_g`` the bowls' rim plane (0.08 m; ``loss_height``):
+    ``l = (1/N) Σ_i |p_i − g|`` [m]. It does not depend on the control.
     With ``loss = "landing"`` (not in the paper) the particles that have landed (in a bowl, on the ground,
     lost) are left out — nothing the plate does moves them — and a particle in flight (off the plate) is
     scored by its predicted landing point: ``x̂ = x + v t`` horizontally, with ``y + v_y t − g t²/2 = y_g``,
