@@ -212,8 +212,7 @@ def check(config: TrainConfig, out: str | Path | None = None) -> None:
     """Raise, before any work, what the run would raise late: a bad preset or override, an unknown set, an
     ``init_from`` that is not a trained apg or distill run."""
     check_evaluation(config.evaluation, config.env)
-    if config.init_run is not None:
-        initial_policy(config)
+    _init_source(config)
 
 
 def read_train_config(path: str | Path) -> TrainConfig:
@@ -269,13 +268,9 @@ def check_trained_run(path: str | Path) -> TrainConfig:
     return config
 
 
-def initial_policy(config: TrainConfig) -> dict[str, torch.Tensor] | None:
-    """The ``state_dict`` of the policy network ``config.init_from`` names (``None`` without it).
-
-    Raises:
-        ConfigError: the folder is not a trained run of a network policy (apg or distill), or it was trained on
-            another scene or observation mode.
-    """
+def _init_source(config: TrainConfig) -> tuple[Path, TrainConfig] | None:
+    """The run ``config.init_from`` names and its config, checked without reading its weights (``None``: no
+    ``init_from``); raises what :func:`initial_policy` documents."""
     path = config.init_run
     if path is None:
         return None
@@ -290,8 +285,21 @@ def initial_policy(config: TrainConfig) -> dict[str, torch.Tensor] | None:
                                ("env.obs_mode", config.env.obs_mode, source.env.obs_mode)):
         if mine != theirs:
             raise ConfigError(f"init_from: {path} was trained with {name} = {theirs!r}, this run has {mine!r}")
-    saved = load_checkpoint_file(policy_file(path, source.trainer))
-    return saved["trainer_state"]["policy"]
+    return path, source
+
+
+def initial_policy(config: TrainConfig) -> dict[str, torch.Tensor] | None:
+    """The ``state_dict`` of the policy network ``config.init_from`` names (``None`` without it).
+
+    Raises:
+        ConfigError: the folder is not a trained run of a network policy (apg or distill), or it was trained on
+            another scene or observation mode.
+    """
+    found = _init_source(config)
+    if found is None:
+        return None
+    path, source = found
+    return load_checkpoint_file(policy_file(path, source.trainer))["trainer_state"]["policy"]
 
 
 def load_run_policy(path: str | Path, task: SceneTask, *, device: str = "cpu") -> Policy:
