@@ -50,12 +50,15 @@ __all__ = [
     "batch_loss",
     "check_parameter_names",
     "identify",
+    "identify_jointly",
     "identify_sequence",
     "image_l1",
+    "interpolate_poses",
     "l1_state_loss",
     "projection_loss",
     "rollout_frames",
     "soft_projection",
+    "steps_per_frame",
     "viscosity_cap_fraction",
 ]
 
@@ -188,11 +191,38 @@ class IdentifyConfig:
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
+def steps_per_frame(scene: Scene, sequence: FluidSequence) -> int:
+    """How many model steps of ``scene.timestep`` span one recorded frame interval ``sequence.timestep``.
+
+    Raises:
+        ValueError: the frame interval is not a whole number (≥ 1) of model steps.
+    """
+    ratio = sequence.timestep / scene.timestep
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 1e-6 * ratio:
+        raise ValueError(f"the sequence's frame interval ({sequence.timestep:.6g} s) is not a whole number of the "
+                         f"model's steps ({scene.timestep:.6g} s): the ratio is {ratio:.6g}")
+    return steps
+
+
+def interpolate_poses(translation: Tensor, rotation: Tensor, next_translation: Tensor, next_rotation: Tensor,
+                      fraction: float) -> tuple[Tensor, Tensor]:
+    """Poses ``fraction`` ∈ [0, 1] of the way between two recorded poses: translations ``(B, M, 3)`` [m]
+    linearly, rotations ``(B, M, 4)`` (unit quaternions) by normalised linear interpolation on the shorter arc."""
+    if fraction >= 1.0:
+        return next_translation, next_rotation
+    sign = torch.where((rotation * next_rotation).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(rotation.dtype)
+    blended = torch.lerp(rotation, sign * next_rotation, fraction)
+    return torch.lerp(translation, next_translation, fraction), blended / blended.norm(dim=-1, keepdim=True)
+
+
 def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray | Sequence[int],
                    horizon: int) -> tuple[Tensor, Tensor]:
-    """Roll the scene's SPNet ``horizon`` steps from the recorded frames ``index`` ``(B,)`` (differentiable).
+    """Roll the scene's SPNet ``horizon`` frames from the recorded frames ``index`` ``(B,)`` (differentiable).
 
-    Every batch element starts at its own frame; the object poses of each step are the recorded ones.
+    Every batch element starts at its own frame; the object poses of each frame are the recorded ones. A model
+    whose time step is a fraction ``1/K`` of the frame interval takes ``K`` steps a frame
+    (:func:`steps_per_frame`), the poses between two frames interpolated (:func:`interpolate_poses`).
 
     Returns:
         Predicted positions ``(B, N, 3)`` [m] and velocities ``(B, N, 3)`` [m/s] ``horizon`` frames later.
@@ -201,15 +231,20 @@ def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.nda
     if index.size and index.max() + horizon >= sequence.frame_count:
         raise ValueError(f"rollout_frames: frame {int(index.max())} + horizon {horizon} is past the sequence's "
                          f"{sequence.frame_count} frames")
+    steps = steps_per_frame(scene, sequence)
     kwargs = {"dtype": scene.dtype, "device": scene.device}
     positions, velocities, translation, rotation = sequence.frames(index, **kwargs)
     if positions.shape[1] == 0:
         raise ValueError("rollout_frames: the sequence has no particles")
-    for step in range(1, horizon + 1):
-        _, _, next_translation, next_rotation = sequence.frames(index + step, **kwargs)
-        positions, velocities = scene.spnet(positions, velocities, next_translation, next_rotation,
-                                            previous_translation=translation, previous_rotation=rotation)
-        translation, rotation = next_translation, next_rotation
+    for frame in range(1, horizon + 1):
+        _, _, frame_translation, frame_rotation = sequence.frames(index + frame, **kwargs)
+        start_translation, start_rotation = translation, rotation
+        for step in range(1, steps + 1):
+            next_translation, next_rotation = interpolate_poses(start_translation, start_rotation,
+                                                                frame_translation, frame_rotation, step / steps)
+            positions, velocities = scene.spnet(positions, velocities, next_translation, next_rotation,
+                                                previous_translation=translation, previous_rotation=rotation)
+            translation, rotation = next_translation, next_rotation
     return positions, velocities
 
 
@@ -303,7 +338,7 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
     ``start_frames``),
     evaluates :func:`batch_loss`, and steps. The gradient of ``log λ`` is ``λ · ∂L/∂λ`` (chain rule), so
     the physics core keeps its plain ``nn.Parameter``\\ s. The scene's parameters are left at the final
-    estimate.
+    estimate. :func:`identify_jointly` fits several sequences at once.
 
     Args:
         scene: the model; its identified parameters must be non-zero when it was built (a zero λ switches
@@ -327,6 +362,54 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
     Raises:
         ValueError: unknown parameter, non-positive guess, a parameter whose term is off, or bad inputs.
     """
+    return identify_jointly(
+        scene, [sequence], parameters, initial, truths=None if truth is None else [truth], loss=loss,
+        iterations=iterations, batch_size=batch_size, horizon=horizon, learning_rate=learning_rate,
+        velocity_weight=velocity_weight, sigma_px=sigma_px, noise=noise, seed=seed, progress=progress,
+        sequence_indices=[sequence_index], progress_fn=progress_fn,
+        start_frames=None if start_frames is None else [start_frames])[0]
+
+
+def identify_jointly(scene: Scene, sequences: Sequence[FluidSequence], parameters: Sequence[str],
+                     initial: Sequence[float], *, shared: Sequence[str] = (),
+                     truths: Sequence[Sequence[float]] | None = None, loss: LossName = "l1", iterations: int = 200,
+                     batch_size: int = 8, horizon: int = 2, learning_rate: float = 1e-2,
+                     velocity_weight: float = 1.0, sigma_px: float = 1.0,
+                     noise: ObservationNoise = ObservationNoise(), seed: int = 0, progress: bool = False,
+                     sequence_indices: Sequence[int] | None = None, progress_fn: ProgressFn | None = None,
+                     start_frames: Sequence[Sequence[int] | None] | None = None) -> list[IdentifyHistory]:
+    """Fit ``parameters`` to several sequences of one scene at once: the ``shared`` ones take one value for
+    every sequence, the others one value per sequence (e.g. the same liquid's pressure and cohesion at several
+    viscosities, one λ_v each).
+
+    The objective is the mean over the sequences of :func:`batch_loss`; each iteration draws a batch of
+    ``batch_size`` frames from every sequence (in order), backpropagates each sequence's loss at its own
+    parameter values, and takes one Adam step on the logarithms of all the values. With one sequence and
+    nothing shared this is :func:`identify_sequence` (the same draws, the same steps).
+
+    Args:
+        scene: the model of every sequence (its parameters are set to each sequence's values in turn and left
+            at the last sequence's final estimate).
+        sequences: the observed frames, one sequence per truth.
+        parameters, initial: the identified :class:`FluidParams` and their initial guesses (> 0; every
+            sequence starts from the same values).
+        shared: the names of ``parameters`` that all sequences share.
+        truths: per sequence, the true values of ``parameters`` for the histories' errors (default: read
+            from each ``sequence.fluid``).
+        start_frames: per sequence, the frames a batch may start from (``None``: every frame with ``horizon``
+            after it).
+        sequence_indices: each sequence's index in the study (default ``0, 1, …``).
+        loss, iterations, batch_size, horizon, learning_rate, velocity_weight, sigma_px, noise, seed, progress,
+            progress_fn: as :func:`identify_sequence` (one row per sequence and iteration).
+
+    Returns:
+        One history per sequence, in ``parameters`` order (the shared values are the same in each); each
+        history's ``seconds`` is the whole fit's wall time.
+
+    Raises:
+        ValueError: unknown or inactive parameter, a shared name not in ``parameters``, non-positive guess,
+            or bad inputs.
+    """
     params = scene.spnet.params
     names = tuple(parameters)
     for name in names:
@@ -335,57 +418,90 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         if name not in scene.spnet.active_terms:
             raise ValueError(f"parameter {name!r} is not active in the scene's SPNet (its term is switched off or it "
                              "was 0 when the scene was built); build the scene with a non-zero initial value")
+    if any(name not in names for name in shared) or len(set(shared)) != len(shared):
+        raise ValueError(f"shared must be distinct names of parameters {list(names)}, got {list(shared)}")
     if len(initial) != len(names) or any(not (math.isfinite(v) and v > 0) for v in initial):
         raise ValueError(f"initial must be {len(names)} finite values > 0, got {list(initial)}")
     if loss not in ("l1", "projection"):
         raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
-    if sequence.frame_count <= horizon:
-        raise ValueError(f"the sequence has {sequence.frame_count} frames, too few for horizon {horizon}")
-    truth = tuple(float(getattr(sequence.fluid, n)) for n in names) if truth is None else tuple(map(float, truth))
-    if start_frames is None:
-        candidates = np.arange(sequence.frame_count - horizon)
-    else:
-        candidates = np.asarray(start_frames, dtype=np.int64)
-        if candidates.size == 0 or candidates.min() < 0 or candidates.max() >= sequence.frame_count - horizon:
+    count = len(sequences)
+    if count == 0:
+        raise ValueError("identify_jointly: no sequences")
+    indices = list(range(count)) if sequence_indices is None else list(sequence_indices)
+    starts = [None] * count if start_frames is None else list(start_frames)
+    if len(indices) != count or len(starts) != count or (truths is not None and len(truths) != count):
+        raise ValueError(f"sequence_indices, start_frames and truths must have one entry per sequence ({count})")
+    candidates = []
+    for sequence, frames in zip(sequences, starts):
+        if sequence.frame_count <= horizon:
+            raise ValueError(f"the sequence has {sequence.frame_count} frames, too few for horizon {horizon}")
+        if frames is None:
+            candidates.append(np.arange(sequence.frame_count - horizon))
+            continue
+        frames = np.asarray(frames, dtype=np.int64)
+        if frames.size == 0 or frames.min() < 0 or frames.max() >= sequence.frame_count - horizon:
             raise ValueError(f"start_frames must be a non-empty list of frames in [0, "
-                             f"{sequence.frame_count - horizon}), got {candidates.tolist()[:10]}")
-    log_values = nn.Parameter(torch.log(torch.tensor([float(v) for v in initial], dtype=torch.float64)))
+                             f"{sequence.frame_count - horizon}), got {frames.tolist()[:10]}")
+        candidates.append(frames)
+    truth_rows = [tuple(float(getattr(s.fluid, n)) for n in names) for s in sequences] if truths is None \
+        else [tuple(map(float, row)) for row in truths]
+    # The optimised vector: the shared values, then each sequence's own values; slots[i][p] indexes it.
+    own = [n for n in names if n not in shared]
+    slot_of_shared = {n: k for k, n in enumerate(shared)}
+    slots = [[slot_of_shared[n] if n in slot_of_shared else len(shared) + i * len(own) + own.index(n)
+              for n in names] for i in range(count)]
+    start = dict(zip(names, map(float, initial)))
+    vector = [start[n] for n in shared] + [start[n] for _ in range(count) for n in own]
+    log_values = nn.Parameter(torch.log(torch.tensor(vector, dtype=torch.float64)))
     optimizer = torch.optim.Adam([log_values], lr=learning_rate)
     rng = np.random.default_rng(seed)
-    values, losses = [log_values.detach().exp().numpy().copy()], []
+
+    def current(i: int) -> np.ndarray:
+        return log_values.detach().exp().numpy()[slots[i]].copy()
+
+    values = [[current(i)] for i in range(count)]
+    losses: list[list[float]] = [[] for _ in range(count)]
     started = time.perf_counter()
-    bar = tqdm(range(iterations), desc=f"identify seq {sequence_index} {loss}", disable=not progress, unit="it",
-               leave=False)
+    label = f"seq {indices[0]}" if count == 1 else f"{count} seqs"
+    bar = tqdm(range(iterations), desc=f"identify {label} {loss}", disable=not progress, unit="it", leave=False)
     for _ in bar:
-        with torch.no_grad():
-            for name, value in zip(names, log_values.exp()):
-                getattr(params, name).copy_(value)
-        params.zero_grad(set_to_none=True)
-        index = candidates[rng.integers(0, len(candidates), size=batch_size)]
-        value = batch_loss(scene, sequence, index, loss=loss, horizon=horizon, velocity_weight=velocity_weight,
-                           sigma_px=sigma_px, noise=noise, generator=rng)
-        value.backward()
-        grads = [getattr(params, n).grad for n in names]
-        grad = torch.stack([g.detach().double().cpu() if g is not None else torch.zeros((), dtype=torch.float64)
-                            for g in grads])
-        if not bool(torch.isfinite(grad).all()):
-            raise ValueError(f"non-finite gradient {grad.tolist()} at {dict(zip(names, values[-1].tolist()))}")
+        grad = torch.zeros_like(log_values, dtype=torch.float64)
+        for i, sequence in enumerate(sequences):
+            with torch.no_grad():
+                for name, value in zip(names, log_values.exp()[slots[i]]):
+                    getattr(params, name).copy_(value)
+            params.zero_grad(set_to_none=True)
+            index = candidates[i][rng.integers(0, len(candidates[i]), size=batch_size)]
+            value = batch_loss(scene, sequence, index, loss=loss, horizon=horizon, velocity_weight=velocity_weight,
+                               sigma_px=sigma_px, noise=noise, generator=rng)
+            value.backward()
+            grads = [getattr(params, n).grad for n in names]
+            g = torch.stack([x.detach().double().cpu() if x is not None else torch.zeros((), dtype=torch.float64)
+                             for x in grads])
+            if not bool(torch.isfinite(g).all()):
+                raise ValueError(f"non-finite gradient {g.tolist()} at "
+                                 f"{dict(zip(names, values[i][-1].tolist()))} (sequence {indices[i]})")
+            grad.index_add_(0, torch.tensor(slots[i]), g / count)
+            losses[i].append(float(value.detach()))
+            if progress_fn is not None:
+                progress_fn(_row(indices[i], loss, len(losses[i]) - 1, losses[i][-1], names, values[i][-1],
+                                 truth_rows[i]))
         optimizer.zero_grad(set_to_none=True)
         log_values.grad = grad * log_values.detach().exp()
         optimizer.step()
-        losses.append(float(value.detach()))
+        for i in range(count):
+            values[i].append(current(i))
+        bar.set_postfix({n: f"{v:.4g}" for n, v in zip(names, values[-1][-1])})
+    seconds = time.perf_counter() - started
+    for i in range(count):
         if progress_fn is not None:
-            progress_fn(_row(sequence_index, loss, len(losses) - 1, losses[-1], names, values[-1], truth))
-        values.append(log_values.detach().exp().numpy().copy())
-        bar.set_postfix({n: f"{v:.4g}" for n, v in zip(names, values[-1])})
-    if progress_fn is not None:
-        progress_fn(_row(sequence_index, loss, len(losses), math.nan, names, values[-1], truth))
+            progress_fn(_row(indices[i], loss, len(losses[i]), math.nan, names, values[i][-1], truth_rows[i]))
     with torch.no_grad():
-        for name, value in zip(names, log_values.exp()):
+        for name, value in zip(names, log_values.exp()[slots[-1]]):
             getattr(params, name).copy_(value)
     params.zero_grad(set_to_none=True)
-    return IdentifyHistory(names, truth, loss, np.stack(values), np.asarray(losses), time.perf_counter() - started,
-                           sequence_index)
+    return [IdentifyHistory(names, truth_rows[i], loss, np.stack(values[i]), np.asarray(losses[i]), seconds,
+                            indices[i]) for i in range(count)]
 
 
 def _row(sequence: int, loss: str, iteration: int, batch_loss: float, names: Sequence[str], values: np.ndarray,

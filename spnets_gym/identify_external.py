@@ -9,8 +9,8 @@ m²/s is not λ_v), so there is no "true λ" to converge to; what can be asked i
 * whether the fitted model **predicts held-out liquid better** than the default parameters: sequences of a
   *different scene* (``held_out_overrides``: by default a column of another shape), never fitted, rolled out
   ``horizon`` frames from many recorded frames and compared with what SPlisHSPlasH did (mean particle distance
-  and Chamfer distance), at several solver pass counts with their time per step (the fidelity report's
-  error-against-run-time form).
+  and Chamfer distance), at several solver pass counts with their time per frame (the fidelity report's
+  error-against-run-time form). ``model_substeps`` lets the model take several steps a recorded frame.
 
 The fit itself is :func:`spnets_gym.identify.identify_sequence` (Adam on ``log λ``, B frames, T steps, L1 or
 projection loss) from the model's default parameters.
@@ -32,7 +32,7 @@ from torch import Tensor
 
 from spnets_gym.config import merge, require_integers
 from spnets_gym.datasets import FluidSequence
-from spnets_gym.identify import IdentifyHistory, LossName, check_parameter_names, identify_sequence, rollout_frames
+from spnets_gym.identify import IdentifyHistory, LossName, check_parameter_names, identify_jointly, rollout_frames
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 from spnets_gym.splishsplash import SplishConfig, load_or_simulate
 
@@ -80,7 +80,7 @@ class HeldOutConfig:
     Attributes:
         horizon: [frames] each prediction rolls the model this many frames from a recorded frame.
         stride: [frames] a prediction starts every ``stride`` frames (from frame 0 to the last that fits).
-        iterations: the model's solver pass counts at which the error and the time per step are measured.
+        iterations: the model's solver pass counts at which the error and the time per frame are measured.
         batch_size: predictions rolled out together.
     """
 
@@ -111,6 +111,11 @@ class ExternalIdentifyConfig:
         held_out_overrides: scene values merged over ``scene`` for the held-out sequences (default: a wider,
             lower column, 12 × 6 cm; ``{"script": ...}`` for another ladle motion).
         parameters: the identified :class:`~spnets_gym.physics.pbf.FluidParams`.
+        shared: the names of ``parameters`` fitted as one value for every truth, in one joint fit of all the
+            sequences (:func:`~spnets_gym.identify.identify_jointly`); the others get one value per truth. The
+            truths differ only in ν, so their pressure and surface tension are the same liquid's: sharing λ_ω
+            and λ_c leaves λ_v alone to tell the truths apart (fitted on its own per truth, λ_c takes up part of
+            the damping, ``docs/identify.md``). Empty: one independent fit per truth.
         loss: ``"l1"`` or ``"projection"`` (see :mod:`spnets_gym.identify`).
         iterations, batch_size, horizon, learning_rate, velocity_weight, sigma_px, seed: the fit's settings
             (as :class:`~spnets_gym.identify.IdentifyConfig`). The defaults fit positions only (``velocity_weight``
@@ -119,6 +124,11 @@ class ExternalIdentifyConfig:
         fit_min_speed: [m/s] batches start only from frames whose mean particle speed is at least this (0:
             every frame): where the liquid rests, only its compressibility is seen, not its viscosity (the dam
             break moves faster than 2 cm/s for about its first 1.5 s).
+        model_substeps: the model takes this many steps of ``Δt / model_substeps`` per recorded frame (the truth's
+            frames stay ``Δt`` apart), in the fit and in the held-out predictions. The viscosity's blend factor
+            ``α = Δt λ_v Σ W / ρ₀`` is capped at ``viscosity_limit``: at one step a frame the cap binds in the
+            bulk above ν ≈ 0.01 m²/s (``docs/identify.md``), and ``K`` steps can express up to ``K`` full
+            averagings a frame.
         held_out: how the held-out error is measured.
         dtype: the model's floating dtype.
         cache_dir: folder of the cached SPlisHSPlasH sequences (default: the cache root's ``sequences/``).
@@ -129,6 +139,7 @@ class ExternalIdentifyConfig:
     viscosities: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)
     held_out_overrides: Any = field(default_factory=_wider_lower_column)
     parameters: tuple[str, ...] = ("pressure", "cohesion", "viscosity")
+    shared: tuple[str, ...] = ()
     loss: LossName = "l1"
     iterations: int = 300
     batch_size: int = 8
@@ -138,6 +149,7 @@ class ExternalIdentifyConfig:
     sigma_px: float = 1.0
     seed: int = 0
     fit_min_speed: float = 0.02
+    model_substeps: int = 1
     held_out: HeldOutConfig = field(default_factory=HeldOutConfig)
     dtype: Literal["float32", "float64"] = "float32"
     cache_dir: str | None = None
@@ -150,12 +162,18 @@ class ExternalIdentifyConfig:
         if self.solver.viscosity_method == "none":
             raise ValueError("solver.viscosity_method is 'none': the truths' viscosities would have no effect")
         check_parameter_names(self.parameters)
+        object.__setattr__(self, "shared", tuple(self.shared))
+        if any(p not in self.parameters for p in self.shared) or len(set(self.shared)) != len(self.shared):
+            raise ValueError(f"shared must be distinct names of parameters {list(self.parameters)}, "
+                             f"got {list(self.shared)}")
+        if self.shared and len(self.viscosities) < 2:
+            raise ValueError("shared parameters need at least two viscosities (one joint fit of their sequences)")
         if any(getattr(self.scene.fluid, p) <= 0 for p in self.parameters):
             raise ValueError("every identified parameter must be > 0 in scene.fluid (the fit starts there, on log λ)")
         if self.loss not in ("l1", "projection"):
             raise ValueError(f"loss must be 'l1' or 'projection', got {self.loss!r}")
         require_integers(self, ("iterations",))
-        require_integers(self, ("batch_size", "horizon"), minimum=1)
+        require_integers(self, ("batch_size", "horizon", "model_substeps"), minimum=1)
         if self.horizon >= self.solver.frames or self.held_out.horizon >= self.solver.frames:
             raise ValueError(f"horizon ({self.horizon}) and held_out.horizon ({self.held_out.horizon}) must be "
                              f"smaller than solver.frames ({self.solver.frames})")
@@ -172,6 +190,10 @@ class ExternalIdentifyConfig:
     def held_out_scene(self) -> LadleConfig:
         """The held-out sequences' scene: ``scene`` with ``held_out_overrides`` merged over it."""
         return merge(self.scene, self.held_out_overrides, path="held_out_overrides")
+
+    def model_scene(self, scene: LadleConfig) -> LadleConfig:
+        """The model's scene for the truth scene ``scene``: its time step divided by ``model_substeps``."""
+        return replace(scene, physics=replace(scene.physics, timestep=scene.physics.timestep / self.model_substeps))
 
     @property
     def default_values(self) -> tuple[float, ...]:
@@ -199,14 +221,15 @@ class HeldOutResult:
         mean_distance: [m] mean distance of each particle from its recorded position ``horizon`` frames on.
         chamfer: [m] :func:`chamfer_distance` of predicted and recorded liquid ``horizon`` frames on.
             Both leave out particles that the record has outside the scene's world bounds then.
-        ms_per_step: [ms] wall time of one model step of one sequence (batched rollouts, divided out).
+        ms_per_frame: [ms] wall time of one recorded frame of one sequence: the model's ``model_substeps`` steps
+            (batched rollouts, divided out).
         predictions: how many predictions were averaged.
     """
 
     iterations: int
     mean_distance: float
     chamfer: float
-    ms_per_step: float
+    ms_per_frame: float
     predictions: int
 
 
@@ -284,7 +307,8 @@ def moving_frames(sequence: FluidSequence, config: ExternalIdentifyConfig) -> np
 def identify_external(config: ExternalIdentifyConfig, *, device: str = "cpu", progress: bool = False,
                       progress_fn: ProgressFn | None = None) -> list[ExternalResult]:
     """Run the study: per truth viscosity, simulate (or load) the fitted and the held-out SPlisHSPlasH sequences,
-    fit ``config.parameters`` from the defaults, and measure both parameter sets on the held-out sequence.
+    fit ``config.parameters`` from the defaults (one fit per truth, or one joint fit of all the truths where
+    ``config.shared`` names parameters they share), and measure both parameter sets on each held-out sequence.
 
     Raises:
         spnets_gym.splishsplash.SplishUnavailable: SPlisHSPlasH is missing or its process failed.
@@ -294,24 +318,35 @@ def identify_external(config: ExternalIdentifyConfig, *, device: str = "cpu", pr
     fit_truth_scene = LadleScene(config.scene, dtype=torch.float64, device="cpu")
     held_truth_scene = LadleScene(held_scene_config, dtype=torch.float64, device="cpu")
     defaults = dict(zip(config.parameters, config.default_values))
-    results = []
-    for index, viscosity in enumerate(config.viscosities):
+    truths = []
+    for viscosity in config.viscosities:
         solver = replace(config.solver, viscosity=viscosity)
         started = time.perf_counter()
         fitted_sequence = load_or_simulate(fit_truth_scene, solver, cache_dir=config.cache_dir, progress=progress)
         held_sequence = load_or_simulate(held_truth_scene, solver, cache_dir=config.cache_dir, progress=progress)
-        truth_seconds = time.perf_counter() - started
-        model = LadleScene(config.scene, dtype=dtype, device=device)
-        history = identify_sequence(
-            model, fitted_sequence, config.parameters, config.default_values,
-            truth=tuple(math.nan for _ in config.parameters), loss=config.loss, iterations=config.iterations,
-            batch_size=config.batch_size, horizon=config.horizon, learning_rate=config.learning_rate,
-            velocity_weight=config.velocity_weight, sigma_px=config.sigma_px, seed=config.seed + 1000 * index,
-            progress=progress, sequence_index=index, start_frames=moving_frames(fitted_sequence, config),
-            progress_fn=None if progress_fn is None else (lambda row, v=viscosity: progress_fn({**row, "nu": v})))
-        default = held_out_error(held_scene_config, held_sequence, config.held_out, defaults, dtype=dtype,
+        truths.append((fitted_sequence, held_sequence, time.perf_counter() - started))
+
+    def fit(indices: Sequence[int]) -> list[IdentifyHistory]:
+        nus = {i: config.viscosities[i] for i in indices}
+        return identify_jointly(
+            LadleScene(config.model_scene(config.scene), dtype=dtype, device=device),
+            [truths[i][0] for i in indices], config.parameters, config.default_values, shared=config.shared,
+            truths=[tuple(math.nan for _ in config.parameters)] * len(indices), loss=config.loss,
+            iterations=config.iterations, batch_size=config.batch_size, horizon=config.horizon,
+            learning_rate=config.learning_rate, velocity_weight=config.velocity_weight, sigma_px=config.sigma_px,
+            seed=config.seed + 1000 * indices[0], progress=progress, sequence_indices=list(indices),
+            start_frames=[moving_frames(truths[i][0], config) for i in indices],
+            progress_fn=None if progress_fn is None else (
+                lambda row: progress_fn({**row, "nu": nus[row["sequence"]]})))
+
+    indices = list(range(len(config.viscosities)))
+    histories = fit(indices) if config.shared else [fit([i])[0] for i in indices]
+    results = []
+    model_held_scene = config.model_scene(held_scene_config)
+    for viscosity, history, (_, held_sequence, truth_seconds) in zip(config.viscosities, histories, truths):
+        default = held_out_error(model_held_scene, held_sequence, config.held_out, defaults, dtype=dtype,
                                  device=device)
-        fitted = held_out_error(held_scene_config, held_sequence, config.held_out, history.final, dtype=dtype,
+        fitted = held_out_error(model_held_scene, held_sequence, config.held_out, history.final, dtype=dtype,
                                 device=device)
         results.append(ExternalResult(viscosity, history, default, fitted, truth_seconds))
     return results

@@ -24,11 +24,15 @@ from spnets_gym.identify import (
     ObservationNoise,
     batch_loss,
     identify,
+    identify_jointly,
     identify_sequence,
     image_l1,
+    interpolate_poses,
     l1_state_loss,
     projection_loss,
+    rollout_frames,
     soft_projection,
+    steps_per_frame,
 )
 from spnets_gym.physics import set_threads
 from spnets_gym.scenes.ladle import LadleScene
@@ -184,6 +188,64 @@ def test_start_frames_restrict_the_sampled_batches(tiny, sequence, monkeypatch) 
     identify_sequence(LadleScene(tiny.scene), sequence, ["viscosity"], [40.0], iterations=3, batch_size=4,
                       start_frames=[3, 7])
     assert len(seen) == 12 and set(seen) <= {3, 7}
+
+
+def test_a_model_at_half_the_time_step_takes_two_steps_a_frame(tiny) -> None:
+    """A model at Δt/2 takes two steps a recorded frame: from a truth made at Δt/2 (same passes, float64, the ladle
+    parked in the liquid) its one-frame predictions from every frame match the truth to the storage's float32
+    round-off, and the model at Δt's do not. A time step that does not divide the frame interval is an error."""
+    scene_config = replace(tiny.scene, fluid=replace(tiny.scene.fluid, viscosity=TRUE_VISCOSITY),
+                           script=((0.0, -0.03, 0.012, 0.0),))
+
+    def model(divisor: float) -> LadleScene:
+        physics = replace(scene_config.physics, timestep=scene_config.physics.timestep / divisor)
+        return LadleScene(replace(scene_config, physics=physics), dtype=torch.float64)
+
+    full, half = model(1.0), model(2.0)
+    truth = TruthConfig(frames=12, iterations=full.spnet.config.iterations, substeps=2, dtype="float64")
+    sequence = generate_sequence(full, scene_config.fluid, truth)
+    assert steps_per_frame(full, sequence) == 1 and steps_per_frame(half, sequence) == 2
+    frames = np.arange(sequence.frame_count - 1)
+    recorded = sequence.frames(frames + 1, dtype=torch.float64)[0]
+    with torch.no_grad():
+        matched = (rollout_frames(half, sequence, frames, 1)[0] - recorded).abs().max()
+        unmatched = (rollout_frames(full, sequence, frames, 1)[0] - recorded).abs().max()
+    assert matched < 1e-6 and unmatched > 100 * matched, (matched, unmatched)
+    with pytest.raises(ValueError, match="whole number"):
+        rollout_frames(model(2.5), sequence, [0], 1)
+
+
+def test_interpolated_poses_take_the_shorter_arc() -> None:
+    """Halfway from the identity to 90° about z is 45° about z, whichever sign the second quaternion has;
+    translations are interpolated linearly and the ends are returned as they are."""
+    identity = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]], dtype=torch.float64)
+    quarter = torch.tensor([[[np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]]], dtype=torch.float64)
+    eighth = torch.tensor([[[np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)]]], dtype=torch.float64)
+    start, end = torch.zeros(1, 1, 3, dtype=torch.float64), torch.tensor([[[0.2, -0.4, 0.0]]], dtype=torch.float64)
+    for target in (quarter, -quarter):
+        translation, rotation = interpolate_poses(start, identity, end, target, 0.5)
+        torch.testing.assert_close(rotation, eighth)
+        torch.testing.assert_close(translation, 0.5 * end)
+    torch.testing.assert_close(interpolate_poses(start, identity, end, -quarter, 1.0)[1], -quarter)
+
+
+def test_a_joint_fit_shares_one_value_and_fits_the_others_per_sequence(tiny) -> None:
+    """Two sequences of one liquid (λ_c = 0.1) at λ_v = 40 and 80, fitted jointly from λ_c = 0.13, λ_v = 60 with
+    λ_c shared: the two histories hold the same λ_c at every iteration, and each λ_v heads to its own truth."""
+    truths = ((0.1, 40.0), (0.1, 80.0))
+    scene = LadleScene(replace(tiny.scene, fluid=replace(tiny.scene.fluid, cohesion=0.13, viscosity=60.0)))
+    sequences = [load_or_generate(scene, replace(tiny.scene.fluid, cohesion=c, viscosity=v), tiny.truth,
+                                  cache_dir=tiny.cache_dir) for c, v in truths]
+    low, high = identify_jointly(scene, sequences, ["cohesion", "viscosity"], [0.13, 60.0], shared=["cohesion"],
+                                 iterations=30, batch_size=4, learning_rate=0.03, sequence_indices=[3, 5])
+    np.testing.assert_array_equal(low.values[:, 0], high.values[:, 0])
+    assert (low.sequence, high.sequence) == (3, 5) and low.truth == truths[0] and high.truth == truths[1]
+    assert low.values[-1, 1] < 50.0 < 70.0 < high.values[-1, 1]
+    assert np.all(low.rel_error[-1] < low.rel_error[0]) and np.all(high.rel_error[-1] < high.rel_error[0])
+    with pytest.raises(ValueError, match="shared must be distinct names"):
+        identify_jointly(scene, sequences, ["viscosity"], [60.0], shared=["cohesion"], iterations=1)
+    with pytest.raises(ValueError, match="one entry per sequence"):
+        identify_jointly(scene, sequences, ["viscosity"], [60.0], sequence_indices=[0], iterations=1)
 
 
 def test_config_validation() -> None:

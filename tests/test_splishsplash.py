@@ -105,6 +105,19 @@ def test_study_config_rejects_bad_values() -> None:
         ExternalIdentifyConfig(held_out_overrides={})
     with pytest.raises(ValueError, match="fit_min_speed"):
         ExternalIdentifyConfig(fit_min_speed=-1.0)
+    with pytest.raises(ValueError, match="shared must be distinct names of parameters"):
+        ExternalIdentifyConfig(shared=("surface_tension",))
+    with pytest.raises(ValueError, match="at least two viscosities"):
+        ExternalIdentifyConfig(shared=("cohesion",), viscosities=(0.01,))
+    with pytest.raises(ValueError, match="model_substeps"):
+        ExternalIdentifyConfig(model_substeps=0)
+
+
+def test_the_model_scene_divides_the_time_step() -> None:
+    config = ExternalIdentifyConfig(model_substeps=3)
+    model = config.model_scene(config.scene)
+    assert model.physics.timestep == pytest.approx(config.scene.physics.timestep / 3)
+    assert replace(model, physics=config.scene.physics) == config.scene
 
 
 def test_held_out_scene_is_the_scene_with_the_overrides() -> None:

@@ -34,15 +34,16 @@ def report_table(config: ExternalIdentifyConfig, results: list[ExternalResult]) 
     held = ", ".join(f"{k} {v}" for k, v in config.held_out_overrides.items() if k != "script")
     held += ", its own ladle script" if "script" in config.held_out_overrides else ""
     lines += ["", f"Held out (the scene with {held}): {h.horizon}-frame predictions from every {h.stride}th frame; "
-              "mean particle distance and Chamfer distance [mm] to SPlisHSPlasH's liquid, model time per step [ms].",
+              f"mean particle distance and Chamfer distance [mm] to SPlisHSPlasH's liquid, model time per frame [ms] "
+              f"({config.model_substeps} model step(s) a frame).",
               "", "| ν [m²/s] | passes | default: distance | default: Chamfer | fitted: distance | fitted: Chamfer | "
-              "Chamfer change | ms/step |", "|---|---|---|---|---|---|---|---|"]
+              "Chamfer change | ms/frame |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
         for d, f in zip(r.default, r.fitted):
             change = 100.0 * (f.chamfer - d.chamfer) / d.chamfer
             lines.append(f"| {r.viscosity:g} | {d.iterations} | {1000 * d.mean_distance:.2f} | {1000 * d.chamfer:.2f} "
                          f"| {1000 * f.mean_distance:.2f} | {1000 * f.chamfer:.2f} | {change:+.1f} % "
-                         f"| {f.ms_per_step:.1f} |")
+                         f"| {f.ms_per_frame:.1f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -68,11 +69,11 @@ def _plots(config: ExternalIdentifyConfig, results: list[ExternalResult], fit_pa
     for i, r in enumerate(results):
         color = f"C{i}"
         for label, rows, style in (("default", r.default, "--"), ("fitted", r.fitted, "-")):
-            ax.plot([x.ms_per_step for x in rows], [1000 * x.chamfer for x in rows], style, marker="o", color=color,
+            ax.plot([x.ms_per_frame for x in rows], [1000 * x.chamfer for x in rows], style, marker="o", color=color,
                     label=f"ν = {r.viscosity:g}, {label}")
             for x in rows:
-                ax.annotate(str(x.iterations), (x.ms_per_step, 1000 * x.chamfer), fontsize=6)
-    ax.set_xlabel("model time per step [ms] (labels: solver passes)")
+                ax.annotate(str(x.iterations), (x.ms_per_frame, 1000 * x.chamfer), fontsize=6)
+    ax.set_xlabel(f"model time per frame [ms], {config.model_substeps} step(s) a frame (labels: solver passes)")
     ax.set_ylabel(f"held-out Chamfer after {config.held_out.horizon} frames [mm]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6)
