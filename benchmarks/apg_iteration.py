@@ -12,7 +12,10 @@ Times, in one process and in turn (``--rounds`` rounds, medians):
   policy took, without the policy and the camera (the backward to the actions);
 * ``camera``: the observations of the rollout's states;
 * ``network forward + backward``: the policy on those observations, and its backward;
-* ``update``: the gradient clipping and the optimizer's step.
+* ``update``: the gradient clipping and the optimizer's step;
+* ``... (plain hidden layer)``: the rollout's and the network's forward + backward again, in the same rounds, with
+  the CNN's hidden layer a plain ``torch.nn.Linear`` (its weight gradient written at every step) instead of
+  :class:`policies.networks.DeferredWeightLinear` (summed once per backward): the A/B of that layer.
 
 Each part calls the trainer's own steps (``policies.apg``'s private ``_shard_starts``, ``_rollout_loss`` and
 ``_observation``), so that it times the code a training run runs. The last column is each part's share of the
@@ -27,6 +30,7 @@ and the update.
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from collections.abc import Callable
@@ -80,6 +84,12 @@ def main() -> None:
     iteration = [row["time/iteration_s"] for row in rows if "time/iteration_s" in row][1:]  # the first warms up
 
     network = apg.make_network(task, algorithm)
+    plain = None  # the same network with a plain hidden layer, for the A/B
+    if isinstance(getattr(network, "hidden", None), torch.nn.Linear):
+        plain = copy.deepcopy(network)
+        hidden = network.hidden
+        plain.hidden = torch.nn.Linear(hidden.in_features, hidden.out_features, dtype=hidden.weight.dtype)
+        plain.hidden.load_state_dict(hidden.state_dict())
     parameters = [p for p in network.parameters() if p.requires_grad]
     optimizer = apg.fused_adam(parameters, algorithm.learning_rate)
     pool = None
@@ -100,6 +110,10 @@ def main() -> None:
             parts["rollout forward"] = _timed(lambda: apg._rollout_loss(task, network, algorithm, starts))
         optimizer.zero_grad(set_to_none=True)
         parts["rollout forward + backward"] = _timed(lambda: apg._rollout_loss(task, network, algorithm, starts))
+        if plain is not None:
+            plain.zero_grad(set_to_none=True)
+            parts["rollout forward + backward (plain hidden layer)"] = _timed(
+                lambda: apg._rollout_loss(task, plain, algorithm, starts))
         parts["update"] = _timed(lambda: (apg.clip_gradients(parameters, algorithm.max_grad_norm), optimizer.step()))
         # The same steps under the policy's actions, without the policy: physics, then camera, then network.
         with torch.no_grad():
@@ -128,12 +142,15 @@ def main() -> None:
             parts["camera"] = _timed(lambda: observations.extend(apg._observation(task, algorithm, s, None)
                                                                  for s in states))
 
-        def network_pass() -> None:
-            total = sum(network(o).sum() for o in observations)
+        def network_pass(net: torch.nn.Module) -> None:
+            total = sum(net(o).sum() for o in observations)
             total.backward()
 
         optimizer.zero_grad(set_to_none=True)
-        parts["network forward + backward"] = _timed(network_pass)
+        parts["network forward + backward"] = _timed(lambda: network_pass(network))
+        if plain is not None:
+            plain.zero_grad(set_to_none=True)
+            parts["network forward + backward (plain hidden layer)"] = _timed(lambda: network_pass(plain))
         if round_:
             for name, seconds in parts.items():
                 record(name, seconds)
@@ -143,16 +160,22 @@ def main() -> None:
     medians["rest"] = medians["iteration"] - medians["starts"] - medians["rollout forward + backward"] - medians["update"]
     order = ["iteration", "starts", "rollout forward", "rollout forward + backward", "physics forward",
              "physics forward + backward", "camera", "network forward + backward", "update", "rest"]
+    order += [name for name in medians if name.endswith("(plain hidden layer)")]
     table = markdown_table(["part", "ms (median)", "share of the iteration"],
                            [[name, f"{1000 * medians[name]:.1f}", f"{medians[name] / medians['iteration']:.0%}"]
                             for name in order])
     print(f"{scene.name}: {scene.particle_count} particles, {task.obs_mode} observations, B = {algorithm.batch_size}, "
           f"T = {algorithm.horizon}; {len(iteration)} iterations timed, {args.rounds} rounds of the parts")
     print(table)
+    ratios = {name: medians[name] / medians[f"{name} (plain hidden layer)"]
+              for name in ("rollout forward + backward", "network forward + backward")
+              if f"{name} (plain hidden layer)" in medians}
+    for name, ratio in ratios.items():
+        print(f"{name}: deferred / plain hidden layer = {ratio:.2f}")
     write_results(args.out, {"args": {"config": str(args.config), "overrides": args.overrides,
                                       "iterations": args.iterations, "rounds": args.rounds, "threads": args.threads},
                              "scene": scene.name, "particles": scene.particle_count, "batch_size": algorithm.batch_size,
-                             "horizon": algorithm.horizon, "medians_s": medians, "samples_s": times | {
+                             "horizon": algorithm.horizon, "medians_s": medians, "deferred_over_plain": ratios, "samples_s": times | {
                                  "iteration": iteration}, "train_apg_s": whole_s}, markdown=table + "\n")
     print(f"wrote {args.out}")
 

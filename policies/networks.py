@@ -26,7 +26,7 @@ from spnets_gym.config import require_integers
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["NetworkConfig", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
+__all__ = ["NetworkConfig", "DeferredWeightLinear", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
            "image_tensor", "NetworkPolicy", "health_metrics", "unhealthy_reason", "SATURATION_THRESHOLD"]
 
 
@@ -174,6 +174,89 @@ def image_tensor(image: Any, *, dtype: torch.dtype = torch.float32, device: torc
     return tensor.to(dtype)
 
 
+class _WeightUses:
+    """A linear layer's uses in one backward pass: each use's input ``(B_t, F)`` and output gradient
+    ``(B_t, H)``, summed into the weight gradient once, by :class:`_WeightTap`."""
+
+    def __init__(self) -> None:
+        self.inputs: list[Tensor] = []
+        self.grads: list[Tensor] = []
+        self.spent = False
+
+
+class _WeightTap(torch.autograd.Function):
+    """The weight as a view whose backward runs once, after every use of it in the pass (the engine runs a node
+    when all its consumers are done): there it sums the uses' weight gradients in one matrix product."""
+
+    @staticmethod
+    def forward(ctx: Any, weight: Tensor, uses: _WeightUses) -> Tensor:
+        ctx.set_materialize_grads(False)
+        ctx.uses = uses
+        return weight.view_as(weight)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor | None) -> tuple[Tensor | None, None]:
+        uses = ctx.uses
+        uses.spent = True
+        if uses.inputs:
+            summed = torch.cat(uses.grads).t() @ torch.cat(uses.inputs)
+            grad = summed if grad is None else grad + summed
+        uses.inputs.clear()
+        uses.grads.clear()
+        return grad, None
+
+
+class _TappedLinear(torch.autograd.Function):
+    """``x Wᵀ + b`` whose backward leaves the weight gradient to the tap (it records ``x`` and the gradient)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None, uses: _WeightUses) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.uses = uses
+        out = x @ weight.t()
+        return out if bias is None else out + bias
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, None, Tensor | None, None]:
+        x, weight = ctx.saved_tensors
+        if ctx.needs_input_grad[1]:
+            ctx.uses.inputs.append(x)
+            ctx.uses.grads.append(grad)
+        grad_x = grad @ weight if ctx.needs_input_grad[0] else None
+        grad_bias = grad.sum(0) if ctx.needs_input_grad[2] else None
+        return grad_x, None, grad_bias, None
+
+
+class DeferredWeightLinear(nn.Linear):
+    """:class:`torch.nn.Linear` whose weight gradient is summed once per backward pass, not once per use.
+
+    A rollout calls the policy at every step; a plain linear layer's backward then writes a full
+    ``(out, in)`` weight gradient at every step and adds it to the last (the CNN's hidden layer: 4.7 M entries
+    a step). Here each use records its input and output gradient, and one matrix product over all of them
+    gives the same gradient (up to the order of the sums' round-off). The weight enters the graph through one
+    tap node per backward pass: it is made at the first use under autograd, and again after a backward has
+    used it or the weight has changed in place. First-order gradients only (no double backward).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._tap: tuple[Tensor, _WeightUses, int] | None = None
+
+    def forward(self, x: Tensor) -> Tensor:
+        weight = self.weight
+        if not (torch.is_grad_enabled() and weight.requires_grad):
+            return super().forward(x)
+        tap = self._tap
+        if tap is None or tap[1].spent or tap[2] != weight._version:
+            uses = _WeightUses()
+            tap = self._tap = (_WeightTap.apply(weight, uses), uses, weight._version)
+        return _TappedLinear.apply(x, tap[0], self.bias, tap[1])
+
+    def __getstate__(self) -> dict[str, Any]:  # copies and pickles start without a tap (it holds a graph)
+        state = super().__getstate__()
+        return {**state, "_tap": None}
+
+
 class CNNPolicyNet(nn.Module):
     """The paper's image policy: conv(10, 3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear C → tanh.
 
@@ -199,7 +282,7 @@ class CNNPolicyNet(nn.Module):
         self.conv = nn.Conv2d(1, config.conv_channels, kernel_size=k, stride=s)
         self.feature_shape = (config.conv_channels, (height - k) // s + 1, (width - k) // s + 1)
         features = int(np.prod(self.feature_shape))
-        self.hidden = nn.Linear(features, config.cnn_hidden)
+        self.hidden = DeferredWeightLinear(features, config.cnn_hidden)  # called at every rollout step
         # No affine part: the next layer's weights and bias can do what LayerNorm's gain and shift would.
         self.norm = nn.LayerNorm(config.cnn_hidden, elementwise_affine=False) if config.layer_norm else None
         self.activation = ACTIVATIONS[config.activation]

@@ -2,11 +2,24 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 import torch
 
-from spnets_gym.policies.networks import CNNPolicyNet, MLPPolicyNet, NetworkConfig, NetworkPolicy, build_network
+from spnets_gym.policies.networks import (
+    CNNPolicyNet,
+    DeferredWeightLinear,
+    MLPPolicyNet,
+    NetworkConfig,
+    NetworkPolicy,
+    _TappedLinear,
+    _WeightTap,
+    _WeightUses,
+    build_network,
+)
 
 
 def test_cnn_shapes_for_160_by_120() -> None:
@@ -105,3 +118,65 @@ def test_mirror_signs_make_the_policy_equivariant() -> None:
         CNNPolicyNet(1, height=24, width=32, config=config)
     with pytest.raises(ValueError, match="mirror_signs must list"):
         NetworkConfig(mirror_signs=(0,))
+
+
+def _chained(layer: torch.nn.Module, x: torch.Tensor, steps: int) -> torch.Tensor:
+    """``steps`` uses of one square layer in a chain, as a rollout calls its policy at every step."""
+    total = torch.zeros((), dtype=x.dtype)
+    for _ in range(steps):
+        x = torch.tanh(layer(x))
+        total = total + (x * x).sum()
+    return total
+
+
+def test_deferred_weight_gradient_equals_the_plain_layers() -> None:
+    """Float64: five chained uses, backpropagated in two windows (two tap nodes), give the weight, bias and input
+    gradients of :class:`torch.nn.Linear` to round-off; gradcheck passes; a forward without autograd, a copy and
+    a pickle need no tap."""
+    torch.manual_seed(0)
+    plain = torch.nn.Linear(6, 6, dtype=torch.float64)
+    deferred = DeferredWeightLinear(6, 6, dtype=torch.float64)
+    deferred.load_state_dict(plain.state_dict())
+    x = torch.randn(3, 6, dtype=torch.float64, requires_grad=True)
+    grads = []
+    for layer in (plain, deferred):
+        x.grad = None
+        _chained(layer, x, 3).backward()
+        _chained(layer, x, 2).backward()  # a second window: a new tap, the gradients add up
+        grads.append([layer.weight.grad.clone(), layer.bias.grad.clone(), x.grad.clone()])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+    def tapped(weight: torch.Tensor, bias: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+        uses = _WeightUses()
+        view = _WeightTap.apply(weight, uses)
+        for _ in range(3):
+            inputs = torch.tanh(_TappedLinear.apply(inputs, view, bias, uses))
+        return inputs
+
+    leaves = (deferred.weight.detach().clone(), deferred.bias.detach().clone(), x.detach().clone())
+    assert torch.autograd.gradcheck(tapped, tuple(t.requires_grad_(True) for t in leaves))
+    with torch.no_grad():
+        assert torch.equal(deferred(x), plain(x))
+    deferred(x)  # leaves a tap on the layer
+    for copied in (copy.deepcopy(deferred), pickle.loads(pickle.dumps(deferred))):
+        assert torch.equal(copied.weight, deferred.weight) and copied._tap is None
+
+
+def test_a_changed_weight_or_a_spent_tap_gets_a_new_tap() -> None:
+    """An abandoned forward's tap is reused while the weight is unchanged, replaced after an in-place change
+    (the optimizer's step) and after a backward has used it."""
+    layer = DeferredWeightLinear(4, 2)
+    x = torch.randn(5, 4)
+    layer(x)
+    first = layer._tap
+    layer(x)
+    assert layer._tap is first
+    with torch.no_grad():
+        layer.weight.add_(1.0)
+    layer(x).sum().backward()
+    second = layer._tap
+    assert second is not first and second[1].spent
+    torch.testing.assert_close(layer.weight.grad, torch.ones(2, 5) @ x)
+    layer(x)
+    assert layer._tap is not second
