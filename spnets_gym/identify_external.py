@@ -129,6 +129,9 @@ class ExternalIdentifyConfig:
             ``α = Δt λ_v Σ W / ρ₀`` is capped at ``viscosity_limit``: at one step a frame the cap binds in the
             bulk above ν ≈ 0.01 m²/s (``docs/identify.md``), and ``K`` steps can express up to ``K`` full
             averagings a frame.
+        model_physics: :class:`~spnets_gym.physics.pbf.SPNetConfig` values merged over the scene's physics for
+            the model only (the fit and the held-out predictions; the truths and their cache keys keep the
+            scene's), e.g. ``{viscosity_iterations: 10}`` for the implicit viscosity.
         held_out: how the held-out error is measured.
         dtype: the model's floating dtype.
         cache_dir: folder of the cached SPlisHSPlasH sequences (default: the cache root's ``sequences/``).
@@ -150,6 +153,7 @@ class ExternalIdentifyConfig:
     seed: int = 0
     fit_min_speed: float = 0.02
     model_substeps: int = 1
+    model_physics: Any = field(default_factory=dict)
     held_out: HeldOutConfig = field(default_factory=HeldOutConfig)
     dtype: Literal["float32", "float64"] = "float32"
     cache_dir: str | None = None
@@ -185,6 +189,9 @@ class ExternalIdentifyConfig:
             raise ValueError("held_out_overrides must be a non-empty mapping of scene values: held-out sequences "
                              "must differ from the fitted ones")
         self.held_out_scene  # merged and checked now (an unknown key or a bad value fails here)
+        if not isinstance(self.model_physics, dict):
+            raise ValueError(f"model_physics must be a mapping of SPNetConfig values, got {self.model_physics!r}")
+        self.model_scene(self.scene)  # likewise
 
     @property
     def held_out_scene(self) -> LadleConfig:
@@ -192,8 +199,10 @@ class ExternalIdentifyConfig:
         return merge(self.scene, self.held_out_overrides, path="held_out_overrides")
 
     def model_scene(self, scene: LadleConfig) -> LadleConfig:
-        """The model's scene for the truth scene ``scene``: its time step divided by ``model_substeps``."""
-        return replace(scene, physics=replace(scene.physics, timestep=scene.physics.timestep / self.model_substeps))
+        """The model's scene for the truth scene ``scene``: ``model_physics`` merged over its physics, and its time
+        step divided by ``model_substeps``."""
+        physics = merge(scene.physics, self.model_physics, path="model_physics")
+        return replace(scene, physics=replace(physics, timestep=physics.timestep / self.model_substeps))
 
     @property
     def default_values(self) -> tuple[float, ...]:

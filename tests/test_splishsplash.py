@@ -113,11 +113,14 @@ def test_study_config_rejects_bad_values() -> None:
         ExternalIdentifyConfig(model_substeps=0)
 
 
-def test_the_model_scene_divides_the_time_step() -> None:
-    config = ExternalIdentifyConfig(model_substeps=3)
+def test_the_model_scene_divides_the_time_step_and_takes_the_model_physics() -> None:
+    config = ExternalIdentifyConfig(model_substeps=3, model_physics={"viscosity_iterations": 10})
     model = config.model_scene(config.scene)
     assert model.physics.timestep == pytest.approx(config.scene.physics.timestep / 3)
+    assert model.physics.viscosity_iterations == 10 and config.scene.physics.viscosity_iterations is None
     assert replace(model, physics=config.scene.physics) == config.scene
+    with pytest.raises(Exception, match="viscosity_iteratons"):
+        ExternalIdentifyConfig(model_physics={"viscosity_iteratons": 10})
 
 
 def test_held_out_scene_is_the_scene_with_the_overrides() -> None:
@@ -152,6 +155,8 @@ def test_shipped_configs_load() -> None:
     ladle = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_ladle.yaml")
     assert ladle.scene.script == DEFAULT_SCRIPT and ladle.held_out_scene.script == HELD_OUT_SCRIPT
     assert ladle.scene.fill_length is None and ladle.held_out_scene.fill_length is None
+    joint = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_joint.yaml")
+    assert joint == replace(full, shared=("pressure", "cohesion"), model_substeps=2)
 
 
 def test_missing_package_is_a_clear_error(monkeypatch) -> None:

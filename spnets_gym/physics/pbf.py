@@ -208,6 +208,12 @@ class SPNetConfig:
         rest_fraction: cohesion rest distance ``d₀`` as a fraction of ``h``.
         relaxation: neighbour-count relaxation ``r`` (see module docs); ``None`` disables it.
         viscosity_limit: per-particle cap of the viscosity blend factor; ``None`` = explicit update.
+        viscosity_iterations: ``None`` (the paper's): the explicit blend above, capped by ``viscosity_limit``.
+            ``n ≥ 1``: implicit viscosity (backward Euler, not in the paper): ``(1 + s Σ_j W_ij) v_i − s Σ_j W_ij
+            v_j = v*_i`` with ``s = Δt λ_v / ρ₀``, solved by ``n`` Jacobi sweeps from ``v*``. Each sweep is a
+            convex blend, so it is stable at any λ_v and needs no cap (``viscosity_limit`` does not apply), and
+            ``n`` sweeps spread momentum ``n`` neighbourhoods a step where the capped blend stops at one. The
+            PyTorch path (the pass kernels stay compiled).
         max_speed: cap on the speed after external forces [m/s]; ``None`` = no cap.
         correction_limit: cap on one solver pass's correction of a particle, as a fraction of ``h``
             (the direction is kept). Impacts otherwise fling single particles at tens of m/s, since
@@ -249,6 +255,7 @@ class SPNetConfig:
     rest_fraction: float = 0.5
     relaxation: float | None = 1.0
     viscosity_limit: float | None = 1.0
+    viscosity_iterations: int | None = None
     max_speed: float | None = None
     correction_limit: float | None = 0.1
     collision_margin: float = 1e-3
@@ -274,6 +281,11 @@ class SPNetConfig:
                 raise ValueError(f"SPNetConfig.{name} must be a finite number > 0, got {value}")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ValueError(f"SPNetConfig.iterations must be an integer >= 0, got {self.iterations!r}")
+        if self.viscosity_iterations is not None and (not isinstance(self.viscosity_iterations, int)
+                                                      or isinstance(self.viscosity_iterations, bool)
+                                                      or self.viscosity_iterations < 1):
+            raise ValueError(f"SPNetConfig.viscosity_iterations must be None or an integer >= 1, "
+                             f"got {self.viscosity_iterations!r}")
         if not isinstance(self.collision_substeps, int) or self.collision_substeps < 1:
             raise ValueError(f"SPNetConfig.collision_substeps must be an integer >= 1, got {self.collision_substeps!r}")
         if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
@@ -799,6 +811,8 @@ class SPNet(nn.Module):
     def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
         cfg = self.config
         h = cfg.smoothing_radius
+        if cfg.viscosity_iterations is not None:
+            return self._implicit_viscosity(flat, velocities, neighbors)
         if self._fused_pass is not None and FusedSolverPass.accepts(flat):  # the compiled path is on
             return fused_viscosity(flat, velocities, neighbors, self.params.viscosity, smoothing_radius=h,
                                    distance_floor=DISTANCE_FLOOR * h, timestep=cfg.timestep,
@@ -819,3 +833,16 @@ class SPNet(nn.Module):
                 scale = torch.minimum(scale.expand_as(weight_sum), cap)
             scale = scale.unsqueeze(-1)
         return velocities + scale * dv
+
+    def _implicit_viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
+        """``viscosity_iterations`` Jacobi sweeps of ``(1 + s Σ_j W_ij) v_i − s Σ_j W_ij v_j = v*_i``."""
+        cfg = self.config
+        h = cfg.smoothing_radius
+        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
+        weight = spiky(distance, h)
+        scale = cfg.timestep * self.params.viscosity / self.rest_density
+        diagonal = (1.0 + scale * pair_scatter(weight, neighbors, 1.0)).unsqueeze(-1)
+        solved = velocities
+        for _ in range(cfg.viscosity_iterations):
+            solved = (velocities + scale * pair_convolve(solved, weight, neighbors)) / diagonal
+        return solved

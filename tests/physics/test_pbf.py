@@ -311,3 +311,69 @@ def test_degenerate_settings_and_batches() -> None:
     plain = SPNet(SPNetConfig(), FluidParams(dtype=DTYPE))
     with pytest.raises(ValueError, match="current translation"):
         plain(p, p, previous_translation=translation, previous_rotation=rotation)
+
+
+def _viscous_block(iterations: int | None, viscosity: float = 400.0):
+    """A jittered 4 × 4 × 4 block with random velocities, its neighbours, and an SPNet in float64."""
+    from spnets_gym.physics.neighbors import find_neighbors
+
+    generator = torch.Generator().manual_seed(3)
+    axis = torch.arange(4, dtype=torch.float64) * 0.04
+    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(1, -1, 3)
+    points = points + 0.005 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    velocities = torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    config = SPNetConfig(smoothing_radius=0.1, particle_spacing=0.05, viscosity_iterations=iterations)
+    net = SPNet(config, FluidParams(viscosity=viscosity, dtype=torch.float64)).double()
+    return net, points.reshape(-1, 3), velocities.reshape(-1, 3), find_neighbors(points, 0.1)
+
+
+def test_implicit_viscosity_solves_the_backward_euler_system() -> None:
+    """Many Jacobi sweeps give the dense solve of ``(1 + s Σ W) v_i − s Σ_j W_ij v_j = v*_i`` (λ_v = 400, far
+    above the explicit blend's cap), which keeps the total momentum and damps the velocities' spread more than
+    one capped explicit blend; one sweep is the closed form ``(v* + s W v*) / (1 + s Σ W)``."""
+    from spnets_gym.physics.kernels import spiky
+    from spnets_gym.physics.pair_ops import pair_geometry
+
+    net, flat, velocities, neighbors = _viscous_block(400)
+    with torch.no_grad():
+        solved = net._viscosity(flat, velocities, neighbors)
+        _, distance = pair_geometry(flat, neighbors, 1e-7 * 0.1)
+        weight = spiky(distance, 0.1)
+        count = flat.shape[0]
+        dense = torch.zeros(count, count, dtype=torch.float64)
+        dense.index_put_((neighbors.first, neighbors.second), weight, accumulate=True)
+        dense = dense + dense.T
+        s = net.config.timestep * 400.0 / net.rest_density
+        system = torch.diag(1.0 + s * dense.sum(1)) - s * dense
+        torch.testing.assert_close(solved, torch.linalg.solve(system, velocities), rtol=0, atol=1e-10)
+        torch.testing.assert_close(solved.sum(0), velocities.sum(0), rtol=0, atol=1e-10)
+        explicit, _, _, _ = _viscous_block(None)
+        blended = explicit._viscosity(flat, velocities, neighbors)
+        assert (solved - solved.mean(0)).norm() < (blended - blended.mean(0)).norm()
+        one, _, _, _ = _viscous_block(1)
+        expected = (velocities + s * dense @ velocities) / (1.0 + s * dense.sum(1, keepdim=True))
+        torch.testing.assert_close(one._viscosity(flat, velocities, neighbors), expected, rtol=0, atol=1e-12)
+
+
+def test_implicit_viscosity_gradients_match_finite_differences() -> None:
+    """Float64, 5 sweeps: gradcheck in the positions and velocities, and ∂/∂λ_v against a central difference."""
+    net, flat, velocities, neighbors = _viscous_block(5, viscosity=80.0)
+    assert torch.autograd.gradcheck(lambda p, v: net._viscosity(p, v, neighbors),
+                                    (flat.clone().requires_grad_(), velocities.clone().requires_grad_()))
+    weight = torch.randn(velocities.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    (grad,) = torch.autograd.grad((net._viscosity(flat, velocities, neighbors) * weight).sum(),
+                                  net.params.viscosity)
+
+    def value(lam: float) -> float:
+        with torch.no_grad():
+            net.params.viscosity.fill_(lam)
+            return float((net._viscosity(flat, velocities, neighbors) * weight).sum())
+
+    step = 1e-4
+    assert float(grad) == pytest.approx((value(80.0 + step) - value(80.0 - step)) / (2 * step), rel=1e-6)
+
+
+def test_viscosity_iterations_must_be_a_positive_integer() -> None:
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="viscosity_iterations"):
+            SPNetConfig(viscosity_iterations=bad)
