@@ -159,6 +159,21 @@ def test_shipped_configs_load() -> None:
     assert joint == replace(full, shared=("pressure", "cohesion"), model_substeps=2)
 
 
+def test_the_cache_key_ignores_the_spnet_models_own_settings() -> None:
+    """The SPNet's fluid parameters and solver settings do not change what SPlisHSPlasH simulates, so they keep
+    the key; the frame interval, the liquid's shape and the solver's settings change it."""
+    config = ExternalIdentifyConfig()
+    base = LadleScene(config.scene, dtype=torch.float64)
+    key = splish.splishsplash_sequence_key(base, config.solver)
+    model_only = replace(config.scene, fluid=replace(config.scene.fluid, cohesion=0.4),
+                         physics=replace(config.scene.physics, iterations=6, viscosity_iterations=10))
+    assert splish.splishsplash_sequence_key(LadleScene(model_only, dtype=torch.float64), config.solver) == key
+    for changed in (replace(config.scene, physics=replace(config.scene.physics, timestep=1 / 120)),
+                    replace(config.scene, fill_depth=0.05)):
+        assert splish.splishsplash_sequence_key(LadleScene(changed, dtype=torch.float64), config.solver) != key
+    assert splish.splishsplash_sequence_key(base, replace(config.solver, viscosity=0.5)) != key
+
+
 def test_missing_package_is_a_clear_error(monkeypatch) -> None:
     monkeypatch.setattr(splish.importlib.util, "find_spec", lambda name: None)
     scene = LadleScene(tiny_config().scene)

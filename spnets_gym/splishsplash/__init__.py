@@ -414,9 +414,21 @@ def _version() -> str:
 
 
 # --------------------------------------------------------------------------------------------- the cache
+#: The SPNet settings that the translation to SPlisHSPlasH reads (the rest of ``physics`` and the scene's ``fluid``
+#: are the SPNet model's own and do not change what SPlisHSPlasH simulates).
+_TRANSLATED_PHYSICS = ("timestep", "gravity", "particle_spacing", "smoothing_radius")
+
+
 def splishsplash_sequence_key(scene: Scene, config: SplishConfig) -> str:
-    """Hash (hex, 16 digits) of everything that determines a SPlisHSPlasH sequence of ``scene``."""
-    blob = json.dumps({"scene": scene.name, "config": to_dict(scene.config), "solver": to_dict(config),
+    """Hash (hex, 16 digits) of everything that determines a SPlisHSPlasH sequence of ``scene``: its scene values
+    without the SPNet model's fluid parameters and solver settings (:data:`_TRANSLATED_PHYSICS` kept), the solver's
+    settings, the translator and the package versions."""
+    scene_values = to_dict(scene.config)
+    scene_values.pop("fluid", None)
+    physics = scene_values.pop("physics", None)
+    if isinstance(physics, dict):
+        scene_values["physics"] = {k: physics[k] for k in _TRANSLATED_PHYSICS if k in physics}
+    blob = json.dumps({"scene": scene.name, "config": scene_values, "solver": to_dict(config),
                        "translator": _TRANSLATOR_VERSION, "version": _version()}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
