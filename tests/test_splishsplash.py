@@ -157,6 +157,9 @@ def test_shipped_configs_load() -> None:
     assert ladle.scene.fill_length is None and ladle.held_out_scene.fill_length is None
     joint = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_joint.yaml")
     assert joint == replace(full, shared=("pressure", "cohesion"), model_substeps=2)
+    implicit = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_implicit.yaml")
+    assert implicit.parameters == ("viscosity",) and implicit.loss == "projection"
+    assert implicit.model_scene(implicit.scene).physics.viscosity_iterations == 10
 
 
 def test_the_cache_key_ignores_the_spnet_models_own_settings() -> None:
