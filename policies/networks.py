@@ -26,8 +26,9 @@ from spnets_gym.config import require_integers
 from spnets_gym.policies.base import Policy
 from spnets_gym.scenes.base import SceneState
 
-__all__ = ["NetworkConfig", "DeferredWeightLinear", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet", "build_network",
-           "image_tensor", "NetworkPolicy", "health_metrics", "unhealthy_reason", "SATURATION_THRESHOLD"]
+__all__ = ["NetworkConfig", "DeferredWeightLinear", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet",
+           "build_network", "image_tensor", "NetworkPolicy", "health_metrics", "unhealthy_reason",
+           "SATURATION_THRESHOLD"]
 
 
 def require_widths(config: Any, name: str) -> None:
@@ -250,7 +251,8 @@ class DeferredWeightLinear(nn.Linear):
         if tap is None or tap[1].spent or tap[2] != weight._version:
             uses = _WeightUses()
             tap = self._tap = (_WeightTap.apply(weight, uses), uses, weight._version)
-        return _TappedLinear.apply(x, tap[0], self.bias, tap[1])
+        rows = x.reshape(-1, x.shape[-1])  # (..., in) as (rows, in), as nn.Linear takes any leading shape
+        return _TappedLinear.apply(rows, tap[0], self.bias, tap[1]).reshape(*x.shape[:-1], self.out_features)
 
     def __getstate__(self) -> dict[str, Any]:  # copies and pickles start without a tap (it holds a graph)
         state = super().__getstate__()

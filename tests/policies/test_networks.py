@@ -180,3 +180,5 @@ def test_a_changed_weight_or_a_spent_tap_gets_a_new_tap() -> None:
     torch.testing.assert_close(layer.weight.grad, torch.ones(2, 5) @ x)
     layer(x)
     assert layer._tap is not second
+    batch = torch.randn(3, 5, 4)
+    torch.testing.assert_close(layer(batch), torch.nn.functional.linear(batch, layer.weight, layer.bias))
