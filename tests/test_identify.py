@@ -234,8 +234,8 @@ def test_a_joint_fit_shares_one_value_and_fits_the_others_per_sequence(tiny) -> 
     λ_c shared: the two histories hold the same λ_c at every iteration, and each λ_v heads to its own truth."""
     truths = ((0.1, 40.0), (0.1, 80.0))
     scene = LadleScene(replace(tiny.scene, fluid=replace(tiny.scene.fluid, cohesion=0.13, viscosity=60.0)))
-    sequences = [load_or_generate(scene, replace(tiny.scene.fluid, cohesion=c, viscosity=v), tiny.truth,
-                                  cache_dir=tiny.cache_dir) for c, v in truths]
+    sequences = [generate_sequence(scene, replace(tiny.scene.fluid, cohesion=c, viscosity=v), tiny.truth)
+                 for c, v in truths]  # not cached: the module's cache holds one sequence (a test counts them)
     low, high = identify_jointly(scene, sequences, ["cohesion", "viscosity"], [0.13, 60.0], shared=["cohesion"],
                                  iterations=30, batch_size=4, learning_rate=0.03, sequence_indices=[3, 5])
     np.testing.assert_array_equal(low.values[:, 0], high.values[:, 0])
