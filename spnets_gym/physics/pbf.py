@@ -818,12 +818,9 @@ class SPNet(nn.Module):
                                    distance_floor=DISTANCE_FLOOR * h, timestep=cfg.timestep,
                                    rest_density=self.rest_density, viscosity_limit=cfg.viscosity_limit,
                                    smooth=cfg.smooth)
-        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
-        weight = spiky(distance, h)
+        weight, weight_sum, scale = self._viscosity_weights(flat, neighbors)
         # Σ_j (v_j − v_i) W_ij = Σ_j W_ij v_j − (Σ_j W_ij) v_i.
-        weight_sum = pair_scatter(weight, neighbors, 1.0)
         dv = pair_convolve(velocities, weight, neighbors) - weight_sum.unsqueeze(-1) * velocities
-        scale = cfg.timestep * self.params.viscosity / self.rest_density
         if cfg.viscosity_limit is not None:
             cap = cfg.viscosity_limit / weight_sum.clamp_min(1e-30)
             if cfg.smooth:
@@ -834,15 +831,19 @@ class SPNet(nn.Module):
             scale = scale.unsqueeze(-1)
         return velocities + scale * dv
 
+    def _viscosity_weights(self, flat: Tensor, neighbors: NeighborList) -> tuple[Tensor, Tensor, Tensor]:
+        """The viscosity's pair weights ``W_ij`` ``(P,)``, their per-particle sums ``Σ_j W_ij`` ``(B·N,)`` and the
+        blend scale ``s = Δt λ_v / ρ₀`` (reference path)."""
+        cfg = self.config
+        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * cfg.smoothing_radius)
+        weight = spiky(distance, cfg.smoothing_radius)
+        return weight, pair_scatter(weight, neighbors, 1.0), cfg.timestep * self.params.viscosity / self.rest_density
+
     def _implicit_viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
         """``viscosity_iterations`` Jacobi sweeps of ``(1 + s Σ_j W_ij) v_i − s Σ_j W_ij v_j = v*_i``."""
-        cfg = self.config
-        h = cfg.smoothing_radius
-        _, distance = pair_geometry(flat, neighbors, DISTANCE_FLOOR * h)
-        weight = spiky(distance, h)
-        scale = cfg.timestep * self.params.viscosity / self.rest_density
-        diagonal = (1.0 + scale * pair_scatter(weight, neighbors, 1.0)).unsqueeze(-1)
+        weight, weight_sum, scale = self._viscosity_weights(flat, neighbors)
+        diagonal = (1.0 + scale * weight_sum).unsqueeze(-1)
         solved = velocities
-        for _ in range(cfg.viscosity_iterations):
+        for _ in range(self.config.viscosity_iterations):
             solved = (velocities + scale * pair_convolve(solved, weight, neighbors)) / diagonal
         return solved
