@@ -42,8 +42,8 @@ if not __package__:  # run as a file: this folder is on sys.path, and the harnes
 
 import torch  # noqa: E402
 
-from benchmarks.harness import (RESULTS, add_threads_argument, markdown_table, set_threads,  # noqa: E402
-                                write_results)
+from benchmarks.harness import (RESULTS, add_override_argument, add_threads_argument, markdown_table,  # noqa: E402
+                                set_threads, write_results)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,8 +57,7 @@ def _timed(function: Callable[[], object]) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=ROOT / "configs/train/catching_apg_demo.yaml")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a config override, as train.py's --set")
+    add_override_argument(parser)
     parser.add_argument("--iterations", type=int, default=10, help="whole training iterations timed")
     parser.add_argument("--rounds", type=int, default=10, help="rounds of the parts")
     add_threads_argument(parser, 2)
@@ -175,8 +174,9 @@ def main() -> None:
     write_results(args.out, {"args": {"config": str(args.config), "overrides": args.overrides,
                                       "iterations": args.iterations, "rounds": args.rounds, "threads": args.threads},
                              "scene": scene.name, "particles": scene.particle_count, "batch_size": algorithm.batch_size,
-                             "horizon": algorithm.horizon, "medians_s": medians, "deferred_over_plain": ratios, "samples_s": times | {
-                                 "iteration": iteration}, "train_apg_s": whole_s}, markdown=table + "\n")
+                             "horizon": algorithm.horizon, "medians_s": medians, "deferred_over_plain": ratios,
+                             "samples_s": times | {"iteration": iteration}, "train_apg_s": whole_s},
+                  markdown=table + "\n")
     print(f"wrote {args.out}")
 
 

@@ -146,6 +146,12 @@ def markdown_table(header: Sequence[Any], rows: Sequence[Sequence[Any]]) -> str:
 
 # --- config overrides ---------------------------------------------------------------------------------------------
 
+def add_override_argument(parser: argparse.ArgumentParser, examples: str | None = None) -> None:
+    """``--set KEY=VALUE`` (repeatable, into ``args.overrides``), read by :func:`apply_overrides`."""
+    help_text = "a config override, as train.py's --set" + (f" ({examples})" if examples else "")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text)
+
+
 def apply_overrides(raw: dict, assignments: Sequence[str]) -> dict:
     """Apply ``--set`` assignments ``key=value`` (dotted keys for nested sections, YAML values) to ``raw`` in place;
     returns ``raw``."""

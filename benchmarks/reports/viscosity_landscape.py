@@ -30,8 +30,8 @@ if not __package__:  # run as a file: run the harness by its path; it puts the r
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.harness import (RESULTS, ROOT, add_threads_argument, apply_overrides, markdown_table,  # noqa: E402
-                                set_threads, write_results)
+from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
+                                apply_overrides, markdown_table, set_threads, write_results)
 from spnets_gym.config import read_yaml  # noqa: E402
 from spnets_gym.identify import batch_loss  # noqa: E402
 from spnets_gym.identify_external import ExternalIdentifyConfig, moving_frames  # noqa: E402
@@ -40,13 +40,12 @@ from spnets_gym.scenes.ladle import LadleScene  # noqa: E402
 from spnets_gym.splishsplash import load_or_simulate  # noqa: E402
 
 
-def objective(config: ExternalIdentifyConfig, sequence, frames: np.ndarray, values: dict[str, float],
+def objective(model: LadleScene, config: ExternalIdentifyConfig, sequence, frames: np.ndarray, viscosity: float,
               chunk: int) -> float:
-    """The mean of :func:`batch_loss` over ``frames`` at the parameter ``values`` (no gradient)."""
-    model = LadleScene(config.model_scene(replace(config.scene, fluid=replace(config.scene.fluid, **values))),
-                       dtype=getattr(torch, config.dtype))
+    """The mean of :func:`batch_loss` over ``frames`` with the model's λ_v set to ``viscosity`` (no gradient)."""
     total = 0.0
     with torch.no_grad():
+        model.spnet.params.viscosity.fill_(viscosity)
         for part in np.array_split(frames, max(1, len(frames) // chunk)):
             total += len(part) * float(batch_loss(model, sequence, part, loss=config.loss, horizon=config.horizon,
                                                   velocity_weight=config.velocity_weight, sigma_px=config.sigma_px))
@@ -56,8 +55,7 @@ def objective(config: ExternalIdentifyConfig, sequence, frames: np.ndarray, valu
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=ROOT / "configs/identify/splishsplash.yaml")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a config override, as train.py's --set (loss, horizon, sigma_px, model_substeps, ...)")
+    add_override_argument(parser, "loss, horizon, sigma_px, model_substeps, model_physics.<key>, ...")
     parser.add_argument("--grid", type=float, nargs="+", default=[15, 30, 60, 120, 240, 480, 960],
                         help="the λ_v values")
     parser.add_argument("--pressure", type=float, default=6.8, help="λ_ω held fixed (the joint fit's, rounded)")
@@ -71,13 +69,15 @@ def main() -> None:
                             source=args.config)
     truth_scene = LadleScene(config.scene, dtype=torch.float64)
     fixed = {"pressure": args.pressure, "cohesion": args.cohesion}
+    fluid = replace(config.scene.fluid, **fixed, viscosity=args.grid[0])  # λ_v is set per grid point
+    model = LadleScene(config.model_scene(replace(config.scene, fluid=fluid)), dtype=getattr(torch, config.dtype))
     rows, records = [], []
     began = time.perf_counter()
     for viscosity in config.viscosities:
         sequence = load_or_simulate(truth_scene, replace(config.solver, viscosity=viscosity),
                                     cache_dir=config.cache_dir)
         frames = moving_frames(sequence, config)
-        losses = [objective(config, sequence, frames, {**fixed, "viscosity": v}, args.chunk) for v in args.grid]
+        losses = [objective(model, config, sequence, frames, v, args.chunk) for v in args.grid]
         best = int(np.argmin(losses))
         records.append({"viscosity": viscosity, "start_frames": len(frames), "losses": losses,
                         "best_viscosity": args.grid[best]})
