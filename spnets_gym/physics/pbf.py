@@ -96,6 +96,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -214,6 +215,12 @@ class SPNetConfig:
             convex blend, so it is stable at any λ_v and needs no cap (``viscosity_limit`` does not apply), and
             ``n`` sweeps spread momentum ``n`` neighbourhoods a step where the capped blend stops at one. The
             PyTorch path (the pass kernels stay compiled).
+        viscosity_solver: how the implicit viscosity's system is solved in ``viscosity_iterations`` iterations:
+            ``"jacobi"`` (the sweeps above) or ``"cg"``, the conjugate gradient with the diagonal as
+            preconditioner, one solve per batch element and axis (the system is symmetric positive definite).
+            At a large λ_v Jacobi needs about ``(L / h)²`` sweeps to spread momentum over a body of size ``L``,
+            so a few sweeps cap the viscosity they can express; CG needs about ``L / h`` iterations and is exact
+            after as many iterations as particles. Both are differentiable (autograd through the iterations).
         max_speed: cap on the speed after external forces [m/s]; ``None`` = no cap.
         correction_limit: cap on one solver pass's correction of a particle, as a fraction of ``h``
             (the direction is kept). Impacts otherwise fling single particles at tens of m/s, since
@@ -256,6 +263,7 @@ class SPNetConfig:
     relaxation: float | None = 1.0
     viscosity_limit: float | None = 1.0
     viscosity_iterations: int | None = None
+    viscosity_solver: Literal["jacobi", "cg"] = "jacobi"
     max_speed: float | None = None
     correction_limit: float | None = 0.1
     collision_margin: float = 1e-3
@@ -286,6 +294,8 @@ class SPNetConfig:
                                                       or self.viscosity_iterations < 1):
             raise ValueError(f"SPNetConfig.viscosity_iterations must be None or an integer >= 1, "
                              f"got {self.viscosity_iterations!r}")
+        if self.viscosity_solver not in ("jacobi", "cg"):
+            raise ValueError(f"SPNetConfig.viscosity_solver must be 'jacobi' or 'cg', got {self.viscosity_solver!r}")
         if not isinstance(self.collision_substeps, int) or self.collision_substeps < 1:
             raise ValueError(f"SPNetConfig.collision_substeps must be an integer >= 1, got {self.collision_substeps!r}")
         if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
@@ -700,7 +710,7 @@ class SPNet(nn.Module):
         new_positions = flat.reshape(batch_size, count, dim)
         new_velocities = (new_positions - positions) / dt
         if "viscosity" in self.active_terms:
-            new_velocities = self._viscosity(flat, new_velocities.reshape(-1, dim), neighbors)
+            new_velocities = self._viscosity(flat, new_velocities.reshape(-1, dim), neighbors, batch_size)
             new_velocities = new_velocities.reshape(batch_size, count, dim)
         if active is not None:
             keep = active.unsqueeze(-1)
@@ -808,11 +818,11 @@ class SPNet(nn.Module):
             return correction, wall_push
         return correction
 
-    def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
+    def _viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList, batch_size: int = 1) -> Tensor:
         cfg = self.config
         h = cfg.smoothing_radius
         if cfg.viscosity_iterations is not None:
-            return self._implicit_viscosity(flat, velocities, neighbors)
+            return self._implicit_viscosity(flat, velocities, neighbors, batch_size)
         if self._fused_pass is not None and FusedSolverPass.accepts(flat):  # the compiled path is on
             return fused_viscosity(flat, velocities, neighbors, self.params.viscosity, smoothing_radius=h,
                                    distance_floor=DISTANCE_FLOOR * h, timestep=cfg.timestep,
@@ -839,11 +849,55 @@ class SPNet(nn.Module):
         weight = spiky(distance, cfg.smoothing_radius)
         return weight, pair_scatter(weight, neighbors, 1.0), cfg.timestep * self.params.viscosity / self.rest_density
 
-    def _implicit_viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList) -> Tensor:
-        """``viscosity_iterations`` Jacobi sweeps of ``(1 + s Σ_j W_ij) v_i − s Σ_j W_ij v_j = v*_i``."""
+    def _implicit_viscosity(self, flat: Tensor, velocities: Tensor, neighbors: NeighborList,
+                            batch_size: int) -> Tensor:
+        """``viscosity_iterations`` Jacobi sweeps or conjugate-gradient iterations of the backward-Euler system
+        ``(1 + s Σ_j W_ij) v_i − s Σ_j W_ij v_j = v*_i`` (``velocities`` ``(B·N, D)`` are ``v*``)."""
         weight, weight_sum, scale = self._viscosity_weights(flat, neighbors)
         diagonal = (1.0 + scale * weight_sum).unsqueeze(-1)
+        if self.config.viscosity_solver == "cg":
+            return _conjugate_gradient(lambda x: diagonal * x - scale * pair_convolve(x, weight, neighbors),
+                                       velocities, diagonal, batch_size, self.config.viscosity_iterations)
         solved = velocities
         for _ in range(self.config.viscosity_iterations):
             solved = (velocities + scale * pair_convolve(solved, weight, neighbors)) / diagonal
         return solved
+
+
+def _conjugate_gradient(apply: Callable[[Tensor], Tensor], rhs: Tensor, diagonal: Tensor, batch_size: int,
+                        iterations: int) -> Tensor:
+    """``iterations`` steps of the Jacobi-preconditioned conjugate gradient for ``A x = rhs``, from ``rhs / diagonal``.
+
+    ``apply(x)`` is ``A x`` for ``x`` ``(B·N, D)``, ``A`` symmetric positive definite and block-diagonal over the
+    batch (no pair joins two batch elements); ``diagonal`` ``(B·N, 1)`` is its diagonal. Each batch element and
+    axis is its own solve (its own step lengths), so a batch element's result does not depend on the others. A
+    solve stops moving once its preconditioned residual ``r·M⁻¹r`` falls below ``eps²`` of its first (converged
+    to the float type's precision, or a zero right-hand side): its ratios would otherwise be round-off over
+    round-off, and their derivatives (``1/y²``) overflow. Differentiable through the iterations.
+    """
+    count = rhs.shape[0] // max(batch_size, 1)
+
+    def dot(a: Tensor, b: Tensor) -> Tensor:  # per batch element and axis, broadcast back to (B·N, D)
+        sums = (a * b).reshape(batch_size, count, -1).sum(1, keepdim=True)
+        return sums.expand(batch_size, count, sums.shape[-1]).reshape(rhs.shape)
+
+    def ratio(numerator: Tensor, denominator: Tensor, active: Tensor) -> Tensor:
+        return torch.where(active, numerator / torch.where(active, denominator, 1.0), 0.0)
+
+    solution = rhs / diagonal
+    residual = rhs - apply(solution)
+    preconditioned = residual / diagonal
+    direction = preconditioned
+    rz = dot(residual, preconditioned)
+    converged = torch.finfo(rhs.dtype).eps ** 2 * rz.detach()
+    for _ in range(iterations):
+        active = rz.detach() > converged
+        product = apply(direction)
+        step = ratio(rz, dot(direction, product), active)  # d·A d ≥ |d|² > 0 where active (A = I + s L, L ⪰ 0)
+        solution = solution + step * direction
+        residual = residual - step * product
+        preconditioned = residual / diagonal
+        rz_next = dot(residual, preconditioned)
+        direction = preconditioned + ratio(rz_next, rz, active) * direction
+        rz = rz_next
+    return solution

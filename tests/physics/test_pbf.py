@@ -313,38 +313,45 @@ def test_degenerate_settings_and_batches() -> None:
         plain(p, p, previous_translation=translation, previous_rotation=rotation)
 
 
-def _viscous_block(iterations: int | None, viscosity: float = 400.0):
+def _viscous_block(iterations: int | None, viscosity: float = 400.0, solver: str = "jacobi", seed: int = 3):
     """A jittered 4 × 4 × 4 block with random velocities, its neighbours, and an SPNet in float64."""
     from spnets_gym.physics.neighbors import find_neighbors
 
-    generator = torch.Generator().manual_seed(3)
+    generator = torch.Generator().manual_seed(seed)
     axis = torch.arange(4, dtype=torch.float64) * 0.04
     points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(1, -1, 3)
     points = points + 0.005 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
     velocities = torch.randn(points.shape, generator=generator, dtype=torch.float64)
-    config = SPNetConfig(smoothing_radius=0.1, particle_spacing=0.05, viscosity_iterations=iterations)
+    config = SPNetConfig(smoothing_radius=0.1, particle_spacing=0.05, viscosity_iterations=iterations,
+                         viscosity_solver=solver)
     net = SPNet(config, FluidParams(viscosity=viscosity, dtype=torch.float64)).double()
     return net, points.reshape(-1, 3), velocities.reshape(-1, 3), find_neighbors(points, 0.1)
+
+
+def _viscosity_system(net, flat, neighbors, viscosity: float):
+    """The pair weights as a dense symmetric matrix ``W`` and the backward-Euler system ``diag(1 + s Σ W) − s W``."""
+    from spnets_gym.physics.kernels import spiky
+    from spnets_gym.physics.pair_ops import pair_geometry
+
+    _, distance = pair_geometry(flat, neighbors, 1e-7 * 0.1)
+    weight = spiky(distance, 0.1)
+    count = flat.shape[0]
+    dense = torch.zeros(count, count, dtype=torch.float64)
+    dense.index_put_((neighbors.first, neighbors.second), weight, accumulate=True)
+    dense = dense + dense.T
+    s = net.config.timestep * viscosity / net.rest_density
+    return dense, torch.diag(1.0 + s * dense.sum(1)) - s * dense
 
 
 def test_implicit_viscosity_solves_the_backward_euler_system() -> None:
     """Many Jacobi sweeps give the dense solve of ``(1 + s Σ W) v_i − s Σ_j W_ij v_j = v*_i`` (λ_v = 400, far
     above the explicit blend's cap), which keeps the total momentum and damps the velocities' spread more than
     one capped explicit blend; one sweep is the closed form ``(v* + s W v*) / (1 + s Σ W)``."""
-    from spnets_gym.physics.kernels import spiky
-    from spnets_gym.physics.pair_ops import pair_geometry
-
     net, flat, velocities, neighbors = _viscous_block(400)
     with torch.no_grad():
         solved = net._viscosity(flat, velocities, neighbors)
-        _, distance = pair_geometry(flat, neighbors, 1e-7 * 0.1)
-        weight = spiky(distance, 0.1)
-        count = flat.shape[0]
-        dense = torch.zeros(count, count, dtype=torch.float64)
-        dense.index_put_((neighbors.first, neighbors.second), weight, accumulate=True)
-        dense = dense + dense.T
+        dense, system = _viscosity_system(net, flat, neighbors, 400.0)
         s = net.config.timestep * 400.0 / net.rest_density
-        system = torch.diag(1.0 + s * dense.sum(1)) - s * dense
         torch.testing.assert_close(solved, torch.linalg.solve(system, velocities), rtol=0, atol=1e-10)
         torch.testing.assert_close(solved.sum(0), velocities.sum(0), rtol=0, atol=1e-10)
         explicit, _, _, _ = _viscous_block(None)
@@ -373,7 +380,60 @@ def test_implicit_viscosity_gradients_match_finite_differences() -> None:
     assert float(grad) == pytest.approx((value(80.0 + step) - value(80.0 - step)) / (2 * step), rel=1e-6)
 
 
+def test_conjugate_gradient_viscosity_solves_the_system_in_few_iterations() -> None:
+    """At λ_v = 4000 (a hundred times the explicit cap) the conjugate gradient is within 1e-3 of the dense solve
+    after 10 iterations and exact (1e-10) after 30, where as many Jacobi sweeps are 5-50 % off; zero velocities
+    stay exactly zero (no 0/0)."""
+    errors = {}
+    for solver in ("jacobi", "cg"):
+        for iterations in (10, 30):
+            net, flat, velocities, neighbors = _viscous_block(iterations, viscosity=4000.0, solver=solver)
+            with torch.no_grad():
+                exact = torch.linalg.solve(_viscosity_system(net, flat, neighbors, 4000.0)[1], velocities)
+                errors[solver, iterations] = float((net._viscosity(flat, velocities, neighbors) - exact).norm()
+                                                   / exact.norm())
+    assert errors["cg", 10] < 1e-3 and errors["cg", 30] < 1e-10, errors
+    assert errors["jacobi", 10] > 0.05 and errors["jacobi", 30] > 0.01, errors
+    with torch.no_grad():
+        assert torch.equal(net._viscosity(flat, torch.zeros_like(velocities), neighbors),
+                           torch.zeros_like(velocities))
+
+
+def test_conjugate_gradient_solves_each_batch_element_on_its_own() -> None:
+    """Two blocks solved as one batch give each block's own result (each solve has its own step lengths), to
+    round-off, at an iteration count far from convergence."""
+    from spnets_gym.physics.neighbors import find_neighbors
+
+    nets = [_viscous_block(4, viscosity=4000.0, solver="cg", seed=seed) for seed in (3, 5)]
+    net = nets[0][0]
+    alone = [n._viscosity(flat, velocities, neighbors) for n, flat, velocities, neighbors in nets]
+    points = torch.stack([flat for _, flat, _, _ in nets])
+    together = net._viscosity(points.reshape(-1, 3), torch.cat([v for _, _, v, _ in nets]),
+                              find_neighbors(points, 0.1), batch_size=2)
+    torch.testing.assert_close(together, torch.cat(alone), rtol=0, atol=1e-12)
+
+
+def test_conjugate_gradient_viscosity_gradients_match_finite_differences() -> None:
+    """Float64, 5 iterations: gradcheck in the positions and velocities, and ∂/∂λ_v against a central difference."""
+    net, flat, velocities, neighbors = _viscous_block(5, viscosity=800.0, solver="cg")
+    assert torch.autograd.gradcheck(lambda p, v: net._viscosity(p, v, neighbors),
+                                    (flat.clone().requires_grad_(), velocities.clone().requires_grad_()))
+    weight = torch.randn(velocities.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    (grad,) = torch.autograd.grad((net._viscosity(flat, velocities, neighbors) * weight).sum(),
+                                  net.params.viscosity)
+
+    def value(lam: float) -> float:
+        with torch.no_grad():
+            net.params.viscosity.fill_(lam)
+            return float((net._viscosity(flat, velocities, neighbors) * weight).sum())
+
+    step = 1e-3
+    assert float(grad) == pytest.approx((value(800.0 + step) - value(800.0 - step)) / (2 * step), rel=1e-6)
+
+
 def test_viscosity_iterations_must_be_a_positive_integer() -> None:
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="viscosity_iterations"):
             SPNetConfig(viscosity_iterations=bad)
+    with pytest.raises(ValueError, match="viscosity_solver"):
+        SPNetConfig(viscosity_solver="gauss-seidel")
