@@ -8,7 +8,10 @@ Adam step on the logarithms of the chosen parameters (a positive parameterisatio
 * ``"l1"``: mean |P̃ − P| + w_v · mean |Ṽ − V| with known particle correspondence (:func:`l1_state_loss`);
 * ``"projection"``: both states projected through the scene camera into soft images (a Gaussian per
   particle, then a sigmoid, :func:`soft_projection`), mean |I(P̃) − I(P)| over the pixels
-  (:func:`projection_loss`); needs no correspondence and allows different particle counts.
+  (:func:`projection_loss`); needs no correspondence and allows different particle counts;
+* ``"moments"``: the per-axis mean and spread of the particle set at *every* frame of the ``T``-frame
+  rollout against the recorded ones (:func:`moment_loss`): the bulk motion, which a viscosity changes
+  without rewarding a damped, hedging prediction (not in the paper; ``docs/identify.md``).
 
 The losses live in :mod:`spnets_gym.losses` (for trainers too) and are re-exported here.
 
@@ -35,7 +38,8 @@ from spnets_gym.datasets import (
     TruthConfig,
     load_or_generate,
 )
-from spnets_gym.losses import image_l1, l1_state_loss, projection_loss, soft_projection
+from spnets_gym.losses import (image_l1, l1_state_loss, moment_loss, particle_moments, projection_loss,
+                               soft_projection)
 from spnets_gym.physics.kernels import spiky
 from spnets_gym.physics.pbf import FluidParams
 from spnets_gym.scenes.base import Scene
@@ -45,16 +49,20 @@ __all__ = [
     "PAPER_TRUTHS",
     "IdentifyConfig",
     "IdentifyHistory",
+    "LOSS_NAMES",
     "LossName",
     "ObservationNoise",
     "batch_loss",
     "check_parameter_names",
+    "expected_loss",
     "identify",
     "identify_jointly",
     "identify_sequence",
     "image_l1",
     "interpolate_poses",
     "l1_state_loss",
+    "moment_loss",
+    "particle_moments",
     "projection_loss",
     "rollout_frames",
     "soft_projection",
@@ -62,7 +70,9 @@ __all__ = [
     "viscosity_cap_fraction",
 ]
 
-LossName = Literal["l1", "projection"]
+LossName = Literal["l1", "projection", "moments"]
+#: The identification losses, in the order reports list them.
+LOSS_NAMES: tuple[str, ...] = ("l1", "projection", "moments")
 
 #: ``progress_fn(row)``: called once per iteration (and once more after the last step) with one metrics row.
 ProgressFn = Callable[[dict], None]
@@ -165,8 +175,11 @@ class IdentifyConfig:
             raise ValueError(f"initial_factor must be {width} finite numbers > 0, got {self.initial_factor}")
         if any(not 0 <= i < len(self.truths) for i in self.sequences):
             raise ValueError(f"sequences must index truths (0..{len(self.truths) - 1}), got {self.sequences}")
-        if not self.losses or any(loss not in ("l1", "projection") for loss in self.losses):
-            raise ValueError(f"losses must be a non-empty list of 'l1' / 'projection', got {self.losses}")
+        if not self.losses or any(loss not in LOSS_NAMES for loss in self.losses):
+            raise ValueError(f"losses must be a non-empty list of {' / '.join(map(repr, LOSS_NAMES))}, "
+                             f"got {self.losses}")
+        if "moments" in self.losses and self.noise.active:
+            raise ValueError("the moments loss takes no observation noise: drop 'moments' from losses or the noise")
         for name, low in (("iterations", 0), ("batch_size", 1), ("horizon", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -217,7 +230,7 @@ def interpolate_poses(translation: Tensor, rotation: Tensor, next_translation: T
 
 
 def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray | Sequence[int],
-                   horizon: int) -> tuple[Tensor, Tensor]:
+                   horizon: int, *, every_frame: bool = False) -> tuple[Tensor, Tensor]:
     """Roll the scene's SPNet ``horizon`` frames from the recorded frames ``index`` ``(B,)`` (differentiable).
 
     Every batch element starts at its own frame; the object poses of each frame are the recorded ones. A model
@@ -225,7 +238,8 @@ def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.nda
     (:func:`steps_per_frame`), the poses between two frames interpolated (:func:`interpolate_poses`).
 
     Returns:
-        Predicted positions ``(B, N, 3)`` [m] and velocities ``(B, N, 3)`` [m/s] ``horizon`` frames later.
+        Predicted positions and velocities ``horizon`` frames later, ``(B, N, 3)`` [m] and [m/s]; with
+        ``every_frame``, those of every frame ``1 … horizon``, ``(horizon, B, N, 3)``.
     """
     index = np.asarray(index, dtype=np.int64)
     if index.size and index.max() + horizon >= sequence.frame_count:
@@ -236,6 +250,7 @@ def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.nda
     positions, velocities, translation, rotation = sequence.frames(index, **kwargs)
     if positions.shape[1] == 0:
         raise ValueError("rollout_frames: the sequence has no particles")
+    frames_p, frames_v = [], []
     for frame in range(1, horizon + 1):
         _, _, frame_translation, frame_rotation = sequence.frames(index + frame, **kwargs)
         start_translation, start_rotation = translation, rotation
@@ -245,6 +260,11 @@ def rollout_frames(scene: Scene, sequence: FluidSequence, index: Tensor | np.nda
             positions, velocities = scene.spnet(positions, velocities, next_translation, next_rotation,
                                                 previous_translation=translation, previous_rotation=rotation)
             translation, rotation = next_translation, next_rotation
+        if every_frame:
+            frames_p.append(positions)
+            frames_v.append(velocities)
+    if every_frame:
+        return torch.stack(frames_p), torch.stack(frames_v)
     return positions, velocities
 
 
@@ -253,6 +273,13 @@ def batch_loss(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray
                noise: ObservationNoise = ObservationNoise(), generator: np.random.Generator | None = None) -> Tensor:
     """The identification loss of one batch of frames ``index`` ``(B,)``, at the scene's current parameters."""
     index = np.asarray(index, dtype=np.int64)
+    if loss == "moments":
+        if noise.active:
+            raise ValueError("the moments loss takes no observation noise (it is a study of the clean truths)")
+        pred_p, _ = rollout_frames(scene, sequence, index, horizon, every_frame=True)
+        true_p = torch.stack([sequence.frames(index + frame, dtype=scene.dtype, device=scene.device)[0]
+                              for frame in range(1, horizon + 1)])
+        return moment_loss(pred_p, true_p)
     pred_p, pred_v = rollout_frames(scene, sequence, index, horizon)
     true_p, true_v, _, _ = sequence.frames(index + horizon, dtype=scene.dtype, device=scene.device)
     observed = None
@@ -277,7 +304,22 @@ def batch_loss(scene: Scene, sequence: FluidSequence, index: Tensor | np.ndarray
             true_images = (true_images + gaussian(tuple(true_images.shape), noise.pixel_noise)).clamp(0.0, 1.0)
             return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images, check_empty=False)
         return image_l1(soft_projection(scene, pred_p, sigma_px=sigma_px), true_images)
-    raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
+    raise ValueError(f"loss must be one of {list(LOSS_NAMES)}, got {loss!r}")
+
+
+def expected_loss(scene: Scene, sequence: FluidSequence, frames: np.ndarray | Sequence[int], *, loss: LossName,
+                  horizon: int, velocity_weight: float = 1.0, sigma_px: float = 1.0, chunk: int = 16) -> float:
+    """The mean of :func:`batch_loss` over every frame of ``frames`` (no sampling, no gradient), at the scene's
+    current parameters: the objective a fit's batches estimate. ``chunk`` frames are rolled out together."""
+    frames = np.asarray(frames, dtype=np.int64)
+    if frames.size == 0:
+        raise ValueError("expected_loss: no frames")
+    total = 0.0
+    with torch.no_grad():
+        for part in np.array_split(frames, max(1, len(frames) // max(chunk, 1))):
+            total += len(part) * float(batch_loss(scene, sequence, part, loss=loss, horizon=horizon,
+                                                  velocity_weight=velocity_weight, sigma_px=sigma_px))
+    return total / len(frames)
 
 
 # ------------------------------------------------------------------------------------------ the optimiser
@@ -347,7 +389,7 @@ def identify_sequence(scene: Scene, sequence: FluidSequence, parameters: Sequenc
         parameters: names of :class:`FluidParams` to identify.
         initial: their initial guesses (> 0).
         truth: their true values, for the history's errors (default: read from ``sequence.fluid``).
-        loss: ``"l1"`` or ``"projection"``.
+        loss: ``"l1"``, ``"projection"`` or ``"moments"``.
         seed: seeds the frame sampling and the observation noise.
         progress: show a progress bar.
         sequence_index: the sequence's index in the study (recorded in the history and the rows).
@@ -422,8 +464,8 @@ def identify_jointly(scene: Scene, sequences: Sequence[FluidSequence], parameter
         raise ValueError(f"shared must be distinct names of parameters {list(names)}, got {list(shared)}")
     if len(initial) != len(names) or any(not (math.isfinite(v) and v > 0) for v in initial):
         raise ValueError(f"initial must be {len(names)} finite values > 0, got {list(initial)}")
-    if loss not in ("l1", "projection"):
-        raise ValueError(f"loss must be 'l1' or 'projection', got {loss!r}")
+    if loss not in LOSS_NAMES:
+        raise ValueError(f"loss must be one of {list(LOSS_NAMES)}, got {loss!r}")
     count = len(sequences)
     if count == 0:
         raise ValueError("identify_jointly: no sequences")

@@ -2,7 +2,10 @@
 
 * :func:`l1_state_loss`: ``mean |P̃ − P| + w_v · mean |Ṽ − V|`` with known particle correspondence;
 * :func:`projection_loss`: L1 between soft camera images of the two states (:func:`soft_projection`,
-  :func:`image_l1`); needs no correspondence and allows different particle counts.
+  :func:`image_l1`); needs no correspondence and allows different particle counts;
+* :func:`moment_loss`: L1 between the two particle sets' per-axis means and standard deviations over a
+  trajectory (:func:`particle_moments`): the liquid's bulk motion and spread, blind to which particle is where;
+  needs no correspondence either.
 
 All are differentiable w.r.t. the predictions and return scalar tensors; bad shapes, empty inputs and
 images with nothing to fit raise ``ValueError`` naming the problem.
@@ -21,7 +24,7 @@ from spnets_gym.camera import SOFT_IMAGE_BIAS
 if TYPE_CHECKING:
     from spnets_gym.scenes.base import Scene
 
-__all__ = ["image_l1", "l1_state_loss", "projection_loss", "soft_projection"]
+__all__ = ["image_l1", "l1_state_loss", "moment_loss", "particle_moments", "projection_loss", "soft_projection"]
 
 
 def _check_states(name: str, positions: Tensor, velocities: Tensor | None = None) -> None:
@@ -135,3 +138,45 @@ def projection_loss(scene: Scene, pred_positions: Tensor, true_positions: Tensor
         raise ValueError(f"projection_loss: batch sizes differ: {pred_positions.shape[0]} vs {true_positions.shape[0]}")
     true_images = soft_projection(scene, true_positions, sigma_px=sigma_px, visible=true_visible)
     return image_l1(soft_projection(scene, pred_positions, sigma_px=sigma_px), true_images)
+
+
+def particle_moments(positions: Tensor) -> Tensor:
+    """Each particle set's per-axis mean and standard deviation [m]: positions ``(..., N, D)`` → ``(..., 2 D)``
+    (the ``D`` means, then the ``D`` standard deviations, population form).
+
+    Raises:
+        ValueError: no particles (``N = 0``).
+    """
+    if positions.dim() < 2 or positions.shape[-2] == 0:
+        raise ValueError(f"particle_moments: positions must be (..., N, D) with N >= 1, got {tuple(positions.shape)}")
+    mean = positions.mean(-2)
+    spread = (positions - mean.unsqueeze(-2)).square().mean(-2)
+    # sqrt has an infinite derivative at 0 (one particle, or all on a plane): floor the variance at (1 nm)².
+    return torch.cat([mean, spread.clamp_min(1e-18).sqrt()], dim=-1)
+
+
+def moment_loss(pred_positions: Tensor, true_positions: Tensor) -> Tensor:
+    """Mean |m(P̃) − m(P)| over frames, batch and moments, ``m`` = :func:`particle_moments` (a bulk-motion loss).
+
+    A per-particle loss over a chaotic flow is lowest for a prediction that hedges — damped, near the mean of
+    what may happen — whatever the liquid's real viscosity; the moments of the whole set (where its centre is,
+    how far it has spread) are smooth in the parameters and do not reward hedging (``docs/identify.md``).
+
+    Args:
+        pred_positions: predicted ``(T, B, N, 3)`` [m] (``T`` frames, e.g. every frame of a rollout) or
+            ``(B, N, 3)``.
+        true_positions: observed, the same leading shape, ``(T, B, M, 3)`` or ``(B, M, 3)``; ``M`` may differ
+            from ``N``.
+
+    Returns:
+        The scalar loss [m].
+
+    Raises:
+        ValueError: the leading shapes or the coordinate counts differ, or a set has no particles.
+    """
+    if (pred_positions.dim() not in (3, 4) or pred_positions.dim() != true_positions.dim()
+            or pred_positions.shape[:-2] != true_positions.shape[:-2]
+            or pred_positions.shape[-1] != true_positions.shape[-1]):
+        raise ValueError(f"moment_loss: positions must be (T, B, N, D) or (B, N, D) with the same T, B and D, got "
+                         f"{tuple(pred_positions.shape)} and {tuple(true_positions.shape)}")
+    return (particle_moments(pred_positions) - particle_moments(true_positions)).abs().mean()

@@ -23,6 +23,7 @@ from spnets_gym.identify import (
     IdentifyConfig,
     ObservationNoise,
     batch_loss,
+    expected_loss,
     identify,
     identify_jointly,
     identify_sequence,
@@ -128,6 +129,52 @@ def test_noisy_observations_still_run(scene, sequence) -> None:
         image = float(batch_loss(scene, sequence, frames, loss="projection", generator=rng,
                                  noise=ObservationNoise(pixel_noise=0.1, drop_fraction=0.3)))
     assert noisy > clean + 4e-4 and np.isfinite(image) and image > 0
+
+
+def test_rollouts_can_return_every_frame(scene, sequence) -> None:
+    """``every_frame`` stacks the state after each frame: its first is the one-frame rollout, its last the plain one."""
+    frames = np.array([3, 11])
+    with torch.no_grad():
+        every_p, every_v = rollout_frames(scene, sequence, frames, 3, every_frame=True)
+        last_p, last_v = rollout_frames(scene, sequence, frames, 3)
+        first_p, _ = rollout_frames(scene, sequence, frames, 1)
+    assert every_p.shape == (3, 2, sequence.positions.shape[1], 3) and every_v.shape == every_p.shape
+    torch.testing.assert_close(every_p[-1], last_p, rtol=0, atol=0)
+    torch.testing.assert_close(every_v[-1], last_v, rtol=0, atol=0)
+    torch.testing.assert_close(every_p[0], first_p, rtol=0, atol=0)
+
+
+def test_the_moments_loss_is_lowest_at_the_truth(scene, sequence) -> None:
+    """Over every frame (``expected_loss``), the moments loss at the true λ_v is lower than at 0.5× and 2×, and
+    ``expected_loss`` is the frame-weighted mean of its chunks' batch losses; it takes no observation noise."""
+    frames = np.arange(0, sequence.frame_count - 5)
+    values = {}
+    for factor in (0.5, 1.0, 2.0):
+        with torch.no_grad():
+            scene.spnet.params.viscosity.fill_(factor * TRUE_VISCOSITY)
+        values[factor] = expected_loss(scene, sequence, frames, loss="moments", horizon=5, chunk=8)
+    assert values[1.0] < 0.5 * min(values[0.5], values[2.0]), values
+    with torch.no_grad():
+        parts = np.array_split(frames, len(frames) // 8)
+        manual = sum(len(p) * float(batch_loss(scene, sequence, p, loss="moments", horizon=5)) for p in parts)
+    assert values[2.0] == pytest.approx(manual / len(frames), rel=1e-12)
+    with pytest.raises(ValueError, match="no observation noise"):
+        batch_loss(scene, sequence, frames[:2], loss="moments", noise=ObservationNoise(position_noise=1e-3))
+    with pytest.raises(ConfigError, match="moments loss takes no observation noise"):
+        from_dict(IdentifyConfig, {"losses": ["moments"], "noise": {"position_noise": 1e-3}})
+
+
+def test_viscosity_search_finds_the_truth(scene, sequence) -> None:
+    """Brent's search in log λ_v on the moments loss over 5 frames finds the own solver's λ_v = 60 within 3 %
+    from the interval [10, 400], and leaves the model there."""
+    from spnets_gym.identify_external import ViscositySearch, search_viscosity
+
+    search = ViscositySearch(loss="moments", horizon=5, bounds=(10.0, 400.0), tolerance=0.02)
+    found = search_viscosity(scene, sequence, np.arange(0, sequence.frame_count - 5, 2), search)
+    assert found.viscosity == pytest.approx(TRUE_VISCOSITY, rel=0.03), found.evaluations
+    assert float(scene.spnet.params.viscosity.detach()) == pytest.approx(found.viscosity)
+    assert all(10.0 <= v <= 400.0 for v, _ in found.evaluations) and len(found.evaluations) < 30
+    assert found.loss == min(loss for _, loss in found.evaluations)
 
 
 def test_l1_rejects_mismatched_particle_counts() -> None:

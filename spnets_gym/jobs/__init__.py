@@ -86,7 +86,7 @@ JOBS: dict[str, JobSpec] = {
         "spnets_gym.identify:IdentifyConfig", "IdentifyConfig fields, e.g. configs/identify/ladle.yaml",
         (Flag("--iterations", "iterations", "the number of Adam iterations", int),
          Flag("--sequences", "sequences", "which sequences (indices into truths) are run", int, nargs="+"),
-         Flag("--losses", "losses", "which losses are run", nargs="+", choices=("l1", "projection")))),
+         Flag("--losses", "losses", "which losses are run", nargs="+", choices=("l1", "projection", "moments")))),
     "identify-external": JobSpec(
         "learn fluid parameters from another solver's liquid (SPlisHSPlasH; optional extra: spnets-gym[identify]) "
         "and test them on held-out sequences", "spnets_gym.jobs.identify_external",

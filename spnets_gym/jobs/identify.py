@@ -14,7 +14,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from spnets_gym.identify import IdentifyConfig, IdentifyHistory, identify
+from spnets_gym.identify import LOSS_NAMES, IdentifyConfig, IdentifyHistory, identify
 from spnets_gym.jobs.base import RunOptions
 from spnets_gym.jobs.rundir import RunDir, as_run_dir
 
@@ -42,7 +42,7 @@ def plot_errors(histories: Sequence[IdentifyHistory], path: str | Path, *, title
     import matplotlib.pyplot as plt
 
     names = histories[0].parameters
-    losses = sorted({h.loss_name for h in histories}, key=["l1", "projection"].index)
+    losses = sorted({h.loss_name for h in histories}, key=LOSS_NAMES.index)
     fig, axes = plt.subplots(len(losses), len(names), figsize=(4.5 * len(names), 3.2 * len(losses)), squeeze=False)
     for r, loss in enumerate(losses):
         for c, name in enumerate(names):
