@@ -30,15 +30,18 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from spnets_gym.config import merge, require_integers
 from spnets_gym.datasets import FluidSequence
-from spnets_gym.identify import IdentifyHistory, LossName, check_parameter_names, identify_jointly, rollout_frames
+from spnets_gym.identify import (LOSS_NAMES, IdentifyHistory, LossName, check_parameter_names, expected_loss,
+                                 identify_jointly, rollout_frames)
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 from spnets_gym.splishsplash import SplishConfig, load_or_simulate
 
 __all__ = ["HELD_OUT_SCRIPT", "PARKED_LADLE", "ExternalIdentifyConfig", "ExternalResult", "HeldOutConfig",
-           "HeldOutResult", "chamfer_distance", "held_out_error", "identify_external", "moving_frames"]
+           "HeldOutResult", "SearchResult", "ViscositySearch", "chamfer_distance", "held_out_error",
+           "identify_external", "moving_frames", "search_viscosity"]
 
 #: The ladle parked above the liquid at +x, out of the way of a dam break (keyframes as
 #: :data:`spnets_gym.scenes.ladle.DEFAULT_SCRIPT`).
@@ -72,6 +75,45 @@ def _dam_break_solver() -> SplishConfig:
 
 def _wider_lower_column() -> dict[str, Any]:
     return {"fill_length": 0.12, "fill_depth": 0.06}
+
+
+@dataclass(frozen=True)
+class ViscositySearch:
+    """A derivative-free search for each truth's λ_v on a long-horizon loss, after the gradient fit.
+
+    The liquid is chaotic: a rollout's gradient grows by a factor of 1.5-4 a frame (``docs/stability.md``), so
+    beyond about five frames autograd's ∂L/∂λ is no longer the slope of the loss a fit averages (on the dam break,
+    float64, ``benchmarks/reports/identify_gradient_horizon.py``: within 40 % of a central difference at 5 frames,
+    4-17× it and of the wrong sign at 10, 60-200× at 20), while the viscosity's effect on the bulk motion takes
+    longer than that to show. Holding the gradient fit's other parameters, the search minimises
+    :func:`~spnets_gym.identify.expected_loss` (every frame that can start, no sampling) over ``log λ_v`` in
+    ``bounds`` with Brent's bounded method (``scipy.optimize.minimize_scalar``).
+
+    Attributes:
+        loss: the searched loss (default ``"moments"``, the bulk motion, :func:`~spnets_gym.losses.moment_loss`).
+        horizon: [frames] its rollout length.
+        bounds: [λ_v] the search interval (> 0).
+        tolerance: the search stops when ``log λ_v`` is known to within this.
+        chunk: start frames rolled out together.
+    """
+
+    loss: LossName = "moments"
+    horizon: int = 10
+    bounds: tuple[float, float] = (1.0, 1.0e6)
+    tolerance: float = 0.02
+    chunk: int = 16
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSS_NAMES:
+            raise ValueError(f"viscosity_search.loss must be one of {list(LOSS_NAMES)}, got {self.loss!r}")
+        require_integers(self, ("horizon", "chunk"), minimum=1)
+        object.__setattr__(self, "bounds", tuple(float(b) for b in self.bounds))
+        if len(self.bounds) != 2 or not all(math.isfinite(b) and b > 0 for b in self.bounds) \
+                or self.bounds[0] >= self.bounds[1]:
+            raise ValueError(f"viscosity_search.bounds must be two finite numbers 0 < low < high, got "
+                             f"{list(self.bounds)}")
+        if not (math.isfinite(self.tolerance) and self.tolerance > 0):
+            raise ValueError(f"viscosity_search.tolerance must be a finite number > 0, got {self.tolerance}")
 
 
 @dataclass(frozen=True)
@@ -117,7 +159,7 @@ class ExternalIdentifyConfig:
             truths differ only in ν, so their pressure and surface tension are the same liquid's: sharing λ_ω
             and λ_c leaves λ_v alone to tell the truths apart (fitted on its own per truth, λ_c takes up part of
             the damping, ``docs/identify.md``). Empty: one independent fit per truth.
-        loss: ``"l1"`` or ``"projection"`` (see :mod:`spnets_gym.identify`).
+        loss: ``"l1"``, ``"projection"`` or ``"moments"`` (see :mod:`spnets_gym.identify`).
         iterations, batch_size, horizon, learning_rate, velocity_weight, sigma_px, seed: the fit's settings
             (as :class:`~spnets_gym.identify.IdentifyConfig`). The defaults fit positions only (``velocity_weight``
             0) five steps ahead: SPlisHSPlasH's velocities are its solver's, not a position difference over
@@ -133,6 +175,10 @@ class ExternalIdentifyConfig:
         model_physics: :class:`~spnets_gym.physics.pbf.SPNetConfig` values merged over the scene's physics for
             the model only (the fit and the held-out predictions; the truths and their cache keys keep the
             scene's), e.g. ``{viscosity_iterations: 10}`` for the implicit viscosity.
+        viscosity_search: after the gradient fit, each truth's λ_v searched without gradients on a long-horizon
+            loss, the other parameters held at the fit's values (:class:`ViscositySearch`); ``None``: none.
+            ``viscosity`` must not be ``shared``; it need not be in ``parameters`` (then the gradient fit holds
+            it at ``scene.fluid``'s and only the search sets it).
         held_out: how the held-out error is measured.
         dtype: the model's floating dtype.
         cache_dir: folder of the cached SPlisHSPlasH sequences (default: the cache root's ``sequences/``).
@@ -155,6 +201,7 @@ class ExternalIdentifyConfig:
     fit_min_speed: float = 0.02
     model_substeps: int = 1
     model_physics: Any = field(default_factory=dict)
+    viscosity_search: ViscositySearch | None = None
     held_out: HeldOutConfig = field(default_factory=HeldOutConfig)
     dtype: Literal["float32", "float64"] = "float32"
     cache_dir: str | None = None
@@ -175,10 +222,18 @@ class ExternalIdentifyConfig:
             raise ValueError("shared parameters need at least two viscosities (one joint fit of their sequences)")
         if any(getattr(self.scene.fluid, p) <= 0 for p in self.parameters):
             raise ValueError("every identified parameter must be > 0 in scene.fluid (the fit starts there, on log λ)")
-        if self.loss not in ("l1", "projection"):
-            raise ValueError(f"loss must be 'l1' or 'projection', got {self.loss!r}")
+        if self.loss not in LOSS_NAMES:
+            raise ValueError(f"loss must be one of {list(LOSS_NAMES)}, got {self.loss!r}")
         require_integers(self, ("iterations",))
         require_integers(self, ("batch_size", "horizon", "model_substeps"), minimum=1)
+        if self.viscosity_search is not None:
+            if "viscosity" in self.shared:
+                raise ValueError("viscosity_search needs 'viscosity' not in shared (it searches each truth's own λ_v)")
+            if self.scene.fluid.viscosity <= 0:
+                raise ValueError("viscosity_search needs scene.fluid.viscosity > 0 (a zero λ_v switches the term off)")
+            if self.viscosity_search.horizon >= self.solver.frames:
+                raise ValueError(f"viscosity_search.horizon ({self.viscosity_search.horizon}) must be smaller than "
+                                 f"solver.frames ({self.solver.frames})")
         if self.horizon >= self.solver.frames or self.held_out.horizon >= self.solver.frames:
             raise ValueError(f"horizon ({self.horizon}) and held_out.horizon ({self.held_out.horizon}) must be "
                              f"smaller than solver.frames ({self.solver.frames})")
@@ -279,35 +334,88 @@ def held_out_error(scene_config: LadleConfig, sequence: FluidSequence, config: H
 ProgressFn = Callable[[dict], None]
 
 
+@dataclass(frozen=True)
+class SearchResult:
+    """One truth's :class:`ViscositySearch`: the λ_v found, every evaluation ``(λ_v, loss)`` in order, the wall time."""
+
+    viscosity: float
+    evaluations: tuple[tuple[float, float], ...]
+    seconds: float
+
+    @property
+    def loss(self) -> float:
+        """The searched loss at :attr:`viscosity`."""
+        return min(loss for _, loss in self.evaluations)
+
+
+def search_viscosity(model: LadleScene, sequence: FluidSequence, frames: np.ndarray,
+                     search: ViscositySearch) -> SearchResult:
+    """Minimise :func:`~spnets_gym.identify.expected_loss` of ``search.loss`` over ``frames`` in ``log λ_v``
+    (Brent's bounded method) with the model's other parameters as they are; leaves λ_v at the best value found.
+    """
+    from scipy.optimize import minimize_scalar
+
+    evaluations: list[tuple[float, float]] = []
+    viscosity = model.spnet.params.viscosity
+
+    def objective(log_viscosity: float) -> float:
+        with torch.no_grad():
+            viscosity.fill_(math.exp(log_viscosity))
+        value = expected_loss(model, sequence, frames, loss=search.loss, horizon=search.horizon, chunk=search.chunk)
+        evaluations.append((math.exp(log_viscosity), value))
+        return value
+
+    started = time.perf_counter()
+    minimize_scalar(objective, bounds=tuple(math.log(b) for b in search.bounds), method="bounded",
+                    options={"xatol": search.tolerance})
+    best = min(evaluations, key=lambda e: e[1])[0]
+    with torch.no_grad():
+        viscosity.fill_(best)
+    return SearchResult(best, tuple(evaluations), time.perf_counter() - started)
+
+
 @dataclass
 class ExternalResult:
-    """One truth viscosity: the fit's history and the held-out errors before and after it."""
+    """One truth viscosity: the fit's history, the viscosity search (if any), and the held-out errors before and
+    after them."""
 
     viscosity: float
     history: IdentifyHistory
     default: list[HeldOutResult]
     fitted: list[HeldOutResult]
     truth_seconds: float
+    search: SearchResult | None = None
+
+    @property
+    def final(self) -> dict[str, float]:
+        """The identified values: the fit's, with λ_v the search's where one ran (then ``viscosity`` is a key
+        even when the gradient fit did not fit it)."""
+        return self.history.final | ({} if self.search is None else {"viscosity": self.search.viscosity})
 
     def summary(self, names: Sequence[str]) -> dict:
         def rows(results: list[HeldOutResult]) -> list[dict]:
             return [vars(r).copy() for r in results]
 
+        search = None if self.search is None else {
+            "viscosity": self.search.viscosity, "loss": self.search.loss, "seconds": self.search.seconds,
+            "evaluations": [list(e) for e in self.search.evaluations]}
         return {"viscosity": self.viscosity, "initial": dict(zip(names, map(float, self.history.values[0]))),
-                "fitted": self.history.final, "fit_seconds": self.history.seconds,
+                "fitted": self.final, "gradient_fit": self.history.final, "fit_seconds": self.history.seconds,
                 "final_batch_loss": float(self.history.losses[-5:].mean()) if len(self.history.losses) else None,
-                "held_out_default": rows(self.default), "held_out_fitted": rows(self.fitted),
-                "truth_seconds": self.truth_seconds}
+                "viscosity_search": search, "held_out_default": rows(self.default),
+                "held_out_fitted": rows(self.fitted), "truth_seconds": self.truth_seconds}
 
 
-def moving_frames(sequence: FluidSequence, config: ExternalIdentifyConfig) -> np.ndarray:
-    """The frames a fit's batch may start from: mean particle speed >= ``config.fit_min_speed``, ``horizon`` left.
+def moving_frames(sequence: FluidSequence, config: ExternalIdentifyConfig, horizon: int | None = None) -> np.ndarray:
+    """The frames a fit's batch may start from: mean particle speed >= ``config.fit_min_speed``, ``horizon``
+    (default ``config.horizon``) frames left.
 
     Raises:
         ValueError: no frame is fast enough.
     """
+    horizon = config.horizon if horizon is None else horizon
     speed = np.linalg.norm(sequence.velocities.astype(np.float64), axis=-1).mean(axis=-1)
-    frames = np.flatnonzero(speed[: sequence.frame_count - config.horizon] >= config.fit_min_speed)
+    frames = np.flatnonzero(speed[: sequence.frame_count - horizon] >= config.fit_min_speed)
     if frames.size == 0:
         raise ValueError(f"no frame's mean particle speed reaches fit_min_speed = {config.fit_min_speed} m/s "
                          f"(the fastest: {speed.max():.3g} m/s)")
@@ -353,12 +461,21 @@ def identify_external(config: ExternalIdentifyConfig, *, device: str = "cpu", pr
     histories = fit(indices) if config.shared else [fit([i])[0] for i in indices]
     results = []
     model_held_scene = config.model_scene(held_scene_config)
-    for viscosity, history, (_, held_sequence, truth_seconds) in zip(config.viscosities, histories, truths):
+    rows = tqdm(list(zip(config.viscosities, histories, truths)), desc="λ_v search and held-out errors",
+                disable=not progress, leave=False)
+    for viscosity, history, (fitted_sequence, held_sequence, truth_seconds) in rows:
+        search = None
+        if config.viscosity_search is not None:
+            fluid = replace(config.scene.fluid, **history.final)
+            model = LadleScene(config.model_scene(replace(config.scene, fluid=fluid)), dtype=dtype, device=device)
+            search = search_viscosity(model, fitted_sequence,
+                                      moving_frames(fitted_sequence, config, config.viscosity_search.horizon),
+                                      config.viscosity_search)
+        final = history.final if search is None else history.final | {"viscosity": search.viscosity}
         default = held_out_error(model_held_scene, held_sequence, config.held_out, defaults, dtype=dtype,
                                  device=device)
-        fitted = held_out_error(model_held_scene, held_sequence, config.held_out, history.final, dtype=dtype,
-                                device=device)
-        results.append(ExternalResult(viscosity, history, default, fitted, truth_seconds))
+        fitted = held_out_error(model_held_scene, held_sequence, config.held_out, final, dtype=dtype, device=device)
+        results.append(ExternalResult(viscosity, history, default, fitted, truth_seconds, search))
     return results
 
 

@@ -20,7 +20,7 @@ import yaml
 
 from spnets_gym import splishsplash as splish
 from spnets_gym.config import load_yaml
-from spnets_gym.identify_external import ExternalIdentifyConfig, chamfer_distance, held_out_error
+from spnets_gym.identify_external import ExternalIdentifyConfig, ViscositySearch, chamfer_distance, held_out_error
 from spnets_gym.scenes.ladle import LadleConfig, LadleScene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,6 +111,19 @@ def test_study_config_rejects_bad_values() -> None:
         ExternalIdentifyConfig(shared=("cohesion",), viscosities=(0.01,))
     with pytest.raises(ValueError, match="model_substeps"):
         ExternalIdentifyConfig(model_substeps=0)
+    with pytest.raises(ValueError, match="loss must be one of"):
+        ExternalIdentifyConfig(loss="chamfer")
+    search = ViscositySearch()
+    assert ExternalIdentifyConfig(parameters=("pressure",), viscosity_search=search).viscosity_search == search
+    with pytest.raises(ValueError, match="needs 'viscosity' not in shared"):
+        ExternalIdentifyConfig(shared=("viscosity",), viscosity_search=search)
+    with pytest.raises(ValueError, match="viscosity_search.horizon"):
+        ExternalIdentifyConfig(viscosity_search=ViscositySearch(horizon=500))
+    for bad, message in (({"bounds": (10.0, 1.0)}, "0 < low < high"), ({"bounds": (0.0, 1.0)}, "0 < low < high"),
+                         ({"tolerance": 0.0}, "tolerance"), ({"horizon": 0}, "horizon"),
+                         ({"loss": "l2"}, "viscosity_search.loss")):
+        with pytest.raises(ValueError, match=message):
+            ViscositySearch(**bad)
 
 
 def test_the_model_scene_divides_the_time_step_and_takes_the_model_physics() -> None:
@@ -160,6 +173,10 @@ def test_shipped_configs_load() -> None:
     implicit = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_implicit.yaml")
     assert implicit.parameters == ("viscosity",) and implicit.loss == "projection"
     assert implicit.model_scene(implicit.scene).physics.viscosity_iterations == 10
+    searched = load_yaml(ExternalIdentifyConfig, ROOT / "configs/identify/splishsplash_search.yaml")
+    assert searched.parameters == searched.shared == ("pressure", "cohesion")
+    assert searched.viscosity_search == ViscositySearch(loss="moments", horizon=10)
+    assert searched.model_scene(searched.scene).physics.viscosity_solver == "cg"
 
 
 def test_the_cache_key_ignores_the_spnet_models_own_settings() -> None:
@@ -298,3 +315,23 @@ def test_identify_external_job_writes_its_report(tiny_sequence, tmp_path) -> Non
     assert (out / "fit.png").stat().st_size > 0 and (out / "held_out.png").stat().st_size > 0
     rows = (out / "history.csv").read_text().splitlines()
     assert len(rows) == 1 + len(config["viscosities"]) * (config["iterations"] + 1)
+
+
+@pytest.mark.splishsplash
+def test_identify_external_searches_the_viscosity_after_the_fit(tiny_sequence) -> None:
+    """With a viscosity search the held-out 'fitted' values take the search's λ_v and the fit's other values; the
+    report and the summary say so."""
+    from spnets_gym.identify_external import identify_external
+    from spnets_gym.jobs.identify_external import report_table
+
+    config = load_yaml(ExternalIdentifyConfig, TINY)
+    search = ViscositySearch(loss="moments", horizon=3, bounds=(10.0, 1000.0), tolerance=0.5)
+    config = replace(config, viscosities=config.viscosities[:1], cache_dir=str(tiny_sequence[2]), iterations=2,
+                     viscosity_search=search, held_out=replace(config.held_out, iterations=(1,)))
+    (result,) = identify_external(config)
+    assert result.search is not None and 10.0 <= result.search.viscosity <= 1000.0
+    assert result.final == result.history.final | {"viscosity": result.search.viscosity}
+    summary = result.summary(config.parameters)
+    assert summary["fitted"]["viscosity"] == result.search.viscosity
+    assert summary["gradient_fit"] == result.history.final and summary["viscosity_search"]["evaluations"]
+    assert "λ_v searched per truth on the moments loss over 3 frames" in report_table(config, [result])

@@ -1,7 +1,7 @@
 """Report: the external identification's objective against λ_v, at each SPlisHSPlasH truth viscosity ν.
 
 For every truth of an ``identify-external`` config (the same sequences, from the same cache), the fit's own
-objective — :func:`spnets_gym.identify.batch_loss` with the config's loss, horizon, ``sigma_px``,
+objective — :func:`spnets_gym.identify.expected_loss` of the config's loss, horizon, ``sigma_px``,
 ``velocity_weight`` and ``model_substeps`` — averaged over *all* the frames a fit's batch may start from
 (:func:`spnets_gym.identify_external.moving_frames`), at each λ_v of a grid, the other parameters fixed. Where
 λ_v is identifiable the row has an interior minimum; where it is not, the objective falls to the viscosity cap
@@ -33,23 +33,11 @@ import torch  # noqa: E402
 from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
                                 apply_overrides, markdown_table, set_threads, write_results)
 from spnets_gym.config import read_yaml  # noqa: E402
-from spnets_gym.identify import batch_loss  # noqa: E402
+from spnets_gym.identify import expected_loss  # noqa: E402
 from spnets_gym.identify_external import ExternalIdentifyConfig, moving_frames  # noqa: E402
 from spnets_gym.jobs.base import resolve_config  # noqa: E402
 from spnets_gym.scenes.ladle import LadleScene  # noqa: E402
 from spnets_gym.splishsplash import load_or_simulate  # noqa: E402
-
-
-def objective(model: LadleScene, config: ExternalIdentifyConfig, sequence, frames: np.ndarray, viscosity: float,
-              chunk: int) -> float:
-    """The mean of :func:`batch_loss` over ``frames`` with the model's λ_v set to ``viscosity`` (no gradient)."""
-    total = 0.0
-    with torch.no_grad():
-        model.spnet.params.viscosity.fill_(viscosity)
-        for part in np.array_split(frames, max(1, len(frames) // chunk)):
-            total += len(part) * float(batch_loss(model, sequence, part, loss=config.loss, horizon=config.horizon,
-                                                  velocity_weight=config.velocity_weight, sigma_px=config.sigma_px))
-    return total / len(frames)
 
 
 def main() -> None:
@@ -77,7 +65,13 @@ def main() -> None:
         sequence = load_or_simulate(truth_scene, replace(config.solver, viscosity=viscosity),
                                     cache_dir=config.cache_dir)
         frames = moving_frames(sequence, config)
-        losses = [objective(model, config, sequence, frames, v, args.chunk) for v in args.grid]
+        losses = []
+        for viscosity_value in args.grid:
+            with torch.no_grad():
+                model.spnet.params.viscosity.fill_(viscosity_value)
+            losses.append(expected_loss(model, sequence, frames, loss=config.loss, horizon=config.horizon,
+                                        velocity_weight=config.velocity_weight, sigma_px=config.sigma_px,
+                                        chunk=args.chunk))
         best = int(np.argmin(losses))
         records.append({"viscosity": viscosity, "start_frames": len(frames), "losses": losses,
                         "best_viscosity": args.grid[best]})

@@ -24,12 +24,24 @@ def report_table(config: ExternalIdentifyConfig, results: list[ExternalResult]) 
     """Markdown: the fitted λ per truth ν, then the held-out errors (default vs fitted) per pass count."""
     names = config.parameters
     defaults = ", ".join(f"{n} {v:.4g}" for n, v in zip(names, config.default_values))
-    lines = [f"Fitted from the defaults ({defaults}), {config.iterations} iterations, {config.loss} loss.", "",
-             "| ν [m²/s] | " + " | ".join(f"fitted {n}" for n in names) + " | fit [s] |",
-             "|---|" + "---|" * (len(names) + 1)]
+    shared = f", {', '.join(config.shared)} shared by every truth" if config.shared else ""
+    lines = [f"Fitted from the defaults ({defaults}), {config.iterations} iterations, {config.loss} loss, "
+             f"{config.horizon} frames{shared}."]
+    search = config.viscosity_search
+    searched = search is not None and all(r.search is not None for r in results)
+    if searched:
+        lines[0] += (f" Then λ_v searched per truth on the {search.loss} loss over {search.horizon} frames, log λ_v "
+                     f"in [{search.bounds[0]:g}, {search.bounds[1]:g}] (the other parameters held at the fit's).")
+    extra = " | λ_v before the search | search evaluations | search [s]" if searched else ""
+    shown = names + (("viscosity",) if searched and "viscosity" not in names else ())
+    lines += ["", "| ν [m²/s] | " + " | ".join(f"fitted {n}" for n in shown) + " | fit [s]" + extra + " |",
+              "|---|" + "---|" * (len(shown) + 1 + (3 if searched else 0))]
     for r in results:
-        lines.append(f"| {r.viscosity:g} | " + " | ".join(f"{r.history.final[n]:.4g}" for n in names)
-                     + f" | {r.history.seconds:.0f} |")
+        row = f"| {r.viscosity:g} | " + " | ".join(f"{r.final[n]:.4g}" for n in shown) + f" | {r.history.seconds:.0f}"
+        if searched:
+            before = r.history.final.get("viscosity", config.scene.fluid.viscosity)
+            row += f" | {before:.4g} | {len(r.search.evaluations)} | {r.search.seconds:.0f}"
+        lines.append(row + " |")
     h = config.held_out
     held = ", ".join(f"{k} {v}" for k, v in config.held_out_overrides.items() if k != "script")
     held += ", its own ladle script" if "script" in config.held_out_overrides else ""
