@@ -5,7 +5,8 @@
 #            truths) gives the liquid's λ_ω = 6.84 and λ_c = 0.465, held here;
 #   stage 2: λ_v per truth, with the implicit viscosity (10 Jacobi sweeps a step, no cap; SPNetConfig
 #            .viscosity_iterations), the projection loss at σ = 3 px, 10 frames ahead.
-# docs/identify.md ("Why λ_v cannot order with ν") has the objective against λ_v that motivates it.
+# docs/identify.md ("Why the gradient fits' λ_v do not order with ν") has the objective against λ_v that motivates
+# it; configs/identify/splishsplash_search.yaml is the study whose λ_v do order.
 scene:
   fluid: {pressure: 6.84, cohesion: 0.465}
 parameters: [viscosity]
