@@ -403,9 +403,10 @@ def _run_time(flag, offsets):
     """``flag`` as a bool known only at run time (``offsets`` always has a row, the particle's own). A constant
     ``True`` or ``False`` passed to :func:`_evaluate_one` is typed as a literal, and each combination of literals
     compiles it apart, each version a large share of the kernels' cold compile. Two are kept: ``gradients`` and
-    ``copy_probes`` both run-time bools (:func:`evaluate`, the differentiable calls of :func:`evaluate_surface`,
-    :func:`sweep_recorded`), and both the literal ``False`` (the forward-only calls of :func:`evaluate_surface` and
-    :func:`sweep`, the hot paths, which the compiler then specialises: they are slower with run-time flags)."""
+    ``copy_probes`` both run-time bools (:func:`evaluate`, :func:`evaluate_surface`, :func:`sweep_recorded`: the
+    differentiable calls), and both the literal ``False`` (:func:`evaluate_values`, :func:`surface_values` and
+    :func:`sweep`: the forward-only hot paths, which the compiler then specialises: they are slower with run-time
+    flags). A kernel calls one version only, so that a forward-only step never compiles the other."""
     return flag if offsets.shape[0] > 0 else not flag
 
 
@@ -450,6 +451,33 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
         _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
                       within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
                       index, grad_world, grad_local, gradients, active, _run_time(True, offsets))
+
+
+@numba.njit(cache=True, parallel=True)
+def evaluate_values(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+                    ring, values, index, grad_world, grad_local, gradients, active, chunks):
+    """:func:`evaluate` without gradients (``gradients`` is ignored; the gradient arrays may be empty), on the
+    forward-only version of :func:`_evaluate_one` that :func:`sweep` and the forward-only calls of
+    :func:`evaluate_surface` compile too: a forward-only step compiles one version (the run-time-flag version
+    is a third of a scene's cold first step). The probes of an evaluated particle at or beyond ``within`` get its
+    own value and object afterwards, as :func:`evaluate` writes them."""
+    reach = _reach(offsets)
+    batch, count = centres.shape[0], centres.shape[1]
+    samples = offsets.shape[0]
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges,
+                      surface, ring, reach, values, index, grad_world, grad_local, False, active, False)
+        for n in range(lo, hi):
+            if active.shape[0] > 0 and not active[b, n]:
+                continue
+            if values[b, n, 0] >= within:
+                for s in range(1, samples):
+                    values[b, n, s] = values[b, n, 0]
+                    index[b, n, s] = index[b, n, 0]
 
 
 def chunks_for(batch: int, count: int) -> int:
@@ -608,13 +636,33 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
                      distance, normal, positions):
     """:func:`evaluate` at the particles and their ``±step`` axis probes, then each job's particles' distance and
     normal, or their push-out with ``collide`` (:func:`_surface_rows`), in the same thread while its samples are in
-    cache: one kernel call a walls' query or collision pass. A value-only call leaves the probes of particles at or
-    beyond ``within`` unwritten (only ``v₀`` is read there); a scene of one box or box shell takes :func:`_lone_rows`
-    there (the other kinds' code, inlined at seven samples, would add to the compile time of every scene). With
-    ``gradients`` every sample is written, for :func:`backward` and :func:`surface_backward`."""
+    cache: one kernel call a walls' query or collision pass. Every sample is written (with ``gradients``), for
+    :func:`backward` and :func:`surface_backward`; forward-only calls take :func:`surface_values`."""
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
-    lone = kinds.shape[0] == 1 and not gradients
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
+                      edges, surface, ring, reach, values, index, grad_world, grad_local, gradients, active,
+                      _run_time(False, offsets))
+        _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
+
+
+@numba.njit(cache=True, parallel=True)
+def surface_values(centres, offsets, within, translation, matrix, kinds, params, spheres, starts, edges, surface,
+                   ring, values, index, grad_world, grad_local, gradients, active, chunks, step, eps, margin, collide,
+                   distance, normal, positions):
+    """:func:`evaluate_surface` without gradients (``gradients`` is ignored; the gradient arrays may be empty), on
+    the forward-only version of :func:`_evaluate_one` (see :func:`evaluate_values`). It leaves the probes of
+    particles at or beyond ``within`` unwritten (only ``v₀`` is read there); a scene of one box or box shell takes
+    :func:`_lone_rows` (the other kinds' code, inlined at seven samples, would add to the compile time of every
+    scene)."""
+    reach = _reach(offsets)
+    batch, count = centres.shape[0], centres.shape[1]
+    lone = kinds.shape[0] == 1
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
@@ -628,13 +676,8 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
             _lone_rows(BOX_SHELL, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index,
                        active, step, eps, margin, collide, distance, normal, positions)
             continue
-        if gradients:
-            _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
-                          edges, surface, ring, reach, values, index, grad_world, grad_local, gradients, active,
-                          _run_time(False, offsets))
-        else:  # the forward-only version (see _run_time)
-            _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
-                          edges, surface, ring, reach, values, index, grad_world, grad_local, False, active, False)
+        _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
+                      edges, surface, ring, reach, values, index, grad_world, grad_local, False, active, False)
         _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
 
 

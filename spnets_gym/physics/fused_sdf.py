@@ -146,15 +146,16 @@ def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarra
                  surface: tuple | None) -> None:
     """The kernel call of :func:`_evaluate` and :func:`_surface_forward`: ``outputs`` are the values, nearest
     objects, world and local gradients to write; with ``surface`` (as in :func:`_evaluate`)
-    :func:`~spnets_gym.physics._sdf_kernels_numba.evaluate_surface`, else ``evaluate``."""
+    :func:`~spnets_gym.physics._sdf_kernels_numba.evaluate_surface`, else ``evaluate``; without ``gradients``
+    ``surface_values`` or ``evaluate_values``, which compile only the forward-only code."""
     kernels = _kernels()
     common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients,
               _EVERY_PARTICLE if active is None else host_array(active),
               kernels.chunks_for(points.shape[0], points.shape[1]))
     if surface is None:
-        kernels.evaluate(*common)
+        (kernels.evaluate if gradients else kernels.evaluate_values)(*common)
     else:
-        kernels.evaluate_surface(*common, *surface)
+        (kernels.evaluate_surface if gradients else kernels.surface_values)(*common, *surface)
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
