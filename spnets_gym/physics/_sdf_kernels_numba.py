@@ -55,7 +55,7 @@ LIPSCHITZ = 1.0 + 1e-6
 SLACK = 1e-9
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _revolved(px, py, pz, first, count, starts, edges, surface, gradients):
     """``(value, gx, gy, gz)``: the revolved profile's SDF at an object-frame point and its gradient."""
     squared_radial = px * px + pz * pz
@@ -588,7 +588,8 @@ def _lone_sample(kind, b, x, y, z, offsets, s, translation, matrix, params, roun
     """The value of the lone object (a box or a box shell: ``kind``) at sample ``s`` of the point ``(x, y, z)``, as
     :func:`_visit` gives it, rounded to the samples' dtype (that of the array ``rounding``) as :func:`_evaluate_one`
     stores it. Its own kinds only, and called, not inlined: inlining it (or :func:`_visit`) at the seven samples
-    multiplied the kernel's compile time and ran no faster."""
+    multiplied the kernel's compile time and ran no faster. ``s`` is a run-time integer (``np.int64(k)`` at the
+    call): a literal compiled one version per sample and kind, 14 in all."""
     px, py, pz = _local(b, 0, x + offsets[s, 0], y + offsets[s, 1], z + offsets[s, 2], translation, matrix)
     if kind == BOX:
         value = _box(px, py, pz, params[0, 0], params[0, 1], params[0, 2], params[0, 3])[0]
@@ -614,19 +615,19 @@ def _lone_rows(kind, b, lo, hi, centres, offsets, within, translation, matrix, p
         z = centres[b, n, 2]
         value = np.inf  # a particle not evaluated, or a NaN value (which _sweep's comparison leaves at +inf)
         if active.shape[0] == 0 or active[b, n]:
-            v = _lone_sample(kind, b, x, y, z, offsets, 0, translation, matrix, params, values)
+            v = _lone_sample(kind, b, x, y, z, offsets, np.int64(0), translation, matrix, params, values)
             if v < np.inf:
                 value = v
         gx = 0.0
         gy = 0.0
         gz = 0.0
         if value < within:
-            gx = (_lone_sample(kind, b, x, y, z, offsets, 2, translation, matrix, params, values)
-                  - _lone_sample(kind, b, x, y, z, offsets, 1, translation, matrix, params, values)) / width
-            gy = (_lone_sample(kind, b, x, y, z, offsets, 4, translation, matrix, params, values)
-                  - _lone_sample(kind, b, x, y, z, offsets, 3, translation, matrix, params, values)) / width
-            gz = (_lone_sample(kind, b, x, y, z, offsets, 6, translation, matrix, params, values)
-                  - _lone_sample(kind, b, x, y, z, offsets, 5, translation, matrix, params, values)) / width
+            gx = (_lone_sample(kind, b, x, y, z, offsets, np.int64(2), translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, np.int64(1), translation, matrix, params, values)) / width
+            gy = (_lone_sample(kind, b, x, y, z, offsets, np.int64(4), translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, np.int64(3), translation, matrix, params, values)) / width
+            gz = (_lone_sample(kind, b, x, y, z, offsets, np.int64(6), translation, matrix, params, values)
+                  - _lone_sample(kind, b, x, y, z, offsets, np.int64(5), translation, matrix, params, values)) / width
         _write_row(value, gx, gy, gz, centres, b, n, eps, margin, collide, distance, normal, positions)
 
 
