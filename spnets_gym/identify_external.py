@@ -12,9 +12,11 @@ m²/s is not λ_v), so there is no "true λ" to converge to; what can be asked i
   and Chamfer distance), at several solver pass counts with their time per frame (the fidelity report's
   error-against-run-time form). ``model_substeps`` lets the model take several steps a recorded frame.
 
-The fit itself is :func:`spnets_gym.identify.identify_jointly` (Adam on ``log λ``, B frames, T steps, L1 or
-projection loss) from the model's default parameters: one fit per truth, or one joint fit of all the truths with
-the ``shared`` parameters one value for all.
+The fit itself is :func:`spnets_gym.identify.identify_jointly` (Adam on ``log λ``, B frames, T steps, L1,
+projection or moments loss) from the model's default parameters: one fit per truth, or one joint fit of all the
+truths with the ``shared`` parameters one value for all; optionally followed by a search for each truth's λ_v
+without gradients on a longer horizon (:class:`ViscositySearch`, :func:`search_viscosity`), which is what orders
+λ_v like ν (``configs/identify/splishsplash_search.yaml``).
 ``python train.py identify-external --config configs/identify/splishsplash.yaml`` runs the study
 (:mod:`spnets_gym.jobs.identify_external`); ``docs/identify.md`` reports it.
 """

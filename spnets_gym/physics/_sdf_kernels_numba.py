@@ -594,7 +594,7 @@ def _lone_sample(kind, b, x, y, z, offsets, s, translation, matrix, params, roun
     if kind == BOX:
         value = _box(px, py, pz, params[0, 0], params[0, 1], params[0, 2], params[0, 3])[0]
     else:
-        value = _shell(px, py, pz, params, 0)[0]
+        value = _shell(px, py, pz, params, np.int64(0))[0]  # a literal 0 would compile _shell apart
     return rounding.dtype.type(value)
 
 
