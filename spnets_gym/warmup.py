@@ -158,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   (f"mpc {kind}", lambda dtype=dtype: _mpc_part(scenes, dtype)),
                   (f"camera {kind}", lambda dtype=dtype: _camera_part(scenes[0], dtype))]
     print(f"spnets_gym.warmup: compiling the CPU kernels of the physics step, or loading them from the cache in "
-          f"{cache} ({len(parts)} parts; on a fresh machine about 5 minutes of one core per float type, "
+          f"{cache} ({len(parts)} parts; on a fresh machine about 2–3 minutes on 2 cores per float type, "
           f"more under load; seconds once cached)", flush=True)
     for index, (label, run) in enumerate(parts, 1):
         print(f"[{index}/{len(parts)}] {label} ...", flush=True)

@@ -49,7 +49,7 @@ def test_the_notice_is_logged_once_per_process(fresh_notice, caplog) -> None:
     assert len(notices) == 1, notices
     text = notices[0]
     assert text.startswith(NOTICE_START) and "spnets_gym.physics._pass_kernels_numba.correction" in text
-    for part in ("Numba JIT", "first use on this machine", "edit of the kernel modules", "a few minutes per float type",
+    for part in ("Numba JIT", "first use on this machine", "edit of the kernel modules", "a few minutes for every kernel of a float type",
                  "cached in /some/where/__pycache__", "python -m spnets_gym.warmup", "SPNETS_GYM_QUIET_COMPILE=1"):
         assert part in text, part
     assert _compiled.compilations() == 3

@@ -46,7 +46,8 @@ compile_logger = logging.getLogger("spnets_gym.physics.compile")
 COMPILE_NOTICE = (
     "spnets_gym: compiling the CPU kernels of the physics step (Numba JIT, first kernel: {kernel}). This happens "
     "on their first use on this machine, for each float type, and after an edit of the kernel modules. It takes "
-    "a few minutes per float type (about 5 minutes of one core for all of them; more under load); the result is "
+    "under a minute for a scene's first step and a few minutes for every kernel of a float type (more under load); "
+    "the result is "
     "cached in {cache}, so later runs start in seconds. `python -m spnets_gym.warmup` does this ahead of time; "
     f"{QUIET_COMPILE_ENV}=1 hides this message."
 )
