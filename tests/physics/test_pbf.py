@@ -362,9 +362,11 @@ def test_implicit_viscosity_solves_the_backward_euler_system() -> None:
         torch.testing.assert_close(one._viscosity(flat, velocities, neighbors), expected, rtol=0, atol=1e-12)
 
 
-def test_implicit_viscosity_gradients_match_finite_differences() -> None:
-    """Float64, 5 sweeps: gradcheck in the positions and velocities, and ∂/∂λ_v against a central difference."""
-    net, flat, velocities, neighbors = _viscous_block(5, viscosity=80.0)
+@pytest.mark.parametrize("solver, viscosity, step", [("jacobi", 80.0, 1e-4), ("cg", 800.0, 1e-3)])
+def test_implicit_viscosity_gradients_match_finite_differences(solver: str, viscosity: float, step: float) -> None:
+    """Float64, 5 sweeps or CG iterations: gradcheck in the positions and velocities, and ∂/∂λ_v against a central
+    difference."""
+    net, flat, velocities, neighbors = _viscous_block(5, viscosity=viscosity, solver=solver)
     assert torch.autograd.gradcheck(lambda p, v: net._viscosity(p, v, neighbors),
                                     (flat.clone().requires_grad_(), velocities.clone().requires_grad_()))
     weight = torch.randn(velocities.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
@@ -376,8 +378,8 @@ def test_implicit_viscosity_gradients_match_finite_differences() -> None:
             net.params.viscosity.fill_(lam)
             return float((net._viscosity(flat, velocities, neighbors) * weight).sum())
 
-    step = 1e-4
-    assert float(grad) == pytest.approx((value(80.0 + step) - value(80.0 - step)) / (2 * step), rel=1e-6)
+    central = (value(viscosity + step) - value(viscosity - step)) / (2 * step)
+    assert float(grad) == pytest.approx(central, rel=1e-6)
 
 
 def test_conjugate_gradient_viscosity_solves_the_system_in_few_iterations() -> None:
@@ -411,24 +413,6 @@ def test_conjugate_gradient_solves_each_batch_element_on_its_own() -> None:
     together = net._viscosity(points.reshape(-1, 3), torch.cat([v for _, _, v, _ in nets]),
                               find_neighbors(points, 0.1), batch_size=2)
     torch.testing.assert_close(together, torch.cat(alone), rtol=0, atol=1e-12)
-
-
-def test_conjugate_gradient_viscosity_gradients_match_finite_differences() -> None:
-    """Float64, 5 iterations: gradcheck in the positions and velocities, and ∂/∂λ_v against a central difference."""
-    net, flat, velocities, neighbors = _viscous_block(5, viscosity=800.0, solver="cg")
-    assert torch.autograd.gradcheck(lambda p, v: net._viscosity(p, v, neighbors),
-                                    (flat.clone().requires_grad_(), velocities.clone().requires_grad_()))
-    weight = torch.randn(velocities.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
-    (grad,) = torch.autograd.grad((net._viscosity(flat, velocities, neighbors) * weight).sum(),
-                                  net.params.viscosity)
-
-    def value(lam: float) -> float:
-        with torch.no_grad():
-            net.params.viscosity.fill_(lam)
-            return float((net._viscosity(flat, velocities, neighbors) * weight).sum())
-
-    step = 1e-3
-    assert float(grad) == pytest.approx((value(800.0 + step) - value(800.0 - step)) / (2 * step), rel=1e-6)
 
 
 def test_viscosity_iterations_must_be_a_positive_integer() -> None:
