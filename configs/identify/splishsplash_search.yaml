@@ -12,4 +12,4 @@
 parameters: [pressure, cohesion]
 shared: [pressure, cohesion]
 model_physics: {viscosity_iterations: 20, viscosity_solver: cg}
-viscosity_search: {loss: moments, horizon: 10}
+viscosity_search: {}          # the defaults: the moments loss over 10 frames, log λ_v in [1, 1e6]
