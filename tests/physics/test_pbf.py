@@ -384,8 +384,8 @@ def test_implicit_viscosity_gradients_match_finite_differences(solver: str, visc
 
 def test_conjugate_gradient_viscosity_solves_the_system_in_few_iterations() -> None:
     """At λ_v = 4000 (a hundred times the explicit cap) the conjugate gradient is within 1e-3 of the dense solve
-    after 10 iterations and exact (1e-10) after 30, where as many Jacobi sweeps are 5-50 % off; zero velocities
-    stay exactly zero (no 0/0)."""
+    after 10 iterations and exact (1e-10) after 30, where as many Jacobi sweeps are 8.8 % and 3.2 % off; zero
+    velocities stay exactly zero (no 0/0)."""
     errors = {}
     for solver in ("jacobi", "cg"):
         for iterations in (10, 30):
