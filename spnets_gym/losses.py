@@ -158,9 +158,10 @@ def particle_moments(positions: Tensor) -> Tensor:
 def moment_loss(pred_positions: Tensor, true_positions: Tensor) -> Tensor:
     """Mean |m(P̃) − m(P)| over frames, batch and moments, ``m`` = :func:`particle_moments` (a bulk-motion loss).
 
-    A per-particle loss over a chaotic flow is lowest for a prediction that hedges — damped, near the mean of
-    what may happen — whatever the liquid's real viscosity; the moments of the whole set (where its centre is,
-    how far it has spread) are smooth in the parameters and do not reward hedging (``docs/identify.md``).
+    Where the liquid's flow is chaotic, a per-particle loss favours a damped prediction whatever the liquid's
+    real viscosity (against SPlisHSPlasH the L1 loss fell with λ_v at every ν); the moments of the whole set —
+    where its centre is, how far it has spread — averaged over start frames have a minimum in λ_v that rises with
+    ν (``docs/identify.md``).
 
     Args:
         pred_positions: predicted ``(T, B, N, 3)`` [m] (``T`` frames, e.g. every frame of a rollout) or
