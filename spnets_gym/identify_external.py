@@ -350,10 +350,12 @@ class SearchResult:
         return min(loss for _, loss in self.evaluations)
 
 
-def search_viscosity(model: LadleScene, sequence: FluidSequence, frames: np.ndarray,
-                     search: ViscositySearch) -> SearchResult:
+def search_viscosity(model: LadleScene, sequence: FluidSequence, frames: np.ndarray, search: ViscositySearch, *,
+                     velocity_weight: float = 1.0, sigma_px: float = 1.0) -> SearchResult:
     """Minimise :func:`~spnets_gym.identify.expected_loss` of ``search.loss`` over ``frames`` in ``log λ_v``
     (Brent's bounded method) with the model's other parameters as they are; leaves λ_v at the best value found.
+    ``velocity_weight`` [s] and ``sigma_px`` [px] are the L1 and projection losses' settings (as in
+    :func:`~spnets_gym.identify.batch_loss`).
     """
     from scipy.optimize import minimize_scalar
 
@@ -363,7 +365,8 @@ def search_viscosity(model: LadleScene, sequence: FluidSequence, frames: np.ndar
     def objective(log_viscosity: float) -> float:
         with torch.no_grad():
             viscosity.fill_(math.exp(log_viscosity))
-        value = expected_loss(model, sequence, frames, loss=search.loss, horizon=search.horizon, chunk=search.chunk)
+        value = expected_loss(model, sequence, frames, loss=search.loss, horizon=search.horizon,
+                              velocity_weight=velocity_weight, sigma_px=sigma_px, chunk=search.chunk)
         evaluations.append((math.exp(log_viscosity), value))
         return value
 
@@ -374,6 +377,12 @@ def search_viscosity(model: LadleScene, sequence: FluidSequence, frames: np.ndar
     with torch.no_grad():
         viscosity.fill_(best)
     return SearchResult(best, tuple(evaluations), time.perf_counter() - started)
+
+
+def _identified(history: IdentifyHistory, search: SearchResult | None) -> dict[str, float]:
+    """The fit's final values, with λ_v the search's where one ran (then ``viscosity`` is a key even when the
+    gradient fit did not fit it)."""
+    return history.final | ({} if search is None else {"viscosity": search.viscosity})
 
 
 @dataclass
@@ -390,9 +399,8 @@ class ExternalResult:
 
     @property
     def final(self) -> dict[str, float]:
-        """The identified values: the fit's, with λ_v the search's where one ran (then ``viscosity`` is a key
-        even when the gradient fit did not fit it)."""
-        return self.history.final | ({} if self.search is None else {"viscosity": self.search.viscosity})
+        """The identified values (:func:`_identified`)."""
+        return _identified(self.history, self.search)
 
     def summary(self, names: Sequence[str]) -> dict:
         def rows(results: list[HeldOutResult]) -> list[dict]:
@@ -472,11 +480,12 @@ def identify_external(config: ExternalIdentifyConfig, *, device: str = "cpu", pr
             model = LadleScene(config.model_scene(replace(config.scene, fluid=fluid)), dtype=dtype, device=device)
             search = search_viscosity(model, fitted_sequence,
                                       moving_frames(fitted_sequence, config, config.viscosity_search.horizon),
-                                      config.viscosity_search)
-        final = history.final if search is None else history.final | {"viscosity": search.viscosity}
+                                      config.viscosity_search, velocity_weight=config.velocity_weight,
+                                      sigma_px=config.sigma_px)
         default = held_out_error(model_held_scene, held_sequence, config.held_out, defaults, dtype=dtype,
                                  device=device)
-        fitted = held_out_error(model_held_scene, held_sequence, config.held_out, final, dtype=dtype, device=device)
+        fitted = held_out_error(model_held_scene, held_sequence, config.held_out, _identified(history, search),
+                                dtype=dtype, device=device)
         results.append(ExternalResult(viscosity, history, default, fitted, truth_seconds, search))
     return results
 

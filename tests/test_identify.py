@@ -175,6 +175,15 @@ def test_viscosity_search_finds_the_truth(scene, sequence) -> None:
     assert float(scene.spnet.params.viscosity.detach()) == pytest.approx(found.viscosity)
     assert all(10.0 <= v <= 400.0 for v, _ in found.evaluations) and len(found.evaluations) < 30
     assert found.loss == min(loss for _, loss in found.evaluations)
+    # The L1 loss's velocity weight is the caller's (the study's), not batch_loss's default.
+    frames = np.arange(0, sequence.frame_count - 2, 4)
+    l1 = ViscositySearch(loss="l1", horizon=2, bounds=(30.0, 120.0), tolerance=0.5)
+    positions_only = search_viscosity(scene, sequence, frames, l1, velocity_weight=0.0)
+    viscosity, loss = positions_only.evaluations[-1]
+    with torch.no_grad():
+        scene.spnet.params.viscosity.fill_(viscosity)
+    assert loss == expected_loss(scene, sequence, frames, loss="l1", horizon=2, velocity_weight=0.0)
+    assert loss != expected_loss(scene, sequence, frames, loss="l1", horizon=2)
 
 
 def test_l1_rejects_mismatched_particle_counts() -> None:
