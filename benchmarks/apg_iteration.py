@@ -63,15 +63,15 @@ def main() -> None:
     add_threads_argument(parser, 2)
     parser.add_argument("--out", type=Path, default=RESULTS / "apg_iteration.json")
     args = parser.parse_args()
+    if args.iterations < 2:
+        parser.error(f"--iterations must be at least 2 (the first warms up and is not timed), got {args.iterations}")
     set_threads(args.threads)
 
-    from benchmarks.harness import apply_overrides
+    from benchmarks.harness import load_config
     from policies import apg
-    from spnets_gym.config import read_yaml
-    from spnets_gym.jobs.base import resolve_config
     from spnets_gym.jobs.train import TrainConfig
 
-    config = resolve_config(TrainConfig, apply_overrides(read_yaml(args.config), args.overrides), source=args.config)
+    config = load_config(TrainConfig, args.config, args.overrides)
     algorithm = replace(config.algorithm, iterations=args.iterations, eval_every=None,
                         checkpoint_every=args.iterations + 1)
     task = config.env.task()

@@ -38,6 +38,7 @@ __all__ = [
     "add_threads_argument",
     "apply_overrides",
     "emit_record",
+    "load_config",
     "markdown_table",
     "peak_rss_mb",
     "print_row",
@@ -167,3 +168,13 @@ def apply_overrides(raw: dict, assignments: Sequence[str]) -> dict:
             node = node.setdefault(part, {})
         node[leaf] = yaml.safe_load(value)
     return raw
+
+
+def load_config(cls: type, path: Path, assignments: Sequence[str], *, base: dict | None = None) -> Any:
+    """The config ``cls`` from the YAML file ``path`` (its values over ``base``, if given), with ``--set``
+    ``assignments`` applied (:func:`apply_overrides`) and validated as the jobs do (``resolve_config``)."""
+    from spnets_gym.config import read_yaml
+    from spnets_gym.jobs.base import resolve_config
+
+    raw = {**(base or {}), **(read_yaml(path) or {})}
+    return resolve_config(cls, apply_overrides(raw, assignments), source=path)

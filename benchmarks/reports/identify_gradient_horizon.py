@@ -31,11 +31,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
-                                apply_overrides, markdown_table, set_threads, write_results)
-from spnets_gym.config import read_yaml  # noqa: E402
+                                load_config, markdown_table, set_threads, write_results)
 from spnets_gym.identify import batch_loss  # noqa: E402
 from spnets_gym.identify_external import ExternalIdentifyConfig, moving_frames  # noqa: E402
-from spnets_gym.jobs.base import resolve_config  # noqa: E402
 from spnets_gym.scenes.ladle import LadleScene  # noqa: E402
 from spnets_gym.splishsplash import load_or_simulate  # noqa: E402
 
@@ -52,8 +50,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS / "identify_gradient_horizon")
     args = parser.parse_args()
     set_threads(args.threads)
-    raw = {"dtype": "float64", **(read_yaml(args.config) or {})}
-    config = resolve_config(ExternalIdentifyConfig, apply_overrides(raw, args.overrides), source=args.config)
+    config = load_config(ExternalIdentifyConfig, args.config, args.overrides, base={"dtype": "float64"})
     names = tuple(dict.fromkeys((*config.parameters, "viscosity")))
     truth = load_or_simulate(LadleScene(config.scene, dtype=torch.float64),
                              replace(config.solver, viscosity=args.viscosity), cache_dir=config.cache_dir)

@@ -31,11 +31,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
-                                apply_overrides, markdown_table, set_threads, write_results)
-from spnets_gym.config import read_yaml  # noqa: E402
+                                load_config, markdown_table, set_threads, write_results)
 from spnets_gym.identify import expected_loss  # noqa: E402
 from spnets_gym.identify_external import ExternalIdentifyConfig, moving_frames  # noqa: E402
-from spnets_gym.jobs.base import resolve_config  # noqa: E402
 from spnets_gym.scenes.ladle import LadleScene  # noqa: E402
 from spnets_gym.splishsplash import load_or_simulate  # noqa: E402
 
@@ -53,8 +51,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS / "viscosity_landscape")
     args = parser.parse_args()
     set_threads(args.threads)
-    config = resolve_config(ExternalIdentifyConfig, apply_overrides(read_yaml(args.config) or {}, args.overrides),
-                            source=args.config)
+    config = load_config(ExternalIdentifyConfig, args.config, args.overrides)
     truth_scene = LadleScene(config.scene, dtype=torch.float64)
     fixed = {"pressure": args.pressure, "cohesion": args.cohesion}
     fluid = replace(config.scene.fluid, **fixed, viscosity=args.grid[0])  # λ_v is set per grid point
