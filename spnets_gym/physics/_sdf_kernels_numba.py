@@ -196,10 +196,13 @@ def _shell(px, py, pz, params, m):
     return value, gx, gy, gz
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
-    visit costs reference counting) at an object-frame point."""
+    visit costs reference counting) at an object-frame point. Called with a literal ``kind`` (from :func:`_sweep`),
+    so each kind compiles a version of its own with the other kinds' branches pruned; LLVM inlines it into its
+    caller (not Numba: its IR-level inlining re-derives the callee at every call site, and was most of the SDF
+    kernels' cold compile)."""
     if kind == BOX:
         return _box(px, py, pz, params[m, 0], params[m, 1], params[m, 2], params[m, 3])
     if kind == BOX_SHELL:
@@ -261,7 +264,7 @@ def _local(b, m, x, y, z, translation, matrix):
             rx * matrix[b, m, 0, 2] + ry * matrix[b, m, 1, 2] + rz * matrix[b, m, 2, 2])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
            bound, reach, values, index, grad_local, gradients, members, count, lo):
     """Visit object ``m`` at every sample of particles ``members[:count]`` of batch element ``b`` that it may be
@@ -273,8 +276,11 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
     ``probes = 2``: the same probes for the other objects, skipped where ``bound − |o_s|`` (a lower bound at the
     probe) exceeds the best so far; ``bound`` is the object's sphere distance, or its value at the particle once
     ``probes = 0`` visited it (not for a bowl ring, whose two-bowl choice by azimuth is not proven 1-Lipschitz).
-    Inlined with a constant ``kind``, so each loop holds one object kind's code (the compiler keeps a small loop's
-    values in registers, which one loop over every kind defeats).
+    Called with a literal ``kind`` (:func:`_sweep_kind`), so each kind compiles a loop of its own that holds only
+    that kind's code (the compiler keeps a small loop's values in registers, which one loop over every kind
+    defeats). Called, not inlined into :func:`_evaluate_one`: Numba's IR-level inlining of its four copies took
+    12 s of a cold first step's 56 (catching, one profile); called, each kind's version compiles once and runs as
+    fast (recorded scene calls, A/B in one process).
     """
     samples = offsets.shape[0]
     for i in range(count):
@@ -308,7 +314,7 @@ def _sweep(kind, b, m, probes, centres, offsets, within, translation, matrix, pa
 @numba.njit(cache=True, inline="always")
 def _sweep_kind(kind, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface,
                 ring, bound, reach, values, index, grad_local, gradients, members, count, lo):
-    """:func:`_sweep` with ``kind`` made a compile-time constant (one specialised loop per kind)."""
+    """:func:`_sweep` with ``kind`` made a literal (one specialised loop per kind)."""
     if kind == BOX:
         _sweep(BOX, b, m, probes, centres, offsets, within, translation, matrix, params, starts, edges, surface, ring,
                bound, reach, values, index, grad_local, gradients, members, count, lo)
@@ -336,7 +342,8 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
     # ``within``. A collision pass evaluates and probes a minority of the particles, and so does each sweep
     # sub-step: scanning the whole range in every phase and object would cost more than the work (the same results).
     members = np.empty(np.int64(hi - lo), dtype=np.int64)
-    count = 0
+    # np.int64, not a literal 0: typing the calls below with ``count`` a literal first compiled each _sweep twice
+    count = np.int64(0)
     for n in range(lo, hi):
         if active.shape[0] == 0 or active[b, n]:
             members[count] = n
@@ -365,7 +372,7 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
     evaluated = count
     for probes in range(3 if samples > 1 else 1):
         if probes == 1:  # from here on the particles below within, whose probes are evaluated
-            count = 0
+            count = np.int64(0)
             for i in range(evaluated):
                 n = members[i]
                 if values[b, n, 0] < within:
@@ -658,28 +665,38 @@ def surface_values(centres, offsets, within, translation, matrix, kinds, params,
                    distance, normal, positions):
     """:func:`evaluate_surface` without gradients (``gradients`` is ignored; the gradient arrays may be empty), on
     the forward-only version of :func:`_evaluate_one` (see :func:`evaluate_values`). It leaves the probes of
-    particles at or beyond ``within`` unwritten (only ``v₀`` is read there); a scene of one box or box shell takes
-    :func:`_lone_rows` (the other kinds' code, inlined at seven samples, would add to the compile time of every
-    scene)."""
+    particles at or beyond ``within`` unwritten (only ``v₀`` is read there). A scene of one box or box shell takes
+    :func:`lone_surface_values` instead."""
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
-    lone = kinds.shape[0] == 1
     for job in numba.prange(batch * chunks):
         b = job // chunks
         part = job % chunks
         lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
         hi = np.uint64(count * (part + 1) // chunks)
-        if lone and kinds[0] == BOX:
-            _lone_rows(BOX, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index, active,
-                       step, eps, margin, collide, distance, normal, positions)
-            continue
-        if lone and kinds[0] == BOX_SHELL:
-            _lone_rows(BOX_SHELL, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index,
-                       active, step, eps, margin, collide, distance, normal, positions)
-            continue
         _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
                       edges, surface, ring, reach, values, index, grad_world, grad_local, False, active, False)
         _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
+
+
+@numba.njit(cache=True, parallel=True)
+def lone_surface_values(centres, offsets, within, translation, matrix, kinds, params, values, index, active, chunks,
+                        step, eps, margin, collide, distance, normal, positions):
+    """:func:`surface_values` of a scene whose one object is a box or a box shell (``kinds (1,)``), particle by
+    particle in registers (:func:`_lone_rows`). A kernel of its own, which the caller picks: inside
+    :func:`surface_values` its code would be compiled for every scene, for the paper scenes in vain."""
+    batch, count = centres.shape[0], centres.shape[1]
+    for job in numba.prange(batch * chunks):
+        b = job // chunks
+        part = job % chunks
+        lo = np.uint64(count * part // chunks)  # unsigned, as in evaluate
+        hi = np.uint64(count * (part + 1) // chunks)
+        if kinds[0] == BOX:
+            _lone_rows(BOX, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index, active,
+                       step, eps, margin, collide, distance, normal, positions)
+        else:
+            _lone_rows(BOX_SHELL, b, lo, hi, centres, offsets, within, translation, matrix, params, values, index,
+                       active, step, eps, margin, collide, distance, normal, positions)
 
 
 @numba.njit(cache=True)

@@ -108,6 +108,8 @@ class _Program:
         self.edges = np.concatenate(edges) if edges else np.ones((1, 3))
         self.surface = np.concatenate(surface) if surface else np.zeros(1, dtype=bool)
         self.ring = np.concatenate(ring) if ring else np.zeros((1, 2))
+        #: One box or box shell: forward-only surface calls take ``lone_surface_values``.
+        self.lone = kinds in ([k.BOX], [k.BOX_SHELL])
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
@@ -147,15 +149,21 @@ def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarra
     """The kernel call of :func:`_evaluate` and :func:`_surface_forward`: ``outputs`` are the values, nearest
     objects, world and local gradients to write; with ``surface`` (as in :func:`_evaluate`)
     :func:`~spnets_gym.physics._sdf_kernels_numba.evaluate_surface`, else ``evaluate``; without ``gradients``
-    ``surface_values`` or ``evaluate_values``, which compile only the forward-only code."""
+    ``surface_values`` (``lone_surface_values`` for one box or box shell) or ``evaluate_values``, which compile only
+    the forward-only code."""
     kernels = _kernels()
-    common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients,
-              _EVERY_PARTICLE if active is None else host_array(active),
-              kernels.chunks_for(points.shape[0], points.shape[1]))
+    active_array = _EVERY_PARTICLE if active is None else host_array(active)
+    chunks = kernels.chunks_for(points.shape[0], points.shape[1])
+    common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients, active_array, chunks)
     if surface is None:
         (kernels.evaluate if gradients else kernels.evaluate_values)(*common)
+    elif gradients:
+        kernels.evaluate_surface(*common, *surface)
+    elif program.lone:
+        kernels.lone_surface_values(points, offsets, within, translation, matrix, program.kinds, program.params,
+                                    *outputs[:2], active_array, chunks, *surface)
     else:
-        (kernels.evaluate_surface if gradients else kernels.surface_values)(*common, *surface)
+        kernels.surface_values(*common, *surface)
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
