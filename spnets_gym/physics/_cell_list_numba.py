@@ -30,6 +30,47 @@ _KEY_LIMIT = 1 << 62
 
 
 @numba.njit(cache=True)
+def _stable_argsort(keys):
+    """The order that sorts ``keys (P,)`` (int64), ties in index order: a bottom-up merge sort. NumPy's
+    ``argsort(kind="mergesort")`` under Numba compiles its generic comparisons (complex numbers' included) into
+    every cold start, ~3 s, for the virtual grids only."""
+    count = keys.shape[0]
+    order = np.arange(count)
+    merged = np.empty(count, dtype=np.int64)
+    width = 1
+    while width < count:
+        for lo in range(0, count, 2 * width):
+            middle = min(lo + width, count)
+            hi = min(lo + 2 * width, count)
+            i = lo
+            j = middle
+            for k in range(lo, hi):
+                if j >= hi or (i < middle and keys[order[i]] <= keys[order[j]]):
+                    merged[k] = order[i]
+                    i += 1
+                else:
+                    merged[k] = order[j]
+                    j += 1
+        order, merged = merged, order
+        width *= 2
+    return order
+
+
+@numba.njit(cache=True)
+def _bisect(sorted_keys, key, right):
+    """``np.searchsorted(sorted_keys, key, side="right" if right else "left")`` (Numba's compiles ~2 s)."""
+    lo = 0
+    hi = sorted_keys.shape[0]
+    while lo < hi:
+        middle = (lo + hi) // 2
+        if sorted_keys[middle] < key or (right and sorted_keys[middle] == key):
+            lo = middle + 1
+        else:
+            hi = middle
+    return lo
+
+
+@numba.njit(cache=True)
 def _dense_cells(points, batch_size, radius, max_cells):
     """Cell grids, one per batch element over its particles' bounding box: per-particle cell key, each element's
     grid strides ``(B, D)`` and first key ``(B + 1,)`` (the last: the total), cell starts and the particles in key
@@ -76,7 +117,7 @@ def _dense_cells(points, batch_size, radius, max_cells):
             key += (cells[i, c] - lowest[e, c] + 1) * strides[e, c]
         keys[i] = key
     if base[batch_size] > max_cells:  # sparse: the occupied cells are found by bisection (see _dense_table)
-        return keys, strides, base, np.empty(0, dtype=np.int64), np.argsort(keys, kind="mergesort")
+        return keys, strides, base, np.empty(0, dtype=np.int64), _stable_argsort(keys)
     starts = np.zeros(base[batch_size] + 1, dtype=np.int64)
     for i in range(total):
         starts[keys[i] + 1] += 1
@@ -122,8 +163,8 @@ def _dense_table(sorted_points, sorted_keys, sorted_elements, starts, row_first,
                 low = a + 1 if r == 0 else starts[key + row_first[e, r]]
                 high = starts[key + row_last[e, r] + 1]
             else:  # a virtual grid: the row's slots by bisection of the sorted keys
-                low = a + 1 if r == 0 else np.searchsorted(sorted_keys, key + row_first[e, r])
-                high = np.searchsorted(sorted_keys, key + row_last[e, r], side="right")
+                low = a + 1 if r == 0 else _bisect(sorted_keys, key + row_first[e, r], False)
+                high = _bisect(sorted_keys, key + row_last[e, r], True)
             for b in range(low, high):
                 dx = x - sorted_points[b, 0]
                 dy = y - sorted_points[b, 1]

@@ -254,3 +254,17 @@ def test_the_search_layout_cuts_scatter_chunks(case: str) -> None:
             assert bounds.shape[0] - 1 >= min(target, 4)
     scan = kernels.scatter_chunks(neighbors.first.numpy(), neighbors.second.numpy(), slot_of.numel(), 8, 2)
     assert int(_chunk_spans(neighbors, scan).max()) <= 1  # the pass over the pairs, for lists without a layout
+
+
+@pytest.mark.parametrize("count", [0, 1, 2, 5, 64, 1001])
+def test_the_compiled_sort_and_bisection_equal_numpys(count: int) -> None:
+    """The virtual grid's own stable argsort and bisection (compiled in place of NumPy's, which compile slowly):
+    NumPy's stable order, ties included, and both sides of ``searchsorted``, keys present and absent."""
+    from spnets_gym.physics._cell_list_numba import _bisect, _stable_argsort
+
+    keys = np.random.default_rng(count).integers(0, 12, count).astype(np.int64)
+    np.testing.assert_array_equal(_stable_argsort(keys), np.argsort(keys, kind="stable"))
+    ordered = np.sort(keys)
+    for key in range(-1, 14):
+        assert _bisect(ordered, key, False) == np.searchsorted(ordered, key, side="left")
+        assert _bisect(ordered, key, True) == np.searchsorted(ordered, key, side="right")
