@@ -39,6 +39,8 @@ import math
 import numba
 import numpy as np
 
+from spnets_gym.physics._compiled import compiled_twin
+
 BOX = 0
 REVOLVED = 1
 BOWL_RING = 2
@@ -920,3 +922,12 @@ def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds
                           _run_time(True, offsets), active, _run_time(False, offsets))
             # push mode writes only the positions (distance and normal are scratch there: current stands in)
             _surface_rows(values[k], centres[k], b, lo, hi, step, eps, margin, margin, True, current, current, current)
+
+
+# Serial twins of the forward-only kernels, for a call of one job (one batch element in one chunk: an env's B = 1
+# step). A parallel kernel's loop is compiled apart, with a thread-pool wrapper: ~3–5 s of a cold first step per
+# kernel, which one job does not need.
+evaluate_values_serial = compiled_twin(evaluate_values, "_serial")
+surface_values_serial = compiled_twin(surface_values, "_serial")
+lone_surface_values_serial = compiled_twin(lone_surface_values, "_serial")
+sweep_serial = compiled_twin(sweep, "_serial")

@@ -143,6 +143,12 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
 
+def _forward_kernel(name: str, jobs: int):
+    """The forward-only kernel ``name`` for a call of ``jobs`` jobs (batch elements × chunks): its serial twin for
+    one, which compiles without the parallel loop's machinery (a shorter cold start) and skips the thread pool."""
+    return getattr(_kernels(), f"{name}_serial" if jobs == 1 else name)
+
+
 def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarray, matrix: np.ndarray, within: float,
                  program: _Program, outputs: tuple[np.ndarray, ...], gradients: bool, active: Tensor | None,
                  surface: tuple | None) -> None:
@@ -155,15 +161,16 @@ def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarra
     active_array = _EVERY_PARTICLE if active is None else host_array(active)
     chunks = kernels.chunks_for(points.shape[0], points.shape[1])
     common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients, active_array, chunks)
+    jobs = points.shape[0] * chunks
     if surface is None:
-        (kernels.evaluate if gradients else kernels.evaluate_values)(*common)
+        (kernels.evaluate if gradients else _forward_kernel("evaluate_values", jobs))(*common)
     elif gradients:
         kernels.evaluate_surface(*common, *surface)
     elif program.lone:
-        kernels.lone_surface_values(points, offsets, within, translation, matrix, program.kinds, program.params,
-                                    *outputs[:2], active_array, chunks, *surface)
+        _forward_kernel("lone_surface_values", jobs)(points, offsets, within, translation, matrix, program.kinds,
+                                                     program.params, *outputs[:2], active_array, chunks, *surface)
     else:
-        kernels.surface_values(*common, *surface)
+        _forward_kernel("surface_values", jobs)(*common, *surface)
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
@@ -494,12 +501,12 @@ class FusedSceneSDF:
         chunks = kernels.chunks_for(batch, count)
         values = np.empty((batch, count, offsets.shape[0]), dtype=current.dtype)
         self.last_sweep_evaluations = np.zeros(batch * chunks, dtype=np.int64)
-        kernels.sweep(current, host_array(step.to(dtype)), offsets, float(margin), translations, matrices,
-                      *program.arrays, float(normal_step), float(eps),
-                      _EVERY_PARTICLE if near is None else host_array(near),
-                      math.inf if skip_beyond is None else float(skip_beyond), chunks, values,
-                      np.empty(values.shape, dtype=np.int64), np.empty_like(current),
-                      np.empty((batch, count), dtype=np.bool_), self.last_sweep_evaluations)
+        _forward_kernel("sweep", batch * chunks)(
+            current, host_array(step.to(dtype)), offsets, float(margin), translations, matrices, *program.arrays,
+            float(normal_step), float(eps), _EVERY_PARTICLE if near is None else host_array(near),
+            math.inf if skip_beyond is None else float(skip_beyond), chunks, values,
+            np.empty(values.shape, dtype=np.int64), np.empty_like(current), np.empty((batch, count), dtype=np.bool_),
+            self.last_sweep_evaluations)
         return torch.from_numpy(current)
 
     @staticmethod
