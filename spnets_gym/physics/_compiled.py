@@ -47,9 +47,8 @@ COMPILE_NOTICE = (
     "spnets_gym: compiling the CPU kernels of the physics step (Numba JIT, first kernel: {kernel}). This happens "
     "on their first use on this machine, for each float type, and after an edit of the kernel modules. It takes "
     "under a minute for a scene's first step and a few minutes for every kernel of a float type (more under load); "
-    "the result is "
-    "cached in {cache}, so later runs start in seconds. `python -m spnets_gym.warmup` does this ahead of time; "
-    f"{QUIET_COMPILE_ENV}=1 hides this message."
+    "the result is cached in {cache}, so later runs start in seconds. `python -m spnets_gym.warmup` does this "
+    f"ahead of time; {QUIET_COMPILE_ENV}=1 hides this message."
 )
 
 # One flag, set by the first real compilation of a kernel of this package in this process. Only Numba's

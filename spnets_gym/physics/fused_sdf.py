@@ -143,10 +143,11 @@ def _evaluate(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Ten
     return [torch.from_numpy(a) for a in arrays], values, index, grad_world, grad_local
 
 
-def _forward_kernel(name: str, jobs: int):
-    """The forward-only kernel ``name`` for a call of ``jobs`` jobs (batch elements × chunks): its serial twin for
-    one, which compiles without the parallel loop's machinery (a shorter cold start) and skips the thread pool."""
-    return getattr(_kernels(), f"{name}_serial" if jobs == 1 else name)
+def _forward_kernel(kernels, name: str, jobs: int):
+    """The forward-only kernel ``name`` of the module ``kernels`` for a call of ``jobs`` jobs (batch elements ×
+    chunks): its serial twin for one, which compiles without the parallel loop's machinery (a shorter cold start)
+    and skips the thread pool."""
+    return getattr(kernels, f"{name}_serial" if jobs == 1 else name)
 
 
 def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarray, matrix: np.ndarray, within: float,
@@ -163,14 +164,15 @@ def _call_kernel(points: np.ndarray, offsets: np.ndarray, translation: np.ndarra
     common = (points, offsets, within, translation, matrix, *program.arrays, *outputs, gradients, active_array, chunks)
     jobs = points.shape[0] * chunks
     if surface is None:
-        (kernels.evaluate if gradients else _forward_kernel("evaluate_values", jobs))(*common)
+        (kernels.evaluate if gradients else _forward_kernel(kernels, "evaluate_values", jobs))(*common)
     elif gradients:
         kernels.evaluate_surface(*common, *surface)
     elif program.lone:
-        _forward_kernel("lone_surface_values", jobs)(points, offsets, within, translation, matrix, program.kinds,
-                                                     program.params, *outputs[:2], active_array, chunks, *surface)
+        _forward_kernel(kernels, "lone_surface_values", jobs)(points, offsets, within, translation, matrix,
+                                                              program.kinds, program.params, *outputs[:2],
+                                                              active_array, chunks, *surface)
     else:
-        _forward_kernel("surface_values", jobs)(*common, *surface)
+        _forward_kernel(kernels, "surface_values", jobs)(*common, *surface)
 
 
 def _surface(centres: Tensor, translation: Tensor, matrix: Tensor, offsets: Tensor, within: float, program: _Program,
@@ -501,7 +503,7 @@ class FusedSceneSDF:
         chunks = kernels.chunks_for(batch, count)
         values = np.empty((batch, count, offsets.shape[0]), dtype=current.dtype)
         self.last_sweep_evaluations = np.zeros(batch * chunks, dtype=np.int64)
-        _forward_kernel("sweep", batch * chunks)(
+        _forward_kernel(kernels, "sweep", batch * chunks)(
             current, host_array(step.to(dtype)), offsets, float(margin), translations, matrices, *program.arrays,
             float(normal_step), float(eps), _EVERY_PARTICLE if near is None else host_array(near),
             math.inf if skip_beyond is None else float(skip_beyond), chunks, values,
