@@ -13,9 +13,12 @@ Times, in one process and in turn (``--rounds`` rounds, medians):
 * ``camera``: the observations of the rollout's states;
 * ``network forward + backward``: the policy on those observations, and its backward;
 * ``update``: the gradient clipping and the optimizer's step;
-* ``... (plain hidden layer)``: the rollout's and the network's forward + backward again, in the same rounds, with
-  the CNN's hidden layer a plain ``torch.nn.Linear`` (its weight gradient written at every step) instead of
-  :class:`policies.networks.DeferredWeightLinear` (summed once per backward): the A/B of that layer.
+* ``... (dense front)``: the rollout's and the network's forward + backward again, in the same rounds, with the
+  CNN's convolution and hidden layer computed densely (``policies.networks.SPARSE_MAX_ACTIVE`` below zero) instead
+  of at the active positions of the labels only: the A/B of the sparse front;
+* ``... (plain hidden layer)``: the same, dense, with the CNN's hidden layer a plain ``torch.nn.Linear`` (its
+  weight gradient written at every step) instead of :class:`policies.deferred_linear.DeferredWeightLinear`
+  (summed once per backward): the A/B of that layer.
 
 Each part calls the trainer's own steps (``policies.apg``'s private ``_shard_starts``, ``_rollout_loss`` and
 ``_observation``), so that it times the code a training run runs. The last column is each part's share of the
@@ -33,7 +36,8 @@ import argparse
 import copy
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -52,6 +56,19 @@ def _timed(function: Callable[[], object]) -> float:
     started = time.perf_counter()
     function()
     return time.perf_counter() - started
+
+
+@contextmanager
+def _dense_front() -> Iterator[None]:
+    """The CNN's convolution and hidden layer computed densely on every batch, while in the block."""
+    from spnets_gym.policies import networks
+
+    saved = networks.SPARSE_MAX_ACTIVE
+    networks.SPARSE_MAX_ACTIVE = -1.0
+    try:
+        yield
+    finally:
+        networks.SPARSE_MAX_ACTIVE = saved
 
 
 def main() -> None:
@@ -110,6 +127,10 @@ def main() -> None:
         optimizer.zero_grad(set_to_none=True)
         parts["rollout forward + backward"] = _timed(lambda: apg._rollout_loss(task, network, algorithm, starts))
         if plain is not None:
+            optimizer.zero_grad(set_to_none=True)
+            with _dense_front():
+                parts["rollout forward + backward (dense front)"] = _timed(
+                    lambda: apg._rollout_loss(task, network, algorithm, starts))
             plain.zero_grad(set_to_none=True)
             parts["rollout forward + backward (plain hidden layer)"] = _timed(
                 lambda: apg._rollout_loss(task, plain, algorithm, starts))
@@ -148,6 +169,9 @@ def main() -> None:
         optimizer.zero_grad(set_to_none=True)
         parts["network forward + backward"] = _timed(lambda: network_pass(network))
         if plain is not None:
+            optimizer.zero_grad(set_to_none=True)
+            with _dense_front():
+                parts["network forward + backward (dense front)"] = _timed(lambda: network_pass(network))
             plain.zero_grad(set_to_none=True)
             parts["network forward + backward (plain hidden layer)"] = _timed(lambda: network_pass(plain))
         if round_:
@@ -159,22 +183,22 @@ def main() -> None:
     medians["rest"] = medians["iteration"] - medians["starts"] - medians["rollout forward + backward"] - medians["update"]
     order = ["iteration", "starts", "rollout forward", "rollout forward + backward", "physics forward",
              "physics forward + backward", "camera", "network forward + backward", "update", "rest"]
-    order += [name for name in medians if name.endswith("(plain hidden layer)")]
+    order += [name for name in medians if name.endswith(("(dense front)", "(plain hidden layer)"))]
     table = markdown_table(["part", "ms (median)", "share of the iteration"],
                            [[name, f"{1000 * medians[name]:.1f}", f"{medians[name] / medians['iteration']:.0%}"]
                             for name in order])
     print(f"{scene.name}: {scene.particle_count} particles, {task.obs_mode} observations, B = {algorithm.batch_size}, "
           f"T = {algorithm.horizon}; {len(iteration)} iterations timed, {args.rounds} rounds of the parts")
     print(table)
-    ratios = {name: medians[name] / medians[f"{name} (plain hidden layer)"]
+    ratios = {f"{name}: this network / {over}": medians[name] / medians[f"{name} ({over})"]
               for name in ("rollout forward + backward", "network forward + backward")
-              if f"{name} (plain hidden layer)" in medians}
+              for over in ("dense front", "plain hidden layer") if f"{name} ({over})" in medians}
     for name, ratio in ratios.items():
-        print(f"{name}: deferred / plain hidden layer = {ratio:.2f}")
+        print(f"{name} = {ratio:.2f}")
     write_results(args.out, {"args": {"config": str(args.config), "overrides": args.overrides,
                                       "iterations": args.iterations, "rounds": args.rounds, "threads": args.threads},
                              "scene": scene.name, "particles": scene.particle_count, "batch_size": algorithm.batch_size,
-                             "horizon": algorithm.horizon, "medians_s": medians, "deferred_over_plain": ratios,
+                             "horizon": algorithm.horizon, "medians_s": medians, "over_variants": ratios,
                              "samples_s": times | {"iteration": iteration}, "train_apg_s": whole_s},
                   markdown=table + "\n")
     print(f"wrote {args.out}")

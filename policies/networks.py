@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from spnets_gym.config import require_integers
 from spnets_gym.policies.base import Policy
+from spnets_gym.policies.deferred_linear import DeferredWeightLinear
 from spnets_gym.scenes.base import SceneState
 
 __all__ = ["NetworkConfig", "DeferredWeightLinear", "RunningNormalizer", "CNNPolicyNet", "MLPPolicyNet", "ValueNet",
@@ -45,6 +46,11 @@ def require_widths(config: Any, name: str) -> None:
 
 #: The CNN's nonlinearities by name (``NetworkConfig.activation``).
 ACTIVATIONS = {"relu": torch.relu, "elu": nn.functional.elu}
+#: The CNN computes its convolution and hidden layer from the active positions only (those whose patch holds a
+#: nonzero pixel in some image of the batch) while they are at most this fraction of all positions, and densely
+#: above it. Both give the same values and gradients (to round-off); images with autograd (the soft image with
+#: ``observation_gradient``) always take the dense layers, as the image's gradient is wanted at every pixel.
+SPARSE_MAX_ACTIVE = 0.5
 
 #: ``|pre-tanh output|`` above which an action counts as saturated (``|tanh| > 0.995``: its gradient is < 1 %).
 SATURATION_THRESHOLD = 3.0
@@ -175,90 +181,6 @@ def image_tensor(image: Any, *, dtype: torch.dtype = torch.float32, device: torc
     return tensor.to(dtype)
 
 
-class _WeightUses:
-    """A linear layer's uses in one backward pass: each use's input ``(B_t, F)`` and output gradient
-    ``(B_t, H)``, summed into the weight gradient once, by :class:`_WeightTap`."""
-
-    def __init__(self) -> None:
-        self.inputs: list[Tensor] = []
-        self.grads: list[Tensor] = []
-        self.spent = False
-
-
-class _WeightTap(torch.autograd.Function):
-    """The weight as a view whose backward runs once, after every use of it in the pass (the engine runs a node
-    when all its consumers are done): there it sums the uses' weight gradients in one matrix product."""
-
-    @staticmethod
-    def forward(ctx: Any, weight: Tensor, uses: _WeightUses) -> Tensor:
-        ctx.set_materialize_grads(False)
-        ctx.uses = uses
-        return weight.view_as(weight)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor | None) -> tuple[Tensor | None, None]:
-        uses = ctx.uses
-        uses.spent = True
-        if uses.inputs:
-            summed = torch.cat(uses.grads).t() @ torch.cat(uses.inputs)
-            grad = summed if grad is None else grad + summed
-        uses.inputs.clear()
-        uses.grads.clear()
-        return grad, None
-
-
-class _TappedLinear(torch.autograd.Function):
-    """``x Wᵀ + b`` whose backward leaves the weight gradient to the tap (it records ``x`` and the gradient)."""
-
-    @staticmethod
-    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None, uses: _WeightUses) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        ctx.uses = uses
-        out = x @ weight.t()
-        return out if bias is None else out + bias
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, None, Tensor | None, None]:
-        x, weight = ctx.saved_tensors
-        if ctx.needs_input_grad[1]:
-            ctx.uses.inputs.append(x)
-            ctx.uses.grads.append(grad)
-        grad_x = grad @ weight if ctx.needs_input_grad[0] else None
-        grad_bias = grad.sum(0) if ctx.needs_input_grad[2] else None
-        return grad_x, None, grad_bias, None
-
-
-class DeferredWeightLinear(nn.Linear):
-    """:class:`torch.nn.Linear` whose weight gradient is summed once per backward pass, not once per use.
-
-    A rollout calls the policy at every step; a plain linear layer's backward then writes a full
-    ``(out, in)`` weight gradient at every step and adds it to the last (the CNN's hidden layer: 4.7 M entries
-    a step). Here each use records its input and output gradient, and one matrix product over all of them
-    gives the same gradient (up to the order of the sums' round-off). The weight enters the graph through one
-    tap node per backward pass: it is made at the first use under autograd, and again after a backward has
-    used it or the weight has changed in place. First-order gradients only (no double backward).
-    """
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._tap: tuple[Tensor, _WeightUses, int] | None = None
-
-    def forward(self, x: Tensor) -> Tensor:
-        weight = self.weight
-        if not (torch.is_grad_enabled() and weight.requires_grad):
-            return super().forward(x)
-        tap = self._tap
-        if tap is None or tap[1].spent or tap[2] != weight._version:
-            uses = _WeightUses()
-            tap = self._tap = (_WeightTap.apply(weight, uses), uses, weight._version)
-        rows = x.reshape(-1, x.shape[-1])  # (..., in) as (rows, in), as nn.Linear takes any leading shape
-        return _TappedLinear.apply(rows, tap[0], self.bias, tap[1]).reshape(*x.shape[:-1], self.out_features)
-
-    def __getstate__(self) -> dict[str, Any]:  # copies and pickles start without a tap (it holds a graph)
-        state = super().__getstate__()
-        return {**state, "_tap": None}
-
-
 class CNNPolicyNet(nn.Module):
     """The paper's image policy: conv(10, 3 × 3, stride 2) → ReLU → linear 100 → ReLU → linear C → tanh.
 
@@ -303,7 +225,10 @@ class CNNPolicyNet(nn.Module):
             raise ValueError(f"CNNPolicyNet expects images (B, {self.height}, {self.width}), got {tuple(x.shape)}")
         if self.mirror_signs is not None:  # the image and its left-right flip in one batch
             x = torch.cat([x, x.flip(-1)])
-        hidden = self.hidden(self.activation(self.conv(x[:, None])).flatten(1))
+        sparse = not x.requires_grad and isinstance(self.hidden, DeferredWeightLinear)
+        hidden = self._hidden_from_active_positions(x) if sparse else None
+        if hidden is None:
+            hidden = self.hidden(self.activation(self.conv(x[:, None])).flatten(1))
         if self.norm is not None:
             hidden = self.norm(hidden)
         output = self.out(self.activation(hidden))
@@ -311,6 +236,25 @@ class CNNPolicyNet(nn.Module):
             direct, flipped = output.chunk(2)
             output = 0.5 * (direct + self.mirror_signs.to(output) * flipped)
         return hidden, output
+
+    def _hidden_from_active_positions(self, x: Tensor) -> Tensor | None:
+        """The hidden layer's pre-activations ``(B, hidden)`` from the convolution at the positions whose patch
+        holds a nonzero pixel in some image of the batch (:meth:`DeferredWeightLinear.forward_sparse`: elsewhere
+        a feature is ``activation(conv bias)``), or ``None`` where more than :data:`SPARSE_MAX_ACTIVE` of the
+        positions are active (the dense layers are then as fast). ``x``: images ``(B, H, W)`` without autograd."""
+        channels, rows, columns = self.feature_shape
+        kernel, stride = self.conv.kernel_size, self.conv.stride
+        touched = nn.functional.max_pool2d(x.any(0)[None, None].to(x.dtype), kernel, stride)
+        index = touched.flatten().nonzero().squeeze(1)  # (P_a,) of the rows · columns positions
+        if index.numel() > SPARSE_MAX_ACTIVE * rows * columns:
+            return None
+        top_left = (index // columns) * (stride[0] * self.width) + (index % columns) * stride[1]  # (P_a,) pixels
+        offsets = (torch.arange(kernel[0], device=x.device)[:, None] * self.width
+                   + torch.arange(kernel[1], device=x.device)).flatten()  # (k·k,) in unfold's order
+        patches = x.flatten(1)[:, offsets[:, None] + top_left]  # (B, k·k, P_a), as unfold's at the active positions
+        weight, bias = self.conv.weight, self.conv.bias
+        active = self.activation(weight.view(channels, -1) @ patches + bias[:, None])  # (B, channels, P_a)
+        return self.hidden.forward_sparse(active, index, self.activation(bias))
 
     def forward(self, image: Tensor) -> Tensor:
         """Actions ``(B, C)`` in ``(-1, 1)`` from an image batch (see the class docstring for the shapes)."""

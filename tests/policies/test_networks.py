@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import pickle
 
 import numpy as np
 import pytest
@@ -11,13 +10,9 @@ import torch
 
 from spnets_gym.policies.networks import (
     CNNPolicyNet,
-    DeferredWeightLinear,
     MLPPolicyNet,
     NetworkConfig,
     NetworkPolicy,
-    _TappedLinear,
-    _WeightTap,
-    _WeightUses,
     build_network,
 )
 
@@ -120,65 +115,45 @@ def test_mirror_signs_make_the_policy_equivariant() -> None:
         NetworkConfig(mirror_signs=(0,))
 
 
-def _chained(layer: torch.nn.Module, x: torch.Tensor, steps: int) -> torch.Tensor:
-    """``steps`` uses of one square layer in a chain, as a rollout calls its policy at every step."""
-    total = torch.zeros((), dtype=x.dtype)
-    for _ in range(steps):
-        x = torch.tanh(layer(x))
-        total = total + (x * x).sum()
-    return total
+@pytest.mark.parametrize("options", [{}, {"activation": "elu"}, {"layer_norm": True},
+                                     {"layer_norm": True, "mirror_signs": (-1, 1)}])
+def test_cnn_on_sparse_images_equals_its_dense_layers(options: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Float64: on label images that are zero but for a few blobs, the CNN's sparse front (convolution and hidden
+    layer at the active positions only) gives the dense layers' actions and parameter gradients to round-off,
+    over three rollout-like uses in two backward windows, with a blank image among them; without autograd too.
+    Above SPARSE_MAX_ACTIVE active positions the dense layers run."""
+    from spnets_gym.policies import networks
 
+    torch.manual_seed(3)
+    dense_net = CNNPolicyNet(2, height=24, width=32, config=NetworkConfig(kind="cnn", **options)).double()
+    torch.nn.init.normal_(dense_net.out.weight)
+    sparse_net = copy.deepcopy(dense_net)
+    images = torch.zeros(3, 4, 24, 32, dtype=torch.float64)  # (uses, B, H, W)
+    images[0, :2, 3:6, 4:9] = 1.0
+    images[1, 1:, 10:12, 20:31] = 1.0
+    images[1, 3, 0, 0] = 1.0  # a corner: the one patch that covers it
+    images[2, 2, 23, 31] = 1.0  # a pixel no stride-2 patch of a 24 × 32 image reaches: all positions blank
 
-def test_deferred_weight_gradient_equals_the_plain_layers() -> None:
-    """Float64: five chained uses, backpropagated in two windows (two tap nodes), give the weight, bias and input
-    gradients of :class:`torch.nn.Linear` to round-off; gradcheck passes; a forward without autograd, a copy and
-    a pickle need no tap."""
-    torch.manual_seed(0)
-    plain = torch.nn.Linear(6, 6, dtype=torch.float64)
-    deferred = DeferredWeightLinear(6, 6, dtype=torch.float64)
-    deferred.load_state_dict(plain.state_dict())
-    x = torch.randn(3, 6, dtype=torch.float64, requires_grad=True)
-    grads = []
-    for layer in (plain, deferred):
-        x.grad = None
-        _chained(layer, x, 3).backward()
-        _chained(layer, x, 2).backward()  # a second window: a new tap, the gradients add up
-        grads.append([layer.weight.grad.clone(), layer.bias.grad.clone(), x.grad.clone()])
-    for a, b in zip(*grads):
+    def windows(net: CNNPolicyNet) -> list[torch.Tensor]:
+        actions = []
+        for uses in ((0, 1), (2,)):
+            total = torch.zeros((), dtype=torch.float64)
+            for k in uses:
+                actions.append(net(images[k]))
+                total = total + (actions[-1] * torch.tensor([1.0, -2.0], dtype=torch.float64)).sum()
+            total.backward()
+        return actions
+
+    sparse_actions = windows(sparse_net)
+    monkeypatch.setattr(networks, "SPARSE_MAX_ACTIVE", -1.0)  # every batch takes the dense layers
+    dense_actions = windows(dense_net)
+    for a, b in zip(sparse_actions, dense_actions):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-
-    def tapped(weight: torch.Tensor, bias: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-        uses = _WeightUses()
-        view = _WeightTap.apply(weight, uses)
-        for _ in range(3):
-            inputs = torch.tanh(_TappedLinear.apply(inputs, view, bias, uses))
-        return inputs
-
-    leaves = (deferred.weight.detach().clone(), deferred.bias.detach().clone(), x.detach().clone())
-    assert torch.autograd.gradcheck(tapped, tuple(t.requires_grad_(True) for t in leaves))
+    for (name, a), b in zip(sparse_net.named_parameters(), dense_net.parameters()):
+        assert a.grad is not None, name
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-12, msg=name)
+    monkeypatch.undo()
     with torch.no_grad():
-        assert torch.equal(deferred(x), plain(x))
-    deferred(x)  # leaves a tap on the layer
-    for copied in (copy.deepcopy(deferred), pickle.loads(pickle.dumps(deferred))):
-        assert torch.equal(copied.weight, deferred.weight) and copied._tap is None
-
-
-def test_a_changed_weight_or_a_spent_tap_gets_a_new_tap() -> None:
-    """An abandoned forward's tap is reused while the weight is unchanged, replaced after an in-place change
-    (the optimizer's step) and after a backward has used it."""
-    layer = DeferredWeightLinear(4, 2)
-    x = torch.randn(5, 4)
-    layer(x)
-    first = layer._tap
-    layer(x)
-    assert layer._tap is first
-    with torch.no_grad():
-        layer.weight.add_(1.0)
-    layer(x).sum().backward()
-    second = layer._tap
-    assert second is not first and second[1].spent
-    torch.testing.assert_close(layer.weight.grad, torch.ones(2, 5) @ x)
-    layer(x)
-    assert layer._tap is not second
-    batch = torch.randn(3, 5, 4)
-    torch.testing.assert_close(layer(batch), torch.nn.functional.linear(batch, layer.weight, layer.bias))
+        torch.testing.assert_close(sparse_net(images[1]), dense_actions[1].detach(), rtol=1e-12, atol=1e-12)
+    assert sparse_net._hidden_from_active_positions(images[1].reshape(-1, 24, 32)) is not None
+    assert sparse_net._hidden_from_active_positions(torch.rand(2, 24, 32, dtype=torch.float64)) is None
