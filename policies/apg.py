@@ -388,8 +388,9 @@ def record_pool(task: SceneTask, config: StartConfig, generator: torch.Generator
 def clip_gradients(parameters: list[nn.Parameter], max_norm: float | None) -> tuple[float, float]:
     """Clip the global gradient norm in place; returns ``(norm before, norm after)`` (``inf``/``nan`` if non-finite).
 
-    The norm is summed in float64, so float32 gradients up to ~1e38 give a finite norm and are clipped
-    (``torch.nn.utils.clip_grad_norm_`` sums squares in the gradients' dtype, which overflows at ~1e19).
+    Where the squares would overflow the gradients' dtype, the norm is summed in float64, so float32 gradients
+    up to ~1e38 give a finite norm and are clipped (``torch.nn.utils.clip_grad_norm_`` sums squares in the
+    gradients' dtype, which overflows at ~1e19; :func:`_squared_sum`).
     Non-finite gradients are left untouched (the caller skips the update). The norm after clipping is
     ``norm × scale`` (the exact value up to the float32 rounding of the scaled gradient), not summed again.
     """
@@ -415,9 +416,21 @@ def fused_adam(parameters: list[nn.Parameter], learning_rate: float) -> torch.op
         return torch.optim.Adam(parameters, lr=learning_rate)
 
 
+#: ``Σ g²`` below this is summed again in float64 (:func:`_squared_sum`): float32's squares of ``|g| < 1e-19``
+#: underflow, which is negligible only in a sum well above them.
+_SQUARED_SUM_FLOOR = 1e-30
+
+
 def _squared_sum(gradient: Tensor) -> float:
-    """``Σ g²`` summed in float64 (one float64 copy, squared in place: the same value as ``g.double().pow(2).sum()``)."""
-    squares = gradient.detach().to(torch.float64, copy=True)
+    """``Σ g²``: in the gradient's dtype where that is finite and at least :data:`_SQUARED_SUM_FLOOR` (float32's
+    squares and pairwise sum: ~1e-8 relative on the CNN's 4.7 M weights, 0.5 ms), else in float64 (one float64
+    copy, squared in place: the same value as ``g.double().pow(2).sum()``, 12 ms), where float32's squares
+    overflow (``|g| > 1.8e19``) or underflow."""
+    gradient = gradient.detach()
+    total = float(gradient.square().sum())
+    if math.isfinite(total) and total >= _SQUARED_SUM_FLOOR:
+        return total
+    squares = gradient.to(torch.float64, copy=True)
     return float(squares.mul_(squares).sum())
 
 

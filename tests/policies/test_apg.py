@@ -45,11 +45,13 @@ def test_clipping_keeps_an_exploding_gradient_finite() -> None:
     assert not row["train/skipped"] and 1e20 < row["train/grad_norm"] < float("inf")
     assert row["train/grad_norm_clipped"] == pytest.approx(1.0, rel=1e-4)
     assert all(bool(torch.isfinite(p).all()) for p in policy.network.parameters())
-    # The float64 norm is what makes this work: float32 squares of 1e20 overflow.
+    # The float64 norm is what makes this work: float32 squares of 1e20 overflow; those of 1e-25 underflow.
     p = torch.nn.Parameter(torch.zeros(3))
     p.grad = torch.full((3,), 1e25)
     before, after = clip_gradients([p], 2.0)
     assert before == pytest.approx(3**0.5 * 1e25) and after == pytest.approx(2.0) and bool(torch.isfinite(p.grad).all())
+    p.grad = torch.full((3,), 1e-25)
+    assert clip_gradients([p], 2.0) == pytest.approx((3**0.5 * 1e-25, 3**0.5 * 1e-25), rel=1e-6)
 
 
 def test_non_finite_gradient_skips_the_update(monkeypatch) -> None:
@@ -392,7 +394,7 @@ def test_fused_adam_steps_like_adam() -> None:
         for parameter, optimizer in zip((fused, plain), optimizers):
             parameter.grad = gradient.clone()
             before, after = clip_gradients([parameter], 1.0)
-            assert before == pytest.approx(float(gradient.double().norm()), rel=1e-12)
+            assert before == pytest.approx(float(gradient.double().norm()), rel=1e-7)  # float32's pairwise sum
             assert after == pytest.approx(float(parameter.grad.double().norm()), rel=1e-6)
             optimizer.step()
     assert not torch.equal(fused, start)
