@@ -46,10 +46,11 @@ def require_widths(config: Any, name: str) -> None:
 
 #: The CNN's nonlinearities by name (``NetworkConfig.activation``).
 ACTIVATIONS = {"relu": torch.relu, "elu": nn.functional.elu}
-#: The CNN computes its convolution and hidden layer from the active positions only (those whose patch holds a
-#: nonzero pixel in some image of the batch) while they are at most this fraction of all positions, and densely
-#: above it. Both give the same values and gradients (to round-off); images with autograd (the soft image with
-#: ``observation_gradient``) always take the dense layers, as the image's gradient is wanted at every pixel.
+#: On CPU the CNN computes its convolution and hidden layer from the active positions only (those whose patch
+#: holds a nonzero pixel in some image of the batch) while they are at most this fraction of all positions, and
+#: densely above it. Both give the same values and gradients (to round-off). Images with autograd (the soft image
+#: with ``observation_gradient``) always take the dense layers, as the image's gradient is wanted at every pixel;
+#: so do other devices (the active positions' count would synchronise with the host at every call).
 SPARSE_MAX_ACTIVE = 0.5
 
 #: ``|pre-tanh output|`` above which an action counts as saturated (``|tanh| > 0.995``: its gradient is < 1 %).
@@ -225,7 +226,7 @@ class CNNPolicyNet(nn.Module):
             raise ValueError(f"CNNPolicyNet expects images (B, {self.height}, {self.width}), got {tuple(x.shape)}")
         if self.mirror_signs is not None:  # the image and its left-right flip in one batch
             x = torch.cat([x, x.flip(-1)])
-        sparse = not x.requires_grad and isinstance(self.hidden, DeferredWeightLinear)
+        sparse = x.device.type == "cpu" and not x.requires_grad and isinstance(self.hidden, DeferredWeightLinear)
         hidden = self._hidden_from_active_positions(x) if sparse else None
         if hidden is None:
             hidden = self.hidden(self.activation(self.conv(x[:, None])).flatten(1))

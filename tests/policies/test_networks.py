@@ -157,3 +157,20 @@ def test_cnn_on_sparse_images_equals_its_dense_layers(options: dict, monkeypatch
         torch.testing.assert_close(sparse_net(images[1]), dense_actions[1].detach(), rtol=1e-12, atol=1e-12)
     assert sparse_net._hidden_from_active_positions(images[1].reshape(-1, 24, 32)) is not None
     assert sparse_net._hidden_from_active_positions(torch.rand(2, 24, 32, dtype=torch.float64)) is None
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cnn_on_cuda_equals_the_cpu_sparse_front() -> None:
+    """On CUDA the CNN takes its dense layers; float64, its actions and gradients equal the CPU's sparse front."""
+    torch.manual_seed(4)
+    cpu = CNNPolicyNet(2, height=24, width=32, config=NetworkConfig(kind="cnn", layer_norm=True)).double()
+    torch.nn.init.normal_(cpu.out.weight)
+    gpu = copy.deepcopy(cpu).cuda()
+    images = torch.zeros(3, 24, 32, dtype=torch.float64)
+    images[:2, 3:6, 4:9] = 1.0
+    for net, batch in ((cpu, images), (gpu, images.cuda())):
+        net(batch).square().sum().backward()
+    torch.testing.assert_close(gpu(images.cuda()).cpu(), cpu(images), rtol=1e-10, atol=1e-12)
+    for a, b in zip(cpu.parameters(), gpu.parameters()):
+        torch.testing.assert_close(b.grad.cpu(), a.grad, rtol=1e-10, atol=1e-12)
