@@ -39,6 +39,7 @@ ENV_IDS = {"plate": "SPNets/Plate-v0", "pouring": "SPNets/Pouring-v0", "catching
 _FIRST_STEP = """
 import json, sys, time
 began = time.perf_counter()
+import benchmarks.harness  # noqa: F401  (this tree's envs and policies, not the install's)
 import gymnasium as gym
 import spnets_gym  # noqa: F401  (registers the envs)
 imported = time.perf_counter()
@@ -85,7 +86,9 @@ def first_step(scene: str, threads: int) -> dict:
 
 def warmup(threads: int) -> dict:
     """``python -m spnets_gym.warmup`` from an empty kernel cache: its wall time and its printed lines."""
-    out, seconds = _run_from_empty_cache([sys.executable, "-m", "spnets_gym.warmup"], threads, "the warm-up")
+    command = [sys.executable, "-c", "import benchmarks.harness, runpy; "  # this tree's envs and policies
+               "runpy.run_module('spnets_gym.warmup', run_name='__main__', alter_sys=True)"]
+    out, seconds = _run_from_empty_cache(command, threads, "the warm-up")
     return {"total_s": seconds, "output": out.strip().splitlines()}
 
 

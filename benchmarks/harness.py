@@ -16,25 +16,32 @@ A report (``benchmarks/reports/<name>.py``) runs the harness by its path instead
 
         runpy.run_path(str(Path(__file__).resolve().parents[1] / "harness.py"))
 
-This is the only module that changes ``sys.path``. It imports nothing but the standard library (torch and the
-package are imported where they are used), so importing it costs nothing.
+This is the only module that changes ``sys.path`` (and ``sys.meta_path``: :class:`ThisTreeSubpackages`, so that
+a benchmark run from another checkout times that checkout's ``envs/`` and ``policies/`` too). It imports nothing
+but the standard library (torch and the package are imported where they are used), so importing it costs
+nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.abc
+import importlib.machinery
+import importlib.util
 import json
 import resource
 import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 __all__ = [
     "RECORD_PREFIX",
     "RESULTS",
     "ROOT",
+    "ThisTreeSubpackages",
     "add_threads_argument",
     "apply_overrides",
     "emit_record",
@@ -56,6 +63,35 @@ RESULTS = ROOT / "results"
 
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+
+class ThisTreeSubpackages(importlib.abc.MetaPathFinder):
+    """Finds ``spnets_gym.envs`` and ``spnets_gym.policies`` in ``root``'s ``envs/`` and ``policies/``.
+
+    The install maps those two names to the folders of the checkout it was made from (``package-dir`` in
+    ``pyproject.toml``), and an editable install's finder keeps doing so when another tree (a ``git worktree`` of
+    an older commit, run with ``PYTHONPATH``) comes first on ``sys.path``: that tree's ``spnets_gym`` would then
+    run with the install's envs and policies, and an A/B of two trees would time one of them twice. Put first on
+    ``sys.meta_path`` (by this module, for :data:`ROOT`), it makes a benchmark run the tree it is in.
+    """
+
+    NAMES = ("envs", "policies")
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    def find_spec(self, name: str, path: Sequence[str] | None = None,
+                  target: ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
+        parent, _, child = name.partition(".")
+        folder = self.root / child
+        if parent != "spnets_gym" or child not in self.NAMES or not (folder / "__init__.py").is_file():
+            return None
+        return importlib.util.spec_from_file_location(name, folder / "__init__.py",
+                                                      submodule_search_locations=[str(folder)])
+
+
+if not any(type(finder).__name__ == "ThisTreeSubpackages" for finder in sys.meta_path):  # run as a file too
+    sys.meta_path.insert(0, ThisTreeSubpackages(ROOT))
 
 
 # --- threads ------------------------------------------------------------------------------------------------------
