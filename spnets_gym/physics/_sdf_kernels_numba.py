@@ -497,28 +497,36 @@ def chunks_for(batch: int, count: int) -> int:
 
 
 @numba.njit(cache=True)
+def _backward_one(b, grad_values, centres, offsets, within, values, translation, index, grad_world, grad_local,
+                  grad_centres, grad_translation, grad_matrix):
+    """:func:`backward` for batch element ``b`` (it writes only that element's rows: elements can run in parallel)."""
+    count = centres.shape[1]
+    samples = offsets.shape[0]
+    for n in range(count):
+        copied = values[b, n, 0] >= within
+        for s in range(samples):
+            g = grad_values[b, n, s]
+            if g == 0.0:
+                continue
+            m = index[b, n, s]
+            probe = 0 if (s > 0 and copied) else s  # a copied probe is a function of the particle itself
+            for i in range(3):
+                w = g * grad_world[b, n, s, i]
+                grad_centres[b, n, i] += w
+                grad_translation[b, m, i] -= w
+                rel = centres[b, n, i] + offsets[probe, i] - translation[b, m, i]
+                for j in range(3):
+                    grad_matrix[b, m, i, j] += g * rel * grad_local[b, n, s, j]
+
+
+@numba.njit(cache=True)
 def backward(grad_values, centres, offsets, within, values, translation, index, grad_world, grad_local,
              grad_centres, grad_translation, grad_matrix):
     """Adjoint of :func:`evaluate`: accumulates into ``grad_centres (B, N, 3)``, ``grad_translation (B, M, 3)``
     and ``grad_matrix (B, M, 3, 3)`` (all zero on entry)."""
-    batch, count, _ = centres.shape
-    samples = offsets.shape[0]
-    for b in range(batch):
-        for n in range(count):
-            copied = values[b, n, 0] >= within
-            for s in range(samples):
-                g = grad_values[b, n, s]
-                if g == 0.0:
-                    continue
-                m = index[b, n, s]
-                probe = 0 if (s > 0 and copied) else s  # a copied probe is a function of the particle itself
-                for i in range(3):
-                    w = g * grad_world[b, n, s, i]
-                    grad_centres[b, n, i] += w
-                    grad_translation[b, m, i] -= w
-                    rel = centres[b, n, i] + offsets[probe, i] - translation[b, m, i]
-                    for j in range(3):
-                        grad_matrix[b, m, i, j] += g * rel * grad_local[b, n, s, j]
+    for b in range(centres.shape[0]):
+        _backward_one(b, grad_values, centres, offsets, within, values, translation, index, grad_world, grad_local,
+                      grad_centres, grad_translation, grad_matrix)
 
 
 @numba.njit(cache=True, inline="always")
@@ -647,7 +655,7 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
     """:func:`evaluate` at the particles and their ``±step`` axis probes, then each job's particles' distance and
     normal, or their push-out with ``collide`` (:func:`_surface_rows`), in the same thread while its samples are in
     cache: one kernel call a walls' query or collision pass. Every sample is written (with ``gradients``), for
-    :func:`backward` and :func:`surface_backward`; forward-only calls take :func:`surface_values`."""
+    the adjoint (:func:`surface_adjoint`); forward-only calls take :func:`surface_values`."""
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
     for job in numba.prange(batch * chunks):
@@ -702,61 +710,76 @@ def lone_surface_values(centres, offsets, within, translation, matrix, kinds, pa
 
 
 @numba.njit(cache=True)
-def surface_backward(values, step, eps, within, margin, collide, grad_distance, grad_normal, grad_positions,
-                     grad_values, grad_centres):
-    """Adjoint of :func:`evaluate_surface`'s surface part (:func:`_surface_rows`): writes ``grad_values (B, N, 7)``
-    and, with ``collide``, adds the direct ``∂x'/∂x = I`` share to ``grad_centres``. Mirrors autograd's conventions
-    at the kinks: no gradient through ``max(margin − v₀, 0)`` at 0 or below, nor through the clamp of ``|g|²`` at or
-    below ``eps²``. A particle whose probes were not evaluated (``v₀ >= within``) has a normal that is identically
-    0: its probes get exactly 0 (not ``±a/(eps·2·step)``, which would cancel in the evaluate adjoint only to
-    round-off of a ~1e9 factor)."""
-    batch, count, _ = values.shape
+def _surface_backward_one(b, values, step, eps, within, margin, collide, grad_distance, grad_normal, grad_positions,
+                          grad_values, grad_centres):
+    """Adjoint of :func:`evaluate_surface`'s surface part (:func:`_surface_rows`) for batch element ``b``: writes
+    its rows of ``grad_values (B, N, 7)`` and, with ``collide``, adds the direct ``∂x'/∂x = I`` share to
+    ``grad_centres``. Mirrors autograd's conventions at the kinks: no gradient through ``max(margin − v₀, 0)`` at
+    0 or below, nor through the clamp of ``|g|²`` at or below ``eps²``. A particle whose probes were not evaluated
+    (``v₀ >= within``) has a normal that is identically 0: its probes get exactly 0 (not ``±a/(eps·2·step)``,
+    which would cancel in the evaluate adjoint only to round-off of a ~1e9 factor)."""
     width = 2.0 * step
-    for b in range(batch):
-        for n in range(count):
-            nx, ny, nz, length, clamped = _unit_normal(values, b, n, width, within, eps)
-            if collide:
-                px = grad_positions[b, n, 0]
-                py = grad_positions[b, n, 1]
-                pz = grad_positions[b, n, 2]
-                grad_centres[b, n, 0] += px
-                grad_centres[b, n, 1] += py
-                grad_centres[b, n, 2] += pz
-                depth = margin - values[b, n, 0]
-                if depth > 0.0:
-                    g0 = -(px * nx + py * ny + pz * nz)
-                    ax = depth * px
-                    ay = depth * py
-                    az = depth * pz
-                else:
-                    g0 = 0.0
-                    ax = 0.0
-                    ay = 0.0
-                    az = 0.0
+    for n in range(values.shape[1]):
+        nx, ny, nz, length, clamped = _unit_normal(values, b, n, width, within, eps)
+        if collide:
+            px = grad_positions[b, n, 0]
+            py = grad_positions[b, n, 1]
+            pz = grad_positions[b, n, 2]
+            grad_centres[b, n, 0] += px
+            grad_centres[b, n, 1] += py
+            grad_centres[b, n, 2] += pz
+            depth = margin - values[b, n, 0]
+            if depth > 0.0:
+                g0 = -(px * nx + py * ny + pz * nz)
+                ax = depth * px
+                ay = depth * py
+                az = depth * pz
             else:
-                g0 = grad_distance[b, n, 0]
-                ax = grad_normal[b, n, 0]
-                ay = grad_normal[b, n, 1]
-                az = grad_normal[b, n, 2]
-            if not clamped:  # d(g/|g|)/dg = (I − n nᵀ)/|g|
-                along = ax * nx + ay * ny + az * nz
-                ax -= along * nx
-                ay -= along * ny
-                az -= along * nz
-            if values[b, n, 0] >= within:
+                g0 = 0.0
                 ax = 0.0
                 ay = 0.0
                 az = 0.0
-            ax /= length * width
-            ay /= length * width
-            az /= length * width
-            grad_values[b, n, 0] = g0
-            grad_values[b, n, 1] = -ax
-            grad_values[b, n, 2] = ax
-            grad_values[b, n, 3] = -ay
-            grad_values[b, n, 4] = ay
-            grad_values[b, n, 5] = -az
-            grad_values[b, n, 6] = az
+        else:
+            g0 = grad_distance[b, n, 0]
+            ax = grad_normal[b, n, 0]
+            ay = grad_normal[b, n, 1]
+            az = grad_normal[b, n, 2]
+        if not clamped:  # d(g/|g|)/dg = (I − n nᵀ)/|g|
+            along = ax * nx + ay * ny + az * nz
+            ax -= along * nx
+            ay -= along * ny
+            az -= along * nz
+        if values[b, n, 0] >= within:
+            ax = 0.0
+            ay = 0.0
+            az = 0.0
+        ax /= length * width
+        ay /= length * width
+        az /= length * width
+        grad_values[b, n, 0] = g0
+        grad_values[b, n, 1] = -ax
+        grad_values[b, n, 2] = ax
+        grad_values[b, n, 3] = -ay
+        grad_values[b, n, 4] = ay
+        grad_values[b, n, 5] = -az
+        grad_values[b, n, 6] = az
+
+
+@numba.njit(cache=True, parallel=True)
+def surface_adjoint(values, step, eps, within, margin, collide, grad_distance, grad_normal, grad_positions,
+                    grad_values, centres, offsets, translation, index, grad_world, grad_local, grad_centres,
+                    grad_translation, grad_matrix):
+    """Adjoint of :func:`evaluate_surface`: from the gradients of the distance ``(B, N, 1)`` and normal ``(B, N, 3)``,
+    or with ``collide`` of the pushed-out positions ``(B, N, 3)`` (the others are then unread), accumulates into
+    ``grad_centres (B, N, 3)``, ``grad_translation (B, M, 3)`` and ``grad_matrix (B, M, 3, 3)`` (zero on entry);
+    ``grad_values (B, N, 7)`` is scratch. The surface part (:func:`_surface_backward_one`), then the evaluation's
+    (:func:`_backward_one`), each batch element on a thread of its own (every element writes its own rows: the
+    same sums as one thread)."""
+    for b in numba.prange(values.shape[0]):
+        _surface_backward_one(b, values, step, eps, within, margin, collide, grad_distance, grad_normal,
+                              grad_positions, grad_values, grad_centres)
+        _backward_one(b, grad_values, centres, offsets, within, values, translation, index, grad_world, grad_local,
+                      grad_centres, grad_translation, grad_matrix)
 
 
 @numba.njit(cache=True, inline="always")
@@ -923,6 +946,42 @@ def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds
             # push mode writes only the positions (distance and normal are scratch there: current stands in)
             _surface_rows(values[k], centres[k], b, lo, hi, step, eps, margin, margin, True, current, current, current)
 
+
+
+@numba.njit(cache=True, parallel=True)
+def sweep_adjoint(grad, centres, offsets, translations, values, index, grad_world, grad_local, step, eps, margin,
+                  scratch, grad_values, grad_step, grad_translations, grad_matrices):
+    """Adjoint of :func:`sweep_recorded` in one call, from the arrays it kept: the ``S`` sub-steps' adjoints (each
+    :func:`surface_adjoint`'s in push mode, ``within = margin``) in reverse order.
+
+    ``grad (B, N, 3)`` holds the gradient of the sweep's output on entry and that of its start on return;
+    ``scratch (B, N, 3)`` and ``grad_values (B, N, 7)`` are scratch; ``grad_step (B, N, 3)`` gets the gradient of
+    the move (the sum over the sub-steps of their inputs' gradients, the last sub-step first, as autograd adds
+    them), ``grad_translations (S, B, M, 3)`` and ``grad_matrices (S, B, M, 3, 3)`` (zero on entry) those of the
+    poses. Each batch element on a thread of its own: the sums of :func:`surface_adjoint` sub-step by sub-step,
+    bit for bit."""
+    substeps = centres.shape[0]
+    count = centres.shape[2]
+    collide = _run_time(True, offsets)  # a run-time flag: surface_adjoint's version of _surface_backward_one
+    for b in numba.prange(centres.shape[1]):
+        for j in range(substeps):
+            k = substeps - 1 - j
+            source = grad if j % 2 == 0 else scratch
+            target = scratch if j % 2 == 0 else grad
+            for n in range(count):
+                for c in range(3):
+                    target[b, n, c] = 0.0
+            _surface_backward_one(b, values[k], step, eps, margin, margin, collide, source, source, source,
+                                  grad_values, target)
+            _backward_one(b, grad_values, centres[k], offsets, margin, values[k], translations[k], index[k],
+                          grad_world[k], grad_local[k], target, grad_translations[k], grad_matrices[k])
+            for n in range(count):
+                for c in range(3):
+                    grad_step[b, n, c] = target[b, n, c] if j == 0 else grad_step[b, n, c] + target[b, n, c]
+        if substeps % 2 == 1:  # the start's gradient is in scratch
+            for n in range(count):
+                for c in range(3):
+                    grad[b, n, c] = scratch[b, n, c]
 
 # Serial twins of the forward-only kernels, for a call of one job (one batch element in one chunk: an env's B = 1
 # step). A parallel kernel's loop is compiled apart, with a thread-pool wrapper: ~3–5 s of a cold first step per

@@ -265,15 +265,20 @@ def _surface_adjoint(saved: Sequence[Tensor], within: float, objects: int, step:
                      collide: bool, grad_distance: Tensor, grad_normal: Tensor,
                      grad_positions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Adjoint of :func:`_surface`: gradients w.r.t. centres, translations and rotation matrices from those of the
-    distance and normal, or with ``collide`` of the pushed-out positions (the others are then unread).
-    ``saved`` as for :func:`_adjoint`."""
-    values = saved[3].numpy()
+    distance and normal, or with ``collide`` of the pushed-out positions (the others are then unread), in one
+    kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.surface_adjoint`). ``saved`` as for
+    :func:`_adjoint`."""
+    centres, offsets, translation, values, index, grad_world, grad_local = saved
+    values = values.numpy()
     batch, count, _ = values.shape
-    grad_values = np.empty_like(values)
     grad_centres = host_buffer((batch, count, 3), saved[3].dtype, zero=True)
-    _kernels().surface_backward(values, step, eps, within, margin, collide, grad_distance.numpy(),
-                                grad_normal.numpy(), grad_positions.numpy(), grad_values, grad_centres[1])
-    return _adjoint(grad_values, saved, within, objects, grad_centres)
+    grad_translation = host_buffer((batch, objects, 3), saved[3].dtype, zero=True)
+    grad_matrix = host_buffer((batch, objects, 3, 3), saved[3].dtype, zero=True)
+    _kernels().surface_adjoint(values, step, eps, within, margin, collide, grad_distance.numpy(), grad_normal.numpy(),
+                               grad_positions.numpy(), np.empty_like(values), centres.numpy(), offsets.numpy(),
+                               translation.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy(),
+                               grad_centres[1], grad_translation[1], grad_matrix[1])
+    return grad_centres[0], grad_translation[0], grad_matrix[0]
 
 
 class _Surface(torch.autograd.Function):
@@ -314,8 +319,9 @@ class _Surface(torch.autograd.Function):
 class _Sweep(torch.autograd.Function):
     """``S`` collision sub-steps ``x ← collide(x + step, pose k)`` as one autograd node: the forward one kernel call
     (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_recorded`, which keeps every sub-step's samples and
-    gradients), the sub-steps' adjoints in reverse order in the backward — the values and gradients of ``S``
-    :meth:`FusedSceneSDF.collide` calls, bit for bit, without their ``S`` nodes' and calls' overhead."""
+    gradients), the backward one kernel call too (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_adjoint`:
+    the sub-steps' adjoints in reverse order) — the values and gradients of ``S`` :meth:`FusedSceneSDF.collide`
+    calls, bit for bit, without their ``S`` nodes' and calls' overhead."""
 
     @staticmethod
     def forward(ctx, positions: Tensor, step: Tensor, translations: Tensor, matrices: Tensor, offsets: Tensor,
@@ -345,21 +351,22 @@ class _Sweep(torch.autograd.Function):
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out: Tensor):
+    def backward(ctx, grad_out: Tensor | None):
         normal_step, eps, margin, objects = ctx.constants
         centres, offsets, translations, values, index, grad_world, grad_local = ctx.saved_tensors
-        grad = _zeros_if_none(grad_out, tuple(centres.shape[1:]), centres.dtype)
-        unused = host_tensor((1, 1, 3), grad.dtype)
-        grad_step, grad_translations, grad_matrices = None, [], []
-        for k in reversed(range(centres.shape[0])):  # the adjoint of sub-step k, as collide's
-            saved = (centres[k], offsets, translations[k], values[k], index[k], grad_world[k], grad_local[k])
-            grad, grad_translation, grad_matrix = _surface_adjoint(saved, margin, objects, normal_step, eps, margin,
-                                                                   True, unused, unused, grad)
-            grad_translations.append(grad_translation)
-            grad_matrices.append(grad_matrix)
-            grad_step = grad if grad_step is None else grad_step + grad  # autograd's order: the last sub-step first
-        return (grad, grad_step, torch.stack(grad_translations[::-1]), torch.stack(grad_matrices[::-1]),
-                *([None] * 6))
+        substeps, batch, count, _ = centres.shape
+        dtype = centres.dtype
+        grad, grad_array = host_buffer((batch, count, 3), dtype, zero=grad_out is None)
+        if grad_out is not None:
+            grad_array[...] = host_array(grad_out)  # the kernel overwrites it: never autograd's own tensor
+        grad_step, grad_step_array = host_buffer((batch, count, 3), dtype)
+        grad_translations, grad_translations_array = host_buffer((substeps, batch, objects, 3), dtype, zero=True)
+        grad_matrices, grad_matrices_array = host_buffer((substeps, batch, objects, 3, 3), dtype, zero=True)
+        _kernels().sweep_adjoint(grad_array, centres.numpy(), offsets.numpy(), translations.numpy(), values.numpy(),
+                                 index.numpy(), grad_world.numpy(), grad_local.numpy(), normal_step, eps, margin,
+                                 np.empty_like(grad_array), np.empty(tuple(values.shape[1:]), dtype=grad_array.dtype),
+                                 grad_step_array, grad_translations_array, grad_matrices_array)
+        return grad, grad_step, grad_translations, grad_matrices, *([None] * 6)
 
 
 class FusedSceneSDF:
@@ -486,7 +493,8 @@ class FusedSceneSDF:
         Without a gradient: one kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep`). Where autograd
         wants one: one node (:class:`_Sweep`), its forward one kernel call too
         (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_recorded`), evaluating the ``near`` particles at every
-        sub-step (``skip_beyond`` is not used), its backward a kernel call pair a sub-step. Either is bit for bit
+        sub-step (``skip_beyond`` is not used), its backward one kernel call
+        (:func:`~spnets_gym.physics._sdf_kernels_numba.sweep_adjoint`). Either is bit for bit
         the values (and gradients) of ``S`` :meth:`collide` calls, at a fraction of their cost (tested).
         """
         dtype = positions.dtype

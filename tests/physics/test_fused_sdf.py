@@ -345,6 +345,36 @@ def test_threads_do_not_change_the_result(batch: int, count: int) -> None:
         assert torch.equal(a, b)
 
 
+def test_threads_do_not_change_the_adjoints() -> None:
+    """The adjoints of a walls' query, a collision pass and a sweep (``surface_adjoint``, ``sweep_adjoint``) give
+    each batch element a thread: the same gradients, bit for bit, with one thread and with two."""
+    numba = pytest.importorskip("numba")
+    gen = torch.Generator().manual_seed(9)
+    sdfs = objects()
+    kernel = FusedSceneSDF(sdfs)
+    x = points(4, 60, gen)
+    move = 0.004 * torch.randn(4, 60, 3, generator=gen, dtype=DTYPE)
+    poses_ = [poses(4, len(sdfs), gen) for _ in range(3)]
+    translations = torch.stack([p[0] for p in poses_])
+    matrices = torch.stack([rotation_matrix(p[1], 3) for p in poses_])
+    weights = torch.randn(4, 60, 3, generator=gen, dtype=DTYPE)
+    results = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        set_threads(threads)
+        inputs = [t.clone().requires_grad_() for t in (x, move, translations, matrices)]
+        start, step, t, m = inputs
+        distance, normal, _ = kernel.surface(start, t[0], m[0], 1e-3, 1e-6, within=0.05)
+        pushed = kernel.collide(start, t[1], m[1], 1e-3, 1e-6, 0.03)
+        swept = kernel.sweep(start, step, t, m, 1e-3, 1e-6, 0.03)
+        loss = (distance.sum() + (normal * weights).sum() + (pushed * weights).sum()
+                + (swept * weights.flip(0)).sum())
+        results.append(torch.autograd.grad(loss, inputs))
+    set_threads(1)
+    assert all(g.abs().sum() > 0 for g in results[0])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
 def test_set_threads_rejects_a_bad_count() -> None:
     with pytest.raises(ValueError, match="threads"):
         set_threads(0)
