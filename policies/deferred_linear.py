@@ -23,8 +23,22 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 __all__ = ["DeferredWeightLinear"]
+
+#: Optimizer steps taken in this process (any ``torch.optim`` optimizer). A weight's version counter misses the
+#: steps of PyTorch's fused Adam, which writes the parameters in place without counting: a tap made before a step
+#: is renewed after it (:meth:`DeferredWeightLinear._tapped_weight`).
+_optimizer_steps = 0
+
+
+def _count_optimizer_step(_optimizer: torch.optim.Optimizer, _args: Any, _kwargs: Any) -> None:
+    global _optimizer_steps
+    _optimizer_steps += 1
+
+
+register_optimizer_step_post_hook(_count_optimizer_step)
 
 
 class _WeightUses:
@@ -32,13 +46,16 @@ class _WeightUses:
 
     Dense uses record their input ``(B_t, F)`` and output gradient ``(B_t, H)``; sparse uses (see
     :class:`_SparseTappedLinear`) their output gradient, input less the background ``(B_t, C, P_t)``, active
-    positions ``(P_t,)`` and background ``(C,)``.
+    positions ``(P_t,)`` and background ``(C,)``. ``channel_sums`` keeps the weight's sums over the positions
+    ``(H, C)`` for the sparse uses: the weight does not change while its tap is current (see
+    :meth:`DeferredWeightLinear._tapped_weight`), so they are summed once per tap, not at every use.
     """
 
     def __init__(self) -> None:
         self.inputs: list[Tensor] = []
         self.grads: list[Tensor] = []
         self.sparse: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
+        self.channel_sums: Tensor | None = None
         self.spent = False
 
 
@@ -143,21 +160,22 @@ class DeferredWeightLinear(nn.Linear):
 
     Each use records its input and output gradient, and one matrix product over all of them gives the same
     gradient (up to the order of the sums' round-off). The weight enters the graph through one tap node per
-    backward pass: it is made at the first use under autograd, and again after a backward has used it or the
-    weight has changed in place (as far as its version counter tells: PyTorch's fused Adam does not count).
+    backward pass: it is made at the first use under autograd, and again after a backward has used it, after
+    an in-place change of the weight (its version counter) and after any ``torch.optim`` optimizer's step (which
+    PyTorch's fused Adam takes without counting a version).
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self._tap: tuple[Tensor, _WeightUses, int] | None = None
+        self._tap: tuple[Tensor, _WeightUses, int, int] | None = None
 
     def _tapped_weight(self) -> tuple[Tensor, _WeightUses]:
         """The current backward pass's tap: the weight's view in the graph and its uses."""
         weight = self.weight
         tap = self._tap
-        if tap is None or tap[1].spent or tap[2] != weight._version:
+        if tap is None or tap[1].spent or tap[2] != weight._version or tap[3] != _optimizer_steps:
             uses = _WeightUses()
-            tap = self._tap = (_WeightTap.apply(weight, uses), uses, weight._version)
+            tap = self._tap = (_WeightTap.apply(weight, uses), uses, weight._version, _optimizer_steps)
         return tap[0], tap[1]
 
     def forward(self, x: Tensor) -> Tensor:
@@ -191,9 +209,10 @@ class DeferredWeightLinear(nn.Linear):
             channel_sums = weight.view(self.out_features, channels, -1).sum(-1)
             out = _sparse_product(delta, background, weight, index, channel_sums)[0]
             return out if self.bias is None else out + self.bias
-        channel_sums = weight.detach().view(self.out_features, channels, -1).sum(-1)  # (H, C), this forward's
         tapped, uses = self._tapped_weight()
-        return _SparseTappedLinear.apply(delta, background, tapped, self.bias, index, channel_sums, uses)
+        if uses.channel_sums is None or uses.channel_sums.shape[1] != channels:  # (H, C), once per tap
+            uses.channel_sums = weight.detach().view(self.out_features, channels, -1).sum(-1)
+        return _SparseTappedLinear.apply(delta, background, tapped, self.bias, index, uses.channel_sums, uses)
 
     def __getstate__(self) -> dict[str, Any]:  # copies and pickles start without a tap (it holds a graph)
         state = super().__getstate__()

@@ -82,6 +82,27 @@ def test_a_changed_weight_or_a_spent_tap_gets_a_new_tap() -> None:
     torch.testing.assert_close(layer(batch), torch.nn.functional.linear(batch, layer.weight, layer.bias))
 
 
+def test_an_optimizer_step_renews_the_tap_and_its_channel_sums() -> None:
+    """Fused Adam writes the weight without counting a version: after its step a sparse use still sees the new
+    weight (the tap, and the channel sums it keeps, are renewed), where an abandoned forward left a tap."""
+    generator = torch.Generator().manual_seed(4)
+    channels, positions = 2, 5
+    layer = DeferredWeightLinear(channels * positions, 3, dtype=torch.float64)
+    index = torch.tensor([1, 4])
+    x, active, background = _sparse_input(2, channels, positions, index, generator)
+    layer.forward_sparse(active, index, background)  # abandoned: no backward spends its tap
+    first = layer._tap
+    optimizer = torch.optim.Adam(layer.parameters(), lr=0.5, fused=True)
+    layer.weight.grad = torch.ones_like(layer.weight)
+    layer.bias.grad = torch.ones_like(layer.bias)
+    version = layer.weight._version
+    optimizer.step()
+    assert layer.weight._version == version  # what the step counter is for
+    y = layer.forward_sparse(active, index, background)
+    assert layer._tap is not first
+    torch.testing.assert_close(y, torch.nn.functional.linear(x, layer.weight, layer.bias), rtol=1e-12, atol=1e-12)
+
+
 def _sparse_input(batch: int, channels: int, positions: int, index: torch.Tensor,
                   generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(x (B, C·P), active (B, C, P_a), background (C,))``: ``x`` equals the background but at ``index``."""
