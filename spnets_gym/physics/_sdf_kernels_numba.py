@@ -336,8 +336,9 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
                   surface, ring, reach, values, index, grad_world, grad_local, gradients, active, copy_probes):
     """:func:`evaluate` for particles ``lo … hi − 1`` of batch element ``b`` (compiled once, called by
     :func:`evaluate`, :func:`evaluate_surface` and :func:`sweep`: inlined into each, it would be compiled once per
-    kernel). Without ``copy_probes`` a value-only call (``gradients`` false) leaves the probes of a particle at or
-    beyond ``within`` unwritten: for callers that read only ``v₀`` there (:func:`_surface_rows`)."""
+    kernel). Without ``copy_probes`` the probes ``s ≥ 1`` of a particle at or beyond ``within`` are left unwritten
+    (values, nearest objects and gradients): for callers that read only ``v₀`` there (:func:`_surface_rows`, and
+    :func:`surface_adjoint`, which gives those probes a zero gradient)."""
     samples = offsets.shape[0]
     objects = kinds.shape[0]
     # The phases visit lists of particles, not the whole range: first those evaluated (``active``), then those below
@@ -389,7 +390,9 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
         copied = values[b, n, 0] >= within
         if copied and not gradients and not copy_probes:
             continue
-        for s in range(samples):
+        # without copy_probes a copied particle's probes s ≥ 1 stay unwritten: nobody reads them (with gradients
+        # too: the surface's adjoint gives them zero, and the evaluation's adjoint skips a zero)
+        for s in range(samples if copy_probes or not copied else 1):
             if s > 0 and copied:
                 values[b, n, s] = values[b, n, 0]
                 index[b, n, s] = index[b, n, 0]
@@ -654,8 +657,9 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
                      distance, normal, positions):
     """:func:`evaluate` at the particles and their ``±step`` axis probes, then each job's particles' distance and
     normal, or their push-out with ``collide`` (:func:`_surface_rows`), in the same thread while its samples are in
-    cache: one kernel call a walls' query or collision pass. Every sample is written (with ``gradients``), for
-    the adjoint (:func:`surface_adjoint`); forward-only calls take :func:`surface_values`."""
+    cache: one kernel call a walls' query or collision pass. With ``gradients`` every sample the adjoint
+    (:func:`surface_adjoint`) reads is written (not the probes of a particle at or beyond ``within``); forward-only
+    calls take :func:`surface_values`."""
     reach = _reach(offsets)
     batch, count = centres.shape[0], centres.shape[1]
     for job in numba.prange(batch * chunks):
@@ -925,9 +929,10 @@ def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds
     """The differentiable sweep's forward in one call: ``S`` sub-steps ``x ← push(x + move)`` of ``current (B, N, 3)``
     [m] (moved in place), every ``active`` particle (as in :func:`evaluate`) evaluated at every sub-step with its
     gradients, and kept for the backward: each sub-step's input positions ``centres (S, B, N, 3)``, samples
-    ``values`` and nearest objects ``index (S, B, N, 7)``, world and local gradients ``(S, B, N, 7, 3)``. Bit for bit
-    the arrays and positions of ``S`` :func:`evaluate_surface` calls in push mode (``within = margin``), one after
-    the other; each element's particles stay in one thread for all sub-steps."""
+    ``values`` and nearest objects ``index (S, B, N, 7)``, world and local gradients ``(S, B, N, 7, 3)`` (what
+    :func:`evaluate_surface` writes of them). Bit for bit the arrays and positions of ``S`` :func:`evaluate_surface`
+    calls in push mode (``within = margin``), one after the other; each element's particles stay in one thread for
+    all sub-steps."""
     reach = _reach(offsets)
     substeps = translations.shape[0]
     batch, count = current.shape[0], current.shape[1]
