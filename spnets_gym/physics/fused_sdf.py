@@ -219,24 +219,19 @@ def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offse
     return torch.from_numpy(distance), torch.from_numpy(normal), nearest
 
 
-def _adjoint(grad_values: Tensor | np.ndarray, saved: Sequence[Tensor], within: float, objects: int,
-             grad_centres: tuple[Tensor, np.ndarray] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients w.r.t. centres, translations and rotation matrices from ``grad_values (B, N, S)`` (a tensor, or
-    the array of one).
-
-    ``saved`` are the tensors :func:`_evaluate` returned (centres, offsets, translation, values, index, world
-    and local gradients); ``grad_centres`` (a :func:`host_buffer`, added to, if given) carries any direct share of
-    the caller.
-    """
+def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float,
+             objects: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Adjoint of :func:`_evaluate`: gradients w.r.t. centres, translations and rotation matrices from
+    ``grad_values (B, N, S)``. ``saved`` are the tensors :func:`_evaluate` returned (centres, offsets,
+    translation, values, index, world and local gradients)."""
     centres, offsets, translation, values, index, grad_world, grad_local = saved
     batch = centres.shape[0]
-    if grad_centres is None:
-        grad_centres = host_buffer(tuple(centres.shape), centres.dtype, zero=True)
+    grad_centres = host_buffer(tuple(centres.shape), centres.dtype, zero=True)
     grad_translation = host_buffer((batch, objects, 3), centres.dtype, zero=True)
     grad_matrix = host_buffer((batch, objects, 3, 3), centres.dtype, zero=True)
-    _kernels().backward(grad_values if isinstance(grad_values, np.ndarray) else host_array(grad_values),
-                        centres.numpy(), offsets.numpy(), within, values.numpy(), translation.numpy(), index.numpy(),
-                        grad_world.numpy(), grad_local.numpy(), grad_centres[1], grad_translation[1], grad_matrix[1])
+    _kernels().backward(host_array(grad_values), centres.numpy(), offsets.numpy(), within, values.numpy(),
+                        translation.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy(), grad_centres[1],
+                        grad_translation[1], grad_matrix[1])
     return grad_centres[0], grad_translation[0], grad_matrix[0]
 
 
