@@ -206,13 +206,16 @@ class DeferredWeightLinear(nn.Linear):
         delta = active - background[:, None]
         weight = self.weight
         if not (torch.is_grad_enabled() and weight.requires_grad):
-            channel_sums = weight.view(self.out_features, channels, -1).sum(-1)
-            out = _sparse_product(delta, background, weight, index, channel_sums)[0]
+            out = _sparse_product(delta, background, weight, index, self._channel_sums(weight, channels))[0]
             return out if self.bias is None else out + self.bias
         tapped, uses = self._tapped_weight()
-        if uses.channel_sums is None or uses.channel_sums.shape[1] != channels:  # (H, C), once per tap
-            uses.channel_sums = weight.detach().view(self.out_features, channels, -1).sum(-1)
+        if uses.channel_sums is None or uses.channel_sums.shape[1] != channels:  # once per tap
+            uses.channel_sums = self._channel_sums(weight.detach(), channels)
         return _SparseTappedLinear.apply(delta, background, tapped, self.bias, index, uses.channel_sums, uses)
+
+    def _channel_sums(self, weight: Tensor, channels: int) -> Tensor:
+        """The weight's sums over the positions ``(H, C)``, for :func:`_sparse_product`'s ``β Wᵀ``."""
+        return weight.view(self.out_features, channels, -1).sum(-1)
 
     def __getstate__(self) -> dict[str, Any]:  # copies and pickles start without a tap (it holds a graph)
         state = super().__getstate__()

@@ -952,7 +952,6 @@ def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds
             _surface_rows(values[k], centres[k], b, lo, hi, step, eps, margin, margin, True, current, current, current)
 
 
-
 @numba.njit(cache=True, parallel=True)
 def sweep_adjoint(grad, centres, offsets, translations, values, index, grad_world, grad_local, step, eps, margin,
                   scratch, grad_values, grad_step, grad_translations, grad_matrices):
@@ -987,6 +986,7 @@ def sweep_adjoint(grad, centres, offsets, translations, values, index, grad_worl
             for n in range(count):
                 for c in range(3):
                     grad[b, n, c] = scratch[b, n, c]
+
 
 # Serial twins of the forward-only kernels, for a call of one job (one batch element in one chunk: an env's B = 1
 # step). A parallel kernel's loop is compiled apart, with a thread-pool wrapper: ~3–5 s of a cold first step per

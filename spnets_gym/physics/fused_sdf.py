@@ -219,16 +219,22 @@ def _surface_forward(centres: Tensor, translation: Tensor, matrix: Tensor, offse
     return torch.from_numpy(distance), torch.from_numpy(normal), nearest
 
 
+def _adjoint_buffers(centres: Tensor, objects: int) -> tuple[tuple[Tensor, np.ndarray], ...]:
+    """Zeroed :func:`host_buffer` s for an adjoint kernel to accumulate into: the gradients w.r.t. the centres
+    ``(B, N, 3)``, the ``objects`` translations ``(B, M, 3)`` and rotation matrices ``(B, M, 3, 3)``."""
+    batch = centres.shape[0]
+    return (host_buffer(tuple(centres.shape), centres.dtype, zero=True),
+            host_buffer((batch, objects, 3), centres.dtype, zero=True),
+            host_buffer((batch, objects, 3, 3), centres.dtype, zero=True))
+
+
 def _adjoint(grad_values: Tensor, saved: Sequence[Tensor], within: float,
              objects: int) -> tuple[Tensor, Tensor, Tensor]:
     """Adjoint of :func:`_evaluate`: gradients w.r.t. centres, translations and rotation matrices from
     ``grad_values (B, N, S)``. ``saved`` are the tensors :func:`_evaluate` returned (centres, offsets,
     translation, values, index, world and local gradients)."""
     centres, offsets, translation, values, index, grad_world, grad_local = saved
-    batch = centres.shape[0]
-    grad_centres = host_buffer(tuple(centres.shape), centres.dtype, zero=True)
-    grad_translation = host_buffer((batch, objects, 3), centres.dtype, zero=True)
-    grad_matrix = host_buffer((batch, objects, 3, 3), centres.dtype, zero=True)
+    grad_centres, grad_translation, grad_matrix = _adjoint_buffers(centres, objects)
     _kernels().backward(host_array(grad_values), centres.numpy(), offsets.numpy(), within, values.numpy(),
                         translation.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy(), grad_centres[1],
                         grad_translation[1], grad_matrix[1])
@@ -264,11 +270,8 @@ def _surface_adjoint(saved: Sequence[Tensor], within: float, objects: int, step:
     kernel call (:func:`~spnets_gym.physics._sdf_kernels_numba.surface_adjoint`). ``saved`` as for
     :func:`_adjoint`."""
     centres, offsets, translation, values, index, grad_world, grad_local = saved
+    grad_centres, grad_translation, grad_matrix = _adjoint_buffers(centres, objects)
     values = values.numpy()
-    batch, count, _ = values.shape
-    grad_centres = host_buffer((batch, count, 3), saved[3].dtype, zero=True)
-    grad_translation = host_buffer((batch, objects, 3), saved[3].dtype, zero=True)
-    grad_matrix = host_buffer((batch, objects, 3, 3), saved[3].dtype, zero=True)
     _kernels().surface_adjoint(values, step, eps, within, margin, collide, grad_distance.numpy(), grad_normal.numpy(),
                                grad_positions.numpy(), np.empty_like(values), centres.numpy(), offsets.numpy(),
                                translation.numpy(), index.numpy(), grad_world.numpy(), grad_local.numpy(),
