@@ -31,6 +31,7 @@ import numba
 import numpy as np
 
 from spnets_gym.physics._compiled import compiled_twin
+from spnets_gym.physics._cell_list_numba import _bisect
 from spnets_gym.physics._pair_kernels_numba import pair_distance, pair_offset
 
 #: Indices into ``constants``.
@@ -48,6 +49,12 @@ DIM = 3
 ONSET = 0.01
 #: Width of the smooth ``max(x, 1)`` (as ``pbf._smooth_max_one``).
 MAX_ONE_WIDTH = 0.25
+#: Float64 values a pair and a particle of what a pass keeps for its backward (:func:`_carve`).
+PAIR_KEPT = 6
+PARTICLE_KEPT = 14
+#: Float64 values a pair and a particle of what the viscosity keeps for its backward (:func:`_carve_viscosity`).
+VISCOSITY_PAIR_KEPT = 1
+VISCOSITY_PARTICLE_KEPT = 5
 
 
 @numba.njit(cache=True, inline="always")
@@ -179,8 +186,44 @@ def _scatter_adjoint(grad, delta, a, b, p, weight, grad_delta):
     return grad_weight
 
 
+@numba.njit(cache=True, inline="always")
+def _kept_sizes(keep):
+    """Float64 values a pair and a particle that :func:`intermediates` stores: with ``keep`` every intermediate
+    :func:`backward` reads (48 and 112 bytes), without only what the correction itself needs (a pair's distance;
+    a particle's density sum, ω, normal and raw correction)."""
+    return (PAIR_KEPT, PARTICLE_KEPT) if keep else (1, 8)
+
+
+@numba.njit(cache=True, inline="always")
+def _carve(pair_buffer, particle_buffer, count, pairs, keep):
+    """:func:`intermediates`' arrays as views of two flat buffers (sized by :func:`_kept_sizes`), in the order
+    :func:`backward` takes them. Pairs: distances | offsets | ``1/d`` | scales; particles: density sums | ω |
+    normals | raw corrections | onsets | onset slopes | σ | surface counts | divisors | cap factors (the last six,
+    and the pairs' last three, empty without ``keep``)."""
+    kp = pairs if keep else 0
+    kc = count if keep else 0
+    distance = pair_buffer[0:pairs]
+    delta = pair_buffer[pairs:pairs + 3 * kp].reshape((kp, DIM))
+    inverse = pair_buffer[pairs + 3 * kp:pairs + 4 * kp]
+    scale = pair_buffer[pairs + 4 * kp:pairs + 5 * kp]
+    density_pairs = particle_buffer[0:count]
+    omega = particle_buffer[count:2 * count]
+    normals = particle_buffer[2 * count:5 * count].reshape((count, DIM))
+    raw = particle_buffer[5 * count:8 * count].reshape((count, DIM))
+    o = 8 * count
+    onset = particle_buffer[o:o + kc]
+    onset_slope = particle_buffer[o + kc:o + 2 * kc]
+    sigma = particle_buffer[o + 2 * kc:o + 3 * kc]
+    surface_count = particle_buffer[o + 3 * kc:o + 4 * kc]
+    divisor = particle_buffer[o + 4 * kc:o + 5 * kc]
+    factor = particle_buffer[o + 5 * kc:o + 6 * kc]
+    return (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count,
+            raw, divisor, factor)
+
+
 @numba.njit(cache=True, parallel=True)
-def intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, keep, out):
+def intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, keep, out, pair_buffer,
+                  particle_buffer):
     """The pass's correction ``(B·N, 3)`` [m] into ``out``; returns every intermediate (a tuple of arrays) for
     :func:`backward`. ``bounds``: the pair chunks (see the module docs).
 
@@ -188,7 +231,10 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
     2–3 times) their offsets, ``1/d`` and pressure-cohesion scales. Without ``keep`` the loops recompute a pair's
     offset from the points (the same values): a forward-only pass writes 8 bytes a pair, not 48, and the
     recomputation costs less than the memory traffic it saves. The surface normals are summed in the density's
-    loop and smoothed in the pressure's: two pair loops."""
+    loop and smoothed in the pressure's: two pair loops.
+
+    The intermediates are views of ``pair_buffer`` and ``particle_buffer`` (float64, :func:`_kept_sizes` doubles a
+    pair and a particle; :func:`_carve`), or of the call's own buffers where those are empty."""
     count = _count(points)
     pairs = first.shape[0]
     h, floor, rest, spiky_c, dspiky_c = _scalars(constants)
@@ -196,20 +242,18 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
     a_coh = constants[A_COH]
     b_coh = constants[B_COH]
     cohesion_c = constants[COHESION_LAMBDA] * constants[TENSION]
-    distance = np.empty(pairs)
-    delta = np.empty((pairs if keep else 0, DIM))
-    inverse = np.empty(pairs if keep else 0)
-    scale = np.empty(pairs if keep else 0)
-    kept = count if keep else 0  # the per-particle intermediates that only the backward reads
-    density_pairs = np.empty(count)  # Σ_j W_ρ(d_ij)
+    if particle_buffer.shape[0] == 0:  # no buffers given: the call's own
+        pair_doubles, particle_doubles = _kept_sizes(keep)
+        pair_buffer = np.empty(pairs * pair_doubles)
+        particle_buffer = np.empty(count * particle_doubles)
+    # density_pairs: Σ_j W_ρ(d_ij); onset … factor, delta, inverse and scale: only the backward reads them
+    (delta, distance, inverse, density_pairs, omega, onset, onset_slope, sigma, scale, normals, surface_count, raw,
+     divisor, factor) = _carve(pair_buffer, particle_buffer, count, pairs, keep)
     hard_count = np.empty(count)  # Σ_j I(d_ij < h)
     # Surface tension: outward normals n_k = Σ_j W_c(d)/d (p_k − p_j), then λ_s h τ (Σ_j I_kj n_j − c_k n_k) with
     # c the neighbour count (the smooth one where the relaxation computed it with the density, else the hard one).
     # The normals need only the geometry: they are summed with the density, and their smoothing with the pressure's
     # scatter (two pair loops, not four; each sum in the same order).
-    normals = np.empty((count, DIM))
-    omega = np.empty(count)
-    raw = np.empty((count, DIM))
     smoothing = np.empty((count if surface else 0, DIM))
     # Every sum zeroed in one parallel loop, not an np.zeros each: that would cost a parallel region and a pass over
     # memory apiece (the same reason the last two per-particle loops are merged).
@@ -243,9 +287,6 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                     hard_count[b] += 1.0
                 if surface:
                     _scatter(normals, points, a, b, _cohesion(r, h, a_coh, b_coh)[0] * _inverse(r, floor))
-    onset = np.zeros(kept)
-    onset_slope = np.zeros(kept)
-    sigma = np.zeros(kept)
     if pressure:
         for i in numba.prange(count):
             rho = density_pairs[i] + constants[SELF]
@@ -281,9 +322,6 @@ def intermediates(points, first, second, bounds, wall_distance, wall_normal, con
                         smoothing[a, k] += normals[b, k]
                         smoothing[b, k] += normals[a, k]
     smooth_count = smooth and relaxed and pressure  # the surface's count c is the smooth one
-    surface_count = np.empty(kept)
-    divisor = np.empty(kept)
-    factor = np.empty(kept)
     coefficient = constants[SURFACE_LAMBDA] * constants[TENSION]
     limit = constants[LIMIT]
     push_c = 15.0 * rest / h
@@ -485,18 +523,37 @@ def backward(grad_out, points, first, second, bounds, wall_distance, wall_normal
     grad_parameters[2] = grad_surface
 
 
+@numba.njit(cache=True, inline="always")
+def _carve_viscosity(pair_buffer, particle_buffer, count, pairs, keep):
+    """:func:`viscosity_intermediates`' arrays as views of two flat buffers: the pairs' distances (with ``keep``:
+    :data:`VISCOSITY_PAIR_KEPT` values a pair, else none); the particles' weight sums | changes | factors
+    (:data:`VISCOSITY_PARTICLE_KEPT` values a particle)."""
+    distance = pair_buffer[0:pairs if keep else 0]
+    weight_sum = particle_buffer[0:count]
+    change = particle_buffer[count:4 * count].reshape((count, DIM))
+    factor = particle_buffer[4 * count:5 * count]
+    return distance, weight_sum, change, factor
+
+
 @numba.njit(cache=True, parallel=True)
 def viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, keep,
-                            out):
+                            out, pair_buffer, particle_buffer):
     """XSPH-style viscosity ``v + s_i Σ_j (v_j − v_i) W_ρ(d_ij)`` into ``out`` (see ``SPNet._viscosity``); returns
     the pairs' distances (with ``keep``; else an empty array), the weights' per-particle sums ``S``,
     ``Σ_j W v_j − S v_i`` and each particle's factor, for :func:`viscosity_backward` (which recomputes the pairs'
-    offsets and weights ``W_ρ(d)``)."""
+    offsets and weights ``W_ρ(d)``): views of ``pair_buffer`` and ``particle_buffer`` (:func:`_carve_viscosity`),
+    or of the call's own buffers where those are empty."""
     count = _count(points)
+    pairs = first.shape[0]
     spiky_c = 15.0 / (math.pi * h**3)
-    distance = np.empty(first.shape[0] if keep else 0)
-    weight_sum = np.zeros(count)
-    change = np.zeros((count, DIM))
+    if particle_buffer.shape[0] == 0:  # no buffers given: the call's own
+        pair_buffer = np.empty(pairs * VISCOSITY_PAIR_KEPT if keep else 0)
+        particle_buffer = np.empty(count * VISCOSITY_PARTICLE_KEPT)
+    distance, weight_sum, change, factor = _carve_viscosity(pair_buffer, particle_buffer, count, pairs, keep)
+    for i in numba.prange(count):
+        weight_sum[i] = 0.0
+        for k in range(DIM):
+            change[i, k] = 0.0
     for phase in range(2):
         for c in numba.prange(_in_phase(bounds, phase)):
             lo, hi = _phase(bounds, phase, c)
@@ -513,7 +570,6 @@ def viscosity_intermediates(points, velocities, first, second, bounds, h, floor,
                 for k in range(DIM):
                     change[a, k] += w * velocities[b, k]
                     change[b, k] += w * velocities[a, k]
-    factor = np.empty(count)
     for i in numba.prange(count):
         for k in range(DIM):
             change[i, k] -= weight_sum[i] * velocities[i, k]
@@ -668,7 +724,7 @@ def slot_chunks(slot_offsets, reach, target, fewest):
         starts[chunks] = slots
         fits = True
         for k in range(1, chunks):
-            starts[k] = np.searchsorted(slot_offsets, -((-pairs * k) // chunks))  # the first group from ⌈P·k / K⌉ on
+            starts[k] = _bisect(slot_offsets, -((-pairs * k) // chunks), False)  # the first group from ⌈P·k / K⌉ on
             if starts[k] - starts[k - 1] < max(reach, 1) or slot_offsets[starts[k]] == slot_offsets[starts[k - 1]]:
                 fits = False
                 break
@@ -685,16 +741,35 @@ def slot_chunks(slot_offsets, reach, target, fewest):
 def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
     """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning each array to
     Python has a fixed cost, a sizeable share of a small system's pass)."""
-    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, False, out)
+    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, False, out,
+                  np.empty(0), np.empty(0))
+
+
+@numba.njit(cache=True)
+def correction_kept(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out, pair_buffer,
+                    particle_buffer):
+    """:func:`intermediates`' correction into ``out``, and every intermediate :func:`backward` reads into the two
+    buffers (:func:`_kept_sizes` with ``keep``: 48 bytes a pair, 112 a particle), for :func:`backward_kept`."""
+    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, True, out,
+                  pair_buffer, particle_buffer)
+
+
+@numba.njit(cache=True)
+def backward_kept(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, pair_buffer,
+                  particle_buffer, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
+    """:func:`backward` on the intermediates :func:`correction_kept` kept in the two buffers."""
+    backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+             *_carve(pair_buffer, particle_buffer, _count(points), first.shape[0], True),
+             grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
 
 
 @numba.njit(cache=True)
 def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
                        grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
-    """:func:`backward` on recomputed intermediates (not kept from the forward: a rollout's graph would hold ~10
-    pair arrays a pass)."""
+    """:func:`backward` on recomputed intermediates (for a pass whose kept intermediates would take too much of a
+    rollout's graph: see ``fused_pass.KEEP_MAX_BYTES``)."""
     saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, True,
-                          np.empty_like(points))
+                          np.empty_like(points), np.empty(0), np.empty(0))
     backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, *saved,
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
 
@@ -703,7 +778,25 @@ def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, w
 def viscosity(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
     """:func:`viscosity_intermediates`' velocities into ``out``."""
     viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, False,
-                            out)
+                            out, np.empty(0), np.empty(0))
+
+
+@numba.njit(cache=True)
+def viscosity_kept(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out,
+                   pair_buffer, particle_buffer):
+    """:func:`viscosity_intermediates`' velocities into ``out``, and its intermediates into the two buffers
+    (:data:`VISCOSITY_PAIR_KEPT` and :data:`VISCOSITY_PARTICLE_KEPT` values), for :func:`viscosity_backward_kept`."""
+    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, True,
+                            out, pair_buffer, particle_buffer)
+
+
+@numba.njit(cache=True)
+def viscosity_backward_kept(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited,
+                            smooth, pair_buffer, particle_buffer, grad_points, grad_velocities, grad_scale):
+    """:func:`viscosity_backward` on the intermediates :func:`viscosity_kept` kept in the two buffers."""
+    viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
+                       *_carve_viscosity(pair_buffer, particle_buffer, _count(points), first.shape[0], True),
+                       grad_points, grad_velocities, grad_scale)
 
 
 @numba.njit(cache=True)
@@ -711,7 +804,7 @@ def viscosity_adjoint(grad_out, points, velocities, first, second, bounds, h, fl
                       grad_points, grad_velocities, grad_scale):
     """:func:`viscosity_backward` on recomputed intermediates."""
     saved = viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited,
-                                    smooth, True, np.empty_like(velocities))
+                                    smooth, True, np.empty_like(velocities), np.empty(0), np.empty(0))
     viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                        *saved, grad_points, grad_velocities, grad_scale)
 
@@ -725,8 +818,12 @@ _serial_calls = {"intermediates": intermediates_serial, "backward": backward_ser
                  "viscosity_intermediates": viscosity_intermediates_serial,
                  "viscosity_backward": viscosity_backward_serial}
 correction_serial = compiled_twin(correction, "_serial", calls=_serial_calls)
+correction_kept_serial = compiled_twin(correction_kept, "_serial", calls=_serial_calls)
+backward_kept_serial = compiled_twin(backward_kept, "_serial", calls=_serial_calls)
 correction_adjoint_serial = compiled_twin(correction_adjoint, "_serial", calls=_serial_calls)
 viscosity_serial = compiled_twin(viscosity, "_serial", calls=_serial_calls)
+viscosity_kept_serial = compiled_twin(viscosity_kept, "_serial", calls=_serial_calls)
+viscosity_backward_kept_serial = compiled_twin(viscosity_backward_kept, "_serial", calls=_serial_calls)
 viscosity_adjoint_serial = compiled_twin(viscosity_adjoint, "_serial", calls=_serial_calls)
 
 # ---------------------------------------------------------------- batch elements in parallel
@@ -792,6 +889,69 @@ def viscosity_backward_blocks(grad_out, points, velocities, first, second, h, fl
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
         viscosity_adjoint_serial(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit,
                                  limited, smooth, grad_points[lo:hi], grad_velocities[lo:hi], grad_scale[k])
+
+
+@numba.njit(cache=True, inline="always")
+def _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi, pair_values, particle_values):
+    """Batch element ``k``'s parts of a kept pass's (or viscosity's) two buffers: its pairs' and its particles'."""
+    return (pair_buffer[pair_values * offsets[k]:pair_values * offsets[k + 1]],
+            particle_buffer[particle_values * lo:particle_values * hi])
+
+
+@numba.njit(cache=True, parallel=True)
+def correction_kept_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
+                           out, pair_buffer, particle_buffer):
+    """:func:`correction_kept` element by element, the elements in parallel."""
+    wall = flags[WALL] != 0
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi, PAIR_KEPT,
+                                                      PARTICLE_KEPT)
+        correction_kept_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                               _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi], pairs_kept,
+                               particles_kept)
+
+
+@numba.njit(cache=True, parallel=True)
+def backward_kept_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch,
+                         offsets, pair_buffer, particle_buffer, grad_points, grad_wall_distance, grad_wall_normal,
+                         grad_parameters):
+    """:func:`backward_kept` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
+    wall = flags[WALL] != 0
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi, PAIR_KEPT,
+                                                      PARTICLE_KEPT)
+        backward_kept_serial(grad_out[lo:hi], points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                             _wall_rows(wall_normal, lo, hi, wall), constants, flags, pairs_kept, particles_kept,
+                             grad_points[lo:hi], grad_wall_distance[lo:hi], grad_wall_normal[lo:hi],
+                             grad_parameters[k])
+
+
+@numba.njit(cache=True, parallel=True)
+def viscosity_kept_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch,
+                          offsets, out, pair_buffer, particle_buffer):
+    """:func:`viscosity_kept` element by element, the elements in parallel."""
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi,
+                                                      VISCOSITY_PAIR_KEPT, VISCOSITY_PARTICLE_KEPT)
+        viscosity_kept_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited, smooth,
+                              out[lo:hi], pairs_kept, particles_kept)
+
+
+@numba.njit(cache=True, parallel=True)
+def viscosity_backward_kept_blocks(grad_out, points, velocities, first, second, h, floor, scale, limit, limited,
+                                   smooth, per_batch, offsets, pair_buffer, particle_buffer, grad_points,
+                                   grad_velocities, grad_scale):
+    """:func:`viscosity_backward_kept` element by element; ``grad_scale (B, 1)`` gets each element's share."""
+    for k in numba.prange(offsets.shape[0] - 1):
+        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
+        pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi,
+                                                      VISCOSITY_PAIR_KEPT, VISCOSITY_PARTICLE_KEPT)
+        viscosity_backward_kept_serial(grad_out[lo:hi], points[lo:hi], velocities[lo:hi], f, s, one, h, floor,
+                                       scale, limit, limited, smooth, pairs_kept, particles_kept, grad_points[lo:hi],
+                                       grad_velocities[lo:hi], grad_scale[k])
 
 
 #: Particles (batch × count) from which a batch of two or more runs its elements in parallel.

@@ -21,11 +21,19 @@ reference path): the friction's separate wall-push output, non-CPU or non-float 
 Threads (:class:`_Plan`): two or more batch elements run in parallel, each serially; one large element has its
 pairs cut into chunks that the threads scatter in two phases (see :mod:`spnets_gym.physics._pass_kernels_numba`);
 small systems run the serial twins.
+
+Memory for speed (:data:`KEEP_MAX_BYTES`): with autograd on, a pass's forward writes every intermediate its
+adjoint reads into two saved buffers, so that the backward does not recompute the pass. The buffers that live
+graphs hold are counted (:func:`kept_bytes`); a pass that would take the count past the limit saves only its
+inputs, and its backward recomputes the rest: a short rollout keeps everything, a long one its first steps.
+Bit for bit the same gradients either way. Checkpointing drops the buffers with the other saved tensors.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 
 import numpy as np
 import torch
@@ -34,7 +42,18 @@ from torch import Tensor
 from spnets_gym.physics._compiled import compiled_kernels, host_array, host_buffer, needs_grad
 from spnets_gym.physics.neighbors import NeighborList
 
-__all__ = ["FusedSolverPass", "fused_viscosity"]
+__all__ = ["FusedSolverPass", "fused_viscosity", "KEEP_MAX_BYTES", "kept_bytes"]
+
+#: The most bytes that the passes and viscosities of all live autograd graphs keep for their adjoints together: the
+#: intermediates a backward reads (48 bytes a pair and 112 a particle for a pass, 8 and 40 for the viscosity),
+#: written by the forward so that the backward does not recompute them (the 9k block's pass backward 4.3 → 2.5 ms).
+#: Beyond it a pass saves only its inputs, and its backward recomputes the rest. The main job's rollout (catching,
+#: B = 8, T = 10) keeps ~80 MB; one step of the 9k block ~23 MB, so a 50-step rollout without checkpointing keeps
+#: its first ~11 steps. 0 = always recompute.
+KEEP_MAX_BYTES = 256 * 2**20
+
+_kept_lock = threading.Lock()
+_kept_bytes = 0  # held now by live graphs' kept buffers (released when a buffer is freed)
 
 
 def _kernels():
@@ -73,56 +92,118 @@ class _Plan:
         return getattr(_kernels(), name if self.kind == "chunks" else name + "_serial")
 
     def correction(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, wall_distance: np.ndarray,
-                   wall_normal: np.ndarray, constants: np.ndarray, flags: np.ndarray, out: np.ndarray) -> None:
-        """The pass's correction into ``out``; ``pairs`` are the list's ``first`` and ``second``."""
+                   wall_normal: np.ndarray, constants: np.ndarray, flags: np.ndarray, out: np.ndarray,
+                   kept: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """The pass's correction into ``out``; ``pairs`` are the list's ``first`` and ``second``. With ``kept``
+        (:func:`kept_buffers`) every intermediate the adjoint reads is written there too."""
+        walls = (wall_distance, wall_normal, constants, flags)
         if self.kind == "blocks":
-            _kernels().intermediates_blocks(points, *pairs, wall_distance, wall_normal, constants, flags,
-                                            self.per_batch, self.bounds, out)
+            if kept is None:
+                _kernels().intermediates_blocks(points, *pairs, *walls, self.per_batch, self.bounds, out)
+            else:
+                _kernels().correction_kept_blocks(points, *pairs, *walls, self.per_batch, self.bounds, out, *kept)
+        elif kept is None:
+            self._kernel("correction")(points, *pairs, self.bounds, *walls, out)
         else:
-            self._kernel("correction")(points, *pairs, self.bounds, wall_distance, wall_normal, constants, flags, out)
+            self._kernel("correction_kept")(points, *pairs, self.bounds, *walls, out, *kept)
 
     def correction_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                            wall_distance: np.ndarray, wall_normal: np.ndarray, constants: np.ndarray,
-                           flags: np.ndarray, outputs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
-        """The pass's gradients into ``outputs`` (points, wall distance, wall normal); returns ∂/∂(λ_ω, λ_c, λ_s)."""
+                           flags: np.ndarray, outputs: tuple[np.ndarray, np.ndarray, np.ndarray],
+                           kept: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The pass's gradients into ``outputs`` (points, wall distance, wall normal); returns ∂/∂(λ_ω, λ_c, λ_s).
+        From the forward's ``kept`` intermediates, or (``None``) recomputing them."""
+        walls = (wall_distance, wall_normal, constants, flags)
         if self.kind == "blocks":
             shares = np.zeros((self.bounds.shape[0] - 1, 3))
-            _kernels().backward_blocks(grad_out, points, *pairs, wall_distance, wall_normal, constants, flags,
-                                       self.per_batch, self.bounds, *outputs, shares)
+            if kept is None:
+                _kernels().backward_blocks(grad_out, points, *pairs, *walls, self.per_batch, self.bounds, *outputs,
+                                           shares)
+            else:
+                _kernels().backward_kept_blocks(grad_out, points, *pairs, *walls, self.per_batch, self.bounds, *kept,
+                                                *outputs, shares)
             return shares.sum(axis=0)
         grad_parameters = np.zeros(3)
-        self._kernel("correction_adjoint")(grad_out, points, *pairs, self.bounds, wall_distance, wall_normal,
-                                           constants, flags, *outputs, grad_parameters)
+        if kept is None:
+            self._kernel("correction_adjoint")(grad_out, points, *pairs, self.bounds, *walls, *outputs,
+                                               grad_parameters)
+        else:
+            self._kernel("backward_kept")(grad_out, points, *pairs, self.bounds, *walls, *kept, *outputs,
+                                          grad_parameters)
         return grad_parameters
 
     def viscosity(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, velocities: np.ndarray,
-                  constants: tuple, out: np.ndarray) -> None:
-        """The viscosity's new velocities into ``out``."""
+                  constants: tuple, out: np.ndarray, kept: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """The viscosity's new velocities into ``out`` (and, with ``kept``, what its adjoint reads there)."""
         if self.kind == "blocks":
-            _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out)
-        else:
+            if kept is None:
+                _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out)
+            else:
+                _kernels().viscosity_kept_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds,
+                                                 out, *kept)
+        elif kept is None:
             self._kernel("viscosity")(points, velocities, *pairs, self.bounds, *constants, out)
+        else:
+            self._kernel("viscosity_kept")(points, velocities, *pairs, self.bounds, *constants, out, *kept)
 
     def viscosity_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
-                          velocities: np.ndarray, constants: tuple, outputs: tuple[np.ndarray, np.ndarray]) -> float:
-        """The viscosity's gradients into ``outputs`` (points, velocities); returns ∂/∂s (``s = Δt λ_v / ρ₀``)."""
+                          velocities: np.ndarray, constants: tuple, outputs: tuple[np.ndarray, np.ndarray],
+                          kept: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """The viscosity's gradients into ``outputs`` (points, velocities); returns ∂/∂s (``s = Δt λ_v / ρ₀``).
+        From the forward's ``kept`` intermediates, or (``None``) recomputing them."""
         if self.kind == "blocks":
             shares = np.zeros((self.bounds.shape[0] - 1, 1))
-            _kernels().viscosity_backward_blocks(grad_out, points, velocities, *pairs, *constants, self.per_batch,
-                                                 self.bounds, *outputs, shares)
+            if kept is None:
+                _kernels().viscosity_backward_blocks(grad_out, points, velocities, *pairs, *constants, self.per_batch,
+                                                     self.bounds, *outputs, shares)
+            else:
+                _kernels().viscosity_backward_kept_blocks(grad_out, points, velocities, *pairs, *constants,
+                                                          self.per_batch, self.bounds, *kept, *outputs, shares)
             return float(shares.sum())
         grad_scale = np.zeros(1)
-        self._kernel("viscosity_adjoint")(grad_out, points, velocities, *pairs, self.bounds, *constants, *outputs,
-                                          grad_scale)
+        if kept is None:
+            self._kernel("viscosity_adjoint")(grad_out, points, velocities, *pairs, self.bounds, *constants, *outputs,
+                                              grad_scale)
+        else:
+            self._kernel("viscosity_backward_kept")(grad_out, points, velocities, *pairs, self.bounds, *constants,
+                                                    *kept, *outputs, grad_scale)
         return float(grad_scale[0])
 
 
+def kept_bytes() -> int:
+    """Bytes that live autograd graphs' passes and viscosities keep for their adjoints now (:data:`KEEP_MAX_BYTES`)."""
+    return _kept_bytes
+
+
+def _release(size: int) -> None:
+    global _kept_bytes
+    with _kept_lock:
+        _kept_bytes -= size
+
+
+def kept_buffers(pairs: int, count: int, pair_values: int, particle_values: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Float64 buffers for what a pass (or the viscosity) keeps for its adjoint (``pair_values`` values a pair,
+    ``particle_values`` a particle), counted in :func:`kept_bytes` until they are freed; or ``None`` where they
+    would take the count past :data:`KEEP_MAX_BYTES` (the adjoint then recomputes them)."""
+    global _kept_bytes
+    size = 8 * (pairs * pair_values + count * particle_values)
+    with _kept_lock:
+        if _kept_bytes + size > KEEP_MAX_BYTES:
+            return None
+        _kept_bytes += size
+    pair_buffer, particle_buffer = np.empty(pairs * pair_values), np.empty(count * particle_values)
+    weakref.finalize(particle_buffer, _release, size)  # saved with the pair buffer, freed with it
+    return pair_buffer, particle_buffer
+
+
 def _correction(points: Tensor, wall_distance: Tensor, wall_normal: Tensor, first: Tensor, second: Tensor, plan: _Plan,
-                constants: np.ndarray, flags: np.ndarray) -> tuple[Tensor, list[np.ndarray]]:
-    """The pass's kernel call: the correction, and the arrays it read (points, wall distance and normal)."""
+                constants: np.ndarray, flags: np.ndarray, kept: tuple[np.ndarray, np.ndarray] | None = None,
+                ) -> tuple[Tensor, list[np.ndarray]]:
+    """The pass's kernel call: the correction, and the arrays it read (points, wall distance and normal); with
+    ``kept``, what the adjoint reads is written there."""
     arrays = [host_array(t) for t in (points, wall_distance, wall_normal)]
     out, out_array = host_buffer(tuple(points.shape), points.dtype)
-    plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out_array)
+    plan.correction((first.numpy(), second.numpy()), *arrays, constants, flags, out_array, kept)
     return out, arrays
 
 
@@ -131,8 +212,11 @@ class _Pass(torch.autograd.Function):
     def forward(ctx, points: Tensor, wall_distance: Tensor, wall_normal: Tensor, pressure: Tensor, cohesion: Tensor,
                 surface_tension: Tensor, first: Tensor, second: Tensor, plan: _Plan, constants: np.ndarray,
                 flags: np.ndarray) -> Tensor:
-        out, arrays = _correction(points, wall_distance, wall_normal, first, second, plan, constants, flags)
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        k = _kernels()
+        kept = kept_buffers(first.shape[0], points.shape[0], k.PAIR_KEPT, k.PARTICLE_KEPT)
+        out, arrays = _correction(points, wall_distance, wall_normal, first, second, plan, constants, flags, kept)
+        # Saved tensors, all of them (a checkpointed step drops them and recomputes the pass)
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in (*arrays, *(kept or ()))), first, second)
         ctx.plan = plan
         ctx.constants = constants
         ctx.flags = flags
@@ -142,14 +226,15 @@ class _Pass(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, wall_distance, wall_normal, first, second = ctx.saved_tensors
+        points, wall_distance, wall_normal, *kept, first, second = ctx.saved_tensors
         grad_points, grad_points_array = host_buffer(tuple(points.shape), points.dtype)
         grad_wall_distance, grad_wall_distance_array = host_buffer((points.shape[0],), points.dtype)
         grad_wall_normal, grad_wall_normal_array = host_buffer(tuple(points.shape), points.dtype)
         grad_parameters = ctx.plan.correction_adjoint(
             (first.numpy(), second.numpy()), host_array(grad_out), points.numpy(), wall_distance.numpy(),
             wall_normal.numpy(), ctx.constants, ctx.flags,
-            (grad_points_array, grad_wall_distance_array, grad_wall_normal_array))
+            (grad_points_array, grad_wall_distance_array, grad_wall_normal_array),
+            tuple(t.numpy() for t in kept) or None)
         has_wall = bool(ctx.flags[_kernels().WALL])
         parameters = [torch.tensor(value, dtype=dtype) for value, dtype in zip(grad_parameters, ctx.parameter_dtypes)]
         return (grad_points,
@@ -252,11 +337,13 @@ class FusedSolverPass:
 
 
 def _viscosity(points: Tensor, velocities: Tensor, first: Tensor, second: Tensor, plan: _Plan,
-               constants: tuple[float, float, float, float, bool, bool]) -> tuple[Tensor, list[np.ndarray]]:
-    """The viscosity's kernel call: the new velocities, and the arrays it read (points, velocities)."""
+               constants: tuple[float, float, float, float, bool, bool],
+               kept: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Tensor, list[np.ndarray]]:
+    """The viscosity's kernel call: the new velocities, and the arrays it read (points, velocities); with
+    ``kept``, what the adjoint reads is written there."""
     arrays = [host_array(t) for t in (points, velocities)]
     out, out_array = host_buffer(tuple(velocities.shape), velocities.dtype)
-    plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out_array)
+    plan.viscosity((first.numpy(), second.numpy()), *arrays, constants, out_array, kept)
     return out, arrays
 
 
@@ -264,8 +351,10 @@ class _Viscosity(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, velocities: Tensor, viscosity: Tensor, first: Tensor, second: Tensor, plan: _Plan,
                 constants: tuple[float, float, float, float, bool, bool], per_viscosity: float) -> Tensor:
-        out, arrays = _viscosity(points, velocities, first, second, plan, constants)
-        ctx.save_for_backward(*(torch.from_numpy(a) for a in arrays), first, second)
+        k = _kernels()
+        kept = kept_buffers(first.shape[0], points.shape[0], k.VISCOSITY_PAIR_KEPT, k.VISCOSITY_PARTICLE_KEPT)
+        out, arrays = _viscosity(points, velocities, first, second, plan, constants, kept)
+        ctx.save_for_backward(*(torch.from_numpy(a) for a in (*arrays, *(kept or ()))), first, second)
         ctx.plan = plan
         ctx.constants = constants
         ctx.per_viscosity = per_viscosity
@@ -275,12 +364,13 @@ class _Viscosity(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
-        points, velocities, first, second = ctx.saved_tensors
+        points, velocities, *kept, first, second = ctx.saved_tensors
         grad_points, grad_points_array = host_buffer(tuple(points.shape), points.dtype)
         grad_velocities, grad_velocities_array = host_buffer(tuple(velocities.shape), velocities.dtype)
         grad_scale = ctx.plan.viscosity_adjoint((first.numpy(), second.numpy()), host_array(grad_out),
                                                 points.numpy(), velocities.numpy(), ctx.constants,
-                                                (grad_points_array, grad_velocities_array))
+                                                (grad_points_array, grad_velocities_array),
+                                                tuple(t.numpy() for t in kept) or None)
         grad_viscosity = torch.tensor(grad_scale * ctx.per_viscosity, dtype=ctx.viscosity_dtype)
         return grad_points, grad_velocities, grad_viscosity, None, None, None, None, None
 

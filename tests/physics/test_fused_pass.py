@@ -215,20 +215,24 @@ PLANS = {"blocks": {"PARALLEL_MIN_PARTICLES": 1},
 
 @pytest.mark.parametrize("smooth", [False, True])
 @pytest.mark.parametrize("batch", [1, 12])
-def test_every_plan_gives_the_serial_kernels_results(smooth: bool, batch: int) -> None:
+def test_every_plan_gives_the_serial_kernels_results(smooth: bool, batch: int,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     """The pass and viscosity (and their adjoints) with the batch elements in parallel ("blocks", B ≥ 2), with the
     pairs in chunks scattered by the threads ("chunks"), and serially: the same correction, viscosity and gradients
     to round-off (the plans only regroup each particle's sums). The chunks put each particle's pairs in two
-    consecutive chunks at most."""
+    consecutive chunks at most. Each plan's adjoints from the intermediates the forward kept and from recomputed
+    ones (``KEEP_MAX_BYTES = 0``): bit for bit the same."""
     fused, _ = _nets(smooth=smooth, viscosity_limit=1.0)
     fused.params.viscosity.data.fill_(120.0)
     points = _compressed_block(torch.Generator().manual_seed(10), batch=batch)
     velocities = torch.randn(points.shape, generator=torch.Generator().manual_seed(11), dtype=DTYPE)
     kernels = fused_pass._kernels()
     results = {}
-    for plan, settings in PLANS.items():
+    keep_max_bytes = fused_pass.KEEP_MAX_BYTES
+    for (plan, settings), keep in itertools.product(PLANS.items(), (True, False)):
         if plan == "blocks" and batch == 1:
             continue
+        monkeypatch.setattr(fused_pass, "KEEP_MAX_BYTES", keep_max_bytes if keep else 0)
         defaults = {name: getattr(kernels, name) for name in settings}
         for name, value in settings.items():
             setattr(kernels, name, value)
@@ -247,13 +251,16 @@ def test_every_plan_gives_the_serial_kernels_results(smooth: bool, batch: int) -
             loss = (correction * weight).sum() + (viscous * weight).sum()
             inputs = [flat, v, *wall, fused.params.pressure, fused.params.cohesion, fused.params.surface_tension,
                       fused.params.viscosity]
-            results[plan] = [correction.detach(), viscous.detach(), *torch.autograd.grad(loss, inputs)]
+            saved = [len(out.grad_fn.saved_tensors) for out in (correction, viscous)]
+            assert saved == ([7, 6] if keep else [5, 4]), saved  # the kept buffers are saved tensors, or absent
+            results[plan, keep] = [correction.detach(), viscous.detach(), *torch.autograd.grad(loss, inputs)]
         finally:
             for name, value in defaults.items():
                 setattr(kernels, name, value)
-    for plan, values in results.items():
-        for a, b in zip(values, results["serial"]):
+    for (plan, keep), values in results.items():
+        for a, b, c in zip(values, results["serial", True], results[plan, not keep]):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda m: f"{plan}: {m}")
+            assert torch.equal(a, c), f"{plan}: kept and recomputed intermediates differ"
 
 
 def test_the_graph_keeps_the_pairs_only_as_saved_tensors() -> None:
@@ -272,6 +279,29 @@ def test_the_graph_keeps_the_pairs_only_as_saved_tensors() -> None:
         sizes = [value.size if isinstance(value, np.ndarray) else value.numel() for value in kept
                  if isinstance(value, (np.ndarray, torch.Tensor))]
         assert sum(sizes) < neighbors.pair_count / 10, sizes
+
+
+def test_live_graphs_keep_intermediates_up_to_the_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The passes keep their intermediates while the live graphs' kept bytes stay within ``KEEP_MAX_BYTES``; the
+    pass beyond saves only its inputs (its backward recomputes them, with the same gradient); freeing a graph
+    gives its bytes back."""
+    fused, _ = _nets()
+    points = _compressed_block(torch.Generator().manual_seed(14), batch=1)
+    neighbors = find_neighbors(points, fused.config.smoothing_radius)
+    kernels = fused_pass._kernels()
+    one = 8 * (neighbors.pair_count * kernels.PAIR_KEPT + points.shape[1] * kernels.PARTICLE_KEPT)
+    start = fused_pass.kept_bytes()
+    monkeypatch.setattr(fused_pass, "KEEP_MAX_BYTES", start + one)  # room for one pass
+    flats = [points.reshape(-1, 3).clone().requires_grad_() for _ in range(2)]
+    first, second = (fused._position_correction(flat, neighbors, None) for flat in flats)
+    assert [len(out.grad_fn.saved_tensors) for out in (first, second)] == [7, 5]
+    assert fused_pass.kept_bytes() == start + one
+    gradients = [torch.autograd.grad(out.square().sum(), flat)[0] for out, flat in zip((first, second), flats)]
+    assert torch.equal(gradients[0], gradients[1])
+    del first, second
+    assert fused_pass.kept_bytes() == start
+    third = fused._position_correction(flats[0], neighbors, None)  # the budget is free again
+    assert len(third.grad_fn.saved_tensors) == 7
 
 
 def test_two_dimensional_points_equal_the_reference() -> None:
