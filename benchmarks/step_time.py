@@ -14,8 +14,10 @@ outwards; Δt = 1/60 s, 3 solver iterations. ``--physics`` picks what our step c
 After ``--warmup`` steps:
 
 * ``forward_ms``  — one step under ``torch.no_grad``, over ``--steps`` consecutive steps;
+* ``graph_forward_ms`` — the same step with autograd recording its graph (what a gradient's rollout runs:
+  the compiled passes also keep their intermediates for the backward, ``fused_pass.KEEP_MAX_BYTES``);
 * ``backward_ms`` — one backward of a scalar loss on one step's output (positions and velocities),
-  repeated ``--steps`` times at the final state;
+  repeated ``--steps`` times at the final state; ``f+b/f`` is ``(graph_forward_ms + backward_ms) / forward_ms``;
 * ``neighbor_ms`` — the neighbour search alone, at the predicted positions;
 * ``peak_mem_mb`` — peak resident memory growth of the worker process (CPU) or peak CUDA allocation;
 * ``max_density_ratio`` — max ρ/ρ₀ of the timed state (walls' share included), so a time is never
@@ -63,7 +65,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
     with torch.no_grad():
         for _ in range(warmup):
             positions, velocities = net(positions, velocities, translation, rotation)
-    forward, backward, neighbor = [], [], []
+    forward, graph_forward, backward, neighbor = [], [], [], []
     with torch.no_grad():  # the simulation loop: consecutive forward steps
         for _ in range(steps):
             predicted = positions + net.config.timestep * (velocities + net.config.timestep * net.gravity)
@@ -78,7 +80,11 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
             forward.append(time.perf_counter() - t0)
     for _ in range(steps):  # one backward of a scalar loss through one step, at the final state
         p = positions.clone().requires_grad_(True)
+        sync()
+        t0 = time.perf_counter()
         out_p, out_v = net(p, velocities, translation, rotation)
+        sync()
+        graph_forward.append(time.perf_counter() - t0)
         loss = out_p.square().sum() + out_v.square().sum()
         sync()
         t0 = time.perf_counter()
@@ -95,6 +101,7 @@ def measure(particles: int, *, iterations: int, steps: int, warmup: int, device:
         "iterations": iterations,
         "physics": physics,
         "forward_ms": ms(forward),
+        "graph_forward_ms": ms(graph_forward),
         "backward_ms": ms(backward),
         "neighbor_ms": ms(neighbor),
         "peak_mem_mb": peak,
@@ -187,8 +194,8 @@ def main() -> None:
 
     records = []
     print(f"our step computes: {args.physics} physics (--physics)")
-    widths = (9, 8, 8, 6, 7, 8, 7, 5, 8, 9)
-    print_row(("particles", "fwd ms", "bwd ms", "f+b/f", "nbr ms", "µs/ptcl", "mem MB", "ρmax", "peer ms", "peer/ours"),
+    widths = (9, 8, 8, 8, 6, 7, 8, 7, 5, 8, 9)
+    print_row(("particles", "fwd ms", "graph ms", "bwd ms", "f+b/f", "nbr ms", "µs/ptcl", "mem MB", "ρmax", "peer ms", "peer/ours"),
               widths)
     for particles in args.sizes:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
@@ -202,8 +209,9 @@ def main() -> None:
         peer = record.get("peer")
         peer_ms = f"{peer['forward_ms']:.2f}" if peer else "-"
         ratio = f"{peer['forward_ms'] / record['forward_ms']:.2f}" if peer else "-"
-        total = (record["forward_ms"] + record["backward_ms"]) / record["forward_ms"]
-        print_row((record["particles"], f"{record['forward_ms']:.2f}", f"{record['backward_ms']:.2f}", f"{total:.2f}",
+        total = (record["graph_forward_ms"] + record["backward_ms"]) / record["forward_ms"]
+        print_row((record["particles"], f"{record['forward_ms']:.2f}", f"{record['graph_forward_ms']:.2f}",
+                   f"{record['backward_ms']:.2f}", f"{total:.2f}",
                    f"{record['neighbor_ms']:.2f}", f"{1000 * record['forward_ms'] / record['particles']:.3f}",
                    f"{record['peak_mem_mb']:.0f}", f"{record['max_density_ratio']:.2f}", peer_ms, ratio), widths)
     alternated = [record for record in records if "interleaved" in record]
