@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numba.extending
 import numpy as np
 
 from spnets_gym.physics._compiled import compiled_twin
@@ -198,21 +199,40 @@ def _shell(px, py, pz, params, m):
     return value, gx, gy, gz
 
 
-@numba.njit(cache=True)
 def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
-    visit costs reference counting) at an object-frame point. Called with a literal ``kind`` (from :func:`_sweep`),
-    so each kind compiles a version of its own with the other kinds' branches pruned; LLVM inlines it into its
-    caller (not Numba: its IR-level inlining re-derives the callee at every call site, and was most of the SDF
-    kernels' cold compile)."""
-    if kind == BOX:
-        return _box(px, py, pz, params[m, 0], params[m, 1], params[m, 2], params[m, 3])
-    if kind == BOX_SHELL:
-        return _shell(px, py, pz, params, m)
+    visit costs reference counting) at an object-frame point. Compiled only (:func:`_object_of_kind`), called with
+    a literal ``kind`` (from :func:`_sweep`): each kind compiles the code of its own kind alone, and LLVM inlines it
+    into its caller (not Numba: its IR-level inlining re-derives the callee at every call site, and was most of the
+    SDF kernels' cold compile)."""
+    raise TypeError("_object is compiled only: call it from a Numba kernel, with a literal kind")
+
+
+@numba.extending.overload(_object, prefer_literal=True)
+def _object_of_kind(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
+    """:func:`_object`'s implementation for the literal ``kind``. A plain function branching on a literal kind
+    compiles every kind's branch (Numba prunes branches only on ``None`` and omitted arguments), so each kind's
+    version held the others' code: 0.5 s a kind of a cold first step."""
+    if not isinstance(kind, numba.types.IntegerLiteral):
+        raise numba.errors.TypingError(f"_object needs a literal kind, got {kind}")
+    return _OBJECT_OF_KIND[kind.literal_value]
+
+
+def _box_object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
+    return _box(px, py, pz, params[m, 0], params[m, 1], params[m, 2], params[m, 3])
+
+
+def _shell_object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
+    return _shell(px, py, pz, params, m)
+
+
+def _revolved_object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
+    return _revolved(px, py, pz, int(params[m, 0]), int(params[m, 1]), starts, edges, surface, gradients)
+
+
+def _ring_object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     first = int(params[m, 0])
     count = int(params[m, 1])
-    if kind == REVOLVED:
-        return _revolved(px, py, pz, first, count, starts, edges, surface, gradients)
     bowls = int(params[m, 2])
     row = int(params[m, 3])
     # The two bowls whose angles bracket the azimuth (those of BowlRingSDF's atan2 sector): the one
@@ -244,6 +264,9 @@ def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients
             gy = hy
             gz = hz
     return best_value, gx, gy, gz
+
+
+_OBJECT_OF_KIND = {BOX: _box_object, BOX_SHELL: _shell_object, REVOLVED: _revolved_object, BOWL_RING: _ring_object}
 
 
 @numba.njit(cache=True, inline="always")
