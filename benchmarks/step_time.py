@@ -195,8 +195,8 @@ def main() -> None:
     records = []
     print(f"our step computes: {args.physics} physics (--physics)")
     widths = (9, 8, 8, 8, 6, 7, 8, 7, 5, 8, 9)
-    print_row(("particles", "fwd ms", "graph ms", "bwd ms", "f+b/f", "nbr ms", "µs/ptcl", "mem MB", "ρmax", "peer ms", "peer/ours"),
-              widths)
+    print_row(("particles", "fwd ms", "graph ms", "bwd ms", "f+b/f", "nbr ms", "µs/ptcl", "mem MB", "ρmax", "peer ms",
+               "peer/ours"), widths)
     for particles in args.sizes:
         command = [sys.executable, __file__, "--worker", str(particles), "--iterations", str(args.iterations),
                    "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device,

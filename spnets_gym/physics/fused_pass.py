@@ -96,16 +96,16 @@ class _Plan:
                    kept: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """The pass's correction into ``out``; ``pairs`` are the list's ``first`` and ``second``. With ``kept``
         (:func:`kept_buffers`) every intermediate the adjoint reads is written there too."""
-        walls = (wall_distance, wall_normal, constants, flags)
+        settings = (wall_distance, wall_normal, constants, flags)  # the walls' arrays, the pass's constants
         if self.kind == "blocks":
             if kept is None:
-                _kernels().intermediates_blocks(points, *pairs, *walls, self.per_batch, self.bounds, out)
+                _kernels().intermediates_blocks(points, *pairs, *settings, self.per_batch, self.bounds, out)
             else:
-                _kernels().correction_kept_blocks(points, *pairs, *walls, self.per_batch, self.bounds, out, *kept)
+                _kernels().correction_kept_blocks(points, *pairs, *settings, self.per_batch, self.bounds, out, *kept)
         elif kept is None:
-            self._kernel("correction")(points, *pairs, self.bounds, *walls, out)
+            self._kernel("correction")(points, *pairs, self.bounds, *settings, out)
         else:
-            self._kernel("correction_kept")(points, *pairs, self.bounds, *walls, out, *kept)
+            self._kernel("correction_kept")(points, *pairs, self.bounds, *settings, out, *kept)
 
     def correction_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                            wall_distance: np.ndarray, wall_normal: np.ndarray, constants: np.ndarray,
@@ -113,22 +113,22 @@ class _Plan:
                            kept: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """The pass's gradients into ``outputs`` (points, wall distance, wall normal); returns ∂/∂(λ_ω, λ_c, λ_s).
         From the forward's ``kept`` intermediates, or (``None``) recomputing them."""
-        walls = (wall_distance, wall_normal, constants, flags)
+        settings = (wall_distance, wall_normal, constants, flags)  # the walls' arrays, the pass's constants
         if self.kind == "blocks":
             shares = np.zeros((self.bounds.shape[0] - 1, 3))
             if kept is None:
-                _kernels().backward_blocks(grad_out, points, *pairs, *walls, self.per_batch, self.bounds, *outputs,
+                _kernels().backward_blocks(grad_out, points, *pairs, *settings, self.per_batch, self.bounds, *outputs,
                                            shares)
             else:
-                _kernels().backward_kept_blocks(grad_out, points, *pairs, *walls, self.per_batch, self.bounds, *kept,
+                _kernels().backward_kept_blocks(grad_out, points, *pairs, *settings, self.per_batch, self.bounds, *kept,
                                                 *outputs, shares)
             return shares.sum(axis=0)
         grad_parameters = np.zeros(3)
         if kept is None:
-            self._kernel("correction_adjoint")(grad_out, points, *pairs, self.bounds, *walls, *outputs,
+            self._kernel("correction_adjoint")(grad_out, points, *pairs, self.bounds, *settings, *outputs,
                                                grad_parameters)
         else:
-            self._kernel("backward_kept")(grad_out, points, *pairs, self.bounds, *walls, *kept, *outputs,
+            self._kernel("backward_kept")(grad_out, points, *pairs, self.bounds, *settings, *kept, *outputs,
                                           grad_parameters)
         return grad_parameters
 
@@ -181,7 +181,8 @@ def _release(size: int) -> None:
         _kept_bytes -= size
 
 
-def kept_buffers(pairs: int, count: int, pair_values: int, particle_values: int) -> tuple[np.ndarray, np.ndarray] | None:
+def kept_buffers(pairs: int, count: int, pair_values: int,
+                 particle_values: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Float64 buffers for what a pass (or the viscosity) keeps for its adjoint (``pair_values`` values a pair,
     ``particle_values`` a particle), counted in :func:`kept_bytes` until they are freed; or ``None`` where they
     would take the count past :data:`KEEP_MAX_BYTES` (the adjoint then recomputes them)."""
