@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 
 import numpy as np
@@ -290,6 +291,7 @@ def test_live_graphs_keep_intermediates_up_to_the_budget(monkeypatch: pytest.Mon
     neighbors = find_neighbors(points, fused.config.smoothing_radius)
     kernels = fused_pass._kernels()
     one = 8 * (neighbors.pair_count * kernels.PAIR_KEPT + points.shape[1] * kernels.PARTICLE_KEPT)
+    gc.collect()  # earlier tests' unreachable graphs give their bytes back now, not in the middle of this test
     start = fused_pass.kept_bytes()
     monkeypatch.setattr(fused_pass, "KEEP_MAX_BYTES", start + one)  # room for one pass
     flats = [points.reshape(-1, 3).clone().requires_grad_() for _ in range(2)]
