@@ -1,0 +1,336 @@
+#!/usr/bin/env python
+"""Where the compiled kernels' time goes, function by function: Linux ``perf`` on their machine code.
+
+    python benchmarks/kernel_profile.py                               # the main job's APG rollout, with its backward
+    python benchmarks/kernel_profile.py --no-grad                     # the same rollout without autograd
+    python benchmarks/kernel_profile.py --env SPNets/Pouring-v0 --batch 16   # 10 vector env steps with pixels
+
+1. **Record.** The workload runs once to load (or compile) its kernels, then once more with every compiled kernel
+   of the five kernel modules wrapped: each call's arguments are copied into a recording (the APG workload: one
+   rollout of ``policies.apg._rollout_loss`` on the main job's configuration, ``--config`` and ``--set``; the env
+   workload: ``--steps`` steps of ``gym.make_vec`` with ``--batch`` copies, random actions).
+2. **Replay under perf.** A fresh process compiles those kernels afresh, in an empty ``NUMBA_CACHE_DIR`` (machine
+   code loaded from the cache keeps no symbols), writes the symbol map that ``perf`` reads
+   (``/tmp/perf-<pid>.map``), then repeats the recorded calls, each on fresh copies of its arguments, for
+   ``--seconds`` under ``perf record`` (``--threads`` threads).
+3. **Report.** Each compiled function's share of the samples in compiled code. LLVM inlines small callees into
+   their callers, whose rows then hold them; a ``prange`` loop's body is ``<kernel> [loop body]``; the same
+   function linked into several kernels is one row. Also the process's samples split into compiled code, the
+   OpenMP runtime (a loop's threads waiting at its end, and idle workers spinning while the replay copies the
+   next call's arguments) and the rest (the copies, Python), so the shares of the first are the kernels' own.
+
+The recording is the calls of one rollout or ``--steps`` steps: the replay's per-kernel mix is the workload's.
+Needs Linux ``perf`` that may profile this user's processes (``kernel.perf_event_paranoid`` ≤ 2); without it the
+script says why and exits with status 2. Writes ``results/kernel_profile.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
+    import harness  # noqa: F401
+
+from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
+                                load_config, markdown_table, set_threads, write_results)
+
+#: The kernel modules whose compiled kernels are recorded.
+KERNEL_MODULES = ("spnets_gym.physics._pass_kernels_numba", "spnets_gym.physics._sdf_kernels_numba",
+                  "spnets_gym.physics._cell_list_numba", "spnets_gym.physics._pair_kernels_numba",
+                  "spnets_gym._camera_kernels_numba")
+#: Rows of the function table printed (the JSON keeps every row).
+SHOWN = 25
+
+
+def _kernel_modules() -> list[Any]:
+    import importlib
+
+    return [importlib.import_module(name) for name in KERNEL_MODULES]
+
+
+def _dispatchers(module: Any) -> dict[str, Any]:
+    """The module's compiled kernels (Numba dispatchers), by attribute name."""
+    from numba.core.registry import CPUDispatcher
+
+    return {name: value for name, value in vars(module).items() if isinstance(value, CPUDispatcher)}
+
+
+def _copy(value: Any) -> Any:
+    import numpy as np
+
+    return value.copy() if isinstance(value, np.ndarray) else value
+
+
+def _record(run_workload: Any) -> list[tuple[str, str, list[Any]]]:
+    """``(module, kernel, arguments)`` of every compiled-kernel call of ``run_workload()``, after a first run that
+    loads or compiles them (the wrappers replace the modules' attributes only while recording: a kernel compiled
+    with a wrapper in place would see it as a global)."""
+    run_workload()
+    calls: list[tuple[str, str, list[Any]]] = []
+    saved = []
+    for module in _kernel_modules():
+        for name, kernel in _dispatchers(module).items():
+            def wrapper(*args: Any, _kernel: Any = kernel, _module: str = module.__name__, _name: str = name) -> Any:
+                calls.append((_module, _name, [_copy(a) for a in args]))
+                return _kernel(*args)
+            saved.append((module, name, kernel))
+            setattr(module, name, wrapper)
+    try:
+        run_workload()
+    finally:
+        for module, name, kernel in saved:
+            setattr(module, name, kernel)
+    return calls
+
+
+def _apg_workload(args: argparse.Namespace) -> tuple[Any, str]:
+    import torch
+
+    from policies import apg
+    from spnets_gym.jobs.train import TrainConfig
+
+    config = load_config(TrainConfig, args.config, args.overrides)
+    algorithm = config.algorithm
+    task = config.env.task()
+    network = apg.make_network(task, algorithm)
+    pool = None
+    if algorithm.start.source == "pool":
+        pool = apg.record_pool(task, algorithm.start, torch.Generator().manual_seed(0))
+    starts = apg._shard_starts(task, algorithm, [torch.Generator().manual_seed(0)], algorithm.batch_size, pool)
+
+    def run() -> None:
+        network.zero_grad(set_to_none=True)
+        with torch.set_grad_enabled(not args.no_grad):
+            apg._rollout_loss(task, network, algorithm, starts)
+
+    what = (f"APG rollout {'without autograd' if args.no_grad else 'with its backward'}: {task.scene.name}, "
+            f"B = {algorithm.batch_size}, T = {algorithm.horizon} ({args.config.name})")
+    return run, what
+
+
+def _env_workload(args: argparse.Namespace) -> tuple[Any, str]:
+    import gymnasium as gym
+
+    import spnets_gym  # noqa: F401  (registers the ids)
+
+    if args.batch == 1:
+        env = gym.make(args.env, obs_mode=args.obs_mode)
+    else:
+        env = gym.make_vec(args.env, num_envs=args.batch, vectorization_mode="vector_entry_point",
+                           obs_mode=args.obs_mode)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+
+    def run() -> None:
+        for _ in range(args.steps):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if args.batch == 1 and (terminated or truncated):
+                env.reset()
+
+    return run, f"{args.steps} steps of {args.env}, B = {args.batch}, {args.obs_mode} observations"
+
+
+# --- the replay process ---------------------------------------------------------------------------------------
+
+#: Numba's escapes of the characters of ``<dynamic>`` and ``<locals>`` in mangled names (it keeps ``_`` as it is,
+#: so only these are undone: ``_ce`` in ``_cell_list`` is no escape).
+_ESCAPES = {"_3c": "<", "_3e": ">"}
+
+
+def _demangle(symbol: str) -> str:
+    """The dotted Python name of a Numba-mangled symbol (``_ZN10spnets_gym7physics…9_revolvedB3v…`` →
+    ``spnets_gym.physics._sdf_kernels_numba._revolved``), or the symbol itself."""
+    if not symbol.startswith("_ZN"):
+        return symbol
+    parts, i = [], 3
+    while i < len(symbol) and symbol[i].isdigit():
+        j = i
+        while symbol[j].isdigit():
+            j += 1
+        length = int(symbol[i:j])
+        part = symbol[j:j + length]
+        for escape, character in _ESCAPES.items():
+            part = part.replace(escape, character)
+        parts.append(part)
+        i = j + length
+    return ".".join(parts) or symbol
+
+
+def _label(symbol: str, kernel: str) -> str:
+    """The table row of a function of ``kernel``'s machine code: ``<kernel module>.<function>``, a ``prange`` loop's
+    body ``<kernel> [loop body]``."""
+    name = _demangle(symbol)
+    if "__numba_parfor_gufunc" in name:
+        return f"{kernel} [loop body]"
+    if name.startswith(("cpython.", "cfunc.")):
+        return "(call wrappers)"
+    if name.startswith("spnets_gym."):
+        return ".".join(name.split(".")[-2:])
+    return name
+
+
+def _write_symbol_map() -> int:
+    """Write ``/tmp/perf-<pid>.map`` for the machine code of every compiled kernel of this process; returns the
+    number of functions mapped."""
+    entries: dict[int, str] = {}
+    for module in _kernel_modules():
+        for name, kernel in _dispatchers(module).items():
+            for result in kernel.overloads.values():
+                library = result.library
+                final = getattr(library, "_final_module", None)
+                if final is None:  # loaded from a cache: no symbols
+                    continue
+                for function in final.functions:
+                    if function.is_declaration:
+                        continue
+                    address = library.get_pointer_to_function(function.name)
+                    if address:
+                        entries[address] = _label(function.name, f"{module.__name__.rsplit('.', 1)[-1]}.{name}")
+    addresses = sorted(entries)
+    with open(f"/tmp/perf-{os.getpid()}.map", "w") as out:
+        for index, address in enumerate(addresses):
+            following = addresses[index + 1] if index + 1 < len(addresses) else address + 4096
+            out.write(f"{address:x} {min(following - address, 1 << 20):x} {entries[address]}\n")
+    return len(addresses)
+
+
+def _replay(recording: Path, seconds: float, threads: int, frequency: int, data: Path) -> None:
+    """The replay process: compile the recorded calls' kernels, map their symbols, then repeat the calls for
+    ``seconds`` under ``perf record`` attached to this process (so the compile is not in the profile). Exits with
+    status 2 where perf fails."""
+    import importlib
+    import signal
+
+    set_threads(threads)
+    calls = pickle.loads(recording.read_bytes())
+    kernels = {(module, name): getattr(importlib.import_module(module), name) for module, name, _ in calls}
+    for module, name, arguments in calls:  # compiles each kernel for its recorded types
+        kernels[module, name](*[_copy(a) for a in arguments])
+    mapped = _write_symbol_map()
+    perf = subprocess.Popen(["perf", "record", "-q", "-F", str(frequency), "-p", str(os.getpid()), "-o", str(data)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)  # perf attaches
+    began = time.perf_counter()
+    rounds = 0
+    while time.perf_counter() - began < seconds and perf.poll() is None:
+        for module, name, arguments in calls:
+            kernels[module, name](*[_copy(a) for a in arguments])
+        rounds += 1
+    elapsed = time.perf_counter() - began
+    if perf.poll() is not None:  # perf stopped by itself: it could not profile this process
+        print(perf.stderr.read().strip()[-2000:], file=sys.stderr)
+        sys.exit(2)
+    perf.send_signal(signal.SIGINT)
+    perf.wait()
+    print(f"replay: {len(calls)} calls, {mapped} compiled functions mapped, {rounds} rounds in {elapsed:.1f} s",
+          file=sys.stderr, flush=True)
+
+
+# --- the report -------------------------------------------------------------------------------------------------
+
+def _perf_report(data: Path, fields: str) -> list[list[str]]:
+    """The rows of ``perf report -F fields`` (no call graph), each ``[percent, field, ...]``."""
+    result = subprocess.run(["perf", "report", "-i", str(data), "--stdio", "--no-children", "-F", fields, "-t", ";",
+                             "-g", "none", "--percent-limit", "0"], capture_output=True, text=True, check=True)
+    rows = []
+    for line in result.stdout.splitlines():
+        cells = [cell.strip() for cell in line.split(";")]
+        if len(cells) == len(fields.split(",")) and cells[0].endswith("%"):
+            rows.append([cells[0].rstrip("%"), *cells[1:]])
+    return rows
+
+
+def _dso_group(dso: str) -> str:
+    if dso.startswith("[JIT]"):
+        return "compiled code"
+    if "libgomp" in dso or "libomp" in dso or "libiomp" in dso:
+        return "OpenMP runtime"
+    return "the rest (argument copies, Python, kernel)"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs/train/catching_apg_demo.yaml",
+                        help="the APG workload's training config")
+    add_override_argument(parser)
+    parser.add_argument("--no-grad", action="store_true", help="the APG rollout without autograd")
+    parser.add_argument("--env", help="an env id: profile --steps env steps instead of an APG rollout")
+    parser.add_argument("--batch", type=int, default=16, help="the env workload's copies (1: a single env)")
+    parser.add_argument("--steps", type=int, default=10, help="the env workload's steps")
+    parser.add_argument("--obs-mode", default="pixels", help="the env workload's observations")
+    parser.add_argument("--seconds", type=float, default=15.0, help="how long the replay runs under perf")
+    parser.add_argument("--frequency", type=int, default=2000, help="perf's samples a second")
+    add_threads_argument(parser, 2)
+    parser.add_argument("--json", type=Path, default=RESULTS / "kernel_profile.json")
+    parser.add_argument("--replay", type=Path, help=argparse.SUPPRESS)  # the replay process: its recording
+    parser.add_argument("--perf-data", type=Path, help=argparse.SUPPRESS)  # and where perf writes
+    args = parser.parse_args()
+    if args.replay is not None:
+        _replay(args.replay, args.seconds, args.threads, args.frequency, args.perf_data)
+        return
+    if args.batch < 1 or args.steps < 1 or args.seconds <= 0:
+        parser.error("--batch and --steps must be at least 1 and --seconds positive")
+    if shutil.which("perf") is None:
+        print("kernel_profile: Linux `perf` was not found (install linux-perf / linux-tools); nothing profiled",
+              file=sys.stderr)
+        sys.exit(2)
+    set_threads(args.threads)
+    run_workload, what = _env_workload(args) if args.env else _apg_workload(args)
+    calls = _record(run_workload)
+    print(f"{what}: {len(calls)} kernel calls recorded", flush=True)
+    with tempfile.TemporaryDirectory(prefix="kernel_profile_") as scratch:
+        folder = Path(scratch)
+        recording = folder / "calls.pkl"
+        recording.write_bytes(pickle.dumps(calls))
+        data = folder / "perf.data"
+        environment = {**os.environ, "NUMBA_CACHE_DIR": str(folder / "numba"), "SPNETS_GYM_QUIET_COMPILE": "1"}
+        command = [sys.executable, str(Path(__file__).resolve()), "--replay", str(recording), "--perf-data", str(data),
+                   "--seconds", str(args.seconds), "--frequency", str(args.frequency), "--threads", str(args.threads)]
+        replayed = subprocess.run(command, env=environment, capture_output=True, text=True)
+        if replayed.returncode != 0:
+            print(f"kernel_profile: the replay under `perf record` failed (exit {replayed.returncode}); perf may not "
+                  f"be allowed to profile this process (kernel.perf_event_paranoid):\n"
+                  f"{replayed.stderr.strip()[-2000:]}", file=sys.stderr)
+            sys.exit(2)
+        print(replayed.stderr.strip(), flush=True)
+        groups: Counter[str] = Counter()
+        threads: dict[str, Counter[str]] = {}
+        for percent, thread, dso in _perf_report(data, "overhead,pid,dso"):
+            groups[_dso_group(dso)] += float(percent)
+            threads.setdefault(thread.split(":")[0], Counter())[_dso_group(dso)] += float(percent)
+        functions: Counter[str] = Counter()
+        for percent, dso, symbol in _perf_report(data, "overhead,dso,sym"):
+            if dso.startswith("[JIT]"):
+                functions[re.sub(r"^\[\.\]\s*", "", symbol)] += float(percent)
+    main_thread = min(threads, key=int) if threads else ""  # the replay's first thread (its pid, the lowest id)
+    by_thread = {("main thread" if tid == main_thread else f"worker {tid}"): {group: value / sum(shares.values())
+                                                                              for group, value in shares.items()}
+                 for tid, shares in sorted(threads.items(), key=lambda item: int(item[0]))}
+    compiled = sum(functions.values()) or 1.0
+    rows = [{"function": name, "share": percent / compiled} for name, percent in functions.most_common()]
+    table = markdown_table(["compiled function", "share of the compiled code's samples"],
+                           [[row["function"], f"{row['share']:.1%}"] for row in rows[:SHOWN]])
+    split = ", ".join(f"{name} {percent:.0f} %" for name, percent in groups.most_common())
+    split += "".join(f"\n  {thread}: " + ", ".join(f"{name} {share:.0%}" for name, share in
+                                                 sorted(shares.items(), key=lambda item: -item[1]))
+                     for thread, shares in by_thread.items())
+    print(f"{what}\nthe replay's samples: {split}\n{table}")
+    write_results(args.json, {"args": {key: str(value) if isinstance(value, Path) else value
+                                       for key, value in vars(args).items() if key not in ("replay", "perf_data")},
+                              "workload": what, "kernel_calls": len(calls), "samples": dict(groups), "threads": by_thread,
+                              "functions": rows}, markdown=f"{what}\n\nThe replay's samples: {split}\n\n{table}\n")
+
+
+if __name__ == "__main__":
+    main()
