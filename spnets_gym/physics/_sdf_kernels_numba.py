@@ -58,9 +58,9 @@ LIPSCHITZ = 1.0 + 1e-6
 SLACK = 1e-9
 
 
-@numba.njit(cache=True)
-def _revolved(px, py, pz, first, count, starts, edges, surface, gradients):
-    """``(value, gx, gy, gz)``: the revolved profile's SDF at an object-frame point and its gradient."""
+def _revolved_code(px, py, pz, first, count, starts, edges, surface, gradients):
+    """``(value, gx, gy, gz)``: the revolved profile's SDF at an object-frame point and its gradient. Compiled as
+    :func:`_revolved` and :func:`_revolved_called`."""
     squared_radial = px * px + pz * pz
     radial = math.sqrt(squared_radial) if squared_radial > 0.0 else 0.0
     best = np.inf
@@ -123,6 +123,16 @@ def _revolved(px, py, pz, first, count, starts, edges, surface, gradients):
     return sign * distance, gx, sign * uy, gz
 
 
+#: :func:`_revolved_code` inlined by Numba where a revolved object is visited (:func:`_revolved_object`). Called, it
+#: took and released a reference to each of its arrays at every visit (Numba's reference counts, atomic operations
+#: on counters that both threads share): a single pouring env's SDF calls ran 2.9× as long, B = 16 1.3–1.5×.
+#: ~2 s more of a cold first step (the inlined copies are typed apart).
+_revolved = numba.njit(inline="always")(_revolved_code)
+#: The same, called, without reference counting (``_nrt=False``: it only reads its arrays): the bowl ring visits two
+#: bowls, and two inlined copies a version would double its compile.
+_revolved_called = numba.njit(cache=True, _nrt=False)(_revolved_code)
+
+
 @numba.njit(cache=True, inline="always")
 def _sgn(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
@@ -173,11 +183,12 @@ def _box_at(px, py, pz, params, m, first):
                 params[m, first + 4], params[m, first + 5], 1.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _shell(px, py, pz, params, m):
     """``(value, gx, gy, gz)`` of :class:`~spnets_gym.physics.sdf.BoxShellSDF`: ``max(outer, −cavity)``, and with an
     open top, the slabs' union where it is positive (outside the solid). A tie takes the first branch. Not inlined:
-    its seven boxes inlined into every kernel's loops made the kernels' cold compile far longer."""
+    its seven boxes inlined into every kernel's loops made the kernels' cold compile far longer; without reference
+    counting (``_nrt=False``: it only reads ``params``), so that a call costs no atomic operations."""
     outer, ox, oy, oz = _box_at(px, py, pz, params, m, 1)
     cavity, cx, cy, cz = _box_at(px, py, pz, params, m, 7)
     if outer >= -cavity:
@@ -202,13 +213,13 @@ def _shell(px, py, pz, params, m):
 def _object(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """``(value, gx, gy, gz)`` of object ``m`` (row ``m`` of ``params``; indexed, not sliced: a view per
     visit costs reference counting) at an object-frame point. Compiled only (:func:`_object_of_kind`), called with
-    a literal ``kind`` (from :func:`_sweep`): each kind compiles the code of its own kind alone, and LLVM inlines it
-    into its caller (not Numba: its IR-level inlining re-derives the callee at every call site, and was most of the
-    SDF kernels' cold compile)."""
+    a literal ``kind`` (from :func:`_sweep`): each kind compiles the code of its own kind alone, inlined by Numba
+    into :func:`_sweep`'s visit (a called implementation took and released a reference to each of its five arrays
+    at every visit)."""
     raise TypeError("_object is compiled only: call it from a Numba kernel, with a literal kind")
 
 
-@numba.extending.overload(_object, prefer_literal=True)
+@numba.extending.overload(_object, prefer_literal=True, inline="always")
 def _object_of_kind(kind, params, m, px, py, pz, starts, edges, surface, ring, gradients):
     """:func:`_object`'s implementation for the literal ``kind``. A plain function branching on a literal kind
     compiles every kind's branch (Numba prunes branches only on ``None`` and omitted arguments), so each kind's
@@ -256,7 +267,7 @@ def _ring_object(kind, params, m, px, py, pz, starts, edges, surface, ring, grad
     gz = 0.0
     for j in range(2):
         k = row + (nearest if j == 0 else other)
-        v, hx, hy, hz = _revolved(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface,
+        v, hx, hy, hz = _revolved_called(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface,
                                   gradients)
         if v < best_value:
             best_value = v
