@@ -267,8 +267,8 @@ def _ring_object(kind, params, m, px, py, pz, starts, edges, surface, ring, grad
     gz = 0.0
     for j in range(2):
         k = row + (nearest if j == 0 else other)
-        v, hx, hy, hz = _revolved_called(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges, surface,
-                                  gradients)
+        v, hx, hy, hz = _revolved_called(px - ring[k, 0], py, pz - ring[k, 1], first, count, starts, edges,
+                                         surface, gradients)
         if v < best_value:
             best_value = v
             gx = hx
