@@ -11,7 +11,7 @@
    workload: ``--steps`` steps of ``gym.make_vec`` with ``--batch`` copies, random actions).
 2. **Replay under perf.** A fresh process compiles those kernels afresh, in an empty ``NUMBA_CACHE_DIR`` (machine
    code loaded from the cache keeps no symbols), writes the symbol map that ``perf`` reads
-   (``/tmp/perf-<pid>.map``), then repeats the recorded calls, each on fresh copies of its arguments, for
+   (``/tmp/perf-<pid>.map``, removed after the report), then repeats the recorded calls, each on fresh copies of its arguments, for
    ``--seconds`` under ``perf record`` (``--threads`` threads).
 3. **Report.** Each compiled function's share of the samples in compiled code. LLVM inlines small callees into
    their callers, whose rows then hold them; a ``prange`` loop's body is ``<kernel> [loop body]``; the same
@@ -297,8 +297,12 @@ def main() -> None:
         environment = {**os.environ, "NUMBA_CACHE_DIR": str(folder / "numba"), "SPNETS_GYM_QUIET_COMPILE": "1"}
         command = [sys.executable, str(Path(__file__).resolve()), "--replay", str(recording), "--perf-data", str(data),
                    "--seconds", str(args.seconds), "--frequency", str(args.frequency), "--threads", str(args.threads)]
-        replayed = subprocess.run(command, env=environment, capture_output=True, text=True)
+        replay = subprocess.Popen(command, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout, stderr = replay.communicate()
+        replayed = subprocess.CompletedProcess(command, replay.returncode, stdout, stderr)
+        symbol_map = Path(f"/tmp/perf-{replay.pid}.map")  # the replay's (perf report reads it), removed at the end
         if replayed.returncode != 0:
+            symbol_map.unlink(missing_ok=True)
             print(f"kernel_profile: the replay under `perf record` failed (exit {replayed.returncode}); perf may not "
                   f"be allowed to profile this process (kernel.perf_event_paranoid):\n"
                   f"{replayed.stderr.strip()[-2000:]}", file=sys.stderr)
@@ -313,6 +317,7 @@ def main() -> None:
         for percent, dso, symbol in _perf_report(data, "overhead,dso,sym"):
             if dso.startswith("[JIT]"):
                 functions[re.sub(r"^\[\.\]\s*", "", symbol)] += float(percent)
+        symbol_map.unlink(missing_ok=True)
     main_thread = min(threads, key=int) if threads else ""  # the replay's first thread (its pid, the lowest id)
     by_thread = {("main thread" if tid == main_thread else f"worker {tid}"): {group: value / sum(shares.values())
                                                                               for group, value in shares.items()}
