@@ -298,29 +298,29 @@ def main() -> None:
         command = [sys.executable, str(Path(__file__).resolve()), "--replay", str(recording), "--perf-data", str(data),
                    "--seconds", str(args.seconds), "--frequency", str(args.frequency), "--threads", str(args.threads)]
         replay = subprocess.Popen(command, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        stdout, stderr = replay.communicate()
-        replayed = subprocess.CompletedProcess(command, replay.returncode, stdout, stderr)
+        _, stderr = replay.communicate()
         symbol_map = Path(f"/tmp/perf-{replay.pid}.map")  # the replay's (perf report reads it), removed at the end
-        if replayed.returncode != 0:
+        try:
+            if replay.returncode != 0:
+                print(f"kernel_profile: the replay under `perf record` failed (exit {replay.returncode}); perf may "
+                      f"not be allowed to profile this process (kernel.perf_event_paranoid):\n"
+                      f"{stderr.strip()[-2000:]}", file=sys.stderr)
+                sys.exit(2)
+            print(stderr.strip(), flush=True)
+            samples = _perf_report(data, "overhead,pid,dso,sym")
+        finally:
             symbol_map.unlink(missing_ok=True)
-            print(f"kernel_profile: the replay under `perf record` failed (exit {replayed.returncode}); perf may not "
-                  f"be allowed to profile this process (kernel.perf_event_paranoid):\n"
-                  f"{replayed.stderr.strip()[-2000:]}", file=sys.stderr)
-            sys.exit(2)
-        print(replayed.stderr.strip(), flush=True)
-        groups: Counter[str] = Counter()
-        threads: dict[str, Counter[str]] = {}
-        for percent, thread, dso in _perf_report(data, "overhead,pid,dso"):
-            groups[_dso_group(dso)] += float(percent)
-            threads.setdefault(thread.split(":")[0], Counter())[_dso_group(dso)] += float(percent)
-        functions: Counter[str] = Counter()
-        for percent, dso, symbol in _perf_report(data, "overhead,dso,sym"):
-            if dso.startswith("[JIT]"):
-                functions[re.sub(r"^\[\.\]\s*", "", symbol)] += float(percent)
-        symbol_map.unlink(missing_ok=True)
-    main_thread = min(threads, key=int) if threads else ""  # the replay's first thread (its pid, the lowest id)
-    by_thread = {("main thread" if tid == main_thread else f"worker {tid}"): {group: value / sum(shares.values())
-                                                                              for group, value in shares.items()}
+    groups: Counter[str] = Counter()
+    threads: dict[str, Counter[str]] = {}
+    functions: Counter[str] = Counter()
+    for percent, thread, dso, symbol in samples:
+        group = _dso_group(dso)
+        groups[group] += float(percent)
+        threads.setdefault(thread.split(":")[0], Counter())[group] += float(percent)
+        if dso.startswith("[JIT]"):
+            functions[re.sub(r"^\[\.\]\s*", "", symbol)] += float(percent)
+    by_thread = {("main thread" if tid == str(replay.pid) else f"worker {tid}"): {group: value / sum(shares.values())
+                                                                                   for group, value in shares.items()}
                  for tid, shares in sorted(threads.items(), key=lambda item: int(item[0]))}
     compiled = sum(functions.values()) or 1.0
     rows = [{"function": name, "share": percent / compiled} for name, percent in functions.most_common()]
