@@ -45,10 +45,8 @@ if not __package__:  # run as a file: this folder is on sys.path, and the harnes
 from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
                                 load_config, markdown_table, set_threads, write_results)
 
-#: The kernel modules whose compiled kernels are recorded.
-KERNEL_MODULES = ("spnets_gym.physics._pass_kernels_numba", "spnets_gym.physics._sdf_kernels_numba",
-                  "spnets_gym.physics._cell_list_numba", "spnets_gym.physics._pair_kernels_numba",
-                  "spnets_gym._camera_kernels_numba")
+from spnets_gym.physics.kernel_manifest import KERNEL_MODULES  # noqa: E402  (the modules whose kernels it records)
+
 #: Rows of the function table printed (the JSON keeps every row).
 SHOWN = 25
 

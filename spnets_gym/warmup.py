@@ -1,4 +1,4 @@
-"""Compile the CPU kernels ahead of time: ``python -m spnets_gym.warmup [--scenes pouring,plate] [--float64]``.
+"""Compile the CPU kernels ahead of time: ``python -m spnets_gym.warmup [--scenes S,S] [--float64] [--jobs N]``.
 
 The physics step's compiled kernels (Numba) are compiled on their first call for each argument types and cached
 in ``__pycache__`` next to the kernel modules (see :mod:`spnets_gym.physics._compiled`); on a fresh machine that
@@ -17,20 +17,34 @@ the scenes, gradient MPC and the trainers use, part by part, and prints what eac
 
 float32 (the envs' type); with ``--float64`` float64 too (gradient checks and system identification use it).
 Running it again is quick: everything then loads from the cache.
+
+With ``--jobs N`` (default: the cores, at most :data:`MAX_JOBS`) it first compiles the parts' kernels in ``N``
+processes at once, each a share of the kernel manifest (:mod:`spnets_gym.physics.kernel_manifest`: which kernel
+each part calls with which argument types), and then runs the parts, which load them from the cache; a kernel the
+manifest lacks is compiled there, as with ``--jobs 1``, and said.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import math
+import os
+import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from spnets_gym.registry import SCENES
 
 #: The scenes it warms up by default: every scene of the table (the paper's plate, pouring, catching, ladle).
 PAPER_SCENES = tuple(SCENES)
+#: Most processes the warm-up compiles in by default (each holds a Numba compiler: ~0.5 GB).
+MAX_JOBS = 4
+#: A callee that took this long to compile [s] ties the kernels that call it into one family (the manifest).
+MANIFEST_SHARED_SECONDS = 0.2
 #: Particles the ``large`` part aims at (a single copy whose pairs the chunked kernels share between threads).
 LARGE_PARTICLES = 2500
 
@@ -53,7 +67,36 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"comma-separated scenes to warm up (default: {','.join(PAPER_SCENES)})")
     parser.add_argument("--float64", action="store_true",
                         help="also compile the float64 kernels (gradient checks, identification)")
+    parser.add_argument("--jobs", type=_positive, default=default_jobs(),
+                        help="processes that compile at once, each a share of the kernel manifest's kernels "
+                             f"(default: the cores, at most {MAX_JOBS}: {default_jobs()}); 1 compiles in this "
+                             "process only, in the parts' order")
+    parser.add_argument("--write-manifest", action="store_true",
+                        help="for maintainers: rewrite spnets_gym/physics/kernel_manifest.json (which kernels "
+                             "each part calls, and their compile times) after a kernel's arguments changed; "
+                             "minutes, from an empty cache of its own")
+    for hidden in ("--compile-worker", "--record-compiles", "--record-used", "--only-part"):
+        parser.add_argument(hidden, help=argparse.SUPPRESS)  # internal: the workers and --write-manifest
     return parser
+
+
+def default_jobs() -> int:
+    """The cores this process may use (at most :data:`MAX_JOBS`): the warm-up's default ``--jobs``."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_JOBS))
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 
 def _blocks_batch(particles: int) -> int:
@@ -133,9 +176,117 @@ def _camera_part(name: str, dtype: Any) -> str:
     return f"{name}: label image {tuple(image.shape[1:])}, {int(image.sum())} liquid pixels"
 
 
+def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Callable[[], str]]]:
+    """The warm-up's parts, ``(label, run)``, in order: each scene, then ``large``, ``mpc`` and ``camera``, for each
+    float type."""
+    parts: list[tuple[str, Callable[[], str]]] = []
+    for dtype in dtypes:
+        kind = str(dtype).removeprefix("torch.")
+        parts += [(f"{name} {kind}", lambda name=name, dtype=dtype: _scene_part(name, dtype)) for name in scenes]
+        parts += [(f"large {kind}", lambda dtype=dtype: _large_part(scenes[0], dtype)),
+                  (f"mpc {kind}", lambda dtype=dtype: _mpc_part(scenes, dtype)),
+                  (f"camera {kind}", lambda dtype=dtype: _camera_part(scenes[0], dtype))]
+    return parts
+
+
+def _worker_command(share: Path) -> list[str]:
+    return [sys.executable, "-m", "spnets_gym.warmup", "--compile-worker", str(share)]
+
+
+def _compile_ahead(labels: Sequence[str], jobs: int) -> None:
+    """Compile the manifest's kernels for the parts ``labels`` in ``jobs`` processes (see
+    :mod:`spnets_gym.physics.kernel_manifest`)."""
+    from spnets_gym.physics import kernel_manifest
+
+    entries = [entry for entry in kernel_manifest.load_manifest() if set(entry.parts) & set(labels)]
+    if not entries:
+        print("spnets_gym.warmup: the kernel manifest lists none of these parts' kernels: compiling them in "
+              "turn", flush=True)
+        return
+    started = time.perf_counter()
+    shares = [share for share in kernel_manifest.schedule(entries, jobs) if share]
+    planned = ", ".join(f"{sum(e.seconds for e in share):.0f}" for share in shares)
+    print(f"spnets_gym.warmup: {len(entries)} kernels in {len(shares)} processes (about {planned} s of compiling "
+          f"each from an empty cache)", flush=True)
+    failed = kernel_manifest.compile_in_parallel(entries, jobs, _worker_command,
+                                                 lambda line: print(line, flush=True))
+    note = f"; {failed} failed, compiled below instead" if failed else ""
+    print(f"spnets_gym.warmup: compiled or loaded in {time.perf_counter() - started:.1f} s{note}", flush=True)
+
+
+def _record_compiles(path: Path, events: Sequence[tuple[float, Any]], labels: Sequence[str]) -> None:
+    """What ``--write-manifest`` needs from the run that compiled everything: the kernels called from Python in
+    the order they compiled, each one's compile seconds and linked functions, and the callees heavy enough to
+    tie kernels into a family."""
+    from spnets_gym.physics import kernel_manifest
+
+    names = {id(d): k for k, d in kernel_manifest.kernel_dispatchers().items()}
+    stack: list[tuple[Any, tuple[Any, ...], float]] = []
+    order, seconds, callee_seconds = [], {}, {}
+    for stamp, event in events:
+        data = event.data
+        if event.is_start:
+            stack.append((data["dispatcher"], tuple(data["args"]), stamp))
+            continue
+        dispatcher, args, began = stack.pop()
+        function = dispatcher.py_func
+        if stack:  # a callee: only this package's tie kernels together (Numba's own helpers are everywhere)
+            if function.__module__.startswith("spnets_gym."):
+                name = function.__qualname__
+                callee_seconds[name] = callee_seconds.get(name, 0.0) + stamp - began
+        elif id(dispatcher) in names:
+            key = kernel_manifest.version_key(names[id(dispatcher)], [kernel_manifest.encode_type(t) for t in args])
+            order.append(key)
+            seconds[key] = stamp - began
+    links = {key: sorted(kernel_manifest.linked_functions(dispatcher, signature))
+             for key, (dispatcher, signature) in kernel_manifest.kernel_versions().items()}
+    shared = sorted(name for name, spent in callee_seconds.items() if spent >= MANIFEST_SHARED_SECONDS)
+    path.write_text(json.dumps({"parts": list(labels), "order": order, "seconds": seconds, "links": links,
+                                "shared": shared}))
+
+
+def _write_manifest() -> int:
+    """Regenerate :data:`~spnets_gym.physics.kernel_manifest.MANIFEST`: every part (float32 and float64) run
+    once from an empty cache to time the compiles, then each part alone in a process of its own (the cache now
+    warm) to see every kernel it calls."""
+    import tempfile
+
+    from spnets_gym.physics import kernel_manifest
+
+    command = [sys.executable, "-m", "spnets_gym.warmup", "--float64", "--jobs", "1"]
+    with tempfile.TemporaryDirectory(prefix="spnets-manifest-") as folder:
+        environment = dict(os.environ, NUMBA_CACHE_DIR=folder, SPNETS_GYM_QUIET_COMPILE="1")
+        compiles = Path(folder) / "compiles.json"
+        print("spnets_gym.warmup --write-manifest: compiling everything from an empty cache ...", flush=True)
+        subprocess.run(command + ["--record-compiles", str(compiles)], env=environment, check=True)
+        record = json.loads(compiles.read_text())
+        used: dict[str, list[str]] = {}
+        for label in record["parts"]:
+            print(f"spnets_gym.warmup --write-manifest: the kernels of {label} ...", flush=True)
+            out = Path(folder) / "used.json"
+            subprocess.run(command + ["--only-part", label, "--record-used", str(out)], env=environment,
+                           check=True, stdout=subprocess.DEVNULL)
+            for key in json.loads(out.read_text()):
+                used.setdefault(key, []).append(label)
+    keys = [key for key in dict.fromkeys(record["order"]) if key in used] + sorted(set(used) - set(record["order"]))
+    family = kernel_manifest.families({key: set(record["links"].get(key, ())) for key in keys},
+                                      set(record["shared"]))
+    entries = [kernel_manifest.Entry(*kernel_manifest.split_key(key), round(record["seconds"].get(key, 0.0), 2),
+                                     kernel_manifest.split_key(family[key])[0], tuple(used[key])) for key in keys]
+    kernel_manifest.write_manifest(entries, command="python -m spnets_gym.warmup --write-manifest")
+    print(f"spnets_gym.warmup --write-manifest: wrote {len(entries)} kernels to {kernel_manifest.MANIFEST}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the warm-up (see the module docs); returns the exit status."""
     args = _parser().parse_args(argv)
+    if args.compile_worker:
+        from spnets_gym.physics import kernel_manifest
+
+        return kernel_manifest.worker_main(args.compile_worker)
+    if args.write_manifest:
+        return _write_manifest()
     started = time.perf_counter()
     import torch
 
@@ -149,25 +300,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     _compiled.skip_compile_notice()  # this says it itself
     cache = _compiled.cache_directory(kernels.correction) or "__pycache__"
     dtypes = [torch.float32, torch.float64] if args.float64 else [torch.float32]
-    scenes = args.scenes
-    parts: list[tuple[str, Callable[[], str]]] = []
-    for dtype in dtypes:
-        kind = str(dtype).removeprefix("torch.")
-        parts += [(f"{name} {kind}", lambda name=name, dtype=dtype: _scene_part(name, dtype)) for name in scenes]
-        parts += [(f"large {kind}", lambda dtype=dtype: _large_part(scenes[0], dtype)),
-                  (f"mpc {kind}", lambda dtype=dtype: _mpc_part(scenes, dtype)),
-                  (f"camera {kind}", lambda dtype=dtype: _camera_part(scenes[0], dtype))]
+    parts = _parts(args.scenes, dtypes)
+    if args.only_part:
+        parts = [part for part in parts if part[0] == args.only_part]
+        if not parts:
+            _parser().error(f"--only-part: no part {args.only_part!r}")
+    jobs = 1 if args.record_compiles or args.record_used else args.jobs
+    how = f"{jobs} processes" if jobs > 1 else "1 process"
     print(f"spnets_gym.warmup: compiling the CPU kernels of the physics step, or loading them from the cache in "
-          f"{cache} ({len(parts)} parts; on a fresh machine about 2–3 minutes on 2 cores per float type, "
-          f"more under load; seconds once cached)", flush=True)
-    for index, (label, run) in enumerate(parts, 1):
-        print(f"[{index}/{len(parts)}] {label} ...", flush=True)
-        before, start = _compiled.compilations(), time.perf_counter()
-        what = run()
-        compiled = _compiled.compilations() - before
-        source = f"{compiled} kernel compilations" if compiled else "all from the cache"
-        print(f"[{index}/{len(parts)}] {label}: {what}; {time.perf_counter() - start:.1f} s ({source})", flush=True)
+          f"{cache} ({len(parts)} parts, {how}; on a fresh machine about 2 minutes on 2 cores per float type in "
+          f"1 process, more under load; seconds once cached)", flush=True)
+    if jobs > 1:
+        _compile_ahead([label for label, _ in parts], jobs)
+    ahead = _compiled.compilations()
+    recorder = contextlib.nullcontext(None)
+    if args.record_compiles:
+        from numba.core import event
+
+        recorder = event.install_recorder("numba:compile")
+    with recorder as recording:
+        for index, (label, run) in enumerate(parts, 1):
+            print(f"[{index}/{len(parts)}] {label} ...", flush=True)
+            before, start = _compiled.compilations(), time.perf_counter()
+            what = run()
+            compiled = _compiled.compilations() - before
+            source = f"{compiled} kernel compilations" if compiled else "all from the cache"
+            print(f"[{index}/{len(parts)}] {label}: {what}; {time.perf_counter() - start:.1f} s ({source})",
+                  flush=True)
     total = _compiled.compilations() - first
+    if args.record_compiles:
+        _record_compiles(Path(args.record_compiles), recording.buffer, [label for label, _ in parts])
+    if args.record_used:
+        from spnets_gym.physics import kernel_manifest
+
+        Path(args.record_used).write_text(json.dumps(sorted(kernel_manifest.kernel_versions())))
+    missing = _compiled.compilations() - ahead
+    if jobs > 1 and missing:
+        print(f"spnets_gym.warmup: {missing} kernel compilations after the parallel ones: the kernel manifest "
+              "lacks them (`python -m spnets_gym.warmup --write-manifest` rewrites it)", flush=True)
     print(f"spnets_gym.warmup: done in {time.perf_counter() - started:.1f} s "
           f"({f'{total} kernel compilations, cached for the next runs' if total else 'everything was cached'})",
           flush=True)

@@ -121,21 +121,37 @@ def test_the_notice_fires_on_a_real_compilation_only(tmp_path) -> None:
 
 
 def test_warmup_pouring_runs_and_reports_its_parts() -> None:
-    """``python -m spnets_gym.warmup --scenes pouring``: every part reported with its time, the total, exit 0
-    (seconds once the rest of the suite compiled the kernels; a cold cache takes minutes, hence the timeout)."""
+    """``python -m spnets_gym.warmup --scenes pouring --jobs 2``: the manifest's kernels in two processes, then
+    every part reported with its time, all from the cache (the manifest lacks none), the total, exit 0 (seconds
+    once the rest of the suite compiled the kernels; a cold cache takes minutes, hence the timeout)."""
     environment = {k: v for k, v in os.environ.items() if k != _compiled.QUIET_COMPILE_ENV}
-    result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring"], capture_output=True,
-                            text=True, cwd=ROOT, env=environment, timeout=1800)
+    result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring", "--jobs", "2"],
+                            capture_output=True, text=True, cwd=ROOT, env=environment, timeout=1800)
     assert result.returncode == 0, result.stdout + result.stderr
     lines = result.stdout.splitlines()
-    assert lines[0].startswith("spnets_gym.warmup: compiling the CPU kernels") and "4 parts" in lines[0]
+    assert lines[0].startswith("spnets_gym.warmup: compiling the CPU kernels") and "4 parts, 2 processes" in lines[0]
+    assert lines[1].startswith("spnets_gym.warmup: ") and " kernels in 2 processes" in lines[1], result.stdout
+    assert any(line.startswith("[compile 2/2] ") for line in lines), result.stdout  # the worker's own lines
+    assert any(line.startswith("spnets_gym.warmup: compiled or loaded in ") and "failed" not in line
+               for line in lines), result.stdout
+    assert "the kernel manifest lacks" not in result.stdout
     for index, part in enumerate(("pouring float32", "large float32", "mpc float32", "camera float32"), 1):
         assert f"[{index}/4] {part} ..." in lines, result.stdout
         done = [line for line in lines if line.startswith(f"[{index}/4] {part}: ")]
-        assert len(done) == 1 and done[0].endswith(")") and " s (" in done[0], result.stdout
+        assert len(done) == 1 and done[0].endswith("s (all from the cache)"), result.stdout
     assert "pouring: one plan" in result.stdout and "label image" in result.stdout
     assert lines[-1].startswith("spnets_gym.warmup: done in ")
     assert NOTICE_START not in result.stderr  # the warm-up says it itself
+
+
+@pytest.mark.parametrize("argv, message", [(["--jobs", "0"], "--jobs"), (["--jobs", "two"], "--jobs"),
+                                           (["--only-part", "teapot float32"], "no part")])
+def test_warmup_rejects_bad_options(argv, message, capsys) -> None:
+    from spnets_gym.warmup import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_warmup_rejects_an_unknown_scene(capsys) -> None:

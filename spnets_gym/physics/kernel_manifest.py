@@ -1,0 +1,306 @@
+"""The compiled kernels' manifest: which kernel the warm-up compiles for which argument types, and compiling them in
+parallel processes.
+
+Numba compiles a kernel in the process that first calls it, one kernel after another, on one core: ~2 minutes
+for every float32 kernel of :mod:`spnets_gym.warmup` on this project's 2-core machine. Nothing in a kernel's
+machine code depends on the process that compiled it, and the disk cache (``cache=True``) is shared, so other
+processes can compile kernels while this one compiles others, once their argument types are known without
+running the physics. ``kernel_manifest.json`` (next to this module) lists them: each kernel called from Python
+(``module.name``), its argument types as text (:func:`encode_type`), the seconds it took to compile from an empty
+cache, its *family* (kernels that share a separately compiled callee, e.g. every scene-SDF kernel calls
+``_evaluate_one``: one process compiles a family, or both would compile the callee) and the warm-up parts that
+call it. ``python -m spnets_gym.warmup --write-manifest`` regenerates it;
+``tests/physics/test_kernel_manifest.py`` fails when it no longer matches what the pouring part calls.
+
+:func:`compile_in_parallel` splits the entries into ``jobs`` shares (longest family first, onto the share with the
+least work) and compiles one share here and the others in worker processes. An entry the code no longer has is
+reported and skipped; a kernel the manifest lacks is compiled later, on its first call, as without the manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+#: The manifest the warm-up reads (``python -m spnets_gym.warmup --write-manifest`` writes it).
+MANIFEST = Path(__file__).with_name("kernel_manifest.json")
+#: The modules whose Numba kernels the manifest covers.
+KERNEL_MODULES = ("spnets_gym.physics._pass_kernels_numba", "spnets_gym.physics._sdf_kernels_numba",
+                  "spnets_gym.physics._cell_list_numba", "spnets_gym.physics._pair_kernels_numba",
+                  "spnets_gym._camera_kernels_numba")
+#: The environment variable that tells a worker process its number (``"2/2"``), for its output.
+WORKER_ENV = "SPNETS_GYM_COMPILE_WORKER"
+#: Scalar argument types the manifest writes by name (Numba's names).
+SCALAR_TYPES = ("bool", "int32", "int64", "uint64", "float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One kernel and argument types to compile.
+
+    Attributes:
+        kernel: ``module.name`` of a Numba dispatcher in :data:`KERNEL_MODULES`.
+        signature: its argument types, each as :func:`encode_type` writes it.
+        seconds: how long it took to compile from an empty cache when the manifest was written [s] (with the
+            callees it compiled first; only used to balance the shares).
+        family: the kernels that share a separately compiled callee have the same family.
+        parts: the warm-up parts (e.g. ``"pouring float32"``) that call it.
+    """
+
+    kernel: str
+    signature: tuple[str, ...]
+    seconds: float
+    family: str
+    parts: tuple[str, ...]
+
+    @property
+    def key(self) -> str:
+        """``kernel|type;type;...``: the kernel version as one string (:func:`version_key`)."""
+        return version_key(self.kernel, self.signature)
+
+
+def version_key(kernel: str, signature: Sequence[str]) -> str:
+    """One kernel version as a string: ``"module.name|float32[2d,C];int64"`` (:func:`split_key` reads it)."""
+    return f"{kernel}|{';'.join(signature)}"
+
+
+def split_key(key: str) -> tuple[str, tuple[str, ...]]:
+    """The kernel and the encoded signature of a :func:`version_key`."""
+    kernel, _, signature = key.partition("|")
+    return kernel, tuple(filter(None, signature.split(";")))
+
+
+def encode_type(numba_type: Any) -> str:
+    """A kernel argument's Numba type as text: ``"float32[2d,C]"`` (a C-contiguous 2-D array; ``,readonly`` when
+    not writable), or a scalar's name (:data:`SCALAR_TYPES`).
+
+    Raises:
+        ValueError: a type the manifest cannot write (a tuple, a literal, an object): the kernels do not take one.
+    """
+    from numba.core import types
+
+    if isinstance(numba_type, types.Array) and str(numba_type.dtype) in SCALAR_TYPES:
+        readonly = "" if numba_type.mutable else ",readonly"
+        return f"{numba_type.dtype}[{numba_type.ndim}d,{numba_type.layout}{readonly}]"
+    if isinstance(numba_type, (types.Boolean, types.Integer, types.Float)) and str(numba_type) in SCALAR_TYPES:
+        return str(numba_type)
+    raise ValueError(f"the kernel manifest cannot write the argument type {numba_type!r}")
+
+
+def decode_type(text: str) -> Any:
+    """The Numba type :func:`encode_type` wrote as ``text``.
+
+    Raises:
+        ValueError: ``text`` is not such a type.
+    """
+    from numba.core import types
+
+    def scalar(name: str) -> Any:
+        if name not in SCALAR_TYPES:
+            raise ValueError(f"unknown kernel argument type {text!r}")
+        return types.boolean if name == "bool" else getattr(types, name)
+
+    if "[" not in text:
+        return scalar(text)
+    name, _, rest = text.partition("[")
+    shape, *flags = rest.rstrip("]").split(",")
+    if not shape.endswith("d") or not shape[:-1].isdigit() or not flags or flags[0] not in ("C", "F", "A") \
+            or flags[1:] not in ([], ["readonly"]):
+        raise ValueError(f"unknown kernel argument type {text!r}")
+    return types.Array(scalar(name), int(shape[:-1]), flags[0], readonly=flags[1:] == ["readonly"])
+
+
+def kernel_dispatchers() -> dict[str, Any]:
+    """Every Numba dispatcher of :data:`KERNEL_MODULES` by ``module.name`` (importing them)."""
+    from numba.core.registry import CPUDispatcher
+
+    found = {}
+    for name in KERNEL_MODULES:
+        module = importlib.import_module(name)
+        found.update({f"{name}.{attribute}": value for attribute, value in vars(module).items()
+                      if isinstance(value, CPUDispatcher) and value.py_func.__module__ == name})
+    return found
+
+
+def kernel_versions() -> dict[str, tuple[Any, tuple[Any, ...]]]:
+    """Every kernel version this process compiled or loaded from the cache: ``(dispatcher, Numba signature)`` by
+    :func:`version_key`.
+
+    A kernel loaded from the cache brings its callees' code with it, so with a warm cache these are exactly the
+    versions called from Python; compiled here, they include the callees' (except literal-typed ones)."""
+    versions = {}
+    for kernel, dispatcher in kernel_dispatchers().items():
+        for signature in dispatcher.overloads:
+            try:
+                versions[version_key(kernel, [encode_type(t) for t in signature])] = (dispatcher, signature)
+            except ValueError:  # a callee's literal-typed version, compiled for its caller
+                continue
+    return versions
+
+
+def linked_functions(dispatcher: Any, signature: tuple[Any, ...]) -> set[str]:
+    """The names of the separately compiled functions that ``dispatcher``'s version for ``signature`` links in
+    (its callees, theirs, ...): what two kernels of one family share. Empty where Numba does not say (its
+    private ``CodeLibrary._linking_libraries``)."""
+    names: set[str] = set()
+    pending = [dispatcher.overloads[signature].library]
+    while pending:
+        for library in getattr(pending.pop(), "_linking_libraries", ()):
+            if library.name not in names:
+                names.add(library.name)
+                pending.append(library)
+    return names
+
+
+def families(links: dict[str, set[str]], shared: set[str]) -> dict[str, str]:
+    """Group kernels that link one of the ``shared`` functions (the callees heavy enough to matter).
+
+    Args:
+        links: each kernel's :func:`linked_functions`, by any key.
+        shared: the function names that tie two kernels into one family.
+
+    Returns:
+        each key's family: the first key (in ``links``' order) of its group.
+    """
+    parent = {key: key for key in links}
+
+    def root(key: str) -> str:
+        while parent[key] != key:
+            parent[key] = parent[parent[key]]
+            key = parent[key]
+        return key
+
+    owner: dict[str, str] = {}
+    for key, names in links.items():
+        for name in sorted(names & shared):
+            if name in owner:
+                first, second = root(owner[name]), root(key)
+                keys = list(links)
+                parent[max(first, second, key=keys.index)] = min(first, second, key=keys.index)
+            else:
+                owner[name] = key
+    return {key: root(key) for key in links}
+
+
+def load_manifest(path: Path = MANIFEST) -> list[Entry]:
+    """The manifest's entries (none where it is missing).
+
+    Raises:
+        ValueError: the file is not a manifest this version wrote.
+    """
+    if not path.exists():
+        return []
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or data.get("version") != 1 or not isinstance(data.get("entries"), list):
+        raise ValueError(f"{path} is not a version-1 kernel manifest; rewrite it with "
+                         "`python -m spnets_gym.warmup --write-manifest`")
+    return [Entry(e["kernel"], tuple(e["signature"]), float(e["seconds"]), e["family"], tuple(e["parts"]))
+            for e in data["entries"]]
+
+
+def write_manifest(entries: Sequence[Entry], path: Path = MANIFEST, *, command: str = "") -> None:
+    """Write ``entries`` as the manifest (one entry a line, so that a change reads as a diff)."""
+    lines = [json.dumps(dataclasses.asdict(entry), separators=(", ", ": ")) for entry in entries]
+    head = json.dumps({"version": 1, "written_by": command})[:-1]
+    path.write_text(head + ', "entries": [\n' + ",\n".join(lines) + "\n]}\n")
+
+
+def schedule(entries: Sequence[Entry], jobs: int) -> list[list[Entry]]:
+    """``entries`` in ``jobs`` shares: each family whole, the longest first onto the share with the least work;
+    within a share the manifest's order (a family's kernels in the order the warm-up first compiled them)."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    work: dict[str, float] = {}
+    for entry in entries:
+        work[entry.family] = work.get(entry.family, 0.0) + entry.seconds
+    load = [0.0] * jobs
+    share_of = {}
+    for family in sorted(work, key=lambda f: -work[f]):
+        share = load.index(min(load))
+        share_of[family] = share
+        load[share] += work[family]
+    shares: list[list[Entry]] = [[] for _ in range(jobs)]
+    for entry in entries:
+        shares[share_of[entry.family]].append(entry)
+    return shares
+
+
+def compile_entries(entries: Iterable[Entry], echo: Callable[[str], None] = print, prefix: str = "") -> int:
+    """Compile (or load from the cache) each entry in this process; returns how many failed, each reported."""
+    dispatchers = kernel_dispatchers()
+    failed = 0
+    entries = list(entries)
+    for index, entry in enumerate(entries, 1):
+        started = time.perf_counter()
+        try:
+            dispatchers[entry.kernel].compile(tuple(decode_type(t) for t in entry.signature))
+        except Exception as error:  # a stale entry: report it, the kernel compiles on its first call instead
+            failed += 1
+            echo(f"{prefix}{index}/{len(entries)} {entry.kernel}: not compiled ({type(error).__name__}: "
+                 f"{str(error).splitlines()[0] if str(error) else ''}); the manifest may be stale")
+            continue
+        echo(f"{prefix}{index}/{len(entries)} {entry.kernel.rsplit('.', 1)[-1]}: "
+             f"{time.perf_counter() - started:.1f} s")
+    return failed
+
+
+def _write_share(entries: Sequence[Entry]) -> Path:
+    handle, name = tempfile.mkstemp(prefix="spnets-kernels-", suffix=".json")
+    with os.fdopen(handle, "w") as file:
+        json.dump([dataclasses.asdict(entry) for entry in entries], file)
+    return Path(name)
+
+
+def read_share(path: Path) -> list[Entry]:
+    """A worker's share, as :func:`compile_in_parallel` wrote it."""
+    return [Entry(e["kernel"], tuple(e["signature"]), float(e["seconds"]), e["family"], tuple(e["parts"]))
+            for e in json.loads(Path(path).read_text())]
+
+
+def compile_in_parallel(entries: Sequence[Entry], jobs: int, worker_command: Callable[[Path], list[str]],
+                        echo: Callable[[str], None] = print) -> int:
+    """Compile ``entries`` in ``jobs`` processes: the first share here, each other one in a process started with
+    ``worker_command(share_file)`` (which must run :func:`compile_entries` on :func:`read_share`). Returns the
+    number of shares or entries that failed (each reported through ``echo``); nothing is lost by a failure: what
+    was not compiled compiles on its first call."""
+    shares = [share for share in schedule(entries, jobs) if share]
+    if not shares:
+        return 0
+    workers = []
+    for number, share in enumerate(shares[1:], 2):
+        path = _write_share(share)
+        log = tempfile.TemporaryFile(mode="w+")
+        environment = dict(os.environ, SPNETS_GYM_QUIET_COMPILE="1",
+                           **{WORKER_ENV: f"{number}/{len(shares)}"})
+        process = subprocess.Popen(worker_command(path), env=environment, stdout=None, stderr=log,
+                                   stdin=subprocess.DEVNULL)
+        workers.append((number, process, path, log))
+    failed = compile_entries(shares[0], echo, prefix=f"[compile 1/{len(shares)}] ")
+    for number, process, path, log in workers:
+        code = process.wait()
+        path.unlink(missing_ok=True)
+        if code:
+            failed += 1
+            log.seek(0)
+            tail = "".join(log.readlines()[-5:]).rstrip()
+            echo(f"[compile {number}/{len(shares)}] the worker process failed (exit {code}): {tail}")
+        log.close()
+    return failed
+
+
+def worker_main(share: Path) -> int:
+    """A worker process's body: compile the share in ``share`` (a file :func:`compile_in_parallel` wrote);
+    the exit status is 1 if an entry failed."""
+    number = os.environ.get(WORKER_ENV, "?")
+    failed = compile_entries(read_share(share), lambda line: print(line, flush=True),
+                             prefix=f"[compile {number}] ")
+    sys.stdout.flush()
+    return 1 if failed else 0

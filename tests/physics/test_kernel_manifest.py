@@ -1,0 +1,118 @@
+"""The kernel manifest (``spnets_gym/physics/kernel_manifest.json``) and the parallel compile of the warm-up."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from numba.core import types
+
+from spnets_gym.physics import kernel_manifest
+from spnets_gym.physics.kernel_manifest import Entry
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("numba_type, text", [
+    (types.Array(types.float32, 2, "C"), "float32[2d,C]"),
+    (types.Array(types.int64, 1, "C", readonly=True), "int64[1d,C,readonly]"),
+    (types.Array(types.boolean, 3, "A"), "bool[3d,A]"),
+    (types.float64, "float64"), (types.uint64, "uint64"), (types.boolean, "bool"),
+])
+def test_argument_types_round_trip(numba_type, text) -> None:
+    assert kernel_manifest.encode_type(numba_type) == text
+    assert kernel_manifest.decode_type(text) == numba_type
+
+
+@pytest.mark.parametrize("numba_type", [types.UniTuple(types.int64, 2), types.literal(3), types.none,
+                                        types.Array(types.complex128, 1, "C")])
+def test_types_the_kernels_do_not_take_are_refused(numba_type) -> None:
+    with pytest.raises(ValueError, match="cannot write"):
+        kernel_manifest.encode_type(numba_type)
+
+
+@pytest.mark.parametrize("text", ["float16", "float32[2,C]", "float32[2d,Q]", "float32[2d,C,frozen]", "tuple"])
+def test_unknown_type_text_is_refused(text) -> None:
+    with pytest.raises(ValueError, match="unknown kernel argument type"):
+        kernel_manifest.decode_type(text)
+
+
+def test_version_keys_round_trip() -> None:
+    key = kernel_manifest.version_key("m.kernel", ["float32[2d,C]", "int64"])
+    assert key == "m.kernel|float32[2d,C];int64"
+    assert kernel_manifest.split_key(key) == ("m.kernel", ("float32[2d,C]", "int64"))
+    assert kernel_manifest.split_key("m.none|") == ("m.none", ())
+
+
+def test_families_join_the_kernels_that_share_a_heavy_callee() -> None:
+    """a and c share ``heavy`` (one family, named after the first), c and d share ``other`` (joined too), b links
+    only a light function: alone."""
+    links = {"a": {"heavy", "nrt"}, "b": {"nrt"}, "c": {"heavy", "other"}, "d": {"other"}, "e": set()}
+    family = kernel_manifest.families(links, {"heavy", "other"})
+    assert family == {"a": "a", "b": "b", "c": "a", "d": "a", "e": "e"}
+
+
+def _entry(kernel: str, seconds: float, family: str) -> Entry:
+    return Entry(kernel, ("float32[1d,C]",), seconds, family, ("p float32",))
+
+
+def test_schedule_keeps_families_whole_and_balances_the_shares() -> None:
+    entries = [_entry("k1", 10, "A"), _entry("k2", 30, "B"), _entry("k3", 15, "A"), _entry("k4", 20, "C"),
+               _entry("k5", 5, "D")]
+    shares = kernel_manifest.schedule(entries, 2)
+    assert [[e.kernel for e in share] for share in shares] == [["k2", "k5"], ["k1", "k3", "k4"]]
+    assert [sum(e.seconds for e in share) for share in shares] == [35, 45]
+    assert kernel_manifest.schedule(entries, 1) == [entries]
+    assert kernel_manifest.schedule(entries, 9)[5:] == [[], [], [], []]
+    with pytest.raises(ValueError, match="jobs must be >= 1"):
+        kernel_manifest.schedule(entries, 0)
+
+
+def test_failures_are_reported_and_counted(tmp_path) -> None:
+    """A stale entry (a kernel the code no longer has) and a worker process that fails: both said, both counted,
+    nothing raised (the kernels then compile on their first call)."""
+    lines: list[str] = []
+    entries = [Entry("spnets_gym.physics._pass_kernels_numba.gone", (), 2.0, "a", ()),
+               Entry("spnets_gym.physics._pass_kernels_numba.gone_too", (), 1.0, "b", ())]
+    failed = kernel_manifest.compile_in_parallel(
+        entries, 2, lambda share: [sys.executable, "-c", "import sys; sys.stderr.write('boom'); sys.exit(3)"],
+        lines.append)
+    assert failed == 2
+    assert any("gone: not compiled (KeyError" in line and "stale" in line for line in lines), lines
+    assert any("worker process failed (exit 3): boom" in line for line in lines), lines
+
+
+def test_the_manifest_is_readable_and_its_entries_name_kernels_of_the_code() -> None:
+    entries = kernel_manifest.load_manifest()
+    assert entries, "spnets_gym/physics/kernel_manifest.json is missing"
+    dispatchers = kernel_manifest.kernel_dispatchers()
+    for entry in entries:
+        assert entry.kernel in dispatchers, entry.kernel
+        [kernel_manifest.decode_type(text) for text in entry.signature]
+        assert entry.parts and entry.seconds >= 0
+    assert {part.split()[-1] for e in entries for part in e.parts} == {"float32", "float64"}
+
+
+def test_a_bad_manifest_names_the_fix(tmp_path) -> None:
+    path = tmp_path / "manifest.json"
+    path.write_text(json.dumps({"version": 0}))
+    with pytest.raises(ValueError, match="--write-manifest"):
+        kernel_manifest.load_manifest(path)
+    assert kernel_manifest.load_manifest(tmp_path / "none.json") == []
+
+
+def test_the_manifest_lists_what_a_part_calls(tmp_path) -> None:
+    """The pouring part calls exactly the kernels (and argument types) the manifest gives it: a kernel whose
+    arguments changed without ``--write-manifest`` fails here (seconds: the suite compiled these kernels)."""
+    out = tmp_path / "used.json"
+    result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring", "--jobs", "1",
+                             "--only-part", "pouring float32", "--record-used", str(out)], capture_output=True,
+                            text=True, cwd=ROOT, timeout=1800)
+    assert result.returncode == 0, result.stdout + result.stderr
+    used = set(json.loads(out.read_text()))
+    listed = {e.key for e in kernel_manifest.load_manifest() if "pouring float32" in e.parts}
+    assert used == listed, ("rewrite the manifest: python -m spnets_gym.warmup --write-manifest",
+                            sorted(used - listed), sorted(listed - used))
