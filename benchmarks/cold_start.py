@@ -6,7 +6,9 @@ so nothing compiled before is reused (the machine code of every ``cache=True`` k
 next to the kernel modules):
 
 * ``first step`` per scene: ``gym.make("SPNets/<Scene>-v0")``, ``reset`` and the first ``step`` (float32, pixels,
-  the env's defaults), and a second ``step`` for comparison (the same process, warm);
+  the env's defaults), and a second ``step`` for comparison (the same process, warm). ``gym.make`` compiles the
+  step's kernels ahead in parallel processes (``spnets_gym.physics.kernel_manifest.compile_ahead``);
+  ``SPNETS_GYM_COMPILE_JOBS=1 python benchmarks/cold_start.py`` leaves them to the first step, as before;
 * ``warm-up``: ``python -m spnets_gym.warmup --jobs J`` (every kernel the scenes, gradient MPC and the trainers
   use in float32, :mod:`spnets_gym.warmup`; ``J`` processes compiling at once, for each ``J`` of ``--warmup-jobs``,
   by default 1 and the warm-up's default), its total and each of its lines as it prints them, and the processes'
@@ -113,10 +115,13 @@ def main() -> None:
     args = parser.parse_args()
     rows: list[dict] = []
     if args.warmup_jobs is None:
-        from spnets_gym.warmup import default_jobs
+        from spnets_gym.physics.kernel_manifest import default_jobs
 
         args.warmup_jobs = list(dict.fromkeys([1, default_jobs()]))
-    result = {"args": {"scenes": args.scenes, "threads": args.threads, "warmup_jobs": args.warmup_jobs},
+    from spnets_gym.physics.kernel_manifest import JOBS_ENV
+
+    result = {"args": {"scenes": args.scenes, "threads": args.threads, "warmup_jobs": args.warmup_jobs,
+                       "compile_jobs_env": os.environ.get(JOBS_ENV)},
               "first_step": rows}
     for scene in args.scenes:
         rows.append(first_step(scene, args.threads))

@@ -18,7 +18,7 @@ the scenes, gradient MPC and the trainers use, part by part, and prints what eac
 float32 (the envs' type); with ``--float64`` float64 too (gradient checks and system identification use it).
 Running it again is quick: everything then loads from the cache.
 
-With ``--jobs N`` (default: the cores, at most :data:`MAX_JOBS`) it first compiles the parts' kernels in ``N``
+With ``--jobs N`` (default: the cores, at most 4) it first compiles the parts' kernels in ``N``
 processes at once, each a share of the kernel manifest (:mod:`spnets_gym.physics.kernel_manifest`: which kernel
 each part calls with which argument types), and then runs the parts, which load them from the cache; a kernel the
 manifest lacks is compiled there, as with ``--jobs 1``, and said.
@@ -41,8 +41,6 @@ from spnets_gym.registry import SCENES
 
 #: The scenes it warms up by default: every scene of the table (the paper's plate, pouring, catching, ladle).
 PAPER_SCENES = tuple(SCENES)
-#: Most processes the warm-up compiles in by default (each holds a Numba compiler: ~0.5 GB).
-MAX_JOBS = 4
 #: A callee that took this long to compile [s] ties the kernels that call it into one family (the manifest).
 MANIFEST_SHARED_SECONDS = 0.2
 #: Particles the ``large`` part aims at (a single copy whose pairs the chunked kernels share between threads).
@@ -67,6 +65,8 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"comma-separated scenes to warm up (default: {','.join(PAPER_SCENES)})")
     parser.add_argument("--float64", action="store_true",
                         help="also compile the float64 kernels (gradient checks, identification)")
+    from spnets_gym.physics.kernel_manifest import MAX_JOBS, default_jobs
+
     parser.add_argument("--jobs", type=_positive, default=default_jobs(),
                         help="processes that compile at once, each a share of the kernel manifest's kernels "
                              f"(default: the cores, at most {MAX_JOBS}: {default_jobs()}); 1 compiles in this "
@@ -78,15 +78,6 @@ def _parser() -> argparse.ArgumentParser:
     for hidden in ("--compile-worker", "--record-compiles", "--record-used", "--only-part"):
         parser.add_argument(hidden, help=argparse.SUPPRESS)  # internal: the workers and --write-manifest
     return parser
-
-
-def default_jobs() -> int:
-    """The cores this process may use (at most :data:`MAX_JOBS`): the warm-up's default ``--jobs``."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, MAX_JOBS))
 
 
 def _positive(text: str) -> int:
@@ -176,21 +167,34 @@ def _camera_part(name: str, dtype: Any) -> str:
     return f"{name}: label image {tuple(image.shape[1:])}, {int(image.sum())} liquid pixels"
 
 
+def _env_part(name: str, dtype: Any) -> str:
+    import gymnasium as gym
+
+    import spnets_gym  # noqa: F401 - registers the envs
+
+    env_id = SCENES[name].env_id
+    env = gym.make(env_id, dtype=dtype)
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(env.action_space.sample() * 0)
+    env.close()
+    return f"{env_id}: make, reset and 2 steps (pixels)"
+
+
 def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Callable[[], str]]]:
-    """The warm-up's parts, ``(label, run)``, in order: each scene, then ``large``, ``mpc`` and ``camera``, for each
-    float type."""
+    """The warm-up's parts, ``(label, run)``, in order, for each float type: each scene's single env (``gym.make``,
+    a reset and two steps: what an env compiles ahead when it is made, first so that the manifest times its kernels
+    with their callees), each scene, then ``large``, ``mpc`` and ``camera``."""
     parts: list[tuple[str, Callable[[], str]]] = []
     for dtype in dtypes:
         kind = str(dtype).removeprefix("torch.")
+        parts += [(f"{name} env {kind}", lambda name=name, dtype=dtype: _env_part(name, dtype))
+                  for name in scenes if SCENES[name].env_id]
         parts += [(f"{name} {kind}", lambda name=name, dtype=dtype: _scene_part(name, dtype)) for name in scenes]
         parts += [(f"large {kind}", lambda dtype=dtype: _large_part(scenes[0], dtype)),
                   (f"mpc {kind}", lambda dtype=dtype: _mpc_part(scenes, dtype)),
                   (f"camera {kind}", lambda dtype=dtype: _camera_part(scenes[0], dtype))]
     return parts
-
-
-def _worker_command(share: Path) -> list[str]:
-    return [sys.executable, "-m", "spnets_gym.warmup", "--compile-worker", str(share)]
 
 
 def _compile_ahead(labels: Sequence[str], jobs: int) -> None:
@@ -208,8 +212,7 @@ def _compile_ahead(labels: Sequence[str], jobs: int) -> None:
     planned = ", ".join(f"{sum(e.seconds for e in share):.0f}" for share in shares)
     print(f"spnets_gym.warmup: {len(entries)} kernels in {len(shares)} processes (about {planned} s of compiling "
           f"each from an empty cache)", flush=True)
-    failed = kernel_manifest.compile_in_parallel(entries, jobs, _worker_command,
-                                                 lambda line: print(line, flush=True))
+    failed = kernel_manifest.compile_in_parallel(entries, jobs, echo=lambda line: print(line, flush=True))
     note = f"; {failed} failed, compiled below instead" if failed else ""
     print(f"spnets_gym.warmup: compiled or loaded in {time.perf_counter() - started:.1f} s{note}", flush=True)
 
@@ -255,7 +258,8 @@ def _write_manifest() -> int:
 
     command = [sys.executable, "-m", "spnets_gym.warmup", "--float64", "--jobs", "1"]
     with tempfile.TemporaryDirectory(prefix="spnets-manifest-") as folder:
-        environment = dict(os.environ, NUMBA_CACHE_DIR=folder, SPNETS_GYM_QUIET_COMPILE="1")
+        environment = dict(os.environ, NUMBA_CACHE_DIR=folder, SPNETS_GYM_QUIET_COMPILE="1",
+                           **{kernel_manifest.JOBS_ENV: "1"})
         compiles = Path(folder) / "compiles.json"
         print("spnets_gym.warmup --write-manifest: compiling everything from an empty cache ...", flush=True)
         subprocess.run(command + ["--record-compiles", str(compiles)], env=environment, check=True)
@@ -290,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     import torch
 
-    from spnets_gym.physics import _compiled
+    from spnets_gym.physics import _compiled, kernel_manifest
 
     first = _compiled.compilations()
     kernels = _compiled.compiled_kernels("_pass_kernels_numba")
@@ -306,6 +310,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not parts:
             _parser().error(f"--only-part: no part {args.only_part!r}")
     jobs = 1 if args.record_compiles or args.record_used else args.jobs
+    if jobs == 1:  # the env parts' gym.make compiles nothing ahead either: this process compiles, in order
+        os.environ[kernel_manifest.JOBS_ENV] = "1"
     how = f"{jobs} processes" if jobs > 1 else "1 process"
     print(f"spnets_gym.warmup: compiling the CPU kernels of the physics step, or loading them from the cache in "
           f"{cache} ({len(parts)} parts, {how}; on a fresh machine about 2 minutes on 2 cores per float type in "
@@ -331,8 +337,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.record_compiles:
         _record_compiles(Path(args.record_compiles), recording.buffer, [label for label, _ in parts])
     if args.record_used:
-        from spnets_gym.physics import kernel_manifest
-
         Path(args.record_used).write_text(json.dumps(sorted(kernel_manifest.kernel_versions())))
     missing = _compiled.compilations() - ahead
     if jobs > 1 and missing:

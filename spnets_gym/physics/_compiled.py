@@ -6,7 +6,8 @@ process loads it in milliseconds. Compiling them all takes minutes, so the first
 kernel of this package is really compiled (not loaded from the cache) a notice is logged once, as a
 ``WARNING`` of the logger ``spnets_gym.physics.compile`` (:data:`COMPILE_NOTICE`). Set
 ``SPNETS_GYM_QUIET_COMPILE=1`` to silence it; ``python -m spnets_gym.warmup`` compiles ahead of time what the
-scenes, MPC and the trainers use.
+scenes, MPC and the trainers use, and a single env compiles its step's kernels when it is made, both in parallel
+processes (:mod:`spnets_gym.physics.kernel_manifest`; ``SPNETS_GYM_COMPILE_JOBS=1``: in the process, on first use).
 """
 
 from __future__ import annotations

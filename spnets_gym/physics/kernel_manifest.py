@@ -20,8 +20,10 @@ reported and skipped; a kernel the manifest lacks is compiled later, on its firs
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -36,6 +38,13 @@ MANIFEST = Path(__file__).with_name("kernel_manifest.json")
 KERNEL_MODULES = ("spnets_gym.physics._pass_kernels_numba", "spnets_gym.physics._sdf_kernels_numba",
                   "spnets_gym.physics._cell_list_numba", "spnets_gym.physics._pair_kernels_numba",
                   "spnets_gym._camera_kernels_numba")
+#: Processes that compile a cold env's kernels at once (:func:`compile_ahead`); ``1`` leaves them to their first call.
+JOBS_ENV = "SPNETS_GYM_COMPILE_JOBS"
+#: Most processes that compile at once by default (each holds a Numba compiler: ~0.5 GB).
+MAX_JOBS = 4
+#: Compile seconds (from the manifest) below which :func:`compile_ahead` leaves the kernels to their first call:
+#: a worker process takes ~3 s to import torch and the kernel modules.
+MIN_AHEAD_SECONDS = 6.0
 #: The environment variable that tells a worker process its number (``"2/2"``), for its output.
 WORKER_ENV = "SPNETS_GYM_COMPILE_WORKER"
 #: Scalar argument types the manifest writes by name (Numba's names).
@@ -252,6 +261,61 @@ def compile_entries(entries: Iterable[Entry], echo: Callable[[str], None] = prin
     return failed
 
 
+def default_jobs() -> int:
+    """The cores this process may use, at most :data:`MAX_JOBS`: how many processes compile at once by default."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_JOBS))
+
+
+def is_cached(entry: Entry) -> bool:
+    """Whether Numba's disk cache holds fresh machine code for ``entry`` (reads the kernel's cache index).
+
+    Uses Numba's private cache API (``_Cache._index_key``, ``IndexDataCacheFile._load_index``, as
+    ``Dispatcher.compile`` does); where that is missing it answers ``True``, so that nothing is compiled ahead and
+    the kernels compile on their first call, as without the manifest. An unknown kernel is ``True`` too."""
+    dispatcher = kernel_dispatchers().get(entry.kernel)
+    cache = getattr(dispatcher, "_cache", None)
+    try:
+        signature = tuple(decode_type(text) for text in entry.signature)
+        key = cache._index_key(signature, dispatcher.targetctx.codegen())
+        return key in cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 - another Numba, or no cache (NullCache): leave it to the first call
+        return True
+
+
+@functools.cache
+def compile_ahead(parts: tuple[str, ...]) -> int:
+    """Compile the manifest's kernels for ``parts`` (e.g. ``("pouring env float32",)``) in parallel processes if
+    they are not cached and worth it (:data:`MIN_AHEAD_SECONDS`); returns how many it compiled or loaded (0: none
+    needed, or :data:`JOBS_ENV` is ``1``). Once a process for each ``parts``; what fails compiles on its first
+    call (each failure logged at ``DEBUG`` on ``spnets_gym.physics.compile``).
+
+    The envs call it when they are made, so that a fresh machine's first ``env.step()`` does not compile its
+    kernels one after another (``python -m spnets_gym.warmup`` does the same for every kernel)."""
+    text = os.environ.get(JOBS_ENV, "").strip()
+    try:
+        jobs = int(text) if text else default_jobs()
+    except ValueError:
+        raise ValueError(f"{JOBS_ENV} must be an integer >= 1, got {text!r}") from None
+    if jobs < 1:
+        raise ValueError(f"{JOBS_ENV} must be an integer >= 1, got {text!r}")
+    if jobs == 1:
+        return 0
+    try:
+        entries = [entry for entry in load_manifest() if set(entry.parts) & set(parts)]
+    except ValueError:  # a broken manifest: the warm-up says so; here the kernels compile on their first call
+        return 0
+    missing = [entry for entry in entries if not is_cached(entry)]
+    if sum(entry.seconds for entry in missing) < MIN_AHEAD_SECONDS:
+        return 0
+    logger = logging.getLogger("spnets_gym.physics.compile")
+    compile_in_parallel(missing, jobs, echo=logger.debug, quiet=True)
+    return len(missing)
+
+
 def _write_share(entries: Sequence[Entry]) -> Path:
     handle, name = tempfile.mkstemp(prefix="spnets-kernels-", suffix=".json")
     with os.fdopen(handle, "w") as file:
@@ -265,25 +329,39 @@ def read_share(path: Path) -> list[Entry]:
             for e in json.loads(Path(path).read_text())]
 
 
-def compile_in_parallel(entries: Sequence[Entry], jobs: int, worker_command: Callable[[Path], list[str]],
-                        echo: Callable[[str], None] = print) -> int:
+def worker_command(share: Path) -> list[str]:
+    """The command of a worker process that compiles the share in the file ``share`` (:func:`worker_main`)."""
+    return [sys.executable, "-m", "spnets_gym.warmup", "--compile-worker", str(share)]
+
+
+def compile_in_parallel(entries: Sequence[Entry], jobs: int,
+                        worker_command: Callable[[Path], list[str]] = worker_command,
+                        echo: Callable[[str], None] = print, *, quiet: bool = False) -> int:
     """Compile ``entries`` in ``jobs`` processes: the first share here, each other one in a process started with
-    ``worker_command(share_file)`` (which must run :func:`compile_entries` on :func:`read_share`). Returns the
-    number of shares or entries that failed (each reported through ``echo``); nothing is lost by a failure: what
-    was not compiled compiles on its first call."""
+    ``worker_command(share_file)`` (by default :func:`worker_main`'s; its output goes to this process's, or
+    nowhere with ``quiet``). Returns the number of shares or entries that failed (each
+    reported through ``echo``); nothing is lost by a failure: what was not compiled compiles on its first call."""
     shares = [share for share in schedule(entries, jobs) if share]
     if not shares:
         return 0
     workers = []
+    failed = 0
     for number, share in enumerate(shares[1:], 2):
         path = _write_share(share)
         log = tempfile.TemporaryFile(mode="w+")
         environment = dict(os.environ, SPNETS_GYM_QUIET_COMPILE="1",
                            **{WORKER_ENV: f"{number}/{len(shares)}"})
-        process = subprocess.Popen(worker_command(path), env=environment, stdout=None, stderr=log,
-                                   stdin=subprocess.DEVNULL)
+        try:
+            process = subprocess.Popen(worker_command(path), env=environment, stderr=log, stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.DEVNULL if quiet else None)
+        except OSError as error:  # no processes here (a sandbox): this share compiles on its first call
+            echo(f"[compile {number}/{len(shares)}] no worker process ({error})")
+            path.unlink(missing_ok=True)
+            log.close()
+            failed += 1
+            continue
         workers.append((number, process, path, log))
-    failed = compile_entries(shares[0], echo, prefix=f"[compile 1/{len(shares)}] ")
+    failed += compile_entries(shares[0], echo, prefix=f"[compile 1/{len(shares)}] ")
     for number, process, path, log in workers:
         code = process.wait()
         path.unlink(missing_ok=True)

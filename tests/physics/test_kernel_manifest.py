@@ -104,15 +104,78 @@ def test_a_bad_manifest_names_the_fix(tmp_path) -> None:
     assert kernel_manifest.load_manifest(tmp_path / "none.json") == []
 
 
-def test_the_manifest_lists_what_a_part_calls(tmp_path) -> None:
-    """The pouring part calls exactly the kernels (and argument types) the manifest gives it: a kernel whose
+@pytest.mark.parametrize("part", ["pouring float32", "pouring env float32"])
+def test_the_manifest_lists_what_a_part_calls(part, tmp_path) -> None:
+    """The pouring parts call exactly the kernels (and argument types) the manifest gives them: a kernel whose
     arguments changed without ``--write-manifest`` fails here (seconds: the suite compiled these kernels)."""
     out = tmp_path / "used.json"
     result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring", "--jobs", "1",
-                             "--only-part", "pouring float32", "--record-used", str(out)], capture_output=True,
+                             "--only-part", part, "--record-used", str(out)], capture_output=True,
                             text=True, cwd=ROOT, timeout=1800)
     assert result.returncode == 0, result.stdout + result.stderr
     used = set(json.loads(out.read_text()))
-    listed = {e.key for e in kernel_manifest.load_manifest() if "pouring float32" in e.parts}
+    listed = {e.key for e in kernel_manifest.load_manifest() if part in e.parts}
     assert used == listed, ("rewrite the manifest: python -m spnets_gym.warmup --write-manifest",
                             sorted(used - listed), sorted(listed - used))
+
+
+@pytest.fixture
+def ahead(monkeypatch):
+    """:func:`kernel_manifest.compile_ahead` without its once-a-process memory, its parallel compile recorded."""
+    calls: list[tuple[list[Entry], int, bool]] = []
+    monkeypatch.setattr(kernel_manifest, "compile_in_parallel",
+                        lambda entries, jobs, *args, quiet=False, **kwargs: calls.append((list(entries), jobs, quiet)))
+    monkeypatch.delenv(kernel_manifest.JOBS_ENV, raising=False)
+    kernel_manifest.compile_ahead.cache_clear()
+    yield calls
+    kernel_manifest.compile_ahead.cache_clear()
+
+
+def test_compile_ahead_compiles_what_is_not_cached(ahead, monkeypatch) -> None:
+    """Nothing cached: the part's entries go to the parallel compile, quietly, on 2 processes; once a process."""
+    monkeypatch.setattr(kernel_manifest, "is_cached", lambda entry: False)
+    monkeypatch.setattr(kernel_manifest, "default_jobs", lambda: 2)
+    listed = [e for e in kernel_manifest.load_manifest() if "catching env float32" in e.parts]
+    assert kernel_manifest.compile_ahead(("catching env float32",)) == len(listed) > 0
+    assert ahead == [(listed, 2, True)]
+    assert kernel_manifest.compile_ahead(("catching env float32",)) == len(listed) and len(ahead) == 1
+
+
+def test_compile_ahead_leaves_cached_or_small_work_alone(ahead, monkeypatch) -> None:
+    """The suite's cache holds the part's kernels: nothing to do; a part of less than MIN_AHEAD_SECONDS of work, or
+    one process, neither."""
+    assert all(kernel_manifest.is_cached(e) for e in kernel_manifest.load_manifest() if "pouring env float32" in e.parts)
+    assert kernel_manifest.compile_ahead(("pouring env float32",)) == 0
+    monkeypatch.setattr(kernel_manifest, "is_cached", lambda entry: False)
+    monkeypatch.setattr(kernel_manifest, "MIN_AHEAD_SECONDS", 1e9)
+    assert kernel_manifest.compile_ahead(("plate env float32",)) == 0
+    monkeypatch.setattr(kernel_manifest, "MIN_AHEAD_SECONDS", 0.0)
+    monkeypatch.setenv(kernel_manifest.JOBS_ENV, "1")
+    assert kernel_manifest.compile_ahead(("catching env float32",)) == 0
+    assert ahead == []
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-3"])
+def test_compile_ahead_rejects_a_bad_job_count(ahead, monkeypatch, value) -> None:
+    monkeypatch.setenv(kernel_manifest.JOBS_ENV, value)
+    with pytest.raises(ValueError, match="SPNETS_GYM_COMPILE_JOBS must be an integer >= 1"):
+        kernel_manifest.compile_ahead(("pouring env float32",))
+
+
+def test_an_unknown_kernel_counts_as_cached() -> None:
+    """A stale entry never triggers a compile ahead (it would only fail in the worker)."""
+    assert kernel_manifest.is_cached(Entry("spnets_gym.physics._pass_kernels_numba.gone", (), 9.0, "x", ()))
+
+
+def test_a_single_env_compiles_its_part_ahead(monkeypatch) -> None:
+    """``gym.make`` of a single env asks for its scene's env part in its float type (the vector envs do not)."""
+    import gymnasium as gym
+    import torch
+
+    import spnets_gym  # noqa: F401
+    from spnets_gym.envs import base
+
+    asked: list[tuple[str, ...]] = []
+    monkeypatch.setattr(base, "compile_ahead", asked.append)
+    gym.make("SPNets/Pouring-v0", dtype=torch.float64, obs_mode="state").close()
+    assert asked == [("pouring env float64",)]
