@@ -48,6 +48,7 @@ from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, covers,
 from spnets_gym.jobs.results import results_record, write_results
 from spnets_gym.jobs.plots import plot_learning_curve
 from spnets_gym.jobs.rundir import RunConfig, RunDir, RunFolderError, load_checkpoint_file, run_name
+from spnets_gym.physics.kernel_manifest import compile_ahead
 from spnets_gym.policies import apg, distill, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
 from spnets_gym.policies.parallel import DataParallel, init_from_environment, launched_by_torchrun
@@ -503,6 +504,9 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
         set_threads(config.run.threads)
     began = time.perf_counter()
     task = config.env.task(device=options.device)  # built once: the trainer (apg) and the evaluation share it
+    if task.scene.device.type == "cpu":  # a fresh machine: the scene's kernels compiled in parallel processes now
+        dtype = config.env.dtype
+        compile_ahead((f"{config.env.scene} env {dtype}", f"{config.env.scene} {dtype}", f"camera {dtype}"))
     if not parallel.is_main:
         logging.getLogger("spnets_gym").setLevel(logging.WARNING)  # rank 0 logs the run
         try:

@@ -211,8 +211,12 @@ def load_manifest(path: Path = MANIFEST) -> list[Entry]:
     if not isinstance(data, dict) or data.get("version") != 1 or not isinstance(data.get("entries"), list):
         raise ValueError(f"{path} is not a version-1 kernel manifest; rewrite it with "
                          "`python -m spnets_gym.warmup --write-manifest`")
-    return [Entry(e["kernel"], tuple(e["signature"]), float(e["seconds"]), e["family"], tuple(e["parts"]))
-            for e in data["entries"]]
+    return [_entry(item) for item in data["entries"]]
+
+
+def _entry(item: dict[str, Any]) -> Entry:
+    return Entry(item["kernel"], tuple(item["signature"]), float(item["seconds"]), item["family"],
+                 tuple(item["parts"]))
 
 
 def write_manifest(entries: Sequence[Entry], path: Path = MANIFEST, *, command: str = "") -> None:
@@ -325,8 +329,7 @@ def _write_share(entries: Sequence[Entry]) -> Path:
 
 def read_share(path: Path) -> list[Entry]:
     """A worker's share, as :func:`compile_in_parallel` wrote it."""
-    return [Entry(e["kernel"], tuple(e["signature"]), float(e["seconds"]), e["family"], tuple(e["parts"]))
-            for e in json.loads(Path(path).read_text())]
+    return [_entry(item) for item in json.loads(Path(path).read_text())]
 
 
 def worker_command(share: Path) -> list[str]:
@@ -334,43 +337,55 @@ def worker_command(share: Path) -> list[str]:
     return [sys.executable, "-m", "spnets_gym.warmup", "--compile-worker", str(share)]
 
 
-def compile_in_parallel(entries: Sequence[Entry], jobs: int,
-                        worker_command: Callable[[Path], list[str]] = worker_command,
+def _worker_environment(number: str) -> dict[str, str]:
+    """This process's environment for a worker, with this ``spnets_gym`` first on its path: Numba's cache is kept
+    per source file, so the worker must compile the very kernel modules this process imported."""
+    root = str(Path(__file__).resolve().parents[2])
+    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH", "")]))
+    return dict(os.environ, PYTHONPATH=path, SPNETS_GYM_QUIET_COMPILE="1", **{WORKER_ENV: number})
+
+
+def compile_in_parallel(entries: Sequence[Entry], jobs: int, command: Callable[[Path], list[str]] = worker_command,
                         echo: Callable[[str], None] = print, *, quiet: bool = False) -> int:
     """Compile ``entries`` in ``jobs`` processes: the first share here, each other one in a process started with
-    ``worker_command(share_file)`` (by default :func:`worker_main`'s; its output goes to this process's, or
-    nowhere with ``quiet``). Returns the number of shares or entries that failed (each
-    reported through ``echo``); nothing is lost by a failure: what was not compiled compiles on its first call."""
+    ``command(share_file)`` (by default :func:`worker_command`; its output goes to this process's, or nowhere with
+    ``quiet``). Returns the number of shares or entries that failed (each reported through ``echo``); nothing is
+    lost by a failure: what was not compiled compiles on its first call. An exception here (e.g. Ctrl-C) stops
+    the workers."""
     shares = [share for share in schedule(entries, jobs) if share]
-    if not shares:
-        return 0
     workers = []
     failed = 0
-    for number, share in enumerate(shares[1:], 2):
-        path = _write_share(share)
-        log = tempfile.TemporaryFile(mode="w+")
-        environment = dict(os.environ, SPNETS_GYM_QUIET_COMPILE="1",
-                           **{WORKER_ENV: f"{number}/{len(shares)}"})
-        try:
-            process = subprocess.Popen(worker_command(path), env=environment, stderr=log, stdin=subprocess.DEVNULL,
-                                       stdout=subprocess.DEVNULL if quiet else None)
-        except OSError as error:  # no processes here (a sandbox): this share compiles on its first call
-            echo(f"[compile {number}/{len(shares)}] no worker process ({error})")
+    try:
+        for number, share in enumerate(shares[1:], 2):
+            path = _write_share(share)
+            log = tempfile.TemporaryFile(mode="w+")
+            try:
+                process = subprocess.Popen(command(path), env=_worker_environment(f"{number}/{len(shares)}"),
+                                           stderr=log, stdin=subprocess.DEVNULL,
+                                           stdout=subprocess.DEVNULL if quiet else None)
+            except OSError as error:  # no processes here (a sandbox): this share compiles on its first call
+                echo(f"[compile {number}/{len(shares)}] no worker process ({error})")
+                path.unlink(missing_ok=True)
+                log.close()
+                failed += 1
+                continue
+            workers.append((number, process, path, log))
+        if shares:
+            failed += compile_entries(shares[0], echo, prefix=f"[compile 1/{len(shares)}] ")
+        for number, process, _, log in workers:
+            code = process.wait()
+            if code:
+                failed += 1
+                log.seek(0)
+                tail = "".join(log.readlines()[-5:]).rstrip()
+                echo(f"[compile {number}/{len(shares)}] the worker process failed (exit {code}): {tail}")
+    finally:
+        for _, process, path, log in workers:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
             path.unlink(missing_ok=True)
             log.close()
-            failed += 1
-            continue
-        workers.append((number, process, path, log))
-    failed += compile_entries(shares[0], echo, prefix=f"[compile 1/{len(shares)}] ")
-    for number, process, path, log in workers:
-        code = process.wait()
-        path.unlink(missing_ok=True)
-        if code:
-            failed += 1
-            log.seek(0)
-            tail = "".join(log.readlines()[-5:]).rstrip()
-            echo(f"[compile {number}/{len(shares)}] the worker process failed (exit {code}): {tail}")
-        log.close()
     return failed
 
 

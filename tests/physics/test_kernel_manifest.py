@@ -179,3 +179,47 @@ def test_a_single_env_compiles_its_part_ahead(monkeypatch) -> None:
     monkeypatch.setattr(base, "compile_ahead", asked.append)
     gym.make("SPNets/Pouring-v0", dtype=torch.float64, obs_mode="state").close()
     assert asked == [("pouring env float64",)]
+
+
+def test_workers_import_this_tree_first() -> None:
+    """Numba keeps its cache per source file: a worker must compile the kernel modules this process runs."""
+    import os
+
+    environment = kernel_manifest._worker_environment("2/2")
+    assert environment["PYTHONPATH"].split(os.pathsep)[0] == str(ROOT)
+    assert environment[kernel_manifest.WORKER_ENV] == "2/2" and environment["SPNETS_GYM_QUIET_COMPILE"] == "1"
+
+
+def test_an_interrupted_parallel_compile_stops_its_workers(monkeypatch) -> None:
+    """Ctrl-C while this process compiles its share: the workers are killed, not left compiling."""
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def popen(*args, **kwargs):
+        started.append(real_popen(*args, **kwargs))
+        return started[-1]
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(kernel_manifest.subprocess, "Popen", popen)
+    monkeypatch.setattr(kernel_manifest, "compile_entries", interrupted)
+    entries = [_entry("a", 2, "A"), _entry("b", 1, "B")]
+    with pytest.raises(KeyboardInterrupt):
+        kernel_manifest.compile_in_parallel(entries, 2, lambda share: [sys.executable, "-c",
+                                                                       "import time; time.sleep(60)"])
+    assert len(started) == 1 and started[0].poll() is not None
+
+
+def test_a_training_run_compiles_its_scene_ahead(monkeypatch, tmp_path) -> None:
+    """``train.py train`` asks for its scene's env and scene parts and the camera's, in its float type, before
+    training (a tiny APG run on the tiny pouring scene)."""
+    from spnets_gym import cli
+    from spnets_gym.jobs import train
+
+    from tests.jobs.test_run_safety import TINY_APG, TINY_POURING
+
+    asked: list[tuple[str, ...]] = []
+    monkeypatch.setattr(train, "compile_ahead", asked.append)
+    assert cli.main(["train", "apg", "--out", str(tmp_path / "run"), *TINY_POURING, *TINY_APG]) == 0
+    assert asked == [("pouring env float32", "pouring float32", "camera float32")]
