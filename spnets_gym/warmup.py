@@ -197,7 +197,7 @@ def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Call
     return parts
 
 
-def _compile_ahead(labels: Sequence[str], jobs: int) -> None:
+def _compile_manifest(labels: Sequence[str], jobs: int) -> None:
     """Compile the manifest's kernels for the parts ``labels`` in ``jobs`` processes (see
     :mod:`spnets_gym.physics.kernel_manifest`)."""
     from spnets_gym.physics import kernel_manifest
@@ -317,7 +317,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{cache} ({len(parts)} parts, {how}; on a fresh machine about 2 minutes on 2 cores per float type in "
           f"1 process, more under load; seconds once cached)", flush=True)
     if jobs > 1:
-        _compile_ahead([label for label, _ in parts], jobs)
+        _compile_manifest([label for label, _ in parts], jobs)
     ahead = _compiled.compilations()
     recorder = contextlib.nullcontext(None)
     if args.record_compiles:

@@ -19,8 +19,10 @@ reported and skipped; a kernel the manifest lacks is compiled later, on its firs
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import hashlib
 import importlib
 import json
 import logging
@@ -30,7 +32,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 #: The manifest the warm-up reads (``python -m spnets_gym.warmup --write-manifest`` writes it).
 MANIFEST = Path(__file__).with_name("kernel_manifest.json")
@@ -312,12 +314,34 @@ def compile_ahead(parts: tuple[str, ...]) -> int:
         entries = [entry for entry in load_manifest() if set(entry.parts) & set(parts)]
     except ValueError:  # a broken manifest: the warm-up says so; here the kernels compile on their first call
         return 0
-    missing = [entry for entry in entries if not is_cached(entry)]
-    if sum(entry.seconds for entry in missing) < MIN_AHEAD_SECONDS:
+    if sum(entry.seconds for entry in entries if not is_cached(entry)) < MIN_AHEAD_SECONDS:
         return 0
-    logger = logging.getLogger("spnets_gym.physics.compile")
-    compile_in_parallel(missing, jobs, echo=logger.debug, quiet=True)
+    with _compile_lock():  # several processes made at once (a SubprocVecEnv): one compiles, the others wait
+        missing = [entry for entry in entries if not is_cached(entry)]
+        if sum(entry.seconds for entry in missing) < MIN_AHEAD_SECONDS:
+            return 0
+        logger = logging.getLogger("spnets_gym.physics.compile")
+        compile_in_parallel(missing, jobs, echo=logger.debug, quiet=True)
     return len(missing)
+
+
+@contextlib.contextmanager
+def _compile_lock() -> Iterator[None]:
+    """An exclusive lock that processes compiling ahead into one kernel cache take in turn (``flock`` on a file in
+    the temporary folder named after the cache; none where ``fcntl`` is missing)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    cache = os.environ.get("NUMBA_CACHE_DIR") or str(MANIFEST.parent)
+    digest = hashlib.sha256(cache.encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"spnets-gym-compile-{digest}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _write_share(entries: Sequence[Entry]) -> Path:

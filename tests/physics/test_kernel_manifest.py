@@ -223,3 +223,18 @@ def test_a_training_run_compiles_its_scene_ahead(monkeypatch, tmp_path) -> None:
     monkeypatch.setattr(train, "compile_ahead", asked.append)
     assert cli.main(["train", "apg", "--out", str(tmp_path / "run"), *TINY_POURING, *TINY_APG]) == 0
     assert asked == [("pouring env float32", "pouring float32", "camera float32")]
+
+
+def test_processes_compiling_ahead_take_turns(tmp_path, monkeypatch) -> None:
+    """The compile lock is exclusive between processes: another process cannot take it while this one holds it."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    probe = ("import fcntl, hashlib, sys, tempfile, pathlib\n"
+             "digest = hashlib.sha256(sys.argv[1].encode()).hexdigest()[:16]\n"
+             "path = pathlib.Path(tempfile.gettempdir()) / f'spnets-gym-compile-{digest}.lock'\n"
+             "handle = open(path, 'w')\n"
+             "try:\n    fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n"
+             "    sys.exit(3)\n")
+    with kernel_manifest._compile_lock():
+        held = subprocess.run([sys.executable, "-c", probe, str(tmp_path)])
+    free = subprocess.run([sys.executable, "-c", probe, str(tmp_path)])
+    assert (held.returncode, free.returncode) == (3, 0)
