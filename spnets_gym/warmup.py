@@ -43,6 +43,8 @@ from spnets_gym.registry import SCENES
 PAPER_SCENES = tuple(SCENES)
 #: A callee that took this long to compile [s] ties the kernels that call it into one family (the manifest).
 MANIFEST_SHARED_SECONDS = 0.2
+#: Copies of the vector env part (the B = 16 of the env benchmarks; another count may take other kernels too).
+VECTOR_ENVS = 16
 #: Particles the ``large`` part aims at (a single copy whose pairs the chunked kernels share between threads).
 LARGE_PARTICLES = 2500
 
@@ -181,14 +183,31 @@ def _env_part(name: str, dtype: Any) -> str:
     return f"{env_id}: make, reset and 2 steps (pixels)"
 
 
+def _vector_part(name: str, dtype: Any) -> str:
+    import gymnasium as gym
+
+    import spnets_gym  # noqa: F401 - registers the envs
+
+    env_id = SCENES[name].env_id
+    envs = gym.make_vec(env_id, num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point", dtype=dtype)
+    envs.reset(seed=0)
+    for _ in range(2):
+        envs.step(envs.action_space.sample() * 0)
+    envs.close()
+    return f"{env_id}: make_vec of {VECTOR_ENVS}, reset and 2 steps (pixels)"
+
+
 def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Callable[[], str]]]:
     """The warm-up's parts, ``(label, run)``, in order, for each float type: each scene's single env (``gym.make``,
     a reset and two steps: what an env compiles ahead when it is made, first so that the manifest times its kernels
-    with their callees), each scene, then ``large``, ``mpc`` and ``camera``."""
+    with their callees) and vector env (:data:`VECTOR_ENVS` copies, the same), each scene, then ``large``, ``mpc``
+    and ``camera``."""
     parts: list[tuple[str, Callable[[], str]]] = []
     for dtype in dtypes:
         kind = str(dtype).removeprefix("torch.")
         parts += [(f"{name} env {kind}", lambda name=name, dtype=dtype: _env_part(name, dtype))
+                  for name in scenes if SCENES[name].env_id]
+        parts += [(f"{name} vector {kind}", lambda name=name, dtype=dtype: _vector_part(name, dtype))
                   for name in scenes if SCENES[name].env_id]
         parts += [(f"{name} {kind}", lambda name=name, dtype=dtype: _scene_part(name, dtype)) for name in scenes]
         parts += [(f"large {kind}", lambda dtype=dtype: _large_part(scenes[0], dtype)),

@@ -129,19 +129,21 @@ def test_warmup_pouring_runs_and_reports_its_parts() -> None:
                             capture_output=True, text=True, cwd=ROOT, env=environment, timeout=1800)
     assert result.returncode == 0, result.stdout + result.stderr
     lines = result.stdout.splitlines()
-    assert lines[0].startswith("spnets_gym.warmup: compiling the CPU kernels") and "5 parts, 2 processes" in lines[0]
+    assert lines[0].startswith("spnets_gym.warmup: compiling the CPU kernels") and "6 parts, 2 processes" in lines[0]
     assert lines[1].startswith("spnets_gym.warmup: ") and " kernels in 2 processes" in lines[1], result.stdout
     assert any(line.startswith("[compile 2/2] ") for line in lines), result.stdout  # the worker's own lines
     assert any(line.startswith("spnets_gym.warmup: compiled or loaded in ") and "failed" not in line
                for line in lines), result.stdout
     assert "the kernel manifest lacks" not in result.stdout
-    parts = ("pouring env float32", "pouring float32", "large float32", "mpc float32", "camera float32")
+    parts = ("pouring env float32", "pouring vector float32", "pouring float32", "large float32", "mpc float32",
+             "camera float32")
     for index, part in enumerate(parts, 1):
-        assert f"[{index}/5] {part} ..." in lines, result.stdout
-        done = [line for line in lines if line.startswith(f"[{index}/5] {part}: ")]
+        assert f"[{index}/6] {part} ..." in lines, result.stdout
+        done = [line for line in lines if line.startswith(f"[{index}/6] {part}: ")]
         assert len(done) == 1 and done[0].endswith("s (all from the cache)"), result.stdout
     assert "pouring: one plan" in result.stdout and "label image" in result.stdout
     assert "SPNets/Pouring-v0: make, reset and 2 steps" in result.stdout
+    assert "SPNets/Pouring-v0: make_vec of 16, reset and 2 steps" in result.stdout
     assert lines[-1].startswith("spnets_gym.warmup: done in ")
     assert NOTICE_START not in result.stderr  # the warm-up says it itself
 

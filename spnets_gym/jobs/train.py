@@ -111,6 +111,8 @@ class Trainer:
         data_parallel: ``train`` takes ``parallel=`` (a :class:`~spnets_gym.policies.parallel.DataParallel`) and
             runs under ``torchrun``.
         starts_from_policy: ``train`` takes ``initial_policy=`` (a network's ``state_dict``): ``init_from``.
+        differentiable: ``train`` backpropagates through the scene (its batches' kernels with their backward are
+            compiled ahead with the env's, :func:`~spnets_gym.physics.kernel_manifest.compile_ahead`).
     """
 
     config_class: type
@@ -126,6 +128,7 @@ class Trainer:
     budget: Callable[[Any], str] = lambda config: f"{config.total_timesteps} steps"
     data_parallel: bool = False
     starts_from_policy: bool = False
+    differentiable: bool = False
 
 
 #: Algorithm name -> its trainer.
@@ -134,10 +137,10 @@ TRAINERS: dict[str, Trainer] = {
                    _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
                    env_steps_per_iteration=lambda config: config.batch_size * config.horizon,
                    budget=lambda config: f"{config.iterations} iterations", data_parallel=True,
-                   starts_from_policy=True),
+                   starts_from_policy=True, differentiable=True),
     "distill": Trainer(distill.DistillConfig, distill.train_distill, distill.RESUME_MAY_CHANGE, "round",
                        "checkpoints/latest.pt", _load_network_policy, _task_argument, obs_modes=("state", "pixels"),
-                       budget=lambda config: f"{config.rounds} rounds"),
+                       budget=lambda config: f"{config.rounds} rounds", differentiable=True),
     "ppo": Trainer(sb3.PPOConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "rollout and its update", MODEL_FILE,
                    _load_sb3_policy, _sb3_arguments, _write_sb3_model),
     "sac": Trainer(sb3.SACConfig, sb3.train_sb3, sb3.RESUME_MAY_CHANGE, "collection and its update", MODEL_FILE,
@@ -505,8 +508,10 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
     began = time.perf_counter()
     task = config.env.task(device=options.device)  # built once: the trainer (apg) and the evaluation share it
     if task.scene.device.type == "cpu":  # a fresh machine: the scene's kernels compiled in parallel processes now
-        dtype = config.env.dtype
-        compile_ahead((f"{config.env.scene} env {dtype}", f"{config.env.scene} {dtype}", f"camera {dtype}"))
+        scene, dtype = config.env.scene, config.env.dtype
+        # the differentiable trainers' batches (the SB3 trainers' vector envs compile their own part when made)
+        batches = (f"{scene} {dtype}",) if TRAINERS[config.trainer].differentiable else ()
+        compile_ahead((f"{scene} env {dtype}", *batches, f"camera {dtype}"))
     if not parallel.is_main:
         logging.getLogger("spnets_gym").setLevel(logging.WARNING)  # rank 0 logs the run
         try:

@@ -104,7 +104,7 @@ def test_a_bad_manifest_names_the_fix(tmp_path) -> None:
     assert kernel_manifest.load_manifest(tmp_path / "none.json") == []
 
 
-@pytest.mark.parametrize("part", ["pouring float32", "pouring env float32"])
+@pytest.mark.parametrize("part", ["pouring float32", "pouring env float32", "pouring vector float32"])
 def test_the_manifest_lists_what_a_part_calls(part, tmp_path) -> None:
     """The pouring parts call exactly the kernels (and argument types) the manifest gives them: a kernel whose
     arguments changed without ``--write-manifest`` fails here (seconds: the suite compiled these kernels)."""
@@ -142,9 +142,11 @@ def test_compile_ahead_compiles_what_is_not_cached(ahead, monkeypatch) -> None:
 
 
 def test_compile_ahead_leaves_cached_or_small_work_alone(ahead, monkeypatch) -> None:
-    """The suite's cache holds the part's kernels: nothing to do; a part of less than MIN_AHEAD_SECONDS of work, or
-    one process, neither."""
-    assert all(kernel_manifest.is_cached(e) for e in kernel_manifest.load_manifest() if "pouring env float32" in e.parts)
+    """The cache holds the part's kernels (compiled or loaded here first): nothing to do; a part of less than
+    MIN_AHEAD_SECONDS of work, or one process, neither."""
+    listed = [e for e in kernel_manifest.load_manifest() if "pouring env float32" in e.parts]
+    assert kernel_manifest.compile_entries(listed, echo=lambda line: None) == 0  # loads them (the suite's cache)
+    assert listed and all(kernel_manifest.is_cached(e) for e in listed)
     assert kernel_manifest.compile_ahead(("pouring env float32",)) == 0
     monkeypatch.setattr(kernel_manifest, "is_cached", lambda entry: False)
     monkeypatch.setattr(kernel_manifest, "MIN_AHEAD_SECONDS", 1e9)
@@ -168,7 +170,7 @@ def test_an_unknown_kernel_counts_as_cached() -> None:
 
 
 def test_a_single_env_compiles_its_part_ahead(monkeypatch) -> None:
-    """``gym.make`` of a single env asks for its scene's env part in its float type (the vector envs do not)."""
+    """``gym.make`` of a single env asks for its scene's env part in its float type."""
     import gymnasium as gym
     import torch
 
@@ -179,6 +181,22 @@ def test_a_single_env_compiles_its_part_ahead(monkeypatch) -> None:
     monkeypatch.setattr(base, "compile_ahead", asked.append)
     gym.make("SPNets/Pouring-v0", dtype=torch.float64, obs_mode="state").close()
     assert asked == [("pouring env float64",)]
+
+
+@pytest.mark.parametrize("num_envs, part", [(3, "pouring vector float64"), (1, "pouring env float64")])
+def test_a_vector_env_compiles_its_part_ahead(monkeypatch, num_envs, part) -> None:
+    """A vector env asks for its scene's vector part (one copy: the single env's)."""
+    import gymnasium as gym
+    import torch
+
+    import spnets_gym  # noqa: F401
+    from spnets_gym.envs import vector
+
+    asked: list[tuple[str, ...]] = []
+    monkeypatch.setattr(vector, "compile_ahead", asked.append)
+    gym.make_vec("SPNets/Pouring-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
+                 dtype=torch.float64, obs_mode="state").close()
+    assert asked == [(part,)]
 
 
 def test_workers_import_this_tree_first() -> None:
