@@ -19,7 +19,7 @@ from gymnasium.utils import seeding
 from torch import Tensor
 
 from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, render_fps
-from spnets_gym.physics.kernel_manifest import compile_ahead
+from spnets_gym.physics.kernel_manifest import compile_ahead, part_label
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsEnv"]
@@ -54,7 +54,7 @@ class SPNetsEnv(gym.Env):
         scene = build_scene(self.task_class.scene_name, config=config, resolution=resolution, fluid=fluid,
                             camera_size=camera_size, device=device, dtype=dtype)
         if scene.device.type == "cpu":  # a fresh machine: the step's kernels compiled in parallel processes now
-            compile_ahead((f"{self.task_class.scene_name} env {str(scene.dtype).removeprefix('torch.')}",))
+            compile_ahead((part_label(f"{self.task_class.scene_name} env", scene.dtype),))
         self.task = self.task_class(scene, obs_mode=obs_mode)
         self.observation_space = self.task.observation_space
         self.action_space = self.task.action_space

@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from spnets_gym.envs.task import SceneTask, build_scene, check_env_arguments, check_render_size, render_fps, rows_of
-from spnets_gym.physics.kernel_manifest import compile_ahead
+from spnets_gym.physics.kernel_manifest import compile_ahead, part_label
 from spnets_gym.scenes.base import Scene, SceneConfig, SceneState
 
 __all__ = ["SPNetsVectorEnv"]
@@ -84,7 +84,7 @@ class SPNetsVectorEnv(VectorEnv):
                             camera_size=camera_size, device=device, dtype=dtype)
         if scene.device.type == "cpu":  # a fresh machine: the batch step's kernels compiled in parallel processes now
             kind = "vector" if num_envs > 1 else "env"  # one copy steps as the single env does
-            compile_ahead((f"{self.task_class.scene_name} {kind} {str(scene.dtype).removeprefix('torch.')}",))
+            compile_ahead((part_label(f"{self.task_class.scene_name} {kind}", scene.dtype),))
         self.task = self.task_class(scene, obs_mode=obs_mode)
         self.num_envs = num_envs
         self.single_observation_space = self.task.observation_space

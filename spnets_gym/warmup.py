@@ -83,13 +83,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _positive(text: str) -> int:
+    from spnets_gym.physics.kernel_manifest import parse_jobs
+
     try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
+        return parse_jobs(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _blocks_batch(particles: int) -> int:
@@ -169,32 +168,23 @@ def _camera_part(name: str, dtype: Any) -> str:
     return f"{name}: label image {tuple(image.shape[1:])}, {int(image.sum())} liquid pixels"
 
 
-def _env_part(name: str, dtype: Any) -> str:
+def _env_part(name: str, dtype: Any, *, vector: bool) -> str:
+    """The scene's single env (``gym.make``) or vector env of :data:`VECTOR_ENVS` copies: a reset, two steps."""
     import gymnasium as gym
 
     import spnets_gym  # noqa: F401 - registers the envs
 
     env_id = SCENES[name].env_id
-    env = gym.make(env_id, dtype=dtype)
+    if vector:
+        env = gym.make_vec(env_id, num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point", dtype=dtype)
+    else:
+        env = gym.make(env_id, dtype=dtype)
     env.reset(seed=0)
     for _ in range(2):
         env.step(env.action_space.sample() * 0)
     env.close()
-    return f"{env_id}: make, reset and 2 steps (pixels)"
-
-
-def _vector_part(name: str, dtype: Any) -> str:
-    import gymnasium as gym
-
-    import spnets_gym  # noqa: F401 - registers the envs
-
-    env_id = SCENES[name].env_id
-    envs = gym.make_vec(env_id, num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point", dtype=dtype)
-    envs.reset(seed=0)
-    for _ in range(2):
-        envs.step(envs.action_space.sample() * 0)
-    envs.close()
-    return f"{env_id}: make_vec of {VECTOR_ENVS}, reset and 2 steps (pixels)"
+    made = f"make_vec of {VECTOR_ENVS}" if vector else "make"
+    return f"{env_id}: {made}, reset and 2 steps (pixels)"
 
 
 def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Callable[[], str]]]:
@@ -202,17 +192,20 @@ def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Call
     a reset and two steps: what an env compiles ahead when it is made, first so that the manifest times its kernels
     with their callees) and vector env (:data:`VECTOR_ENVS` copies, the same), each scene, then ``large``, ``mpc``
     and ``camera``."""
+    from spnets_gym.physics.kernel_manifest import part_label
+
+    with_env = [name for name in scenes if SCENES[name].env_id]
     parts: list[tuple[str, Callable[[], str]]] = []
     for dtype in dtypes:
-        kind = str(dtype).removeprefix("torch.")
-        parts += [(f"{name} env {kind}", lambda name=name, dtype=dtype: _env_part(name, dtype))
-                  for name in scenes if SCENES[name].env_id]
-        parts += [(f"{name} vector {kind}", lambda name=name, dtype=dtype: _vector_part(name, dtype))
-                  for name in scenes if SCENES[name].env_id]
-        parts += [(f"{name} {kind}", lambda name=name, dtype=dtype: _scene_part(name, dtype)) for name in scenes]
-        parts += [(f"large {kind}", lambda dtype=dtype: _large_part(scenes[0], dtype)),
-                  (f"mpc {kind}", lambda dtype=dtype: _mpc_part(scenes, dtype)),
-                  (f"camera {kind}", lambda dtype=dtype: _camera_part(scenes[0], dtype))]
+        parts += [(part_label(f"{name} env", dtype),
+                   lambda name=name, dtype=dtype: _env_part(name, dtype, vector=False)) for name in with_env]
+        parts += [(part_label(f"{name} vector", dtype),
+                   lambda name=name, dtype=dtype: _env_part(name, dtype, vector=True)) for name in with_env]
+        parts += [(part_label(name, dtype), lambda name=name, dtype=dtype: _scene_part(name, dtype))
+                  for name in scenes]
+        parts += [(part_label("large", dtype), lambda dtype=dtype: _large_part(scenes[0], dtype)),
+                  (part_label("mpc", dtype), lambda dtype=dtype: _mpc_part(scenes, dtype)),
+                  (part_label("camera", dtype), lambda dtype=dtype: _camera_part(scenes[0], dtype))]
     return parts
 
 

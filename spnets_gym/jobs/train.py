@@ -48,7 +48,7 @@ from spnets_gym.jobs.evaluate import EvaluationConfig, check_evaluation, covers,
 from spnets_gym.jobs.results import results_record, write_results
 from spnets_gym.jobs.plots import plot_learning_curve
 from spnets_gym.jobs.rundir import RunConfig, RunDir, RunFolderError, load_checkpoint_file, run_name
-from spnets_gym.physics.kernel_manifest import compile_ahead
+from spnets_gym.physics.kernel_manifest import compile_ahead, part_label
 from spnets_gym.policies import apg, distill, sb3
 from spnets_gym.policies.base import Policy, TrainingDiverged
 from spnets_gym.policies.parallel import DataParallel, init_from_environment, launched_by_torchrun
@@ -510,8 +510,8 @@ def run(config: TrainConfig, out: str | Path, options: RunOptions, *,
     if task.scene.device.type == "cpu":  # a fresh machine: the scene's kernels compiled in parallel processes now
         scene, dtype = config.env.scene, config.env.dtype
         # the differentiable trainers' batches (the SB3 trainers' vector envs compile their own part when made)
-        batches = (f"{scene} {dtype}",) if TRAINERS[config.trainer].differentiable else ()
-        compile_ahead((f"{scene} env {dtype}", *batches, f"camera {dtype}"))
+        batches = (part_label(scene, dtype),) if TRAINERS[config.trainer].differentiable else ()
+        compile_ahead((part_label(f"{scene} env", dtype), *batches, part_label("camera", dtype)))
     if not parallel.is_main:
         logging.getLogger("spnets_gym").setLevel(logging.WARNING)  # rank 0 logs the run
         try:

@@ -129,8 +129,31 @@ def decode_type(text: str) -> Any:
     return types.Array(scalar(name), int(shape[:-1]), flags[0], readonly=flags[1:] == ["readonly"])
 
 
+def part_label(what: str, dtype: Any) -> str:
+    """A manifest part's label, e.g. ``part_label("pouring env", torch.float32) == "pouring env float32"``: the
+    warm-up writes its parts under these, the envs and jobs ask for them (``dtype``: a torch dtype or its name)."""
+    return f"{what} {str(dtype).removeprefix('torch.')}"
+
+
+def parse_jobs(text: str) -> int:
+    """A count of processes from text (``--jobs``, :data:`JOBS_ENV`).
+
+    Raises:
+        ValueError: ``text`` is not an integer >= 1.
+    """
+    try:
+        jobs = int(text)
+    except ValueError:
+        jobs = 0
+    if jobs < 1:
+        raise ValueError(f"expected an integer >= 1, got {text!r}")
+    return jobs
+
+
+@functools.cache
 def kernel_dispatchers() -> dict[str, Any]:
-    """Every Numba dispatcher of :data:`KERNEL_MODULES` by ``module.name`` (importing them)."""
+    """Every Numba dispatcher of :data:`KERNEL_MODULES` by ``module.name`` (importing them; once a process: they
+    are the modules' constants)."""
     from numba.core.registry import CPUDispatcher
 
     found = {}
@@ -189,13 +212,13 @@ def families(links: dict[str, set[str]], shared: set[str]) -> dict[str, str]:
             key = parent[key]
         return key
 
+    position = {key: index for index, key in enumerate(links)}
     owner: dict[str, str] = {}
     for key, names in links.items():
         for name in sorted(names & shared):
             if name in owner:
                 first, second = root(owner[name]), root(key)
-                keys = list(links)
-                parent[max(first, second, key=keys.index)] = min(first, second, key=keys.index)
+                parent[max(first, second, key=position.get)] = min(first, second, key=position.get)
             else:
                 owner[name] = key
     return {key: root(key) for key in links}
@@ -303,11 +326,9 @@ def compile_ahead(parts: tuple[str, ...]) -> int:
     kernels one after another (``python -m spnets_gym.warmup`` does the same for every kernel)."""
     text = os.environ.get(JOBS_ENV, "").strip()
     try:
-        jobs = int(text) if text else default_jobs()
+        jobs = parse_jobs(text) if text else default_jobs()
     except ValueError:
         raise ValueError(f"{JOBS_ENV} must be an integer >= 1, got {text!r}") from None
-    if jobs < 1:
-        raise ValueError(f"{JOBS_ENV} must be an integer >= 1, got {text!r}")
     if jobs == 1:
         return 0
     try:
