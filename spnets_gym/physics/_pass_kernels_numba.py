@@ -738,26 +738,30 @@ def slot_chunks(slot_offsets, reach, target, fewest):
 
 
 @numba.njit(cache=True)
-def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out):
-    """:func:`intermediates`' correction into ``out`` (its intermediates are dropped inside: returning each array to
-    Python has a fixed cost, a sizeable share of a small system's pass)."""
-    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, False, out,
-                  np.empty(0), np.empty(0))
+def _run_time(flag, points):
+    """``flag`` as a bool known only at run time (``points`` always has a shape). The recomputing adjoints pass their
+    ``keep`` through it, so that they call the version of :func:`intermediates` (:func:`viscosity_intermediates`) that
+    :func:`correction` (:func:`viscosity`) compiles with its run-time ``keep``: a constant ``True`` is typed as a
+    literal and would compile the whole pass once more."""
+    return flag if points.shape[0] >= 0 else not flag
 
 
 @numba.njit(cache=True)
-def correction_kept(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out, pair_buffer,
-                    particle_buffer):
-    """:func:`intermediates`' correction into ``out``, and every intermediate :func:`backward` reads into the two
-    buffers (:func:`_kept_sizes` with ``keep``: 48 bytes a pair, 112 a particle), for :func:`backward_kept`."""
-    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, True, out,
-                  pair_buffer, particle_buffer)
+def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out, pair_buffer,
+               particle_buffer):
+    """:func:`intermediates`' correction into ``out``. With a ``particle_buffer`` (not empty), every intermediate
+    :func:`backward` reads goes into the two buffers too (:func:`_kept_sizes` with ``keep``: 48 bytes a pair, 112 a
+    particle), for :func:`backward_kept`; with two empty buffers they are dropped inside (returning each array to
+    Python has a fixed cost, a sizeable share of a small system's pass). One kernel for both, ``keep`` a run-time
+    bool: compiled once, not once per literal."""
+    intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+                  particle_buffer.shape[0] > 0, out, pair_buffer, particle_buffer)
 
 
 @numba.njit(cache=True)
 def backward_kept(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, pair_buffer,
                   particle_buffer, grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
-    """:func:`backward` on the intermediates :func:`correction_kept` kept in the two buffers."""
+    """:func:`backward` on the intermediates :func:`correction` kept in the two buffers."""
     backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags,
              *_carve(pair_buffer, particle_buffer, _count(points), first.shape[0], True),
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
@@ -768,32 +772,26 @@ def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, w
                        grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """:func:`backward` on recomputed intermediates (for a pass whose kept intermediates would take too much of a
     rollout's graph: see ``fused_pass.KEEP_MAX_BYTES``)."""
-    saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags, True,
-                          np.empty_like(points), np.empty(0), np.empty(0))
+    saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags,
+                          _run_time(True, points), np.empty_like(points), np.empty(0), np.empty(0))
     backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, *saved,
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
 
 
 @numba.njit(cache=True)
-def viscosity(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out):
-    """:func:`viscosity_intermediates`' velocities into ``out``."""
-    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, False,
-                            out, np.empty(0), np.empty(0))
-
-
-@numba.njit(cache=True)
-def viscosity_kept(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out,
-                   pair_buffer, particle_buffer):
-    """:func:`viscosity_intermediates`' velocities into ``out``, and its intermediates into the two buffers
-    (:data:`VISCOSITY_PAIR_KEPT` and :data:`VISCOSITY_PARTICLE_KEPT` values), for :func:`viscosity_backward_kept`."""
-    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, True,
-                            out, pair_buffer, particle_buffer)
+def viscosity(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth, out, pair_buffer,
+              particle_buffer):
+    """:func:`viscosity_intermediates`' velocities into ``out``; with a ``particle_buffer`` (not empty) its
+    intermediates go into the two buffers too (:data:`VISCOSITY_PAIR_KEPT` and :data:`VISCOSITY_PARTICLE_KEPT`
+    values), for :func:`viscosity_backward_kept` (``keep`` a run-time bool, as in :func:`correction`)."""
+    viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
+                            particle_buffer.shape[0] > 0, out, pair_buffer, particle_buffer)
 
 
 @numba.njit(cache=True)
 def viscosity_backward_kept(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited,
                             smooth, pair_buffer, particle_buffer, grad_points, grad_velocities, grad_scale):
-    """:func:`viscosity_backward` on the intermediates :func:`viscosity_kept` kept in the two buffers."""
+    """:func:`viscosity_backward` on the intermediates :func:`viscosity` kept in the two buffers."""
     viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                        *_carve_viscosity(pair_buffer, particle_buffer, _count(points), first.shape[0], True),
                        grad_points, grad_velocities, grad_scale)
@@ -804,7 +802,8 @@ def viscosity_adjoint(grad_out, points, velocities, first, second, bounds, h, fl
                       grad_points, grad_velocities, grad_scale):
     """:func:`viscosity_backward` on recomputed intermediates."""
     saved = viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited,
-                                    smooth, True, np.empty_like(velocities), np.empty(0), np.empty(0))
+                                    smooth, _run_time(True, points), np.empty_like(velocities), np.empty(0),
+                                    np.empty(0))
     viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                        *saved, grad_points, grad_velocities, grad_scale)
 
@@ -818,11 +817,9 @@ _serial_calls = {"intermediates": intermediates_serial, "backward": backward_ser
                  "viscosity_intermediates": viscosity_intermediates_serial,
                  "viscosity_backward": viscosity_backward_serial}
 correction_serial = compiled_twin(correction, "_serial", calls=_serial_calls)
-correction_kept_serial = compiled_twin(correction_kept, "_serial", calls=_serial_calls)
 backward_kept_serial = compiled_twin(backward_kept, "_serial", calls=_serial_calls)
 correction_adjoint_serial = compiled_twin(correction_adjoint, "_serial", calls=_serial_calls)
 viscosity_serial = compiled_twin(viscosity, "_serial", calls=_serial_calls)
-viscosity_kept_serial = compiled_twin(viscosity_kept, "_serial", calls=_serial_calls)
 viscosity_backward_kept_serial = compiled_twin(viscosity_backward_kept, "_serial", calls=_serial_calls)
 viscosity_adjoint_serial = compiled_twin(viscosity_adjoint, "_serial", calls=_serial_calls)
 
@@ -848,18 +845,6 @@ def _wall_rows(array, lo, hi, wall):
 
 
 @numba.njit(cache=True, parallel=True)
-def intermediates_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
-                         out):
-    """:func:`correction` element by element (``offsets``: each element's pair offsets), the elements in
-    parallel."""
-    wall = flags[WALL] != 0
-    for k in numba.prange(offsets.shape[0] - 1):
-        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        correction_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
-                          _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi])
-
-
-@numba.njit(cache=True, parallel=True)
 def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
                     grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """:func:`correction_adjoint` element by element; ``grad_parameters (B, 3)`` gets each element's share."""
@@ -869,16 +854,6 @@ def backward_blocks(grad_out, points, first, second, wall_distance, wall_normal,
         correction_adjoint_serial(grad_out[lo:hi], points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
                                   _wall_rows(wall_normal, lo, hi, wall), constants, flags, grad_points[lo:hi],
                                   grad_wall_distance[lo:hi], grad_wall_normal[lo:hi], grad_parameters[k])
-
-
-@numba.njit(cache=True, parallel=True)
-def viscosity_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch, offsets,
-                     out):
-    """:func:`viscosity` element by element, the elements in parallel."""
-    for k in numba.prange(offsets.shape[0] - 1):
-        lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
-        viscosity_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited, smooth,
-                         out[lo:hi])
 
 
 @numba.njit(cache=True, parallel=True)
@@ -899,17 +874,19 @@ def _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi, pair_valu
 
 
 @numba.njit(cache=True, parallel=True)
-def correction_kept_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets,
-                           out, pair_buffer, particle_buffer):
-    """:func:`correction_kept` element by element, the elements in parallel."""
+def correction_blocks(points, first, second, wall_distance, wall_normal, constants, flags, per_batch, offsets, out,
+                      pair_buffer, particle_buffer):
+    """:func:`correction` element by element (``offsets``: each element's pair offsets), the elements in parallel;
+    each element keeps its intermediates in its parts of the two buffers (:func:`_element_buffers`), or none where
+    they are empty."""
     wall = flags[WALL] != 0
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
         pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi, PAIR_KEPT,
                                                       PARTICLE_KEPT)
-        correction_kept_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
-                               _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi], pairs_kept,
-                               particles_kept)
+        correction_serial(points[lo:hi], f, s, one, _wall_rows(wall_distance, lo, hi, wall),
+                          _wall_rows(wall_normal, lo, hi, wall), constants, flags, out[lo:hi], pairs_kept,
+                          particles_kept)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -929,15 +906,15 @@ def backward_kept_blocks(grad_out, points, first, second, wall_distance, wall_no
 
 
 @numba.njit(cache=True, parallel=True)
-def viscosity_kept_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch,
-                          offsets, out, pair_buffer, particle_buffer):
-    """:func:`viscosity_kept` element by element, the elements in parallel."""
+def viscosity_blocks(points, velocities, first, second, h, floor, scale, limit, limited, smooth, per_batch, offsets,
+                     out, pair_buffer, particle_buffer):
+    """:func:`viscosity` element by element, the elements in parallel (keeping as :func:`correction_blocks`)."""
     for k in numba.prange(offsets.shape[0] - 1):
         lo, hi, f, s, one = _element(first, second, offsets, k, per_batch)
         pairs_kept, particles_kept = _element_buffers(pair_buffer, particle_buffer, offsets, k, lo, hi,
                                                       VISCOSITY_PAIR_KEPT, VISCOSITY_PARTICLE_KEPT)
-        viscosity_kept_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited, smooth,
-                              out[lo:hi], pairs_kept, particles_kept)
+        viscosity_serial(points[lo:hi], velocities[lo:hi], f, s, one, h, floor, scale, limit, limited, smooth,
+                         out[lo:hi], pairs_kept, particles_kept)
 
 
 @numba.njit(cache=True, parallel=True)

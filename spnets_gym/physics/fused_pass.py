@@ -66,6 +66,10 @@ def _padded(tensor: Tensor) -> Tensor:
     return tensor if dim == 3 else torch.nn.functional.pad(tensor, (0, 3 - dim))
 
 
+#: The kept-intermediate buffers of a forward-only pass or viscosity: none (the kernels keep into non-empty ones).
+_NOT_KEPT = (np.empty(0), np.empty(0))
+
+
 class _Plan:
     """How the kernels share a call's work between the threads, and the calls that do it (the pairs are passed to
     each: a plan is kept by autograd's context, where the pair arrays, saved as tensors, can be dropped and
@@ -97,15 +101,11 @@ class _Plan:
         """The pass's correction into ``out``; ``pairs`` are the list's ``first`` and ``second``. With ``kept``
         (:func:`kept_buffers`) every intermediate the adjoint reads is written there too."""
         settings = (wall_distance, wall_normal, constants, flags)  # the walls' arrays, the pass's constants
+        buffers = _NOT_KEPT if kept is None else kept
         if self.kind == "blocks":
-            if kept is None:
-                _kernels().intermediates_blocks(points, *pairs, *settings, self.per_batch, self.bounds, out)
-            else:
-                _kernels().correction_kept_blocks(points, *pairs, *settings, self.per_batch, self.bounds, out, *kept)
-        elif kept is None:
-            self._kernel("correction")(points, *pairs, self.bounds, *settings, out)
+            _kernels().correction_blocks(points, *pairs, *settings, self.per_batch, self.bounds, out, *buffers)
         else:
-            self._kernel("correction_kept")(points, *pairs, self.bounds, *settings, out, *kept)
+            self._kernel("correction")(points, *pairs, self.bounds, *settings, out, *buffers)
 
     def correction_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                            wall_distance: np.ndarray, wall_normal: np.ndarray, constants: np.ndarray,
@@ -135,16 +135,12 @@ class _Plan:
     def viscosity(self, pairs: tuple[np.ndarray, np.ndarray], points: np.ndarray, velocities: np.ndarray,
                   constants: tuple, out: np.ndarray, kept: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """The viscosity's new velocities into ``out`` (and, with ``kept``, what its adjoint reads there)."""
+        buffers = _NOT_KEPT if kept is None else kept
         if self.kind == "blocks":
-            if kept is None:
-                _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out)
-            else:
-                _kernels().viscosity_kept_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds,
-                                                 out, *kept)
-        elif kept is None:
-            self._kernel("viscosity")(points, velocities, *pairs, self.bounds, *constants, out)
+            _kernels().viscosity_blocks(points, velocities, *pairs, *constants, self.per_batch, self.bounds, out,
+                                        *buffers)
         else:
-            self._kernel("viscosity_kept")(points, velocities, *pairs, self.bounds, *constants, out, *kept)
+            self._kernel("viscosity")(points, velocities, *pairs, self.bounds, *constants, out, *buffers)
 
     def viscosity_adjoint(self, pairs: tuple[np.ndarray, np.ndarray], grad_out: np.ndarray, points: np.ndarray,
                           velocities: np.ndarray, constants: tuple, outputs: tuple[np.ndarray, np.ndarray],

@@ -107,12 +107,18 @@ def test_a_bad_manifest_names_the_fix(tmp_path) -> None:
 @pytest.mark.parametrize("part", ["pouring float32", "pouring env float32", "pouring vector float32"])
 def test_the_manifest_lists_what_a_part_calls(part, tmp_path) -> None:
     """The pouring parts call exactly the kernels (and argument types) the manifest gives them: a kernel whose
-    arguments changed without ``--write-manifest`` fails here (seconds: the suite compiled these kernels)."""
+    arguments changed without ``--write-manifest`` fails here (seconds: the suite compiled these kernels). Recorded
+    from a process that loads every kernel from the cache: one that compiles also holds its callees' versions, so a
+    cold cache is warmed by a first run."""
     out = tmp_path / "used.json"
-    result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring", "--jobs", "1",
-                             "--only-part", part, "--record-used", str(out)], capture_output=True,
-                            text=True, cwd=ROOT, timeout=1800)
-    assert result.returncode == 0, result.stdout + result.stderr
+    for _ in range(2):
+        result = subprocess.run([sys.executable, "-m", "spnets_gym.warmup", "--scenes", "pouring", "--jobs", "1",
+                                 "--only-part", part, "--record-used", str(out)], capture_output=True,
+                                text=True, cwd=ROOT, timeout=1800)
+        assert result.returncode == 0, result.stdout + result.stderr
+        if "everything was cached" in result.stdout:
+            break
+    assert "everything was cached" in result.stdout, result.stdout
     used = set(json.loads(out.read_text()))
     listed = {e.key for e in kernel_manifest.load_manifest() if part in e.parts}
     assert used == listed, ("rewrite the manifest: python -m spnets_gym.warmup --write-manifest",
