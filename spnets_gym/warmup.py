@@ -187,25 +187,35 @@ def _env_part(name: str, dtype: Any, *, vector: bool) -> str:
     return f"{env_id}: {made}, reset and 2 steps (pixels)"
 
 
-def _parts(scenes: Sequence[str], dtypes: Sequence[Any]) -> list[tuple[str, Callable[[], str]]]:
-    """The warm-up's parts, ``(label, run)``, in order, for each float type: each scene's single env (``gym.make``,
-    a reset and two steps: what an env compiles ahead when it is made, first so that the manifest times its kernels
-    with their callees) and vector env (:data:`VECTOR_ENVS` copies, the same), each scene, then ``large``, ``mpc``
-    and ``camera``."""
+def _typed(run: Callable[..., str], *args: Any, dtype: str, **kwargs: Any) -> Callable[[], str]:
+    """A part's body: ``run(*args, <the torch dtype named dtype>, **kwargs)``, torch imported when it runs (the
+    warm-up starts its compile workers first, and they import no torch)."""
+    def body() -> str:
+        import torch
+
+        return run(*args, getattr(torch, dtype), **kwargs)
+
+    return body
+
+
+def _parts(scenes: Sequence[str], dtypes: Sequence[str]) -> list[tuple[str, Callable[[], str]]]:
+    """The warm-up's parts, ``(label, run)``, in order, for each float type (``"float32"``, ``"float64"``): each
+    scene's single env (``gym.make``, a reset and two steps: what an env compiles ahead when it is made, first so that
+    the manifest times its kernels with their callees) and vector env (:data:`VECTOR_ENVS` copies, the same), each
+    scene, then ``large``, ``mpc`` and ``camera``."""
     from spnets_gym.physics.kernel_manifest import part_label
 
     with_env = [name for name in scenes if SCENES[name].env_id]
     parts: list[tuple[str, Callable[[], str]]] = []
     for dtype in dtypes:
-        parts += [(part_label(f"{name} env", dtype),
-                   lambda name=name, dtype=dtype: _env_part(name, dtype, vector=False)) for name in with_env]
-        parts += [(part_label(f"{name} vector", dtype),
-                   lambda name=name, dtype=dtype: _env_part(name, dtype, vector=True)) for name in with_env]
-        parts += [(part_label(name, dtype), lambda name=name, dtype=dtype: _scene_part(name, dtype))
-                  for name in scenes]
-        parts += [(part_label("large", dtype), lambda dtype=dtype: _large_part(scenes[0], dtype)),
-                  (part_label("mpc", dtype), lambda dtype=dtype: _mpc_part(scenes, dtype)),
-                  (part_label("camera", dtype), lambda dtype=dtype: _camera_part(scenes[0], dtype))]
+        parts += [(part_label(f"{name} env", dtype), _typed(_env_part, name, dtype=dtype, vector=False))
+                  for name in with_env]
+        parts += [(part_label(f"{name} vector", dtype), _typed(_env_part, name, dtype=dtype, vector=True))
+                  for name in with_env]
+        parts += [(part_label(name, dtype), _typed(_scene_part, name, dtype=dtype)) for name in scenes]
+        parts += [(part_label("large", dtype), _typed(_large_part, scenes[0], dtype=dtype)),
+                  (part_label("mpc", dtype), _typed(_mpc_part, scenes, dtype=dtype)),
+                  (part_label("camera", dtype), _typed(_camera_part, scenes[0], dtype=dtype))]
     return parts
 
 
@@ -304,8 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.write_manifest:
         return _write_manifest()
     started = time.perf_counter()
-    import torch
-
+    # No torch before the compile workers start: the kernel modules import none, and the parts import it themselves.
     from spnets_gym.physics import _compiled, kernel_manifest
 
     first = _compiled.compilations()
@@ -315,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     _compiled.skip_compile_notice()  # this says it itself
     cache = _compiled.cache_directory(kernels.correction) or "__pycache__"
-    dtypes = [torch.float32, torch.float64] if args.float64 else [torch.float32]
+    dtypes = ["float32", "float64"] if args.float64 else ["float32"]
     parts = _parts(args.scenes, dtypes)
     if args.only_part:
         parts = [part for part in parts if part[0] == args.only_part]

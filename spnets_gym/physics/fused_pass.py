@@ -39,7 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_buffer, needs_grad
+from spnets_gym.physics._compiled import compiled_kernels
+from spnets_gym.physics._host import host_array, host_buffer, needs_grad
 from spnets_gym.physics.neighbors import NeighborList
 
 __all__ = ["FusedSolverPass", "fused_viscosity", "KEEP_MAX_BYTES", "kept_bytes"]

@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from spnets_gym.physics._compiled import compiled_kernels, host_array, host_buffer, host_tensor, needs_grad
+from spnets_gym.physics._compiled import compiled_kernels
+from spnets_gym.physics._host import host_array, host_buffer, host_tensor, needs_grad
 
 from spnets_gym.physics.sdf import SDF, BowlRingSDF, BoxShellSDF, BoxSDF, RevolvedSDF
 

@@ -205,6 +205,25 @@ def test_a_vector_env_compiles_its_part_ahead(monkeypatch, num_envs, part) -> No
     assert asked == [(part,)]
 
 
+def test_a_worker_imports_no_torch() -> None:
+    """A compile worker imports the kernel modules and Numba only (~1 s), not torch (~2 s more at every start)."""
+    probe = ("import atexit, runpy, sys\n"
+             "atexit.register(lambda: print(sorted(name for name in ('torch', 'numba', "
+             "'spnets_gym.physics._sdf_kernels_numba', 'spnets_gym.physics._pass_kernels_numba') "
+             "if name in sys.modules)))\n"
+             "sys.argv = ['spnets_gym.warmup', '--compile-worker', sys.argv[1]]\n"
+             "runpy.run_module('spnets_gym.warmup', run_name='__main__')\n")
+    share = kernel_manifest._write_share([])
+    try:
+        result = subprocess.run([sys.executable, "-c", probe, str(share)], capture_output=True, text=True, cwd=ROOT,
+                                timeout=120, env=kernel_manifest._worker_environment("2/2"))
+    finally:
+        share.unlink(missing_ok=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().splitlines()[-1] == str(["numba", "spnets_gym.physics._pass_kernels_numba",
+                                                          "spnets_gym.physics._sdf_kernels_numba"])
+
+
 def test_workers_import_this_tree_first() -> None:
     """Numba keeps its cache per source file: a worker must compile the kernel modules this process runs."""
     import os
