@@ -13,11 +13,12 @@ pair scatter/gather primitives); knows nothing of Gymnasium or Stable-Baselines3
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import TYPE_CHECKING, Any
 
 #: Each public name and the submodule that defines it. Imported on first use (PEP 562): the compiled kernel
 #: modules and :mod:`~spnets_gym.physics.kernel_manifest` live in this package and import no torch, so a process
-#: that only compiles kernels (a warm-up worker) starts in ~1 s instead of ~3 s.
+#: that only compiles kernels (a warm-up worker) starts in ~0.6 s instead of ~2.5–3 s.
 _EXPORTS = {
     "set_threads": "_host",
     "ConvSP": "convsp",
@@ -55,11 +56,15 @@ __all__ = list(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    """A public name, imported from its submodule on first use (then cached here)."""
+    """A public name, imported from its submodule on first use (then cached here); a submodule's name gives the
+    submodule, as when this package imported them all."""
     module = _EXPORTS.get(name)
-    if module is None:
+    if module is not None:
+        value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    elif not name.startswith("__") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
     globals()[name] = value
     return value
 
