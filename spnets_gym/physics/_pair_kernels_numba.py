@@ -35,6 +35,15 @@ def gather(values: np.ndarray, first: np.ndarray, second: np.ndarray, sign: floa
             out[p, c] = values[a, c] + sign * values[b, c]
 
 
+@numba.njit(cache=True)
+def run_time(flag, array):
+    """``flag`` as a bool known only at run time (``array`` always has a shape). A constant ``True`` or ``False``
+    passed to a compiled function is typed as a literal, and each literal compiles the callee apart: kernels that
+    must share one version of a large callee (the scene SDF's ``_evaluate_one``, the pass's ``intermediates``) pass
+    their flags through this."""
+    return flag if array.shape[0] >= 0 else not flag
+
+
 @numba.njit(cache=True, inline="always")
 def pair_offset(points, a, b, floor2, delta, p, dim):
     """Writes ``delta[p] = x[a] − x[b]`` (``dim`` axes) and returns the floored distance

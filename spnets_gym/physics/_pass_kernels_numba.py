@@ -32,7 +32,7 @@ import numpy as np
 
 from spnets_gym.physics._compiled import compiled_twin
 from spnets_gym.physics._cell_list_numba import _bisect
-from spnets_gym.physics._pair_kernels_numba import pair_distance, pair_offset
+from spnets_gym.physics._pair_kernels_numba import pair_distance, pair_offset, run_time
 
 #: Indices into ``constants``.
 (H, FLOOR, REST, STIFFNESS, TENSION, PRESSURE_LAMBDA, COHESION_LAMBDA, SURFACE_LAMBDA, SELF, COUNT_SCALE, RELAX,
@@ -738,15 +738,6 @@ def slot_chunks(slot_offsets, reach, target, fewest):
 
 
 @numba.njit(cache=True)
-def _run_time(flag, points):
-    """``flag`` as a bool known only at run time (``points`` always has a shape). The recomputing adjoints pass their
-    ``keep`` through it, so that they call the version of :func:`intermediates` (:func:`viscosity_intermediates`) that
-    :func:`correction` (:func:`viscosity`) compiles with its run-time ``keep``: a constant ``True`` is typed as a
-    literal and would compile the whole pass once more."""
-    return flag if points.shape[0] >= 0 else not flag
-
-
-@numba.njit(cache=True)
 def correction(points, first, second, bounds, wall_distance, wall_normal, constants, flags, out, pair_buffer,
                particle_buffer):
     """:func:`intermediates`' correction into ``out``. With a ``particle_buffer`` (not empty), every intermediate
@@ -772,8 +763,9 @@ def correction_adjoint(grad_out, points, first, second, bounds, wall_distance, w
                        grad_points, grad_wall_distance, grad_wall_normal, grad_parameters):
     """:func:`backward` on recomputed intermediates (for a pass whose kept intermediates would take too much of a
     rollout's graph: see ``fused_pass.KEEP_MAX_BYTES``)."""
+    # a run-time True: the version of intermediates that correction compiles with its run-time keep
     saved = intermediates(points, first, second, bounds, wall_distance, wall_normal, constants, flags,
-                          _run_time(True, points), np.empty_like(points), np.empty(0), np.empty(0))
+                          run_time(True, points), np.empty_like(points), np.empty(0), np.empty(0))
     backward(grad_out, points, first, second, bounds, wall_distance, wall_normal, constants, flags, *saved,
              grad_points, grad_wall_distance, grad_wall_normal, grad_parameters)
 
@@ -801,8 +793,9 @@ def viscosity_backward_kept(grad_out, points, velocities, first, second, bounds,
 def viscosity_adjoint(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                       grad_points, grad_velocities, grad_scale):
     """:func:`viscosity_backward` on recomputed intermediates."""
+    # a run-time True, as in correction_adjoint
     saved = viscosity_intermediates(points, velocities, first, second, bounds, h, floor, scale, limit, limited,
-                                    smooth, _run_time(True, points), np.empty_like(velocities), np.empty(0),
+                                    smooth, run_time(True, points), np.empty_like(velocities), np.empty(0),
                                     np.empty(0))
     viscosity_backward(grad_out, points, velocities, first, second, bounds, h, floor, scale, limit, limited, smooth,
                        *saved, grad_points, grad_velocities, grad_scale)

@@ -41,6 +41,13 @@ import numba.extending
 import numpy as np
 
 from spnets_gym.physics._compiled import compiled_twin
+# ``run_time`` makes a flag a run-time bool: a literal True or False passed to _evaluate_one compiles it apart, each
+# version a large share of the kernels' cold compile. Two are kept: ``gradients`` and ``copy_probes`` both run-time
+# bools (evaluate, evaluate_surface, sweep_recorded: the differentiable calls), and both the literal False
+# (evaluate_values, surface_values and sweep: the forward-only hot paths, which the compiler then specialises: they
+# are slower with run-time flags). A kernel calls one version only, so that a forward-only step never compiles the
+# other.
+from spnets_gym.physics._pair_kernels_numba import run_time
 
 BOX = 0
 REVOLVED = 1
@@ -445,18 +452,6 @@ def _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kind
 
 
 @numba.njit(cache=True)
-def _run_time(flag, offsets):
-    """``flag`` as a bool known only at run time (``offsets`` always has a row, the particle's own). A constant
-    ``True`` or ``False`` passed to :func:`_evaluate_one` is typed as a literal, and each combination of literals
-    compiles it apart, each version a large share of the kernels' cold compile. Two are kept: ``gradients`` and
-    ``copy_probes`` both run-time bools (:func:`evaluate`, :func:`evaluate_surface`, :func:`sweep_recorded`: the
-    differentiable calls), and both the literal ``False`` (:func:`evaluate_values`, :func:`surface_values` and
-    :func:`sweep`: the forward-only hot paths, which the compiler then specialises: they are slower with run-time
-    flags). A kernel calls one version only, so that a forward-only step never compiles the other."""
-    return flag if offsets.shape[0] > 0 else not flag
-
-
-@numba.njit(cache=True)
 def _reach(offsets):
     """``|o_s|`` of every probe offset."""
     reach = np.empty(offsets.shape[0])
@@ -496,7 +491,7 @@ def evaluate(centres, offsets, within, translation, matrix, kinds, params, spher
         # unsigned particle ranges: a possibly negative index is checked for wraparound at every access
         _evaluate_one(b, np.uint64(count * part // chunks), np.uint64(count * (part + 1) // chunks), centres, offsets,
                       within, translation, matrix, kinds, params, spheres, starts, edges, surface, ring, reach, values,
-                      index, grad_world, grad_local, gradients, active, _run_time(True, offsets))
+                      index, grad_world, grad_local, gradients, active, run_time(True, offsets))
 
 
 @numba.njit(cache=True, parallel=True)
@@ -703,7 +698,7 @@ def evaluate_surface(centres, offsets, within, translation, matrix, kinds, param
         hi = np.uint64(count * (part + 1) // chunks)
         _evaluate_one(b, lo, hi, centres, offsets, within, translation, matrix, kinds, params, spheres, starts,
                       edges, surface, ring, reach, values, index, grad_world, grad_local, gradients, active,
-                      _run_time(False, offsets))
+                      run_time(False, offsets))
         _surface_rows(values, centres, b, lo, hi, step, eps, within, margin, collide, distance, normal, positions)
 
 
@@ -981,7 +976,7 @@ def sweep_recorded(current, move, offsets, margin, translations, matrices, kinds
                     centres[k, b, n, c] = current[b, n, c] + move[b, n, c]  # the dtype's rounding, as the tensor add
             _evaluate_one(b, lo, hi, centres[k], offsets, margin, translations[k], matrices[k], kinds, params, spheres,
                           starts, edges, surface, ring, reach, values[k], index[k], grad_world[k], grad_local[k],
-                          _run_time(True, offsets), active, _run_time(False, offsets))
+                          run_time(True, offsets), active, run_time(False, offsets))
             # push mode writes only the positions (distance and normal are scratch there: current stands in)
             _surface_rows(values[k], centres[k], b, lo, hi, step, eps, margin, margin, True, current, current, current)
 
@@ -1000,7 +995,7 @@ def sweep_adjoint(grad, centres, offsets, translations, values, index, grad_worl
     bit for bit."""
     substeps = centres.shape[0]
     count = centres.shape[2]
-    collide = _run_time(True, offsets)  # a run-time flag: surface_adjoint's version of _surface_backward_one
+    collide = run_time(True, offsets)  # a run-time flag: surface_adjoint's version of _surface_backward_one
     for b in numba.prange(centres.shape[1]):
         for j in range(substeps):
             k = substeps - 1 - j
