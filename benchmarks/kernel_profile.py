@@ -4,11 +4,14 @@
     python benchmarks/kernel_profile.py                               # the main job's APG rollout, with its backward
     python benchmarks/kernel_profile.py --no-grad                     # the same rollout without autograd
     python benchmarks/kernel_profile.py --env SPNets/Pouring-v0 --batch 16   # 10 vector env steps with pixels
+    python benchmarks/kernel_profile.py --block 9000                  # 10 block steps, then one with its backward
 
-1. **Record.** The workload runs once to load (or compile) its kernels, then once more with every compiled kernel
-   of the five kernel modules wrapped: each call's arguments are copied into a recording (the APG workload: one
-   rollout of ``policies.apg._rollout_loss`` on the main job's configuration, ``--config`` and ``--set``; the env
-   workload: ``--steps`` steps of ``gym.make_vec`` with ``--batch`` copies, random actions).
+1. **Record** (``benchmarks/kernel_calls.py``). The workload runs once to load (or compile) its kernels, then once
+   more with every compiled kernel of the five kernel modules wrapped: each call's arguments are copied into a
+   recording (the APG workload: one rollout of ``policies.apg._rollout_loss`` on the main job's configuration,
+   ``--config`` and ``--set``; the env workload: ``--steps`` steps of ``gym.make_vec`` with ``--batch`` copies,
+   random actions; the block workload: ``--steps`` forward steps of ``step_time.py``'s block, then one with its
+   backward).
 2. **Replay under perf.** A fresh process compiles those kernels afresh, in an empty ``NUMBA_CACHE_DIR`` (machine
    code loaded from the cache keeps no symbols), writes the symbol map that ``perf`` reads
    (``/tmp/perf-<pid>.map``, removed after the report), then repeats the recorded calls, each on fresh copies of its arguments, for
@@ -37,106 +40,16 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
 
 if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
     import harness  # noqa: F401
 
-from benchmarks.harness import (RESULTS, ROOT, add_override_argument, add_threads_argument,  # noqa: E402
-                                load_config, markdown_table, set_threads, write_results)
-
-from spnets_gym.physics.kernel_manifest import KERNEL_MODULES  # noqa: E402  (the modules whose kernels it records)
+from benchmarks.harness import RESULTS, add_threads_argument, markdown_table, set_threads, write_results  # noqa: E402
+from benchmarks.kernel_calls import (add_workload_arguments, dispatchers, fresh, kernel_modules, record,  # noqa: E402
+                                     workload)
 
 #: Rows of the function table printed (the JSON keeps every row).
 SHOWN = 25
-
-
-def _kernel_modules() -> list[Any]:
-    import importlib
-
-    return [importlib.import_module(name) for name in KERNEL_MODULES]
-
-
-def _dispatchers(module: Any) -> dict[str, Any]:
-    """The module's compiled kernels (Numba dispatchers), by attribute name."""
-    from numba.core.registry import CPUDispatcher
-
-    return {name: value for name, value in vars(module).items() if isinstance(value, CPUDispatcher)}
-
-
-def _copy(value: Any) -> Any:
-    import numpy as np
-
-    return value.copy() if isinstance(value, np.ndarray) else value
-
-
-def _record(run_workload: Any) -> list[tuple[str, str, list[Any]]]:
-    """``(module, kernel, arguments)`` of every compiled-kernel call of ``run_workload()``, after a first run that
-    loads or compiles them (the wrappers replace the modules' attributes only while recording: a kernel compiled
-    with a wrapper in place would see it as a global)."""
-    run_workload()
-    calls: list[tuple[str, str, list[Any]]] = []
-    saved = []
-    for module in _kernel_modules():
-        for name, kernel in _dispatchers(module).items():
-            def wrapper(*args: Any, _kernel: Any = kernel, _module: str = module.__name__, _name: str = name) -> Any:
-                calls.append((_module, _name, [_copy(a) for a in args]))
-                return _kernel(*args)
-            saved.append((module, name, kernel))
-            setattr(module, name, wrapper)
-    try:
-        run_workload()
-    finally:
-        for module, name, kernel in saved:
-            setattr(module, name, kernel)
-    return calls
-
-
-def _apg_workload(args: argparse.Namespace) -> tuple[Any, str]:
-    import torch
-
-    from policies import apg
-    from spnets_gym.jobs.train import TrainConfig
-
-    config = load_config(TrainConfig, args.config, args.overrides)
-    algorithm = config.algorithm
-    task = config.env.task()
-    network = apg.make_network(task, algorithm)
-    pool = None
-    if algorithm.start.source == "pool":
-        pool = apg.record_pool(task, algorithm.start, torch.Generator().manual_seed(0))
-    starts = apg._shard_starts(task, algorithm, [torch.Generator().manual_seed(0)], algorithm.batch_size, pool)
-
-    def run() -> None:
-        network.zero_grad(set_to_none=True)
-        with torch.set_grad_enabled(not args.no_grad):
-            apg._rollout_loss(task, network, algorithm, starts)
-
-    what = (f"APG rollout {'without autograd' if args.no_grad else 'with its backward'}: {task.scene.name}, "
-            f"B = {algorithm.batch_size}, T = {algorithm.horizon} ({args.config.name})")
-    return run, what
-
-
-def _env_workload(args: argparse.Namespace) -> tuple[Any, str]:
-    import gymnasium as gym
-
-    import spnets_gym  # noqa: F401  (registers the ids)
-
-    if args.batch == 1:
-        env = gym.make(args.env, obs_mode=args.obs_mode)
-    else:
-        env = gym.make_vec(args.env, num_envs=args.batch, vectorization_mode="vector_entry_point",
-                           obs_mode=args.obs_mode)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-
-    def run() -> None:
-        for _ in range(args.steps):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if args.batch == 1 and (terminated or truncated):
-                env.reset()
-
-    return run, f"{args.steps} steps of {args.env}, B = {args.batch}, {args.obs_mode} observations"
 
 
 # --- the replay process ---------------------------------------------------------------------------------------
@@ -182,8 +95,8 @@ def _write_symbol_map() -> int:
     """Write ``/tmp/perf-<pid>.map`` for the machine code of every compiled kernel of this process; returns the
     number of functions mapped."""
     entries: dict[int, str] = {}
-    for module in _kernel_modules():
-        for name, kernel in _dispatchers(module).items():
+    for module in kernel_modules():
+        for name, kernel in dispatchers(module).items():
             for result in kernel.overloads.values():
                 library = result.library
                 final = getattr(library, "_final_module", None)
@@ -214,7 +127,7 @@ def _replay(recording: Path, seconds: float, threads: int, frequency: int, data:
     calls = pickle.loads(recording.read_bytes())
     kernels = {(module, name): getattr(importlib.import_module(module), name) for module, name, _ in calls}
     for module, name, arguments in calls:  # compiles each kernel for its recorded types
-        kernels[module, name](*[_copy(a) for a in arguments])
+        kernels[module, name](*fresh(arguments))
     mapped = _write_symbol_map()
     perf = subprocess.Popen(["perf", "record", "-q", "-F", str(frequency), "-p", str(os.getpid()), "-o", str(data)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -223,7 +136,7 @@ def _replay(recording: Path, seconds: float, threads: int, frequency: int, data:
     rounds = 0
     while time.perf_counter() - began < seconds and perf.poll() is None:
         for module, name, arguments in calls:
-            kernels[module, name](*[_copy(a) for a in arguments])
+            kernels[module, name](*fresh(arguments))
         rounds += 1
     elapsed = time.perf_counter() - began
     if perf.poll() is not None:  # perf stopped by itself: it could not profile this process
@@ -259,14 +172,7 @@ def _dso_group(dso: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", type=Path, default=ROOT / "configs/train/catching_apg_demo.yaml",
-                        help="the APG workload's training config")
-    add_override_argument(parser)
-    parser.add_argument("--no-grad", action="store_true", help="the APG rollout without autograd")
-    parser.add_argument("--env", help="an env id: profile --steps env steps instead of an APG rollout")
-    parser.add_argument("--batch", type=int, default=16, help="the env workload's copies (1: a single env)")
-    parser.add_argument("--steps", type=int, default=10, help="the env workload's steps")
-    parser.add_argument("--obs-mode", default="pixels", help="the env workload's observations")
+    add_workload_arguments(parser)
     parser.add_argument("--seconds", type=float, default=15.0, help="how long the replay runs under perf")
     parser.add_argument("--frequency", type=int, default=2000, help="perf's samples a second")
     add_threads_argument(parser, 2)
@@ -277,15 +183,15 @@ def main() -> None:
     if args.replay is not None:
         _replay(args.replay, args.seconds, args.threads, args.frequency, args.perf_data)
         return
-    if args.batch < 1 or args.steps < 1 or args.seconds <= 0:
-        parser.error("--batch and --steps must be at least 1 and --seconds positive")
+    if args.seconds <= 0:
+        parser.error("--seconds must be positive")
     if shutil.which("perf") is None:
         print("kernel_profile: Linux `perf` was not found (install linux-perf / linux-tools); nothing profiled",
               file=sys.stderr)
         sys.exit(2)
     set_threads(args.threads)
-    run_workload, what = _env_workload(args) if args.env else _apg_workload(args)
-    calls = _record(run_workload)
+    run_workload, what = workload(args)
+    calls = record(run_workload)
     print(f"{what}: {len(calls)} kernel calls recorded", flush=True)
     with tempfile.TemporaryDirectory(prefix="kernel_profile_") as scratch:
         folder = Path(scratch)
