@@ -164,6 +164,11 @@ def main() -> None:
             by_kernel.setdefault(name, []).append(arguments)
     print(f"{what}: {len(calls)} kernel calls recorded, {sum(map(len, by_kernel.values()))} of {module_name}",
           flush=True)
+    missing = sorted(set(args.kernels or ()) - set(by_kernel))
+    if missing or not by_kernel:
+        called = sorted({name for module, name, _ in calls if module == module_name})
+        raise SystemExit(f"kernel_ab: the workload did not call {', '.join(missing) if missing else 'any of them'}; "
+                         f"of {module_name} it called {', '.join(called) if called else 'nothing'}")
     rows, skipped = [], {}
     with tempfile.TemporaryDirectory(prefix="kernel_ab_") as scratch:
         base_module = load_version(source, Path(scratch), "kernel_ab_base")
