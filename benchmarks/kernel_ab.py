@@ -26,6 +26,7 @@ timed. Prints a table; writes ``results/kernel_ab.{json,md}``.
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import statistics
 import subprocess
@@ -152,11 +153,11 @@ def main() -> None:
     except ValueError as error:
         parser.error(str(error))
     set_threads(args.threads)
-
-    import importlib
-
     tree_module = importlib.import_module(module_name)
-    run_workload, what = workload(args)
+    try:
+        run_workload, what = workload(args)
+    except ValueError as error:
+        parser.error(str(error))
     calls: list[Call] = record(run_workload)
     by_kernel: dict[str, list[list[Any]]] = {}
     for module, name, arguments in calls:

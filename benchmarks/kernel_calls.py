@@ -83,11 +83,12 @@ def add_workload_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def workload(args: argparse.Namespace) -> tuple[Callable[[], None], str]:
-    """The workload :func:`add_workload_arguments` chose, and a line that says what it is."""
+    """The workload :func:`add_workload_arguments` chose, and a line that says what it is. Raises ``ValueError``
+    for arguments that do not make one (for the caller's ``parser.error``)."""
     if args.batch < 1 or args.steps < 1:
-        raise SystemExit("--batch and --steps must be at least 1")
+        raise ValueError("--batch and --steps must be at least 1")
     if args.env and args.block:
-        raise SystemExit("choose one workload: --env or --block")
+        raise ValueError("choose one workload: --env or --block")
     if args.env:
         return env_workload(args.env, args.batch, args.steps, args.obs_mode)
     if args.block:

@@ -190,7 +190,10 @@ def main() -> None:
               file=sys.stderr)
         sys.exit(2)
     set_threads(args.threads)
-    run_workload, what = workload(args)
+    try:
+        run_workload, what = workload(args)
+    except ValueError as error:
+        parser.error(str(error))
     calls = record(run_workload)
     print(f"{what}: {len(calls)} kernel calls recorded", flush=True)
     with tempfile.TemporaryDirectory(prefix="kernel_profile_") as scratch:
