@@ -3,11 +3,13 @@
 
     python benchmarks/step_breakdown.py [--block 9000] [--physics full] [--steps 200]
     python benchmarks/step_breakdown.py --env SPNets/Catching-v0 [--batch 16] [--steps 200]
+    python benchmarks/step_breakdown.py --block 9000 --grad          # or --env ID --grad
 
 ``--block N``: forward steps (no grad) of ``benchmarks/step_time.py``'s block of ~N particles (``--physics`` as
 there). ``--env ID``: steps of the vector env with ``--batch`` copies, pixel observations, random actions.
 After ``--warmup`` steps, each call site below is timed (``time.perf_counter`` around the call, the Python
-between it and the kernel included) and summed over ``--steps`` steps:
+between it and the kernel included; a call site inside another counts in the outer one) and summed over
+``--steps`` steps:
 
 * ``solver pass``: :meth:`spnets_gym.physics.fused_pass._Plan.correction` (one a solver iteration);
 * ``viscosity``: ``_Plan.viscosity``;
@@ -19,6 +21,21 @@ between it and the kernel included) and summed over ``--steps`` steps:
 * ``the rest``: the step less those: PyTorch operations, the scene's and env's Python, the camera, and the pair
   list's scatter chunks (cut once a list, before the first pass).
 
+With ``--env`` it also prints the call sites' sum (the compiled kernels with the Python that calls them) and the
+env steps a second the vector env would reach if everything else cost nothing: a bound on its throughput.
+
+``--grad``: every step is timed twice from the same state, one after the other: without a graph and with one (the
+graph-recorded forward, then one backward); each call site gets three columns, forward-only, graph forward and
+backward ms a step. The block's step is ``SPNet.forward``, from positions and velocities that require a gradient
+in the graph, its loss a fixed random weighting of the new positions and velocities. An env's step is its task's
+physics, not the vector env's step: ``SceneTask.differentiable_step`` under random actions (that require a
+gradient in the graph; the loss the rewards' sum; no camera, no env bookkeeping). The backward's call sites are the
+adjoints: ``_Plan.correction_adjoint``, ``_Plan.viscosity_adjoint``, ``fused_sdf._adjoint`` and
+``_surface_adjoint`` (``scene SDF``), ``_Sweep.backward``. It prints ``(graph forward + backward) / forward-only``
+for the step and each call site, and what a ratio of ``--target`` (issue 30's 2.0 by default) leaves every part but
+the solver passes and the viscosity: the ms of graph + backward it allows them beside their forward-only ms, and
+the step's ratio were their graph free and their backward free or as long as their forward.
+
 Prints a table (ms a step, share, calls a step) and writes JSON. Medians are not meaningful here (the parts are
 summed), so run it twice on a noisy machine.
 """
@@ -27,7 +44,9 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 if not __package__:  # run as a file: this folder is on sys.path, and the harness puts the repository root there
@@ -37,58 +56,190 @@ from benchmarks.cases import PHYSICS, block_world  # noqa: E402
 from benchmarks.harness import RESULTS, add_threads_argument, print_row, set_threads, write_results  # noqa: E402
 
 WIDTHS = ("<18", 8, 6, 10)
+GRAD_WIDTHS = ("<18", 9, 9, 8, 9)
+#: The parts whose graph and backward the bound of ``--grad`` keeps (every other part's is taken as free).
+SOLVER_PARTS = ("solver pass", "viscosity")
+REST = "the rest"
+
+#: What the call sites' times are added to: ``"forward"`` (no graph), ``"graph"`` (its recorded forward) or
+#: ``"backward"``; set by the stepper around each part of a step.
+_phase = ["forward"]
 
 
-def _instrument(totals: collections.Counter, calls: collections.Counter) -> None:
-    """Wrap the call sites named in the module docs so that each call adds its wall time to ``totals``."""
+class Totals:
+    """Seconds and calls of each call site, by phase (``forward``, ``graph``, ``backward``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+        self.calls: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+        self.depth = 0  # a call site inside another counts in the outer one only
+
+    def clear(self) -> None:
+        self.seconds.clear()
+        self.calls.clear()
+
+
+@contextlib.contextmanager
+def instrumented(totals: Totals) -> Iterator[Totals]:
+    """While in the block, the call sites named in the module docs add their wall time to ``totals`` (the
+    originals are put back on leaving)."""
     import spnets_gym.physics.fused_pass as fused_pass
     import spnets_gym.physics.fused_sdf as fused_sdf
     import spnets_gym.physics.pbf as pbf
 
-    def timed(owner, name: str, label: str) -> None:
-        original = getattr(owner, name)
+    originals: list[tuple[object, str, object]] = []
+
+    def timed(owner, name: str, label: str, static: bool = False) -> None:
+        original = owner.__dict__[name]  # as stored: a staticmethod stays one
+        function = original.__func__ if isinstance(original, staticmethod) else original
 
         def wrapper(*args, **kwargs):
+            if totals.depth:
+                return function(*args, **kwargs)
+            totals.depth += 1
             started = time.perf_counter()
             try:
-                return original(*args, **kwargs)
+                return function(*args, **kwargs)
             finally:
-                totals[label] += time.perf_counter() - started
-                calls[label] += 1
+                totals.depth -= 1
+                totals.seconds[_phase[0]][label] += time.perf_counter() - started
+                totals.calls[_phase[0]][label] += 1
 
-        setattr(owner, name, wrapper)
+        originals.append((owner, name, original))
+        setattr(owner, name, staticmethod(wrapper) if static else wrapper)
 
-    timed(fused_pass._Plan, "correction", "solver pass")
-    timed(fused_pass._Plan, "viscosity", "viscosity")
-    timed(fused_sdf, "_evaluate", "scene SDF")
-    timed(fused_sdf, "_surface_forward", "scene SDF")
-    timed(fused_sdf.FusedSceneSDF, "sweep", "collision sweep")
-    timed(pbf, "find_neighbors", "neighbour search")
+    try:
+        timed(fused_pass._Plan, "correction", "solver pass")
+        timed(fused_pass._Plan, "viscosity", "viscosity")
+        timed(fused_sdf, "_evaluate", "scene SDF")
+        timed(fused_sdf, "_surface_forward", "scene SDF")
+        timed(fused_sdf.FusedSceneSDF, "sweep", "collision sweep")
+        timed(pbf, "find_neighbors", "neighbour search")
+        # the adjoints (--grad's backward)
+        timed(fused_pass._Plan, "correction_adjoint", "solver pass")
+        timed(fused_pass._Plan, "viscosity_adjoint", "viscosity")
+        timed(fused_sdf, "_adjoint", "scene SDF")
+        timed(fused_sdf, "_surface_adjoint", "scene SDF")
+        timed(fused_sdf._Sweep, "backward", "collision sweep", static=True)  # autograd looks it up on the class
+        yield totals
+    finally:
+        for owner, name, original in reversed(originals):
+            setattr(owner, name, original)
 
 
-def _block_stepper(particles: int, physics: str):
+def _timed_phase(phase: str, seconds: collections.Counter, function: Callable[[], object]) -> object:
+    _phase[0] = phase
+    started = time.perf_counter()
+    try:
+        return function()
+    finally:
+        seconds[phase] += time.perf_counter() - started
+        _phase[0] = "forward"
+
+
+def _block_stepper(particles: int, physics: str, grad: bool, steps: collections.Counter) -> Callable[[], None]:
     import torch
 
     net, positions, velocities, translation, rotation = block_world(particles, iterations=3, device="cpu",
                                                                     dtype="float32", physics=physics)
     state = [positions, velocities]
+    generator = torch.Generator().manual_seed(0)
+    weights = [torch.randn(positions.shape, generator=generator, dtype=positions.dtype) for _ in range(2)]
+
+    def forward(p: torch.Tensor, v: torch.Tensor) -> tuple:
+        with torch.no_grad():
+            return net(p, v, translation, rotation)
+
+    def graph(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        p, v = p.detach().requires_grad_(True), v.detach().requires_grad_(True)
+        new_p, new_v = net(p, v, translation, rotation)
+        return (new_p * weights[0]).sum() + (new_v * weights[1]).sum()
 
     def step() -> None:
-        with torch.no_grad():
-            state[0], state[1] = net(state[0], state[1], translation, rotation)
+        start = tuple(state)
+        after = _timed_phase("forward", steps, lambda: forward(*start))
+        if grad:  # the same step from the same state, with its graph
+            loss = _timed_phase("graph", steps, lambda: graph(*start))
+            _timed_phase("backward", steps, loss.backward)
+        state[:] = after
 
     return step
 
 
-def _env_stepper(env_id: str, batch: int):
+def _env_stepper(env_id: str, batch: int, grad: bool, steps: collections.Counter) -> Callable[[], None]:
     import gymnasium as gym
+    import torch
 
     import spnets_gym  # noqa: F401  (registers the ids)
 
     env = gym.make_vec(env_id, num_envs=batch, vectorization_mode="vector_entry_point", obs_mode="pixels")
     env.reset(seed=0)
     env.action_space.seed(0)
-    return lambda: env.step(env.action_space.sample())
+    if not grad:
+        return lambda: _timed_phase("forward", steps, lambda: env.step(env.action_space.sample()))
+    vector = env.unwrapped
+    task = vector.task
+    held = [vector.state.detach()]
+    dtype = task.scene.dtype
+
+    def step() -> None:
+        actions = torch.as_tensor(env.action_space.sample(), dtype=dtype)
+        state = held[0]
+        with torch.no_grad():
+            after, _ = _timed_phase("forward", steps, lambda: task.differentiable_step(state, actions))
+        differentiable = actions.clone().requires_grad_(True)
+        _, rewards = _timed_phase("graph", steps, lambda: task.differentiable_step(state, differentiable))
+        _timed_phase("backward", steps, lambda: rewards.sum().backward())
+        held[0] = after.detach()
+
+    return step
+
+
+def _forward_rows(totals: Totals, elapsed: float) -> list[tuple[str, float, float]]:
+    seconds, calls = totals.seconds["forward"], totals.calls["forward"]
+    rest = elapsed - sum(seconds.values())
+    return [(label, value, calls[label]) for label, value in seconds.most_common()] + [(REST, rest, 0)]
+
+
+def grad_headroom(parts: dict[str, dict[str, float]], step: dict[str, float], target: float) -> dict[str, float]:
+    """What a ``(graph forward + backward) / forward-only`` of ``target`` leaves the step's other parts.
+
+    ``parts[label]`` and ``step`` map ``forward``, ``graph`` and ``backward`` to ms a step. Returns the ms of
+    graph forward + backward of :data:`SOLVER_PARTS` (``solver_ms``), the ms the target leaves every other part
+    for its graph forward and backward (``left_ms``), those parts' forward-only ms (``others_forward_ms``), and
+    the step's ratio with the solver parts as measured and the others at their forward-only cost in the graph
+    and either without a backward (``bound``) or with a backward as long as their forward wherever they have one
+    (a measured backward above zero; ``bound_backward_as_forward``)."""
+    solver = sum(parts[label]["graph"] + parts[label]["backward"] for label in SOLVER_PARTS if label in parts)
+    others = step["forward"] - sum(parts[label]["forward"] for label in SOLVER_PARTS if label in parts)
+    with_backward = sum(ms["forward"] for label, ms in parts.items()
+                        if label not in SOLVER_PARTS and ms["backward"] > 0.0)
+    return {"solver_ms": solver, "left_ms": target * step["forward"] - solver, "others_forward_ms": others,
+            "bound": (solver + others) / step["forward"],
+            "bound_backward_as_forward": (solver + others + with_backward) / step["forward"]}
+
+
+def _grad_table(totals: Totals, steps: collections.Counter, count: int, target: float) -> dict:
+    phases = ("forward", "graph", "backward")
+    labels = sorted(set().union(*(totals.seconds[p] for p in phases)),
+                    key=lambda label: -totals.seconds["forward"][label])
+    per_step = {phase: 1000 * steps[phase] / count for phase in phases}
+    parts = {label: {phase: 1000 * totals.seconds[phase][label] / count for phase in phases} for label in labels}
+    parts[REST] = {phase: per_step[phase] - sum(parts[label][phase] for label in labels) for phase in phases}
+    ratio = (per_step["graph"] + per_step["backward"]) / per_step["forward"]
+    print_row(("part", "fwd ms", "graph ms", "bwd ms", "(g+b)/f"), GRAD_WIDTHS)
+    for label, ms in [("the step", per_step), *parts.items()]:
+        part_ratio = (ms["graph"] + ms["backward"]) / ms["forward"] if ms["forward"] > 0 else float("nan")
+        print_row((label, f"{ms['forward']:.3f}", f"{ms['graph']:.3f}", f"{ms['backward']:.3f}", f"{part_ratio:.2f}"),
+                  GRAD_WIDTHS)
+    headroom = grad_headroom(parts, per_step, target)
+    print(f"(graph forward + backward) / forward-only of the step: {ratio:.2f}. The {' and '.join(SOLVER_PARTS)} "
+          f"alone: {headroom['solver_ms']:.2f} ms of graph + backward; {target:g}x the forward leaves "
+          f"{headroom['left_ms']:.2f} ms for every other part's graph + backward, whose forward-only takes "
+          f"{headroom['others_forward_ms']:.2f} ms. The step's ratio with those free in the graph: "
+          f"{headroom['bound']:.2f} without their backward, {headroom['bound_backward_as_forward']:.2f} with a "
+          f"backward as long as their forward")
+    return {"ms_per_step": per_step, "parts": parts, "ratio": ratio, "target": target, **headroom}
 
 
 def main() -> None:
@@ -101,6 +252,11 @@ def main() -> None:
     parser.add_argument("--physics", default="full", choices=sorted(PHYSICS),
                         help="with --block: what the step computes, as step_time.py's --physics")
     parser.add_argument("--batch", type=int, default=16, help="with --env: copies")
+    parser.add_argument("--grad", action="store_true",
+                        help="time each step without and with its graph and backward, alternately")
+    parser.add_argument("--target", type=float, default=2.0,
+                        help="with --grad: the (graph forward + backward) / forward-only ratio whose headroom "
+                             "is printed")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=20)
     add_threads_argument(parser, 2)
@@ -108,28 +264,47 @@ def main() -> None:
     args = parser.parse_args()
     if args.env is None and args.block is None:
         args.block = 9000
+    for name in ("batch", "steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if args.warmup < 0:
+        parser.error(f"--warmup must be at least 0, got {args.warmup}")
     set_threads(args.threads)
     retain_freed_memory()
-    step = _env_stepper(args.env, args.batch) if args.env else _block_stepper(args.block, args.physics)
+    steps: collections.Counter = collections.Counter()
+    if args.env:
+        step = _env_stepper(args.env, args.batch, args.grad, steps)
+    else:
+        step = _block_stepper(args.block, args.physics, args.grad, steps)
     for _ in range(args.warmup):
         step()
-    totals, calls = collections.Counter(), collections.Counter()
-    _instrument(totals, calls)
-    started = time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    elapsed = time.perf_counter() - started
-    rest = elapsed - sum(totals.values())
-    rows = [(label, seconds, calls[label]) for label, seconds in totals.most_common()] + [("the rest", rest, 0)]
+    totals = Totals()
+    steps.clear()
+    with instrumented(totals):
+        for _ in range(args.steps):
+            step()
     title = f"{args.env} B = {args.batch}" if args.env else f"block of ~{args.block} ({args.physics} physics)"
-    print(f"{title}: {1000 * elapsed / args.steps:.2f} ms a step over {args.steps} steps, {args.threads} threads")
-    print_row(("part", "ms/step", "share", "calls/step"), WIDTHS)
-    for label, seconds, count in rows:
-        print_row((label, f"{1000 * seconds / args.steps:.3f}", f"{100 * seconds / elapsed:.1f}%",
-                   f"{count / args.steps:.1f}"), WIDTHS)
-    record = {"what": title, "steps": args.steps, "threads": args.threads, "ms_per_step": 1000 * elapsed / args.steps,
-              "parts": {label: {"ms_per_step": 1000 * seconds / args.steps, "calls_per_step": count / args.steps}
-                        for label, seconds, count in rows}}
+    record = {"what": title, "steps": args.steps, "threads": args.threads, "grad": args.grad}
+    if args.grad:
+        print(f"{title}: {args.steps} steps, each without and with its graph, {args.threads} threads")
+        record.update(_grad_table(totals, steps, args.steps, args.target))
+    else:
+        elapsed = steps["forward"]
+        rows = _forward_rows(totals, elapsed)
+        print(f"{title}: {1000 * elapsed / args.steps:.2f} ms a step over {args.steps} steps, {args.threads} threads")
+        print_row(("part", "ms/step", "share", "calls/step"), WIDTHS)
+        for label, seconds, count in rows:
+            print_row((label, f"{1000 * seconds / args.steps:.3f}", f"{100 * seconds / elapsed:.1f}%",
+                       f"{count / args.steps:.1f}"), WIDTHS)
+        record.update(ms_per_step=1000 * elapsed / args.steps,
+                      parts={label: {"ms_per_step": 1000 * seconds / args.steps, "calls_per_step": count / args.steps}
+                             for label, seconds, count in rows})
+        if args.env:
+            sites = 1000 * (elapsed - rows[-1][1]) / args.steps
+            bound = 1000 * args.batch / sites
+            print(f"the call sites alone: {sites:.2f} ms a step; with everything else free: at most {bound:,.0f} "
+                  f"env steps/s at B = {args.batch}")
+            record.update(call_sites_ms_per_step=sites, env_steps_per_s_bound=bound)
     write_results(args.json, record)
     print(f"wrote {args.json}")
 
