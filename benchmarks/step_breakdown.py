@@ -61,22 +61,35 @@ GRAD_WIDTHS = ("<18", 9, 9, 8, 9)
 SOLVER_PARTS = ("solver pass", "viscosity")
 REST = "the rest"
 
-#: What the call sites' times are added to: ``"forward"`` (no graph), ``"graph"`` (its recorded forward) or
-#: ``"backward"``; set by the stepper around each part of a step.
-_phase = ["forward"]
+PHASES = ("forward", "graph", "backward")
 
 
 class Totals:
-    """Seconds and calls of each call site, by phase (``forward``, ``graph``, ``backward``)."""
+    """Seconds and calls of each call site, and seconds of the steps, by phase: ``forward`` (no graph), ``graph``
+    (the graph-recorded forward) or ``backward``."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
         self.calls: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+        self.steps: collections.Counter = collections.Counter()  # the whole steps' seconds
+        self.phase = "forward"  # what the call sites' times are added to
         self.depth = 0  # a call site inside another counts in the outer one only
 
     def clear(self) -> None:
+        """Forget what was timed (the warm-up's steps)."""
         self.seconds.clear()
         self.calls.clear()
+        self.steps.clear()
+
+    def timed(self, phase: str, function: Callable[[], object]) -> object:
+        """``function()``, its time added to the steps' ``phase`` and its call sites' to theirs."""
+        self.phase = phase
+        started = time.perf_counter()
+        try:
+            return function()
+        finally:
+            self.steps[phase] += time.perf_counter() - started
+            self.phase = "forward"
 
 
 @contextlib.contextmanager
@@ -89,9 +102,10 @@ def instrumented(totals: Totals) -> Iterator[Totals]:
 
     originals: list[tuple[object, str, object]] = []
 
-    def timed(owner, name: str, label: str, static: bool = False) -> None:
+    def timed(owner, name: str, label: str) -> None:
         original = owner.__dict__[name]  # as stored: a staticmethod stays one
-        function = original.__func__ if isinstance(original, staticmethod) else original
+        static = isinstance(original, staticmethod)
+        function = original.__func__ if static else original
 
         def wrapper(*args, **kwargs):
             if totals.depth:
@@ -102,8 +116,8 @@ def instrumented(totals: Totals) -> Iterator[Totals]:
                 return function(*args, **kwargs)
             finally:
                 totals.depth -= 1
-                totals.seconds[_phase[0]][label] += time.perf_counter() - started
-                totals.calls[_phase[0]][label] += 1
+                totals.seconds[totals.phase][label] += time.perf_counter() - started
+                totals.calls[totals.phase][label] += 1
 
         originals.append((owner, name, original))
         setattr(owner, name, staticmethod(wrapper) if static else wrapper)
@@ -120,24 +134,14 @@ def instrumented(totals: Totals) -> Iterator[Totals]:
         timed(fused_pass._Plan, "viscosity_adjoint", "viscosity")
         timed(fused_sdf, "_adjoint", "scene SDF")
         timed(fused_sdf, "_surface_adjoint", "scene SDF")
-        timed(fused_sdf._Sweep, "backward", "collision sweep", static=True)  # autograd looks it up on the class
+        timed(fused_sdf._Sweep, "backward", "collision sweep")  # autograd looks it up on the class
         yield totals
     finally:
         for owner, name, original in reversed(originals):
             setattr(owner, name, original)
 
 
-def _timed_phase(phase: str, seconds: collections.Counter, function: Callable[[], object]) -> object:
-    _phase[0] = phase
-    started = time.perf_counter()
-    try:
-        return function()
-    finally:
-        seconds[phase] += time.perf_counter() - started
-        _phase[0] = "forward"
-
-
-def _block_stepper(particles: int, physics: str, grad: bool, steps: collections.Counter) -> Callable[[], None]:
+def _block_stepper(particles: int, physics: str, grad: bool, totals: Totals) -> Callable[[], None]:
     import torch
 
     net, positions, velocities, translation, rotation = block_world(particles, iterations=3, device="cpu",
@@ -157,16 +161,16 @@ def _block_stepper(particles: int, physics: str, grad: bool, steps: collections.
 
     def step() -> None:
         start = tuple(state)
-        after = _timed_phase("forward", steps, lambda: forward(*start))
+        after = totals.timed("forward", lambda: forward(*start))
         if grad:  # the same step from the same state, with its graph
-            loss = _timed_phase("graph", steps, lambda: graph(*start))
-            _timed_phase("backward", steps, loss.backward)
+            loss = totals.timed("graph", lambda: graph(*start))
+            totals.timed("backward", loss.backward)
         state[:] = after
 
     return step
 
 
-def _env_stepper(env_id: str, batch: int, grad: bool, steps: collections.Counter) -> Callable[[], None]:
+def _env_stepper(env_id: str, batch: int, grad: bool, totals: Totals) -> Callable[[], None]:
     import gymnasium as gym
     import torch
 
@@ -176,7 +180,7 @@ def _env_stepper(env_id: str, batch: int, grad: bool, steps: collections.Counter
     env.reset(seed=0)
     env.action_space.seed(0)
     if not grad:
-        return lambda: _timed_phase("forward", steps, lambda: env.step(env.action_space.sample()))
+        return lambda: totals.timed("forward", lambda: env.step(env.action_space.sample()))
     vector = env.unwrapped
     task = vector.task
     held = [vector.state.detach()]
@@ -186,10 +190,10 @@ def _env_stepper(env_id: str, batch: int, grad: bool, steps: collections.Counter
         actions = torch.as_tensor(env.action_space.sample(), dtype=dtype)
         state = held[0]
         with torch.no_grad():
-            after, _ = _timed_phase("forward", steps, lambda: task.differentiable_step(state, actions))
+            after, _ = totals.timed("forward", lambda: task.differentiable_step(state, actions))
         differentiable = actions.clone().requires_grad_(True)
-        _, rewards = _timed_phase("graph", steps, lambda: task.differentiable_step(state, differentiable))
-        _timed_phase("backward", steps, lambda: rewards.sum().backward())
+        _, rewards = totals.timed("graph", lambda: task.differentiable_step(state, differentiable))
+        totals.timed("backward", lambda: rewards.sum().backward())
         held[0] = after.detach()
 
     return step
@@ -219,13 +223,12 @@ def grad_headroom(parts: dict[str, dict[str, float]], step: dict[str, float], ta
             "bound_backward_as_forward": (solver + others + with_backward) / step["forward"]}
 
 
-def _grad_table(totals: Totals, steps: collections.Counter, count: int, target: float) -> dict:
-    phases = ("forward", "graph", "backward")
-    labels = sorted(set().union(*(totals.seconds[p] for p in phases)),
+def _grad_table(totals: Totals, count: int, target: float) -> dict:
+    labels = sorted(set().union(*(totals.seconds[p] for p in PHASES)),
                     key=lambda label: -totals.seconds["forward"][label])
-    per_step = {phase: 1000 * steps[phase] / count for phase in phases}
-    parts = {label: {phase: 1000 * totals.seconds[phase][label] / count for phase in phases} for label in labels}
-    parts[REST] = {phase: per_step[phase] - sum(parts[label][phase] for label in labels) for phase in phases}
+    per_step = {phase: 1000 * totals.steps[phase] / count for phase in PHASES}
+    parts = {label: {phase: 1000 * totals.seconds[phase][label] / count for phase in PHASES} for label in labels}
+    parts[REST] = {phase: per_step[phase] - sum(parts[label][phase] for label in labels) for phase in PHASES}
     ratio = (per_step["graph"] + per_step["backward"]) / per_step["forward"]
     print_row(("part", "fwd ms", "graph ms", "bwd ms", "(g+b)/f"), GRAD_WIDTHS)
     for label, ms in [("the step", per_step), *parts.items()]:
@@ -271,15 +274,14 @@ def main() -> None:
         parser.error(f"--warmup must be at least 0, got {args.warmup}")
     set_threads(args.threads)
     retain_freed_memory()
-    steps: collections.Counter = collections.Counter()
+    totals = Totals()
     if args.env:
-        step = _env_stepper(args.env, args.batch, args.grad, steps)
+        step = _env_stepper(args.env, args.batch, args.grad, totals)
     else:
-        step = _block_stepper(args.block, args.physics, args.grad, steps)
+        step = _block_stepper(args.block, args.physics, args.grad, totals)
     for _ in range(args.warmup):
         step()
-    totals = Totals()
-    steps.clear()
+    totals.clear()
     with instrumented(totals):
         for _ in range(args.steps):
             step()
@@ -287,9 +289,9 @@ def main() -> None:
     record = {"what": title, "steps": args.steps, "threads": args.threads, "grad": args.grad}
     if args.grad:
         print(f"{title}: {args.steps} steps, each without and with its graph, {args.threads} threads")
-        record.update(_grad_table(totals, steps, args.steps, args.target))
+        record.update(_grad_table(totals, args.steps, args.target))
     else:
-        elapsed = steps["forward"]
+        elapsed = totals.steps["forward"]
         rows = _forward_rows(totals, elapsed)
         print(f"{title}: {1000 * elapsed / args.steps:.2f} ms a step over {args.steps} steps, {args.threads} threads")
         print_row(("part", "ms/step", "share", "calls/step"), WIDTHS)

@@ -4,8 +4,6 @@ benchmark's, not a test's."""
 
 from __future__ import annotations
 
-import collections
-
 import pytest
 
 from benchmarks.step_breakdown import Totals, _block_stepper, grad_headroom, instrumented
@@ -30,15 +28,14 @@ def test_every_call_site_is_timed_once_a_phase_and_put_back() -> None:
     import spnets_gym.physics.fused_sdf as fused_sdf
 
     originals = (fused_pass._Plan.correction, fused_sdf._surface_adjoint, fused_sdf._Sweep.__dict__["backward"])
-    steps: collections.Counter = collections.Counter()
-    step = _block_stepper(300, "full", True, steps)
-    step()  # compiled and warm before timing
-    steps.clear()
     totals = Totals()
+    step = _block_stepper(300, "full", True, totals)
+    step()  # compiled and warm before timing
+    totals.clear()
     with instrumented(totals):
         step()
     assert (fused_pass._Plan.correction, fused_sdf._surface_adjoint, fused_sdf._Sweep.__dict__["backward"]) == originals
-    assert set(steps) == {"forward", "graph", "backward"}
+    assert set(totals.steps) == {"forward", "graph", "backward"}
     for phase in ("forward", "graph"):
         assert totals.calls[phase]["solver pass"] == 3  # one a solver iteration
         assert totals.calls[phase]["viscosity"] == 1
@@ -49,5 +46,5 @@ def test_every_call_site_is_timed_once_a_phase_and_put_back() -> None:
     assert totals.calls["backward"]["scene SDF"] == 6
     assert "neighbour search" not in totals.calls["backward"]
     for phase, seconds in totals.seconds.items():  # the parts fit in their phase's step
-        assert sum(seconds.values()) <= steps[phase]
+        assert sum(seconds.values()) <= totals.steps[phase]
     assert totals.depth == 0
