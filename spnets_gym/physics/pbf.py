@@ -659,6 +659,10 @@ class SPNet(nn.Module):
               active: Tensor | None = None, constraints: tuple[Constraint, ...] = ()) -> tuple[Tensor, Tensor]:
         cfg = self.config
         batch_size, count, dim = positions.shape
+        if active is not None and bool(active.all()):
+            # Every particle simulated: the step without the mask is the same, bit for bit, and skips its three
+            # selects (~50 µs each at B = 16) and the pair list's own check.
+            active = None
         dt = cfg.timestep
         gravity = self.gravity.to(dtype=velocities.dtype, device=velocities.device)
         velocities = velocities + dt * gravity

@@ -338,10 +338,11 @@ class LadleScene(Scene):
         cfg = self.config
         local = world_to_local(state.positions, state.translation[:, 1:], state.rotation[:, 1:])[:, 0]
         c = self._bowl_centre
-        radial = local[..., 0::2].norm(dim=-1)
+        # The squared radius: a norm of the strided (x, z) view takes PyTorch's slow reduction (~10× this).
+        radial_squared = local[..., 0] * local[..., 0] + local[..., 2] * local[..., 2]
         y = local[..., 1]
         in_hemisphere = ((local - local.new_tensor([0.0, c, 0.0])).norm(dim=-1) < cfg.bowl_radius) & (y < c)
-        in_collar = (radial < cfg.bowl_radius) & (y >= c) & (y < self._rim + cfg.particle_spacing)
+        in_collar = (radial_squared < cfg.bowl_radius**2) & (y >= c) & (y < self._rim + cfg.particle_spacing)
         return in_hemisphere | in_collar
 
     def in_tank(self, state: SceneState) -> Tensor:

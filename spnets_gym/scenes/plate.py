@@ -333,9 +333,12 @@ class PlateScene(Scene):
         """
         cfg = self.config
         rho = (cfg.bowl_inner_radius**2 + cfg.bowl_depth**2) / (2.0 * cfg.bowl_depth)
-        offset = positions[:, :, None, :] - self.bowl_centres.to(positions.dtype)  # (B, N, 8, 3)
-        offset = offset - offset.new_tensor([0.0, cfg.bowl_wall + rho, 0.0])
-        inside = (offset * offset).sum(-1) < rho * rho
+        centres = self.bowl_centres.to(positions.dtype)  # (8, 3)
+        # Axis by axis, (B, N, 8) each: a (B, N, 8, 3) broadcast ran ~2× slower, and the sum is the same bits.
+        dx = positions[:, :, None, 0] - centres[:, 0]
+        dy = (positions[:, :, None, 1] - centres[:, 1]) - (cfg.bowl_wall + rho)
+        dz = positions[:, :, None, 2] - centres[:, 2]
+        inside = dx * dx + dy * dy + dz * dz < rho * rho
         below = positions[:, :, None, 1] < cfg.bowl_rim_height
         return inside & below
 
@@ -350,9 +353,10 @@ class PlateScene(Scene):
         cfg = self.config
         rotation = quaternion_to_matrix(state.rotation[:, 0])  # (B, 3, 3)
         local = (state.positions - state.translation[:, None, 0]) @ rotation  # R^T (p − t)
-        radial = local[..., 0::2].norm(dim=-1)
+        # The squared radius: a norm of the strided (x, z) view takes PyTorch's slow reduction (~10× this).
+        radial_squared = local[..., 0] * local[..., 0] + local[..., 2] * local[..., 2]
         top = cfg.plate_thickness + cfg.plate_rim_height + 2.0 * cfg.particle_spacing
-        return (radial < cfg.plate_radius) & (local[..., 1] > 0.0) & (local[..., 1] < top)
+        return (radial_squared < cfg.plate_radius**2) & (local[..., 1] > 0.0) & (local[..., 1] < top)
 
     def on_ground(self, positions: Tensor, in_bowl: Tensor | None = None) -> Tensor:
         """``(B, N)`` bool: particle in no bowl and within 2.5 spacings of the ground."""

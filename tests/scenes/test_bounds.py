@@ -56,6 +56,28 @@ def test_lost_particles_are_frozen_and_interact_with_nothing() -> None:
     assert torch.equal(p_a[:, 0], intruder[:, 0]) and bool((v_a[:, 0] == 0).all())
 
 
+
+def test_every_particle_active_steps_as_no_mask_bit_for_bit() -> None:
+    """A mask of every particle takes the unmasked step (its selects skipped): the same positions, velocities and
+    gradients bit for bit, in float32 and float64; the pouring cup moves, so the sweep and the walls take part."""
+    for dtype in (torch.float32, torch.float64):
+        scene = make_scene("pouring", SMALL_POURING, dtype=dtype)
+        state = scene.initial_state(2, variation={"target_grams": 100.0}, generator=torch.Generator().manual_seed(2))
+        with torch.no_grad():
+            for _ in range(3):
+                state = scene.step(state, torch.full((2, 1), 1.0, dtype=dtype))
+        translation, rotation = scene.object_poses(state.controlled, 4 * scene.timestep, state.variation)
+        results = []
+        for active in (None, torch.ones(state.positions.shape[:2], dtype=torch.bool)):
+            positions = state.positions.clone().requires_grad_(True)
+            new_p, new_v = scene.spnet(positions, state.velocities, translation, rotation,
+                                       previous_translation=state.translation, previous_rotation=state.rotation,
+                                       active=active)
+            (new_p.square().sum() + new_v.square().sum()).backward()
+            results.append((new_p.detach(), new_v.detach(), positions.grad))
+        for unmasked, masked in zip(*results):
+            assert torch.equal(unmasked, masked)
+
 def test_all_lost_liquid_settles_the_catching_episode() -> None:
     """Catching's `terminated` fires once the source is empty and every particle is lost (it could not before)."""
     scene = make_scene("catching", {"resolution": 0.5})
