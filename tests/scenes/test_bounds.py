@@ -56,7 +56,6 @@ def test_lost_particles_are_frozen_and_interact_with_nothing() -> None:
     assert torch.equal(p_a[:, 0], intruder[:, 0]) and bool((v_a[:, 0] == 0).all())
 
 
-
 def test_every_particle_active_steps_as_no_mask_bit_for_bit() -> None:
     """A mask of every particle takes the unmasked step (its selects skipped): the same positions, velocities and
     gradients bit for bit, in float32 and float64; the pouring cup moves, so the sweep and the walls take part."""
@@ -77,6 +76,7 @@ def test_every_particle_active_steps_as_no_mask_bit_for_bit() -> None:
             results.append((new_p.detach(), new_v.detach(), positions.grad))
         for unmasked, masked in zip(*results):
             assert torch.equal(unmasked, masked)
+
 
 def test_all_lost_liquid_settles_the_catching_episode() -> None:
     """Catching's `terminated` fires once the source is empty and every particle is lost (it could not before)."""
