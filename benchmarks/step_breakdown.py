@@ -223,18 +223,23 @@ def grad_headroom(parts: dict[str, dict[str, float]], step: dict[str, float], ta
             "bound_backward_as_forward": (solver + others + with_backward) / step["forward"]}
 
 
+def _grad_ratio(ms: dict[str, float]) -> float:
+    """``(graph forward + backward) / forward-only`` of a part or the step (``ms`` by phase; NaN without a
+    forward)."""
+    return (ms["graph"] + ms["backward"]) / ms["forward"] if ms["forward"] > 0 else float("nan")
+
+
 def _grad_table(totals: Totals, count: int, target: float) -> dict:
     labels = sorted(set().union(*(totals.seconds[p] for p in PHASES)),
                     key=lambda label: -totals.seconds["forward"][label])
     per_step = {phase: 1000 * totals.steps[phase] / count for phase in PHASES}
     parts = {label: {phase: 1000 * totals.seconds[phase][label] / count for phase in PHASES} for label in labels}
     parts[REST] = {phase: per_step[phase] - sum(parts[label][phase] for label in labels) for phase in PHASES}
-    ratio = (per_step["graph"] + per_step["backward"]) / per_step["forward"]
+    ratio = _grad_ratio(per_step)
     print_row(("part", "fwd ms", "graph ms", "bwd ms", "(g+b)/f"), GRAD_WIDTHS)
     for label, ms in [("the step", per_step), *parts.items()]:
-        part_ratio = (ms["graph"] + ms["backward"]) / ms["forward"] if ms["forward"] > 0 else float("nan")
-        print_row((label, f"{ms['forward']:.3f}", f"{ms['graph']:.3f}", f"{ms['backward']:.3f}", f"{part_ratio:.2f}"),
-                  GRAD_WIDTHS)
+        print_row((label, f"{ms['forward']:.3f}", f"{ms['graph']:.3f}", f"{ms['backward']:.3f}",
+                   f"{_grad_ratio(ms):.2f}"), GRAD_WIDTHS)
     headroom = grad_headroom(parts, per_step, target)
     print(f"(graph forward + backward) / forward-only of the step: {ratio:.2f}. The {' and '.join(SOLVER_PARTS)} "
           f"alone: {headroom['solver_ms']:.2f} ms of graph + backward; {target:g}x the forward leaves "
